@@ -1,0 +1,1 @@
+//! Inference-time algorithms of AtVLA (gate, rollout, window search).
