@@ -1,4 +1,11 @@
 //! AtVLA: a π0 vision-language-action policy with register tokens and
-//! uncertainty-gated, attention-guided visual refinement.
+//! uncertainty-gated, attention-guided visual refinement, on candle.
 
+pub mod config;
+pub mod error;
+pub mod model;
+pub mod nn;
 pub mod policy;
+
+pub use config::{GemmaConfig, Pi0Config, VisionConfig};
+pub use error::{Error, Result};

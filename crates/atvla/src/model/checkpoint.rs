@@ -1,0 +1,395 @@
+//! Checkpoints: `model.safetensors` in LeRobot's or openpi's PyTorch key layout, memory-mapped.
+//!
+//! Inside the crate every tensor has its *canonical* name, openpi's PyTorch name
+//! (`paligemma_with_expert.paligemma.model.…`, `state_proj.weight`, …). LeRobot prefixes every key
+//! with `model.`. All renaming lives in [`canonical_name`]; on disk the published names are kept.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle_core::safetensors::MmapedSafetensors;
+use candle_core::{DType, Device, Tensor};
+
+use crate::config::Pi0Config;
+use crate::error::{Error, Result};
+
+pub const P: &str = "paligemma_with_expert.paligemma.model";
+pub const E: &str = "paligemma_with_expert.gemma_expert.model";
+pub const VISION: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
+pub const EMBED: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+/// Tied to `EMBED`; safetensors' `save_model` keeps only this name in released checkpoints.
+pub const LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
+/// AtVLA's register tokens `r_1..r_Nr` (eq. 1), `[N_r, d_v]`, next to the other embeddings.
+pub const REGISTERS: &str =
+    "paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.register_tokens";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CheckpointLayout {
+    /// `model.paligemma_with_expert.…` (LeRobot `PI0Policy.save_pretrained`).
+    LeRobot,
+    /// `paligemma_with_expert.…` (openpi's PyTorch port).
+    OpenPi,
+}
+
+impl CheckpointLayout {
+    pub fn disk_name(self, canonical: &str) -> String {
+        match self {
+            CheckpointLayout::LeRobot => format!("model.{canonical}"),
+            CheckpointLayout::OpenPi => canonical.to_string(),
+        }
+    }
+}
+
+/// Maps a key found on disk to its canonical name (or `None` for tensors we never use).
+pub fn canonical_name(key: &str) -> Option<String> {
+    let k = key.strip_prefix("model.").unwrap_or(key);
+    // The expert's lm_head is in LeRobot's state dict but unused by π0.
+    if k.starts_with("paligemma_with_expert.gemma_expert.lm_head") {
+        return None;
+    }
+    let mut k = k.to_string();
+    // Old `lerobot/pi0` layout (transformers 4 PaliGemma nesting).
+    for (old, new) in [
+        (
+            "paligemma_with_expert.paligemma.language_model.lm_head",
+            "paligemma_with_expert.paligemma.lm_head",
+        ),
+        (
+            "paligemma_with_expert.paligemma.language_model.model.",
+            "paligemma_with_expert.paligemma.model.language_model.",
+        ),
+        (
+            "paligemma_with_expert.paligemma.vision_tower.",
+            "paligemma_with_expert.paligemma.model.vision_tower.",
+        ),
+        (
+            "paligemma_with_expert.paligemma.multi_modal_projector.",
+            "paligemma_with_expert.paligemma.model.multi_modal_projector.",
+        ),
+    ] {
+        if let Some(rest) = k.strip_prefix(old) {
+            k = format!("{new}{rest}");
+        }
+    }
+    // Some pi0 files name the action–time MLP `time_mlp_*` (LeRobot renames it the same way).
+    for (old, new) in [
+        ("time_mlp_in.", "action_time_mlp_in."),
+        ("time_mlp_out.", "action_time_mlp_out."),
+    ] {
+        if let Some(rest) = k.strip_prefix(old) {
+            k = format!("{new}{rest}");
+        }
+    }
+    Some(k)
+}
+
+/// Every parameter π0 (+ registers) needs: canonical name and shape.
+pub fn param_specs(cfg: &Pi0Config) -> Vec<(String, Vec<usize>)> {
+    let mut s: Vec<(String, Vec<usize>)> = Vec::new();
+    let v = &cfg.vision;
+    let dv = v.hidden_size;
+    let p = v.patch_size;
+    let mut add = |name: String, shape: Vec<usize>| s.push((name, shape));
+    add(
+        format!("{VISION}.embeddings.patch_embedding.weight"),
+        vec![dv, 3, p, p],
+    );
+    add(format!("{VISION}.embeddings.patch_embedding.bias"), vec![dv]);
+    add(
+        format!("{VISION}.embeddings.position_embedding.weight"),
+        vec![v.num_patches(), dv],
+    );
+    if v.num_registers > 0 {
+        add(REGISTERS.to_string(), vec![v.num_registers, dv]);
+    }
+    for i in 0..v.num_layers {
+        let l = format!("{VISION}.encoder.layers.{i}");
+        for n in ["layer_norm1", "layer_norm2"] {
+            add(format!("{l}.{n}.weight"), vec![dv]);
+            add(format!("{l}.{n}.bias"), vec![dv]);
+        }
+        for n in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+            add(format!("{l}.self_attn.{n}.weight"), vec![dv, dv]);
+            add(format!("{l}.self_attn.{n}.bias"), vec![dv]);
+        }
+        add(format!("{l}.mlp.fc1.weight"), vec![v.intermediate_size, dv]);
+        add(format!("{l}.mlp.fc1.bias"), vec![v.intermediate_size]);
+        add(format!("{l}.mlp.fc2.weight"), vec![dv, v.intermediate_size]);
+        add(format!("{l}.mlp.fc2.bias"), vec![dv]);
+    }
+    add(format!("{VISION}.post_layernorm.weight"), vec![dv]);
+    add(format!("{VISION}.post_layernorm.bias"), vec![dv]);
+    add(
+        format!("{P}.multi_modal_projector.linear.weight"),
+        vec![cfg.llm.width, dv],
+    );
+    add(format!("{P}.multi_modal_projector.linear.bias"), vec![cfg.llm.width]);
+    add(EMBED.to_string(), vec![cfg.llm.vocab_size, cfg.llm.width]);
+    for (prefix, g) in [
+        (format!("{P}.language_model"), &cfg.llm),
+        (E.to_string(), &cfg.expert),
+    ] {
+        let qd = g.num_heads * g.head_dim;
+        let kvd = g.num_kv_heads * g.head_dim;
+        for i in 0..g.depth {
+            let l = format!("{prefix}.layers.{i}");
+            add(format!("{l}.self_attn.q_proj.weight"), vec![qd, g.width]);
+            add(format!("{l}.self_attn.k_proj.weight"), vec![kvd, g.width]);
+            add(format!("{l}.self_attn.v_proj.weight"), vec![kvd, g.width]);
+            add(format!("{l}.self_attn.o_proj.weight"), vec![g.width, qd]);
+            add(format!("{l}.mlp.gate_proj.weight"), vec![g.mlp_dim, g.width]);
+            add(format!("{l}.mlp.up_proj.weight"), vec![g.mlp_dim, g.width]);
+            add(format!("{l}.mlp.down_proj.weight"), vec![g.width, g.mlp_dim]);
+            add(format!("{l}.input_layernorm.weight"), vec![g.width]);
+            add(format!("{l}.post_attention_layernorm.weight"), vec![g.width]);
+        }
+        add(format!("{prefix}.norm.weight"), vec![g.width]);
+    }
+    let de = cfg.expert.width;
+    let a = cfg.max_action_dim;
+    for (n, out, inp) in [
+        ("state_proj", de, cfg.max_state_dim),
+        ("action_in_proj", de, a),
+        ("action_out_proj", a, de),
+        ("action_time_mlp_in", de, 2 * de),
+        ("action_time_mlp_out", de, de),
+    ] {
+        add(format!("{n}.weight"), vec![out, inp]);
+        add(format!("{n}.bias"), vec![out]);
+    }
+    s
+}
+
+/// Where model tensors come from: a file, or an in-memory map (random init, training state).
+pub trait TensorSource {
+    /// The tensor `canonical` with exactly `shape`, converted to `dtype` on `device`.
+    fn tensor(&self, canonical: &str, shape: &[usize], dtype: DType, device: &Device)
+        -> Result<Tensor>;
+}
+
+/// A memory-mapped `model.safetensors`.
+pub struct Weights {
+    path: PathBuf,
+    st: MmapedSafetensors,
+    layout: CheckpointLayout,
+    /// canonical name → key on disk
+    keys: HashMap<String, String>,
+}
+
+impl Weights {
+    pub fn open(path: &Path) -> Result<Self> {
+        let pstr = path.display().to_string();
+        if !path.exists() {
+            return Err(Error::Checkpoint {
+                path: pstr,
+                msg: "file does not exist".into(),
+            });
+        }
+        // SAFETY: the file is mapped read-only; we do not modify it while mapped, and safetensors
+        // validates the header and every tensor's byte range against the file size.
+        let st = unsafe { MmapedSafetensors::new(path) }.map_err(|e| Error::Checkpoint {
+            path: pstr.clone(),
+            msg: format!("not a valid safetensors file: {e}"),
+        })?;
+        let names: Vec<String> = st.tensors().into_iter().map(|(n, _)| n).collect();
+        let layout = if names.iter().any(|n| n.starts_with("model.paligemma_with_expert.")) {
+            CheckpointLayout::LeRobot
+        } else if names.iter().any(|n| n.starts_with("paligemma_with_expert.")) {
+            CheckpointLayout::OpenPi
+        } else {
+            return Err(Error::Checkpoint {
+                path: pstr,
+                msg: "no `paligemma_with_expert.*` tensors: not a π0 checkpoint in LeRobot or \
+                      openpi PyTorch layout"
+                    .into(),
+            });
+        };
+        let mut keys = HashMap::new();
+        for n in names {
+            if let Some(c) = canonical_name(&n) {
+                keys.insert(c, n);
+            }
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            st,
+            layout,
+            keys,
+        })
+    }
+
+    pub fn layout(&self) -> CheckpointLayout {
+        self.layout
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn contains(&self, canonical: &str) -> bool {
+        self.keys.contains_key(canonical)
+            || (canonical == EMBED && self.keys.contains_key(LM_HEAD))
+    }
+
+    /// Canonical names present on disk that π0 does not use (e.g. a typo'd or foreign key).
+    pub fn unknown_keys(&self, cfg: &Pi0Config) -> Vec<String> {
+        let known: std::collections::HashSet<String> =
+            param_specs(cfg).into_iter().map(|(n, _)| n).collect();
+        let mut out: Vec<String> = self
+            .keys
+            .iter()
+            .filter(|(c, _)| !known.contains(*c) && c.as_str() != LM_HEAD)
+            .map(|(_, disk)| disk.clone())
+            .collect();
+        out.sort();
+        out
+    }
+
+    /// Shape of a tensor on disk, by canonical name.
+    pub fn shape(&self, canonical: &str) -> Option<Vec<usize>> {
+        let key = self.resolve(canonical)?;
+        self.st.get(key).ok().map(|v| v.shape().to_vec())
+    }
+
+    fn resolve(&self, canonical: &str) -> Option<&String> {
+        self.keys.get(canonical).or_else(|| {
+            // Tied embeddings: released files keep only `lm_head.weight`.
+            if canonical == EMBED {
+                self.keys.get(LM_HEAD)
+            } else {
+                None
+            }
+        })
+    }
+}
+
+impl TensorSource for Weights {
+    fn tensor(
+        &self,
+        canonical: &str,
+        shape: &[usize],
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Tensor> {
+        let path = self.path.display().to_string();
+        let key = self.resolve(canonical).ok_or_else(|| Error::MissingTensor {
+            path: path.clone(),
+            name: self.layout.disk_name(canonical),
+        })?;
+        let view = self.st.get(key).map_err(|e| Error::Checkpoint {
+            path: path.clone(),
+            msg: format!("cannot read `{key}`: {e}"),
+        })?;
+        if view.shape() != shape {
+            return Err(Error::ShapeMismatch {
+                path,
+                name: key.clone(),
+                expected: shape.to_vec(),
+                got: view.shape().to_vec(),
+            });
+        }
+        let t = self.st.load(key, device).map_err(|e| Error::Checkpoint {
+            path,
+            msg: format!("cannot load `{key}`: {e}"),
+        })?;
+        Ok(t.to_dtype(dtype)?)
+    }
+}
+
+impl TensorSource for BTreeMap<String, Tensor> {
+    fn tensor(
+        &self,
+        canonical: &str,
+        shape: &[usize],
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Tensor> {
+        let t = self.get(canonical).ok_or_else(|| Error::MissingTensor {
+            path: "<memory>".into(),
+            name: canonical.to_string(),
+        })?;
+        if t.dims() != shape {
+            return Err(Error::ShapeMismatch {
+                path: "<memory>".into(),
+                name: canonical.to_string(),
+                expected: shape.to_vec(),
+                got: t.dims().to_vec(),
+            });
+        }
+        Ok(t.to_dtype(dtype)?.to_device(device)?)
+    }
+}
+
+/// Random parameters for `cfg`: matrices `N(0, 0.02²)`, 1-D tensors `N(0, 0.1²)` (so zero biases
+/// and unit norms cannot hide bugs), as the golden fixtures do.
+pub fn random_params(cfg: &Pi0Config, seed: u64, device: &Device) -> Result<BTreeMap<String, Tensor>> {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut out = BTreeMap::new();
+    for (name, shape) in param_specs(cfg) {
+        let n: usize = shape.iter().product();
+        let std = if shape.len() == 1 { 0.1 } else { 0.02 };
+        let dist = Normal::new(0f32, std).map_err(|e| Error::config(e.to_string()))?;
+        let data: Vec<f32> = (0..n).map(|_| dist.sample(&mut rng)).collect();
+        out.insert(name, Tensor::from_vec(data, shape, device)?);
+    }
+    Ok(out)
+}
+
+/// Writes `params` (canonical names) as `model.safetensors` in `layout`, keeping the tied
+/// embedding under `lm_head.weight` like safetensors' `save_model` does in released files.
+pub fn save(
+    params: &BTreeMap<String, Tensor>,
+    layout: CheckpointLayout,
+    dtype: DType,
+    path: &Path,
+) -> Result<()> {
+    let mut named: Vec<(String, Tensor)> = Vec::with_capacity(params.len());
+    for (name, t) in params {
+        let disk = if name == EMBED {
+            layout.disk_name(LM_HEAD)
+        } else {
+            layout.disk_name(name)
+        };
+        named.push((disk, t.to_dtype(dtype)?));
+    }
+    let map: HashMap<String, Tensor> = named.into_iter().collect();
+    candle_core::safetensors::save(&map, path).map_err(
+        |e| Error::Checkpoint {
+            path: path.display().to_string(),
+            msg: format!("cannot write: {e}"),
+        },
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn canonical_names() {
+        assert_eq!(
+            canonical_name("model.paligemma_with_expert.paligemma.model.language_model.norm.weight")
+                .unwrap(),
+            "paligemma_with_expert.paligemma.model.language_model.norm.weight"
+        );
+        assert_eq!(canonical_name("model.time_mlp_in.weight").unwrap(), "action_time_mlp_in.weight");
+        assert_eq!(
+            canonical_name("paligemma_with_expert.paligemma.vision_tower.vision_model.post_layernorm.bias")
+                .unwrap(),
+            format!("{VISION}.post_layernorm.bias")
+        );
+        assert!(canonical_name("model.paligemma_with_expert.gemma_expert.lm_head.weight").is_none());
+    }
+
+    #[test]
+    fn real_size_parameter_count() {
+        let n: usize = param_specs(&Pi0Config::pi0())
+            .iter()
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum();
+        // π0 uses ≈3.24 B parameters (pi0.md §9; the unused expert lm_head is not counted).
+        assert!((3.2e9..3.3e9).contains(&(n as f64)), "{n}");
+    }
+}

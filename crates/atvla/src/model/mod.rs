@@ -1,0 +1,12 @@
+//! The π0 model with AtVLA's register tokens: vision tower, projector, Gemma backbone and action
+//! expert joined in two-stream attention, π0's masks and positions, flow matching.
+
+pub mod checkpoint;
+pub mod gemma;
+pub mod masks;
+pub mod pi0;
+pub mod time;
+pub mod vision;
+
+pub use checkpoint::{CheckpointLayout, Weights};
+pub use pi0::{Pi0Model, Prefix, PrefixCache, PrefixInputs, SampleTrace};

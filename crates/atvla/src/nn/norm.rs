@@ -1,0 +1,78 @@
+//! Normalisation layers from differentiable primitives.
+
+use candle_core::{DType, Result, Tensor, D};
+
+/// Gemma RMSNorm: `y = x · rsqrt(mean(x²) + ε) · (1 + scale)`, computed in f32 (π0 notes §4).
+pub fn gemma_rms_norm(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
+    let dtype = x.dtype();
+    let xf = x.to_dtype(DType::F32)?;
+    let var = xf.sqr()?.mean_keepdim(D::Minus1)?;
+    let inv = (var + eps)?.sqrt()?.recip()?;
+    let normed = xf.broadcast_mul(&inv)?;
+    let gain = (scale.to_dtype(DType::F32)? + 1.0)?;
+    normed.broadcast_mul(&gain)?.to_dtype(dtype)
+}
+
+/// LayerNorm over the last axis: `(x − μ) / √(σ² + ε) · w + b` with the biased variance (SigLIP).
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    let dtype = x.dtype();
+    let xf = x.to_dtype(DType::F32)?;
+    let mean = xf.mean_keepdim(D::Minus1)?;
+    let xc = xf.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+    let inv = (var + eps)?.sqrt()?.recip()?;
+    xc.broadcast_mul(&inv)?
+        .broadcast_mul(&weight.to_dtype(DType::F32)?)?
+        .broadcast_add(&bias.to_dtype(DType::F32)?)?
+        .to_dtype(dtype)
+}
+
+/// Softmax over the last axis from primitives (`candle_nn::ops::softmax_last_dim` has no backward).
+pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    let max = x.max_keepdim(D::Minus1)?.detach();
+    let e = x.broadcast_sub(&max)?.exp()?;
+    let s = e.sum_keepdim(D::Minus1)?;
+    e.broadcast_div(&s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn rms_norm_values() -> Result<()> {
+        let d = Device::Cpu;
+        let x = Tensor::new(&[[3f32, 4.0]], &d)?;
+        let s = Tensor::new(&[0f32, 1.0], &d)?;
+        let y = gemma_rms_norm(&x, &s, 0.0)?.to_vec2::<f32>()?;
+        let r = (12.5f32).sqrt();
+        assert!((y[0][0] - 3.0 / r).abs() < 1e-6);
+        assert!((y[0][1] - 2.0 * 4.0 / r).abs() < 1e-6);
+        Ok(())
+    }
+
+    #[test]
+    fn layer_norm_values() -> Result<()> {
+        let d = Device::Cpu;
+        let x = Tensor::new(&[[1f32, 3.0]], &d)?;
+        let w = Tensor::new(&[2f32, 2.0], &d)?;
+        let b = Tensor::new(&[1f32, 0.0], &d)?;
+        let y = layer_norm(&x, &w, &b, 0.0)?.to_vec2::<f32>()?;
+        assert!((y[0][0] - (-2.0 + 1.0)).abs() < 1e-6);
+        assert!((y[0][1] - 2.0).abs() < 1e-6);
+        Ok(())
+    }
+
+    #[test]
+    fn softmax_rows_sum_to_one_and_mask() -> Result<()> {
+        let d = Device::Cpu;
+        let big_neg = -2.381_976_3e38f32;
+        let x = Tensor::new(&[[1f32, 2.0, big_neg], [big_neg, big_neg, big_neg]], &d)?;
+        let y = softmax_last(&x)?.to_vec2::<f32>()?;
+        assert!((y[0][0] + y[0][1] - 1.0).abs() < 1e-6 && y[0][2] == 0.0);
+        // A fully masked row is uniform, as in the reference (finite big_neg).
+        assert!((y[1][0] - 1.0 / 3.0).abs() < 1e-6);
+        Ok(())
+    }
+}
