@@ -6,9 +6,9 @@
 //! prefix keys without copying them. Logits of the cached part and of the new part are
 //! computed separately and joined before one softmax over all keys.
 
-use candle_core::{DType, Result, Tensor};
+use candle_core::{Result, Tensor};
 
-use super::norm::softmax_last;
+use super::norm::{compute_dtype, softmax_last};
 
 /// Keys and values of a block of tokens, `[B, kv_heads, S, head_dim]`, post-RoPE.
 #[derive(Debug, Clone)]
@@ -87,9 +87,9 @@ pub fn attention(
         }
     };
     // Logits, mask and softmax in f32 whatever the weights' dtype (as the references do).
-    let mut logits = (logits.to_dtype(DType::F32)? * scale)?;
+    let mut logits = (logits.to_dtype(compute_dtype(q.dtype()))? * scale)?;
     if let Some(m) = mask {
-        logits = logits.broadcast_add(m)?;
+        logits = logits.broadcast_add(&m.to_dtype(logits.dtype())?)?;
     }
     let probs = softmax_last(&logits)?;
     let probs_f32 = probs;
@@ -132,7 +132,7 @@ pub fn attention(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
+    use candle_core::{DType, Device};
 
     fn rand(shape: &[usize], seed: u64) -> Tensor {
         let n: usize = shape.iter().product();

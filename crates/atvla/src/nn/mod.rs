@@ -4,6 +4,8 @@
 
 pub mod act;
 pub mod attention;
+#[cfg(test)]
+pub mod gradcheck;
 pub mod linear;
 pub mod norm;
 pub mod rope;

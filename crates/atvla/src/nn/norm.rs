@@ -2,28 +2,40 @@
 
 use candle_core::{DType, Result, Tensor, D};
 
+/// Norms and softmax run in f32 for half-precision inputs, and in f64 for f64 inputs
+/// (gradient checks against finite differences need the full precision).
+pub fn compute_dtype(d: DType) -> DType {
+    if d == DType::F64 {
+        DType::F64
+    } else {
+        DType::F32
+    }
+}
+
 /// Gemma RMSNorm: `y = x · rsqrt(mean(x²) + ε) · (1 + scale)`, computed in f32 (π0 notes §4).
 pub fn gemma_rms_norm(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
     let dtype = x.dtype();
-    let xf = x.to_dtype(DType::F32)?;
+    let cd = compute_dtype(dtype);
+    let xf = x.to_dtype(cd)?;
     let var = xf.sqr()?.mean_keepdim(D::Minus1)?;
     let inv = (var + eps)?.sqrt()?.recip()?;
     let normed = xf.broadcast_mul(&inv)?;
-    let gain = (scale.to_dtype(DType::F32)? + 1.0)?;
+    let gain = (scale.to_dtype(cd)? + 1.0)?;
     normed.broadcast_mul(&gain)?.to_dtype(dtype)
 }
 
 /// LayerNorm over the last axis: `(x − μ) / √(σ² + ε) · w + b` with the biased variance (SigLIP).
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
     let dtype = x.dtype();
-    let xf = x.to_dtype(DType::F32)?;
+    let cd = compute_dtype(dtype);
+    let xf = x.to_dtype(cd)?;
     let mean = xf.mean_keepdim(D::Minus1)?;
     let xc = xf.broadcast_sub(&mean)?;
     let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
     let inv = (var + eps)?.sqrt()?.recip()?;
     xc.broadcast_mul(&inv)?
-        .broadcast_mul(&weight.to_dtype(DType::F32)?)?
-        .broadcast_add(&bias.to_dtype(DType::F32)?)?
+        .broadcast_mul(&weight.to_dtype(cd)?)?
+        .broadcast_add(&bias.to_dtype(cd)?)?
         .to_dtype(dtype)
 }
 

@@ -1,0 +1,233 @@
+//! Equivalences the inference path relies on, on a tiny random π0 (f32, CPU):
+//! the cached prefix + per-step suffix equals one uncached joint forward; K samples batched over
+//! one cache equal K sequential samples; a crop segment prefilled onto the cache equals one
+//! uncached forward over the extended prefix; dropping all-masked views changes nothing valid.
+
+use atvla::model::pi0::{PrefillOptions, Prefix, PrefixInputs, SampleOptions};
+use atvla::model::Pi0Model;
+use atvla::Pi0Config;
+use candle_core::{DType, Device, Tensor, Var};
+
+fn det(shape: &[usize], seed: u64, scale: f32) -> Tensor {
+    let n: usize = shape.iter().product();
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let v: Vec<f32> = (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
+        })
+        .collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+fn inputs(cfg: &Pi0Config, b: usize, views: usize, seed: u64) -> PrefixInputs {
+    let s = cfg.vision.image_size;
+    let l = cfg.max_token_len;
+    PrefixInputs {
+        images: (0..views).map(|v| det(&[b, 3, s, s], seed + v as u64, 1.0)).collect(),
+        image_masks: (0..b).map(|bi| (0..views).map(|v| !(bi == 1 && v == 1)).collect()).collect(),
+        lang_tokens: (0..b)
+            .map(|bi| (0..l).map(|i| ((i * 7 + bi * 3 + 1) % 500) as u32).collect())
+            .collect(),
+        lang_masks: (0..b).map(|bi| (0..l).map(|i| i < l - 2 * bi).collect()).collect(),
+    }
+}
+
+fn model(registers: usize) -> (Pi0Model, Pi0Config) {
+    let cfg = Pi0Config::tiny().with_registers(registers);
+    let (m, _) = Pi0Model::random(&cfg, 7, DType::F32, &Device::Cpu).unwrap();
+    (m, cfg)
+}
+
+#[test]
+fn cached_velocity_equals_uncached_joint_forward() {
+    for registers in [0, 4] {
+        let (m, cfg) = model(registers);
+        let inp = inputs(&cfg, 2, 2, 1);
+        let prefix = m.embed_prefix(&inp).unwrap();
+        let cache = m.prefill(&prefix, PrefillOptions::default()).unwrap();
+        let state = det(&[2, cfg.max_state_dim], 3, 1.0);
+        let x_t = det(&[2, cfg.action_horizon, cfg.max_action_dim], 4, 1.0);
+        let (v_cached, _) = m.velocity(&cache, &state, &x_t, 0.7, 1, false).unwrap();
+        let v_joint = m.joint_velocity(&prefix, &state, &x_t, &[0.7, 0.7]).unwrap();
+        let d = max_abs(&v_cached, &v_joint);
+        assert!(d < 1e-5, "registers {registers}: {d}");
+    }
+}
+
+#[test]
+fn batched_k_samples_equal_sequential_samples() {
+    let (m, cfg) = model(4);
+    let k = 4;
+    let inp = inputs(&cfg, 2, 2, 10);
+    let prefix = m.embed_prefix(&inp).unwrap();
+    let cache = m.prefill(&prefix, PrefillOptions::default()).unwrap();
+    let state = det(&[2, cfg.max_state_dim], 11, 1.0);
+    let (h, a) = (cfg.action_horizon, cfg.max_action_dim);
+    let noise = det(&[2 * k, h, a], 12, 1.0);
+    let batched = m
+        .sample(&cache, &state, &noise, k, &SampleOptions::default())
+        .unwrap()
+        .actions;
+    for b in 0..2 {
+        let single_inp = PrefixInputs {
+            images: inp.images.iter().map(|t| t.narrow(0, b, 1).unwrap()).collect(),
+            image_masks: vec![inp.image_masks[b].clone()],
+            lang_tokens: vec![inp.lang_tokens[b].clone()],
+            lang_masks: vec![inp.lang_masks[b].clone()],
+        };
+        let p1 = m.embed_prefix(&single_inp).unwrap();
+        let c1 = m.prefill(&p1, PrefillOptions::default()).unwrap();
+        for g in 0..k {
+            let row = b * k + g;
+            let n1 = noise.narrow(0, row, 1).unwrap();
+            let s1 = state.narrow(0, b, 1).unwrap();
+            let one = m
+                .sample(&c1, &s1, &n1, 1, &SampleOptions::default())
+                .unwrap()
+                .actions;
+            let d = max_abs(&one, &batched.narrow(0, row, 1).unwrap());
+            assert!(d < 1e-5, "batch {b} sample {g}: {d}");
+        }
+    }
+}
+
+#[test]
+fn crop_prefill_on_cache_equals_uncached_extended_prefix() {
+    let (m, cfg) = model(4);
+    let inp = inputs(&cfg, 2, 2, 20);
+    let prefix = m.embed_prefix(&inp).unwrap();
+    let cache = m.prefill(&prefix, PrefillOptions::default()).unwrap();
+    let nc = 16;
+    let crop = det(&[2, nc, cfg.llm.width], 21, 1.0);
+    let crop_valid = vec![vec![true; nc], vec![true; nc]];
+    let ext = m.extend_cache(&cache, &crop, &crop_valid, 0).unwrap();
+    let state = det(&[2, cfg.max_state_dim], 22, 1.0);
+    let noise = det(&[2, cfg.action_horizon, cfg.max_action_dim], 23, 1.0);
+    let cached = m
+        .sample(&ext, &state, &noise, 1, &SampleOptions::default())
+        .unwrap()
+        .actions;
+    // Uncached reference: the crop block after the base prefix with ar = [1, 0, …], i.e. the
+    // crop sees the base prefix and itself, the base prefix never sees the crop.
+    let mut ar = prefix.ar.clone();
+    ar.push(1);
+    ar.extend(std::iter::repeat_n(0, nc - 1));
+    let joint = Prefix {
+        embs: Tensor::cat(&[&prefix.embs, &crop], 1).unwrap(),
+        valid: prefix
+            .valid
+            .iter()
+            .zip(&crop_valid)
+            .map(|(a, c)| a.iter().chain(c.iter()).copied().collect())
+            .collect(),
+        ar,
+        layout: prefix.layout.clone(),
+        vision_features: vec![],
+        vision_pre_norm: vec![],
+    };
+    let dt = -1.0 / cfg.num_steps as f64;
+    let mut x = noise.clone();
+    for step in 0..cfg.num_steps {
+        let t = (1.0 + step as f64 * dt) as f32;
+        let v = m.joint_velocity(&joint, &state, &x, &[t, t]).unwrap();
+        x = (x + (v * dt).unwrap()).unwrap();
+    }
+    let d = max_abs(&cached, &x);
+    assert!(d < 1e-5, "{d}");
+    // And the crop actually changes the actions (the test can fail).
+    let base = m
+        .sample(&cache, &state, &noise, 1, &SampleOptions::default())
+        .unwrap()
+        .actions;
+    assert!(max_abs(&base, &cached) > 1e-4);
+}
+
+#[test]
+fn dropping_all_masked_views_keeps_valid_outputs() {
+    let (m, cfg) = model(4);
+    let mut inp = inputs(&cfg, 2, 3, 30);
+    for row in inp.image_masks.iter_mut() {
+        row[2] = false;
+    }
+    let prefix = m.embed_prefix(&inp).unwrap();
+    assert_eq!(prefix.layout.views.len(), 2, "camera 2 is masked everywhere and left out");
+    let state = det(&[2, cfg.max_state_dim], 31, 1.0);
+    let x_t = det(&[2, cfg.action_horizon, cfg.max_action_dim], 32, 1.0);
+    let v_dropped = m.joint_velocity(&prefix, &state, &x_t, &[0.4, 0.4]).unwrap();
+    // Keep the camera in the sequence with all its tokens invalid.
+    let mut with_cam = inp.clone();
+    for row in with_cam.image_masks.iter_mut() {
+        row[2] = true;
+    }
+    let mut kept = m.embed_prefix(&with_cam).unwrap();
+    let range = kept.layout.views[2].1..kept.layout.views[2].1 + cfg.vision.tokens_per_view();
+    for v in kept.valid.iter_mut() {
+        for i in range.clone() {
+            v[i] = false;
+        }
+    }
+    let v_kept = m.joint_velocity(&kept, &state, &x_t, &[0.4, 0.4]).unwrap();
+    let d = max_abs(&v_dropped, &v_kept);
+    assert!(d < 1e-5, "{d}");
+}
+
+#[test]
+fn loss_gradients_reach_every_trainable_group() {
+    let cfg = Pi0Config::tiny().with_registers(2);
+    let params = atvla::model::checkpoint::random_params(&cfg, 3, &Device::Cpu).unwrap();
+    let watched = [
+        atvla::model::checkpoint::REGISTERS.to_string(),
+        format!("{}.encoder.layers.1.self_attn.q_proj.weight", atvla::model::checkpoint::VISION),
+        format!("{}.multi_modal_projector.linear.weight", atvla::model::checkpoint::P),
+        format!("{}.language_model.layers.0.mlp.up_proj.weight", atvla::model::checkpoint::P),
+        format!("{}.layers.1.self_attn.k_proj.weight", atvla::model::checkpoint::E),
+        "action_time_mlp_in.weight".to_string(),
+        "state_proj.bias".to_string(),
+    ];
+    let mut params = params;
+    let mut vars = Vec::new();
+    for name in &watched {
+        let v = Var::from_tensor(&params[name]).unwrap();
+        params.insert(name.clone(), v.as_tensor().clone());
+        vars.push(v);
+    }
+    let m = Pi0Model::load(&params, &cfg, DType::F32, &Device::Cpu).unwrap();
+    let inp = inputs(&cfg, 2, 2, 40);
+    let prefix = m.embed_prefix(&inp).unwrap();
+    let (h, a) = (cfg.action_horizon, cfg.max_action_dim);
+    let loss = m
+        .loss(
+            &prefix,
+            &det(&[2, cfg.max_state_dim], 41, 1.0),
+            &det(&[2, h, a], 42, 1.0),
+            &det(&[2, h, a], 43, 1.0),
+            &[0.3, 0.8],
+        )
+        .unwrap()
+        .mean_all()
+        .unwrap();
+    let grads = loss.backward().unwrap();
+    for (name, v) in watched.iter().zip(&vars) {
+        let g = grads
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("no gradient for {name}"));
+        let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(norm > 0.0 && norm.is_finite(), "{name}: {norm}");
+    }
+}
