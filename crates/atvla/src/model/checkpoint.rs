@@ -337,22 +337,38 @@ pub fn random_params(cfg: &Pi0Config, seed: u64, device: &Device) -> Result<BTre
     Ok(out)
 }
 
-/// Writes `params` (canonical names) as `model.safetensors` in `layout`, keeping the tied
-/// embedding under `lm_head.weight` like safetensors' `save_model` does in released files.
+/// The action expert's unused `lm_head` (present in LeRobot's and openpi's state dicts).
+pub const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
+
+/// Writes `params` (canonical names) as `model.safetensors` in `layout`.
+///
+/// The file carries the full key set of the reference's state dict, so LeRobot's strict
+/// `load_state_dict` accepts it (a missing key there silently falls back to random weights):
+/// the tied embedding under both `embed_tokens` and `lm_head`, and a zero expert `lm_head`.
 pub fn save(
     params: &BTreeMap<String, Tensor>,
     layout: CheckpointLayout,
     dtype: DType,
     path: &Path,
 ) -> Result<()> {
-    let mut named: Vec<(String, Tensor)> = Vec::with_capacity(params.len());
+    let mut named: Vec<(String, Tensor)> = Vec::with_capacity(params.len() + 2);
     for (name, t) in params {
-        let disk = if name == EMBED {
-            layout.disk_name(LM_HEAD)
-        } else {
-            layout.disk_name(name)
-        };
-        named.push((disk, t.to_dtype(dtype)?));
+        let t = t.to_dtype(dtype)?;
+        if name == EMBED {
+            named.push((layout.disk_name(LM_HEAD), t.clone()));
+        }
+        named.push((layout.disk_name(name), t));
+    }
+    if let Some(embed) = params.get(EMBED) {
+        let de = params
+            .get(&format!("{E}.norm.weight"))
+            .map(|t| t.dims()[0])
+            .unwrap_or(0);
+        let vocab = embed.dims()[0];
+        named.push((
+            layout.disk_name(EXPERT_LM_HEAD),
+            Tensor::zeros((vocab, de), dtype, embed.device())?,
+        ));
     }
     let map: HashMap<String, Tensor> = named.into_iter().collect();
     candle_core::safetensors::save(&map, path).map_err(

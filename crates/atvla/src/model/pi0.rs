@@ -78,6 +78,8 @@ pub struct Prefix {
     pub vision_features: Vec<Tensor>,
     /// Per present view, the residual stream before the tower's final LayerNorm.
     pub vision_pre_norm: Vec<Tensor>,
+    /// Seconds spent in the vision tower + projector.
+    pub vision_secs: f64,
 }
 
 /// Options of the prefix pass.
@@ -207,7 +209,14 @@ impl Pi0Model {
 
     /// Opens a policy directory: `model.safetensors` plus `atvla.json` (our size description)
     /// or LeRobot's `config.json`. Register tokens found in the checkpoint set `N_r`.
+    ///
+    /// Keys π0 does not use are an error naming them (a pi0.5 checkpoint, a typo, a foreign
+    /// model), unless `allow_unknown` is set.
     pub fn from_dir(dir: &Path, dtype: DType, device: &Device) -> Result<Self> {
+        Self::from_dir_with(dir, dtype, device, false)
+    }
+
+    pub fn from_dir_with(dir: &Path, dtype: DType, device: &Device, allow_unknown: bool) -> Result<Self> {
         let cfg = load_config(dir)?;
         let weights = Weights::open(&dir.join("model.safetensors"))?;
         let mut cfg = cfg;
@@ -215,6 +224,22 @@ impl Pi0Model {
             if shape.len() == 2 {
                 cfg.vision.num_registers = shape[0];
             }
+        }
+        let unknown = weights.unknown_keys(&cfg);
+        if !unknown.is_empty() && !allow_unknown {
+            let hint = if unknown.iter().any(|k| k.contains("time_mlp_in") || k.contains(".dense.")) {
+                " (adaptive-norm / time-MLP keys: this looks like a pi0.5 checkpoint, which is not supported)"
+            } else {
+                ""
+            };
+            return Err(Error::Checkpoint {
+                path: weights.path().display().to_string(),
+                msg: format!(
+                    "{} unknown tensor(s), first `{}`{hint}",
+                    unknown.len(),
+                    unknown[0]
+                ),
+            });
         }
         Self::load(&weights, &cfg, dtype, device)
     }
@@ -240,6 +265,7 @@ impl Pi0Model {
         let mut vision_pre_norm = Vec::new();
         let mut views = Vec::new();
         let mut valid: Vec<Vec<bool>> = vec![Vec::new(); b];
+        let t0 = std::time::Instant::now();
         if !present.is_empty() {
             // All present views in one batch: each is still encoded independently.
             let imgs: Vec<&Tensor> = present.iter().map(|&c| &inp.images[c]).collect();
@@ -256,6 +282,7 @@ impl Pi0Model {
                 }
             }
         }
+        let vision_secs = t0.elapsed().as_secs_f64();
         let text_start = present.len() * per_view;
         let l = inp.lang_tokens[0].len();
         let ids: Vec<u32> = inp.lang_tokens.iter().flatten().copied().collect();
@@ -284,6 +311,7 @@ impl Pi0Model {
             },
             vision_features,
             vision_pre_norm,
+            vision_secs,
         })
     }
 
@@ -692,6 +720,16 @@ impl Pi0Model {
     pub fn row(t: &Tensor, b: usize) -> Result<Tensor> {
         Ok(t.i(b)?)
     }
+}
+
+/// Standard-normal f32 noise of `shape` from a seeded generator (the sampler's `ε`).
+pub fn gaussian_noise(shape: &[usize], seed: u64, device: &Device) -> Result<Tensor> {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(&mut rng)).collect();
+    Ok(Tensor::from_vec(v, shape, device)?)
 }
 
 /// Reads `atvla.json` if present, else LeRobot's `config.json`.
