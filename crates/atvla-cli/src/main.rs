@@ -1,1 +1,285 @@
-fn main() {}
+//! `atvla`: run, serve and benchmark AtVLA / π0 policies.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device};
+use clap::{Parser, Subcommand, ValueEnum};
+
+use atvla::data::batch::load_inputs;
+use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
+use atvla::model::checkpoint::{self, CheckpointLayout};
+use atvla::model::pi0::{load_config, PrefillOptions, SampleOptions};
+use atvla::model::Pi0Model;
+use atvla::Pi0Config;
+
+#[derive(Parser)]
+#[command(
+    name = "atvla",
+    version,
+    about = "AtVLA / π0 policies in Rust (candle)"
+)]
+struct Cli {
+    /// Worker threads for the CPU kernels (default: all cores).
+    #[arg(long, global = true, env = "ATVLA_THREADS")]
+    threads: Option<usize>,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DTypeArg {
+    F32,
+    Bf16,
+}
+
+impl DTypeArg {
+    fn dtype(self) -> DType {
+        match self {
+            DTypeArg::F32 => DType::F32,
+            DTypeArg::Bf16 => DType::BF16,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum LayoutArg {
+    Lerobot,
+    Openpi,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum StyleArg {
+    Openpi,
+    Lerobot,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Sample one action chunk per batch row from an inputs file and write the actions.
+    Infer {
+        /// Policy directory: model.safetensors + atvla.json or LeRobot's config.json.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Inputs safetensors (tensor names: see `atvla::data::batch`).
+        #[arg(long)]
+        inputs: PathBuf,
+        /// Where to write `actions` [B, H, A] (f32 safetensors).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Fixed noise [B, H, A] (overrides `inputs.noise`).
+        #[arg(long)]
+        noise: Option<PathBuf>,
+        /// Seed for the sampler noise when none is given.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
+        dtype: DTypeArg,
+        /// Prompt text (needs --tokenizer); otherwise `inputs.lang_tokens` is used.
+        #[arg(long)]
+        prompt: Option<String>,
+        #[arg(long)]
+        tokenizer: Option<PathBuf>,
+        #[arg(long, value_enum, default_value_t = StyleArg::Openpi)]
+        prompt_style: StyleArg,
+    },
+    /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
+    InitRandom {
+        /// Size preset (pi0 | tiny) unless --config is given.
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// An atvla.json describing any other size.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Register tokens N_r.
+        #[arg(long)]
+        registers: Option<usize>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value_t = LayoutArg::Lerobot)]
+        layout: LayoutArg,
+        #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
+        dtype: DTypeArg,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    if let Some(n) = cli.threads {
+        // candle's CPU backend and gemm size their pools from this variable.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    match cli.cmd {
+        Cmd::Infer {
+            checkpoint,
+            inputs,
+            out,
+            noise,
+            seed,
+            dtype,
+            prompt,
+            tokenizer,
+            prompt_style,
+        } => infer(InferArgs {
+            checkpoint,
+            inputs,
+            out,
+            noise,
+            seed,
+            dtype: dtype.dtype(),
+            prompt,
+            tokenizer,
+            style: match prompt_style {
+                StyleArg::Openpi => PromptStyle::OpenPi,
+                StyleArg::Lerobot => PromptStyle::LeRobot,
+            },
+        }),
+        Cmd::InitRandom {
+            preset,
+            config,
+            registers,
+            out,
+            layout,
+            dtype,
+            seed,
+        } => init_random(preset, config, registers, out, layout, dtype.dtype(), seed),
+    }
+}
+
+struct InferArgs {
+    checkpoint: PathBuf,
+    inputs: PathBuf,
+    out: Option<PathBuf>,
+    noise: Option<PathBuf>,
+    seed: u64,
+    dtype: DType,
+    prompt: Option<String>,
+    tokenizer: Option<PathBuf>,
+    style: PromptStyle,
+}
+
+fn infer(a: InferArgs) -> Result<()> {
+    let dev = Device::Cpu;
+    let t0 = Instant::now();
+    let model = Pi0Model::from_dir(&a.checkpoint, a.dtype, &dev)
+        .with_context(|| format!("loading {}", a.checkpoint.display()))?;
+    let load_s = t0.elapsed().as_secs_f64();
+    let cfg = model.cfg.clone();
+    let tok = match (&a.tokenizer, &a.prompt) {
+        (Some(p), Some(_)) => Some(PromptTokenizer::from_file(p, cfg.max_token_len, a.style)?),
+        (None, Some(_)) => bail!("--prompt needs --tokenizer tokenizer.json"),
+        _ => None,
+    };
+    let tok_ref = match (&tok, &a.prompt) {
+        (Some(t), Some(p)) => Some((t, p.as_str())),
+        _ => None,
+    };
+    let batch = load_inputs(&a.inputs, &cfg, tok_ref, &dev)
+        .with_context(|| format!("reading {}", a.inputs.display()))?;
+    let b = batch.state.dim(0)?;
+    let shape = (b, cfg.action_horizon, cfg.max_action_dim);
+    let noise = if let Some(p) = &a.noise {
+        let map = candle_core::safetensors::load(p, &dev)?;
+        let n = map
+            .get("noise")
+            .or_else(|| map.get("inputs.noise"))
+            .context("noise file needs a tensor `noise` or `inputs.noise`")?;
+        if n.dims() != [shape.0, shape.1, shape.2] {
+            bail!("noise has shape {:?}, expected {:?}", n.dims(), shape);
+        }
+        n.to_dtype(DType::F32)?
+    } else if let Some(n) = batch.noise.clone() {
+        n
+    } else {
+        atvla::model::pi0::gaussian_noise(&[shape.0, shape.1, shape.2], a.seed, &dev)?
+    };
+    let t1 = Instant::now();
+    let prefix = model.embed_prefix(&batch.prefix)?;
+    let embed_s = t1.elapsed().as_secs_f64();
+    let t2 = Instant::now();
+    let cache = model.prefill(&prefix, PrefillOptions::default())?;
+    let prefill_s = t2.elapsed().as_secs_f64();
+    let t3 = Instant::now();
+    let out = model.sample(&cache, &batch.state, &noise, 1, &SampleOptions::default())?;
+    let sample_s = t3.elapsed().as_secs_f64();
+    let actions = out.actions;
+    let rows = actions.to_vec3::<f32>()?;
+    for (bi, chunk) in rows.iter().enumerate() {
+        println!(
+            "batch {bi}: actions [{} x {}]",
+            chunk.len(),
+            cfg.max_action_dim
+        );
+        for (j, act) in chunk.iter().enumerate() {
+            let shown: Vec<String> = act.iter().take(8).map(|v| format!("{v:+.5}")).collect();
+            println!("  a[{j:2}] = [{} …]", shown.join(", "));
+        }
+    }
+    println!(
+        "time: load {:.3} s | vision {:.4} s | text+embed {:.4} s | prefill {:.4} s | sampling ({} steps) {:.4} s | total inference {:.4} s",
+        load_s,
+        prefix.vision_secs,
+        embed_s - prefix.vision_secs,
+        prefill_s,
+        cfg.num_steps,
+        sample_s,
+        embed_s + prefill_s + sample_s
+    );
+    if let Some(out) = a.out {
+        candle_core::safetensors::save(
+            &std::collections::HashMap::from([("actions".to_string(), actions)]),
+            &out,
+        )?;
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+fn init_random(
+    preset: String,
+    config: Option<PathBuf>,
+    registers: Option<usize>,
+    out: PathBuf,
+    layout: LayoutArg,
+    dtype: DType,
+    seed: u64,
+) -> Result<()> {
+    let mut cfg = match config {
+        Some(p) => Pi0Config::from_json_file(&p)?,
+        None => Pi0Config::preset(&preset)?,
+    };
+    if let Some(n) = registers {
+        cfg.vision.num_registers = n;
+    }
+    cfg.validate()?;
+    std::fs::create_dir_all(&out)?;
+    let t0 = Instant::now();
+    let params = checkpoint::random_params(&cfg, seed, &Device::Cpu)?;
+    let layout = match layout {
+        LayoutArg::Lerobot => CheckpointLayout::LeRobot,
+        LayoutArg::Openpi => CheckpointLayout::OpenPi,
+    };
+    checkpoint::save(&params, layout, dtype, &out.join("model.safetensors"))?;
+    std::fs::write(out.join("atvla.json"), serde_json::to_string_pretty(&cfg)?)?;
+    let n: usize = params.values().map(|t| t.elem_count()).sum();
+    println!(
+        "wrote {} ({} tensors, {:.3} B parameters) in {:.1} s",
+        out.display(),
+        params.len(),
+        n as f64 / 1e9,
+        t0.elapsed().as_secs_f64()
+    );
+    // The directory must open again through the normal loader.
+    let _ = load_config(&out)?;
+    Ok(())
+}

@@ -223,8 +223,7 @@ impl Pi0Config {
     /// Checks the structural constraints of joint two-stream attention.
     pub fn validate(&self) -> Result<()> {
         let (a, b) = (&self.llm, &self.expert);
-        if a.depth != b.depth || a.num_heads != b.num_heads || a.num_kv_heads != b.num_kv_heads
-        {
+        if a.depth != b.depth || a.num_heads != b.num_heads || a.num_kv_heads != b.num_kv_heads {
             return Err(Error::config(format!(
                 "backbone and expert must share depth, heads and kv heads for joint attention \
                  (got depth {}/{}, heads {}/{}, kv heads {}/{})",
@@ -260,10 +259,14 @@ impl Pi0Config {
             )));
         }
         if self.expert.width % 2 != 0 {
-            return Err(Error::config("expert width must be even (sin-cos time embedding)"));
+            return Err(Error::config(
+                "expert width must be even (sin-cos time embedding)",
+            ));
         }
         if self.action_horizon == 0 || self.num_steps == 0 {
-            return Err(Error::config("action_horizon and num_steps must be positive"));
+            return Err(Error::config(
+                "action_horizon and num_steps must be positive",
+            ));
         }
         if self.llm.vocab_size == 0 {
             return Err(Error::config("llm.vocab_size must be positive"));

@@ -35,6 +35,8 @@ pub enum Error {
     Input(String),
     #[error("tokenizer: {0}")]
     Tokenizer(String),
+    #[error("image: {0}")]
+    Image(#[from] crate::data::image::ImageOpsError),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

@@ -2,6 +2,7 @@
 //! uncertainty-gated, attention-guided visual refinement, on candle.
 
 pub mod config;
+pub mod data;
 pub mod error;
 pub mod model;
 pub mod nn;

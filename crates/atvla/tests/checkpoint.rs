@@ -61,7 +61,16 @@ fn actions(model: &Pi0Model) -> Tensor {
 }
 
 fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar()
+        .unwrap()
 }
 
 fn err_of(dir: &Path) -> String {
@@ -89,10 +98,15 @@ fn openpi_layout_with_only_tied_lm_head_gives_identical_actions() {
     let embed = t
         .remove("paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight")
         .unwrap();
-    t.insert("paligemma_with_expert.paligemma.lm_head.weight".into(), embed);
+    t.insert(
+        "paligemma_with_expert.paligemma.lm_head.weight".into(),
+        embed,
+    );
     write(&dir, &t);
     assert_eq!(
-        Weights::open(&dir.join("model.safetensors")).unwrap().layout(),
+        Weights::open(&dir.join("model.safetensors"))
+            .unwrap()
+            .layout(),
         CheckpointLayout::OpenPi
     );
     let m = Pi0Model::from_dir(&dir, DType::F32, &Device::Cpu).unwrap();
@@ -122,21 +136,31 @@ fn saved_layouts_round_trip_and_keep_the_full_key_set() {
     let cfg = base_model.cfg.clone();
     let mut params = std::collections::BTreeMap::new();
     for (name, shape) in checkpoint::param_specs(&cfg) {
-        let t = atvla::model::checkpoint::TensorSource::tensor(&w, &name, &shape, DType::F32, &Device::Cpu)
-            .unwrap();
+        let t = atvla::model::checkpoint::TensorSource::tensor(
+            &w,
+            &name,
+            &shape,
+            DType::F32,
+            &Device::Cpu,
+        )
+        .unwrap();
         params.insert(name, t);
     }
-    for (layout, name) in [(CheckpointLayout::LeRobot, "save-lerobot"), (CheckpointLayout::OpenPi, "save-openpi")] {
+    for (layout, name) in [
+        (CheckpointLayout::LeRobot, "save-lerobot"),
+        (CheckpointLayout::OpenPi, "save-openpi"),
+    ] {
         let dir = scratch(name);
         checkpoint::save(&params, layout, DType::F32, &dir.join("model.safetensors")).unwrap();
         let m = Pi0Model::from_dir(&dir, DType::F32, &Device::Cpu).unwrap();
         assert_eq!(max_abs(&actions(&m), &base), 0.0, "{name}");
         if layout == CheckpointLayout::LeRobot {
             // Same key set as LeRobot's own save_pretrained (its strict loader needs all of them).
-            let ours: std::collections::BTreeSet<String> = candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu)
-                .unwrap()
-                .into_keys()
-                .collect();
+            let ours: std::collections::BTreeSet<String> =
+                candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu)
+                    .unwrap()
+                    .into_keys()
+                    .collect();
             let theirs: std::collections::BTreeSet<String> = tensors().into_keys().collect();
             assert_eq!(ours, theirs);
         }
@@ -150,28 +174,46 @@ fn missing_tensor_is_named() {
     t.remove("model.paligemma_with_expert.gemma_expert.model.layers.1.mlp.down_proj.weight");
     write(&dir, &t);
     let e = err_of(&dir);
-    assert!(e.contains("missing tensor") && e.contains("gemma_expert.model.layers.1.mlp.down_proj.weight"), "{e}");
+    assert!(
+        e.contains("missing tensor")
+            && e.contains("gemma_expert.model.layers.1.mlp.down_proj.weight"),
+        "{e}"
+    );
 }
 
 #[test]
 fn misshaped_tensor_is_named_with_shapes() {
     let dir = scratch("shape");
     let mut t = tensors();
-    t.insert("model.state_proj.weight".into(), Tensor::zeros((32, 31), DType::F32, &Device::Cpu).unwrap());
+    t.insert(
+        "model.state_proj.weight".into(),
+        Tensor::zeros((32, 31), DType::F32, &Device::Cpu).unwrap(),
+    );
     write(&dir, &t);
     let e = err_of(&dir);
-    assert!(e.contains("model.state_proj.weight") && e.contains("[32, 31]") && e.contains("[32, 32]"), "{e}");
+    assert!(
+        e.contains("model.state_proj.weight") && e.contains("[32, 31]") && e.contains("[32, 32]"),
+        "{e}"
+    );
 }
 
 #[test]
 fn unknown_tensor_is_named() {
     let dir = scratch("unknown");
     let mut t = tensors();
-    t.insert("model.paligemma_with_expert.gemma_expert.model.layers.0.input_layernorm.dense.weight".into(),
-        Tensor::zeros((3, 3), DType::F32, &Device::Cpu).unwrap());
+    t.insert(
+        "model.paligemma_with_expert.gemma_expert.model.layers.0.input_layernorm.dense.weight"
+            .into(),
+        Tensor::zeros((3, 3), DType::F32, &Device::Cpu).unwrap(),
+    );
     write(&dir, &t);
     let e = err_of(&dir);
-    assert!(e.contains("unknown tensor") && e.contains("input_layernorm.dense.weight") && e.contains("pi0.5"), "{e}");
+    assert!(
+        e.contains("unknown tensor")
+            && e.contains("input_layernorm.dense.weight")
+            && e.contains("pi0.5"),
+        "{e}"
+    );
     assert!(Pi0Model::from_dir_with(&dir, DType::F32, &Device::Cpu, true).is_ok());
 }
 

@@ -22,7 +22,11 @@ fn fixtures() -> Vec<PathBuf> {
         .filter(|p| p.join("golden.safetensors").exists())
         .collect();
     dirs.sort();
-    assert!(dirs.len() >= 3, "expected at least 3 golden fixtures in {}", root.display());
+    assert!(
+        dirs.len() >= 3,
+        "expected at least 3 golden fixtures in {}",
+        root.display()
+    );
     dirs
 }
 
@@ -30,10 +34,14 @@ struct Golden(HashMap<String, Tensor>);
 
 impl Golden {
     fn load(dir: &Path) -> Self {
-        Golden(candle_core::safetensors::load(dir.join("golden.safetensors"), &Device::Cpu).unwrap())
+        Golden(
+            candle_core::safetensors::load(dir.join("golden.safetensors"), &Device::Cpu).unwrap(),
+        )
     }
     fn get(&self, n: &str) -> &Tensor {
-        self.0.get(n).unwrap_or_else(|| panic!("golden tensor `{n}` missing"))
+        self.0
+            .get(n)
+            .unwrap_or_else(|| panic!("golden tensor `{n}` missing"))
     }
     fn has(&self, n: &str) -> bool {
         self.0.contains_key(n)
@@ -52,7 +60,11 @@ fn diff(ours: &Tensor, reference: &Tensor, valid: Option<&[Vec<bool>]>) -> (f32,
     for bi in 0..b {
         let ab = a.i(bi).unwrap();
         let rb = r.i(bi).unwrap();
-        let s = if ab.rank() >= 1 { ab.dim(0).unwrap() } else { 1 };
+        let s = if ab.rank() >= 1 {
+            ab.dim(0).unwrap()
+        } else {
+            1
+        };
         for si in 0..s {
             if let Some(v) = valid {
                 if !v[bi][si] {
@@ -141,7 +153,10 @@ fn golden_parity_with_lerobot() {
                 Some(&cam_valid),
                 1e-5,
             );
-            let toks = prefix.embs.narrow(1, start, cfg.vision.num_patches()).unwrap();
+            let toks = prefix
+                .embs
+                .narrow(1, start, cfg.vision.num_patches())
+                .unwrap();
             check(
                 &format!("vision.tokens.{cam}"),
                 &toks,
@@ -150,7 +165,13 @@ fn golden_parity_with_lerobot() {
                 1e-5,
             );
         }
-        check("prefix.embs", &prefix.embs, g.get("prefix.embs"), Some(&valid), 1e-5);
+        check(
+            "prefix.embs",
+            &prefix.embs,
+            g.get("prefix.embs"),
+            Some(&valid),
+            1e-5,
+        );
         let cache = model
             .prefill(
                 &prefix,
@@ -162,7 +183,13 @@ fn golden_parity_with_lerobot() {
             .unwrap();
         let hidden = cache.hidden.as_ref().unwrap();
         for (l, h) in hidden.iter().enumerate() {
-            check(&format!("prefix.hidden.{l}"), h, g.get(&format!("prefix.hidden.{l}")), Some(&valid), 1e-5);
+            check(
+                &format!("prefix.hidden.{l}"),
+                h,
+                g.get(&format!("prefix.hidden.{l}")),
+                Some(&valid),
+                1e-5,
+            );
             let kv = &cache.kv[l];
             // LeRobot stores K/V as [B, kv_heads, S, head_dim]; compare per token.
             for (n, ours) in [("key", &kv.k), ("value", &kv.v)] {
@@ -194,8 +221,20 @@ fn golden_parity_with_lerobot() {
         let ref_v = g.get("steps.v_t");
         let ref_x = g.get("steps.x_t");
         for k in 0..cfg.num_steps {
-            check(&format!("steps.x_t[{k}]"), &trace.x_t[k], &ref_x.i(k).unwrap(), None, 1e-5);
-            check(&format!("steps.v_t[{k}]"), &trace.v_t[k], &ref_v.i(k).unwrap(), None, 1e-5);
+            check(
+                &format!("steps.x_t[{k}]"),
+                &trace.x_t[k],
+                &ref_x.i(k).unwrap(),
+                None,
+                1e-5,
+            );
+            check(
+                &format!("steps.v_t[{k}]"),
+                &trace.v_t[k],
+                &ref_v.i(k).unwrap(),
+                None,
+                1e-5,
+            );
         }
         let (d, _) = diff(&out.actions, g.get("actions"), None);
         println!("  {:<28} max|Δ| = {d:.3e}   (bound 1e-5)", "actions");

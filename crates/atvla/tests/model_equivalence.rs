@@ -39,12 +39,22 @@ fn inputs(cfg: &Pi0Config, b: usize, views: usize, seed: u64) -> PrefixInputs {
     let s = cfg.vision.image_size;
     let l = cfg.max_token_len;
     PrefixInputs {
-        images: (0..views).map(|v| det(&[b, 3, s, s], seed + v as u64, 1.0)).collect(),
-        image_masks: (0..b).map(|bi| (0..views).map(|v| !(bi == 1 && v == 1)).collect()).collect(),
-        lang_tokens: (0..b)
-            .map(|bi| (0..l).map(|i| ((i * 7 + bi * 3 + 1) % 500) as u32).collect())
+        images: (0..views)
+            .map(|v| det(&[b, 3, s, s], seed + v as u64, 1.0))
             .collect(),
-        lang_masks: (0..b).map(|bi| (0..l).map(|i| i < l - 2 * bi).collect()).collect(),
+        image_masks: (0..b)
+            .map(|bi| (0..views).map(|v| !(bi == 1 && v == 1)).collect())
+            .collect(),
+        lang_tokens: (0..b)
+            .map(|bi| {
+                (0..l)
+                    .map(|i| ((i * 7 + bi * 3 + 1) % 500) as u32)
+                    .collect()
+            })
+            .collect(),
+        lang_masks: (0..b)
+            .map(|bi| (0..l).map(|i| i < l - 2 * bi).collect())
+            .collect(),
     }
 }
 
@@ -64,7 +74,9 @@ fn cached_velocity_equals_uncached_joint_forward() {
         let state = det(&[2, cfg.max_state_dim], 3, 1.0);
         let x_t = det(&[2, cfg.action_horizon, cfg.max_action_dim], 4, 1.0);
         let (v_cached, _) = m.velocity(&cache, &state, &x_t, 0.7, 1, false).unwrap();
-        let v_joint = m.joint_velocity(&prefix, &state, &x_t, &[0.7, 0.7]).unwrap();
+        let v_joint = m
+            .joint_velocity(&prefix, &state, &x_t, &[0.7, 0.7])
+            .unwrap();
         let d = max_abs(&v_cached, &v_joint);
         assert!(d < 1e-5, "registers {registers}: {d}");
     }
@@ -86,7 +98,11 @@ fn batched_k_samples_equal_sequential_samples() {
         .actions;
     for b in 0..2 {
         let single_inp = PrefixInputs {
-            images: inp.images.iter().map(|t| t.narrow(0, b, 1).unwrap()).collect(),
+            images: inp
+                .images
+                .iter()
+                .map(|t| t.narrow(0, b, 1).unwrap())
+                .collect(),
             image_masks: vec![inp.image_masks[b].clone()],
             lang_tokens: vec![inp.lang_tokens[b].clone()],
             lang_masks: vec![inp.lang_masks[b].clone()],
@@ -140,6 +156,7 @@ fn crop_prefill_on_cache_equals_uncached_extended_prefix() {
         layout: prefix.layout.clone(),
         vision_features: vec![],
         vision_pre_norm: vec![],
+        vision_secs: 0.0,
     };
     let dt = -1.0 / cfg.num_steps as f64;
     let mut x = noise.clone();
@@ -166,10 +183,16 @@ fn dropping_all_masked_views_keeps_valid_outputs() {
         row[2] = false;
     }
     let prefix = m.embed_prefix(&inp).unwrap();
-    assert_eq!(prefix.layout.views.len(), 2, "camera 2 is masked everywhere and left out");
+    assert_eq!(
+        prefix.layout.views.len(),
+        2,
+        "camera 2 is masked everywhere and left out"
+    );
     let state = det(&[2, cfg.max_state_dim], 31, 1.0);
     let x_t = det(&[2, cfg.action_horizon, cfg.max_action_dim], 32, 1.0);
-    let v_dropped = m.joint_velocity(&prefix, &state, &x_t, &[0.4, 0.4]).unwrap();
+    let v_dropped = m
+        .joint_velocity(&prefix, &state, &x_t, &[0.4, 0.4])
+        .unwrap();
     // Keep the camera in the sequence with all its tokens invalid.
     let mut with_cam = inp.clone();
     for row in with_cam.image_masks.iter_mut() {
@@ -193,10 +216,22 @@ fn loss_gradients_reach_every_trainable_group() {
     let params = atvla::model::checkpoint::random_params(&cfg, 3, &Device::Cpu).unwrap();
     let watched = [
         atvla::model::checkpoint::REGISTERS.to_string(),
-        format!("{}.encoder.layers.1.self_attn.q_proj.weight", atvla::model::checkpoint::VISION),
-        format!("{}.multi_modal_projector.linear.weight", atvla::model::checkpoint::P),
-        format!("{}.language_model.layers.0.mlp.up_proj.weight", atvla::model::checkpoint::P),
-        format!("{}.layers.1.self_attn.k_proj.weight", atvla::model::checkpoint::E),
+        format!(
+            "{}.encoder.layers.1.self_attn.q_proj.weight",
+            atvla::model::checkpoint::VISION
+        ),
+        format!(
+            "{}.multi_modal_projector.linear.weight",
+            atvla::model::checkpoint::P
+        ),
+        format!(
+            "{}.language_model.layers.0.mlp.up_proj.weight",
+            atvla::model::checkpoint::P
+        ),
+        format!(
+            "{}.layers.1.self_attn.k_proj.weight",
+            atvla::model::checkpoint::E
+        ),
         "action_time_mlp_in.weight".to_string(),
         "state_proj.bias".to_string(),
     ];
@@ -227,7 +262,13 @@ fn loss_gradients_reach_every_trainable_group() {
         let g = grads
             .get(v.as_tensor())
             .unwrap_or_else(|| panic!("no gradient for {name}"));
-        let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        let norm = g
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(norm > 0.0 && norm.is_finite(), "{name}: {norm}");
     }
 }

@@ -94,7 +94,10 @@ pub fn param_specs(cfg: &Pi0Config) -> Vec<(String, Vec<usize>)> {
         format!("{VISION}.embeddings.patch_embedding.weight"),
         vec![dv, 3, p, p],
     );
-    add(format!("{VISION}.embeddings.patch_embedding.bias"), vec![dv]);
+    add(
+        format!("{VISION}.embeddings.patch_embedding.bias"),
+        vec![dv],
+    );
     add(
         format!("{VISION}.embeddings.position_embedding.weight"),
         vec![v.num_patches(), dv],
@@ -123,7 +126,10 @@ pub fn param_specs(cfg: &Pi0Config) -> Vec<(String, Vec<usize>)> {
         format!("{P}.multi_modal_projector.linear.weight"),
         vec![cfg.llm.width, dv],
     );
-    add(format!("{P}.multi_modal_projector.linear.bias"), vec![cfg.llm.width]);
+    add(
+        format!("{P}.multi_modal_projector.linear.bias"),
+        vec![cfg.llm.width],
+    );
     add(EMBED.to_string(), vec![cfg.llm.vocab_size, cfg.llm.width]);
     for (prefix, g) in [
         (format!("{P}.language_model"), &cfg.llm),
@@ -137,11 +143,20 @@ pub fn param_specs(cfg: &Pi0Config) -> Vec<(String, Vec<usize>)> {
             add(format!("{l}.self_attn.k_proj.weight"), vec![kvd, g.width]);
             add(format!("{l}.self_attn.v_proj.weight"), vec![kvd, g.width]);
             add(format!("{l}.self_attn.o_proj.weight"), vec![g.width, qd]);
-            add(format!("{l}.mlp.gate_proj.weight"), vec![g.mlp_dim, g.width]);
+            add(
+                format!("{l}.mlp.gate_proj.weight"),
+                vec![g.mlp_dim, g.width],
+            );
             add(format!("{l}.mlp.up_proj.weight"), vec![g.mlp_dim, g.width]);
-            add(format!("{l}.mlp.down_proj.weight"), vec![g.width, g.mlp_dim]);
+            add(
+                format!("{l}.mlp.down_proj.weight"),
+                vec![g.width, g.mlp_dim],
+            );
             add(format!("{l}.input_layernorm.weight"), vec![g.width]);
-            add(format!("{l}.post_attention_layernorm.weight"), vec![g.width]);
+            add(
+                format!("{l}.post_attention_layernorm.weight"),
+                vec![g.width],
+            );
         }
         add(format!("{prefix}.norm.weight"), vec![g.width]);
     }
@@ -163,8 +178,13 @@ pub fn param_specs(cfg: &Pi0Config) -> Vec<(String, Vec<usize>)> {
 /// Where model tensors come from: a file, or an in-memory map (random init, training state).
 pub trait TensorSource {
     /// The tensor `canonical` with exactly `shape`, converted to `dtype` on `device`.
-    fn tensor(&self, canonical: &str, shape: &[usize], dtype: DType, device: &Device)
-        -> Result<Tensor>;
+    fn tensor(
+        &self,
+        canonical: &str,
+        shape: &[usize],
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Tensor>;
 }
 
 /// A memory-mapped `model.safetensors`.
@@ -192,9 +212,15 @@ impl Weights {
             msg: format!("not a valid safetensors file: {e}"),
         })?;
         let names: Vec<String> = st.tensors().into_iter().map(|(n, _)| n).collect();
-        let layout = if names.iter().any(|n| n.starts_with("model.paligemma_with_expert.")) {
+        let layout = if names
+            .iter()
+            .any(|n| n.starts_with("model.paligemma_with_expert."))
+        {
             CheckpointLayout::LeRobot
-        } else if names.iter().any(|n| n.starts_with("paligemma_with_expert.")) {
+        } else if names
+            .iter()
+            .any(|n| n.starts_with("paligemma_with_expert."))
+        {
             CheckpointLayout::OpenPi
         } else {
             return Err(Error::Checkpoint {
@@ -227,8 +253,7 @@ impl Weights {
     }
 
     pub fn contains(&self, canonical: &str) -> bool {
-        self.keys.contains_key(canonical)
-            || (canonical == EMBED && self.keys.contains_key(LM_HEAD))
+        self.keys.contains_key(canonical) || (canonical == EMBED && self.keys.contains_key(LM_HEAD))
     }
 
     /// Canonical names present on disk that π0 does not use (e.g. a typo'd or foreign key).
@@ -272,10 +297,12 @@ impl TensorSource for Weights {
         device: &Device,
     ) -> Result<Tensor> {
         let path = self.path.display().to_string();
-        let key = self.resolve(canonical).ok_or_else(|| Error::MissingTensor {
-            path: path.clone(),
-            name: self.layout.disk_name(canonical),
-        })?;
+        let key = self
+            .resolve(canonical)
+            .ok_or_else(|| Error::MissingTensor {
+                path: path.clone(),
+                name: self.layout.disk_name(canonical),
+            })?;
         let view = self.st.get(key).map_err(|e| Error::Checkpoint {
             path: path.clone(),
             msg: format!("cannot read `{key}`: {e}"),
@@ -322,7 +349,11 @@ impl TensorSource for BTreeMap<String, Tensor> {
 
 /// Random parameters for `cfg`: matrices `N(0, 0.02²)`, 1-D tensors `N(0, 0.1²)` (so zero biases
 /// and unit norms cannot hide bugs), as the golden fixtures do.
-pub fn random_params(cfg: &Pi0Config, seed: u64, device: &Device) -> Result<BTreeMap<String, Tensor>> {
+pub fn random_params(
+    cfg: &Pi0Config,
+    seed: u64,
+    device: &Device,
+) -> Result<BTreeMap<String, Tensor>> {
     use rand::SeedableRng;
     use rand_distr::{Distribution, Normal};
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
@@ -371,12 +402,10 @@ pub fn save(
         ));
     }
     let map: HashMap<String, Tensor> = named.into_iter().collect();
-    candle_core::safetensors::save(&map, path).map_err(
-        |e| Error::Checkpoint {
-            path: path.display().to_string(),
-            msg: format!("cannot write: {e}"),
-        },
-    )
+    candle_core::safetensors::save(&map, path).map_err(|e| Error::Checkpoint {
+        path: path.display().to_string(),
+        msg: format!("cannot write: {e}"),
+    })
 }
 
 #[cfg(test)]
@@ -386,17 +415,26 @@ mod tests {
     #[test]
     fn canonical_names() {
         assert_eq!(
-            canonical_name("model.paligemma_with_expert.paligemma.model.language_model.norm.weight")
-                .unwrap(),
+            canonical_name(
+                "model.paligemma_with_expert.paligemma.model.language_model.norm.weight"
+            )
+            .unwrap(),
             "paligemma_with_expert.paligemma.model.language_model.norm.weight"
         );
-        assert_eq!(canonical_name("model.time_mlp_in.weight").unwrap(), "action_time_mlp_in.weight");
         assert_eq!(
-            canonical_name("paligemma_with_expert.paligemma.vision_tower.vision_model.post_layernorm.bias")
-                .unwrap(),
+            canonical_name("model.time_mlp_in.weight").unwrap(),
+            "action_time_mlp_in.weight"
+        );
+        assert_eq!(
+            canonical_name(
+                "paligemma_with_expert.paligemma.vision_tower.vision_model.post_layernorm.bias"
+            )
+            .unwrap(),
             format!("{VISION}.post_layernorm.bias")
         );
-        assert!(canonical_name("model.paligemma_with_expert.gemma_expert.lm_head.weight").is_none());
+        assert!(
+            canonical_name("model.paligemma_with_expert.gemma_expert.lm_head.weight").is_none()
+        );
     }
 
     #[test]

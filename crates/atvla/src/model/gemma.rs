@@ -47,13 +47,21 @@ impl GemmaStream {
         let kvd = cfg.num_kv_heads * cfg.head_dim;
         let w = cfg.width;
         let m = |name: String, out: usize, inp: usize| -> Result<Linear> {
-            Ok(Linear::new(src.tensor(&name, &[out, inp], dtype, dev)?, None))
+            Ok(Linear::new(
+                src.tensor(&name, &[out, inp], dtype, dev)?,
+                None,
+            ))
         };
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
             let l = format!("{prefix}.layers.{i}");
             layers.push(GemmaLayer {
-                input_norm: src.tensor(&format!("{l}.input_layernorm.weight"), &[w], DType::F32, dev)?,
+                input_norm: src.tensor(
+                    &format!("{l}.input_layernorm.weight"),
+                    &[w],
+                    DType::F32,
+                    dev,
+                )?,
                 post_attn_norm: src.tensor(
                     &format!("{l}.post_attention_layernorm.weight"),
                     &[w],

@@ -158,7 +158,13 @@ pub struct Pi0Model {
     pub action_time_mlp_out: Linear,
 }
 
-fn f32_linear(src: &dyn TensorSource, name: &str, out: usize, inp: usize, dev: &Device) -> Result<Linear> {
+fn f32_linear(
+    src: &dyn TensorSource,
+    name: &str,
+    out: usize,
+    inp: usize,
+    dev: &Device,
+) -> Result<Linear> {
     Ok(Linear::new(
         src.tensor(&format!("{name}.weight"), &[out, inp], DType::F32, dev)?,
         Some(src.tensor(&format!("{name}.bias"), &[out], DType::F32, dev)?),
@@ -166,7 +172,12 @@ fn f32_linear(src: &dyn TensorSource, name: &str, out: usize, inp: usize, dev: &
 }
 
 impl Pi0Model {
-    pub fn load(src: &dyn TensorSource, cfg: &Pi0Config, dtype: DType, device: &Device) -> Result<Self> {
+    pub fn load(
+        src: &dyn TensorSource,
+        cfg: &Pi0Config,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
         cfg.validate()?;
         let dev = device;
         let vision = VisionTower::load(src, &cfg.vision, dev)?;
@@ -201,7 +212,12 @@ impl Pi0Model {
     }
 
     /// Random weights (tests, demos, benchmarks at the real shape).
-    pub fn random(cfg: &Pi0Config, seed: u64, dtype: DType, device: &Device) -> Result<(Self, BTreeMap<String, Tensor>)> {
+    pub fn random(
+        cfg: &Pi0Config,
+        seed: u64,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<(Self, BTreeMap<String, Tensor>)> {
         let params = checkpoint::random_params(cfg, seed, device)?;
         let m = Self::load(&params, cfg, dtype, device)?;
         Ok((m, params))
@@ -216,7 +232,12 @@ impl Pi0Model {
         Self::from_dir_with(dir, dtype, device, false)
     }
 
-    pub fn from_dir_with(dir: &Path, dtype: DType, device: &Device, allow_unknown: bool) -> Result<Self> {
+    pub fn from_dir_with(
+        dir: &Path,
+        dtype: DType,
+        device: &Device,
+        allow_unknown: bool,
+    ) -> Result<Self> {
         let cfg = load_config(dir)?;
         let weights = Weights::open(&dir.join("model.safetensors"))?;
         let mut cfg = cfg;
@@ -227,7 +248,10 @@ impl Pi0Model {
         }
         let unknown = weights.unknown_keys(&cfg);
         if !unknown.is_empty() && !allow_unknown {
-            let hint = if unknown.iter().any(|k| k.contains("time_mlp_in") || k.contains(".dense.")) {
+            let hint = if unknown
+                .iter()
+                .any(|k| k.contains("time_mlp_in") || k.contains(".dense."))
+            {
                 " (adaptive-norm / time-MLP keys: this looks like a pi0.5 checkpoint, which is not supported)"
             } else {
                 ""
@@ -289,8 +313,7 @@ impl Pi0Model {
         let ids = Tensor::from_vec(ids, (b * l,), &self.device)?;
         // Only text embeddings are scaled, by √D, in the embedder's dtype (π0 notes §3).
         let scale = (d as f64).sqrt() as f32;
-        let text = (self.embed.index_select(&ids, 0)?.reshape((b, l, d))?
-            * scale as f64)?;
+        let text = (self.embed.index_select(&ids, 0)?.reshape((b, l, d))? * scale as f64)?;
         embs.push(text);
         for (bi, row) in valid.iter_mut().enumerate() {
             row.extend(inp.lang_masks[bi].iter().copied());
@@ -329,14 +352,17 @@ impl Pi0Model {
                 )));
             }
         }
-        if inp.image_masks.len() != b || inp.image_masks.iter().any(|m| m.len() != inp.images.len()) {
+        if inp.image_masks.len() != b || inp.image_masks.iter().any(|m| m.len() != inp.images.len())
+        {
             return Err(Error::input(format!(
                 "image_masks must be [{b}][{}]",
                 inp.images.len()
             )));
         }
         if inp.lang_tokens.len() != b || inp.lang_masks.len() != b {
-            return Err(Error::input(format!("lang_tokens and lang_masks must have {b} rows")));
+            return Err(Error::input(format!(
+                "lang_tokens and lang_masks must have {b} rows"
+            )));
         }
         let l = inp.lang_tokens[0].len();
         for (i, (t, m)) in inp.lang_tokens.iter().zip(&inp.lang_masks).enumerate() {
@@ -352,10 +378,15 @@ impl Pi0Model {
                 )));
             }
         }
-        if inp.image_masks.iter().zip(&inp.lang_masks).any(|(im, lm)| {
-            !im.iter().any(|&x| x) && !lm.iter().any(|&x| x)
-        }) {
-            return Err(Error::input("a batch row has no valid image and no valid token"));
+        if inp
+            .image_masks
+            .iter()
+            .zip(&inp.lang_masks)
+            .any(|(im, lm)| !im.iter().any(|&x| x) && !lm.iter().any(|&x| x))
+        {
+            return Err(Error::input(
+                "a batch row has no valid image and no valid token",
+            ));
         }
         Ok(b)
     }
@@ -370,7 +401,12 @@ impl Pi0Model {
             .map(|v| make_att_2d(v, &prefix.ar))
             .collect();
         let mask = additive(&masks, &self.device)?;
-        let (cos, sin) = rope_tables(&pos, self.cfg.llm.head_dim, self.cfg.rope_theta, &self.device)?;
+        let (cos, sin) = rope_tables(
+            &pos,
+            self.cfg.llm.head_dim,
+            self.cfg.rope_theta,
+            &self.device,
+        )?;
         let mut x = prefix.embs.clone();
         let mut kv = Vec::with_capacity(self.llm.layers.len());
         let mut probs = opts.probs.then(Vec::new);
@@ -389,7 +425,11 @@ impl Pi0Model {
                 &mask,
                 opts.probs,
             )?;
-            x = out.xs.into_iter().next().ok_or_else(|| Error::input("empty stream"))?;
+            x = out
+                .xs
+                .into_iter()
+                .next()
+                .ok_or_else(|| Error::input("empty stream"))?;
             kv.push(out.kv);
             if let (Some(p), Some(pr)) = (probs.as_mut(), out.probs) {
                 p.push(pr);
@@ -421,18 +461,27 @@ impl Pi0Model {
     ) -> Result<PrefixCache> {
         let (b, sc, _) = embs.dims3()?;
         if b != cache.batch() || valid.len() != b || valid.iter().any(|v| v.len() != sc) {
-            return Err(Error::input("crop segment batch/length does not match the cache"));
+            return Err(Error::input(
+                "crop segment batch/length does not match the cache",
+            ));
         }
         let mut ar = vec![0u8; sc];
         if let Some(a) = ar.first_mut() {
             *a = 1;
         }
-        let pos: Vec<Vec<i64>> = (0..b).map(|i| positions(&valid[i], cache.n_valid(i))).collect();
+        let pos: Vec<Vec<i64>> = (0..b)
+            .map(|i| positions(&valid[i], cache.n_valid(i)))
+            .collect();
         let masks: Vec<Vec<Vec<bool>>> = (0..b)
             .map(|i| block_after_cache(&cache.valid[i], &valid[i], &ar))
             .collect();
         let mask = additive(&masks, &self.device)?;
-        let (cos, sin) = rope_tables(&pos, self.cfg.llm.head_dim, self.cfg.rope_theta, &self.device)?;
+        let (cos, sin) = rope_tables(
+            &pos,
+            self.cfg.llm.head_dim,
+            self.cfg.rope_theta,
+            &self.device,
+        )?;
         let mut x = embs.to_dtype(self.dtype)?;
         let mut kv = Vec::with_capacity(cache.kv.len());
         for (layer, past) in self.llm.layers.iter().zip(&cache.kv) {
@@ -449,7 +498,11 @@ impl Pi0Model {
                 &mask,
                 false,
             )?;
-            x = out.xs.into_iter().next().ok_or_else(|| Error::input("empty stream"))?;
+            x = out
+                .xs
+                .into_iter()
+                .next()
+                .ok_or_else(|| Error::input("empty stream"))?;
             kv.push(past.concat(&out.kv)?);
         }
         let mut layout = cache.layout.clone();
@@ -477,10 +530,18 @@ impl Pi0Model {
     pub fn embed_suffix(&self, state: &Tensor, x_t: &Tensor, t: &[f32]) -> Result<Tensor> {
         let (bq, h, _) = x_t.dims3()?;
         let de = self.cfg.expert.width;
-        let st = self.state_proj.forward(&state.to_dtype(DType::F32)?)?.unsqueeze(1)?;
+        let st = self
+            .state_proj
+            .forward(&state.to_dtype(DType::F32)?)?
+            .unsqueeze(1)?;
         let mut temb = Vec::with_capacity(bq * de);
         for &ti in t {
-            temb.extend(posemb_sincos(ti, de, self.cfg.min_period, self.cfg.max_period));
+            temb.extend(posemb_sincos(
+                ti,
+                de,
+                self.cfg.min_period,
+                self.cfg.max_period,
+            ));
         }
         let temb = Tensor::from_vec(temb, (bq, 1, de), &self.device)?.broadcast_as((bq, h, de))?;
         let a = self.action_in_proj.forward(&x_t.to_dtype(DType::F32)?)?;
@@ -531,7 +592,12 @@ impl Pi0Model {
             masks.push(block_after_cache(&cache.valid[b], &svalid, &sar));
         }
         let mask = additive(&masks, &self.device)?;
-        let (cos, sin) = rope_tables(&pos, self.cfg.expert.head_dim, self.cfg.rope_theta, &self.device)?;
+        let (cos, sin) = rope_tables(
+            &pos,
+            self.cfg.expert.head_dim,
+            self.cfg.rope_theta,
+            &self.device,
+        )?;
         let mut x = suffix;
         let mut probs = want_probs.then(Vec::new);
         for (layer, past) in self.expert.layers.iter().zip(&cache.kv) {
@@ -548,7 +614,11 @@ impl Pi0Model {
                 &mask,
                 want_probs,
             )?;
-            x = out.xs.into_iter().next().ok_or_else(|| Error::input("empty stream"))?;
+            x = out
+                .xs
+                .into_iter()
+                .next()
+                .ok_or_else(|| Error::input("empty stream"))?;
             if let (Some(p), Some(pr)) = (probs.as_mut(), out.probs) {
                 p.push(pr);
             }
@@ -564,7 +634,9 @@ impl Pi0Model {
             return Ok(t.clone());
         }
         let b = t.dim(0)?;
-        let idx: Vec<u32> = (0..(b * groups) as u32).map(|i| i / groups as u32).collect();
+        let idx: Vec<u32> = (0..(b * groups) as u32)
+            .map(|i| i / groups as u32)
+            .collect();
         Ok(t.index_select(&Tensor::from_vec(idx, (b * groups,), &self.device)?, 0)?)
     }
 
@@ -580,7 +652,10 @@ impl Pi0Model {
     ) -> Result<SampleOutput> {
         self.check_state(state, cache.batch())?;
         let (bq, h, a) = noise.dims3()?;
-        if h != self.cfg.action_horizon || a != self.cfg.max_action_dim || bq != cache.batch() * groups {
+        if h != self.cfg.action_horizon
+            || a != self.cfg.max_action_dim
+            || bq != cache.batch() * groups
+        {
             return Err(Error::input(format!(
                 "noise must be [{}, {}, {}], got {:?}",
                 cache.batch() * groups,
@@ -639,7 +714,13 @@ impl Pi0Model {
 
     /// One uncached joint forward over `[prefix ; suffix]` (training and equivalence tests).
     /// Returns the velocity `[B, H, A]`.
-    pub fn joint_velocity(&self, prefix: &Prefix, state: &Tensor, x_t: &Tensor, t: &[f32]) -> Result<Tensor> {
+    pub fn joint_velocity(
+        &self,
+        prefix: &Prefix,
+        state: &Tensor,
+        x_t: &Tensor,
+        t: &[f32],
+    ) -> Result<Tensor> {
         let b = prefix.valid.len();
         self.check_state(state, b)?;
         let (_, h, _) = x_t.dims3()?;
@@ -650,12 +731,21 @@ impl Pi0Model {
         let mut pos = Vec::with_capacity(b);
         let mut masks = Vec::with_capacity(b);
         for v in &prefix.valid {
-            let joint: Vec<bool> = v.iter().copied().chain(std::iter::repeat_n(true, 1 + h)).collect();
+            let joint: Vec<bool> = v
+                .iter()
+                .copied()
+                .chain(std::iter::repeat_n(true, 1 + h))
+                .collect();
             pos.push(positions(&joint, 0));
             masks.push(make_att_2d(&joint, &ar));
         }
         let mask = additive(&masks, &self.device)?;
-        let (cos, sin) = rope_tables(&pos, self.cfg.llm.head_dim, self.cfg.rope_theta, &self.device)?;
+        let (cos, sin) = rope_tables(
+            &pos,
+            self.cfg.llm.head_dim,
+            self.cfg.rope_theta,
+            &self.device,
+        )?;
         let mut xp = prefix.embs.clone();
         let mut xs = suffix;
         for (lp, le) in self.llm.layers.iter().zip(&self.expert.layers) {
@@ -680,11 +770,19 @@ impl Pi0Model {
                 false,
             )?;
             let mut it = out.xs.into_iter();
-            xp = it.next().ok_or_else(|| Error::input("missing prefix stream"))?;
-            xs = it.next().ok_or_else(|| Error::input("missing suffix stream"))?;
+            xp = it
+                .next()
+                .ok_or_else(|| Error::input("missing prefix stream"))?;
+            xs = it
+                .next()
+                .ok_or_else(|| Error::input("missing suffix stream"))?;
         }
         let _ = sp;
-        let x = self.expert.final_norm(&xs)?.narrow(1, 1, h)?.to_dtype(DType::F32)?;
+        let x = self
+            .expert
+            .final_norm(&xs)?
+            .narrow(1, 1, h)?
+            .to_dtype(DType::F32)?;
         Ok(self.action_out_proj.forward(&x)?)
     }
 
@@ -700,7 +798,9 @@ impl Pi0Model {
     ) -> Result<Tensor> {
         let b = actions.dim(0)?;
         if time.len() != b || noise.dims() != actions.dims() {
-            return Err(Error::input("loss: time must have B entries and noise the actions' shape"));
+            return Err(Error::input(
+                "loss: time must have B entries and noise the actions' shape",
+            ));
         }
         let t = Tensor::from_vec(time.to_vec(), (b, 1, 1), &self.device)?;
         let x_t = (t.broadcast_mul(noise)? + (1.0 - &t)?.broadcast_mul(actions)?)?;
@@ -710,10 +810,17 @@ impl Pi0Model {
     }
 
     /// One action chunk per batch row from the observation inputs (no gate): the base π0 path.
-    pub fn sample_actions(&self, inp: &PrefixInputs, state: &Tensor, noise: &Tensor) -> Result<Tensor> {
+    pub fn sample_actions(
+        &self,
+        inp: &PrefixInputs,
+        state: &Tensor,
+        noise: &Tensor,
+    ) -> Result<Tensor> {
         let prefix = self.embed_prefix(inp)?;
         let cache = self.prefill(&prefix, PrefillOptions::default())?;
-        Ok(self.sample(&cache, state, noise, 1, &SampleOptions::default())?.actions)
+        Ok(self
+            .sample(&cache, state, noise, 1, &SampleOptions::default())?
+            .actions)
     }
 
     /// Helper for tests: row `b` of a `[B, …]` tensor.
@@ -744,10 +851,11 @@ pub fn load_config(dir: &Path) -> Result<Pi0Config> {
             path: lr.display().to_string(),
             source,
         })?;
-        let json: serde_json::Value = serde_json::from_str(&text).map_err(|source| Error::Json {
-            path: lr.display().to_string(),
-            source,
-        })?;
+        let json: serde_json::Value =
+            serde_json::from_str(&text).map_err(|source| Error::Json {
+                path: lr.display().to_string(),
+                source,
+            })?;
         return Pi0Config::from_lerobot_config(&json);
     }
     Err(Error::config(format!(

@@ -137,7 +137,9 @@ impl VisionTower {
         let mut x = self.patch.forward(&patches)?.broadcast_add(&self.pos)?;
         if let Some(r) = &self.registers {
             let dv = self.cfg.hidden_size;
-            let r = r.unsqueeze(0)?.broadcast_as((b, self.cfg.num_registers, dv))?;
+            let r = r
+                .unsqueeze(0)?
+                .broadcast_as((b, self.cfg.num_registers, dv))?;
             x = Tensor::cat(&[&r.contiguous()?, &x], 1)?;
         }
         let heads = self.cfg.num_heads;

@@ -62,9 +62,7 @@ pub fn attention(
     let g = h / hkv;
     let sn = new.k.dim(2)?;
     let qg = q.reshape((bq, hkv, g * sq, d))?;
-    let logits_new = qg
-        .matmul(&new.k.t()?)?
-        .reshape((bq, h, sq, sn))?;
+    let logits_new = qg.matmul(&new.k.t()?)?.reshape((bq, h, sq, sn))?;
     let logits = match past {
         None => logits_new,
         Some(p) => {
@@ -136,10 +134,14 @@ mod tests {
 
     fn rand(shape: &[usize], seed: u64) -> Tensor {
         let n: usize = shape.iter().product();
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         let v: Vec<f32> = (0..n)
             .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 ((s >> 33) as f32 / (1u64 << 31) as f32) - 0.5
             })
             .collect();
@@ -214,7 +216,13 @@ mod tests {
         let want = reference(&q, &k, &v, &m, 0.3);
         assert!(max_diff(&got.out, &want) < 1e-6);
         let probs = got.probs.unwrap();
-        let sums = probs.sum(3).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let sums = probs
+            .sum(3)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5));
     }
 

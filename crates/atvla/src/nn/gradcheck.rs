@@ -6,7 +6,9 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 /// Pseudo-random f64 tensor in [-1, 1) (deterministic, no RNG dependency in tests).
 pub fn det_tensor(shape: &[usize], seed: u64) -> Result<Tensor> {
     let n: usize = shape.iter().product();
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(0xD1B5_4A32_D192_ED03);
+    let mut s = seed
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(0xD1B5_4A32_D192_ED03);
     let v: Vec<f64> = (0..n)
         .map(|_| {
             s ^= s << 13;
@@ -95,7 +97,11 @@ mod tests {
             });
             weighted_sum(&l.forward(x.as_tensor())?, 9)
         };
-        let e = check(&[w.clone(), b.clone(), a.clone(), bb.clone(), x.clone()], f, 12)?;
+        let e = check(
+            &[w.clone(), b.clone(), a.clone(), bb.clone(), x.clone()],
+            f,
+            12,
+        )?;
         assert!(e < TOL, "{e}");
         Ok(())
     }
@@ -112,7 +118,12 @@ mod tests {
     #[test]
     fn layer_norm_grad() -> Result<()> {
         let (x, w, b) = (var(&[3, 6], 21)?, var(&[6], 22)?, var(&[6], 23)?);
-        let f = || weighted_sum(&layer_norm(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-6)?, 24);
+        let f = || {
+            weighted_sum(
+                &layer_norm(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-6)?,
+                24,
+            )
+        };
         let e = check(&[x.clone(), w.clone(), b.clone()], f, 18)?;
         assert!(e < TOL, "{e}");
         Ok(())
@@ -182,7 +193,11 @@ mod tests {
             )?;
             weighted_sum(&a.out, 56)
         };
-        let e = check(&[q.clone(), kn.clone(), vn.clone(), kp.clone(), vp.clone()], f, 16)?;
+        let e = check(
+            &[q.clone(), kn.clone(), vn.clone(), kp.clone(), vp.clone()],
+            f,
+            16,
+        )?;
         assert!(e < TOL, "{e}");
         Ok(())
     }
@@ -307,9 +322,7 @@ mod tests {
                 let p = entry.unwrap().path();
                 if p.is_dir() {
                     stack.push(p);
-                } else if p.extension().is_some_and(|e| e == "rs")
-                    && !p.ends_with("gradcheck.rs")
-                {
+                } else if p.extension().is_some_and(|e| e == "rs") && !p.ends_with("gradcheck.rs") {
                     let text = std::fs::read_to_string(&p).unwrap();
                     // Comments may name the banned ops; code may not.
                     for line in text.lines().filter(|l| !l.trim_start().starts_with("//")) {
