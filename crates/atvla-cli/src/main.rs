@@ -83,6 +83,12 @@ enum Cmd {
         tokenizer: Option<PathBuf>,
         #[arg(long, value_enum, default_value_t = StyleArg::Openpi)]
         prompt_style: StyleArg,
+        /// Run the whole inference this many times (benchmarks report every run).
+        #[arg(long, default_value_t = 1)]
+        repeat: usize,
+        /// Write per-run phase times and peak memory as JSON.
+        #[arg(long)]
+        report: Option<PathBuf>,
     },
     /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
     InitRandom {
@@ -130,7 +136,11 @@ fn main() -> Result<()> {
             prompt,
             tokenizer,
             prompt_style,
+            repeat,
+            report,
         } => infer(InferArgs {
+            repeat: repeat.max(1),
+            report,
             checkpoint,
             inputs,
             out,
@@ -157,6 +167,8 @@ fn main() -> Result<()> {
 }
 
 struct InferArgs {
+    repeat: usize,
+    report: Option<PathBuf>,
     checkpoint: PathBuf,
     inputs: PathBuf,
     out: Option<PathBuf>,
@@ -203,16 +215,38 @@ fn infer(a: InferArgs) -> Result<()> {
     } else {
         atvla::model::pi0::gaussian_noise(&[shape.0, shape.1, shape.2], a.seed, &dev)?
     };
-    let t1 = Instant::now();
-    let prefix = model.embed_prefix(&batch.prefix)?;
-    let embed_s = t1.elapsed().as_secs_f64();
-    let t2 = Instant::now();
-    let cache = model.prefill(&prefix, PrefillOptions::default())?;
-    let prefill_s = t2.elapsed().as_secs_f64();
-    let t3 = Instant::now();
-    let out = model.sample(&cache, &batch.state, &noise, 1, &SampleOptions::default())?;
-    let sample_s = t3.elapsed().as_secs_f64();
-    let actions = out.actions;
+    let mut runs = Vec::new();
+    let mut actions = None;
+    for run in 0..a.repeat {
+        let t1 = Instant::now();
+        let prefix = model.embed_prefix(&batch.prefix)?;
+        let embed_s = t1.elapsed().as_secs_f64();
+        let t2 = Instant::now();
+        let cache = model.prefill(&prefix, PrefillOptions::default())?;
+        let prefill_s = t2.elapsed().as_secs_f64();
+        let t3 = Instant::now();
+        let out = model.sample(&cache, &batch.state, &noise, 1, &SampleOptions::default())?;
+        let sample_s = t3.elapsed().as_secs_f64();
+        let total = embed_s + prefill_s + sample_s;
+        println!(
+            "run {run}: vision {:.4} s | text+embed {:.4} s | prefill {:.4} s | sampling ({} steps) {:.4} s | total {:.4} s",
+            prefix.vision_secs,
+            embed_s - prefix.vision_secs,
+            prefill_s,
+            cfg.num_steps,
+            sample_s,
+            total
+        );
+        runs.push(serde_json::json!({
+            "vision_s": prefix.vision_secs,
+            "embed_s": embed_s - prefix.vision_secs,
+            "prefill_s": prefill_s,
+            "sampling_s": sample_s,
+            "total_s": total,
+        }));
+        actions = Some(out.actions);
+    }
+    let actions = actions.context("no run")?;
     let rows = actions.to_vec3::<f32>()?;
     for (bi, chunk) in rows.iter().enumerate() {
         println!(
@@ -225,16 +259,23 @@ fn infer(a: InferArgs) -> Result<()> {
             println!("  a[{j:2}] = [{} …]", shown.join(", "));
         }
     }
+    let peak = peak_rss_bytes();
     println!(
-        "time: load {:.3} s | vision {:.4} s | text+embed {:.4} s | prefill {:.4} s | sampling ({} steps) {:.4} s | total inference {:.4} s",
-        load_s,
-        prefix.vision_secs,
-        embed_s - prefix.vision_secs,
-        prefill_s,
-        cfg.num_steps,
-        sample_s,
-        embed_s + prefill_s + sample_s
+        "load {load_s:.3} s | peak RSS {}",
+        peak.map(|b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64))
+            .unwrap_or_else(|| "n/a".into())
     );
+    if let Some(path) = &a.report {
+        let j = serde_json::json!({
+            "checkpoint": a.checkpoint.display().to_string(),
+            "dtype": format!("{:?}", a.dtype),
+            "threads": std::env::var("RAYON_NUM_THREADS").ok(),
+            "load_s": load_s,
+            "runs": runs,
+            "peak_rss_bytes": peak,
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&j)?)?;
+    }
     if let Some(out) = a.out {
         candle_core::safetensors::save(
             &std::collections::HashMap::from([("actions".to_string(), actions)]),
@@ -243,6 +284,14 @@ fn infer(a: InferArgs) -> Result<()> {
         println!("wrote {}", out.display());
     }
     Ok(())
+}
+
+/// Peak resident set size of this process (`VmHWM`), Linux only.
+fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 fn init_random(
@@ -271,6 +320,12 @@ fn init_random(
     };
     checkpoint::save(&params, layout, dtype, &out.join("model.safetensors"))?;
     std::fs::write(out.join("atvla.json"), serde_json::to_string_pretty(&cfg)?)?;
+    if let Some(lr) =
+        cfg.to_lerobot_config(&["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"])
+    {
+        // LeRobot's `PI0Policy.from_pretrained` opens the same directory.
+        std::fs::write(out.join("config.json"), serde_json::to_string_pretty(&lr)?)?;
+    }
     let n: usize = params.values().map(|t| t.elem_count()).sum();
     println!(
         "wrote {} ({} tensors, {:.3} B parameters) in {:.1} s",

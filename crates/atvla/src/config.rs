@@ -348,6 +348,53 @@ impl Pi0Config {
     }
 }
 
+impl Pi0Config {
+    /// LeRobot's `config.json` for this model, when its sizes are the published variants
+    /// (LeRobot cannot express other widths). `cameras` are the image feature keys.
+    pub fn to_lerobot_config(&self, cameras: &[&str]) -> Option<serde_json::Value> {
+        let published = Self::pi0();
+        if self.llm != published.llm
+            || self.expert != published.expert
+            || self.vision.hidden_size != published.vision.hidden_size
+            || self.vision.num_layers != published.vision.num_layers
+        {
+            return None;
+        }
+        let s = self.vision.image_size;
+        let mut inputs = serde_json::Map::new();
+        for c in cameras {
+            inputs.insert(
+                format!("observation.images.{c}"),
+                serde_json::json!({"type": "VISUAL", "shape": [3, s, s]}),
+            );
+        }
+        inputs.insert(
+            "observation.state".into(),
+            serde_json::json!({"type": "STATE", "shape": [self.max_state_dim]}),
+        );
+        Some(serde_json::json!({
+            "type": "pi0",
+            "n_obs_steps": 1,
+            "input_features": inputs,
+            "output_features": {"action": {"type": "ACTION", "shape": [self.max_action_dim]}},
+            "device": "cpu",
+            "paligemma_variant": "gemma_2b",
+            "action_expert_variant": "gemma_300m",
+            "dtype": "float32",
+            "chunk_size": self.action_horizon,
+            "n_action_steps": self.action_horizon,
+            "max_state_dim": self.max_state_dim,
+            "max_action_dim": self.max_action_dim,
+            "num_inference_steps": self.num_steps,
+            "min_period": self.min_period,
+            "max_period": self.max_period,
+            "image_resolution": [s, s],
+            "tokenizer_max_length": self.max_token_len,
+            "normalization_mapping": {"VISUAL": "IDENTITY", "STATE": "MEAN_STD", "ACTION": "MEAN_STD"}
+        }))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -373,6 +420,16 @@ mod tests {
         c.expert.depth = 3;
         let err = c.validate().unwrap_err().to_string();
         assert!(err.contains("depth"), "{err}");
+    }
+
+    #[test]
+    fn lerobot_config_round_trip() {
+        let c = Pi0Config::pi0();
+        let j = c.to_lerobot_config(&["base_0_rgb"]).unwrap();
+        assert_eq!(Pi0Config::from_lerobot_config(&j).unwrap(), c);
+        assert!(Pi0Config::tiny()
+            .to_lerobot_config(&["base_0_rgb"])
+            .is_none());
     }
 
     #[test]

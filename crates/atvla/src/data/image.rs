@@ -24,9 +24,11 @@
 //!    `(v / 255) * 2 − 1`.
 //!
 //! Output is channel-first `[3, out_h, out_w]`, as SigLIP's patch embedding consumes it. The
-//! bilinear kernel mirrors PyTorch's CPU `upsample_bilinear2d` (f32 source index
-//! `scale * (dst + 0.5) − 0.5` with `scale = in / out`, negative indices clamped to 0, upper
-//! neighbour clamped to `in − 1`); expect agreement to about 1e-6 with LeRobot, not bitwise.
+//! bilinear kernel mirrors PyTorch's CPU `upsample_bilinear2d` for contiguous f32 NCHW input
+//! (f32 source index `scale * (dst + 0.5) − 0.5` with `scale = in / out`, negative indices clamped
+//! to 0, upper neighbour clamped to `in − 1`, `λ0 = 1 − λ1`), including the FMA contraction of
+//! torch's compiled kernel; it is bit-exact against the LeRobot fixtures in
+//! `tests/fixtures/pi0/*/preprocess.safetensors`.
 
 use std::path::Path;
 
@@ -281,13 +283,15 @@ impl ResizePad {
     }
 }
 
-/// Precomputed 1-D bilinear taps for PyTorch's align_corners=False convention (f32 arithmetic, as
-/// the CPU kernel for float tensors).
+/// Precomputed 1-D bilinear taps for PyTorch's align_corners=False convention, in f32 exactly as
+/// torch's CPU kernel for float tensors computes them: its `scale * (dst + 0.5) - 0.5` is compiled
+/// with FMA contraction, so we use `mul_add` (at source indices near 128 one f32 ulp is 7.6e-6, and
+/// the unfused form is visibly off against LeRobot fixtures).
 fn linear_taps(in_len: usize, out_len: usize) -> Vec<(usize, usize, f32, f32)> {
     let scale = in_len as f32 / out_len as f32;
     (0..out_len)
         .map(|d| {
-            let src = (scale * (d as f32 + 0.5) - 0.5).max(0.0);
+            let src = scale.mul_add(d as f32 + 0.5, -0.5).max(0.0);
             let i0 = (src as usize).min(in_len - 1);
             let i1 = (i0 + 1).min(in_len - 1);
             let l1 = (src - i0 as f32).clamp(0.0, 1.0);
@@ -325,9 +329,11 @@ pub fn resize_with_pad(
             let px = |r: usize, c: usize| unit(img.data[(r * img.w + c) * CHANNELS + ch]);
             for (r, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
                 for (c, &(x0, x1, wx0, wx1)) in tx.iter().enumerate() {
-                    let v = wy0 * (wx0 * px(y0, x0) + wx1 * px(y0, x1))
-                        + wy1 * (wx0 * px(y1, x0) + wx1 * px(y1, x1));
-                    let v = v.clamp(0.0, 1.0);
+                    // torch evaluates `t0 * w0 + t1 * w1` per axis (width inner, height
+                    // outer), contracted to fma(t0, w0, t1 * w1); mirroring that is bit-exact.
+                    let top = px(y0, x0).mul_add(wx0, px(y0, x1) * wx1);
+                    let bot = px(y1, x0).mul_add(wx0, px(y1, x1) * wx1);
+                    let v = top.mul_add(wy0, bot * wy1).clamp(0.0, 1.0);
                     data[(ch * out_h + r + g.pad_top) * out_w + c + g.pad_left] = v * 2.0 - 1.0;
                 }
             }
@@ -723,6 +729,58 @@ mod tests {
         let img224 = random_image(&mut rng, 224, 224);
         let (f, _) = resize_with_pad(&img224, 224, 224).unwrap();
         assert_eq!(f.to_u8(), img224);
+    }
+
+    /// LeRobot fixtures from `scripts/golden/gen_pi0_fixtures.py` (`preprocess_fixture`):
+    /// `raw.{i}` u8 HWC, `out.{i}` = `PI0Policy._preprocess_images` f32 CHW. Skipped when absent.
+    #[test]
+    fn matches_lerobot_preprocess_fixtures() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/pi0");
+        let Ok(dirs) = std::fs::read_dir(&root) else {
+            eprintln!("no fixtures at {}; skipped", root.display());
+            return;
+        };
+        let mut checked = 0;
+        // `pi0/preprocess.safetensors` itself or one per fixture directory `pi0/*/`.
+        let candidates = std::iter::once(root.clone()).chain(dirs.map(|d| d.unwrap().path()));
+        for dir in candidates {
+            let path = dir.join("preprocess.safetensors");
+            let Ok(bytes) = std::fs::read(&path) else {
+                continue;
+            };
+            let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+            for i in 0.. {
+                let Ok(raw) = st.tensor(&format!("raw.{i}")) else {
+                    break;
+                };
+                let out = st.tensor(&format!("out.{i}")).unwrap();
+                let (h, w) = (raw.shape()[0], raw.shape()[1]);
+                let (oh, ow) = (out.shape()[1], out.shape()[2]);
+                let img = ImageU8::new(h, w, raw.data().to_vec()).unwrap();
+                let expect: Vec<f32> = out
+                    .data()
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect();
+                let (got, _) = resize_with_pad(&img, oh, ow).unwrap();
+                let max = got
+                    .data
+                    .iter()
+                    .zip(&expect)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
+                eprintln!(
+                    "{} #{i}: {h}x{w} -> {oh}x{ow}, max |diff| = {max:e}",
+                    path.display()
+                );
+                // Bit-exact: the kernel reproduces PyTorch's FMA-contracted f32 arithmetic (see
+                // `linear_taps` and `resize_with_pad`). A 1-ulp mismatch here means the operation
+                // order drifted from torch's CPU `upsample_bilinear2d`.
+                assert_eq!(max, 0.0, "{} #{i}: max diff {max}", path.display());
+                checked += 1;
+            }
+        }
+        eprintln!("checked {checked} LeRobot preprocessing fixtures");
     }
 
     #[test]

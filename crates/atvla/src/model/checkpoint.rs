@@ -7,7 +7,6 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-use candle_core::safetensors::MmapedSafetensors;
 use candle_core::{DType, Device, Tensor};
 
 use crate::config::Pi0Config;
@@ -188,30 +187,50 @@ pub trait TensorSource {
 }
 
 /// A memory-mapped `model.safetensors`.
+///
+/// Each tensor is copied out of the map once, converted to the requested dtype, and its pages
+/// are then released (`MADV_DONTNEED` on the read-only map), so loading a 13 GB f32 checkpoint
+/// peaks near the model's own size rather than twice it.
 pub struct Weights {
     path: PathBuf,
-    st: MmapedSafetensors,
+    mmap: memmap2::Mmap,
     layout: CheckpointLayout,
     /// canonical name → key on disk
     keys: HashMap<String, String>,
+    /// key on disk → (dtype, shape, byte range in the file)
+    infos: HashMap<String, (safetensors::Dtype, Vec<usize>, std::ops::Range<usize>)>,
 }
 
 impl Weights {
     pub fn open(path: &Path) -> Result<Self> {
         let pstr = path.display().to_string();
-        if !path.exists() {
-            return Err(Error::Checkpoint {
-                path: pstr,
-                msg: "file does not exist".into(),
-            });
-        }
-        // SAFETY: the file is mapped read-only; we do not modify it while mapped, and safetensors
-        // validates the header and every tensor's byte range against the file size.
-        let st = unsafe { MmapedSafetensors::new(path) }.map_err(|e| Error::Checkpoint {
+        let file = std::fs::File::open(path).map_err(|e| Error::Checkpoint {
+            path: pstr.clone(),
+            msg: if e.kind() == std::io::ErrorKind::NotFound {
+                "file does not exist".into()
+            } else {
+                format!("cannot open: {e}")
+            },
+        })?;
+        // SAFETY: the file is mapped read-only and never written through this map; safetensors
+        // validates the header and every tensor's byte range against the file size below.
+        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::Checkpoint {
+            path: pstr.clone(),
+            msg: format!("cannot map: {e}"),
+        })?;
+        let st = safetensors::SafeTensors::deserialize(&mmap).map_err(|e| Error::Checkpoint {
             path: pstr.clone(),
             msg: format!("not a valid safetensors file: {e}"),
         })?;
-        let names: Vec<String> = st.tensors().into_iter().map(|(n, _)| n).collect();
+        let base = mmap.as_ptr() as usize;
+        let mut infos = HashMap::new();
+        for (name, view) in st.tensors() {
+            let start = view.data().as_ptr() as usize - base;
+            let range = start..start + view.data().len();
+            infos.insert(name, (view.dtype(), view.shape().to_vec(), range));
+        }
+        drop(st);
+        let names: Vec<String> = infos.keys().cloned().collect();
         let layout = if names
             .iter()
             .any(|n| n.starts_with("model.paligemma_with_expert."))
@@ -238,9 +257,10 @@ impl Weights {
         }
         Ok(Self {
             path: path.to_path_buf(),
-            st,
+            mmap,
             layout,
             keys,
+            infos,
         })
     }
 
@@ -253,10 +273,10 @@ impl Weights {
     }
 
     pub fn contains(&self, canonical: &str) -> bool {
-        self.keys.contains_key(canonical) || (canonical == EMBED && self.keys.contains_key(LM_HEAD))
+        self.resolve(canonical).is_some()
     }
 
-    /// Canonical names present on disk that π0 does not use (e.g. a typo'd or foreign key).
+    /// Keys on disk that π0 does not use (e.g. a typo'd or foreign key).
     pub fn unknown_keys(&self, cfg: &Pi0Config) -> Vec<String> {
         let known: std::collections::HashSet<String> =
             param_specs(cfg).into_iter().map(|(n, _)| n).collect();
@@ -273,7 +293,7 @@ impl Weights {
     /// Shape of a tensor on disk, by canonical name.
     pub fn shape(&self, canonical: &str) -> Option<Vec<usize>> {
         let key = self.resolve(canonical)?;
-        self.st.get(key).ok().map(|v| v.shape().to_vec())
+        self.infos.get(key).map(|(_, s, _)| s.clone())
     }
 
     fn resolve(&self, canonical: &str) -> Option<&String> {
@@ -286,6 +306,24 @@ impl Weights {
             }
         })
     }
+
+    /// Drops the map's pages of `range` from memory (they are re-read from the file if needed).
+    fn release(&self, range: &std::ops::Range<usize>) {
+        const PAGE: usize = 4096;
+        let start = range.start.div_ceil(PAGE) * PAGE;
+        let end = range.end / PAGE * PAGE;
+        if end > start {
+            // SAFETY: MADV_DONTNEED on a read-only, file-backed shared map only discards cached
+            // pages; later reads fault them back in from the file. No slice into it is alive here.
+            let _ = unsafe {
+                self.mmap.unchecked_advise_range(
+                    memmap2::UncheckedAdvice::DontNeed,
+                    start,
+                    end - start,
+                )
+            };
+        }
+    }
 }
 
 impl TensorSource for Weights {
@@ -296,6 +334,7 @@ impl TensorSource for Weights {
         dtype: DType,
         device: &Device,
     ) -> Result<Tensor> {
+        use candle_core::safetensors::Load;
         let path = self.path.display().to_string();
         let key = self
             .resolve(canonical)
@@ -303,23 +342,35 @@ impl TensorSource for Weights {
                 path: path.clone(),
                 name: self.layout.disk_name(canonical),
             })?;
-        let view = self.st.get(key).map_err(|e| Error::Checkpoint {
-            path: path.clone(),
-            msg: format!("cannot read `{key}`: {e}"),
-        })?;
-        if view.shape() != shape {
+        let (st_dtype, st_shape, range) =
+            self.infos.get(key).ok_or_else(|| Error::MissingTensor {
+                path: path.clone(),
+                name: key.clone(),
+            })?;
+        if st_shape.as_slice() != shape {
             return Err(Error::ShapeMismatch {
                 path,
                 name: key.clone(),
                 expected: shape.to_vec(),
-                got: view.shape().to_vec(),
+                got: st_shape.clone(),
             });
         }
-        let t = self.st.load(key, device).map_err(|e| Error::Checkpoint {
+        let view = safetensors::tensor::TensorView::new(
+            *st_dtype,
+            st_shape.clone(),
+            &self.mmap[range.clone()],
+        )
+        .map_err(|e| Error::Checkpoint {
+            path: path.clone(),
+            msg: format!("cannot read `{key}`: {e}"),
+        })?;
+        let t = view.load(device).map_err(|e| Error::Checkpoint {
             path,
             msg: format!("cannot load `{key}`: {e}"),
         })?;
-        Ok(t.to_dtype(dtype)?)
+        let t = t.to_dtype(dtype)?;
+        self.release(range);
+        Ok(t)
     }
 }
 

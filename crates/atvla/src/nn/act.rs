@@ -1,14 +1,162 @@
 //! Activations.
+//!
+//! `gelu_tanh` is a custom op: candle's built-in `gelu` evaluates `tanh` one element at a time
+//! on one thread (≈100 ms for one Gemma-2B MLP activation of 304 × 16384 values) and its backward
+//! pass uses 6-digit constants. Ours runs a vectorisable `exp`-based form across the thread pool
+//! and has the exact derivative as its backward pass.
 
-use candle_core::{Result, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
 
-/// `gelu_pytorch_tanh`: `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))` (SigLIP MLP, Gemma FFN).
+const SQRT_2_OVER_PI: f64 = 0.797_884_560_802_865_4;
+const KAPPA: f64 = 0.044_715;
+
+/// `e^x` in f32 (Cephes `expf`: range reduction by ln 2, degree-5 minimax; ≈1 ulp). Written
+/// branch-free so LLVM vectorises it.
+#[inline(always)]
+fn exp_f32(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    // Round to nearest with the 1.5·2²³ trick: plain SSE arithmetic, no `floorf` call, so the
+    // loop vectorises on the baseline x86-64 target.
+    const MAGIC: f32 = 12_582_912.0;
+    let n = (x * std::f32::consts::LOG2_E + MAGIC) - MAGIC;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let e = p * r * r + r + 1.0;
+    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// `0.5·x·(1 + tanh(u))`, `u = √(2/π)·(x + 0.044715·x³)`, evaluated as `x·σ(2u)` (the same
+/// function, without the cancellation of `1 + tanh(u)` for negative `x`).
+#[inline(always)]
+fn gelu_f32(x: f32) -> f32 {
+    let u = SQRT_2_OVER_PI as f32 * (x + KAPPA as f32 * x * x * x);
+    x / (1.0 + exp_f32(-2.0 * u))
+}
+
+fn gelu_f64(x: f64) -> f64 {
+    0.5 * x * (1.0 + (SQRT_2_OVER_PI * (x + KAPPA * x * x * x)).tanh())
+}
+
+struct GeluTanh;
+
+impl CustomOp1 for GeluTanh {
+    fn name(&self) -> &'static str {
+        "gelu-tanh"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("gelu-tanh: input must be contiguous".into()))?;
+        let out = match storage {
+            CpuStorage::F32(v) => {
+                let src = &v[start..end];
+                let mut dst = vec![0f32; src.len()];
+                dst.par_chunks_mut(8192)
+                    .zip(src.par_chunks(8192))
+                    .for_each(|(d, s)| {
+                        for (o, &x) in d.iter_mut().zip(s) {
+                            *o = gelu_f32(x);
+                        }
+                    });
+                CpuStorage::F32(dst)
+            }
+            CpuStorage::F64(v) => {
+                CpuStorage::F64(v[start..end].iter().map(|&x| gelu_f64(x)).collect())
+            }
+            CpuStorage::BF16(v) => CpuStorage::BF16(
+                v[start..end]
+                    .par_iter()
+                    .map(|&x| half::bf16::from_f32(gelu_f32(x.to_f32())))
+                    .collect(),
+            ),
+            CpuStorage::F16(v) => CpuStorage::F16(
+                v[start..end]
+                    .par_iter()
+                    .map(|&x| half::f16::from_f32(gelu_f32(x.to_f32())))
+                    .collect(),
+            ),
+            _ => {
+                return Err(candle_core::Error::Msg(
+                    "gelu-tanh: float input expected".into(),
+                ))
+            }
+        };
+        Ok((out, layout.shape().clone()))
+    }
+
+    /// `d/dx = 0.5(1 + t) + 0.5·x·(1 − t²)·√(2/π)·(1 + 3κx²)`, `t = tanh(√(2/π)(x + κx³))`.
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let x = arg.detach();
+        let x2 = x.sqr()?;
+        let inner = ((&x + (&x2 * &x)?.affine(KAPPA, 0.0)?)? * SQRT_2_OVER_PI)?;
+        let t = inner.tanh()?;
+        let dinner = (x2.affine(3.0 * KAPPA, 1.0)? * SQRT_2_OVER_PI)?;
+        let sech2 = t.sqr()?.affine(-1.0, 1.0)?;
+        let d = ((t.affine(0.5, 0.5))? + ((&x * 0.5)? * sech2)?.mul(&dinner)?)?;
+        Ok(Some(grad.mul(&d)?))
+    }
+}
+
+/// `gelu_pytorch_tanh` (SigLIP MLP, Gemma FFN).
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    // candle's `gelu` is the tanh approximation and has a backward pass.
-    x.gelu()
+    if !x.device().is_cpu() {
+        // GPU builds use candle's kernel.
+        return x.gelu();
+    }
+    let x = if x.is_contiguous() {
+        x.clone()
+    } else {
+        x.contiguous()?
+    };
+    if !matches!(
+        x.dtype(),
+        DType::F32 | DType::F64 | DType::BF16 | DType::F16
+    ) {
+        return x.gelu();
+    }
+    x.apply_op1(GeluTanh)
 }
 
 /// `silu(x) = x·σ(x)` (π0's action–time MLP).
 pub fn silu(x: &Tensor) -> Result<Tensor> {
     x.silu()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn exp_is_accurate() {
+        let mut worst = 0f64;
+        for i in -8000..8000 {
+            let x = i as f32 * 0.01;
+            let rel = ((exp_f32(x) as f64) - (x as f64).exp()).abs() / (x as f64).exp();
+            worst = worst.max(rel);
+        }
+        assert!(worst < 3e-7, "{worst}");
+    }
+
+    #[test]
+    fn gelu_matches_f64_formula() -> Result<()> {
+        let xs: Vec<f32> = (-3000..3000).map(|i| i as f32 * 0.005).collect();
+        let t = Tensor::from_vec(xs.clone(), xs.len(), &Device::Cpu)?;
+        let y = gelu_tanh(&t)?.to_vec1::<f32>()?;
+        for (x, y) in xs.iter().zip(&y) {
+            let r = gelu_f64(*x as f64);
+            assert!(
+                (*y as f64 - r).abs() <= 3e-6 * r.abs() + 1e-12,
+                "{x}: {y} vs {r}"
+            );
+        }
+        Ok(())
+    }
 }

@@ -155,11 +155,10 @@ mod tests {
         let silu = || weighted_sum(&x.as_tensor().silu()?, 44);
         let e = check(&[x.clone()], silu, 21)?;
         assert!(e < TOL, "silu {e}");
-        // candle's tanh-GELU backward uses 6-digit constants (0.797885, 0.0356774, …), so its
-        // gradient is exact only to ~1e-6 relative; the forward matches PyTorch's formula.
-        let gelu = || weighted_sum(&x.as_tensor().gelu()?, 45);
+        // Our tanh-GELU op carries the exact derivative (candle's own uses 6-digit constants).
+        let gelu = || weighted_sum(&crate::nn::act::gelu_tanh(x.as_tensor())?, 45);
         let e = check(&[x.clone()], gelu, 21)?;
-        assert!(e < 2e-5, "gelu {e}");
+        assert!(e < TOL, "gelu {e}");
         Ok(())
     }
 
@@ -297,7 +296,7 @@ mod tests {
         v0.push(x0.clone());
         v0.push(x1.clone());
         let e = check(&v0, f, 6)?;
-        assert!(e < 1e-5, "{e}");
+        assert!(e < TOL, "{e}");
         Ok(())
     }
 

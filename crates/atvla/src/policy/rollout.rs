@@ -90,10 +90,17 @@ impl RolloutConfig {
 }
 
 /// Shapes of one layer's attention probabilities.
+///
+/// The head counts of the two buffers are separate so that a caller may pre-average over heads
+/// on the device and pass `1`: storing full `[8, P, P]` prefix probabilities for 18 layers costs
+/// `18·8·P²·4 B ≈ 400 MB` at `P ≈ 830`, the head means only 1/8 of that. The mean over heads of
+/// eq. `eq:rollout-layer-app` is the same either way.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TokenLayout {
-    /// Attention heads (pi0: 8 for both the backbone and the action expert).
-    pub heads: usize,
+    /// Heads in `prefix_probs` (pi0: 8; 1 if already head-averaged).
+    pub prefix_heads: usize,
+    /// Heads in each suffix step buffer (pi0: 8; 1 if already head-averaged).
+    pub suffix_heads: usize,
     /// Prefix length `P` (pi0: 3·256 + 48 = 816; AtVLA adds the register tokens).
     pub prefix_len: usize,
     /// Suffix length `Sx` (pi0: 1 state + 50 action tokens).
@@ -101,6 +108,16 @@ pub struct TokenLayout {
 }
 
 impl TokenLayout {
+    /// A layout with the same head count in both buffers.
+    pub fn new(heads: usize, prefix_len: usize, suffix_len: usize) -> Self {
+        Self {
+            prefix_heads: heads,
+            suffix_heads: heads,
+            prefix_len,
+            suffix_len,
+        }
+    }
+
     /// Total number of tokens `N = P + Sx`.
     pub fn total(&self) -> usize {
         self.prefix_len + self.suffix_len
@@ -124,8 +141,12 @@ pub enum RolloutError {
     #[error("no suffix attention step supplied")]
     NoSteps,
     /// A layout dimension is zero.
-    #[error("empty layout: heads = {heads}, tokens = {tokens}")]
-    EmptyLayout { heads: usize, tokens: usize },
+    #[error("empty layout: prefix heads = {prefix_heads}, suffix heads = {suffix_heads}, tokens = {tokens}")]
+    EmptyLayout {
+        prefix_heads: usize,
+        suffix_heads: usize,
+        tokens: usize,
+    },
     /// An attention probability that enters the matrix is NaN/inf or negative.
     #[error("attention probability {value} at {what} (head {head}, row {row}, col {col}) is not a finite non-negative number")]
     BadProbability {
@@ -201,31 +222,53 @@ impl LayerMatrix {
     }
 }
 
-fn check_prob(
-    v: f32,
+/// Adds `row[k]` for every kept column `k` into `out` (`cols` = kept columns, ascending; `dense`
+/// when they are exactly `0..out.len()`, the common no-padding case, which then vectorises).
+/// Returns false if any read value is NaN/inf or negative.
+fn accumulate(out: &mut [f64], row: &[f32], cols: &[usize], dense: bool) -> bool {
+    let mut ok = true;
+    if dense {
+        for (o, &v) in out.iter_mut().zip(row) {
+            ok &= v.is_finite() & (v >= 0.0);
+            *o += f64::from(v);
+        }
+    } else {
+        for (o, &k) in out.iter_mut().zip(cols) {
+            let v = row[k];
+            ok &= v.is_finite() & (v >= 0.0);
+            *o += f64::from(v);
+        }
+    }
+    ok
+}
+
+/// Locates the first bad probability of a row for the error message.
+fn bad_probability(
+    row: &[f32],
+    cols: &[usize],
     what: &'static str,
     head: usize,
-    row: usize,
-    col: usize,
-) -> Result<f64, RolloutError> {
-    if v.is_finite() && v >= 0.0 {
-        Ok(f64::from(v))
-    } else {
-        Err(RolloutError::BadProbability {
-            what,
-            head,
-            row,
-            col,
-            value: v,
-        })
+    q: usize,
+) -> RolloutError {
+    let col = cols
+        .iter()
+        .copied()
+        .find(|&k| !(row[k].is_finite() && row[k] >= 0.0))
+        .unwrap_or(0);
+    RolloutError::BadProbability {
+        what,
+        head,
+        row: q,
+        col,
+        value: row.get(col).copied().unwrap_or(f32::NAN),
     }
 }
 
 /// Builds `M̃_l = RowNorm(I + 1/(|H||Q|) Σ_m Σ_q M_{l,m,q})` (eq. `eq:rollout-layer-app`) for one
 /// layer as a square matrix over the valid tokens.
 ///
-/// * `prefix_probs`: `[heads, P, P]` softmax probabilities of the single prefix pass;
-/// * `suffix_steps`: one `[heads, Sx, P + Sx]` buffer per captured denoising step in `Q`
+/// * `prefix_probs`: `[prefix_heads, P, P]` softmax probabilities of the single prefix pass;
+/// * `suffix_steps`: one `[suffix_heads, Sx, P + Sx]` buffer per captured denoising step in `Q`
 ///   (keys ordered `[prefix, suffix]`, as in the KV-cached step);
 /// * `valid`: `[N]`, false for padding and masked-camera tokens, which are dropped (see the module
 ///   docs).
@@ -237,11 +280,13 @@ pub fn layer_matrix(
     suffix_steps: &[&[f32]],
     valid: &[bool],
 ) -> Result<LayerMatrix, RolloutError> {
-    let (heads, p, sx) = (layout.heads, layout.prefix_len, layout.suffix_len);
+    let (ph, sh) = (layout.prefix_heads, layout.suffix_heads);
+    let (p, sx) = (layout.prefix_len, layout.suffix_len);
     let n_full = layout.total();
-    if heads == 0 || n_full == 0 {
+    if (p > 0 && ph == 0) || (sx > 0 && sh == 0) || n_full == 0 {
         return Err(RolloutError::EmptyLayout {
-            heads,
+            prefix_heads: ph,
+            suffix_heads: sh,
             tokens: n_full,
         });
     }
@@ -252,29 +297,31 @@ pub fn layer_matrix(
             got: valid.len(),
         });
     }
-    if prefix_probs.len() != heads * p * p {
+    if prefix_probs.len() != ph * p * p {
         return Err(RolloutError::ShapeMismatch {
             what: "prefix attention [heads, P, P]",
-            expected: heads * p * p,
+            expected: ph * p * p,
             got: prefix_probs.len(),
         });
     }
     if sx > 0 && suffix_steps.is_empty() {
         return Err(RolloutError::NoSteps);
     }
-    for s in suffix_steps {
-        if s.len() != heads * sx * n_full {
+    for st in suffix_steps {
+        if st.len() != sh * sx * n_full {
             return Err(RolloutError::ShapeMismatch {
                 what: "suffix attention [heads, Sx, P+Sx]",
-                expected: heads * sx * n_full,
-                got: s.len(),
+                expected: sh * sx * n_full,
+                got: st.len(),
             });
         }
     }
 
     let kept: Vec<usize> = (0..n_full).filter(|&i| valid[i]).collect();
     let n = kept.len();
-    let kept_prefix_cols = kept.partition_point(|&i| i < p);
+    let kept_prefix = kept.partition_point(|&i| i < p);
+    let (prefix_cols, dense_prefix) = (&kept[..kept_prefix], kept_prefix == p);
+    let dense_all = n == n_full;
     let mut data = vec![0.0f64; n * n];
 
     for (ci, &q) in kept.iter().enumerate() {
@@ -282,32 +329,32 @@ pub fn layer_matrix(
         if q < p {
             // Prefix row: prefix pass only; the suffix columns stay zero (prefix never sees the
             // suffix).
-            for h in 0..heads {
+            for h in 0..ph {
                 let row = &prefix_probs[(h * p + q) * p..(h * p + q + 1) * p];
-                for (o, &k) in out[..kept_prefix_cols].iter_mut().zip(&kept) {
-                    *o += check_prob(row[k], "prefix", h, q, k)?;
+                if !accumulate(&mut out[..kept_prefix], row, prefix_cols, dense_prefix) {
+                    return Err(bad_probability(row, prefix_cols, "prefix", h, q));
                 }
             }
-            let inv = 1.0 / heads as f64;
+            let inv = 1.0 / ph as f64;
             out.iter_mut().for_each(|v| *v *= inv);
         } else {
             let s = q - p;
-            for step in suffix_steps {
-                for h in 0..heads {
-                    let row = &step[(h * sx + s) * n_full..(h * sx + s + 1) * n_full];
-                    for (o, &k) in out.iter_mut().zip(&kept) {
-                        *o += check_prob(row[k], "suffix", h, q, k)?;
+            for st in suffix_steps {
+                for h in 0..sh {
+                    let row = &st[(h * sx + s) * n_full..(h * sx + s + 1) * n_full];
+                    if !accumulate(out, row, &kept, dense_all) {
+                        return Err(bad_probability(row, &kept, "suffix", h, q));
                     }
                 }
             }
-            let inv = 1.0 / (heads * suffix_steps.len()) as f64;
+            let inv = 1.0 / (sh * suffix_steps.len()) as f64;
             out.iter_mut().for_each(|v| *v *= inv);
         }
         // Residual connection, then RowNorm. The +1 on the diagonal keeps every row sum ≥ 1, so
         // the division is always safe.
         out[ci] += 1.0;
-        let sum: f64 = out.iter().sum();
-        out.iter_mut().for_each(|v| *v /= sum);
+        let inv_sum = 1.0 / out.iter().sum::<f64>();
+        out.iter_mut().for_each(|v| *v *= inv_sum);
     }
     Ok(LayerMatrix { n_full, kept, data })
 }
@@ -361,26 +408,44 @@ pub fn rollout_rows(layers: &[LayerMatrix], rows: &[usize]) -> Result<RolloutRow
         }
     }
 
-    let mut values = vec![0.0f64; rows.len() * first.n_full];
-    let mut cur = vec![0.0f64; n];
-    let mut next = vec![0.0f64; n];
+    // All requested rows advance together as one `rows × n` block, so each row of M̃ is read
+    // once per layer for every requested row (cache-friendly; same rows·n² flops).
+    let nr = compact_rows.len();
+    if nr == 0 {
+        // Nothing requested (also covers n = 0: every row index would have been rejected).
+        return Ok(RolloutRows {
+            rows: Vec::new(),
+            n: first.n_full,
+            values: Vec::new(),
+        });
+    }
+    let mut cur = vec![0.0f64; nr * n];
     for (ri, &cr) in compact_rows.iter().enumerate() {
-        cur.iter_mut().for_each(|v| *v = 0.0);
-        cur[cr] = 1.0;
-        for layer in layers.iter().rev() {
-            // next = cur · M̃ : accumulate rows of M̃ weighted by cur (row-major friendly).
-            next.iter_mut().for_each(|v| *v = 0.0);
-            for (i, &w) in cur.iter().enumerate() {
+        cur[ri * n + cr] = 1.0;
+    }
+    let mut next = vec![0.0f64; nr * n];
+    for layer in layers.iter().rev() {
+        // next = cur · M̃: accumulate rows of M̃ weighted by the entries of cur.
+        next.iter_mut().for_each(|v| *v = 0.0);
+        for i in 0..n {
+            let m = layer.row(i);
+            for (c, o) in cur.chunks_exact(n).zip(next.chunks_exact_mut(n)) {
+                let w = c[i];
                 if w != 0.0 {
-                    for (o, &m) in next.iter_mut().zip(layer.row(i)) {
-                        *o += w * m;
+                    for (o, &mv) in o.iter_mut().zip(m) {
+                        *o += w * mv;
                     }
                 }
             }
-            std::mem::swap(&mut cur, &mut next);
         }
-        let out = &mut values[ri * first.n_full..(ri + 1) * first.n_full];
-        for (&k, &v) in first.kept.iter().zip(&cur) {
+        std::mem::swap(&mut cur, &mut next);
+    }
+    let mut values = vec![0.0f64; nr * first.n_full];
+    for (c, out) in cur
+        .chunks_exact(n)
+        .zip(values.chunks_exact_mut(first.n_full))
+    {
+        for (&k, &v) in first.kept.iter().zip(c) {
             out[k] = v;
         }
     }
@@ -512,7 +577,7 @@ mod tests {
         steps: usize,
         valid: Vec<bool>,
     ) -> Problem {
-        let (h, p, sx) = (layout.heads, layout.prefix_len, layout.suffix_len);
+        let (h, p, sx) = (layout.prefix_heads, layout.prefix_len, layout.suffix_len);
         let n = layout.total();
         let mut prefix = Vec::new();
         let mut suffix = Vec::new();
@@ -567,7 +632,11 @@ mod tests {
     // Plain index loops on purpose: the oracle should read like the formula.
     #[allow(clippy::needless_range_loop)]
     fn oracle(pb: &Problem) -> (Vec<usize>, Vec<Vec<f64>>) {
-        let (h, p, sx) = (pb.layout.heads, pb.layout.prefix_len, pb.layout.suffix_len);
+        let (h, p, sx) = (
+            pb.layout.prefix_heads,
+            pb.layout.prefix_len,
+            pb.layout.suffix_len,
+        );
         let n_full = pb.layout.total();
         let kept: Vec<usize> = (0..n_full).filter(|&i| pb.valid[i]).collect();
         let n = kept.len();
@@ -680,11 +749,7 @@ mod tests {
             (1, 9, 4, 1, 2, vec![0, 10]),
             (4, 30, 6, 18, 3, vec![5, 6, 7, 8, 29, 35]),
         ] {
-            let layout = TokenLayout {
-                heads,
-                prefix_len: p,
-                suffix_len: sx,
-            };
+            let layout = TokenLayout::new(heads, p, sx);
             let valid = mask_with_invalid(p + sx, &invalid);
             let pb = random_problem(&mut rng, layout, layers, steps, valid);
             let ls = build_layers(&pb);
@@ -715,11 +780,7 @@ mod tests {
     #[test]
     fn layer_rows_sum_to_one_and_structure() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(1);
-        let layout = TokenLayout {
-            heads: 2,
-            prefix_len: 10,
-            suffix_len: 4,
-        };
+        let layout = TokenLayout::new(2, 10, 4);
         let pb = random_problem(&mut rng, layout, 2, 3, mask_with_invalid(14, &[2, 12]));
         for l in build_layers(&pb) {
             assert_eq!(l.size(), 12);
@@ -749,11 +810,7 @@ mod tests {
     fn step_average_is_mean_of_steps() {
         // Averaging over two steps equals averaging over the duplicated mean step.
         let mut rng = rand::rngs::StdRng::seed_from_u64(8);
-        let layout = TokenLayout {
-            heads: 2,
-            prefix_len: 6,
-            suffix_len: 3,
-        };
+        let layout = TokenLayout::new(2, 6, 3);
         let pb = random_problem(&mut rng, layout, 1, 2, vec![true; 9]);
         let a = &pb.suffix[0][0];
         let b = &pb.suffix[0][1];
@@ -768,17 +825,54 @@ mod tests {
     }
 
     #[test]
+    fn pre_averaged_heads_give_the_same_matrix() {
+        // Passing head means with 1 head equals passing all heads (module docs: memory saving).
+        let mut rng = rand::rngs::StdRng::seed_from_u64(21);
+        let layout = TokenLayout::new(4, 8, 3);
+        let pb = random_problem(&mut rng, layout, 1, 2, mask_with_invalid(11, &[1]));
+        let head_mean = |buf: &[f32], heads: usize| -> Vec<f32> {
+            let per = buf.len() / heads;
+            (0..per)
+                .map(|i| (0..heads).map(|h| buf[h * per + i]).sum::<f32>() / heads as f32)
+                .collect()
+        };
+        let pre1 = head_mean(&pb.prefix[0], 4);
+        let s1: Vec<Vec<f32>> = pb.suffix[0].iter().map(|s| head_mean(s, 4)).collect();
+        let refs1: Vec<&[f32]> = s1.iter().map(|s| s.as_slice()).collect();
+        let one = TokenLayout {
+            prefix_heads: 1,
+            suffix_heads: 1,
+            ..layout
+        };
+        let a = layer_matrix(&one, &pre1, &refs1, &pb.valid).unwrap();
+        let b = &build_layers(&pb)[0];
+        for i in 0..11 {
+            for j in 0..11 {
+                assert!((a.get(i, j) - b.get(i, j)).abs() < 1e-6);
+            }
+        }
+        // Mixed: head-averaged prefix, full suffix heads.
+        let mixed = TokenLayout {
+            prefix_heads: 1,
+            ..layout
+        };
+        let refs: Vec<&[f32]> = pb.suffix[0].iter().map(|s| s.as_slice()).collect();
+        let c = layer_matrix(&mixed, &pre1, &refs, &pb.valid).unwrap();
+        for i in 0..11 {
+            for j in 0..11 {
+                assert!((c.get(i, j) - b.get(i, j)).abs() < 1e-6);
+            }
+        }
+    }
+
+    #[test]
     fn dropping_invalid_equals_never_having_them() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(77);
         let (heads, p, sx) = (2usize, 14usize, 5usize);
         let n = p + sx;
         // Invalid: a masked "camera" block 4..8, a padded text token 13, a padded suffix token 18.
         let invalid = [4usize, 5, 6, 7, 13, 18];
-        let layout = TokenLayout {
-            heads,
-            prefix_len: p,
-            suffix_len: sx,
-        };
+        let layout = TokenLayout::new(heads, p, sx);
         let pb = random_problem(&mut rng, layout, 5, 3, mask_with_invalid(n, &invalid));
         let ls = build_layers(&pb);
 
@@ -788,11 +882,7 @@ mod tests {
         let keep_all: Vec<usize> = (0..n).filter(|i| !invalid.contains(i)).collect();
         let (p2, sx2) = (keep_p.len(), keep_s.len());
         let n2 = p2 + sx2;
-        let layout2 = TokenLayout {
-            heads,
-            prefix_len: p2,
-            suffix_len: sx2,
-        };
+        let layout2 = TokenLayout::new(heads, p2, sx2);
         let mut small_layers = Vec::new();
         for (pre, steps) in pb.prefix.iter().zip(&pb.suffix) {
             let mut pre2 = Vec::new();
@@ -842,11 +932,7 @@ mod tests {
         let p = 2 * 17 + 3;
         let sx = 5;
         let n = p + sx;
-        let layout = TokenLayout {
-            heads: 2,
-            prefix_len: p,
-            suffix_len: sx,
-        };
+        let layout = TokenLayout::new(2, p, sx);
         let planted = views[1].start + 2 * grid + 3; // view 1, patch (2, 3)
         let uniform_prefix = vec![1.0 / p as f32; 2 * p * p];
         let mut suffix = vec![0.0f32; 2 * sx * n];
@@ -910,11 +996,7 @@ mod tests {
     #[test]
     #[allow(clippy::single_range_in_vec_init)] // one view = one patch range
     fn errors() {
-        let layout = TokenLayout {
-            heads: 1,
-            prefix_len: 2,
-            suffix_len: 1,
-        };
+        let layout = TokenLayout::new(1, 2, 1);
         let pre = [0.5f32, 0.5, 0.5, 0.5];
         let suf = [0.3f32, 0.3, 0.4];
         let v = [true; 3];

@@ -207,14 +207,15 @@ pub struct Candidate {
 /// `F.interpolate(mode="bilinear", align_corners=False)` convention: destination pixel `d` reads
 /// source coordinate `(d + 0.5)·in/out − 0.5`, clamped below at 0; the upper neighbour is clamped
 /// to `in − 1`. Computed in `f64`. Used for the saliency upsampling of Appendix "Rollout
-/// Aggregation" ("bilinearly upsampled ... before window search").
+/// Aggregation" ("bilinearly upsampled ... before window search"). `None` when a size is zero or
+/// `values.len() != in_h · in_w`.
 pub fn upsample_bilinear(
     values: &[f32],
     in_h: usize,
     in_w: usize,
     out_h: usize,
     out_w: usize,
-) -> Vec<f64> {
+) -> Option<Vec<f64>> {
     let taps = |inp: usize, out: usize| -> Vec<(usize, usize, f64)> {
         let scale = inp as f64 / out as f64;
         (0..out)
@@ -227,7 +228,7 @@ pub fn upsample_bilinear(
             .collect()
     };
     if in_h == 0 || in_w == 0 || values.len() != in_h * in_w {
-        return vec![f64::NAN; out_h * out_w];
+        return None;
     }
     let ty = taps(in_h, out_h);
     let tx = taps(in_w, out_w);
@@ -240,7 +241,7 @@ pub fn upsample_bilinear(
             out.push((1.0 - ly) * top + ly * bot);
         }
     }
-    out
+    Some(out)
 }
 
 /// Summed-area table of an `n × n` map: `I[y][x] = Σ_{r<y, c<x} S[r][c]`, `(n+1)²` entries.
@@ -367,7 +368,10 @@ pub fn select_crop(
         if masses[view] < cfg.mass_eps {
             continue;
         }
-        let up = upsample_bilinear(&s.values, s.grid, s.grid, n, n);
+        // The map was validated above, so upsampling cannot fail; skip the view defensively.
+        let Some(up) = upsample_bilinear(&s.values, s.grid, s.grid, n, n) else {
+            continue;
+        };
         for c in window_scores(&up, cfg) {
             if !c.score.is_finite() {
                 continue;
@@ -457,7 +461,7 @@ mod tests {
         // torch: F.interpolate([[1,2],[3,4]], size=(4,4), bilinear, align_corners=False) =
         // [[1, 1.25, 1.75, 2], [1.5, 1.75, 2.25, 2.5], [2.5, 2.75, 3.25, 3.5], [3, 3.25, 3.75, 4]]
         // (src = (d+0.5)/2 - 0.5 = -0.25 -> 0, 0.25, 0.75, 1.25 -> clamped neighbour).
-        let up = upsample_bilinear(&[1.0, 2.0, 3.0, 4.0], 2, 2, 4, 4);
+        let up = upsample_bilinear(&[1.0, 2.0, 3.0, 4.0], 2, 2, 4, 4).unwrap();
         let e = [
             1.0, 1.25, 1.75, 2.0, 1.5, 1.75, 2.25, 2.5, 2.5, 2.75, 3.25, 3.5, 3.0, 3.25, 3.75, 4.0,
         ];
@@ -469,14 +473,14 @@ mod tests {
         // = 1.0357 -> cells 1 and 2 with weight 0.0357.
         let mut g = vec![0.0f32; 256];
         g[1] = 14.0; // row 0, col 1
-        let up = upsample_bilinear(&g, 16, 16, 224, 224);
+        let up = upsample_bilinear(&g, 16, 16, 224, 224).unwrap();
         assert_eq!(up[0], 0.0);
         assert!((up[7] - 14.0 * (7.5 / 14.0 - 0.5)).abs() < 1e-12);
         assert!((up[20] - 14.0 * (20.5 / 14.0 - 0.5)).abs() < 1e-12);
         assert!((up[21] - 14.0 * (1.0 - (21.5 / 14.0 - 1.5))).abs() < 1e-12);
         // Identity when sizes match.
         let v: Vec<f32> = (0..9).map(|i| i as f32).collect();
-        let up = upsample_bilinear(&v, 3, 3, 3, 3);
+        let up = upsample_bilinear(&v, 3, 3, 3, 3).unwrap();
         assert!(up.iter().zip(&v).all(|(a, &b)| *a == f64::from(b)));
     }
 
@@ -557,7 +561,7 @@ mod tests {
                 .collect();
             let mut best: Option<(usize, usize, usize, usize, f64)> = None;
             for (v, m) in maps.iter().enumerate() {
-                let up = upsample_bilinear(&m.values, grid, grid, 224, 224);
+                let up = upsample_bilinear(&m.values, grid, grid, 224, 224).unwrap();
                 let fast = window_scores(&up, &cfg);
                 let slow = brute_force(&up);
                 assert_eq!(fast.len(), slow.len());
@@ -670,7 +674,7 @@ mod tests {
                 m.values[r * 224 + c] = 1.0;
             }
         }
-        let up = upsample_bilinear(&m.values, 224, 224, 224, 224);
+        let up = upsample_bilinear(&m.values, 224, 224, 224, 224).unwrap();
         let c = window_scores(&up, &cfg);
         assert!((c[0].score - 0.5).abs() < 1e-12);
     }
