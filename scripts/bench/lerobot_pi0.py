@@ -139,6 +139,16 @@ def cmd_run(a) -> dict:
         policy = PI0Policy.from_pretrained(str(ckpt), config=config, local_files_only=True)
     policy.eval()
     t_load = time.perf_counter() - t0
+    # LeRobot's from_pretrained only prints a warning (and keeps random weights) when keys do not
+    # match: make sure the file's weights are really in the model.
+    from safetensors import safe_open
+
+    with safe_open(str(ckpt / "model.safetensors"), "pt") as f:
+        sd = policy.state_dict()
+        for key in ("model.state_proj.weight",
+                    "model.paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.down_proj.weight"):
+            if not torch.equal(f.get_tensor(key).to(sd[key].dtype), sd[key]):
+                raise SystemExit(f"{key}: checkpoint weights were not loaded into the LeRobot model")
     model = policy.model
     rss_loaded = current_rss_bytes()
 

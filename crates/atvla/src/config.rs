@@ -59,6 +59,9 @@ pub struct Pi0Config {
     pub max_period: f64,
     #[serde(default = "default_rope_theta")]
     pub rope_theta: f64,
+    /// Hidden width of AtVLA's crop-position MLP `4 → h → d_LLM` (256 in the paper; 0 = none).
+    #[serde(default)]
+    pub crop_pos_hidden: usize,
 }
 
 fn default_ln_eps() -> f64 {
@@ -158,7 +161,15 @@ impl Pi0Config {
             min_period: 4e-3,
             max_period: 4.0,
             rope_theta: 10_000.0,
+            crop_pos_hidden: 0,
         }
+    }
+
+    /// AtVLA at the published size: π0 + 4 registers + the crop-position MLP (paper Table 5).
+    pub fn atvla() -> Self {
+        let mut c = Self::pi0().with_registers(4);
+        c.crop_pos_hidden = 256;
+        c
     }
 
     /// A small random model for tests (same structure, tiny widths).
@@ -202,6 +213,7 @@ impl Pi0Config {
             min_period: 4e-3,
             max_period: 4.0,
             rope_theta: 10_000.0,
+            crop_pos_hidden: 0,
         }
     }
 
@@ -213,9 +225,16 @@ impl Pi0Config {
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "pi0" => Ok(Self::pi0()),
+            "atvla" => Ok(Self::atvla()),
             "tiny" => Ok(Self::tiny()),
+            "tiny-atvla" => {
+                let mut c = Self::tiny().with_registers(4);
+                c.crop_pos_hidden = 16;
+                c.action_horizon = 10;
+                Ok(c)
+            }
             other => Err(Error::config(format!(
-                "unknown preset `{other}` (known: pi0, tiny)"
+                "unknown preset `{other}` (known: pi0, atvla, tiny, tiny-atvla)"
             ))),
         }
     }
@@ -349,14 +368,17 @@ impl Pi0Config {
 }
 
 impl Pi0Config {
-    /// LeRobot's `config.json` for this model, when its sizes are the published variants
-    /// (LeRobot cannot express other widths). `cameras` are the image feature keys.
+    /// LeRobot's `config.json` for this model, when it is a plain π0 of the published sizes
+    /// (LeRobot can express neither other widths nor AtVLA's extra tensors). `cameras` are the
+    /// image feature keys.
     pub fn to_lerobot_config(&self, cameras: &[&str]) -> Option<serde_json::Value> {
         let published = Self::pi0();
         if self.llm != published.llm
             || self.expert != published.expert
             || self.vision.hidden_size != published.vision.hidden_size
             || self.vision.num_layers != published.vision.num_layers
+            || self.vision.num_registers != 0
+            || self.crop_pos_hidden != 0
         {
             return None;
         }

@@ -22,6 +22,9 @@ pub const LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
 pub const REGISTERS: &str =
     "paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.register_tokens";
 
+/// AtVLA's crop-position MLP (eq. aug-prefix), top level like π0's own projections.
+pub const CROP_POS: &str = "crop_pos_mlp";
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CheckpointLayout {
     /// `model.paligemma_with_expert.…` (LeRobot `PI0Policy.save_pretrained`).
@@ -170,6 +173,13 @@ pub fn param_specs(cfg: &Pi0Config) -> Vec<(String, Vec<usize>)> {
     ] {
         add(format!("{n}.weight"), vec![out, inp]);
         add(format!("{n}.bias"), vec![out]);
+    }
+    if cfg.crop_pos_hidden > 0 {
+        let hdim = cfg.crop_pos_hidden;
+        add(format!("{CROP_POS}.fc1.weight"), vec![hdim, 4]);
+        add(format!("{CROP_POS}.fc1.bias"), vec![hdim]);
+        add(format!("{CROP_POS}.fc2.weight"), vec![cfg.llm.width, hdim]);
+        add(format!("{CROP_POS}.fc2.bias"), vec![cfg.llm.width]);
     }
     s
 }

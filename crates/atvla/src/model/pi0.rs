@@ -85,7 +85,7 @@ pub struct Prefix {
 /// Options of the prefix pass.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct PrefillOptions {
-    /// Keep each layer's attention probabilities (needed by the rollout; costs memory).
+    /// Keep each layer's attention probabilities, averaged over heads (the rollout's prefix rows).
     pub probs: bool,
     /// Keep each layer's output hidden states (parity tests, probes).
     pub hidden: bool,
@@ -96,7 +96,7 @@ pub struct PrefixCache {
     pub kv: Vec<KvBlock>,
     pub valid: Vec<Vec<bool>>,
     pub layout: PrefixLayout,
-    /// Per layer `[B, H, S, S]` (prefix rows of the rollout) when requested.
+    /// Per layer, the head-mean attention `[B, S, S]` (prefix rows of the rollout) when requested.
     pub probs: Option<Vec<Tensor>>,
     /// Per layer `[B, S, D]` when requested.
     pub hidden: Option<Vec<Tensor>>,
@@ -136,7 +136,7 @@ pub struct SampleOutput {
     /// `[B·groups, H, A]`
     pub actions: Tensor,
     pub trace: Option<SampleTrace>,
-    /// (step, per-layer `[Bq, H, S_suffix, S_prefix + S_suffix]`) for each captured step.
+    /// (step, per-layer head-mean `[Bq, S_suffix, S_prefix + S_suffix]`) for each captured step.
     pub probs: Vec<(usize, Vec<Tensor>)>,
 }
 
@@ -156,6 +156,24 @@ pub struct Pi0Model {
     pub action_out_proj: Linear,
     pub action_time_mlp_in: Linear,
     pub action_time_mlp_out: Linear,
+    /// AtVLA's crop-position MLP (eq. aug-prefix), when the checkpoint has one.
+    pub crop_pos: Option<CropPositionMlp>,
+}
+
+/// `e_b = MLP(x1/W, y1/H, x2/W, y2/H)`, `4 → hidden → d_LLM` with GELU (Appendix "Contrastive
+/// Window Search"), added to every projected crop token (eq. aug-prefix).
+pub struct CropPositionMlp {
+    pub fc1: Linear,
+    pub fc2: Linear,
+}
+
+impl CropPositionMlp {
+    /// `[B, 4]` normalised boxes → `[B, d_LLM]`.
+    pub fn forward(&self, boxes: &Tensor) -> Result<Tensor> {
+        Ok(self
+            .fc2
+            .forward(&act::gelu_tanh(&self.fc1.forward(boxes)?)?)?)
+    }
 }
 
 fn f32_linear(
@@ -208,7 +226,42 @@ impl Pi0Model {
             action_out_proj: f32_linear(src, "action_out_proj", a, de, dev)?,
             action_time_mlp_in: f32_linear(src, "action_time_mlp_in", de, 2 * de, dev)?,
             action_time_mlp_out: f32_linear(src, "action_time_mlp_out", de, de, dev)?,
+            crop_pos: if cfg.crop_pos_hidden > 0 {
+                Some(CropPositionMlp {
+                    fc1: f32_linear(
+                        src,
+                        &format!("{}.fc1", checkpoint::CROP_POS),
+                        cfg.crop_pos_hidden,
+                        4,
+                        dev,
+                    )?,
+                    fc2: f32_linear(
+                        src,
+                        &format!("{}.fc2", checkpoint::CROP_POS),
+                        d,
+                        cfg.crop_pos_hidden,
+                        dev,
+                    )?,
+                })
+            } else {
+                None
+            },
         })
+    }
+
+    /// The crop segment of eq. aug-prefix: `Π(P^c) + 1·e_bᵀ` for a `[1, 3, S, S]` crop image.
+    /// The crop's register outputs are dropped (the base registers already hold global context).
+    pub fn embed_crop(&self, crop: &Tensor, box_normalized: [f32; 4]) -> Result<Tensor> {
+        let out = self.vision.forward(crop, false)?;
+        let nr = self.cfg.vision.num_registers;
+        let np = self.cfg.vision.num_patches();
+        let patches = out.tokens.narrow(1, nr, np)?;
+        let mut toks = self.projector.forward(&patches)?;
+        if let Some(mlp) = &self.crop_pos {
+            let b = Tensor::from_vec(box_normalized.to_vec(), (1, 4), &self.device)?;
+            toks = toks.broadcast_add(&mlp.forward(&b)?.unsqueeze(1)?)?;
+        }
+        Ok(toks.to_dtype(self.dtype)?)
     }
 
     /// Random weights (tests, demos, benchmarks at the real shape).
@@ -244,6 +297,11 @@ impl Pi0Model {
         if let Some(shape) = weights.shape(checkpoint::REGISTERS) {
             if shape.len() == 2 {
                 cfg.vision.num_registers = shape[0];
+            }
+        }
+        if let Some(shape) = weights.shape(&format!("{}.fc1.weight", checkpoint::CROP_POS)) {
+            if shape.len() == 2 {
+                cfg.crop_pos_hidden = shape[0];
             }
         }
         let unknown = weights.unknown_keys(&cfg);
@@ -432,7 +490,8 @@ impl Pi0Model {
                 .ok_or_else(|| Error::input("empty stream"))?;
             kv.push(out.kv);
             if let (Some(p), Some(pr)) = (probs.as_mut(), out.probs) {
-                p.push(pr);
+                // The rollout averages over heads (eq. rollout-layer-app): keep only the mean.
+                p.push(pr.mean(1)?);
             }
             if let Some(h) = hidden.as_mut() {
                 h.push(x.clone());
@@ -563,7 +622,8 @@ impl Pi0Model {
     }
 
     /// `v_θ(x_t, t | cache)`: the expert over the suffix, attending to the cached prefix.
-    /// Query batch `b·groups + g` reads cache batch `b`.
+    /// Query batch `b·groups + g` reads cache batch `b`. With `want_probs`, also each layer's
+    /// head-mean attention `[Bq, S_suffix, S_prefix + S_suffix]`.
     pub fn velocity(
         &self,
         cache: &PrefixCache,
@@ -620,7 +680,7 @@ impl Pi0Model {
                 .next()
                 .ok_or_else(|| Error::input("empty stream"))?;
             if let (Some(p), Some(pr)) = (probs.as_mut(), out.probs) {
-                p.push(pr);
+                p.push(pr.mean(1)?);
             }
         }
         let x = self.expert.final_norm(&x)?;
@@ -721,11 +781,34 @@ impl Pi0Model {
         x_t: &Tensor,
         t: &[f32],
     ) -> Result<Tensor> {
+        Ok(self.joint_forward(prefix, state, x_t, t, false)?.0)
+    }
+
+    /// As [`Self::joint_velocity`], also returning every layer's head-mean attention over the
+    /// whole sequence, `[B, S_p + S_s, S_p + S_s]` (the square matrices a rollout multiplies).
+    pub fn joint_velocity_with_probs(
+        &self,
+        prefix: &Prefix,
+        state: &Tensor,
+        x_t: &Tensor,
+        t: &[f32],
+    ) -> Result<(Tensor, Vec<Tensor>)> {
+        let (v, p) = self.joint_forward(prefix, state, x_t, t, true)?;
+        Ok((v, p.unwrap_or_default()))
+    }
+
+    fn joint_forward(
+        &self,
+        prefix: &Prefix,
+        state: &Tensor,
+        x_t: &Tensor,
+        t: &[f32],
+        want_probs: bool,
+    ) -> Result<(Tensor, Option<Vec<Tensor>>)> {
         let b = prefix.valid.len();
         self.check_state(state, b)?;
         let (_, h, _) = x_t.dims3()?;
         let suffix = self.embed_suffix(state, x_t, t)?;
-        let sp = prefix.embs.dim(1)?;
         let sar = self.suffix_ar();
         let ar: Vec<u8> = prefix.ar.iter().chain(sar.iter()).copied().collect();
         let mut pos = Vec::with_capacity(b);
@@ -748,6 +831,7 @@ impl Pi0Model {
         )?;
         let mut xp = prefix.embs.clone();
         let mut xs = suffix;
+        let mut probs = want_probs.then(Vec::new);
         for (lp, le) in self.llm.layers.iter().zip(&self.expert.layers) {
             let out = joint_layer(
                 &[
@@ -767,8 +851,11 @@ impl Pi0Model {
                 None,
                 1,
                 &mask,
-                false,
+                want_probs,
             )?;
+            if let (Some(p), Some(pr)) = (probs.as_mut(), out.probs) {
+                p.push(pr.mean(1)?);
+            }
             let mut it = out.xs.into_iter();
             xp = it
                 .next()
@@ -777,13 +864,12 @@ impl Pi0Model {
                 .next()
                 .ok_or_else(|| Error::input("missing suffix stream"))?;
         }
-        let _ = sp;
         let x = self
             .expert
             .final_norm(&xs)?
             .narrow(1, 1, h)?
             .to_dtype(DType::F32)?;
-        Ok(self.action_out_proj.forward(&x)?)
+        Ok((self.action_out_proj.forward(&x)?, probs))
     }
 
     /// Flow-matching loss, element-wise `[B, H, A]`: `(u_t − v_θ(x_t, t))²` with

@@ -10,6 +10,7 @@
 //! * [`cost`]: the Q4 cost model `C_AtVLA / C_π0`;
 //! * [`calibrate`]: trigger-threshold calibration (eq. `eq:threshold-selection`).
 
+pub mod atvla;
 pub mod calibrate;
 pub mod cost;
 pub mod rollout;

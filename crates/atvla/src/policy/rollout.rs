@@ -458,7 +458,7 @@ pub fn rollout_rows(layers: &[LayerMatrix], rows: &[usize]) -> Result<RolloutRow
 
 /// A `grid × grid` saliency map `S_t` of one view, row-major (patch `(r, c)` at `r * grid + c`,
 /// SigLIP's raster order).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct SaliencyMap {
     /// Grid side `g` (16 for SigLIP-224/14).
     pub grid: usize,

@@ -1,0 +1,401 @@
+//! The AtVLA inference path on a tiny random model: rollout from the cached passes equals the
+//! rollout of one uncached forward; the gate returns the mean chunk below τ and the refined chunk
+//! (= sampling on the crop-extended cache) above it; external boxes; invalid-rollout fallback.
+
+use std::path::Path;
+
+use atvla::data::image::{crop_and_resize, ImageU8};
+use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
+use atvla::model::pi0::{gaussian_noise, PrefillOptions, PrefixInputs, SampleOptions};
+use atvla::model::Pi0Model;
+use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
+use atvla::policy::rollout::{layer_matrix, rollout_rows, TokenLayout};
+use atvla::Pi0Config;
+use candle_core::{DType, Device, Tensor};
+
+fn tokenizer(max_len: usize) -> PromptTokenizer {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tokenizer/tokenizer.json");
+    PromptTokenizer::from_file(&p, max_len, PromptStyle::OpenPi).unwrap()
+}
+
+fn model() -> Pi0Model {
+    let cfg = Pi0Config::preset("tiny-atvla").unwrap();
+    Pi0Model::random(&cfg, 11, DType::F32, &Device::Cpu)
+        .unwrap()
+        .0
+}
+
+fn image(h: usize, w: usize, seed: u32) -> ImageU8 {
+    let data = (0..h * w * 3)
+        .map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 24) as u8)
+        .collect();
+    ImageU8::new(h, w, data).unwrap()
+}
+
+fn obs() -> Observation {
+    Observation {
+        images: vec![Some(image(256, 256, 1)), Some(image(240, 320, 2)), None],
+        state: vec![0.1, -0.2, 0.3, 0.0, 0.5, -0.5, 1.0, 0.25],
+        prompt: "pick up the red block".into(),
+        external_box: None,
+        crop_camera: 0,
+    }
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// Dense Abnar & Zuidema over the valid tokens of full square matrices, in f64.
+fn dense_rollout(full: &[Vec<f32>], n: usize, valid: &[bool], rows: &[usize]) -> Vec<Vec<f64>> {
+    let kept: Vec<usize> = (0..n).filter(|&i| valid[i]).collect();
+    let m = kept.len();
+    let mut r: Option<Vec<f64>> = None;
+    for a in full {
+        let mut t = vec![0f64; m * m];
+        for (i, &q) in kept.iter().enumerate() {
+            for (j, &k) in kept.iter().enumerate() {
+                t[i * m + j] = a[q * n + k] as f64 + if i == j { 1.0 } else { 0.0 };
+            }
+            let s: f64 = t[i * m..(i + 1) * m].iter().sum();
+            t[i * m..(i + 1) * m].iter_mut().for_each(|v| *v /= s);
+        }
+        // R_l = M̃_l · R_{l−1}
+        r = Some(match r {
+            None => t,
+            Some(prev) => {
+                let mut out = vec![0f64; m * m];
+                for i in 0..m {
+                    for k in 0..m {
+                        let w = t[i * m + k];
+                        for j in 0..m {
+                            out[i * m + j] += w * prev[k * m + j];
+                        }
+                    }
+                }
+                out
+            }
+        });
+    }
+    let r = r.unwrap();
+    rows.iter()
+        .map(|&row| {
+            let i = kept.iter().position(|&k| k == row).unwrap();
+            let mut full_row = vec![0f64; n];
+            for (j, &k) in kept.iter().enumerate() {
+                full_row[k] = r[i * m + j];
+            }
+            full_row
+        })
+        .collect()
+}
+
+#[test]
+fn rollout_from_cached_passes_equals_rollout_of_an_uncached_forward() {
+    let m = model();
+    let cfg = m.cfg.clone();
+    let tok = tokenizer(cfg.max_token_len);
+    let s = cfg.vision.image_size;
+    let p = tok.encode("open the drawer").unwrap();
+    let img = |seed: u32| {
+        let i = image(s, s, seed);
+        let (f, _) = atvla::data::image::resize_with_pad(&i, s, s).unwrap();
+        Tensor::from_vec(f.data, (1, 3, s, s), &Device::Cpu).unwrap()
+    };
+    let inp = PrefixInputs {
+        images: vec![img(3), img(4)],
+        image_masks: vec![vec![true, true]],
+        lang_tokens: vec![p.ids],
+        lang_masks: vec![p.mask],
+    };
+    let prefix = m.embed_prefix(&inp).unwrap();
+    let cache = m
+        .prefill(
+            &prefix,
+            PrefillOptions {
+                probs: true,
+                hidden: false,
+            },
+        )
+        .unwrap();
+    let state = Tensor::zeros((1, cfg.max_state_dim), DType::F32, &Device::Cpu).unwrap();
+    let noise = gaussian_noise(
+        &[1, cfg.action_horizon, cfg.max_action_dim],
+        3,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let step = 5;
+    let out = m
+        .sample(
+            &cache,
+            &state,
+            &noise,
+            1,
+            &SampleOptions {
+                capture_steps: vec![step],
+                trace: true,
+            },
+        )
+        .unwrap();
+    let tr = out.trace.unwrap();
+    // Uncached: one joint forward at the same x_t and t yields the square matrices directly.
+    let (_, full) = m
+        .joint_velocity_with_probs(&prefix, &state, &tr.x_t[step], &[tr.t[step]])
+        .unwrap();
+    let pl = cache.len();
+    let sx = 1 + cfg.action_horizon;
+    let n = pl + sx;
+    let mut valid = cache.valid[0].clone();
+    valid.extend(std::iter::repeat_n(true, sx));
+    let rows: Vec<usize> = (0..3).map(|j| pl + 1 + j).collect();
+    let full: Vec<Vec<f32>> = full
+        .iter()
+        .map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+        .collect();
+    let want = dense_rollout(&full, n, &valid, &rows);
+    // Cached: prefix rows from the prefix pass, suffix rows from the captured step.
+    let layout = TokenLayout {
+        prefix_heads: 1,
+        suffix_heads: 1,
+        prefix_len: pl,
+        suffix_len: sx,
+    };
+    let layers: Vec<_> = cache
+        .probs
+        .as_ref()
+        .unwrap()
+        .iter()
+        .zip(&out.probs[0].1)
+        .map(|(pp, sp)| {
+            let pre = pp.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let suf = sp.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            layer_matrix(&layout, &pre, &[&suf], &valid).unwrap()
+        })
+        .collect();
+    let got = rollout_rows(&layers, &rows).unwrap();
+    let mut worst = 0f64;
+    for (i, &r) in rows.iter().enumerate() {
+        for (a, b) in got.row(r).unwrap().iter().zip(&want[i]) {
+            worst = worst.max((a - b).abs());
+        }
+    }
+    assert!(worst < 1e-6, "cached vs uncached rollout differ by {worst}");
+}
+
+fn policy(cfg: PolicyConfig) -> AtvlaPolicy {
+    let m = model();
+    let tok = tokenizer(m.cfg.max_token_len);
+    AtvlaPolicy::new(m, Some(tok), cfg).unwrap()
+}
+
+#[test]
+fn gate_below_tau_returns_the_mean_chunk() {
+    let pol = policy(PolicyConfig {
+        tau: 1e9,
+        samples: 4,
+        seed: 9,
+        ..Default::default()
+    });
+    assert!(pol.gate_can_fire());
+    let out = pol.infer(&obs()).unwrap();
+    let d = &out.diagnostics;
+    assert!(!d.fired && !d.refined && d.uncertainty.unwrap() > 0.0);
+    // Recompute: the same noise (seed + call index 0), K chunks over one cache, their mean.
+    let m = &pol.model;
+    let o = obs();
+    let (h, a) = (m.cfg.action_horizon, m.cfg.max_action_dim);
+    let noise = gaussian_noise(&[4, h, a], 9, &Device::Cpu).unwrap();
+    let chunks = sample_k(&pol, &o, &noise, 4);
+    let mean: Vec<f32> = (0..h * a)
+        .map(|i| (0..4).map(|k| chunks[k * h * a + i]).sum::<f32>() / 4.0)
+        .collect();
+    assert!(max_abs(&out.actions, &mean) < 1e-6);
+}
+
+fn sample_k(pol: &AtvlaPolicy, o: &Observation, noise: &Tensor, k: usize) -> Vec<f32> {
+    let m = &pol.model;
+    let s = m.cfg.vision.image_size;
+    let mut images = Vec::new();
+    let mut masks = Vec::new();
+    for img in &o.images {
+        match img {
+            Some(i) => {
+                let (f, _) = atvla::data::image::resize_with_pad(i, s, s).unwrap();
+                images.push(Tensor::from_vec(f.data, (1, 3, s, s), &Device::Cpu).unwrap());
+                masks.push(true);
+            }
+            None => {
+                images.push(Tensor::full(-1f32, (1, 3, s, s), &Device::Cpu).unwrap());
+                masks.push(false);
+            }
+        }
+    }
+    let p = pol.tokenizer.as_ref().unwrap().encode(&o.prompt).unwrap();
+    let inp = PrefixInputs {
+        images,
+        image_masks: vec![masks],
+        lang_tokens: vec![p.ids],
+        lang_masks: vec![p.mask],
+    };
+    let prefix = m.embed_prefix(&inp).unwrap();
+    let cache = m.prefill(&prefix, Default::default()).unwrap();
+    let mut st = o.state.clone();
+    st.resize(m.cfg.max_state_dim, 0.0);
+    let state = Tensor::from_vec(st, (1, m.cfg.max_state_dim), &Device::Cpu).unwrap();
+    m.sample(&cache, &state, noise, k, &SampleOptions::default())
+        .unwrap()
+        .actions
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn gate_above_tau_returns_the_chunk_of_the_crop_extended_cache() {
+    let pol = policy(PolicyConfig {
+        tau: -1.0,
+        samples: 4,
+        seed: 21,
+        return_saliency: true,
+        ..Default::default()
+    });
+    let o = obs();
+    let out = pol.infer(&o).unwrap();
+    let d = &out.diagnostics;
+    assert!(d.fired, "U = {:?} > τ = -1", d.uncertainty);
+    assert!(d.refined, "refinement skipped: {:?}", d.invalid_reason);
+    let cam = d.view.unwrap();
+    let b = d.box_original.unwrap();
+    let maps = d.saliency.as_ref().unwrap();
+    assert_eq!(maps.len(), 2, "one map per present camera");
+    assert_eq!(maps[0].1.values.len(), 256);
+    // Recompute the refined chunk by hand: crop → encode → extend the cache → one chunk with the
+    // first sample's noise.
+    let m = &pol.model;
+    let s = m.cfg.vision.image_size;
+    let (h, a) = (m.cfg.action_horizon, m.cfg.max_action_dim);
+    let noise = gaussian_noise(&[4, h, a], 21, &Device::Cpu).unwrap();
+    let img = o.images[cam].as_ref().unwrap();
+    let crop = crop_and_resize(img, b, s).unwrap();
+    let crop = Tensor::from_vec(crop.data, (1, 3, s, s), &Device::Cpu).unwrap();
+    let embs = m.embed_crop(&crop, d.box_normalized.unwrap()).unwrap();
+    // Base cache as the policy builds it.
+    let mut images = Vec::new();
+    let mut masks = Vec::new();
+    for i in &o.images {
+        match i {
+            Some(i) => {
+                let (f, _) = atvla::data::image::resize_with_pad(i, s, s).unwrap();
+                images.push(Tensor::from_vec(f.data, (1, 3, s, s), &Device::Cpu).unwrap());
+                masks.push(true);
+            }
+            None => {
+                images.push(Tensor::full(-1f32, (1, 3, s, s), &Device::Cpu).unwrap());
+                masks.push(false);
+            }
+        }
+    }
+    let p = pol.tokenizer.as_ref().unwrap().encode(&o.prompt).unwrap();
+    let inp = PrefixInputs {
+        images,
+        image_masks: vec![masks],
+        lang_tokens: vec![p.ids],
+        lang_masks: vec![p.mask],
+    };
+    let cache = m
+        .prefill(&m.embed_prefix(&inp).unwrap(), Default::default())
+        .unwrap();
+    let ext = m
+        .extend_cache(&cache, &embs, &[vec![true; embs.dim(1).unwrap()]], cam)
+        .unwrap();
+    let mut st = o.state.clone();
+    st.resize(m.cfg.max_state_dim, 0.0);
+    let state = Tensor::from_vec(st, (1, m.cfg.max_state_dim), &Device::Cpu).unwrap();
+    let want = m
+        .sample(
+            &ext,
+            &state,
+            &noise.narrow(0, 0, 1).unwrap(),
+            1,
+            &SampleOptions::default(),
+        )
+        .unwrap()
+        .actions
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert!(max_abs(&out.actions, &want) < 1e-6);
+    // And it differs from the base mean chunk.
+    let base = sample_k(&pol, &o, &noise, 4);
+    let mean: Vec<f32> = (0..h * a)
+        .map(|i| (0..4).map(|k| base[k * h * a + i]).sum::<f32>() / 4.0)
+        .collect();
+    assert!(max_abs(&out.actions, &mean) > 1e-4);
+    assert!(d.times.rollout > 0.0 && d.times.crop_encode > 0.0 && d.times.refine > 0.0);
+}
+
+#[test]
+fn invalid_rollout_falls_back_to_the_base_prediction() {
+    let mut cfg = PolicyConfig {
+        tau: -1.0,
+        samples: 4,
+        seed: 5,
+        ..Default::default()
+    };
+    cfg.window.min_side = 500.0; // no crop can be that large in the 224 frame
+    let pol = policy(cfg);
+    let out = pol.infer(&obs()).unwrap();
+    let d = &out.diagnostics;
+    assert!(d.fired && !d.refined);
+    assert!(
+        d.invalid_reason.as_deref().unwrap_or("").contains("below"),
+        "{:?}",
+        d.invalid_reason
+    );
+}
+
+#[test]
+fn external_crop_mode_uses_the_given_box() {
+    let pol = policy(PolicyConfig {
+        mode: Mode::ExternalCrop,
+        ..Default::default()
+    });
+    assert!(
+        !pol.gate_can_fire(),
+        "no attention capture without the gate"
+    );
+    let mut o = obs();
+    o.external_box = Some([10.0, 20.0, 150.0, 160.0]);
+    o.crop_camera = 1;
+    let out = pol.infer(&o).unwrap();
+    let d = &out.diagnostics;
+    assert!(d.refined && d.view == Some(1) && d.uncertainty.is_none());
+    assert_eq!(d.box_original, Some([10.0, 20.0, 150.0, 160.0]));
+    o.external_box = Some([10.0, 20.0, 400.0, 160.0]);
+    assert!(pol.infer(&o).is_err(), "box outside the 320-wide image");
+}
+
+#[test]
+fn base_and_confident_modes_do_not_capture_attention() {
+    let pol = policy(PolicyConfig {
+        mode: Mode::Pi0,
+        ..Default::default()
+    });
+    assert!(!pol.gate_can_fire());
+    let out = pol.infer(&obs()).unwrap();
+    assert!(!out.diagnostics.fired && out.diagnostics.uncertainty.is_none());
+    let pol = policy(PolicyConfig {
+        tau: f64::INFINITY,
+        ..Default::default()
+    });
+    assert!(
+        !pol.gate_can_fire(),
+        "τ = ∞: the gate can never fire, so nothing is captured"
+    );
+}
