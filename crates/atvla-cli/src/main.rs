@@ -12,7 +12,10 @@ use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::checkpoint::{self, CheckpointLayout};
 use atvla::model::pi0::{load_config, PrefillOptions, SampleOptions};
 use atvla::model::Pi0Model;
+use atvla::policy::atvla::PolicyConfig;
 use atvla::Pi0Config;
+
+mod serve;
 
 #[derive(Parser)]
 #[command(
@@ -90,6 +93,58 @@ enum Cmd {
         #[arg(long)]
         report: Option<PathBuf>,
     },
+    /// Serve a policy to openpi clients over websockets (openpi's protocol; GET /healthz).
+    Serve {
+        /// Policy directory: model.safetensors + atvla.json or LeRobot's config.json
+        /// (optionally tokenizer.json and norm_stats.json).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
+        #[arg(long)]
+        tokenizer: Option<PathBuf>,
+        #[arg(long, value_enum, default_value_t = StyleArg::Openpi)]
+        prompt_style: StyleArg,
+        /// Embodiment adapter: libero, aloha, droid, or an adapter JSON file.
+        #[arg(long, default_value = "libero")]
+        adapter: String,
+        /// openpi norm_stats.json (default: CHECKPOINT/norm_stats.json when present).
+        #[arg(long)]
+        norm_stats: Option<PathBuf>,
+        /// pi0 | registers | atvla
+        #[arg(long, default_value = "atvla")]
+        mode: String,
+        /// Gate threshold τ (calibrated per embodiment; omit to never refine).
+        #[arg(long)]
+        tau: Option<f64>,
+        /// K chunks sampled for the gate.
+        #[arg(long, default_value_t = 4)]
+        samples: usize,
+        /// h: actions executed before the next query (LIBERO replans every 5).
+        #[arg(long, default_value_t = 5)]
+        executed: usize,
+        /// Refine on every request (calibration runs).
+        #[arg(long)]
+        force_refine: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
+        dtype: DTypeArg,
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        /// Inferences at once across all connections.
+        #[arg(long, default_value_t = 1)]
+        max_concurrency: usize,
+        #[arg(long, default_value_t = 16 << 20)]
+        max_message_bytes: usize,
+        /// Per-request timeout in seconds (0: none).
+        #[arg(long, default_value_t = 600.0)]
+        timeout_s: f64,
+        /// Require `Authorization: Api-Key <key>`.
+        #[arg(long, env = "ATVLA_API_KEY")]
+        api_key: Option<String>,
+    },
     /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
     InitRandom {
         /// Size preset (pi0 | tiny) unless --config is given.
@@ -152,6 +207,54 @@ fn main() -> Result<()> {
             style: match prompt_style {
                 StyleArg::Openpi => PromptStyle::OpenPi,
                 StyleArg::Lerobot => PromptStyle::LeRobot,
+            },
+        }),
+        Cmd::Serve {
+            checkpoint,
+            tokenizer,
+            prompt_style,
+            adapter,
+            norm_stats,
+            mode,
+            tau,
+            samples,
+            executed,
+            force_refine,
+            seed,
+            dtype,
+            host,
+            port,
+            max_concurrency,
+            max_message_bytes,
+            timeout_s,
+            api_key,
+        } => serve::run(serve::ServeArgs {
+            checkpoint,
+            tokenizer,
+            prompt_style: match prompt_style {
+                StyleArg::Openpi => PromptStyle::OpenPi,
+                StyleArg::Lerobot => PromptStyle::LeRobot,
+            },
+            adapter,
+            norm_stats,
+            dtype: dtype.dtype(),
+            policy: PolicyConfig {
+                mode: serve::parse_mode(&mode)?,
+                samples,
+                horizon_executed: executed,
+                tau: tau.unwrap_or(f64::INFINITY),
+                force_refine,
+                seed,
+                ..PolicyConfig::default()
+            },
+            server: atvla_serve::ServerConfig {
+                host,
+                port,
+                max_message_bytes,
+                max_concurrent_inferences: max_concurrency,
+                request_timeout: serve::timeout(timeout_s),
+                api_key,
+                ..atvla_serve::ServerConfig::default()
             },
         }),
         Cmd::InitRandom {
