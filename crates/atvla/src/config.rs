@@ -255,29 +255,29 @@ impl Pi0Config {
                 a.head_dim, b.head_dim
             )));
         }
-        if a.num_kv_heads == 0 || a.num_heads % a.num_kv_heads != 0 {
+        if a.num_kv_heads == 0 || !a.num_heads.is_multiple_of(a.num_kv_heads) {
             return Err(Error::config(format!(
                 "num_heads {} is not a multiple of num_kv_heads {}",
                 a.num_heads, a.num_kv_heads
             )));
         }
-        if a.head_dim % 2 != 0 {
+        if !a.head_dim.is_multiple_of(2) {
             return Err(Error::config("head_dim must be even for RoPE"));
         }
         let v = &self.vision;
-        if v.num_heads == 0 || v.hidden_size % v.num_heads != 0 {
+        if v.num_heads == 0 || !v.hidden_size.is_multiple_of(v.num_heads) {
             return Err(Error::config(format!(
                 "vision hidden_size {} is not a multiple of its {} heads",
                 v.hidden_size, v.num_heads
             )));
         }
-        if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
+        if v.patch_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
             return Err(Error::config(format!(
                 "vision image_size {} is not a multiple of patch_size {}",
                 v.image_size, v.patch_size
             )));
         }
-        if self.expert.width % 2 != 0 {
+        if !self.expert.width.is_multiple_of(2) {
             return Err(Error::config(
                 "expert width must be even (sin-cos time embedding)",
             ));

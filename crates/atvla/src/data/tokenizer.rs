@@ -41,7 +41,7 @@ pub struct PromptTokenizer {
 
 /// openpi's text cleaning.
 pub fn clean_prompt(text: &str) -> String {
-    text.trim().replace('_', " ").replace('\n', " ")
+    text.trim().replace(['_', '\n'], " ")
 }
 
 impl PromptTokenizer {

@@ -133,7 +133,7 @@ mod tests {
     fn softmax_grad() -> Result<()> {
         let x = var(&[4, 5], 31)?;
         let f = || weighted_sum(&softmax_last(x.as_tensor())?, 32);
-        let e = check(&[x.clone()], f, 20)?;
+        let e = check(std::slice::from_ref(&x), f, 20)?;
         assert!(e < TOL, "{e}");
         Ok(())
     }
@@ -144,7 +144,7 @@ mod tests {
         let pos = vec![vec![0i64, 3, 5, 9], vec![1, 2, 3, 4]];
         let (c, s) = rope_tables(&pos, 8, 10_000.0, &Device::Cpu)?;
         let f = || weighted_sum(&apply_rope(x.as_tensor(), &c, &s)?, 42);
-        let e = check(&[x.clone()], f, 30)?;
+        let e = check(std::slice::from_ref(&x), f, 30)?;
         assert!(e < TOL, "{e}");
         Ok(())
     }
@@ -153,11 +153,11 @@ mod tests {
     fn activation_grads() -> Result<()> {
         let x = var(&[3, 7], 43)?;
         let silu = || weighted_sum(&x.as_tensor().silu()?, 44);
-        let e = check(&[x.clone()], silu, 21)?;
+        let e = check(std::slice::from_ref(&x), silu, 21)?;
         assert!(e < TOL, "silu {e}");
         // Our tanh-GELU op carries the exact derivative (candle's own uses 6-digit constants).
         let gelu = || weighted_sum(&crate::nn::act::gelu_tanh(x.as_tensor())?, 45);
-        let e = check(&[x.clone()], gelu, 21)?;
+        let e = check(std::slice::from_ref(&x), gelu, 21)?;
         assert!(e < TOL, "gelu {e}");
         Ok(())
     }

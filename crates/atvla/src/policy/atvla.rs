@@ -332,7 +332,7 @@ impl AtvlaPolicy {
                 let t = Instant::now();
                 let (cams, geoms): (Vec<usize>, Vec<ResizePad>) = maps
                     .iter()
-                    .map(|(c, _)| (*c, prep.geoms[*c].clone()))
+                    .map(|(c, _)| (*c, prep.geoms[*c]))
                     .filter_map(|(c, g)| g.map(|g| (c, g)))
                     .unzip();
                 let only_maps: Vec<SaliencyMap> = maps.iter().map(|(_, s)| s.clone()).collect();
