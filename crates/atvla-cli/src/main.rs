@@ -15,7 +15,14 @@ use atvla::model::Pi0Model;
 use atvla::policy::atvla::PolicyConfig;
 use atvla::Pi0Config;
 
+mod bench;
 mod serve;
+
+/// mimalloc keeps freed pages for reuse: with glibc's allocator every large intermediate tensor
+/// (tens of MB at the published size) was a fresh mmap, page-faulted and zeroed by the kernel
+/// on every op (≈17 % of a real-size inference in `perf`).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Parser)]
 #[command(
@@ -125,6 +132,10 @@ enum Cmd {
         /// Refine on every request (calibration runs).
         #[arg(long)]
         force_refine: bool,
+        /// D_tr: the action dims whose disagreement forms U (comma-separated; LIBERO/DROID
+        /// end-effector deltas are 0,1,2; for joint-space robots choose the dims that matter).
+        #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
+        translational_dims: Vec<usize>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
@@ -144,6 +155,36 @@ enum Cmd {
         /// Require `Authorization: Api-Key <key>`.
         #[arg(long, env = "ATVLA_API_KEY")]
         api_key: Option<String>,
+    },
+    /// Time base π0, AtVLA with a quiet gate and AtVLA refining every step on one model, and
+    /// project the cost at a trigger rate (the paper's Q4).
+    BenchPolicy {
+        /// Random model of this preset (atvla = π0 + 4 registers + crop MLP at the published size).
+        #[arg(long, default_value = "atvla")]
+        preset: String,
+        /// Or load this policy directory.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// tokenizer.json (the prompt's token ids only need to be in the vocabulary).
+        #[arg(
+            long,
+            default_value = "crates/atvla/tests/fixtures/tokenizer/tokenizer.json"
+        )]
+        tokenizer: PathBuf,
+        /// Camera views per observation (LIBERO: 2).
+        #[arg(long, default_value_t = 2)]
+        cameras: usize,
+        /// K samples of the gate.
+        #[arg(long, default_value_t = 4)]
+        samples: usize,
+        /// Measured runs per variant (after one warm-up).
+        #[arg(long, default_value_t = 2)]
+        runs: usize,
+        /// Trigger rate r of the projection.
+        #[arg(long, default_value_t = 0.3)]
+        trigger_rate: f64,
+        #[arg(long)]
+        report: Option<PathBuf>,
     },
     /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
     InitRandom {
@@ -220,6 +261,7 @@ fn main() -> Result<()> {
             samples,
             executed,
             force_refine,
+            translational_dims,
             seed,
             dtype,
             host,
@@ -244,6 +286,7 @@ fn main() -> Result<()> {
                 horizon_executed: executed,
                 tau: tau.unwrap_or(f64::INFINITY),
                 force_refine,
+                translational_dims,
                 seed,
                 ..PolicyConfig::default()
             },
@@ -256,6 +299,25 @@ fn main() -> Result<()> {
                 api_key,
                 ..atvla_serve::ServerConfig::default()
             },
+        }),
+        Cmd::BenchPolicy {
+            preset,
+            checkpoint,
+            tokenizer,
+            cameras,
+            samples,
+            runs,
+            trigger_rate,
+            report,
+        } => bench::run(bench::BenchArgs {
+            preset,
+            checkpoint,
+            tokenizer,
+            cameras,
+            samples,
+            runs,
+            trigger_rate,
+            report,
         }),
         Cmd::InitRandom {
             preset,

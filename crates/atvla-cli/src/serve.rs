@@ -54,7 +54,10 @@ impl atvla_serve::Policy for ServedPolicy {
             crop_camera: 0,
         };
         let out = self.inner.infer(&obs).map_err(|e| match e {
+            // The observation itself was wrong: the client's fault.
             atvla::Error::Input(m) => PolicyError::InvalidInput(m),
+            atvla::Error::Image(e) => PolicyError::InvalidInput(e.to_string()),
+            // Model, configuration or numerical failures: the server's.
             other => PolicyError::inference(format!("{other:#}")),
         })?;
         let d = &out.diagnostics;
@@ -62,8 +65,10 @@ impl atvla_serve::Policy for ServedPolicy {
         diagnostics.insert("uncertainty".into(), json!(d.uncertainty));
         diagnostics.insert("fired".into(), json!(d.fired));
         diagnostics.insert("refined".into(), json!(d.refined));
-        // The crop box as fractions of the base image (what the LIBERO video overlay draws).
+        // The crop box as fractions of the image of camera `box_camera` (LIBERO's overlay draws
+        // it when that is the base camera, 0).
         diagnostics.insert("box".into(), json!(d.box_normalized));
+        diagnostics.insert("box_camera".into(), json!(d.view));
         diagnostics.insert(
             "atvla".into(),
             serde_json::to_value(d).map_err(|e| PolicyError::inference(e.to_string()))?,
@@ -78,6 +83,15 @@ impl atvla_serve::Policy for ServedPolicy {
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
+    if a.policy.mode == Mode::ExternalCrop {
+        bail!("mode external-crop needs a box per request, which openpi's protocol does not carry");
+    }
+    if a.policy.mode == Mode::Atvla && !a.policy.force_refine && a.policy.tau == f64::INFINITY {
+        tracing::warn!(
+            "no --tau: the gate never fires, yet K = {} chunks are sampled per request (their mean is returned and U is reported); use --mode pi0 for the base policy",
+            a.policy.samples
+        );
+    }
     let dev = Device::Cpu;
     let model = Pi0Model::from_dir(&a.checkpoint, a.dtype, &dev)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;

@@ -33,6 +33,9 @@ pub enum Error {
     Config(String),
     #[error("invalid input: {0}")]
     Input(String),
+    /// A failure inside the model or the policy (not the caller's input).
+    #[error("internal: {0}")]
+    Internal(String),
     #[error("tokenizer: {0}")]
     Tokenizer(String),
     #[error("image: {0}")]
@@ -47,5 +50,8 @@ impl Error {
     }
     pub(crate) fn config(msg: impl Into<String>) -> Self {
         Error::Config(msg.into())
+    }
+    pub(crate) fn internal(msg: impl Into<String>) -> Self {
+        Error::Internal(msg.into())
     }
 }

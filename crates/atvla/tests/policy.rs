@@ -399,3 +399,60 @@ fn base_and_confident_modes_do_not_capture_attention() {
         "τ = ∞: the gate can never fire, so nothing is captured"
     );
 }
+
+#[test]
+fn gate_thresholds_at_the_edges() {
+    // τ = −∞: every step fires, so attention must be captured and refinement runs.
+    let pol = policy(PolicyConfig {
+        tau: f64::NEG_INFINITY,
+        samples: 2,
+        ..Default::default()
+    });
+    assert!(pol.gate_can_fire());
+    let out = pol.infer(&obs()).unwrap();
+    assert!(out.diagnostics.fired && out.diagnostics.refined);
+    assert!(
+        out.diagnostics.base_actions.is_some(),
+        "base chunk kept for calibration"
+    );
+    // τ = NaN would silently never fire: rejected.
+    let m = model();
+    let tok = tokenizer(m.cfg.max_token_len);
+    assert!(AtvlaPolicy::new(
+        m,
+        Some(tok),
+        PolicyConfig {
+            tau: f64::NAN,
+            ..Default::default()
+        }
+    )
+    .is_err());
+}
+
+#[test]
+fn forced_refinement_with_a_single_sample() {
+    let pol = policy(PolicyConfig {
+        samples: 1,
+        force_refine: true,
+        ..Default::default()
+    });
+    let out = pol.infer(&obs()).unwrap();
+    let d = &out.diagnostics;
+    assert!(d.uncertainty.is_none(), "U needs K ≥ 2");
+    assert!(d.fired && d.refined, "{:?}", d.invalid_reason);
+}
+
+#[test]
+fn bad_observations_are_input_errors() {
+    let pol = policy(PolicyConfig::default());
+    let mut o = obs();
+    o.images = vec![None, None];
+    assert!(matches!(pol.infer(&o), Err(atvla::Error::Input(_))));
+    let mut o = obs();
+    o.state[2] = f32::NAN;
+    let e = pol.infer(&o).err().unwrap().to_string();
+    assert!(e.contains("state[2]") && e.contains("NaN"), "{e}");
+    let mut o = obs();
+    o.images[0] = Some(image(1, 5000, 3)); // degenerate aspect ratio for resize-with-pad
+    assert!(matches!(pol.infer(&o), Err(atvla::Error::Input(_))));
+}

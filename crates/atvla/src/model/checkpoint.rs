@@ -319,9 +319,11 @@ impl Weights {
 
     /// Drops the map's pages of `range` from memory (they are re-read from the file if needed).
     fn release(&self, range: &std::ops::Range<usize>) {
-        const PAGE: usize = 4096;
-        let start = range.start.div_ceil(PAGE) * PAGE;
-        let end = range.end / PAGE * PAGE;
+        // SAFETY: sysconf has no preconditions.
+        let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+        let page = if page > 0 { page as usize } else { 4096 };
+        let start = range.start.div_ceil(page) * page;
+        let end = range.end / page * page;
         if end > start {
             // SAFETY: MADV_DONTNEED on a read-only, file-backed shared map only discards cached
             // pages; later reads fault them back in from the file. No slice into it is alive here.

@@ -42,7 +42,7 @@ impl Linear {
         let rows = x.elem_count() / last.max(1);
         // Flatten to one GEMM: candle's CPU matmul is fastest on a single 2-D product.
         let x2 = x.reshape((rows, last))?;
-        let mut y = x2.matmul(&self.weight.t()?)?;
+        let mut y = super::blas::x_wt(&x2, &self.weight)?;
         if let Some(lora) = &self.lora {
             let low = x2.matmul(&lora.a.t()?)?.matmul(&lora.b.t()?)?;
             y = (y + (low * lora.scale)?)?;

@@ -4,6 +4,7 @@
 
 pub mod act;
 pub mod attention;
+pub mod blas;
 #[cfg(test)]
 pub mod gradcheck;
 pub mod linear;

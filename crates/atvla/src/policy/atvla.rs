@@ -25,7 +25,7 @@ use crate::error::{Error, Result};
 use crate::model::pi0::{gaussian_noise, PrefillOptions, PrefixCache, PrefixInputs, SampleOptions};
 use crate::model::Pi0Model;
 use crate::policy::rollout::{
-    layer_matrix, rollout_rows, saliency, RolloutConfig, SaliencyMap, TokenLayout,
+    layer_matrix, rollout_rows, saliency, RolloutConfig, RolloutError, SaliencyMap, TokenLayout,
 };
 use crate::policy::uncertainty::{mean_chunk, uncertainty, ChunkShape, DEFAULT_TRANSLATIONAL_DIMS};
 use crate::policy::window::{select_crop, CropError, WindowConfig};
@@ -131,6 +131,9 @@ pub struct Diagnostics {
     /// Normalised box fed to the crop-position MLP.
     pub box_normalized: Option<[f32; 4]>,
     pub window_score: Option<f64>,
+    /// The base-path chunk when the refined one is returned (for threshold calibration).
+    #[serde(skip)]
+    pub base_actions: Option<Vec<f32>>,
     /// Per present camera: (camera, 16×16 map), on request.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub saliency: Option<Vec<(usize, SaliencyMap)>>,
@@ -180,15 +183,47 @@ impl AtvlaPolicy {
                 cfg.horizon_executed, model.cfg.action_horizon
             )));
         }
+        if cfg.tau.is_nan() {
+            return Err(Error::config("τ is NaN"));
+        }
+        let mut cfg = cfg;
+        // Q is numbered on the model's own Euler schedule.
+        cfg.rollout.num_steps = model.cfg.num_steps;
         cfg.rollout
             .step_indices()
             .map_err(|e| Error::config(e.to_string()))?;
+        if cfg.window.input_size != model.cfg.vision.image_size {
+            return Err(Error::config(format!(
+                "window search runs on the {} px model input, configured for {}",
+                model.cfg.vision.image_size, cfg.window.input_size
+            )));
+        }
+        if let Some(&d) = cfg
+            .translational_dims
+            .iter()
+            .find(|&&d| d >= model.cfg.max_action_dim)
+        {
+            return Err(Error::config(format!(
+                "translational dim {d} is outside the {} action dims",
+                model.cfg.max_action_dim
+            )));
+        }
+        if matches!(cfg.mode, Mode::Atvla | Mode::ExternalCrop) && model.crop_pos.is_none() {
+            tracing::warn!(
+                "the checkpoint has no crop-position MLP: crop tokens carry no box embedding e_b"
+            );
+        }
         Ok(Self {
             model,
             tokenizer,
             cfg,
             calls: std::sync::atomic::AtomicU64::new(0),
         })
+    }
+
+    /// Gives the model back (e.g. to run it under another configuration).
+    pub fn into_model(self) -> Pi0Model {
+        self.model
     }
 
     fn prepare(&self, obs: &Observation) -> Result<Prepared> {
@@ -203,7 +238,8 @@ impl AtvlaPolicy {
         for img in &obs.images {
             match img {
                 Some(img) => {
-                    let (f, g) = resize_with_pad(img, s, s)?;
+                    let (f, g) = resize_with_pad(img, s, s)
+                        .map_err(|e| Error::input(format!("camera image: {e}")))?;
                     images.push(Tensor::from_vec(f.data, (1, 3, s, s), &m.device)?);
                     masks.push(true);
                     geoms.push(Some(g));
@@ -239,7 +275,7 @@ impl AtvlaPolicy {
 
     /// Whether attention must be captured during the base pass.
     pub fn gate_can_fire(&self) -> bool {
-        self.cfg.mode == Mode::Atvla && (self.cfg.force_refine || self.cfg.tau.is_finite())
+        self.cfg.mode == Mode::Atvla && (self.cfg.force_refine || self.cfg.tau < f64::INFINITY)
     }
 
     pub fn infer(&self, obs: &Observation) -> Result<PolicyOutput> {
@@ -308,14 +344,17 @@ impl AtvlaPolicy {
                 self.cfg.horizon_executed,
                 &self.cfg.translational_dims,
             )
-            .map_err(|e| Error::input(e.to_string()))?;
+            .map_err(|e| Error::internal(format!("uncertainty: {e}")))?;
             d.uncertainty = Some(u);
             d.tau = Some(self.cfg.tau);
             d.fired = self.cfg.force_refine || u > self.cfg.tau;
-            mean_chunk(&chunks, shape).map_err(|e| Error::input(e.to_string()))?
+            mean_chunk(&chunks, shape).map_err(|e| Error::internal(e.to_string()))?
         } else {
             chunks.clone()
         };
+        if self.cfg.mode == Mode::Atvla && self.cfg.force_refine {
+            d.fired = true;
+        }
 
         let selection = match self.cfg.mode {
             Mode::ExternalCrop => {
@@ -327,33 +366,46 @@ impl AtvlaPolicy {
             }
             Mode::Atvla if d.fired => {
                 let t = Instant::now();
-                let maps = self.saliency_maps(&cache, &out.probs)?;
+                let maps = self.saliency_maps(&cache, &out.probs);
                 d.times.rollout = t.elapsed().as_secs_f64();
-                let t = Instant::now();
-                let (cams, geoms): (Vec<usize>, Vec<ResizePad>) = maps
-                    .iter()
-                    .map(|(c, _)| (*c, prep.geoms[*c]))
-                    .filter_map(|(c, g)| g.map(|g| (c, g)))
-                    .unzip();
-                let only_maps: Vec<SaliencyMap> = maps.iter().map(|(_, s)| s.clone()).collect();
-                let sel = select_crop(&only_maps, &geoms, &self.cfg.window);
-                d.times.search = t.elapsed().as_secs_f64();
-                if self.cfg.return_saliency {
-                    d.saliency = Some(maps);
-                }
-                match sel {
-                    Ok(s) => Some(Selection {
-                        camera: cams[s.view],
-                        box_original: s.box_original,
-                        box_input: s.box_input,
-                        box_normalized: s.box_normalized,
-                        score: Some(s.score),
-                    }),
-                    Err(CropError::Invalid(reason)) => {
-                        d.invalid_reason = Some(reason.to_string());
+                match maps {
+                    // Non-finite or otherwise unusable attention is an invalid rollout
+                    // (Appendix "Invalid Rollout Handling"): keep the base prediction.
+                    Err(RolloutFailure::Invalid(reason)) => {
+                        d.invalid_reason = Some(reason);
                         None
                     }
-                    Err(e) => return Err(Error::input(format!("window search: {e}"))),
+                    Err(RolloutFailure::Internal(e)) => return Err(e),
+                    Ok(maps) => {
+                        let t = Instant::now();
+                        // One list of (camera, map, geometry) so indices cannot drift apart.
+                        let views: Vec<(usize, SaliencyMap, ResizePad)> = maps
+                            .iter()
+                            .filter_map(|(c, m)| prep.geoms[*c].map(|g| (*c, m.clone(), g)))
+                            .collect();
+                        let only_maps: Vec<SaliencyMap> =
+                            views.iter().map(|(_, m, _)| m.clone()).collect();
+                        let geoms: Vec<ResizePad> = views.iter().map(|(_, _, g)| *g).collect();
+                        let sel = select_crop(&only_maps, &geoms, &self.cfg.window);
+                        d.times.search = t.elapsed().as_secs_f64();
+                        if self.cfg.return_saliency {
+                            d.saliency = Some(maps);
+                        }
+                        match sel {
+                            Ok(s) => Some(Selection {
+                                camera: views[s.view].0,
+                                box_original: s.box_original,
+                                box_input: s.box_input,
+                                box_normalized: s.box_normalized,
+                                score: Some(s.score),
+                            }),
+                            Err(CropError::Invalid(reason)) => {
+                                d.invalid_reason = Some(reason.to_string());
+                                None
+                            }
+                            Err(e) => return Err(Error::internal(format!("window search: {e}"))),
+                        }
+                    }
                 }
             }
             _ => None,
@@ -363,6 +415,8 @@ impl AtvlaPolicy {
             None => base,
             Some(sel) => {
                 let refined = self.refine(obs, &prep, &cache, &noise, &sel, &mut d)?;
+                // Calibration (eq. threshold-selection) compares both paths on one sample.
+                d.base_actions = Some(base);
                 d.refined = true;
                 d.view = Some(sel.camera);
                 d.box_original = Some(sel.box_original);
@@ -387,14 +441,15 @@ impl AtvlaPolicy {
         &self,
         cache: &PrefixCache,
         step_probs: &[(usize, Vec<Tensor>)],
-    ) -> Result<Vec<(usize, SaliencyMap)>> {
+    ) -> std::result::Result<Vec<(usize, SaliencyMap)>, RolloutFailure> {
         let m = &self.model;
-        let prefix_probs = cache
-            .probs
-            .as_ref()
-            .ok_or_else(|| Error::input("prefix attention was not captured"))?;
+        let prefix_probs = cache.probs.as_ref().ok_or_else(|| {
+            RolloutFailure::Internal(Error::internal("prefix attention was not captured"))
+        })?;
         if step_probs.is_empty() {
-            return Err(Error::input("no denoising step attention was captured"));
+            return Err(RolloutFailure::Internal(Error::internal(
+                "no denoising step attention was captured",
+            )));
         }
         let p = cache.len();
         let sx = 1 + m.cfg.action_horizon;
@@ -424,22 +479,19 @@ impl AtvlaPolicy {
                 steps.push(s);
             }
             let refs: Vec<&[f32]> = steps.iter().map(|v| v.as_slice()).collect();
-            layers.push(
-                layer_matrix(&layout, &pre, &refs, &valid)
-                    .map_err(|e| Error::input(e.to_string()))?,
-            );
+            layers.push(layer_matrix(&layout, &pre, &refs, &valid).map_err(RolloutFailure::from)?);
         }
         let h = self.cfg.horizon_executed;
         // Suffix = [state, a_1 … a_H]: the first h action tokens follow the state token.
         let rows: Vec<usize> = (0..h).map(|j| p + 1 + j).collect();
-        let rr = rollout_rows(&layers, &rows).map_err(|e| Error::input(e.to_string()))?;
+        let rr = rollout_rows(&layers, &rows).map_err(RolloutFailure::from)?;
         let cams: Vec<usize> = cache.layout.views.iter().map(|(c, _)| *c).collect();
         let cols: Vec<std::ops::Range<usize>> = cams
             .iter()
             .filter_map(|&c| cache.layout.patch_range(c))
             .collect();
         let grid = m.cfg.vision.grid();
-        let maps = saliency(&rr, &rows, &cols, grid).map_err(|e| Error::input(e.to_string()))?;
+        let maps = saliency(&rr, &rows, &cols, grid).map_err(RolloutFailure::from)?;
         Ok(cams.into_iter().zip(maps).collect())
     }
 
@@ -527,6 +579,29 @@ impl AtvlaPolicy {
         )?;
         d.times.refine = t.elapsed().as_secs_f64();
         Ok(out.actions.flatten_all()?.to_vec1::<f32>()?)
+    }
+}
+
+/// Why no saliency maps came out of the rollout.
+enum RolloutFailure {
+    /// Attention that the paper's rules call an invalid rollout (non-finite, negative): fall back.
+    Invalid(String),
+    /// A bug or a misconfiguration: report it.
+    Internal(Error),
+}
+
+impl From<candle_core::Error> for RolloutFailure {
+    fn from(e: candle_core::Error) -> Self {
+        RolloutFailure::Internal(e.into())
+    }
+}
+
+impl From<RolloutError> for RolloutFailure {
+    fn from(e: RolloutError) -> Self {
+        match e {
+            RolloutError::BadProbability { .. } => RolloutFailure::Invalid(e.to_string()),
+            other => RolloutFailure::Internal(Error::internal(format!("rollout: {other}"))),
+        }
     }
 }
 

@@ -1,0 +1,189 @@
+//! `atvla bench-policy`: the paper's cost question (Q4) measured on one model in one run:
+//! base π0 step, AtVLA with the gate never firing (K samples, attention captured), and AtVLA
+//! refining on every step; then the projected per-step cost at a trigger rate `r` as a ratio to
+//! base π0, both from the measured step times and from the paper's C_AtVLA model.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use atvla::data::image::ImageU8;
+use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
+use atvla::model::Pi0Model;
+use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PhaseTimes, PolicyConfig};
+use atvla::policy::cost::{cost_ratio, PhaseCosts};
+use atvla::Pi0Config;
+use candle_core::{DType, Device};
+
+pub struct BenchArgs {
+    pub preset: String,
+    pub checkpoint: Option<PathBuf>,
+    pub tokenizer: PathBuf,
+    pub cameras: usize,
+    pub samples: usize,
+    pub runs: usize,
+    pub trigger_rate: f64,
+    pub report: Option<PathBuf>,
+}
+
+/// A smooth synthetic RGB frame (gradients + a bright square) so the vision path sees structure.
+fn frame(h: usize, w: usize, seed: usize) -> ImageU8 {
+    let mut data = Vec::with_capacity(h * w * 3);
+    for r in 0..h {
+        for c in 0..w {
+            let spot = (r / 32 + c / 32 + seed) % 7 == 0;
+            data.push(((r * 255) / h) as u8);
+            data.push(((c * 255) / w) as u8);
+            data.push(if spot {
+                250
+            } else {
+                ((r + c + 40 * seed) % 256) as u8
+            });
+        }
+    }
+    ImageU8 { h, w, data }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+struct Variant {
+    name: &'static str,
+    times: Vec<PhaseTimes>,
+    fired: usize,
+    refined: usize,
+}
+
+impl Variant {
+    fn med(&self, f: impl Fn(&PhaseTimes) -> f64) -> f64 {
+        median(self.times.iter().map(f).collect())
+    }
+}
+
+pub fn run(a: BenchArgs) -> Result<()> {
+    let dev = Device::Cpu;
+    let t0 = Instant::now();
+    let mut model = match &a.checkpoint {
+        Some(dir) => Pi0Model::from_dir(dir, DType::F32, &dev)?,
+        None => {
+            let cfg = Pi0Config::preset(&a.preset)?;
+            Pi0Model::random(&cfg, 0, DType::F32, &dev)?.0
+        }
+    };
+    println!(
+        "model ready in {:.1} s ({} registers, crop MLP: {})",
+        t0.elapsed().as_secs_f64(),
+        model.cfg.vision.num_registers,
+        model.crop_pos.is_some()
+    );
+    let tok_len = model.cfg.max_token_len;
+    let obs = Observation {
+        images: (0..a.cameras).map(|i| Some(frame(224, 224, i))).collect(),
+        state: vec![0.1; 8],
+        prompt:
+            "pick up the black bowl between the plate and the ramekin and place it on the plate"
+                .into(),
+        external_box: None,
+        crop_camera: 0,
+    };
+    let variants: [(&'static str, PolicyConfig); 3] = [
+        (
+            "base π0 (1 chunk, no gate)",
+            PolicyConfig {
+                mode: Mode::Pi0,
+                ..PolicyConfig::default()
+            },
+        ),
+        (
+            "AtVLA, gate never fires",
+            PolicyConfig {
+                samples: a.samples,
+                tau: 1e30,
+                ..PolicyConfig::default()
+            },
+        ),
+        (
+            "AtVLA, refine every step",
+            PolicyConfig {
+                samples: a.samples,
+                force_refine: true,
+                tau: 0.0,
+                ..PolicyConfig::default()
+            },
+        ),
+    ];
+    let mut results = Vec::new();
+    for (name, cfg) in variants {
+        let tok = PromptTokenizer::from_file(&a.tokenizer, tok_len, PromptStyle::OpenPi)
+            .with_context(|| format!("tokenizer {}", a.tokenizer.display()))?;
+        let policy = AtvlaPolicy::new(model, Some(tok), cfg)?;
+        // One warm-up call, then the measured runs.
+        policy.infer(&obs)?;
+        let mut v = Variant {
+            name,
+            times: Vec::new(),
+            fired: 0,
+            refined: 0,
+        };
+        for _ in 0..a.runs.max(1) {
+            let out = policy.infer(&obs)?;
+            v.fired += out.diagnostics.fired as usize;
+            v.refined += out.diagnostics.refined as usize;
+            v.times.push(out.diagnostics.times);
+        }
+        println!(
+            "{:<28} total {:7.3} s  (vision {:.3}, prefill {:.3}, sampling {:.3}, rollout {:.3}, search {:.4}, crop encode {:.3}, crop prefill {:.3}, refine {:.3}); fired {}/{}",
+            v.name,
+            v.med(|t| t.total),
+            v.med(|t| t.vision),
+            v.med(|t| t.prefill),
+            v.med(|t| t.sampling),
+            v.med(|t| t.rollout),
+            v.med(|t| t.search),
+            v.med(|t| t.crop_encode),
+            v.med(|t| t.crop_prefill),
+            v.med(|t| t.refine),
+            v.fired,
+            v.times.len()
+        );
+        model = policy.into_model();
+        results.push(v);
+    }
+    let (base, quiet, fire) = (&results[0], &results[1], &results[2]);
+    let t_base = base.med(|t| t.total);
+    let t_quiet = quiet.med(|t| t.total);
+    let t_fire = fire.med(|t| t.total);
+    let r = a.trigger_rate;
+    let measured = (t_quiet + r * (t_fire - t_quiet)) / t_base;
+    // The paper's model with measured phases: C_base = vision + prefill, C_A = one sampling pass,
+    // C_crop = crop encode + crop prefill (the refine pass is the extra C_A).
+    let c_base = base.med(|t| t.vision + t.prefill);
+    let c_a = base.med(|t| t.sampling);
+    let c_crop = fire.med(|t| t.crop_encode + t.crop_prefill);
+    let costs = PhaseCosts {
+        base: c_base,
+        action: c_a,
+        crop: c_crop,
+    };
+    let model_ratio = cost_ratio(&costs, a.samples, r).map_err(|e| anyhow::anyhow!("{e}"))?;
+    println!(
+        "projected cost at r = {r:.2}: {measured:.3}x base π0 from measured steps (quiet {t_quiet:.3} s, firing {t_fire:.3} s, base {t_base:.3} s); paper model C_AtVLA/C_π0 with these phase costs = {model_ratio:.3}x (K = {}, batched K costs {:.2}x one sample here)",
+        a.samples,
+        quiet.med(|t| t.sampling) / c_a
+    );
+    if let Some(p) = &a.report {
+        let j = serde_json::json!({
+            "preset": a.preset, "cameras": a.cameras, "samples": a.samples, "runs": a.runs,
+            "trigger_rate": r,
+            "variants": results.iter().map(|v| serde_json::json!({
+                "name": v.name, "fired": v.fired, "refined": v.refined, "times": v.times,
+            })).collect::<Vec<_>>(),
+            "projected_ratio_measured": measured,
+            "projected_ratio_paper_model": model_ratio,
+        });
+        std::fs::write(p, serde_json::to_string_pretty(&j)?)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,234 @@
+//! Optional CPU BLAS for the f32 matrix products of linear layers.
+//!
+//! candle's CPU matmul (the `gemm` crate) is slow on the action expert's small products
+//! (51 rows × 1024 × 4096: ≈60 GFLOP/s here, against ≈150 for OpenBLAS on the same core pair),
+//! which is most of π0's 10-step sampling time. When an OpenBLAS shared library is present
+//! (Debian `libopenblas0-pthread`), it is opened at run time and used for `x·Wᵀ`; otherwise, or
+//! with `ATVLA_BLAS=off`, candle's own kernel runs. Nothing links against it at build time, so
+//! the project builds and runs the same without it. The op has a backward pass (plain candle
+//! matmuls), so trainable paths keep their gradients.
+
+use std::sync::OnceLock;
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+
+type Sgemm = unsafe extern "C" fn(
+    order: i32,
+    trans_a: i32,
+    trans_b: i32,
+    m: i32,
+    n: i32,
+    k: i32,
+    alpha: f32,
+    a: *const f32,
+    lda: i32,
+    b: *const f32,
+    ldb: i32,
+    beta: f32,
+    c: *mut f32,
+    ldc: i32,
+);
+type SetThreads = unsafe extern "C" fn(n: i32);
+
+const CBLAS_ROW_MAJOR: i32 = 101;
+const CBLAS_NO_TRANS: i32 = 111;
+const CBLAS_TRANS: i32 = 112;
+
+struct Blas {
+    sgemm: Sgemm,
+    name: String,
+    // Keeps the library mapped for the process lifetime.
+    _lib: libloading::Library,
+}
+
+fn candidates() -> Vec<String> {
+    match std::env::var("ATVLA_BLAS") {
+        Ok(v) if v == "off" || v == "0" => Vec::new(),
+        Ok(path) if !path.is_empty() => vec![path],
+        _ => vec![
+            "libopenblas.so.0".into(),
+            "libopenblas.so".into(),
+            "/usr/lib/x86_64-linux-gnu/libopenblas.so.0".into(),
+        ],
+    }
+}
+
+fn load() -> Option<Blas> {
+    for name in candidates() {
+        // SAFETY: loading OpenBLAS runs its initialisers, which only set up its thread pool.
+        let Ok(lib) = (unsafe { libloading::Library::new(&name) }) else {
+            continue;
+        };
+        // SAFETY: the symbols have the standard CBLAS / OpenBLAS C signatures declared above.
+        let sgemm: Sgemm = match unsafe { lib.get::<Sgemm>(b"cblas_sgemm\0") } {
+            Ok(f) => *f,
+            Err(_) => continue,
+        };
+        if let Ok(set) = unsafe { lib.get::<SetThreads>(b"openblas_set_num_threads\0") } {
+            let n = std::env::var("RAYON_NUM_THREADS")
+                .ok()
+                .and_then(|v| v.parse::<i32>().ok())
+                .unwrap_or_else(|| {
+                    std::thread::available_parallelism()
+                        .map(|n| n.get() as i32)
+                        .unwrap_or(1)
+                });
+            // SAFETY: plain setter of OpenBLAS's thread count.
+            unsafe { set(n.max(1)) };
+        }
+        tracing::info!(library = %name, "using OpenBLAS for f32 linear layers");
+        return Some(Blas {
+            sgemm,
+            name,
+            _lib: lib,
+        });
+    }
+    None
+}
+
+fn blas() -> Option<&'static Blas> {
+    static BLAS: OnceLock<Option<Blas>> = OnceLock::new();
+    BLAS.get_or_init(load).as_ref()
+}
+
+/// Name of the BLAS library in use, if any.
+pub fn backend() -> Option<&'static str> {
+    blas().map(|b| b.name.as_str())
+}
+
+/// `y = x·Wᵀ` for `x: [m, k]`, `w: [n, k]`, both contiguous f32 on the CPU.
+struct XWt;
+
+impl CustomOp2 for XWt {
+    fn name(&self) -> &'static str {
+        "blas-x-wt"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let b = blas().ok_or_else(|| candle_core::Error::Msg("no BLAS".into()))?;
+        let (CpuStorage::F32(x), CpuStorage::F32(w)) = (xs, ws) else {
+            return Err(candle_core::Error::Msg("blas-x-wt: f32 only".into()));
+        };
+        let (xo, xe) = xl
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("blas-x-wt: x not contiguous".into()))?;
+        let (wo, we) = wl
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("blas-x-wt: w not contiguous".into()))?;
+        let (m, k) = xl.shape().dims2()?;
+        let (n, k2) = wl.shape().dims2()?;
+        if k != k2 {
+            return Err(candle_core::Error::Msg(format!("blas-x-wt: k {k} vs {k2}")));
+        }
+        let (x, w) = (&x[xo..xe], &w[wo..we]);
+        let mut y = vec![0f32; m * n];
+        if m > 0 && n > 0 && k > 0 {
+            // SAFETY: x is m·k, w is n·k, y is m·n, all row-major and in bounds (checked above).
+            unsafe {
+                (b.sgemm)(
+                    CBLAS_ROW_MAJOR,
+                    CBLAS_NO_TRANS,
+                    CBLAS_TRANS,
+                    m as i32,
+                    n as i32,
+                    k as i32,
+                    1.0,
+                    x.as_ptr(),
+                    k as i32,
+                    w.as_ptr(),
+                    k as i32,
+                    0.0,
+                    y.as_mut_ptr(),
+                    n as i32,
+                )
+            };
+        }
+        Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        // dL/dx = g·W, dL/dW = gᵀ·x (plain candle ops: gradients of gradients stay available).
+        Ok((Some(grad.matmul(w)?), Some(grad.t()?.matmul(x)?)))
+    }
+}
+
+/// `x·Wᵀ` for a 2-D `x`, through BLAS when it can take it, else candle's matmul.
+///
+/// `ATVLA_BLAS=PATH` must name an LP64 (32-bit integer) CBLAS such as Debian's OpenBLAS or
+/// `libmkl_rt` with its default interface; an ILP64 build would misread the arguments.
+pub fn x_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let usable = x.device().is_cpu()
+        && x.dtype() == candle_core::DType::F32
+        && w.dtype() == candle_core::DType::F32
+        && x.dims()[0] <= i32::MAX as usize
+        && blas().is_some();
+    if !usable {
+        return x.matmul(&w.t()?);
+    }
+    let x = if x.is_contiguous() {
+        x.clone()
+    } else {
+        x.contiguous()?
+    };
+    let w = if w.is_contiguous() {
+        w.clone()
+    } else {
+        w.contiguous()?
+    };
+    x.apply_op2(&w, XWt)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn matches_candle_matmul_and_backward() -> Result<()> {
+        let d = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (7, 33), &d)?;
+        let w = Tensor::randn(0f32, 1.0, (19, 33), &d)?;
+        let want = x.matmul(&w.t()?)?;
+        let got = x_wt(&x, &w)?;
+        let diff = (want - &got)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()?;
+        assert!(diff < 1e-4, "{diff} (backend {:?})", backend());
+        let xv = candle_core::Var::from_tensor(&x)?;
+        let wv = candle_core::Var::from_tensor(&w)?;
+        let g = x_wt(xv.as_tensor(), wv.as_tensor())?
+            .sum_all()?
+            .backward()?;
+        let gx = g.get(xv.as_tensor()).expect("grad x");
+        let gw = g.get(wv.as_tensor()).expect("grad w");
+        let ones = Tensor::ones((7, 19), candle_core::DType::F32, &d)?;
+        let ex = ones.matmul(&w)?;
+        let ew = ones.t()?.matmul(&x)?;
+        let dx = (gx - ex)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()?;
+        let dw = (gw - ew)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()?;
+        assert!(dx < 1e-4 && dw < 1e-4);
+        Ok(())
+    }
+}
