@@ -31,7 +31,7 @@ fn frame(h: usize, w: usize, seed: usize) -> ImageU8 {
     let mut data = Vec::with_capacity(h * w * 3);
     for r in 0..h {
         for c in 0..w {
-            let spot = (r / 32 + c / 32 + seed) % 7 == 0;
+            let spot = (r / 32 + c / 32 + seed).is_multiple_of(7);
             data.push(((r * 255) / h) as u8);
             data.push(((c * 255) / w) as u8);
             data.push(if spot {
