@@ -65,6 +65,15 @@ enum StyleArg {
     Lerobot,
 }
 
+impl From<StyleArg> for PromptStyle {
+    fn from(s: StyleArg) -> Self {
+        match s {
+            StyleArg::Openpi => PromptStyle::OpenPi,
+            StyleArg::Lerobot => PromptStyle::LeRobot,
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Sample one action chunk per batch row from an inputs file and write the actions.
@@ -245,10 +254,7 @@ fn main() -> Result<()> {
             dtype: dtype.dtype(),
             prompt,
             tokenizer,
-            style: match prompt_style {
-                StyleArg::Openpi => PromptStyle::OpenPi,
-                StyleArg::Lerobot => PromptStyle::LeRobot,
-            },
+            style: prompt_style.into(),
         }),
         Cmd::Serve {
             checkpoint,
@@ -273,10 +279,7 @@ fn main() -> Result<()> {
         } => serve::run(serve::ServeArgs {
             checkpoint,
             tokenizer,
-            prompt_style: match prompt_style {
-                StyleArg::Openpi => PromptStyle::OpenPi,
-                StyleArg::Lerobot => PromptStyle::LeRobot,
-            },
+            prompt_style: prompt_style.into(),
             adapter,
             norm_stats,
             dtype: dtype.dtype(),

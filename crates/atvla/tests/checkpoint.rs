@@ -9,6 +9,9 @@ use atvla::model::pi0::{PrefixInputs, SampleOptions};
 use atvla::model::Pi0Model;
 use candle_core::{DType, Device, Tensor};
 
+mod common;
+use common::max_abs;
+
 fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/pi0/cam1_h4")
 }
@@ -58,19 +61,6 @@ fn actions(model: &Pi0Model) -> Tensor {
         .sample(&cache, &state, &noise, 1, &SampleOptions::default())
         .unwrap()
         .actions
-}
-
-fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar()
-        .unwrap()
 }
 
 fn err_of(dir: &Path) -> String {

@@ -216,7 +216,8 @@ fn gate_below_tau_returns_the_mean_chunk() {
     assert!(max_abs(&out.actions, &mean) < 1e-6);
 }
 
-fn sample_k(pol: &AtvlaPolicy, o: &Observation, noise: &Tensor, k: usize) -> Vec<f32> {
+/// The base prefix inputs and padded state exactly as the policy builds them.
+fn base_inputs(pol: &AtvlaPolicy, o: &Observation) -> (PrefixInputs, Tensor) {
     let m = &pol.model;
     let s = m.cfg.vision.image_size;
     let mut images = Vec::new();
@@ -241,11 +242,17 @@ fn sample_k(pol: &AtvlaPolicy, o: &Observation, noise: &Tensor, k: usize) -> Vec
         lang_tokens: vec![p.ids],
         lang_masks: vec![p.mask],
     };
-    let prefix = m.embed_prefix(&inp).unwrap();
-    let cache = m.prefill(&prefix, Default::default()).unwrap();
     let mut st = o.state.clone();
     st.resize(m.cfg.max_state_dim, 0.0);
     let state = Tensor::from_vec(st, (1, m.cfg.max_state_dim), &Device::Cpu).unwrap();
+    (inp, state)
+}
+
+fn sample_k(pol: &AtvlaPolicy, o: &Observation, noise: &Tensor, k: usize) -> Vec<f32> {
+    let m = &pol.model;
+    let (inp, state) = base_inputs(pol, o);
+    let prefix = m.embed_prefix(&inp).unwrap();
+    let cache = m.prefill(&prefix, Default::default()).unwrap();
     m.sample(&cache, &state, noise, k, &SampleOptions::default())
         .unwrap()
         .actions
@@ -284,38 +291,13 @@ fn gate_above_tau_returns_the_chunk_of_the_crop_extended_cache() {
     let crop = crop_and_resize(img, b, s).unwrap();
     let crop = Tensor::from_vec(crop.data, (1, 3, s, s), &Device::Cpu).unwrap();
     let embs = m.embed_crop(&crop, d.box_normalized.unwrap()).unwrap();
-    // Base cache as the policy builds it.
-    let mut images = Vec::new();
-    let mut masks = Vec::new();
-    for i in &o.images {
-        match i {
-            Some(i) => {
-                let (f, _) = atvla::data::image::resize_with_pad(i, s, s).unwrap();
-                images.push(Tensor::from_vec(f.data, (1, 3, s, s), &Device::Cpu).unwrap());
-                masks.push(true);
-            }
-            None => {
-                images.push(Tensor::full(-1f32, (1, 3, s, s), &Device::Cpu).unwrap());
-                masks.push(false);
-            }
-        }
-    }
-    let p = pol.tokenizer.as_ref().unwrap().encode(&o.prompt).unwrap();
-    let inp = PrefixInputs {
-        images,
-        image_masks: vec![masks],
-        lang_tokens: vec![p.ids],
-        lang_masks: vec![p.mask],
-    };
+    let (inp, state) = base_inputs(&pol, &o);
     let cache = m
         .prefill(&m.embed_prefix(&inp).unwrap(), Default::default())
         .unwrap();
     let ext = m
         .extend_cache(&cache, &embs, &[vec![true; embs.dim(1).unwrap()]], cam)
         .unwrap();
-    let mut st = o.state.clone();
-    st.resize(m.cfg.max_state_dim, 0.0);
-    let state = Tensor::from_vec(st, (1, m.cfg.max_state_dim), &Device::Cpu).unwrap();
     let want = m
         .sample(
             &ext,

@@ -451,7 +451,6 @@ impl Pi0Model {
 
     /// Runs the backbone over the prefix once and returns its KV cache.
     pub fn prefill(&self, prefix: &Prefix, opts: PrefillOptions) -> Result<PrefixCache> {
-        let b = prefix.valid.len();
         let pos: Vec<Vec<i64>> = prefix.valid.iter().map(|v| positions(v, 0)).collect();
         let masks: Vec<Vec<Vec<bool>>> = prefix
             .valid
@@ -465,40 +464,17 @@ impl Pi0Model {
             self.cfg.rope_theta,
             &self.device,
         )?;
-        let mut x = prefix.embs.clone();
-        let mut kv = Vec::with_capacity(self.llm.layers.len());
-        let mut probs = opts.probs.then(Vec::new);
-        let mut hidden = opts.hidden.then(Vec::new);
-        for layer in &self.llm.layers {
-            let out = joint_layer(
-                &[StreamIn {
-                    layer,
-                    cfg: &self.cfg.llm,
-                    x: &x,
-                }],
-                &cos,
-                &sin,
-                None,
-                1,
-                &mask,
-                opts.probs,
-            )?;
-            x = out
-                .xs
-                .into_iter()
-                .next()
-                .ok_or_else(|| Error::input("empty stream"))?;
-            kv.push(out.kv);
-            if let (Some(p), Some(pr)) = (probs.as_mut(), out.probs) {
-                // The rollout averages over heads (eq. rollout-layer-app): keep only the mean.
-                p.push(pr.mean(1)?);
-            }
-            if let Some(h) = hidden.as_mut() {
-                h.push(x.clone());
-            }
-        }
-        debug_assert_eq!(kv.len(), self.cfg.llm.depth);
-        let _ = b;
+        let run = self.run_stream(
+            Stream::Backbone,
+            prefix.embs.clone(),
+            (&cos, &sin),
+            None,
+            1,
+            &mask,
+            opts.probs,
+            opts.hidden,
+        )?;
+        let (kv, probs, hidden) = (run.kv, run.probs, run.hidden);
         Ok(PrefixCache {
             kv,
             valid: prefix.valid.clone(),
@@ -541,29 +517,22 @@ impl Pi0Model {
             self.cfg.rope_theta,
             &self.device,
         )?;
-        let mut x = embs.to_dtype(self.dtype)?;
-        let mut kv = Vec::with_capacity(cache.kv.len());
-        for (layer, past) in self.llm.layers.iter().zip(&cache.kv) {
-            let out = joint_layer(
-                &[StreamIn {
-                    layer,
-                    cfg: &self.cfg.llm,
-                    x: &x,
-                }],
-                &cos,
-                &sin,
-                Some(past),
-                1,
-                &mask,
-                false,
-            )?;
-            x = out
-                .xs
-                .into_iter()
-                .next()
-                .ok_or_else(|| Error::input("empty stream"))?;
-            kv.push(past.concat(&out.kv)?);
-        }
+        let run = self.run_stream(
+            Stream::Backbone,
+            embs.to_dtype(self.dtype)?,
+            (&cos, &sin),
+            Some(&cache.kv),
+            1,
+            &mask,
+            false,
+            false,
+        )?;
+        let kv = cache
+            .kv
+            .iter()
+            .zip(&run.kv)
+            .map(|(past, new)| past.concat(new))
+            .collect::<candle_core::Result<Vec<_>>>()?;
         let mut layout = cache.layout.clone();
         let start = cache.len();
         layout.crops.push((camera, start, sc));
@@ -658,34 +627,74 @@ impl Pi0Model {
             self.cfg.rope_theta,
             &self.device,
         )?;
-        let mut x = suffix;
+        let run = self.run_stream(
+            Stream::Expert,
+            suffix,
+            (&cos, &sin),
+            Some(&cache.kv),
+            groups,
+            &mask,
+            want_probs,
+            false,
+        )?;
+        let (x, probs) = (run.x, run.probs);
+        let x = self.expert.final_norm(&x)?;
+        let x = x.narrow(1, 1, h)?.to_dtype(DType::F32)?;
+        Ok((self.action_out_proj.forward(&x)?, probs))
+    }
+
+    /// Runs one stream through every layer, each attending to its cached block when given
+    /// (`groups` query batches per cache batch), keeping K/V, head-mean attention and hidden
+    /// states as asked.
+    #[allow(clippy::too_many_arguments)]
+    fn run_stream(
+        &self,
+        stream: Stream,
+        mut x: Tensor,
+        rope: (&Tensor, &Tensor),
+        past: Option<&[KvBlock]>,
+        groups: usize,
+        mask: &Tensor,
+        want_probs: bool,
+        keep_hidden: bool,
+    ) -> Result<StreamRun> {
+        let (layers, cfg) = match stream {
+            Stream::Backbone => (&self.llm.layers, &self.cfg.llm),
+            Stream::Expert => (&self.expert.layers, &self.cfg.expert),
+        };
+        let mut kv = Vec::with_capacity(layers.len());
         let mut probs = want_probs.then(Vec::new);
-        for (layer, past) in self.expert.layers.iter().zip(&cache.kv) {
+        let mut hidden = keep_hidden.then(Vec::new);
+        for (l, layer) in layers.iter().enumerate() {
             let out = joint_layer(
-                &[StreamIn {
-                    layer,
-                    cfg: &self.cfg.expert,
-                    x: &x,
-                }],
-                &cos,
-                &sin,
-                Some(past),
+                &[StreamIn { layer, cfg, x: &x }],
+                rope.0,
+                rope.1,
+                past.map(|p| &p[l]),
                 groups,
-                &mask,
+                mask,
                 want_probs,
             )?;
             x = out
                 .xs
                 .into_iter()
                 .next()
-                .ok_or_else(|| Error::input("empty stream"))?;
+                .ok_or_else(|| Error::internal("joint layer returned no stream"))?;
+            kv.push(out.kv);
             if let (Some(p), Some(pr)) = (probs.as_mut(), out.probs) {
+                // The rollout averages over heads (eq. rollout-layer-app): keep only the mean.
                 p.push(pr.mean(1)?);
             }
+            if let Some(h) = hidden.as_mut() {
+                h.push(x.clone());
+            }
         }
-        let x = self.expert.final_norm(&x)?;
-        let x = x.narrow(1, 1, h)?.to_dtype(DType::F32)?;
-        Ok((self.action_out_proj.forward(&x)?, probs))
+        Ok(StreamRun {
+            x,
+            kv,
+            probs,
+            hidden,
+        })
     }
 
     /// Repeats each state row `groups` times (`[B, Ds]` → `[B·groups, Ds]`).
@@ -859,10 +868,10 @@ impl Pi0Model {
             let mut it = out.xs.into_iter();
             xp = it
                 .next()
-                .ok_or_else(|| Error::input("missing prefix stream"))?;
+                .ok_or_else(|| Error::internal("joint layer lost the prefix stream"))?;
             xs = it
                 .next()
-                .ok_or_else(|| Error::input("missing suffix stream"))?;
+                .ok_or_else(|| Error::internal("joint layer lost the suffix stream"))?;
         }
         let x = self
             .expert
@@ -923,6 +932,19 @@ pub fn gaussian_noise(shape: &[usize], seed: u64, device: &Device) -> Result<Ten
     let n: usize = shape.iter().product();
     let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(&mut rng)).collect();
     Ok(Tensor::from_vec(v, shape, device)?)
+}
+
+#[derive(Clone, Copy)]
+enum Stream {
+    Backbone,
+    Expert,
+}
+
+struct StreamRun {
+    x: Tensor,
+    kv: Vec<KvBlock>,
+    probs: Option<Vec<Tensor>>,
+    hidden: Option<Vec<Tensor>>,
 }
 
 /// Reads `atvla.json` if present, else LeRobot's `config.json`.
