@@ -248,3 +248,25 @@ fn loss_gradients_reach_every_trainable_group() {
         assert!(norm > 0.0 && norm.is_finite(), "{name}: {norm}");
     }
 }
+
+#[test]
+fn fused_projections_equal_separate_ones() {
+    let (mut m, cfg) = model(2);
+    let inp = inputs(&cfg, 2, 2, 50);
+    let state = det(&[2, cfg.max_state_dim], 51, 1.0);
+    let x_t = det(&[2, cfg.action_horizon, cfg.max_action_dim], 52, 1.0);
+    let prefix = m.embed_prefix(&inp).unwrap();
+    let fused = m
+        .joint_velocity(&prefix, &state, &x_t, &[0.6, 0.6])
+        .unwrap();
+    for l in m.llm.layers.iter_mut().chain(m.expert.layers.iter_mut()) {
+        assert!(l.qkv.is_some() && l.gate_up.is_some());
+        l.qkv = None;
+        l.gate_up = None;
+    }
+    let separate = m
+        .joint_velocity(&prefix, &state, &x_t, &[0.6, 0.6])
+        .unwrap();
+    let d = max_abs(&fused, &separate);
+    assert!(d < 1e-5, "{d}");
+}

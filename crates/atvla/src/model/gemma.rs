@@ -15,6 +15,12 @@ use crate::nn::rope::apply_rope;
 use crate::nn::{act, attention, KvBlock, Linear};
 
 pub struct GemmaLayer {
+    /// `[W_q; W_k; W_v]` and `[W_gate; W_up]` stacked along the output axis. `q`/`k`/`v` and
+    /// `gate`/`up` are row blocks of these (same storage), so one product per group replaces
+    /// three or two: fewer, wider matrix products run faster, most of all for the action expert's
+    /// 51-row inputs. Used whenever those layers carry no LoRA adapter.
+    pub qkv: Option<Tensor>,
+    pub gate_up: Option<Tensor>,
     pub input_norm: Tensor,
     pub post_attn_norm: Tensor,
     pub q: Linear,
@@ -55,6 +61,22 @@ impl GemmaStream {
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
             let l = format!("{prefix}.layers.{i}");
+            let t = |name: String, out: usize| src.tensor(&name, &[out, w], dtype, dev);
+            let (qkv, parts) = stack(&[
+                t(format!("{l}.self_attn.q_proj.weight"), qd)?,
+                t(format!("{l}.self_attn.k_proj.weight"), kvd)?,
+                t(format!("{l}.self_attn.v_proj.weight"), kvd)?,
+            ])?;
+            let [q, k, v]: [Tensor; 3] = parts
+                .try_into()
+                .map_err(|_| crate::error::Error::internal("qkv split"))?;
+            let (gate_up, parts) = stack(&[
+                t(format!("{l}.mlp.gate_proj.weight"), cfg.mlp_dim)?,
+                t(format!("{l}.mlp.up_proj.weight"), cfg.mlp_dim)?,
+            ])?;
+            let [gate, up]: [Tensor; 2] = parts
+                .try_into()
+                .map_err(|_| crate::error::Error::internal("gate/up split"))?;
             layers.push(GemmaLayer {
                 input_norm: src.tensor(
                     &format!("{l}.input_layernorm.weight"),
@@ -68,12 +90,14 @@ impl GemmaStream {
                     DType::F32,
                     dev,
                 )?,
-                q: m(format!("{l}.self_attn.q_proj.weight"), qd, w)?,
-                k: m(format!("{l}.self_attn.k_proj.weight"), kvd, w)?,
-                v: m(format!("{l}.self_attn.v_proj.weight"), kvd, w)?,
+                qkv: Some(qkv),
+                gate_up: Some(gate_up),
+                q: Linear::new(q, None),
+                k: Linear::new(k, None),
+                v: Linear::new(v, None),
                 o: m(format!("{l}.self_attn.o_proj.weight"), w, qd)?,
-                gate: m(format!("{l}.mlp.gate_proj.weight"), cfg.mlp_dim, w)?,
-                up: m(format!("{l}.mlp.up_proj.weight"), cfg.mlp_dim, w)?,
+                gate: Linear::new(gate, None),
+                up: Linear::new(up, None),
                 down: m(format!("{l}.mlp.down_proj.weight"), w, cfg.mlp_dim)?,
             });
         }
@@ -87,6 +111,43 @@ impl GemmaStream {
 
     pub fn final_norm(&self, x: &Tensor) -> Result<Tensor> {
         Ok(gemma_rms_norm(x, &self.final_norm, self.cfg.rms_norm_eps)?)
+    }
+}
+
+/// Stacks matrices along their output axis and returns the stack and its row blocks (views).
+fn stack(parts: &[Tensor]) -> Result<(Tensor, Vec<Tensor>)> {
+    let all = Tensor::cat(parts, 0)?;
+    let mut views = Vec::with_capacity(parts.len());
+    let mut off = 0;
+    for p in parts {
+        let n = p.dim(0)?;
+        views.push(all.narrow(0, off, n)?);
+        off += n;
+    }
+    Ok((all, views))
+}
+
+impl GemmaLayer {
+    fn fused_qkv(&self) -> Option<&Tensor> {
+        let plain = self.q.lora.is_none() && self.k.lora.is_none() && self.v.lora.is_none();
+        self.qkv.as_ref().filter(|_| plain)
+    }
+    fn fused_gate_up(&self) -> Option<&Tensor> {
+        let plain = self.gate.lora.is_none() && self.up.lora.is_none();
+        self.gate_up.as_ref().filter(|_| plain)
+    }
+
+    /// `down(gelu(gate(h)) ⊙ up(h))`.
+    fn mlp(&self, h: &Tensor) -> Result<Tensor> {
+        let (g, u) = match self.fused_gate_up() {
+            Some(w) => {
+                let f = self.gate.out_dim();
+                let y = Linear::new(w.clone(), None).forward(h)?;
+                (y.narrow(2, 0, f)?, y.narrow(2, f, f)?)
+            }
+            None => (self.gate.forward(h)?, self.up.forward(h)?),
+        };
+        Ok(self.down.forward(&(act::gelu_tanh(&g)? * u)?)?)
     }
 }
 
@@ -127,15 +188,31 @@ pub fn joint_layer(
         let (b, t, _) = s.x.dims3()?;
         let h = gemma_rms_norm(s.x, &s.layer.input_norm, s.cfg.rms_norm_eps)?;
         let h = h.to_dtype(s.layer.q.weight.dtype())?;
-        let proj = |l: &Linear, heads: usize| -> Result<Tensor> {
-            Ok(l.forward(&h)?
+        let heads_first = |y: Tensor, heads: usize| -> Result<Tensor> {
+            Ok(y.contiguous()?
                 .reshape((b, t, heads, hd))?
                 .transpose(1, 2)?
                 .contiguous()?)
         };
-        qs.push(proj(&s.layer.q, nh)?);
-        ks.push(proj(&s.layer.k, nkv)?);
-        vs.push(proj(&s.layer.v, nkv)?);
+        let (q, k, v) = match s.layer.fused_qkv() {
+            Some(w) => {
+                let y = Linear::new(w.clone(), None).forward(&h)?;
+                let (qd, kvd) = (nh * hd, nkv * hd);
+                (
+                    y.narrow(2, 0, qd)?,
+                    y.narrow(2, qd, kvd)?,
+                    y.narrow(2, qd + kvd, kvd)?,
+                )
+            }
+            None => (
+                s.layer.q.forward(&h)?,
+                s.layer.k.forward(&h)?,
+                s.layer.v.forward(&h)?,
+            ),
+        };
+        qs.push(heads_first(q, nh)?);
+        ks.push(heads_first(k, nkv)?);
+        vs.push(heads_first(v, nkv)?);
         lens.push(t);
     }
     let cat = |xs: &[Tensor]| -> Result<Tensor> {
@@ -161,10 +238,7 @@ pub fn joint_layer(
         let x = (s.x + attn)?;
         let h = gemma_rms_norm(&x, &s.layer.post_attn_norm, s.cfg.rms_norm_eps)?;
         let h = h.to_dtype(s.layer.up.weight.dtype())?;
-        let ff = s
-            .layer
-            .down
-            .forward(&(act::gelu_tanh(&s.layer.gate.forward(&h)?)? * s.layer.up.forward(&h)?)?)?;
+        let ff = s.layer.mlp(&h)?;
         xs.push((x + ff.to_dtype(s.x.dtype())?)?);
     }
     Ok(JointOut {

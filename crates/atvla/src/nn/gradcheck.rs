@@ -225,6 +225,8 @@ mod tests {
             .collect::<Result<_>>()?;
         let t = |i: usize| vars[i].as_tensor().clone();
         let l = GemmaLayer {
+            qkv: None,
+            gate_up: None,
             input_norm: t(0),
             post_attn_norm: t(1),
             q: Linear::new(t(2), None),
