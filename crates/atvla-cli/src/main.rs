@@ -16,6 +16,7 @@ use atvla::policy::atvla::PolicyConfig;
 use atvla::Pi0Config;
 
 mod bench;
+mod look;
 mod serve;
 
 /// mimalloc keeps freed pages for reuse: with glibc's allocator every large intermediate tensor
@@ -195,6 +196,27 @@ enum Cmd {
         #[arg(long)]
         report: Option<PathBuf>,
     },
+    /// Show where the policy looks: saliency over each camera, the chosen crop, diagnostics.
+    Look {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
+        #[arg(long)]
+        tokenizer: Option<PathBuf>,
+        /// One PNG/JPEG per camera, in the model's camera order.
+        #[arg(long = "image", required = true)]
+        images: Vec<PathBuf>,
+        #[arg(long)]
+        prompt: String,
+        /// Normalised state, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "0")]
+        state: Vec<f32>,
+        /// h: near-term actions whose attention forms the map.
+        #[arg(long, default_value_t = 5)]
+        executed: usize,
+        #[arg(long, default_value = "look-out")]
+        out: PathBuf,
+    },
     /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
     InitRandom {
         /// Size preset (pi0 | tiny) unless --config is given.
@@ -321,6 +343,23 @@ fn main() -> Result<()> {
             runs,
             trigger_rate,
             report,
+        }),
+        Cmd::Look {
+            checkpoint,
+            tokenizer,
+            images,
+            prompt,
+            state,
+            executed,
+            out,
+        } => look::run(look::LookArgs {
+            checkpoint,
+            tokenizer,
+            images,
+            prompt,
+            state,
+            executed,
+            out,
         }),
         Cmd::InitRandom {
             preset,

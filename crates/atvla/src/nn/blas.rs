@@ -127,9 +127,15 @@ impl CustomOp2 for XWt {
             return Err(candle_core::Error::Msg(format!("blas-x-wt: k {k} vs {k2}")));
         }
         let (x, w) = (&x[xo..xe], &w[wo..we]);
-        let mut y = vec![0f32; m * n];
-        if m > 0 && n > 0 && k > 0 {
-            // SAFETY: x is m·k, w is n·k, y is m·n, all row-major and in bounds (checked above).
+        if m == 0 || n == 0 || k == 0 {
+            return Ok((CpuStorage::F32(vec![0f32; m * n]), Shape::from((m, n))));
+        }
+        // With beta = 0, sgemm writes every element of y without reading it, so the output is
+        // left unzeroed (zeroing tens of MB per call showed up in profiles).
+        let mut y: Vec<f32> = Vec::with_capacity(m * n);
+        {
+            // SAFETY: x is m·k, w is n·k, y has capacity m·n, all row-major and in bounds
+            // (checked above); sgemm initialises all m·n outputs before set_len below.
             unsafe {
                 (b.sgemm)(
                     CBLAS_ROW_MAJOR,
@@ -146,8 +152,9 @@ impl CustomOp2 for XWt {
                     0.0,
                     y.as_mut_ptr(),
                     n as i32,
-                )
-            };
+                );
+                y.set_len(m * n);
+            }
         }
         Ok((CpuStorage::F32(y), Shape::from((m, n))))
     }

@@ -1,0 +1,90 @@
+//! `atvla look`: where does the policy look? One AtVLA step on real images with refinement
+//! forced, writing the rollout saliency of every camera over its image (with the chosen crop box)
+//! and the crop as it is re-encoded, as PNGs, plus the diagnostics as JSON.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use atvla::data::image::{crop_and_resize, overlay_saliency, resize_with_pad, to_png, ImageU8};
+use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
+use atvla::model::Pi0Model;
+use atvla::policy::atvla::{AtvlaPolicy, Observation, PolicyConfig};
+use candle_core::{DType, Device};
+
+pub struct LookArgs {
+    pub checkpoint: PathBuf,
+    pub tokenizer: Option<PathBuf>,
+    pub images: Vec<PathBuf>,
+    pub prompt: String,
+    pub state: Vec<f32>,
+    pub executed: usize,
+    pub out: PathBuf,
+}
+
+fn read_image(p: &PathBuf) -> Result<ImageU8> {
+    let img = image::open(p)
+        .with_context(|| format!("reading {}", p.display()))?
+        .to_rgb8();
+    let (w, h) = img.dimensions();
+    Ok(ImageU8::new(h as usize, w as usize, img.into_raw())?)
+}
+
+pub fn run(a: LookArgs) -> Result<()> {
+    if a.images.is_empty() {
+        bail!("give at least one --image");
+    }
+    let dev = Device::Cpu;
+    let model = Pi0Model::from_dir(&a.checkpoint, DType::F32, &dev)?;
+    let tok_path = a
+        .tokenizer
+        .clone()
+        .unwrap_or_else(|| a.checkpoint.join("tokenizer.json"));
+    let tok = PromptTokenizer::from_file(&tok_path, model.cfg.max_token_len, PromptStyle::OpenPi)?;
+    let images: Vec<ImageU8> = a.images.iter().map(read_image).collect::<Result<_>>()?;
+    let size = model.cfg.vision.image_size;
+    let grid = model.cfg.vision.grid();
+    let policy = AtvlaPolicy::new(
+        model,
+        Some(tok),
+        PolicyConfig {
+            force_refine: true,
+            return_saliency: true,
+            horizon_executed: a.executed,
+            ..PolicyConfig::default()
+        },
+    )?;
+    let obs = Observation {
+        images: images.iter().cloned().map(Some).collect(),
+        state: a.state.clone(),
+        prompt: a.prompt.clone(),
+        external_box: None,
+        crop_camera: 0,
+    };
+    let out = policy.infer(&obs)?;
+    let d = &out.diagnostics;
+    std::fs::create_dir_all(&a.out)?;
+    for (cam, map) in d.saliency.iter().flatten() {
+        let img = &images[*cam];
+        let (_, geom) = resize_with_pad(img, size, size)?;
+        let boxed = (d.view == Some(*cam)).then_some(d.box_original).flatten();
+        let over = overlay_saliency(img, &map.values, grid, &geom, boxed, 0.55)?;
+        let p = a.out.join(format!("saliency_cam{cam}.png"));
+        to_png(&over, &p)?;
+        println!("wrote {}", p.display());
+    }
+    if let (Some(cam), Some(b)) = (d.view, d.box_original) {
+        let crop = crop_and_resize(&images[cam], b, size)?.to_u8();
+        let p = a.out.join("crop.png");
+        to_png(&crop, &p)?;
+        println!("wrote {} (camera {cam}, box {b:?})", p.display());
+    } else {
+        println!(
+            "no crop: {}",
+            d.invalid_reason.as_deref().unwrap_or("refinement skipped")
+        );
+    }
+    let j = serde_json::to_string_pretty(d)?;
+    std::fs::write(a.out.join("diagnostics.json"), &j)?;
+    println!("U = {:?}, refined = {}", d.uncertainty, d.refined);
+    Ok(())
+}
