@@ -14,7 +14,8 @@ const KAPPA: f64 = 0.044_715;
 /// `e^x` in f32 (Cephes `expf`: range reduction by ln 2, degree-5 minimax; ≈1 ulp). Written
 /// branch-free so LLVM vectorises it.
 #[inline(always)]
-fn exp_f32(x: f32) -> f32 {
+pub(crate) fn exp_f32(x: f32) -> f32 {
+    let tiny = x < -87.0;
     let x = x.clamp(-87.0, 88.0);
     // Round to nearest with the 1.5·2²³ trick: plain SSE arithmetic, no `floorf` call, so the
     // loop vectorises on the baseline x86-64 target.
@@ -28,7 +29,14 @@ fn exp_f32(x: f32) -> f32 {
     p = p * r + 1.666_666_5e-1;
     p = p * r + 0.5;
     let e = p * r * r + r + 1.0;
-    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    let y = e * f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // Below e^-87 the result would be subnormal, and subnormal arithmetic is ~100x slower on
+    // x86: flush to 0 (a select, still vectorised). Masked attention logits land here.
+    if tiny {
+        0.0
+    } else {
+        y
+    }
 }
 
 /// `0.5·x·(1 + tanh(u))`, `u = √(2/π)·(x + 0.044715·x³)`, evaluated as `x·σ(2u)` (the same
@@ -135,9 +143,16 @@ mod tests {
     use candle_core::Device;
 
     #[test]
+    fn exp_flushes_instead_of_going_subnormal() {
+        assert_eq!(exp_f32(-88.0), 0.0);
+        assert_eq!(exp_f32(-2.4e38), 0.0);
+        assert!(exp_f32(-86.9).is_normal());
+    }
+
+    #[test]
     fn exp_is_accurate() {
         let mut worst = 0f64;
-        for i in -8000..8000 {
+        for i in -8690..8000 {
             let x = i as f32 * 0.01;
             let rel = ((exp_f32(x) as f64) - (x as f64).exp()).abs() / (x as f64).exp();
             worst = worst.max(rel);
