@@ -457,13 +457,7 @@ impl Pi0Model {
             .iter()
             .map(|v| make_att_2d(v, &prefix.ar))
             .collect();
-        let mask = additive(&masks, &self.device)?;
-        let (cos, sin) = rope_tables(
-            &pos,
-            self.cfg.llm.head_dim,
-            self.cfg.rope_theta,
-            &self.device,
-        )?;
+        let (mask, cos, sin) = self.mask_and_rope(&masks, &pos)?;
         let run = self.run_stream(
             Stream::Backbone,
             prefix.embs.clone(),
@@ -510,13 +504,7 @@ impl Pi0Model {
         let masks: Vec<Vec<Vec<bool>>> = (0..b)
             .map(|i| block_after_cache(&cache.valid[i], &valid[i], &ar))
             .collect();
-        let mask = additive(&masks, &self.device)?;
-        let (cos, sin) = rope_tables(
-            &pos,
-            self.cfg.llm.head_dim,
-            self.cfg.rope_theta,
-            &self.device,
-        )?;
+        let (mask, cos, sin) = self.mask_and_rope(&masks, &pos)?;
         let run = self.run_stream(
             Stream::Backbone,
             embs.to_dtype(self.dtype)?,
@@ -620,13 +608,7 @@ impl Pi0Model {
             pos.push(positions(&svalid, cache.n_valid(b)));
             masks.push(block_after_cache(&cache.valid[b], &svalid, &sar));
         }
-        let mask = additive(&masks, &self.device)?;
-        let (cos, sin) = rope_tables(
-            &pos,
-            self.cfg.expert.head_dim,
-            self.cfg.rope_theta,
-            &self.device,
-        )?;
+        let (mask, cos, sin) = self.mask_and_rope(&masks, &pos)?;
         let run = self.run_stream(
             Stream::Expert,
             suffix,
@@ -641,6 +623,23 @@ impl Pi0Model {
         let x = self.expert.final_norm(&x)?;
         let x = x.narrow(1, 1, h)?.to_dtype(DType::F32)?;
         Ok((self.action_out_proj.forward(&x)?, probs))
+    }
+
+    /// The additive attention mask and the RoPE tables of one call (both streams share
+    /// head_dim, checked by `Pi0Config::validate`).
+    fn mask_and_rope(
+        &self,
+        masks: &[Vec<Vec<bool>>],
+        pos: &[Vec<i64>],
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let mask = additive(masks, &self.device)?;
+        let (cos, sin) = rope_tables(
+            pos,
+            self.cfg.llm.head_dim,
+            self.cfg.rope_theta,
+            &self.device,
+        )?;
+        Ok((mask, cos, sin))
     }
 
     /// Runs one stream through every layer, each attending to its cached block when given
@@ -831,13 +830,7 @@ impl Pi0Model {
             pos.push(positions(&joint, 0));
             masks.push(make_att_2d(&joint, &ar));
         }
-        let mask = additive(&masks, &self.device)?;
-        let (cos, sin) = rope_tables(
-            &pos,
-            self.cfg.llm.head_dim,
-            self.cfg.rope_theta,
-            &self.device,
-        )?;
+        let (mask, cos, sin) = self.mask_and_rope(&masks, &pos)?;
         let mut xp = prefix.embs.clone();
         let mut xs = suffix;
         let mut probs = want_probs.then(Vec::new);
