@@ -15,14 +15,33 @@ use atvla::policy::cost::{cost_ratio, PhaseCosts};
 use atvla::Pi0Config;
 use candle_core::{DType, Device};
 
+#[derive(clap::Args)]
 pub struct BenchArgs {
+    /// Random model of this preset (atvla = π0 + 4 registers + crop MLP at the published size).
+    #[arg(long, default_value = "atvla")]
     pub preset: String,
+    /// Or load this policy directory.
+    #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// tokenizer.json (the prompt's token ids only need to be in the vocabulary).
+    #[arg(
+        long,
+        default_value = "crates/atvla/tests/fixtures/tokenizer/tokenizer.json"
+    )]
     pub tokenizer: PathBuf,
+    /// Camera views per observation (LIBERO: 2).
+    #[arg(long, default_value_t = 2)]
     pub cameras: usize,
+    /// K samples of the gate.
+    #[arg(long, default_value_t = 4)]
     pub samples: usize,
+    /// Measured runs per variant (after one warm-up).
+    #[arg(long, default_value_t = 2)]
     pub runs: usize,
+    /// Trigger rate r of the projection.
+    #[arg(long, default_value_t = 0.3)]
     pub trigger_rate: f64,
+    #[arg(long)]
     pub report: Option<PathBuf>,
 }
 

@@ -11,13 +11,25 @@ use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Observation, PolicyConfig};
 use candle_core::{DType, Device};
 
+#[derive(clap::Args)]
 pub struct LookArgs {
+    #[arg(long)]
     pub checkpoint: PathBuf,
+    /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
+    #[arg(long)]
     pub tokenizer: Option<PathBuf>,
+    /// One PNG/JPEG per camera, in the model's camera order.
+    #[arg(long = "image", required = true)]
     pub images: Vec<PathBuf>,
+    #[arg(long)]
     pub prompt: String,
+    /// Normalised state, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
     pub state: Vec<f32>,
+    /// h: near-term actions whose attention forms the map.
+    #[arg(long, default_value_t = 5)]
     pub executed: usize,
+    #[arg(long, default_value = "look-out")]
     pub out: PathBuf,
 }
 

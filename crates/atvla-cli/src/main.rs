@@ -168,55 +168,9 @@ enum Cmd {
     },
     /// Time base π0, AtVLA with a quiet gate and AtVLA refining every step on one model, and
     /// project the cost at a trigger rate (the paper's Q4).
-    BenchPolicy {
-        /// Random model of this preset (atvla = π0 + 4 registers + crop MLP at the published size).
-        #[arg(long, default_value = "atvla")]
-        preset: String,
-        /// Or load this policy directory.
-        #[arg(long)]
-        checkpoint: Option<PathBuf>,
-        /// tokenizer.json (the prompt's token ids only need to be in the vocabulary).
-        #[arg(
-            long,
-            default_value = "crates/atvla/tests/fixtures/tokenizer/tokenizer.json"
-        )]
-        tokenizer: PathBuf,
-        /// Camera views per observation (LIBERO: 2).
-        #[arg(long, default_value_t = 2)]
-        cameras: usize,
-        /// K samples of the gate.
-        #[arg(long, default_value_t = 4)]
-        samples: usize,
-        /// Measured runs per variant (after one warm-up).
-        #[arg(long, default_value_t = 2)]
-        runs: usize,
-        /// Trigger rate r of the projection.
-        #[arg(long, default_value_t = 0.3)]
-        trigger_rate: f64,
-        #[arg(long)]
-        report: Option<PathBuf>,
-    },
+    BenchPolicy(bench::BenchArgs),
     /// Show where the policy looks: saliency over each camera, the chosen crop, diagnostics.
-    Look {
-        #[arg(long)]
-        checkpoint: PathBuf,
-        /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
-        #[arg(long)]
-        tokenizer: Option<PathBuf>,
-        /// One PNG/JPEG per camera, in the model's camera order.
-        #[arg(long = "image", required = true)]
-        images: Vec<PathBuf>,
-        #[arg(long)]
-        prompt: String,
-        /// Normalised state, comma-separated.
-        #[arg(long, value_delimiter = ',', default_value = "0")]
-        state: Vec<f32>,
-        /// h: near-term actions whose attention forms the map.
-        #[arg(long, default_value_t = 5)]
-        executed: usize,
-        #[arg(long, default_value = "look-out")]
-        out: PathBuf,
-    },
+    Look(look::LookArgs),
     /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
     InitRandom {
         /// Size preset (pi0 | tiny) unless --config is given.
@@ -325,42 +279,8 @@ fn main() -> Result<()> {
                 ..atvla_serve::ServerConfig::default()
             },
         }),
-        Cmd::BenchPolicy {
-            preset,
-            checkpoint,
-            tokenizer,
-            cameras,
-            samples,
-            runs,
-            trigger_rate,
-            report,
-        } => bench::run(bench::BenchArgs {
-            preset,
-            checkpoint,
-            tokenizer,
-            cameras,
-            samples,
-            runs,
-            trigger_rate,
-            report,
-        }),
-        Cmd::Look {
-            checkpoint,
-            tokenizer,
-            images,
-            prompt,
-            state,
-            executed,
-            out,
-        } => look::run(look::LookArgs {
-            checkpoint,
-            tokenizer,
-            images,
-            prompt,
-            state,
-            executed,
-            out,
-        }),
+        Cmd::BenchPolicy(args) => bench::run(args),
+        Cmd::Look(args) => look::run(args),
         Cmd::InitRandom {
             preset,
             config,

@@ -144,23 +144,33 @@ impl NormStats {
 }
 
 impl Stats {
+    /// Mean and std of dim `i`, padded with 0 / 1 past the stats' width (openpi).
+    fn zscore_at(&self, i: usize) -> (f64, f64) {
+        (
+            self.mean.get(i).copied().unwrap_or(0.0),
+            self.std.get(i).copied().unwrap_or(1.0),
+        )
+    }
+
+    /// `(q01, q99)`; dims past their width are left untouched.
+    fn quantiles(&self) -> (&[f64], &[f64]) {
+        (
+            self.q01.as_deref().unwrap_or(&[]),
+            self.q99.as_deref().unwrap_or(&[]),
+        )
+    }
+
     /// Normalises `x` in place.
     pub fn normalize(&self, mode: NormMode, x: &mut [f64]) {
         match mode {
             NormMode::Zscore => {
                 for (i, v) in x.iter_mut().enumerate() {
-                    let (m, s) = (
-                        self.mean.get(i).copied().unwrap_or(0.0),
-                        self.std.get(i).copied().unwrap_or(1.0),
-                    );
+                    let (m, s) = self.zscore_at(i);
                     *v = (*v - m) / (s + EPS);
                 }
             }
             NormMode::Quantile => {
-                let (q01, q99) = (
-                    self.q01.as_deref().unwrap_or(&[]),
-                    self.q99.as_deref().unwrap_or(&[]),
-                );
+                let (q01, q99) = self.quantiles();
                 for (v, (lo, hi)) in x.iter_mut().zip(q01.iter().zip(q99)) {
                     *v = (*v - lo) / (hi - lo + EPS) * 2.0 - 1.0;
                 }
@@ -173,18 +183,12 @@ impl Stats {
         match mode {
             NormMode::Zscore => {
                 for (i, v) in x.iter_mut().enumerate() {
-                    let (m, s) = (
-                        self.mean.get(i).copied().unwrap_or(0.0),
-                        self.std.get(i).copied().unwrap_or(1.0),
-                    );
+                    let (m, s) = self.zscore_at(i);
                     *v = *v * (s + EPS) + m;
                 }
             }
             NormMode::Quantile => {
-                let (q01, q99) = (
-                    self.q01.as_deref().unwrap_or(&[]),
-                    self.q99.as_deref().unwrap_or(&[]),
-                );
+                let (q01, q99) = self.quantiles();
                 for (v, (lo, hi)) in x.iter_mut().zip(q01.iter().zip(q99)) {
                     *v = (*v + 1.0) / 2.0 * (hi - lo + EPS) + lo;
                 }

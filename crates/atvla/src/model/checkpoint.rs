@@ -338,6 +338,19 @@ impl Weights {
     }
 }
 
+/// The error every source gives for a tensor of the wrong shape.
+fn check_shape(path: &str, name: &str, got: &[usize], expected: &[usize]) -> Result<()> {
+    if got != expected {
+        return Err(Error::ShapeMismatch {
+            path: path.to_string(),
+            name: name.to_string(),
+            expected: expected.to_vec(),
+            got: got.to_vec(),
+        });
+    }
+    Ok(())
+}
+
 impl TensorSource for Weights {
     fn tensor(
         &self,
@@ -359,14 +372,7 @@ impl TensorSource for Weights {
                 path: path.clone(),
                 name: key.clone(),
             })?;
-        if st_shape.as_slice() != shape {
-            return Err(Error::ShapeMismatch {
-                path,
-                name: key.clone(),
-                expected: shape.to_vec(),
-                got: st_shape.clone(),
-            });
-        }
+        check_shape(&path, key, st_shape, shape)?;
         let view = safetensors::tensor::TensorView::new(
             *st_dtype,
             st_shape.clone(),
@@ -398,14 +404,7 @@ impl TensorSource for BTreeMap<String, Tensor> {
             path: "<memory>".into(),
             name: canonical.to_string(),
         })?;
-        if t.dims() != shape {
-            return Err(Error::ShapeMismatch {
-                path: "<memory>".into(),
-                name: canonical.to_string(),
-                expected: shape.to_vec(),
-                got: t.dims().to_vec(),
-            });
-        }
+        check_shape("<memory>", canonical, t.dims(), shape)?;
         Ok(t.to_dtype(dtype)?.to_device(device)?)
     }
 }

@@ -147,9 +147,6 @@ impl VisionTower {
         let scale = (hd as f64).powf(-0.5);
         let eps = self.cfg.layer_norm_eps;
         let mut probs = want_probs.then(Vec::new);
-        // Full attention; an all-zero additive mask lets the fused softmax kernel run.
-        let t_all = x.dim(1)?;
-        let open = Tensor::zeros((b, 1, t_all, t_all), DType::F32, x.device())?;
         for l in &self.layers {
             let hdn = layer_norm(&x, &l.ln1.0, &l.ln1.1, eps)?;
             let t = hdn.dim(1)?;
@@ -164,7 +161,7 @@ impl VisionTower {
                 k: split(&l.k)?,
                 v: split(&l.v)?,
             };
-            let a = attention(&q, &kv, None, 1, Some(&open), scale, want_probs)?;
+            let a = attention(&q, &kv, None, 1, None, scale, want_probs)?;
             if let (Some(ps), Some(p)) = (probs.as_mut(), a.probs) {
                 ps.push(p);
             }

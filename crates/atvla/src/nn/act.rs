@@ -1,7 +1,8 @@
 //! Activations.
 //!
 //! `gelu_tanh` is a custom op: candle's built-in `gelu` evaluates `tanh` one element at a time
-//! on one thread (≈100 ms for one Gemma-2B MLP activation of 304 × 16384 values) and its backward
+//! on one thread (49 ms for one Gemma-2B MLP activation of 304 × 16384 values, against 9.5 ms
+//! here; `cargo run --release -p atvla --example kernels`) and its backward
 //! pass uses 6-digit constants. Ours runs a vectorisable `exp`-based form across the thread pool
 //! and has the exact derivative as its backward pass.
 

@@ -85,21 +85,11 @@ pub fn attention(
         }
     };
     // Logits, mask and softmax in f32 whatever the weights' dtype (as the references do).
-    let logits = logits.to_dtype(compute_dtype(q.dtype()))?;
-    let fused = match mask {
-        Some(m) => super::fused::masked_softmax(&logits, &m.to_dtype(logits.dtype())?, scale)?,
-        None => None,
-    };
-    let probs = match fused {
-        Some(p) => p,
-        None => {
-            let mut logits = (logits * scale)?;
-            if let Some(m) = mask {
-                logits = logits.broadcast_add(&m.to_dtype(logits.dtype())?)?;
-            }
-            softmax_last(&logits)?
-        }
-    };
+    let mut logits = (logits.to_dtype(compute_dtype(q.dtype()))? * scale)?;
+    if let Some(m) = mask {
+        logits = logits.broadcast_add(&m.to_dtype(logits.dtype())?)?;
+    }
+    let probs = softmax_last(&logits)?;
     let probs_f32 = probs;
     let probs = probs_f32.to_dtype(new.v.dtype())?;
     let out = match past {

@@ -1,7 +1,8 @@
 //! Optional CPU BLAS for the f32 matrix products of linear layers.
 //!
 //! candle's CPU matmul (the `gemm` crate) is slow on the action expert's small products
-//! (51 rows × 1024 × 4096: ≈60 GFLOP/s here, against ≈150 for OpenBLAS on the same core pair),
+//! (51 rows × 1024 × 4096: ≈110 GFLOP/s, against ≈155 for OpenBLAS on the same two cores;
+//! `cargo run --release -p atvla --example kernels`),
 //! which is most of π0's 10-step sampling time. When an OpenBLAS shared library is present
 //! (Debian `libopenblas0-pthread`), it is opened at run time and used for `x·Wᵀ`; otherwise, or
 //! with `ATVLA_BLAS=off`, candle's own kernel runs. Nothing links against it at build time, so

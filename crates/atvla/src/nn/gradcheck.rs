@@ -116,27 +116,6 @@ mod tests {
     }
 
     #[test]
-    fn fused_kernels_match_primitives() -> Result<()> {
-        let x = det_tensor(&[3, 5, 16], 71)?.to_dtype(DType::F32)?;
-        let s = det_tensor(&[16], 72)?.to_dtype(DType::F32)?;
-        let a = gemma_rms_norm(&x, &s, 1e-6)?;
-        let b = crate::nn::norm::gemma_rms_norm_primitive(&x, &s, 1e-6)?;
-        let d = (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-        assert!(d < 1e-6, "rms {d}");
-        let z = det_tensor(&[2, 3, 4, 7], 73)?.to_dtype(DType::F32)?;
-        let valid = [true, false, true, true, true, false, true];
-        let rows: Vec<Vec<Vec<bool>>> = (0..2)
-            .map(|_| (0..4).map(|_| valid.to_vec()).collect())
-            .collect();
-        let m = additive(&rows, &Device::Cpu)?;
-        let f = crate::nn::fused::masked_softmax(&z, &m, 0.7)?.unwrap();
-        let p = softmax_last(&(z * 0.7)?.broadcast_add(&m)?)?;
-        let d = (f - p)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-        assert!(d < 1e-6, "softmax {d}");
-        Ok(())
-    }
-
-    #[test]
     fn layer_norm_grad() -> Result<()> {
         let (x, w, b) = (var(&[3, 6], 21)?, var(&[6], 22)?, var(&[6], 23)?);
         let f = || {

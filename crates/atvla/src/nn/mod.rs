@@ -5,7 +5,6 @@
 pub mod act;
 pub mod attention;
 pub mod blas;
-pub mod fused;
 #[cfg(test)]
 pub mod gradcheck;
 pub mod linear;

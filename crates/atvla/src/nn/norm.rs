@@ -14,14 +14,6 @@ pub fn compute_dtype(d: DType) -> DType {
 
 /// Gemma RMSNorm: `y = x · rsqrt(mean(x²) + ε) · (1 + scale)`, computed in f32 (π0 notes §4).
 pub fn gemma_rms_norm(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
-    if let Some(y) = super::fused::rms_norm(x, scale, eps)? {
-        return Ok(y);
-    }
-    gemma_rms_norm_primitive(x, scale, eps)
-}
-
-/// [`gemma_rms_norm`] from candle primitives (other devices and dtypes, and the test oracle).
-pub fn gemma_rms_norm_primitive(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
     let dtype = x.dtype();
     let cd = compute_dtype(dtype);
     let xf = x.to_dtype(cd)?;
