@@ -12,6 +12,7 @@ use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PhaseTimes, PolicyConfig};
 use atvla::policy::cost::{cost_ratio, PhaseCosts};
+use atvla::policy::gate::Gate;
 use atvla::Pi0Config;
 use candle_core::{DType, Device};
 
@@ -119,7 +120,8 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "AtVLA, gate never fires",
             PolicyConfig {
                 samples: a.samples,
-                tau: 1e30,
+                // A τ no U_t reaches: attention is captured (the gate can fire) but never used.
+                gate: Gate::Above(f64::MAX),
                 ..PolicyConfig::default()
             },
         ),
@@ -127,8 +129,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "AtVLA, refine every step",
             PolicyConfig {
                 samples: a.samples,
-                force_refine: true,
-                tau: 0.0,
+                gate: Gate::Always,
                 ..PolicyConfig::default()
             },
         ),

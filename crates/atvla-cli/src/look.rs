@@ -9,6 +9,7 @@ use atvla::data::image::{crop_and_resize, overlay_saliency, resize_with_pad, to_
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Observation, PolicyConfig};
+use atvla::policy::gate::Gate;
 use candle_core::{DType, Device};
 
 #[derive(clap::Args)]
@@ -59,7 +60,7 @@ pub fn run(a: LookArgs) -> Result<()> {
         model,
         Some(tok),
         PolicyConfig {
-            force_refine: true,
+            gate: Gate::Always,
             return_saliency: true,
             horizon_executed: a.executed,
             ..PolicyConfig::default()

@@ -10,9 +10,10 @@ use clap::{Parser, Subcommand, ValueEnum};
 use atvla::data::batch::load_inputs;
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::checkpoint::{self, CheckpointLayout};
-use atvla::model::pi0::{load_config, PrefillOptions, SampleOptions};
 use atvla::model::Pi0Model;
+use atvla::model::{load_config, PrefillOptions, SampleOptions};
 use atvla::policy::atvla::PolicyConfig;
+use atvla::policy::gate::Gate;
 use atvla::Pi0Config;
 
 mod bench;
@@ -263,8 +264,11 @@ fn main() -> Result<()> {
                 mode: serve::parse_mode(&mode)?,
                 samples,
                 horizon_executed: executed,
-                tau: tau.unwrap_or(f64::INFINITY),
-                force_refine,
+                gate: if force_refine {
+                    Gate::Always
+                } else {
+                    Gate::from_tau(tau)
+                },
                 translational_dims,
                 seed,
                 ..PolicyConfig::default()
@@ -340,7 +344,7 @@ fn infer(a: InferArgs) -> Result<()> {
     } else if let Some(n) = batch.noise.clone() {
         n
     } else {
-        atvla::model::pi0::gaussian_noise(&[shape.0, shape.1, shape.2], a.seed, &dev)?
+        atvla::model::gaussian_noise(&[shape.0, shape.1, shape.2], a.seed, &dev)?
     };
     let mut runs = Vec::new();
     let mut actions = None;

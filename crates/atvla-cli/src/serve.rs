@@ -9,6 +9,7 @@ use atvla::data::image::ImageU8;
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
+use atvla::policy::gate::Gate;
 use atvla_serve::{Adapter, ModelInput, ModelOutput, NormStats, PolicyError, Server, ServerConfig};
 use candle_core::{DType, Device};
 use serde_json::{json, Map, Value};
@@ -86,7 +87,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
     if a.policy.mode == Mode::ExternalCrop {
         bail!("mode external-crop needs a box per request, which openpi's protocol does not carry");
     }
-    if a.policy.mode == Mode::Atvla && !a.policy.force_refine && a.policy.tau == f64::INFINITY {
+    if a.policy.mode == Mode::Atvla && a.policy.gate == Gate::Never {
         tracing::warn!(
             "no --tau: the gate never fires, yet K = {} chunks are sampled per request (their mean is returned and U is reported); use --mode pi0 for the base policy",
             a.policy.samples
@@ -124,7 +125,8 @@ pub fn run(a: ServeArgs) -> Result<()> {
         "action_horizon": model.cfg.action_horizon,
         "num_registers": model.cfg.vision.num_registers,
         "samples": a.policy.samples,
-        "tau": if a.policy.tau.is_finite() { json!(a.policy.tau) } else { Value::Null },
+        "gate": a.policy.gate,
+        "tau": a.policy.gate.tau(),
     });
     let policy = AtvlaPolicy::new(model, Some(tok), a.policy)?;
     let served = Arc::new(ServedPolicy {

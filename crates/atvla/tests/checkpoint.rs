@@ -5,8 +5,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use atvla::model::checkpoint::{self, CheckpointLayout, Weights};
-use atvla::model::pi0::{PrefixInputs, SampleOptions};
 use atvla::model::Pi0Model;
+use atvla::model::{PrefixInputs, SampleOptions};
 use candle_core::{DType, Device, Tensor};
 
 mod common;
@@ -49,7 +49,7 @@ fn actions(model: &Pi0Model) -> Tensor {
         lang_masks: vec![vec![true; cfg.max_token_len]],
     };
     let state = Tensor::ones((1, cfg.max_state_dim), DType::F32, &Device::Cpu).unwrap();
-    let noise = atvla::model::pi0::gaussian_noise(
+    let noise = atvla::model::gaussian_noise(
         &[1, cfg.action_horizon, cfg.max_action_dim],
         5,
         &Device::Cpu,
@@ -226,7 +226,7 @@ fn lerobot_config_json_alone_opens_a_directory() {
     let dir = scratch("configjson");
     std::fs::remove_file(dir.join("atvla.json")).unwrap();
     std::fs::copy(fixture().join("config.json"), dir.join("config.json")).unwrap();
-    let cfg = atvla::model::pi0::load_config(&dir).unwrap();
+    let cfg = atvla::model::load_config(&dir).unwrap();
     assert_eq!(cfg.llm.width, 2048, "config.json names gemma_2b");
     assert_eq!(cfg.action_horizon, 4, "chunk_size from config.json");
 }

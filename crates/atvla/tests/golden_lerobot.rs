@@ -10,8 +10,8 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use atvla::model::pi0::{PrefillOptions, PrefixInputs, SampleOptions};
 use atvla::model::Pi0Model;
+use atvla::model::{PrefillOptions, PrefixInputs, SampleOptions};
 use candle_core::{DType, Device, IndexOp, Tensor};
 
 fn fixtures() -> Vec<PathBuf> {

@@ -3,8 +3,8 @@
 //! one cache equal K sequential samples; a crop segment prefilled onto the cache equals one
 //! uncached forward over the extended prefix; dropping all-masked views changes nothing valid.
 
-use atvla::model::pi0::{PrefillOptions, Prefix, PrefixInputs, SampleOptions};
 use atvla::model::Pi0Model;
+use atvla::model::{PrefillOptions, Prefix, PrefixInputs, SampleOptions};
 use atvla::Pi0Config;
 use candle_core::{DType, Device, Tensor, Var};
 

@@ -6,9 +6,10 @@ use std::path::Path;
 
 use atvla::data::image::{crop_and_resize, ImageU8};
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
-use atvla::model::pi0::{gaussian_noise, PrefillOptions, PrefixInputs, SampleOptions};
 use atvla::model::Pi0Model;
+use atvla::model::{gaussian_noise, PrefillOptions, PrefixInputs, SampleOptions};
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
+use atvla::policy::gate::Gate;
 use atvla::policy::rollout::{layer_matrix, rollout_rows, TokenLayout};
 use atvla::Pi0Config;
 use candle_core::{DType, Device, Tensor};
@@ -195,7 +196,7 @@ fn policy(cfg: PolicyConfig) -> AtvlaPolicy {
 #[test]
 fn gate_below_tau_returns_the_mean_chunk() {
     let pol = policy(PolicyConfig {
-        tau: 1e9,
+        gate: Gate::Above(1e9),
         samples: 4,
         seed: 9,
         ..Default::default()
@@ -265,7 +266,7 @@ fn sample_k(pol: &AtvlaPolicy, o: &Observation, noise: &Tensor, k: usize) -> Vec
 #[test]
 fn gate_above_tau_returns_the_chunk_of_the_crop_extended_cache() {
     let pol = policy(PolicyConfig {
-        tau: -1.0,
+        gate: Gate::Above(-1.0),
         samples: 4,
         seed: 21,
         return_saliency: true,
@@ -325,7 +326,7 @@ fn gate_above_tau_returns_the_chunk_of_the_crop_extended_cache() {
 #[test]
 fn invalid_rollout_falls_back_to_the_base_prediction() {
     let mut cfg = PolicyConfig {
-        tau: -1.0,
+        gate: Gate::Above(-1.0),
         samples: 4,
         seed: 5,
         ..Default::default()
@@ -373,12 +374,12 @@ fn base_and_confident_modes_do_not_capture_attention() {
     let out = pol.infer(&obs()).unwrap();
     assert!(!out.diagnostics.fired && out.diagnostics.uncertainty.is_none());
     let pol = policy(PolicyConfig {
-        tau: f64::INFINITY,
+        gate: Gate::Never,
         ..Default::default()
     });
     assert!(
         !pol.gate_can_fire(),
-        "τ = ∞: the gate can never fire, so nothing is captured"
+        "Gate::Never: the gate can never fire, so nothing is captured"
     );
 }
 
@@ -386,7 +387,7 @@ fn base_and_confident_modes_do_not_capture_attention() {
 fn gate_thresholds_at_the_edges() {
     // τ = −∞: every step fires, so attention must be captured and refinement runs.
     let pol = policy(PolicyConfig {
-        tau: f64::NEG_INFINITY,
+        gate: Gate::Above(f64::NEG_INFINITY),
         samples: 2,
         ..Default::default()
     });
@@ -404,7 +405,7 @@ fn gate_thresholds_at_the_edges() {
         m,
         Some(tok),
         PolicyConfig {
-            tau: f64::NAN,
+            gate: Gate::Above(f64::NAN),
             ..Default::default()
         }
     )
@@ -415,7 +416,7 @@ fn gate_thresholds_at_the_edges() {
 fn forced_refinement_with_a_single_sample() {
     let pol = policy(PolicyConfig {
         samples: 1,
-        force_refine: true,
+        gate: Gate::Always,
         ..Default::default()
     });
     let out = pol.infer(&obs()).unwrap();

@@ -19,7 +19,7 @@ use crate::config::Pi0Config;
 use crate::data::image::{resize_with_pad, ImageU8};
 use crate::data::tokenizer::PromptTokenizer;
 use crate::error::{Error, Result};
-use crate::model::pi0::PrefixInputs;
+use crate::model::PrefixInputs;
 
 pub struct BatchInputs {
     pub prefix: PrefixInputs,

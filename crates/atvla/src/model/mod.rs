@@ -9,4 +9,8 @@ pub mod time;
 pub mod vision;
 
 pub use checkpoint::{CheckpointLayout, Weights};
-pub use pi0::{Pi0Model, Prefix, PrefixCache, PrefixInputs, SampleTrace};
+// The model's public surface: callers import from `atvla::model`, not from the file a type lives in.
+pub use pi0::{
+    gaussian_noise, load_config, Pi0Model, PrefillOptions, Prefix, PrefixCache, PrefixInputs,
+    SampleOptions, SampleOutput, SampleTrace,
+};

@@ -22,8 +22,9 @@ use serde::Serialize;
 use crate::data::image::{crop_and_resize, resize_with_pad, ImageU8, ResizePad};
 use crate::data::tokenizer::PromptTokenizer;
 use crate::error::{Error, Result};
-use crate::model::pi0::{gaussian_noise, PrefillOptions, PrefixCache, PrefixInputs, SampleOptions};
 use crate::model::Pi0Model;
+use crate::model::{gaussian_noise, PrefillOptions, PrefixCache, PrefixInputs, SampleOptions};
+use crate::policy::gate::Gate;
 use crate::policy::rollout::{
     layer_matrix, rollout_rows, saliency, RolloutConfig, RolloutError, SaliencyMap, TokenLayout,
 };
@@ -51,14 +52,12 @@ pub struct PolicyConfig {
     pub samples: usize,
     /// `h`, actions executed before the next query (per embodiment; LIBERO replans every 5).
     pub horizon_executed: usize,
-    /// `τ`; `U_t > τ` triggers refinement. `f64::INFINITY` disables the gate.
-    pub tau: f64,
+    /// When to refine: never, `U_t > τ` (τ calibrated per embodiment), or always.
+    pub gate: Gate,
     /// `D_tr`, translational action dims (default the first three).
     pub translational_dims: Vec<usize>,
     pub rollout: RolloutConfig,
     pub window: WindowConfig,
-    /// Refine on every step regardless of `U_t` (threshold calibration, eq. threshold-selection).
-    pub force_refine: bool,
     /// Return the saliency maps in the diagnostics.
     pub return_saliency: bool,
     /// Seed of the sampler noise; each call advances it.
@@ -71,11 +70,10 @@ impl Default for PolicyConfig {
             mode: Mode::Atvla,
             samples: 4,
             horizon_executed: 5,
-            tau: f64::INFINITY,
+            gate: Gate::Never,
             translational_dims: DEFAULT_TRANSLATIONAL_DIMS.to_vec(),
             rollout: RolloutConfig::default(),
             window: WindowConfig::default(),
-            force_refine: false,
             return_saliency: false,
             seed: 0,
         }
@@ -174,7 +172,7 @@ impl AtvlaPolicy {
                 "mode `registers` needs a checkpoint with register tokens",
             ));
         }
-        if cfg.mode == Mode::Atvla && cfg.samples < 2 && !cfg.force_refine {
+        if cfg.mode == Mode::Atvla && cfg.samples < 2 && cfg.gate.needs_uncertainty() {
             return Err(Error::config("the uncertainty gate needs K ≥ 2 samples"));
         }
         if cfg.horizon_executed == 0 || cfg.horizon_executed > model.cfg.action_horizon {
@@ -183,9 +181,7 @@ impl AtvlaPolicy {
                 cfg.horizon_executed, model.cfg.action_horizon
             )));
         }
-        if cfg.tau.is_nan() {
-            return Err(Error::config("τ is NaN"));
-        }
+        cfg.gate.validate().map_err(Error::config)?;
         let mut cfg = cfg;
         // Q is numbered on the model's own Euler schedule.
         cfg.rollout.num_steps = model.cfg.num_steps;
@@ -275,7 +271,7 @@ impl AtvlaPolicy {
 
     /// Whether attention must be captured during the base pass.
     pub fn gate_can_fire(&self) -> bool {
-        self.cfg.mode == Mode::Atvla && (self.cfg.force_refine || self.cfg.tau < f64::INFINITY)
+        self.cfg.mode == Mode::Atvla && self.cfg.gate.can_fire()
     }
 
     pub fn infer(&self, obs: &Observation) -> Result<PolicyOutput> {
@@ -346,15 +342,12 @@ impl AtvlaPolicy {
             )
             .map_err(|e| Error::internal(format!("uncertainty: {e}")))?;
             d.uncertainty = Some(u);
-            d.tau = Some(self.cfg.tau);
-            d.fired = self.cfg.force_refine || u > self.cfg.tau;
             mean_chunk(&chunks, shape).map_err(|e| Error::internal(e.to_string()))?
         } else {
             chunks.clone()
         };
-        if self.cfg.mode == Mode::Atvla && self.cfg.force_refine {
-            d.fired = true;
-        }
+        d.tau = self.cfg.gate.tau();
+        d.fired = self.cfg.mode == Mode::Atvla && self.cfg.gate.fires(d.uncertainty);
 
         let selection = match self.cfg.mode {
             Mode::ExternalCrop => {

@@ -2,6 +2,7 @@
 //!
 //! Pure functions over plain slices (no candle), one paper equation per function:
 //!
+//! * [`gate`]: the gate `U_t > τ` as a type (never / above τ / always);
 //! * [`uncertainty`]: sample-disagreement score `U_t` (eq. `eq:uncertainty`) and the mean chunk;
 //! * [`rollout`]: square per-layer attention matrices from a KV-cached pi0, attention rollout
 //!   (eqs. `eq:rollout-layer-app`, `eq:rollout-app`) and the per-view saliency maps;
@@ -13,6 +14,7 @@
 pub mod atvla;
 pub mod calibrate;
 pub mod cost;
+pub mod gate;
 pub mod rollout;
 pub mod uncertainty;
 pub mod window;

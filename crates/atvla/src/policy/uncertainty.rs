@@ -178,12 +178,6 @@ pub fn mean_chunk(chunks: &[f32], shape: ChunkShape) -> Result<Vec<f32>, Uncerta
     Ok(acc.into_iter().map(|s| (s / k) as f32).collect())
 }
 
-/// The gate of §"Uncertainty-Gated Action Prediction": refinement is attempted iff `U_t > τ`
-/// (`U_t ≤ τ` takes the confident path). A NaN `U_t` never triggers refinement.
-pub fn should_refine(u: f64, tau: f64) -> bool {
-    u > tau
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -407,12 +401,5 @@ mod tests {
                 / 4.0;
             assert!((f64::from(m[i]) - e).abs() < 1e-7);
         }
-    }
-
-    #[test]
-    fn gate() {
-        assert!(!should_refine(0.3, 0.3));
-        assert!(should_refine(0.30001, 0.3));
-        assert!(!should_refine(f64::NAN, 0.3));
     }
 }
