@@ -89,12 +89,12 @@ pub fn run(a: LookArgs) -> Result<()> {
         let crop = crop_and_resize(&images[cam], b, size)?.to_u8();
         let p = a.out.join("crop.png");
         to_png(&crop, &p)?;
-        println!("wrote {} (camera {cam}, box {b:?})", p.display());
+        println!("wrote {} (camera {cam}, box {b})", p.display());
     } else {
-        println!(
-            "no crop: {}",
-            d.invalid_reason.as_deref().unwrap_or("refinement skipped")
-        );
+        match &d.invalid_reason {
+            Some(reason) => println!("no crop: {reason}"),
+            None => println!("no crop: refinement skipped"),
+        }
     }
     let j = serde_json::to_string_pretty(d)?;
     std::fs::write(a.out.join("diagnostics.json"), &j)?;

@@ -1,16 +1,18 @@
 //! The AtVLA inference path on a tiny random model: rollout from the cached passes equals the
 //! rollout of one uncached forward; the gate returns the mean chunk below τ and the refined chunk
-//! (= sampling on the crop-extended cache) above it; external boxes; invalid-rollout fallback.
+//! (= sampling on the crop-extended cache) above it; external boxes; invalid-rollout fallback;
+//! the crop is taken from the full-resolution observation.
 
 use std::path::Path;
 
-use atvla::data::image::{crop_and_resize, ImageU8};
+use atvla::data::image::{crop_and_resize, resize_with_pad, ImageF32, ImageU8, PixelBox};
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
 use atvla::model::{gaussian_noise, PrefillOptions, PrefixInputs, SampleOptions};
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
 use atvla::policy::gate::Gate;
 use atvla::policy::rollout::{layer_matrix, rollout_rows, TokenLayout};
+use atvla::policy::InvalidRollout;
 use atvla::Pi0Config;
 use candle_core::{DType, Device, Tensor};
 
@@ -290,6 +292,15 @@ fn gate_above_tau_returns_the_chunk_of_the_crop_extended_cache() {
     let noise = gaussian_noise(&[4, h, a], 21, &Device::Cpu).unwrap();
     let img = o.images[cam].as_ref().unwrap();
     let crop = crop_and_resize(img, b, s).unwrap();
+    // The two frames of the box agree through the resize-with-pad geometry.
+    let round_trip = b
+        .to_input(&resize_with_pad(img, s, s).unwrap().1)
+        .to_array();
+    let box_input = d.box_input.unwrap().to_array();
+    assert!(round_trip
+        .iter()
+        .zip(box_input)
+        .all(|(x, y)| (x - y).abs() < 1e-9));
     let crop = Tensor::from_vec(crop.data, (1, 3, s, s), &Device::Cpu).unwrap();
     let embs = m.embed_crop(&crop, d.box_normalized.unwrap()).unwrap();
     let (inp, state) = base_inputs(&pol, &o);
@@ -333,14 +344,29 @@ fn invalid_rollout_falls_back_to_the_base_prediction() {
     };
     cfg.window.min_side = 500.0; // no crop can be that large in the 224 frame
     let pol = policy(cfg);
-    let out = pol.infer(&obs()).unwrap();
+    let o = obs();
+    let out = pol.infer(&o).unwrap();
     let d = &out.diagnostics;
     assert!(d.fired && !d.refined);
-    assert!(
-        d.invalid_reason.as_deref().unwrap_or("").contains("below"),
-        "{:?}",
-        d.invalid_reason
-    );
+    match &d.invalid_reason {
+        Some(InvalidRollout::TooSmall { side, min_side, .. }) => {
+            assert!(*side < 500.0 && *min_side == 500.0, "{side} vs {min_side}")
+        }
+        other => panic!("expected a too-small crop, got {other:?}"),
+    }
+    assert!(d.view.is_none() && d.box_original.is_none() && d.base_actions.is_none());
+    let wire = serde_json::to_value(d).unwrap();
+    assert_eq!(wire["invalid_reason"]["kind"], "too_small");
+    // The returned chunk is the base mean, recomputed independently: the same noise (seed + call
+    // index 0), K chunks over one uncaptured cache, their mean.
+    let m = &pol.model;
+    let (h, a) = (m.cfg.action_horizon, m.cfg.max_action_dim);
+    let noise = gaussian_noise(&[4, h, a], 5, &Device::Cpu).unwrap();
+    let chunks = sample_k(&pol, &o, &noise, 4);
+    let mean: Vec<f32> = (0..h * a)
+        .map(|i| (0..4).map(|k| chunks[k * h * a + i]).sum::<f32>() / 4.0)
+        .collect();
+    assert!(max_abs(&out.actions, &mean) < 1e-6);
 }
 
 #[test]
@@ -354,14 +380,28 @@ fn external_crop_mode_uses_the_given_box() {
         "no attention capture without the gate"
     );
     let mut o = obs();
-    o.external_box = Some([10.0, 20.0, 150.0, 160.0]);
+    o.external_box = Some(PixelBox::new(10.0, 20.0, 150.0, 160.0));
     o.crop_camera = 1;
     let out = pol.infer(&o).unwrap();
     let d = &out.diagnostics;
     assert!(d.refined && d.view == Some(1) && d.uncertainty.is_none());
-    assert_eq!(d.box_original, Some([10.0, 20.0, 150.0, 160.0]));
-    o.external_box = Some([10.0, 20.0, 400.0, 160.0]);
-    assert!(pol.infer(&o).is_err(), "box outside the 320-wide image");
+    assert_eq!(
+        d.box_original,
+        Some(PixelBox::new(10.0, 20.0, 150.0, 160.0))
+    );
+    let wire = serde_json::to_value(d).unwrap();
+    assert_eq!(
+        wire["box_original"],
+        serde_json::json!([10.0, 20.0, 150.0, 160.0])
+    );
+    o.external_box = Some(PixelBox::new(10.0, 20.0, 400.0, 160.0));
+    let e = pol.infer(&o).err().unwrap();
+    assert!(
+        matches!(&e, atvla::Error::Input(m) if m.contains("320x240")),
+        "box outside the 320-wide image: {e}"
+    );
+    o.external_box = None;
+    assert!(matches!(pol.infer(&o), Err(atvla::Error::Input(_))));
 }
 
 #[test]
@@ -428,14 +468,115 @@ fn forced_refinement_with_a_single_sample() {
 #[test]
 fn bad_observations_are_input_errors() {
     let pol = policy(PolicyConfig::default());
+    let input_error = |o: &Observation| match pol.infer(o) {
+        Err(atvla::Error::Input(m)) => m,
+        Err(e) => panic!("expected an input error, got {e}"),
+        Ok(_) => panic!("a bad observation was accepted"),
+    };
     let mut o = obs();
     o.images = vec![None, None];
-    assert!(matches!(pol.infer(&o), Err(atvla::Error::Input(_))));
+    let m = input_error(&o);
+    assert!(m.contains("every camera is missing"), "{m}");
+    o.images = Vec::new();
+    let m = input_error(&o);
+    assert!(m.contains("no camera slots"), "{m}");
     let mut o = obs();
     o.state[2] = f32::NAN;
     let e = pol.infer(&o).err().unwrap().to_string();
     assert!(e.contains("state[2]") && e.contains("NaN"), "{e}");
     let mut o = obs();
     o.images[0] = Some(image(1, 5000, 3)); // degenerate aspect ratio for resize-with-pad
-    assert!(matches!(pol.infer(&o), Err(atvla::Error::Input(_))));
+    let m = input_error(&o);
+    assert!(m.contains("camera 0") && m.contains("1x5000"), "{m}");
+    // A zero-sized image built without the checking constructor.
+    let mut o = obs();
+    o.images[1] = Some(ImageU8 {
+        h: 0,
+        w: 5,
+        data: Vec::new(),
+    });
+    let m = input_error(&o);
+    assert!(m.contains("camera 1") && m.contains("empty"), "{m}");
+}
+
+/// Mean and variance of channel 0 of `img` over the rows/columns `r0..r1`, `c0..c1`.
+fn region_variance(img: &ImageF32, (r0, r1): (usize, usize), (c0, c1): (usize, usize)) -> f64 {
+    let vals: Vec<f64> = (r0..r1)
+        .flat_map(|r| (c0..c1).map(move |c| (r, c)))
+        .map(|(r, c)| f64::from(img.at(0, r, c)))
+        .collect();
+    let mean = vals.iter().sum::<f64>() / vals.len() as f64;
+    vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / vals.len() as f64
+}
+
+#[test]
+fn the_crop_reads_detail_that_only_the_full_resolution_image_has() {
+    // A 672×672 grey observation with a 1-px checkerboard in [240, 432)². Resize-with-pad to 224
+    // is a 3× bilinear downscale without antialias: output pixel d reads source 3(d + 0.5) − 0.5
+    // = 3d + 1 exactly, so grey is planted on every pixel (3i + 1, 3j + 1) and the base view of
+    // the pattern is flat grey. A crop of the region from the original keeps the checkerboard.
+    let (n, lo, hi) = (672usize, 240usize, 432usize);
+    let mut data = Vec::with_capacity(n * n * 3);
+    for r in 0..n {
+        for c in 0..n {
+            let inside = (lo..hi).contains(&r) && (lo..hi).contains(&c);
+            let sampled = r % 3 == 1 && c % 3 == 1;
+            let v = match (inside && !sampled, (r + c) % 2) {
+                (true, 0) => 0u8,
+                (true, _) => 255,
+                (false, _) => 128,
+            };
+            data.extend([v, v, v]);
+        }
+    }
+    let big = ImageU8::new(n, n, data).unwrap();
+    let pol = policy(PolicyConfig {
+        mode: Mode::ExternalCrop,
+        return_crop: true,
+        seed: 4,
+        ..Default::default()
+    });
+    let s = pol.model.cfg.vision.image_size;
+    let mut o = obs();
+    o.images[0] = Some(big.clone());
+    o.crop_camera = 0;
+    let b = PixelBox::new(lo as f64, lo as f64, hi as f64, hi as f64);
+    o.external_box = Some(b);
+    let out = pol.infer(&o).unwrap();
+    let d = &out.diagnostics;
+    assert!(d.refined && d.view == Some(0));
+    assert_eq!(d.box_input, Some(PixelBox::new(80.0, 80.0, 144.0, 144.0)));
+
+    // The base view of the region is flat; the crop that entered the vision tower is not.
+    let (base, _) = resize_with_pad(&big, s, s).unwrap();
+    let base_var = region_variance(&base, (80, 144), (80, 144));
+    let crop = d.crop.as_ref().expect("return_crop keeps the crop");
+    assert_eq!((crop.h, crop.w), (s, s));
+    let crop_var = region_variance(crop, (0, s), (0, s));
+    assert!(base_var < 1e-12, "base view variance {base_var}");
+    assert!(crop_var > 0.1, "crop variance {crop_var}");
+    assert_eq!(crop, &crop_and_resize(&big, b, s).unwrap());
+
+    // And it is exactly what the vision tower saw: the refined chunk recomputed from it.
+    let m = &pol.model;
+    let (h, a) = (m.cfg.action_horizon, m.cfg.max_action_dim);
+    let noise = gaussian_noise(&[1, h, a], 4, &Device::Cpu).unwrap();
+    let pixels = Tensor::from_vec(crop.data.clone(), (1, 3, s, s), &Device::Cpu).unwrap();
+    let embs = m.embed_crop(&pixels, d.box_normalized.unwrap()).unwrap();
+    let (inp, state) = base_inputs(&pol, &o);
+    let cache = m
+        .prefill(&m.embed_prefix(&inp).unwrap(), Default::default())
+        .unwrap();
+    let ext = m
+        .extend_cache(&cache, &embs, &[vec![true; embs.dim(1).unwrap()]], 0)
+        .unwrap();
+    let want = m
+        .sample(&ext, &state, &noise, 1, &SampleOptions::default())
+        .unwrap()
+        .actions
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert!(max_abs(&out.actions, &want) < 1e-6);
 }

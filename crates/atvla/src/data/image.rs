@@ -6,9 +6,9 @@
 //!
 //! # Coordinates
 //!
-//! Boxes are `[x1, y1, x2, y2]` in continuous pixel-edge coordinates: pixel `(r, c)` covers
-//! `[c, c+1) × [r, r+1)`, so a box over the whole `W × H` image is `[0, 0, W, H]` and its side is
-//! `x2 − x1`. Pixel centres sit at `c + 0.5`.
+//! Boxes ([`PixelBox`]) are `[x1, y1, x2, y2]` in continuous pixel-edge coordinates: pixel
+//! `(r, c)` covers `[c, c+1) × [r, r+1)`, so a box over the whole `W × H` image is `[0, 0, W, H]`
+//! and its side is `x2 − x1`. Pixel centres sit at `c + 0.5`.
 //!
 //! # `resize_with_pad` pipeline (LeRobot pi0, `_preprocess_images` + `resize_with_pad_torch`)
 //!
@@ -60,8 +60,8 @@ pub enum ImageOpsError {
         out_w: usize,
     },
     /// A crop box that is non-finite, empty, or does not overlap the image.
-    #[error("bad crop box {0:?}")]
-    BadBox([f64; 4]),
+    #[error("bad crop box {0}")]
+    BadBox(PixelBox),
     /// Saliency map length is not `grid²`.
     #[error("saliency map has {got} values, grid {grid} needs {}", grid * grid)]
     BadSaliency { grid: usize, got: usize },
@@ -163,7 +163,7 @@ impl ImageF32 {
     }
 }
 
-/// Geometry of `resize_with_pad` (pi0.md §11): the single source of truth for the forward map
+/// Geometry of `resize_with_pad` (LeRobot/openpi `resize_with_pad_torch`): the single source of truth for the forward map
 /// (original → model input) and its inverse (model input → original), shared with the crop-window
 /// search.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -258,28 +258,128 @@ impl ResizePad {
         )
     }
 
-    /// The non-padding region of the model input, `[x1, y1, x2, y2]`.
-    pub fn content_box(&self) -> [f64; 4] {
-        [
+    /// The non-padding region of the model input.
+    pub fn content_box(&self) -> PixelBox {
+        PixelBox::new(
             self.pad_left as f64,
             self.pad_top as f64,
             (self.pad_left + self.new_w) as f64,
             (self.pad_top + self.new_h) as f64,
+        )
+    }
+}
+
+/// An axis-aligned box `[x1, y1, x2, y2]` in pixel-edge coordinates (see the module docs). The
+/// frame (original observation or 224 model input) is a property of where a box comes from; the
+/// conversions between frames are named ([`Self::to_input`], [`Self::to_original`],
+/// [`Self::normalized`]). Serialised as the array `[x1, y1, x2, y2]`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(from = "[f64; 4]", into = "[f64; 4]")]
+pub struct PixelBox {
+    pub x1: f64,
+    pub y1: f64,
+    pub x2: f64,
+    pub y2: f64,
+}
+
+impl PixelBox {
+    pub const fn new(x1: f64, y1: f64, x2: f64, y2: f64) -> Self {
+        Self { x1, y1, x2, y2 }
+    }
+
+    /// The whole `w × h` image, `[0, 0, w, h]`.
+    pub fn image(w: usize, h: usize) -> Self {
+        Self::new(0.0, 0.0, w as f64, h as f64)
+    }
+
+    pub fn width(&self) -> f64 {
+        self.x2 - self.x1
+    }
+
+    pub fn height(&self) -> f64 {
+        self.y2 - self.y1
+    }
+
+    /// `min(width, height)`, the side the minimum-size rule reads.
+    pub fn min_side(&self) -> f64 {
+        self.width().min(self.height())
+    }
+
+    pub fn is_finite(&self) -> bool {
+        self.to_array().iter().all(|v| v.is_finite())
+    }
+
+    /// Positive width and height (false for NaN coordinates).
+    pub fn is_proper(&self) -> bool {
+        self.x2 > self.x1 && self.y2 > self.y1
+    }
+
+    /// Whether `other` lies inside `self` (edges included).
+    pub fn contains(&self, other: &PixelBox) -> bool {
+        other.x1 >= self.x1 && other.y1 >= self.y1 && other.x2 <= self.x2 && other.y2 <= self.y2
+    }
+
+    /// Intersection with `other`; not [`Self::is_proper`] when they do not overlap.
+    pub fn intersect(&self, other: &PixelBox) -> Self {
+        Self::new(
+            self.x1.max(other.x1),
+            self.y1.max(other.y1),
+            self.x2.min(other.x2),
+            self.y2.min(other.y2),
+        )
+    }
+
+    /// The box grown by `m` pixels on every side.
+    pub fn grow(&self, m: f64) -> Self {
+        Self::new(self.x1 - m, self.y1 - m, self.x2 + m, self.y2 + m)
+    }
+
+    /// Original-image box → model-input frame of `g` (no clipping).
+    pub fn to_input(&self, g: &ResizePad) -> Self {
+        let (x1, y1) = g.to_input(self.x1, self.y1);
+        let (x2, y2) = g.to_input(self.x2, self.y2);
+        Self::new(x1, y1, x2, y2)
+    }
+
+    /// Model-input box of `g` → original image (no clipping), the inverse of `resize_with_pad`.
+    pub fn to_original(&self, g: &ResizePad) -> Self {
+        let (x1, y1) = g.to_original(self.x1, self.y1);
+        let (x2, y2) = g.to_original(self.x2, self.y2);
+        Self::new(x1, y1, x2, y2)
+    }
+
+    /// `(x1/W, y1/H, x2/W, y2/H)` of a box in a `w × h` image: the crop-position MLP's input `b`
+    /// (eq. `eq:aug-prefix`).
+    pub fn normalized(&self, w: usize, h: usize) -> [f32; 4] {
+        let (w, h) = (w as f64, h as f64);
+        [
+            (self.x1 / w) as f32,
+            (self.y1 / h) as f32,
+            (self.x2 / w) as f32,
+            (self.y2 / h) as f32,
         ]
     }
 
-    /// Maps a model-input box to the original image (no clipping).
-    pub fn box_to_original(&self, b: [f64; 4]) -> [f64; 4] {
-        let (x1, y1) = self.to_original(b[0], b[1]);
-        let (x2, y2) = self.to_original(b[2], b[3]);
-        [x1, y1, x2, y2]
+    pub fn to_array(&self) -> [f64; 4] {
+        [self.x1, self.y1, self.x2, self.y2]
     }
+}
 
-    /// Maps an original-image box to the model input frame (no clipping).
-    pub fn box_to_input(&self, b: [f64; 4]) -> [f64; 4] {
-        let (x1, y1) = self.to_input(b[0], b[1]);
-        let (x2, y2) = self.to_input(b[2], b[3]);
-        [x1, y1, x2, y2]
+impl From<[f64; 4]> for PixelBox {
+    fn from([x1, y1, x2, y2]: [f64; 4]) -> Self {
+        Self::new(x1, y1, x2, y2)
+    }
+}
+
+impl From<PixelBox> for [f64; 4] {
+    fn from(b: PixelBox) -> Self {
+        b.to_array()
+    }
+}
+
+impl std::fmt::Display for PixelBox {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "[{}, {}, {}, {}]", self.x1, self.y1, self.x2, self.y2)
     }
 }
 
@@ -360,14 +460,13 @@ pub fn resize_with_pad(
 /// box this equals `F.interpolate(img[y1:y2, x1:x2], bilinear, align_corners=False)` except at the
 /// crop border, where we read the true neighbours outside the crop instead of replicating the
 /// border. No antialias, as the base path. The box must be finite, non-empty and overlap the image.
-pub fn crop_and_resize(img: &ImageU8, b: [f64; 4], out: usize) -> Result<ImageF32, ImageOpsError> {
+pub fn crop_and_resize(img: &ImageU8, b: PixelBox, out: usize) -> Result<ImageF32, ImageOpsError> {
     img.check()?;
     if out == 0 {
         return Err(ImageOpsError::Empty { h: out, w: out });
     }
-    let [x1, y1, x2, y2] = b;
-    let overlaps = x1 < img.w as f64 && y1 < img.h as f64 && x2 > 0.0 && y2 > 0.0;
-    if !b.iter().all(|v| v.is_finite()) || x2 <= x1 || y2 <= y1 || !overlaps {
+    let overlaps = b.intersect(&PixelBox::image(img.w, img.h)).is_proper();
+    if !b.is_finite() || !b.is_proper() || !overlaps {
         return Err(ImageOpsError::BadBox(b));
     }
     let taps = |lo: f64, hi: f64, len: usize| -> Vec<(usize, usize, f64, f64)> {
@@ -382,8 +481,8 @@ pub fn crop_and_resize(img: &ImageU8, b: [f64; 4], out: usize) -> Result<ImageF3
             })
             .collect()
     };
-    let ty = taps(y1, y2, img.h);
-    let tx = taps(x1, x2, img.w);
+    let ty = taps(b.y1, b.y2, img.h);
+    let tx = taps(b.x1, b.x2, img.w);
     let mut data = vec![0.0f32; CHANNELS * out * out];
     for ch in 0..CHANNELS {
         let px = |r: usize, c: usize| f64::from(img.data[(r * img.w + c) * CHANNELS + ch]) / 255.0;
@@ -442,7 +541,7 @@ pub fn overlay_saliency(
     saliency: &[f32],
     grid: usize,
     geom: &ResizePad,
-    box_original: Option<[f64; 4]>,
+    box_original: Option<PixelBox>,
     alpha: f64,
 ) -> Result<ImageU8, ImageOpsError> {
     img.check()?;
@@ -497,21 +596,19 @@ pub fn overlay_saliency(
             out.set_pixel(r, c, q);
         }
     }
-    if let Some([bx1, by1, bx2, by2]) = box_original {
-        if [bx1, by1, bx2, by2].iter().all(|v| v.is_finite()) {
-            let clampi = |v: f64, hi: usize| v.floor().clamp(0.0, (hi - 1) as f64) as usize;
-            let (c1, c2) = (clampi(bx1, img.w), clampi(bx2 - 1.0, img.w));
-            let (r1, r2) = (clampi(by1, img.h), clampi(by2 - 1.0, img.h));
-            let white = [255u8; 3];
-            for t in 0..2usize {
-                for c in c1..=c2.max(c1) {
-                    out.set_pixel((r1 + t).min(img.h - 1), c, white);
-                    out.set_pixel(r2.saturating_sub(t), c, white);
-                }
-                for r in r1..=r2.max(r1) {
-                    out.set_pixel(r, (c1 + t).min(img.w - 1), white);
-                    out.set_pixel(r, c2.saturating_sub(t), white);
-                }
+    if let Some(b) = box_original.filter(PixelBox::is_finite) {
+        let clampi = |v: f64, hi: usize| v.floor().clamp(0.0, (hi - 1) as f64) as usize;
+        let (c1, c2) = (clampi(b.x1, img.w), clampi(b.x2 - 1.0, img.w));
+        let (r1, r2) = (clampi(b.y1, img.h), clampi(b.y2 - 1.0, img.h));
+        let white = [255u8; 3];
+        for t in 0..2usize {
+            for c in c1..=c2.max(c1) {
+                out.set_pixel((r1 + t).min(img.h - 1), c, white);
+                out.set_pixel(r2.saturating_sub(t), c, white);
+            }
+            for r in r1..=r2.max(r1) {
+                out.set_pixel(r, (c1 + t).min(img.w - 1), white);
+                out.set_pixel(r, c2.saturating_sub(t), white);
             }
         }
     }
@@ -561,17 +658,53 @@ mod tests {
         for (h, w) in [(256usize, 256usize), (480, 640), (640, 480), (224, 224)] {
             let g = ResizePad::new(h, w, 224, 224).unwrap();
             // Content box maps to the whole original image.
-            let full = g.box_to_original(g.content_box());
-            for (a, b) in full.iter().zip([0.0, 0.0, w as f64, h as f64]) {
-                assert!((a - b).abs() < 1e-9, "{h}x{w}: {full:?}");
+            let full = g.content_box().to_original(&g);
+            for (a, b) in full.to_array().iter().zip([0.0, 0.0, w as f64, h as f64]) {
+                assert!((a - b).abs() < 1e-9, "{h}x{w}: {full}");
             }
             for b in [[10.0, 20.0, 100.5, 130.25], [0.0, 0.0, 1.0, 1.0]] {
-                let rt = g.box_to_input(g.box_to_original(b));
-                for (x, y) in rt.iter().zip(b) {
+                let rt = PixelBox::from(b).to_original(&g).to_input(&g);
+                for (x, y) in rt.to_array().iter().zip(b) {
                     assert!((x - y).abs() < 1e-9);
                 }
             }
         }
+    }
+
+    #[test]
+    fn pixel_box_is_an_array_on_the_wire_and_names_its_conversions() {
+        let b = PixelBox::new(10.0, 20.0, 110.5, 70.0);
+        let j = serde_json::to_string(&b).unwrap();
+        assert_eq!(j, "[10.0,20.0,110.5,70.0]");
+        assert_eq!(serde_json::from_str::<PixelBox>(&j).unwrap(), b);
+        assert_eq!((b.width(), b.height(), b.min_side()), (100.5, 50.0, 50.0));
+        assert_eq!(b.to_string(), "[10, 20, 110.5, 70]");
+        // 480x640 (HxW) → 224: scale 640/224 on both axes, 28 rows of padding on top.
+        let g = ResizePad::new(480, 640, 224, 224).unwrap();
+        let s = 640.0 / 224.0;
+        let i = b.to_input(&g);
+        let e = [10.0 / s, 20.0 / s + 28.0, 110.5 / s, 70.0 / s + 28.0];
+        assert!(i
+            .to_array()
+            .iter()
+            .zip(e)
+            .all(|(x, y)| (x - y).abs() < 1e-12));
+        assert_eq!(
+            b.normalized(640, 480),
+            [10.0 / 640.0, 20.0 / 480.0, 110.5 / 640.0, 70.0 / 480.0]
+        );
+        let whole = PixelBox::image(640, 480);
+        assert!(whole.contains(&b) && !b.contains(&whole));
+        assert_eq!(
+            b.intersect(&PixelBox::new(0.0, 0.0, 50.0, 30.0)),
+            PixelBox::new(10.0, 20.0, 50.0, 30.0)
+        );
+        assert!(!b
+            .intersect(&PixelBox::new(200.0, 0.0, 300.0, 10.0))
+            .is_proper());
+        assert!(!PixelBox::new(f64::NAN, 0.0, 1.0, 1.0).is_proper());
+        assert!(!PixelBox::new(f64::INFINITY, 0.0, 1.0, 1.0).is_finite());
+        assert_eq!(b.grow(1.5), PixelBox::new(8.5, 18.5, 112.0, 71.5));
     }
 
     #[test]
@@ -669,7 +802,7 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
         let img = random_image(&mut rng, 300, 400);
         // Box of exactly 224x224 at an integer offset: the crop is a plain copy.
-        let out = crop_and_resize(&img, [50.0, 30.0, 274.0, 254.0], 224).unwrap();
+        let out = crop_and_resize(&img, PixelBox::new(50.0, 30.0, 274.0, 254.0), 224).unwrap();
         for (r, c) in [(0usize, 0usize), (100, 17), (223, 223)] {
             for ch in 0..3 {
                 let v = img.data[((r + 30) * 400 + c + 50) * 3 + ch];
@@ -679,16 +812,16 @@ mod tests {
         }
         // Whole-image box of a 448x448 image == resize_with_pad (2x2 block means).
         let img2 = random_image(&mut rng, 448, 448);
-        let a = crop_and_resize(&img2, [0.0, 0.0, 448.0, 448.0], 224).unwrap();
+        let a = crop_and_resize(&img2, PixelBox::image(448, 448), 224).unwrap();
         let (b, _) = resize_with_pad(&img2, 224, 224).unwrap();
         for (x, y) in a.data.iter().zip(&b.data) {
             assert!((x - y).abs() < 1e-5);
         }
         // Errors.
-        assert!(crop_and_resize(&img, [10.0, 10.0, 10.0, 20.0], 224).is_err());
-        assert!(crop_and_resize(&img, [f64::NAN, 10.0, 20.0, 20.0], 224).is_err());
-        assert!(crop_and_resize(&img, [400.0, 0.0, 500.0, 20.0], 224).is_err());
-        assert!(crop_and_resize(&img, [0.0, 0.0, 10.0, 10.0], 0).is_err());
+        assert!(crop_and_resize(&img, [10.0, 10.0, 10.0, 20.0].into(), 224).is_err());
+        assert!(crop_and_resize(&img, [f64::NAN, 10.0, 20.0, 20.0].into(), 224).is_err());
+        assert!(crop_and_resize(&img, [400.0, 0.0, 500.0, 20.0].into(), 224).is_err());
+        assert!(crop_and_resize(&img, [0.0, 0.0, 10.0, 10.0].into(), 0).is_err());
     }
 
     #[test]
@@ -701,7 +834,7 @@ mod tests {
                 img.set_pixel(r, c, [255, 255, 255]);
             }
         }
-        let out = crop_and_resize(&img, [101.0, 101.0, 149.0, 149.0], 224).unwrap();
+        let out = crop_and_resize(&img, [101.0, 101.0, 149.0, 149.0].into(), 224).unwrap();
         assert!(out.data.iter().all(|&v| (v - 1.0).abs() < 1e-6));
     }
 
@@ -712,7 +845,15 @@ mod tests {
         let g = ResizePad::new(48, 64, 224, 224).unwrap();
         let mut sal = vec![0.0f32; 16];
         sal[5] = 1.0;
-        let ov = overlay_saliency(&img, &sal, 4, &g, Some([8.0, 8.0, 40.0, 30.0]), 0.5).unwrap();
+        let ov = overlay_saliency(
+            &img,
+            &sal,
+            4,
+            &g,
+            Some(PixelBox::new(8.0, 8.0, 40.0, 30.0)),
+            0.5,
+        )
+        .unwrap();
         assert_eq!((ov.h, ov.w), (48, 64));
         assert_eq!(ov.pixel(8, 20), [255, 255, 255]); // top edge of the outline
         let bytes = encode_png(&ov).unwrap();

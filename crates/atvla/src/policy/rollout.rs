@@ -42,6 +42,8 @@ use std::ops::Range;
 
 use thiserror::Error;
 
+use crate::policy::invalid::{AttentionPass, InvalidRollout};
+
 /// Which denoising steps contribute attention to the rollout (eq. `eq:rollout-layer-app`'s `Q`).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RolloutConfig {
@@ -124,9 +126,13 @@ impl TokenLayout {
     }
 }
 
-/// Why a rollout could not be computed (all are caller errors or broken model outputs).
+/// Why a rollout could not be computed: an invalid rollout by the paper's rules (the policy falls
+/// back to the base path) or a caller error.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum RolloutError {
+    /// An attention probability that enters the matrix is NaN/inf or negative.
+    #[error("invalid rollout: {0}")]
+    Invalid(#[from] InvalidRollout),
     /// The step set `Q` is empty, out of range or has duplicates.
     #[error("bad rollout step selection: {0}")]
     BadSteps(String),
@@ -146,15 +152,6 @@ pub enum RolloutError {
         prefix_heads: usize,
         suffix_heads: usize,
         tokens: usize,
-    },
-    /// An attention probability that enters the matrix is NaN/inf or negative.
-    #[error("attention probability {value} at {what} (head {head}, row {row}, col {col}) is not a finite non-negative number")]
-    BadProbability {
-        what: &'static str,
-        head: usize,
-        row: usize,
-        col: usize,
-        value: f32,
     },
     /// No layer matrices were given.
     #[error("no layers")]
@@ -242,25 +239,36 @@ fn accumulate(out: &mut [f64], row: &[f32], cols: &[usize], dense: bool) -> bool
     ok
 }
 
-/// Locates the first bad probability of a row for the error message.
+/// Locates the first bad probability of a row and names the rule it breaks.
 fn bad_probability(
     row: &[f32],
     cols: &[usize],
-    what: &'static str,
+    pass: AttentionPass,
     head: usize,
     q: usize,
-) -> RolloutError {
+) -> InvalidRollout {
     let col = cols
         .iter()
         .copied()
         .find(|&k| !(row[k].is_finite() && row[k] >= 0.0))
         .unwrap_or(0);
-    RolloutError::BadProbability {
-        what,
-        head,
-        row: q,
-        col,
-        value: row.get(col).copied().unwrap_or(f32::NAN),
+    let value = row.get(col).copied().unwrap_or(f32::NAN);
+    if value.is_finite() {
+        InvalidRollout::NegativeAttention {
+            pass,
+            head,
+            row: q,
+            col,
+            value,
+        }
+    } else {
+        InvalidRollout::NonFiniteAttention {
+            pass,
+            head,
+            row: q,
+            col,
+            value,
+        }
     }
 }
 
@@ -332,7 +340,9 @@ pub fn layer_matrix(
             for h in 0..ph {
                 let row = &prefix_probs[(h * p + q) * p..(h * p + q + 1) * p];
                 if !accumulate(&mut out[..kept_prefix], row, prefix_cols, dense_prefix) {
-                    return Err(bad_probability(row, prefix_cols, "prefix", h, q));
+                    return Err(
+                        bad_probability(row, prefix_cols, AttentionPass::Prefix, h, q).into(),
+                    );
                 }
             }
             let inv = 1.0 / ph as f64;
@@ -343,7 +353,7 @@ pub fn layer_matrix(
                 for h in 0..sh {
                     let row = &st[(h * sx + s) * n_full..(h * sx + s + 1) * n_full];
                     if !accumulate(out, row, &kept, dense_all) {
-                        return Err(bad_probability(row, &kept, "suffix", h, q));
+                        return Err(bad_probability(row, &kept, AttentionPass::Suffix, h, q).into());
                     }
                 }
             }
@@ -521,22 +531,21 @@ pub fn action_rows(prefix_len: usize, state_tokens: usize, h: usize) -> Range<us
     start..start + h
 }
 
-/// Patch-token column ranges of each view for a prefix that starts with `views` consecutive
-/// per-view blocks `[registers, patches]` (eq. `eq:base-prefix`: `[Π(R_t); Π(P_t)]` per view,
-/// views concatenated, then text). `registers = 0` gives plain pi0's layout.
-pub fn view_patch_columns(views: usize, registers: usize, patches: usize) -> Vec<Range<usize>> {
-    (0..views)
-        .map(|v| {
-            let start = v * (registers + patches) + registers;
-            start..start + patches
-        })
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    /// Patch-token column ranges of `views` consecutive `[registers, patches]` blocks at the start
+    /// of the prefix (eq. `eq:base-prefix`).
+    fn view_patch_columns(views: usize, registers: usize, patches: usize) -> Vec<Range<usize>> {
+        (0..views)
+            .map(|v| {
+                let start = v * (registers + patches) + registers;
+                start..start + patches
+            })
+            .collect()
+    }
 
     /// A random pi0-like attention problem: prefix-LM masks, some invalid tokens whose rows are
     /// uniform garbage and whose columns are never attended.
@@ -1020,15 +1029,26 @@ mod tests {
         let nan = [0.3f32, f32::NAN, 0.4];
         assert!(matches!(
             layer_matrix(&layout, &pre, &[&nan], &v),
-            Err(RolloutError::BadProbability { row: 2, col: 1, .. })
+            Err(RolloutError::Invalid(InvalidRollout::NonFiniteAttention {
+                pass: AttentionPass::Suffix,
+                row: 2,
+                col: 1,
+                ..
+            }))
         ));
         // A NaN in a dropped column is never read.
         assert!(layer_matrix(&layout, &pre, &[&nan], &[true, false, true]).is_ok());
         let neg = [-0.5f32, 0.5, 0.5, 0.5];
-        assert!(matches!(
+        assert_eq!(
             layer_matrix(&layout, &neg, &[&suf], &v),
-            Err(RolloutError::BadProbability { .. })
-        ));
+            Err(RolloutError::Invalid(InvalidRollout::NegativeAttention {
+                pass: AttentionPass::Prefix,
+                head: 0,
+                row: 0,
+                col: 0,
+                value: -0.5,
+            }))
+        );
         let l0 = layer_matrix(&layout, &pre, &[&suf], &v).unwrap();
         let l1 = layer_matrix(&layout, &pre, &[&suf], &[true, false, true]).unwrap();
         assert_eq!(rollout_rows(&[], &[0]), Err(RolloutError::NoLayers));

@@ -24,7 +24,7 @@
 //!    to the original: `min(width, height) < 56` → [`InvalidRollout::TooSmall`]. The input frame
 //!    makes the rule independent of the camera resolution and commensurate with the window sizes;
 //! 8. mapping to the original observation through the inverse of `resize_with_pad`
-//!    ([`ResizePad::box_to_original`]), clipped to the original image, and the normalised box
+//!    ([`PixelBox::to_original`]), clipped to the original image, and the normalised box
 //!    `(x1/W, y1/H_I, x2/W, y2/H_I)` for the crop-position MLP (eq. `eq:aug-prefix`).
 //!
 //! # Ring rounding
@@ -34,11 +34,12 @@
 //! `m = floor(0.125·side + 0.5)` whole pixels (round half up: 11, 14, 18), keeping the ring
 //! symmetric and pixel-aligned; the context sides are 106, 140 and 176 px (1.26×, 1.25×, 1.26×).
 //!
-//! Boxes are `[x1, y1, x2, y2]` in pixel-edge coordinates (see [`crate::data::image`]).
+//! Boxes are [`PixelBox`]es in pixel-edge coordinates (see [`crate::data::image`]).
 
 use thiserror::Error;
 
-use crate::data::image::ResizePad;
+use crate::data::image::{PixelBox, ResizePad};
+use crate::policy::invalid::InvalidRollout;
 use crate::policy::rollout::SaliencyMap;
 
 /// Window-search configuration (Appendix Table `tab:app-config`).
@@ -107,32 +108,6 @@ impl WindowConfig {
     }
 }
 
-/// A rollout for which crop refinement is skipped (Appendix "Invalid Rollout Handling"); the policy
-/// then executes the base-path action.
-#[derive(Debug, Clone, PartialEq, Error)]
-pub enum InvalidRollout {
-    /// The saliency map contains a NaN or infinity.
-    #[error("saliency of view {view} is non-finite at index {index}")]
-    NonFiniteSaliency { view: usize, index: usize },
-    /// Every view's total attention mass is below `ε`.
-    #[error("total saliency mass {max_mass} of every view is below {eps}")]
-    LowMass { max_mass: f64, eps: f64 },
-    /// Window search produced no finite candidate score (e.g. every ring is empty).
-    #[error("window search produced no finite candidate score")]
-    NoFiniteCandidate,
-    /// After padding and clipping, the box is empty or lies outside the image content
-    /// (e.g. entirely in the resize padding).
-    #[error("view {view}: box {box_input:?} is degenerate or outside the image after clipping")]
-    DegenerateBox { view: usize, box_input: [f64; 4] },
-    /// The final crop is smaller than the minimum side (input-frame pixels).
-    #[error("view {view}: final crop side {side} px is below {min_side} px (input frame)")]
-    TooSmall {
-        view: usize,
-        side: f64,
-        min_side: f64,
-    },
-}
-
 /// Errors of [`select_crop`]: an invalid rollout (fall back to the base path) or a caller error.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum CropError {
@@ -165,27 +140,19 @@ pub enum CropError {
     },
 }
 
-impl CropError {
-    /// True when the error is an invalid rollout (the expected fallback case), false for caller
-    /// errors.
-    pub fn is_invalid_rollout(&self) -> bool {
-        matches!(self, CropError::Invalid(_))
-    }
-}
-
 /// The selected crop.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CropSelection {
     /// Index of the selected view.
     pub view: usize,
-    /// The selected window `b*` in the input frame (integer pixel edges), `[x1, y1, x2, y2]`.
-    pub window: [usize; 4],
+    /// The selected window `b*` in the input frame (integer pixel edges).
+    pub window: PixelBox,
     /// Its score (eq. `eq:crop-window-app`).
     pub score: f64,
     /// The padded box, clipped to the input image and its content region (input frame).
-    pub box_input: [f64; 4],
+    pub box_input: PixelBox,
     /// The same box in the original observation's pixels, clipped to the original image.
-    pub box_original: [f64; 4],
+    pub box_original: PixelBox,
     /// `(x1/W, y1/H_I, x2/W, y2/H_I)` of `box_original` (crop-position MLP input, eq. `eq:aug-prefix`).
     pub box_normalized: [f32; 4],
 }
@@ -385,19 +352,21 @@ pub fn select_crop(
     let (view, c) = best.ok_or(InvalidRollout::NoFiniteCandidate)?;
     let geom = &geoms[view];
 
-    let pad = cfg.pad_frac * c.side as f64;
-    let nf = n as f64;
-    let content = geom.content_box();
-    let b = [
-        (c.x as f64 - pad).max(0.0).max(content[0]),
-        (c.y as f64 - pad).max(0.0).max(content[1]),
-        ((c.x + c.side) as f64 + pad).min(nf).min(content[2]),
-        ((c.y + c.side) as f64 + pad).min(nf).min(content[3]),
-    ];
-    if !(b[2] > b[0] && b[3] > b[1]) {
+    let window = PixelBox::new(
+        c.x as f64,
+        c.y as f64,
+        (c.x + c.side) as f64,
+        (c.y + c.side) as f64,
+    );
+    // Steps 5–6: pad, clip to the input square and to the view's content region.
+    let b = window
+        .grow(cfg.pad_frac * c.side as f64)
+        .intersect(&PixelBox::image(n, n))
+        .intersect(&geom.content_box());
+    if !b.is_proper() {
         return Err(InvalidRollout::DegenerateBox { view, box_input: b }.into());
     }
-    let side = (b[2] - b[0]).min(b[3] - b[1]);
+    let side = b.min_side();
     if side < cfg.min_side {
         return Err(InvalidRollout::TooSmall {
             view,
@@ -406,29 +375,19 @@ pub fn select_crop(
         }
         .into());
     }
-    let (w, h) = (geom.in_w as f64, geom.in_h as f64);
-    let o = geom.box_to_original(b);
-    let o = [
-        o[0].clamp(0.0, w),
-        o[1].clamp(0.0, h),
-        o[2].clamp(0.0, w),
-        o[3].clamp(0.0, h),
-    ];
-    if !(o[2] > o[0] && o[3] > o[1]) {
+    let o = b
+        .to_original(geom)
+        .intersect(&PixelBox::image(geom.in_w, geom.in_h));
+    if !o.is_proper() {
         return Err(InvalidRollout::DegenerateBox { view, box_input: b }.into());
     }
     Ok(CropSelection {
         view,
-        window: [c.x, c.y, c.x + c.side, c.y + c.side],
+        window,
         score: c.score,
         box_input: b,
         box_original: o,
-        box_normalized: [
-            (o[0] / w) as f32,
-            (o[1] / h) as f32,
-            (o[2] / w) as f32,
-            (o[3] / h) as f32,
-        ],
+        box_normalized: o.normalized(geom.in_w, geom.in_h),
     })
 }
 
@@ -436,6 +395,11 @@ pub fn select_crop(
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    /// An integer-edged box (the windows live on the pixel grid).
+    fn px([x1, y1, x2, y2]: [usize; 4]) -> PixelBox {
+        PixelBox::new(x1 as f64, y1 as f64, x2 as f64, y2 as f64)
+    }
 
     fn identity_geom() -> ResizePad {
         ResizePad::new(224, 224, 224, 224).unwrap()
@@ -579,7 +543,7 @@ mod tests {
             let sel = select_crop(&maps, &geoms, &cfg).unwrap();
             let (v, side, x, y, score) = best.unwrap();
             assert!((sel.score - score).abs() < 1e-9);
-            assert_eq!((sel.view, sel.window), (v, [x, y, x + side, y + side]));
+            assert_eq!((sel.view, sel.window), (v, px([x, y, x + side, y + side])));
         }
     }
 
@@ -589,11 +553,11 @@ mod tests {
         // 1 - 0 = 1, the maximum possible for a {0, 1} map, and is the only such window.
         let cfg = WindowConfig::default();
         let sel = select_crop(&[square_map(42, 56, 112, 1.0)], &[identity_geom()], &cfg).unwrap();
-        assert_eq!(sel.window, [42, 56, 154, 168]);
+        assert_eq!(sel.window, px([42, 56, 154, 168]));
         assert_eq!(sel.score, 1.0);
         // Padding 11.2 px each side.
         let e = [30.8, 44.8, 165.2, 179.2];
-        for (a, b) in sel.box_input.iter().zip(e) {
+        for (a, b) in sel.box_input.to_array().iter().zip(e) {
             assert!((a - b).abs() < 1e-9);
         }
         assert_eq!(sel.box_original, sel.box_input); // identity geometry
@@ -618,7 +582,7 @@ mod tests {
         )
         .unwrap();
         assert_eq!(sel.view, 1);
-        assert_eq!(sel.window, [70, 42, 154, 126]);
+        assert_eq!(sel.window, px([70, 42, 154, 126]));
     }
 
     #[test]
@@ -632,7 +596,7 @@ mod tests {
             &cfg,
         )
         .unwrap();
-        assert_eq!((sel.view, sel.window), (0, [0, 0, 84, 84]));
+        assert_eq!((sel.view, sel.window), (0, px([0, 0, 84, 84])));
         assert_eq!(sel.score, 0.0);
         // Two identical squares side by side (mirror-symmetric map): the smaller x wins.
         let mut m = square_map(14, 70, 84, 1.0);
@@ -642,7 +606,7 @@ mod tests {
             }
         }
         let sel = select_crop(&[m.clone()], &[identity_geom()], &cfg).unwrap();
-        assert_eq!(sel.window, [14, 70, 98, 154]);
+        assert_eq!(sel.window, px([14, 70, 98, 154]));
         // The same map in two views: view 0 wins.
         let sel = select_crop(&[m.clone(), m], &[identity_geom(), identity_geom()], &cfg).unwrap();
         assert_eq!(sel.view, 0);
@@ -653,17 +617,17 @@ mod tests {
         let cfg = WindowConfig::default();
         // Top-left corner: ring = [0, 95)² \ [0, 84)² = 95² - 84² = 1969 pixels, all zero.
         let sel = select_crop(&[square_map(0, 0, 84, 1.0)], &[identity_geom()], &cfg).unwrap();
-        assert_eq!(sel.window, [0, 0, 84, 84]);
+        assert_eq!(sel.window, px([0, 0, 84, 84]));
         assert_eq!(sel.score, 1.0);
         let e = [0.0, 0.0, 92.4, 92.4];
-        for (a, b) in sel.box_input.iter().zip(e) {
+        for (a, b) in sel.box_input.to_array().iter().zip(e) {
             assert!((a - b).abs() < 1e-9);
         }
         // Bottom-right corner.
         let sel = select_crop(&[square_map(140, 140, 84, 1.0)], &[identity_geom()], &cfg).unwrap();
-        assert_eq!(sel.window, [140, 140, 224, 224]);
+        assert_eq!(sel.window, px([140, 140, 224, 224]));
         let e = [131.6, 131.6, 224.0, 224.0];
-        for (a, b) in sel.box_input.iter().zip(e) {
+        for (a, b) in sel.box_input.to_array().iter().zip(e) {
             assert!((a - b).abs() < 1e-9);
         }
         // Ring mean with a clipped ring: a corner window over a map that is 1 inside and 0.5 on
@@ -705,7 +669,6 @@ mod tests {
             err,
             CropError::Invalid(InvalidRollout::NonFiniteSaliency { view: 1, index: 37 })
         );
-        assert!(err.is_invalid_rollout());
         let mut v = vec![0.1f32; 256];
         v[0] = f32::INFINITY;
         assert!(matches!(
@@ -797,15 +760,16 @@ mod tests {
             let geom = ResizePad::new(h, w, 224, 224).unwrap();
             // Bright square in the middle of the content.
             let sel = select_crop(&[square_map(70, 70, 84, 1.0)], &[geom], &cfg).unwrap();
-            assert_eq!(sel.window, [70, 70, 154, 154]);
+            assert_eq!(sel.window, px([70, 70, 154, 154]));
             let b = sel.box_input;
             let o = sel.box_original;
-            assert!(o[0] >= 0.0 && o[1] >= 0.0 && o[2] <= w as f64 && o[3] <= h as f64);
+            assert!(PixelBox::image(w, h).contains(&o));
             // Round trip original -> input.
-            let rt = geom.box_to_input(o);
-            for (a, e) in rt.iter().zip(b) {
-                assert!((a - e).abs() < 1e-9, "{h}x{w}: {rt:?} vs {b:?}");
+            let rt = o.to_input(&geom);
+            for (a, e) in rt.to_array().iter().zip(b.to_array()) {
+                assert!((a - e).abs() < 1e-9, "{h}x{w}: {rt} vs {b}");
             }
+            let (b, o) = (b.to_array(), o.to_array());
             // Explicit inverse of resize_with_pad.
             let sx = w as f64 / geom.new_w as f64;
             let sy = h as f64 / geom.new_h as f64;
@@ -819,15 +783,15 @@ mod tests {
         // the content, so its original box starts at row 0.
         let geom = ResizePad::new(480, 640, 224, 224).unwrap();
         let sel = select_crop(&[square_map(70, 14, 84, 1.0)], &[geom], &cfg).unwrap();
-        assert_eq!(sel.box_input[1], 28.0);
-        assert_eq!(sel.box_original[1], 0.0);
+        assert_eq!(sel.box_input.y1, 28.0);
+        assert_eq!(sel.box_original.y1, 0.0);
         assert_eq!(sel.box_normalized[1], 0.0);
         // 256×256: scale 256/224 on both axes, no padding.
         let geom = ResizePad::new(256, 256, 224, 224).unwrap();
         let sel = select_crop(&[square_map(70, 70, 84, 1.0)], &[geom], &cfg).unwrap();
         let s = 256.0 / 224.0;
-        assert!((sel.box_original[0] - (70.0 - 8.4) * s).abs() < 1e-9);
-        assert!((sel.box_original[2] - (154.0 + 8.4) * s).abs() < 1e-9);
+        assert!((sel.box_original.x1 - (70.0 - 8.4) * s).abs() < 1e-9);
+        assert!((sel.box_original.x2 - (154.0 + 8.4) * s).abs() < 1e-9);
     }
 
     #[test]
@@ -855,6 +819,5 @@ mod tests {
             select_crop(&[map(16, vec![0.1; 256])], &[identity_geom()], &bad),
             Err(CropError::BadConfig(_))
         ));
-        assert!(!CropError::NoViews.is_invalid_rollout());
     }
 }
