@@ -17,16 +17,31 @@
 //! buffer), big-endian dtypes are rejected (numpy would byte-swap), and trailing bytes after the top-level
 //! value are an error (msgpack-python raises `ExtraData` too).
 //!
+//! Hostile frames: the decoder is hand-written over the frame's bytes (no recursion deeper than
+//! [`MAX_DEPTH`], at most [`MAX_VALUES`] values) and refuses every declared length the remaining bytes
+//! cannot hold before allocating, so what it allocates is bounded by [`decode_allocation_bound`] of the
+//! frame length; every refusal is a [`CodecError`] that says what was wrong and where. The fuzz test
+//! `tests/fuzz_wire.rs` checks this on random and mutated LIBERO frames (10⁵ cases by default); a
+//! longer campaign: `ATVLA_FUZZ_CASES=10000000 cargo test --release -p atvla-serve --test fuzz_wire`
+//! (`ATVLA_FUZZ_SEED` picks another seed).
+//!
 //! Encoding writes keys in the order openpi's `pack_array` does (`__ndarray__`, `data`, `dtype`, `shape`),
 //! so a reply is byte-identical to what openpi's Packer would produce for the same arrays.
 
 use std::fmt;
 
-use rmpv::{Value, ValueRef};
+use rmpv::Value;
 
-/// Nesting depth accepted by the decoder. Observations are at most 3 levels deep (top-level map →
-/// `images` map → ndarray map); 64 leaves room for odd clients while keeping recursion shallow.
+/// Nesting depth (arrays and maps) accepted by the decoder. Observations are at most 3 levels deep
+/// (top-level map → `images` map → ndarray map); 64 leaves room for odd clients while keeping the
+/// recursion shallow.
 pub const MAX_DEPTH: usize = 64;
+
+/// msgpack values (map keys included) accepted in one message. A LIBERO observation has about 40;
+/// a 256×256×3 image sent as nested lists (which the adapter then refuses by name) has 196,608. The
+/// cap bounds the decoded tree, which costs one [`Item`] (64 bytes) per value however short the value
+/// is on the wire.
+pub const MAX_VALUES: usize = 1 << 18;
 
 /// Errors from decoding or validating msgpack-numpy bytes.
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]
@@ -75,6 +90,39 @@ pub enum CodecError {
     /// msgpack ext types are never produced by openpi clients.
     #[error("msgpack ext type {0} is not supported")]
     ExtType(i8),
+    /// The frame ends in the middle of a value.
+    #[error(
+        "malformed msgpack: truncated: the {frame_len}-byte frame ends inside {what} at byte {at}"
+    )]
+    Truncated {
+        /// The field being read.
+        what: &'static str,
+        /// Offset where it starts.
+        at: usize,
+        /// Length of the whole frame.
+        frame_len: usize,
+    },
+    /// A str/bin/ext/array/map header declares more than the rest of the frame can hold. Refused
+    /// before anything is allocated for it.
+    #[error(
+        "malformed msgpack: the {what} at byte {at} declares {declared} entries/bytes but only {remaining} bytes remain"
+    )]
+    LengthExceedsFrame {
+        /// The kind of value (`bin`, `str`, `array`, …).
+        what: &'static str,
+        /// The declared byte or entry count.
+        declared: u64,
+        /// Offset of the value's marker.
+        at: usize,
+        /// Bytes left in the frame after its header.
+        remaining: usize,
+    },
+    /// Arrays and maps nested deeper than [`MAX_DEPTH`].
+    #[error("msgpack nesting deeper than {0} levels")]
+    TooDeep(usize),
+    /// More than [`MAX_VALUES`] values in one message.
+    #[error("more than {0} msgpack values in one message")]
+    TooManyValues(usize),
 }
 
 /// Element type of an [`NdArray`], named after numpy's `dtype.str`.
@@ -256,11 +304,15 @@ pub struct NdArray {
 }
 
 impl NdArray {
-    /// Builds an array, checking that the element count matches the shape (`[]` holds one element).
+    /// Builds an array, checking that the element count matches the shape (`[]` holds one element;
+    /// a zero dimension makes it empty whatever the others are).
     pub fn new(shape: Vec<usize>, data: ArrayData) -> Result<Self, CodecError> {
-        let expected = shape
-            .iter()
-            .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+        let expected = if shape.contains(&0) {
+            Some(0)
+        } else {
+            shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d))
+        };
+        let expected = expected
             .ok_or_else(|| CodecError::ShapeOverflow(shape.iter().map(|&d| d as u64).collect()))?;
         if expected != data.len() {
             return Err(CodecError::DataLength {
@@ -408,14 +460,22 @@ impl Dict {
 }
 
 /// Decodes one msgpack value with numpy arrays recognised.
+///
+/// Every length the frame declares (str/bin/ext byte counts, array and map entry counts) is checked
+/// against the bytes that remain *before* anything is allocated for it, so a short frame cannot make
+/// the decoder reserve memory it announces but does not carry; the peak allocation stays below
+/// [`decode_allocation_bound`] of the frame length.
 pub fn decode(bytes: &[u8]) -> Result<Item, CodecError> {
-    let mut rd = bytes;
-    let value = rmpv::decode::read_value_ref_with_max_depth(&mut rd, MAX_DEPTH)
-        .map_err(|e| CodecError::Malformed(e.to_string()))?;
-    if !rd.is_empty() {
-        return Err(CodecError::TrailingBytes(rd.len()));
+    let mut rd = Reader {
+        buf: bytes,
+        pos: 0,
+        values: 0,
+    };
+    let item = rd.value(0)?;
+    if rd.pos != bytes.len() {
+        return Err(CodecError::TrailingBytes(bytes.len() - rd.pos));
     }
-    convert(&value)
+    Ok(item)
 }
 
 /// Decodes a msgpack value that must be a map (an observation).
@@ -426,168 +486,321 @@ pub fn decode_map(bytes: &[u8]) -> Result<Dict, CodecError> {
     }
 }
 
-fn convert(v: &ValueRef<'_>) -> Result<Item, CodecError> {
-    Ok(match v {
-        ValueRef::Nil => Item::Nil,
-        ValueRef::Boolean(b) => Item::Bool(*b),
-        ValueRef::Integer(i) => Item::Int(integer(i)),
-        ValueRef::F32(x) => Item::Float(*x as f64),
-        ValueRef::F64(x) => Item::Float(*x),
-        ValueRef::String(s) => Item::Str(s.as_str().ok_or(CodecError::InvalidUtf8)?.to_string()),
-        ValueRef::Binary(b) => Item::Bin(b.to_vec()),
-        ValueRef::Array(items) => Item::List(items.iter().map(convert).collect::<Result<_, _>>()?),
-        ValueRef::Map(pairs) => {
-            if has_bin_key(pairs, b"__ndarray__") {
-                Item::Array(ndarray_from_map(pairs)?)
-            } else if has_bin_key(pairs, b"__npgeneric__") {
-                Item::Array(npgeneric_from_map(pairs)?)
-            } else {
-                Item::Map(Dict(
-                    pairs
-                        .iter()
-                        .map(|(k, v)| Ok((convert(k)?, convert(v)?)))
-                        .collect::<Result<_, CodecError>>()?,
-                ))
-            }
+/// Upper bound on the bytes [`decode`] holds allocated at once for a frame of `frame_len` bytes.
+///
+/// Why it holds: bin/str payloads are copied at most once (≤ `frame_len`) and an ndarray's elements
+/// are converted from that copy once more (same byte count); every other value costs at least one
+/// frame byte and occupies one [`Item`] slot in its parent (plus 8 bytes when it is a shape
+/// dimension), with at most 3 slots per value while a `Vec` doubles (old and new buffer). Values are
+/// capped at [`MAX_VALUES`].
+pub fn decode_allocation_bound(frame_len: usize) -> usize {
+    let values = frame_len.min(MAX_VALUES);
+    let per_value = 3 * (std::mem::size_of::<Item>() + std::mem::size_of::<usize>());
+    frame_len
+        .saturating_mul(2)
+        .saturating_add(values.saturating_mul(per_value))
+        // Error messages and the odd small buffer.
+        .saturating_add(64 << 10)
+}
+
+/// A cursor over one frame. `values` counts decoded values against [`MAX_VALUES`].
+struct Reader<'a> {
+    buf: &'a [u8],
+    pos: usize,
+    values: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn remaining(&self) -> usize {
+        self.buf.len() - self.pos
+    }
+
+    /// The next `n` bytes; `what` names the field for the error.
+    fn take(&mut self, n: usize, what: &'static str) -> Result<&'a [u8], CodecError> {
+        if n > self.remaining() {
+            return Err(CodecError::Truncated {
+                what,
+                at: self.pos,
+                frame_len: self.buf.len(),
+            });
         }
-        ValueRef::Ext(ty, _) => return Err(CodecError::ExtType(*ty)),
-    })
+        let s = &self.buf[self.pos..self.pos + n];
+        self.pos += n;
+        Ok(s)
+    }
+
+    fn be<const N: usize>(&mut self, what: &'static str) -> Result<[u8; N], CodecError> {
+        let mut out = [0u8; N];
+        out.copy_from_slice(self.take(N, what)?);
+        Ok(out)
+    }
+
+    /// A declared length of `unit`-byte-minimum elements, refused when the rest of the frame cannot
+    /// hold it (before anything is allocated for it).
+    fn length(
+        &self,
+        declared: u64,
+        unit: u64,
+        what: &'static str,
+        at: usize,
+    ) -> Result<usize, CodecError> {
+        let remaining = self.remaining();
+        match declared.checked_mul(unit) {
+            Some(need) if need <= remaining as u64 => Ok(declared as usize),
+            _ => Err(CodecError::LengthExceedsFrame {
+                what,
+                declared,
+                at,
+                remaining,
+            }),
+        }
+    }
+
+    fn len_field(&mut self, width: usize, what: &'static str) -> Result<u64, CodecError> {
+        Ok(match width {
+            1 => u64::from(self.be::<1>(what)?[0]),
+            2 => u64::from(u16::from_be_bytes(self.be(what)?)),
+            _ => u64::from(u32::from_be_bytes(self.be(what)?)),
+        })
+    }
+
+    fn bytes(&mut self, len: u64, what: &'static str, at: usize) -> Result<&'a [u8], CodecError> {
+        let n = self.length(len, 1, what, at)?;
+        self.take(n, what)
+    }
+
+    fn str(&mut self, len: u64, at: usize) -> Result<Item, CodecError> {
+        let b = self.bytes(len, "str", at)?;
+        Ok(Item::Str(
+            std::str::from_utf8(b)
+                .map_err(|_| CodecError::InvalidUtf8)?
+                .to_owned(),
+        ))
+    }
+
+    fn value(&mut self, depth: usize) -> Result<Item, CodecError> {
+        self.values += 1;
+        if self.values > MAX_VALUES {
+            return Err(CodecError::TooManyValues(MAX_VALUES));
+        }
+        let at = self.pos;
+        let marker = self.be::<1>("a value")?[0];
+        Ok(match marker {
+            0x00..=0x7f => Item::Int(i128::from(marker)),
+            0xe0..=0xff => Item::Int(i128::from(marker as i8)),
+            0xc0 => Item::Nil,
+            0xc2 => Item::Bool(false),
+            0xc3 => Item::Bool(true),
+            0xcc => Item::Int(i128::from(self.be::<1>("uint8")?[0])),
+            0xcd => Item::Int(i128::from(u16::from_be_bytes(self.be("uint16")?))),
+            0xce => Item::Int(i128::from(u32::from_be_bytes(self.be("uint32")?))),
+            0xcf => Item::Int(i128::from(u64::from_be_bytes(self.be("uint64")?))),
+            0xd0 => Item::Int(i128::from(i8::from_be_bytes(self.be("int8")?))),
+            0xd1 => Item::Int(i128::from(i16::from_be_bytes(self.be("int16")?))),
+            0xd2 => Item::Int(i128::from(i32::from_be_bytes(self.be("int32")?))),
+            0xd3 => Item::Int(i128::from(i64::from_be_bytes(self.be("int64")?))),
+            0xca => Item::Float(f64::from(f32::from_be_bytes(self.be("float32")?))),
+            0xcb => Item::Float(f64::from_be_bytes(self.be("float64")?)),
+            0xa0..=0xbf => self.str(u64::from(marker & 0x1f), at)?,
+            0xd9..=0xdb => {
+                let len = self.len_field(1 << (marker - 0xd9), "str length")?;
+                self.str(len, at)?
+            }
+            0xc4..=0xc6 => {
+                let len = self.len_field(1 << (marker - 0xc4), "bin length")?;
+                Item::Bin(self.bytes(len, "bin", at)?.to_vec())
+            }
+            0x90..=0x9f => self.list(u64::from(marker & 0x0f), depth, at)?,
+            0xdc | 0xdd => {
+                let len = self.len_field(2 << (marker - 0xdc), "array length")?;
+                self.list(len, depth, at)?
+            }
+            0x80..=0x8f => self.map(u64::from(marker & 0x0f), depth, at)?,
+            0xde | 0xdf => {
+                let len = self.len_field(2 << (marker - 0xde), "map length")?;
+                self.map(len, depth, at)?
+            }
+            0xd4..=0xd8 | 0xc7..=0xc9 => {
+                if marker <= 0xc9 {
+                    let len = self.len_field(1 << (marker - 0xc7), "ext length")?;
+                    self.length(len, 1, "ext", at)?;
+                }
+                return Err(CodecError::ExtType(i8::from_be_bytes(self.be("ext type")?)));
+            }
+            // 0xc1 is reserved: never written by a msgpack encoder (msgpack-python raises too).
+            _ => {
+                return Err(CodecError::Malformed(format!(
+                    "reserved marker {marker:#04x} at byte {at}"
+                )))
+            }
+        })
+    }
+
+    fn enter(&self, depth: usize) -> Result<usize, CodecError> {
+        if depth >= MAX_DEPTH {
+            return Err(CodecError::TooDeep(MAX_DEPTH));
+        }
+        Ok(depth + 1)
+    }
+
+    fn list(&mut self, len: u64, depth: usize, at: usize) -> Result<Item, CodecError> {
+        let depth = self.enter(depth)?;
+        // Every element takes at least one byte.
+        let n = self.length(len, 1, "array", at)?;
+        let mut items = Vec::new();
+        for _ in 0..n {
+            items.push(self.value(depth)?);
+        }
+        Ok(Item::List(items))
+    }
+
+    fn map(&mut self, len: u64, depth: usize, at: usize) -> Result<Item, CodecError> {
+        let depth = self.enter(depth)?;
+        // Every entry takes at least two bytes (key and value).
+        let n = self.length(len, 2, "map", at)?;
+        let mut pairs = Vec::new();
+        for _ in 0..n {
+            let k = self.value(depth)?;
+            let v = self.value(depth)?;
+            pairs.push((k, v));
+        }
+        // Bottom-up like openpi's `object_hook`: the entries are decoded before the map is rebuilt.
+        if has_bin_key(&pairs, b"__ndarray__") {
+            Ok(Item::Array(ndarray_from_pairs(pairs)?))
+        } else if has_bin_key(&pairs, b"__npgeneric__") {
+            Ok(Item::Array(npgeneric_from_pairs(&pairs)?))
+        } else {
+            Ok(Item::Map(Dict(pairs)))
+        }
+    }
 }
 
-fn integer(i: &rmpv::Integer) -> i128 {
-    i.as_i64()
-        .map(i128::from)
-        .or_else(|| i.as_u64().map(i128::from))
-        .unwrap_or_default()
-}
-
-fn has_bin_key(pairs: &[(ValueRef<'_>, ValueRef<'_>)], key: &[u8]) -> bool {
+fn has_bin_key(pairs: &[(Item, Item)], key: &[u8]) -> bool {
     pairs
         .iter()
-        .any(|(k, _)| matches!(k, ValueRef::Binary(b) if *b == key))
+        .any(|(k, _)| matches!(k, Item::Bin(b) if b.as_slice() == key))
 }
 
-fn bin_field<'a, 'b>(
-    pairs: &'b [(ValueRef<'a>, ValueRef<'a>)],
-    key: &str,
-) -> Option<&'b ValueRef<'a>> {
-    pairs.iter().find_map(|(k, v)| match k {
-        ValueRef::Binary(b) if *b == key.as_bytes() => Some(v),
-        _ => None,
-    })
+fn bin_field_index(pairs: &[(Item, Item)], key: &str) -> Option<usize> {
+    pairs
+        .iter()
+        .position(|(k, _)| matches!(k, Item::Bin(b) if b.as_slice() == key.as_bytes()))
 }
 
-fn dtype_field(pairs: &[(ValueRef<'_>, ValueRef<'_>)]) -> Result<DType, CodecError> {
+fn bin_field<'p>(pairs: &'p [(Item, Item)], key: &str) -> Option<&'p Item> {
+    bin_field_index(pairs, key).map(|i| &pairs[i].1)
+}
+
+fn dtype_field(pairs: &[(Item, Item)]) -> Result<DType, CodecError> {
     // openpi writes dtype as str; numpy also accepts bytes, so we do too.
-    let s = match bin_field(pairs, "dtype") {
-        Some(ValueRef::String(s)) => s.as_str().ok_or(CodecError::InvalidUtf8)?.to_string(),
-        Some(ValueRef::Binary(b)) => std::str::from_utf8(b)
-            .map_err(|_| CodecError::InvalidUtf8)?
-            .to_string(),
-        Some(_) => return Err(CodecError::InvalidArrayMap("'dtype' must be a str".into())),
-        None => return Err(CodecError::InvalidArrayMap("missing b'dtype'".into())),
-    };
-    DType::parse(&s)
+    match bin_field(pairs, "dtype") {
+        Some(Item::Str(s)) => DType::parse(s),
+        Some(Item::Bin(b)) => {
+            DType::parse(std::str::from_utf8(b).map_err(|_| CodecError::InvalidUtf8)?)
+        }
+        Some(other) => Err(CodecError::InvalidArrayMap(format!(
+            "'dtype' must be a str, got {}",
+            other.type_name()
+        ))),
+        None => Err(CodecError::InvalidArrayMap("missing b'dtype'".into())),
+    }
 }
 
-fn ndarray_from_map(pairs: &[(ValueRef<'_>, ValueRef<'_>)]) -> Result<NdArray, CodecError> {
-    let dtype = dtype_field(pairs)?;
-    let data = match bin_field(pairs, "data") {
-        Some(ValueRef::Binary(b)) => *b,
+fn ndarray_from_pairs(mut pairs: Vec<(Item, Item)>) -> Result<NdArray, CodecError> {
+    let dtype = dtype_field(&pairs)?;
+    let shape_items = match bin_field(&pairs, "shape") {
+        Some(Item::List(items)) => items,
         Some(other) => {
             return Err(CodecError::InvalidArrayMap(format!(
-                "'data' must be bin, got {}",
-                value_ref_type(other)
+                "'shape' must be an array of ints, got {}",
+                other.type_name()
             )))
-        }
-        None => return Err(CodecError::InvalidArrayMap("missing b'data'".into())),
-    };
-    let shape_items = match bin_field(pairs, "shape") {
-        Some(ValueRef::Array(items)) => items,
-        Some(_) => {
-            return Err(CodecError::InvalidArrayMap(
-                "'shape' must be an array of ints".into(),
-            ))
         }
         None => return Err(CodecError::InvalidArrayMap("missing b'shape'".into())),
     };
-    let mut shape = Vec::with_capacity(shape_items.len().min(32));
+    let mut shape = Vec::with_capacity(shape_items.len());
     for d in shape_items {
         match d {
-            ValueRef::Integer(i) => match i.as_u64() {
-                Some(d) => shape.push(d),
-                None => {
-                    return Err(CodecError::InvalidArrayMap(
-                        "negative dimension in 'shape'".into(),
-                    ))
+            Item::Int(i) => match u64::try_from(*i) {
+                Ok(d) => shape.push(d),
+                Err(_) => {
+                    return Err(CodecError::InvalidArrayMap(format!(
+                        "negative dimension {i} in 'shape'"
+                    )))
                 }
             },
-            _ => {
-                return Err(CodecError::InvalidArrayMap(
-                    "'shape' must be an array of ints".into(),
-                ))
+            other => {
+                return Err(CodecError::InvalidArrayMap(format!(
+                    "'shape' must be an array of ints, got an element of type {}",
+                    other.type_name()
+                )))
             }
         }
     }
-    let count = shape
-        .iter()
-        .try_fold(1u64, |acc, &d| acc.checked_mul(d))
-        .and_then(|n| n.checked_mul(dtype.itemsize() as u64))
+    let data_index = match bin_field_index(&pairs, "data") {
+        Some(i) => i,
+        None => return Err(CodecError::InvalidArrayMap("missing b'data'".into())),
+    };
+    let data = match std::mem::replace(&mut pairs[data_index].1, Item::Nil) {
+        Item::Bin(b) => b,
+        other => {
+            return Err(CodecError::InvalidArrayMap(format!(
+                "'data' must be bin, got {}",
+                other.type_name()
+            )))
+        }
+    };
+    // The shape is checked against the bytes that arrived before any element storage exists. A zero
+    // dimension makes the array empty whatever the others are (numpy agrees), so it cannot overflow.
+    let count = if shape.contains(&0) {
+        Some(0)
+    } else {
+        shape
+            .iter()
+            .try_fold(1u64, |acc, &d| acc.checked_mul(d))
+            .and_then(|n| n.checked_mul(dtype.itemsize() as u64))
+    };
+    let count = count
+        .filter(|&n| usize::try_from(n).is_ok())
         .ok_or_else(|| CodecError::ShapeOverflow(shape.clone()))?;
     let shape: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
     if count != data.len() as u64 {
         return Err(CodecError::DataLength {
             shape,
             dtype: dtype.numpy_str(),
-            expected: usize::try_from(count).unwrap_or(usize::MAX),
+            expected: count as usize,
             got: data.len(),
         });
     }
-    NdArray::new(shape, ArrayData::from_le_bytes(dtype, data)?)
+    let data = match dtype {
+        // The wire bytes are the elements: keep the buffer instead of copying it.
+        DType::U8 => ArrayData::U8(data),
+        _ => ArrayData::from_le_bytes(dtype, &data)?,
+    };
+    NdArray::new(shape, data)
 }
 
-fn npgeneric_from_map(pairs: &[(ValueRef<'_>, ValueRef<'_>)]) -> Result<NdArray, CodecError> {
+fn npgeneric_from_pairs(pairs: &[(Item, Item)]) -> Result<NdArray, CodecError> {
     let dtype = dtype_field(pairs)?;
     let item = bin_field(pairs, "data")
         .ok_or_else(|| CodecError::InvalidArrayMap("missing b'data'".into()))?;
     let bad = || {
         CodecError::InvalidArrayMap(format!(
             "numpy scalar of dtype {dtype} cannot hold a {}",
-            value_ref_type(item)
+            item.type_name()
         ))
     };
     let data = match (dtype, item) {
-        (DType::Bool, ValueRef::Boolean(b)) => ArrayData::Bool(vec![*b]),
-        (DType::U8, ValueRef::Integer(i)) => ArrayData::U8(vec![i
-            .as_u64()
-            .and_then(|x| u8::try_from(x).ok())
-            .ok_or_else(bad)?]),
-        (DType::I32, ValueRef::Integer(i)) => ArrayData::I32(vec![i
-            .as_i64()
-            .and_then(|x| i32::try_from(x).ok())
-            .ok_or_else(bad)?]),
-        (DType::I64, ValueRef::Integer(i)) => ArrayData::I64(vec![i.as_i64().ok_or_else(bad)?]),
-        (DType::F32, ValueRef::F32(x)) => ArrayData::F32(vec![*x]),
-        (DType::F32, ValueRef::F64(x)) => ArrayData::F32(vec![*x as f32]),
-        (DType::F64, ValueRef::F64(x)) => ArrayData::F64(vec![*x]),
-        (DType::F64, ValueRef::F32(x)) => ArrayData::F64(vec![*x as f64]),
+        (DType::Bool, Item::Bool(b)) => ArrayData::Bool(vec![*b]),
+        (DType::U8, Item::Int(i)) => ArrayData::U8(vec![u8::try_from(*i).map_err(|_| bad())?]),
+        (DType::I32, Item::Int(i)) => ArrayData::I32(vec![i32::try_from(*i).map_err(|_| bad())?]),
+        (DType::I64, Item::Int(i)) => ArrayData::I64(vec![i64::try_from(*i).map_err(|_| bad())?]),
+        // msgpack f32 values were widened exactly, so narrowing back is lossless.
+        (DType::F32, Item::Float(x)) => ArrayData::F32(vec![*x as f32]),
+        (DType::F64, Item::Float(x)) => ArrayData::F64(vec![*x]),
         _ => return Err(bad()),
     };
     NdArray::new(vec![], data)
-}
-
-fn value_ref_type(v: &ValueRef<'_>) -> &'static str {
-    match v {
-        ValueRef::Nil => "nil",
-        ValueRef::Boolean(_) => "bool",
-        ValueRef::Integer(_) => "int",
-        ValueRef::F32(_) | ValueRef::F64(_) => "float",
-        ValueRef::String(_) => "str",
-        ValueRef::Binary(_) => "bin",
-        ValueRef::Array(_) => "array",
-        ValueRef::Map(_) => "map",
-        ValueRef::Ext(..) => "ext",
-    }
 }
 
 /// The msgpack value of an array, keys as bin in openpi's order. A 0-d array is still written as an
@@ -928,10 +1141,18 @@ mod tests {
 
     #[test]
     fn rejects_garbage_truncation_and_trailing_bytes() {
-        // rmpv reads the reserved marker 0xc1 as nil (msgpack-python raises); either way no map.
-        assert!(decode_map(&[0xc1]).is_err());
-        assert!(matches!(decode(&[0xdc]), Err(CodecError::Malformed(_))));
-        assert!(matches!(decode(&[]), Err(CodecError::Malformed(_))));
+        // The reserved marker 0xc1 (msgpack-python raises too).
+        let err = decode_map(&[0xc1]).unwrap_err();
+        assert!(err.to_string().contains("reserved marker 0xc1"), "{err}");
+        assert!(matches!(
+            decode(&[0xdc]),
+            Err(CodecError::Truncated {
+                what: "array length",
+                at: 1,
+                frame_len: 1
+            })
+        ));
+        assert!(matches!(decode(&[]), Err(CodecError::Truncated { .. })));
         let full = py_ndarray("|u1", &[4], &[1, 2, 3, 4]);
         for cut in 0..full.len() {
             assert!(decode(&full[..cut]).is_err(), "cut at {cut}");
@@ -945,9 +1166,128 @@ mod tests {
         ));
         // Deep nesting is cut off instead of recursing without bound.
         let deep = vec![0x91; 10_000];
-        assert!(decode(&deep).is_err());
-        // A map32 header claiming 4 billion entries must not allocate them up front.
-        assert!(decode(&[0xdf, 0xff, 0xff, 0xff, 0xff]).is_err());
+        assert_eq!(decode(&deep).unwrap_err(), CodecError::TooDeep(MAX_DEPTH));
+        let mut ok = vec![0x91; MAX_DEPTH];
+        ok.push(0xc0);
+        assert!(decode(&ok).is_ok());
+        // A map32 header claiming 4 billion entries is refused before anything is reserved for them.
+        assert_eq!(
+            decode(&[0xdf, 0xff, 0xff, 0xff, 0xff]).unwrap_err(),
+            CodecError::LengthExceedsFrame {
+                what: "map",
+                declared: u32::MAX as u64,
+                at: 0,
+                remaining: 0
+            }
+        );
+    }
+
+    #[test]
+    fn twenty_byte_frame_declaring_4_gib_is_refused_by_name() {
+        // {"a": bin32 of 0xffff_ffff bytes} followed by 11 bytes of "payload": 20 bytes in all.
+        let mut frame = vec![0x81, 0xa1, b'a', 0xc6, 0xff, 0xff, 0xff, 0xff];
+        frame.extend([0u8; 12]);
+        assert_eq!(frame.len(), 20);
+        let err = decode(&frame).unwrap_err();
+        assert_eq!(
+            err,
+            CodecError::LengthExceedsFrame {
+                what: "bin",
+                declared: u32::MAX as u64,
+                at: 3,
+                remaining: 12
+            }
+        );
+        assert!(err.to_string().contains("declares 4294967295"), "{err}");
+        // The same through an ndarray shape: 65536×65536 u8 with no data.
+        let err = decode(&py_ndarray("|u1", &[65535, 65535], &[])).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                CodecError::DataLength {
+                    got: 0,
+                    expected: 4_294_836_225,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        // And an array32 header that announces 4 billion elements.
+        let mut frame = vec![0x81, 0xa1, b'a', 0xdd, 0xff, 0xff, 0xff, 0xff];
+        frame.extend([0xc0u8; 12]);
+        assert!(matches!(
+            decode(&frame),
+            Err(CodecError::LengthExceedsFrame { what: "array", .. })
+        ));
+    }
+
+    #[test]
+    fn value_count_is_capped() {
+        let n = MAX_VALUES as u32;
+        let mut frame = vec![0xdd];
+        frame.extend(n.to_be_bytes());
+        frame.extend(std::iter::repeat_n(0xc0, n as usize));
+        // n nils plus the array itself.
+        assert_eq!(
+            decode(&frame).unwrap_err(),
+            CodecError::TooManyValues(MAX_VALUES)
+        );
+        let mut frame = vec![0xdd];
+        frame.extend((n - 1).to_be_bytes());
+        frame.extend(std::iter::repeat_n(0xc0, n as usize - 1));
+        assert!(decode(&frame).is_ok());
+    }
+
+    #[test]
+    fn all_integer_and_float_widths_decode() {
+        let cases: Vec<(Vec<u8>, Item)> = vec![
+            (vec![0x7f], Item::Int(127)),
+            (vec![0xe0], Item::Int(-32)),
+            (vec![0xcc, 0xff], Item::Int(255)),
+            (vec![0xcd, 0x01, 0x00], Item::Int(256)),
+            (
+                vec![0xce, 0xff, 0xff, 0xff, 0xff],
+                Item::Int(u32::MAX as i128),
+            ),
+            (
+                vec![0xcf, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff],
+                Item::Int(u64::MAX as i128),
+            ),
+            (vec![0xd0, 0x80], Item::Int(-128)),
+            (vec![0xd1, 0x80, 0x00], Item::Int(-32768)),
+            (vec![0xd2, 0x80, 0, 0, 0], Item::Int(i32::MIN as i128)),
+            (
+                vec![0xd3, 0x80, 0, 0, 0, 0, 0, 0, 0],
+                Item::Int(i64::MIN as i128),
+            ),
+            (vec![0xca, 0x3f, 0x00, 0, 0], Item::Float(0.5)),
+            (vec![0xcb, 0x3f, 0xe0, 0, 0, 0, 0, 0, 0], Item::Float(0.5)),
+            (vec![0xd9, 1, b'x'], Item::Str("x".into())),
+            (vec![0xda, 0, 1, b'x'], Item::Str("x".into())),
+            (vec![0xdb, 0, 0, 0, 1, b'x'], Item::Str("x".into())),
+            (vec![0xc5, 0, 1, 7], Item::Bin(vec![7])),
+            (vec![0xdc, 0, 1, 0xc2], Item::List(vec![Item::Bool(false)])),
+            (
+                vec![0xde, 0, 1, 1, 2],
+                Item::Map(Dict(vec![(Item::Int(1), Item::Int(2))])),
+            ),
+        ];
+        for (bytes, want) in cases {
+            assert_eq!(decode(&bytes).unwrap(), want, "{bytes:02x?}");
+        }
+        assert_eq!(decode(&[0xd4, 5, 0]).unwrap_err(), CodecError::ExtType(5));
+        assert_eq!(
+            decode(&[0xc7, 1, 3, 0]).unwrap_err(),
+            CodecError::ExtType(3)
+        );
+        assert!(matches!(
+            decode(&[0xc9, 0xff, 0xff, 0xff, 0xff, 3]),
+            Err(CodecError::LengthExceedsFrame { what: "ext", .. })
+        ));
+        assert_eq!(
+            decode(&[0xa2, 0xff, 0xfe]).unwrap_err(),
+            CodecError::InvalidUtf8
+        );
     }
 
     #[test]
