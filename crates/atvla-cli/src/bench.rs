@@ -14,7 +14,9 @@ use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PhaseTimes, PolicyCon
 use atvla::policy::cost::{cost_ratio, PhaseCosts};
 use atvla::policy::gate::Gate;
 use atvla::Pi0Config;
-use candle_core::{DType, Device};
+use candle_core::DType;
+
+use crate::device::DeviceArg;
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
@@ -44,6 +46,9 @@ pub struct BenchArgs {
     pub trigger_rate: f64,
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceArg,
 }
 
 /// A smooth synthetic RGB frame (gradients + a bright square) so the vision path sees structure.
@@ -83,7 +88,7 @@ impl Variant {
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
-    let dev = Device::Cpu;
+    let dev = a.device.open()?;
     let t0 = Instant::now();
     let mut model = match &a.checkpoint {
         Some(dir) => Pi0Model::from_dir(dir, DType::F32, &dev)?,

@@ -9,8 +9,10 @@ use atvla::data::image::{crop_and_resize, overlay_saliency, resize_with_pad, to_
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Observation, PolicyConfig};
-use atvla::policy::gate::Gate;
-use candle_core::{DType, Device};
+use candle_core::DType;
+
+use crate::device::DeviceArg;
+use crate::knobs::KnobArgs;
 
 #[derive(clap::Args)]
 pub struct LookArgs {
@@ -27,9 +29,21 @@ pub struct LookArgs {
     /// Normalised state, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "0")]
     pub state: Vec<f32>,
-    /// h: near-term actions whose attention forms the map.
-    #[arg(long, default_value_t = 5)]
-    pub executed: usize,
+    /// Embodiment (preset or JSON file) supplying h, D_tr and K; refinement is always forced here.
+    #[arg(long, default_value = "libero")]
+    pub embodiment: String,
+    /// h: near-term actions whose attention forms the map (default: the embodiment's).
+    #[arg(long)]
+    pub executed: Option<usize>,
+    /// D_tr for the reported U_t, comma-separated (default: the embodiment's).
+    #[arg(long, value_delimiter = ',')]
+    pub translational_dims: Option<Vec<usize>>,
+    /// K samples for the reported U_t (default: the embodiment's).
+    #[arg(long)]
+    pub samples: Option<usize>,
+    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceArg,
     #[arg(long, default_value = "look-out")]
     pub out: PathBuf,
 }
@@ -46,7 +60,16 @@ pub fn run(a: LookArgs) -> Result<()> {
     if a.images.is_empty() {
         bail!("give at least one --image");
     }
-    let dev = Device::Cpu;
+    let embodiment = atvla_embodiment::Embodiment::load(&a.embodiment)?;
+    let knobs = KnobArgs {
+        force_refine: true,
+        executed: a.executed,
+        translational_dims: a.translational_dims.clone(),
+        samples: a.samples,
+        tau: None,
+    }
+    .resolve(embodiment.atvla())?;
+    let dev = a.device.open()?;
     let model = Pi0Model::from_dir(&a.checkpoint, DType::F32, &dev)?;
     let tok_path = a
         .tokenizer
@@ -60,9 +83,11 @@ pub fn run(a: LookArgs) -> Result<()> {
         model,
         Some(tok),
         PolicyConfig {
-            gate: Gate::Always,
+            gate: knobs.gate,
             return_saliency: true,
-            horizon_executed: a.executed,
+            horizon_executed: knobs.executed,
+            translational_dims: knobs.translational_dims,
+            samples: knobs.samples,
             ..PolicyConfig::default()
         },
     )?;

@@ -12,11 +12,14 @@ use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::checkpoint::{self, CheckpointLayout};
 use atvla::model::Pi0Model;
 use atvla::model::{load_config, PrefillOptions, SampleOptions};
-use atvla::policy::atvla::PolicyConfig;
-use atvla::policy::gate::Gate;
 use atvla::Pi0Config;
+use atvla_embodiment::{Embodiment, NormStats};
+
+use crate::device::DeviceArg;
 
 mod bench;
+mod device;
+mod knobs;
 mod look;
 mod serve;
 
@@ -40,14 +43,14 @@ struct Cli {
     cmd: Cmd,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum DTypeArg {
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub(crate) enum DTypeArg {
     F32,
     Bf16,
 }
 
 impl DTypeArg {
-    fn dtype(self) -> DType {
+    pub(crate) fn dtype(self) -> DType {
         match self {
             DTypeArg::F32 => DType::F32,
             DTypeArg::Bf16 => DType::BF16,
@@ -55,14 +58,14 @@ impl DTypeArg {
     }
 }
 
-#[derive(Clone, Copy, ValueEnum)]
+#[derive(Debug, Clone, Copy, ValueEnum)]
 enum LayoutArg {
     Lerobot,
     Openpi,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum StyleArg {
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub(crate) enum StyleArg {
     Openpi,
     Lerobot,
 }
@@ -79,119 +82,90 @@ impl From<StyleArg> for PromptStyle {
 #[derive(Subcommand)]
 enum Cmd {
     /// Sample one action chunk per batch row from an inputs file and write the actions.
-    Infer {
-        /// Policy directory: model.safetensors + atvla.json or LeRobot's config.json.
-        #[arg(long)]
-        checkpoint: PathBuf,
-        /// Inputs safetensors (tensor names: see `atvla::data::batch`).
-        #[arg(long)]
-        inputs: PathBuf,
-        /// Where to write `actions` [B, H, A] (f32 safetensors).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Fixed noise [B, H, A] (overrides `inputs.noise`).
-        #[arg(long)]
-        noise: Option<PathBuf>,
-        /// Seed for the sampler noise when none is given.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
-        dtype: DTypeArg,
-        /// Prompt text (needs --tokenizer); otherwise `inputs.lang_tokens` is used.
-        #[arg(long)]
-        prompt: Option<String>,
-        #[arg(long)]
-        tokenizer: Option<PathBuf>,
-        #[arg(long, value_enum, default_value_t = StyleArg::Openpi)]
-        prompt_style: StyleArg,
-        /// Run the whole inference this many times (benchmarks report every run).
-        #[arg(long, default_value_t = 1)]
-        repeat: usize,
-        /// Write per-run phase times and peak memory as JSON.
-        #[arg(long)]
-        report: Option<PathBuf>,
-    },
+    Infer(InferArgs),
     /// Serve a policy to openpi clients over websockets (openpi's protocol; GET /healthz).
-    Serve {
-        /// Policy directory: model.safetensors + atvla.json or LeRobot's config.json
-        /// (optionally tokenizer.json and norm_stats.json).
-        #[arg(long)]
-        checkpoint: PathBuf,
-        /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
-        #[arg(long)]
-        tokenizer: Option<PathBuf>,
-        #[arg(long, value_enum, default_value_t = StyleArg::Openpi)]
-        prompt_style: StyleArg,
-        /// Embodiment adapter: libero, aloha, droid, or an adapter JSON file.
-        #[arg(long, default_value = "libero")]
-        adapter: String,
-        /// openpi norm_stats.json (default: CHECKPOINT/norm_stats.json when present).
-        #[arg(long)]
-        norm_stats: Option<PathBuf>,
-        /// pi0 | registers | atvla
-        #[arg(long, default_value = "atvla")]
-        mode: String,
-        /// Gate threshold τ (calibrated per embodiment; omit to never refine).
-        #[arg(long)]
-        tau: Option<f64>,
-        /// K chunks sampled for the gate.
-        #[arg(long, default_value_t = 4)]
-        samples: usize,
-        /// h: actions executed before the next query (LIBERO replans every 5).
-        #[arg(long, default_value_t = 5)]
-        executed: usize,
-        /// Refine on every request (calibration runs).
-        #[arg(long)]
-        force_refine: bool,
-        /// D_tr: the action dims whose disagreement forms U (comma-separated; LIBERO/DROID
-        /// end-effector deltas are 0,1,2; for joint-space robots choose the dims that matter).
-        #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
-        translational_dims: Vec<usize>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
-        dtype: DTypeArg,
-        #[arg(long, default_value = "127.0.0.1")]
-        host: String,
-        #[arg(long, default_value_t = 8000)]
-        port: u16,
-        /// Inferences at once across all connections.
-        #[arg(long, default_value_t = 1)]
-        max_concurrency: usize,
-        #[arg(long, default_value_t = 16 << 20)]
-        max_message_bytes: usize,
-        /// Per-request timeout in seconds (0: none).
-        #[arg(long, default_value_t = 600.0)]
-        timeout_s: f64,
-        /// Require `Authorization: Api-Key <key>`.
-        #[arg(long, env = "ATVLA_API_KEY")]
-        api_key: Option<String>,
-    },
+    ///
+    /// Images of any size are accepted (HWC or CHW, u8 or float in [0, 1], up to the embodiment's
+    /// image.max_image_pixels); the model resizes them with padding and refinement crops come from
+    /// the original pixels. τ, D_tr, h and K come from --embodiment, each overridable by its flag.
+    /// The reply's `box` is [x1, y1, x2, y2] as fractions of camera `box_camera`'s original image.
+    Serve(serve::ServeArgs),
     /// Time base π0, AtVLA with a quiet gate and AtVLA refining every step on one model, and
     /// project the cost at a trigger rate (the paper's Q4).
     BenchPolicy(bench::BenchArgs),
     /// Show where the policy looks: saliency over each camera, the chosen crop, diagnostics.
     Look(look::LookArgs),
     /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
-    InitRandom {
-        /// Size preset (pi0 | tiny) unless --config is given.
-        #[arg(long, default_value = "tiny")]
-        preset: String,
-        /// An atvla.json describing any other size.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Register tokens N_r.
-        #[arg(long)]
-        registers: Option<usize>,
-        #[arg(long)]
-        out: PathBuf,
-        #[arg(long, value_enum, default_value_t = LayoutArg::Lerobot)]
-        layout: LayoutArg,
-        #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
-        dtype: DTypeArg,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-    },
+    InitRandom(InitRandomArgs),
+}
+
+/// Base π0 sampling on a prepared inputs file (no gate, no crop: τ, D_tr, h and K do not apply).
+#[derive(clap::Args, Debug)]
+struct InferArgs {
+    /// Policy directory: model.safetensors + atvla.json or LeRobot's config.json.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Inputs safetensors (tensor names: see `atvla::data::batch`).
+    #[arg(long)]
+    inputs: PathBuf,
+    /// Where to write `actions` [B, H, A] (f32 safetensors; with --embodiment also
+    /// `robot_actions` [B, H, action_dim]).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Fixed noise [B, H, A] (overrides `inputs.noise`).
+    #[arg(long)]
+    noise: Option<PathBuf>,
+    /// Seed for the sampler noise when none is given.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
+    dtype: DTypeArg,
+    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    device: DeviceArg,
+    /// Prompt text (needs --tokenizer); otherwise `inputs.lang_tokens` is used.
+    #[arg(long)]
+    prompt: Option<String>,
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = StyleArg::Openpi)]
+    prompt_style: StyleArg,
+    /// Also map the actions to robot space with this embodiment (preset or JSON file). Only its
+    /// action dims, norm stats (its own, --norm-stats, or found in CHECKPOINT), delta mask and
+    /// transform are used, on the inputs file's state unnormalised; its τ, D_tr, h and K do not
+    /// apply to base sampling.
+    #[arg(long)]
+    embodiment: Option<String>,
+    /// openpi norm_stats.json for --embodiment.
+    #[arg(long, requires = "embodiment")]
+    norm_stats: Option<PathBuf>,
+    /// Run the whole inference this many times (benchmarks report every run).
+    #[arg(long, default_value_t = 1)]
+    repeat: usize,
+    /// Write per-run phase times and peak memory as JSON.
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+#[derive(clap::Args, Debug)]
+struct InitRandomArgs {
+    /// Size preset (e.g. pi0, tiny, tiny-atvla, atvla) unless --config is given.
+    #[arg(long, default_value = "tiny")]
+    preset: String,
+    /// An atvla.json describing any other size.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Register tokens N_r.
+    #[arg(long)]
+    registers: Option<usize>,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, value_enum, default_value_t = LayoutArg::Lerobot)]
+    layout: LayoutArg,
+    #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
+    dtype: DTypeArg,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 fn main() -> Result<()> {
@@ -208,118 +182,42 @@ fn main() -> Result<()> {
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
     match cli.cmd {
-        Cmd::Infer {
-            checkpoint,
-            inputs,
-            out,
-            noise,
-            seed,
-            dtype,
-            prompt,
-            tokenizer,
-            prompt_style,
-            repeat,
-            report,
-        } => infer(InferArgs {
-            repeat: repeat.max(1),
-            report,
-            checkpoint,
-            inputs,
-            out,
-            noise,
-            seed,
-            dtype: dtype.dtype(),
-            prompt,
-            tokenizer,
-            style: prompt_style.into(),
-        }),
-        Cmd::Serve {
-            checkpoint,
-            tokenizer,
-            prompt_style,
-            adapter,
-            norm_stats,
-            mode,
-            tau,
-            samples,
-            executed,
-            force_refine,
-            translational_dims,
-            seed,
-            dtype,
-            host,
-            port,
-            max_concurrency,
-            max_message_bytes,
-            timeout_s,
-            api_key,
-        } => serve::run(serve::ServeArgs {
-            checkpoint,
-            tokenizer,
-            prompt_style: prompt_style.into(),
-            adapter,
-            norm_stats,
-            dtype: dtype.dtype(),
-            policy: PolicyConfig {
-                mode: serve::parse_mode(&mode)?,
-                samples,
-                horizon_executed: executed,
-                gate: if force_refine {
-                    Gate::Always
-                } else {
-                    Gate::from_tau(tau)
-                },
-                translational_dims,
-                seed,
-                ..PolicyConfig::default()
-            },
-            server: atvla_serve::ServerConfig {
-                host,
-                port,
-                max_message_bytes,
-                max_concurrent_inferences: max_concurrency,
-                request_timeout: serve::timeout(timeout_s),
-                api_key,
-                ..atvla_serve::ServerConfig::default()
-            },
-        }),
+        Cmd::Infer(args) => infer(args),
+        Cmd::Serve(args) => serve::run(args),
         Cmd::BenchPolicy(args) => bench::run(args),
         Cmd::Look(args) => look::run(args),
-        Cmd::InitRandom {
-            preset,
-            config,
-            registers,
-            out,
-            layout,
-            dtype,
-            seed,
-        } => init_random(preset, config, registers, out, layout, dtype.dtype(), seed),
+        Cmd::InitRandom(args) => init_random(args),
     }
 }
 
-struct InferArgs {
-    repeat: usize,
-    report: Option<PathBuf>,
-    checkpoint: PathBuf,
-    inputs: PathBuf,
-    out: Option<PathBuf>,
-    noise: Option<PathBuf>,
-    seed: u64,
-    dtype: DType,
-    prompt: Option<String>,
-    tokenizer: Option<PathBuf>,
-    style: PromptStyle,
-}
-
 fn infer(a: InferArgs) -> Result<()> {
-    let dev = Device::Cpu;
+    let embodiment = match &a.embodiment {
+        Some(name) => {
+            let mut e = Embodiment::load(name)?;
+            if let Some(p) = a
+                .norm_stats
+                .clone()
+                .or_else(|| e.norm_stats_in(&a.checkpoint))
+            {
+                e = e
+                    .with_norm_stats(NormStats::from_json_file(&p)?)
+                    .with_context(|| format!("norm stats {}", p.display()))?;
+            }
+            Some(e)
+        }
+        None => None,
+    };
+    let repeat = a.repeat.max(1);
+    let dtype = a.dtype.dtype();
+    let style: PromptStyle = a.prompt_style.into();
+    let dev = a.device.open()?;
     let t0 = Instant::now();
-    let model = Pi0Model::from_dir(&a.checkpoint, a.dtype, &dev)
+    let model = Pi0Model::from_dir(&a.checkpoint, dtype, &dev)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let load_s = t0.elapsed().as_secs_f64();
     let cfg = model.cfg.clone();
     let tok = match (&a.tokenizer, &a.prompt) {
-        (Some(p), Some(_)) => Some(PromptTokenizer::from_file(p, cfg.max_token_len, a.style)?),
+        (Some(p), Some(_)) => Some(PromptTokenizer::from_file(p, cfg.max_token_len, style)?),
         (None, Some(_)) => bail!("--prompt needs --tokenizer tokenizer.json"),
         _ => None,
     };
@@ -348,7 +246,7 @@ fn infer(a: InferArgs) -> Result<()> {
     };
     let mut runs = Vec::new();
     let mut actions = None;
-    for run in 0..a.repeat {
+    for run in 0..repeat {
         let t1 = Instant::now();
         let prefix = model.embed_prefix(&batch.prefix)?;
         let embed_s = t1.elapsed().as_secs_f64();
@@ -399,7 +297,8 @@ fn infer(a: InferArgs) -> Result<()> {
     if let Some(path) = &a.report {
         let j = serde_json::json!({
             "checkpoint": a.checkpoint.display().to_string(),
-            "dtype": format!("{:?}", a.dtype),
+            "dtype": format!("{dtype:?}"),
+            "device": a.device.to_string(),
             "threads": std::env::var("RAYON_NUM_THREADS").ok(),
             "load_s": load_s,
             "runs": runs,
@@ -407,11 +306,38 @@ fn infer(a: InferArgs) -> Result<()> {
         });
         std::fs::write(path, serde_json::to_string_pretty(&j)?)?;
     }
+    let mut tensors = std::collections::HashMap::new();
+    if let Some(e) = &embodiment {
+        let states = batch.state.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let mut robot = Vec::new();
+        for (bi, (chunk, state)) in rows.iter().zip(&states).enumerate() {
+            let flat: Vec<f32> = chunk.iter().flatten().copied().collect();
+            let raw = e.unnormalize_state(state);
+            let acts = e
+                .actions(&flat, chunk.len(), cfg.max_action_dim, &raw)
+                .with_context(|| format!("mapping batch row {bi} to {} actions", e.name()))?;
+            let first: Vec<String> = acts.data[..acts.dim]
+                .iter()
+                .map(|v| format!("{v:+.5}"))
+                .collect();
+            println!(
+                "batch {bi}: {} actions [{} x {}], a[0] = [{}]",
+                e.name(),
+                acts.horizon,
+                acts.dim,
+                first.join(", ")
+            );
+            robot.extend(acts.data.iter().map(|&x| x as f32));
+        }
+        let shape = (rows.len(), cfg.action_horizon, e.spec().action_dim);
+        tensors.insert(
+            "robot_actions".to_string(),
+            candle_core::Tensor::from_vec(robot, shape, &Device::Cpu)?,
+        );
+    }
     if let Some(out) = a.out {
-        candle_core::safetensors::save(
-            &std::collections::HashMap::from([("actions".to_string(), actions)]),
-            &out,
-        )?;
+        tensors.insert("actions".to_string(), actions.to_device(&Device::Cpu)?);
+        candle_core::safetensors::save(&tensors, &out)?;
         println!("wrote {}", out.display());
     }
     Ok(())
@@ -425,15 +351,17 @@ fn peak_rss_bytes() -> Option<u64> {
     Some(kb * 1024)
 }
 
-fn init_random(
-    preset: String,
-    config: Option<PathBuf>,
-    registers: Option<usize>,
-    out: PathBuf,
-    layout: LayoutArg,
-    dtype: DType,
-    seed: u64,
-) -> Result<()> {
+fn init_random(a: InitRandomArgs) -> Result<()> {
+    let InitRandomArgs {
+        preset,
+        config,
+        registers,
+        out,
+        layout,
+        dtype,
+        seed,
+    } = a;
+    let dtype = dtype.dtype();
     let mut cfg = match config {
         Some(p) => Pi0Config::from_json_file(&p)?,
         None => Pi0Config::preset(&preset)?,

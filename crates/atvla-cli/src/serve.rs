@@ -6,30 +6,97 @@ use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use atvla::data::image::ImageU8;
-use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
+use atvla::data::tokenizer::PromptTokenizer;
 use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
 use atvla::policy::gate::Gate;
 use atvla_serve::{Adapter, ModelInput, ModelOutput, NormStats, PolicyError, Server, ServerConfig};
-use candle_core::{DType, Device};
+use clap::ValueEnum;
 use serde_json::{json, Map, Value};
 
-pub struct ServeArgs {
-    pub checkpoint: PathBuf,
-    pub tokenizer: Option<PathBuf>,
-    pub prompt_style: PromptStyle,
-    pub adapter: String,
-    pub norm_stats: Option<PathBuf>,
-    pub dtype: DType,
-    pub policy: PolicyConfig,
-    pub server: ServerConfig,
+use crate::device::DeviceArg;
+use crate::knobs::EmbodimentArgs;
+use crate::{DTypeArg, StyleArg};
+
+/// The policy variants `serve` offers (the paper's Tables 1–2). External-crop is not offered: the
+/// openpi protocol carries no box.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ServeMode {
+    /// Base π0: one chunk, no gate.
+    Pi0,
+    /// π0 + registers: as pi0, the checkpoint must carry register tokens.
+    Registers,
+    /// Full AtVLA: K samples, gate on U_t > τ, attention-guided crop refinement.
+    Atvla,
 }
 
-/// The library policy behind the server's interface: adapter output in, model-space actions and
+impl From<ServeMode> for Mode {
+    fn from(m: ServeMode) -> Self {
+        match m {
+            ServeMode::Pi0 => Mode::Pi0,
+            ServeMode::Registers => Mode::Registers,
+            ServeMode::Atvla => Mode::Atvla,
+        }
+    }
+}
+
+/// Flags of `atvla serve` (its help text is on `Cmd::Serve`).
+#[derive(clap::Args, Debug)]
+pub struct ServeArgs {
+    /// Policy directory: model.safetensors + atvla.json or LeRobot's config.json (optionally
+    /// tokenizer.json and norm_stats.json).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = StyleArg::Openpi)]
+    pub prompt_style: StyleArg,
+    #[command(flatten)]
+    pub embodiment: EmbodimentArgs,
+    /// openpi norm_stats.json (default: the embodiment's, else the first of its
+    /// `norm_stats_in_checkpoint` found under CHECKPOINT).
+    #[arg(long)]
+    pub norm_stats: Option<PathBuf>,
+    /// Policy variant.
+    #[arg(long, value_enum, default_value_t = ServeMode::Atvla)]
+    pub mode: ServeMode,
+    /// Seed of the sampler noise (advanced on every request).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
+    pub dtype: DTypeArg,
+    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceArg,
+    #[arg(long, default_value = "127.0.0.1")]
+    pub host: String,
+    #[arg(long, default_value_t = 8000)]
+    pub port: u16,
+    /// Inferences at once across all connections.
+    #[arg(long, default_value_t = 1)]
+    pub max_concurrency: usize,
+    /// Largest accepted websocket message in bytes.
+    #[arg(long, default_value_t = 16 << 20)]
+    pub max_message_bytes: usize,
+    /// Per-request timeout in seconds (0: none).
+    #[arg(long, default_value_t = 600.0)]
+    pub timeout_s: f64,
+    /// Require `Authorization: Api-Key <key>`.
+    #[arg(long, env = "ATVLA_API_KEY")]
+    pub api_key: Option<String>,
+    /// Test knob: sleep this many ms inside every inference (keepalive tests use it to make an
+    /// inference outlast the client's ping timeout). Leave at 0 in deployments.
+    #[arg(long, default_value_t = 0)]
+    pub debug_delay_ms: u64,
+}
+
+/// The library policy behind the server's interface: embodiment output in, model-space actions and
 /// AtVLA diagnostics out.
 struct ServedPolicy {
     inner: AtvlaPolicy,
     metadata: Value,
+    delay: Duration,
 }
 
 impl atvla_serve::Policy for ServedPolicy {
@@ -38,6 +105,9 @@ impl atvla_serve::Policy for ServedPolicy {
     }
 
     fn infer(&self, input: ModelInput) -> Result<ModelOutput, PolicyError> {
+        if !self.delay.is_zero() {
+            std::thread::sleep(self.delay);
+        }
         let images = input
             .images
             .into_iter()
@@ -66,8 +136,8 @@ impl atvla_serve::Policy for ServedPolicy {
         diagnostics.insert("uncertainty".into(), json!(d.uncertainty));
         diagnostics.insert("fired".into(), json!(d.fired));
         diagnostics.insert("refined".into(), json!(d.refined));
-        // The crop box as fractions of the image of camera `box_camera` (LIBERO's overlay draws
-        // it when that is the base camera, 0).
+        // The one box on the wire: [x1, y1, x2, y2] as fractions of the ORIGINAL image of camera
+        // `box_camera` as the client sent it (LIBERO's overlay draws it when that is camera 0).
         diagnostics.insert("box".into(), json!(d.box_normalized));
         diagnostics.insert("box_camera".into(), json!(d.view));
         diagnostics.insert(
@@ -84,17 +154,34 @@ impl atvla_serve::Policy for ServedPolicy {
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
-    if a.policy.mode == Mode::ExternalCrop {
-        bail!("mode external-crop needs a box per request, which openpi's protocol does not carry");
-    }
-    if a.policy.mode == Mode::Atvla && a.policy.gate == Gate::Never {
+    let (mut embodiment, knobs) = a.embodiment.load()?;
+    let policy_cfg = PolicyConfig {
+        mode: a.mode.into(),
+        samples: knobs.samples,
+        horizon_executed: knobs.executed,
+        gate: knobs.gate,
+        translational_dims: knobs.translational_dims.clone(),
+        seed: a.seed,
+        ..PolicyConfig::default()
+    };
+    if policy_cfg.mode == Mode::Atvla && policy_cfg.gate == Gate::Never {
         tracing::warn!(
-            "no --tau: the gate never fires, yet K = {} chunks are sampled per request (their mean is returned and U is reported); use --mode pi0 for the base policy",
-            a.policy.samples
+            embodiment = embodiment.name(),
+            "no τ (the embodiment has none calibrated and no --tau was given): the gate never fires, yet K = {} chunks are sampled per request (their mean is returned and U is reported); use --mode pi0 for the base policy",
+            policy_cfg.samples
         );
     }
-    let dev = Device::Cpu;
-    let model = Pi0Model::from_dir(&a.checkpoint, a.dtype, &dev)
+    let stats = a
+        .norm_stats
+        .clone()
+        .or_else(|| embodiment.norm_stats_in(&a.checkpoint));
+    if let Some(p) = &stats {
+        embodiment = embodiment
+            .with_norm_stats(NormStats::from_json_file(p)?)
+            .with_context(|| format!("norm stats {}", p.display()))?;
+    }
+    let dev = a.device.open()?;
+    let model = Pi0Model::from_dir(&a.checkpoint, a.dtype.dtype(), &dev)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let tok_path = a
         .tokenizer
@@ -106,55 +193,49 @@ pub fn run(a: ServeArgs) -> Result<()> {
             tok_path.display()
         );
     }
-    let tok = PromptTokenizer::from_file(&tok_path, model.cfg.max_token_len, a.prompt_style)?;
-    let mut adapter = Adapter::load(&a.adapter)?;
-    let stats = a
-        .norm_stats
-        .clone()
-        .or_else(|| Some(a.checkpoint.join("norm_stats.json")).filter(|p| p.exists()));
-    if let Some(p) = stats {
-        adapter = adapter
-            .with_norm_stats(NormStats::from_json_file(&p)?)
-            .with_context(|| format!("norm stats {}", p.display()))?;
-    } else if !adapter.has_norm_stats() {
-        tracing::warn!("no norm_stats.json: states and actions pass through unnormalised");
-    }
+    let tok =
+        PromptTokenizer::from_file(&tok_path, model.cfg.max_token_len, a.prompt_style.into())?;
     let metadata = json!({
         "policy": "atvla",
-        "mode": a.policy.mode,
+        "mode": policy_cfg.mode,
+        "embodiment": embodiment.name(),
+        "device": a.device.to_string(),
         "action_horizon": model.cfg.action_horizon,
         "num_registers": model.cfg.vision.num_registers,
-        "samples": a.policy.samples,
-        "gate": a.policy.gate,
-        "tau": a.policy.gate.tau(),
+        "samples": policy_cfg.samples,
+        "executed_horizon": policy_cfg.horizon_executed,
+        "translational_dims": policy_cfg.translational_dims,
+        "gate": policy_cfg.gate,
+        "tau": policy_cfg.gate.tau(),
+        "norm_stats": stats.map(|p| p.display().to_string()),
     });
-    let policy = AtvlaPolicy::new(model, Some(tok), a.policy)?;
+    let policy = AtvlaPolicy::new(model, Some(tok), policy_cfg)?;
     let served = Arc::new(ServedPolicy {
         inner: policy,
         metadata,
+        delay: Duration::from_millis(a.debug_delay_ms),
     });
+    let server = ServerConfig {
+        host: a.host,
+        port: a.port,
+        max_message_bytes: a.max_message_bytes,
+        max_concurrent_inferences: a.max_concurrency,
+        request_timeout: timeout(a.timeout_s),
+        api_key: a.api_key,
+        ..ServerConfig::default()
+    };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()?;
     rt.block_on(async move {
-        let server = Server::bind(a.server, served, adapter).await?;
+        let server = Server::bind(server, served, Adapter::new(embodiment)).await?;
         println!("listening on {}", server.local_addr());
         server.run().await?;
         Ok::<_, anyhow::Error>(())
     })
 }
 
-pub fn parse_mode(s: &str) -> Result<Mode> {
-    Ok(match s {
-        "pi0" => Mode::Pi0,
-        "registers" => Mode::Registers,
-        "external-crop" => Mode::ExternalCrop,
-        "atvla" => Mode::Atvla,
-        other => bail!("unknown mode `{other}` (pi0, registers, atvla)"),
-    })
-}
-
 pub fn timeout(s: f64) -> Option<Duration> {
-    (s > 0.0).then(|| Duration::from_secs_f64(s))
+    (s > 0.0 && s.is_finite()).then(|| Duration::from_secs_f64(s))
 }

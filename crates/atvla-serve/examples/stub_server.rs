@@ -1,7 +1,7 @@
 //! A policy server backed by [`StubPolicy`]: for protocol tests, client smoke runs and load benchmarks.
 //!
 //! ```text
-//! cargo run -p atvla-serve --example stub_server -- --port 8000 --adapter libero --sleep-ms 0
+//! cargo run -p atvla-serve --example stub_server -- --port 8000 --embodiment libero --sleep-ms 0
 //! ```
 //!
 //! Prints `listening on HOST:PORT` on stdout once bound (useful with `--port 0`).
@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use atvla_serve::{Adapter, NormStats, Server, ServerConfig, StubFailure, StubPolicy};
+use atvla_serve::{Adapter, Embodiment, NormStats, Server, ServerConfig, StubFailure, StubPolicy};
 use clap::Parser;
 
 #[derive(Parser, Debug)]
@@ -22,10 +22,10 @@ struct Args {
     /// Port (0 picks a free one).
     #[arg(long, default_value_t = 8000)]
     port: u16,
-    /// Adapter preset (libero, aloha, droid) or path to an adapter JSON file.
-    #[arg(long, default_value = "libero")]
-    adapter: String,
-    /// openpi norm_stats.json to use instead of the adapter's.
+    /// Embodiment preset (libero, aloha, droid) or path to an embodiment JSON file.
+    #[arg(long, default_value = "libero", alias = "adapter")]
+    embodiment: String,
+    /// openpi norm_stats.json to use instead of the embodiment's.
     #[arg(long)]
     norm_stats: Option<String>,
     /// Rows of the returned action chunk.
@@ -73,10 +73,11 @@ async fn main() -> anyhow::Result<()> {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let args = Args::parse();
-    let mut adapter = Adapter::load(&args.adapter)?;
+    let mut embodiment = Embodiment::load(&args.embodiment)?;
     if let Some(path) = &args.norm_stats {
-        adapter = adapter.with_norm_stats(NormStats::from_json_file(path)?)?;
+        embodiment = embodiment.with_norm_stats(NormStats::from_json_file(path)?)?;
     }
+    let adapter = Adapter::new(embodiment);
     let mut policy = StubPolicy::new(args.horizon, args.action_dim)
         .with_fill(args.fill)
         .with_sleep(Duration::from_millis(args.sleep_ms));

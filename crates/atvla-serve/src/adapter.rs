@@ -1,335 +1,21 @@
-//! Embodiment adapters as data: how a robot's request maps onto the model's inputs, and how the model's
-//! output maps back onto the robot's actions.
-//!
-//! An [`AdapterSpec`] is plain serde data (loadable from JSON) that reproduces one openpi
-//! `*Inputs`/`*Outputs` pair plus the surrounding transforms of openpi's policy pipeline
-//! (`openpi: src/openpi/policies/policy_config.py`):
+//! The wire side of an embodiment: finds the embodiment's keys in a decoded msgpack-numpy request
+//! and hands the values to [`atvla_embodiment::Embodiment`], which owns everything else (image
+//! checks, state transform and normalisation, delta actions; see that crate's docs and presets).
 //!
 //! ```text
-//! request ─ cameras → slots, images → HWC u8 ─ state (concat keys) ─ embodiment transform ─ Normalize ─▶ model
-//! model ─▶ keep action_dim ─ Unnormalize ─ AbsoluteActions (delta mask, unnormalised state) ─ embodiment transform ─ reply
+//! frame ─ peek image headers (size limit) ─ decode ─ look up keys ─ Embodiment::{to_rgb, state} ─▶ ModelInput
+//! ModelOutput ─ Embodiment::actions ─▶ reply
 //! ```
-//!
-//! Built-in presets (sources are openpi HEAD, `src/openpi/policies/*_policy.py` and
-//! `src/openpi/training/config.py`):
-//! - `libero` (`pi0_libero`): `observation/image` → slot 0 (base), `observation/wrist_image` → slot 1
-//!   (left wrist), slot 2 missing; state `observation/state` (8 values); 7 actions; delta mask on the first 6
-//!   (`extra_delta_transform=True`).
-//! - `aloha` (`pi0_aloha`, `AlohaInputs(adapt_to_pi=True)`): `images.cam_high` → slot 0 (required),
-//!   `images.cam_left_wrist` → 1, `images.cam_right_wrist` → 2 (optional, masked when absent;
-//!   `cam_low` is accepted and ignored, as in openpi HEAD); state `state` (14 values); 14 actions; delta mask
-//!   `make_bool_mask(6, -1, 6, -1)`; joint flips and gripper conversion of `adapt_to_pi`; metadata
-//!   `reset_pose`.
-//! - `droid` (`pi0_droid`): `observation/exterior_image_1_left` → 0, `observation/wrist_image_left` → 1,
-//!   slot 2 missing; state = `observation/joint_position` (7) ‖ `observation/gripper_position` (1, or a
-//!   scalar); 8 actions (joint velocities, no delta transform).
-//!
-//! All three use z-score normalisation (pi0). For pi0.5 / pi0-FAST checkpoints set
-//! `"normalization": "quantile"` (and for `pi05_libero` an empty `delta_action_mask`).
-//!
-//! JSON schema (every field but `name`, `cameras`, `state` and `action_dim` has a default):
-//!
-//! ```json
-//! {
-//!   "name": "libero",
-//!   "num_slots": 3,
-//!   "cameras": [{"key": "observation/image", "slot": 0, "required": true},
-//!               {"key": ["images", "cam_high"], "slot": 0}],
-//!   "image": {"height_width": [224, 224], "layout": "auto", "allow_float": true},
-//!   "state": {"keys": ["observation/state"], "dim": 8},
-//!   "prompt": {"key": "prompt", "default": null},
-//!   "action_dim": 7,
-//!   "delta_action_mask": [true, true, true, true, true, true, false],
-//!   "normalization": "zscore",
-//!   "norm_stats_path": "norm_stats.json",
-//!   "norm_stats": null,
-//!   "transform": null,
-//!   "action_dtype": "f32",
-//!   "metadata": {}
-//! }
-//! ```
-//!
-//! A key is either a string (one top-level key, taken literally: `"observation/image"` is a single key)
-//! or an array of strings (a path into nested maps: `["images", "cam_high"]`). `norm_stats_path` is
-//! resolved relative to the adapter file and holds openpi's `norm_stats.json`; `transform` is `null` or
-//! `"aloha_adapt_to_pi"`; `action_dtype` is `"f32"` or `"f64"`; `layout` is `"auto"`, `"hwc"` or `"chw"`.
 
-use std::fmt;
-use std::path::{Path, PathBuf};
-
-use serde::{Deserialize, Serialize};
+pub use atvla_embodiment::{ActionDtype, Actions};
+use atvla_embodiment::{
+    ElementType, Embodiment, EmbodimentError, ImageError, KeyPath, PixelData, StateError,
+};
 use serde_json::{Map, Value};
 
-use crate::msgpack_numpy::{ArrayData, CodecError, Dict, Item, NdArray};
-use crate::norm::{NormError, NormMode, NormStats};
+use crate::frame_peek;
+use crate::msgpack_numpy::{ArrayData, CodecError, DType, Dict, Item, NdArray};
 use crate::policy::{CameraImage, ModelInput, ModelOutput, PolicyError};
-
-/// Names of the built-in presets.
-pub const PRESETS: &[&str] = &["libero", "aloha", "droid"];
-
-/// A request key: one literal top-level key, or a path into nested maps.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(from = "KeyRepr", into = "KeyRepr")]
-pub struct KeyPath(pub Vec<String>);
-
-#[derive(Serialize, Deserialize)]
-#[serde(untagged)]
-enum KeyRepr {
-    One(String),
-    Path(Vec<String>),
-}
-
-impl From<KeyRepr> for KeyPath {
-    fn from(r: KeyRepr) -> Self {
-        match r {
-            KeyRepr::One(s) => KeyPath(vec![s]),
-            KeyRepr::Path(p) => KeyPath(p),
-        }
-    }
-}
-
-impl From<KeyPath> for KeyRepr {
-    fn from(k: KeyPath) -> Self {
-        if k.0.len() == 1 {
-            KeyRepr::One(k.0.into_iter().next().unwrap_or_default())
-        } else {
-            KeyRepr::Path(k.0)
-        }
-    }
-}
-
-impl KeyPath {
-    /// A single top-level key.
-    pub fn key(s: &str) -> Self {
-        KeyPath(vec![s.to_string()])
-    }
-
-    /// A nested path.
-    pub fn path(parts: &[&str]) -> Self {
-        KeyPath(parts.iter().map(|s| s.to_string()).collect())
-    }
-
-    /// Looks the key up. `Ok(None)` when absent (or null); an error when an intermediate is not a map.
-    fn lookup<'a>(&self, obs: &'a Dict) -> Result<Option<&'a Item>, RequestError> {
-        let mut cur = obs;
-        for (i, part) in self.0.iter().enumerate() {
-            match cur.get(part) {
-                None | Some(Item::Nil) => return Ok(None),
-                Some(item) if i + 1 == self.0.len() => return Ok(Some(item)),
-                Some(Item::Map(d)) => cur = d,
-                Some(other) => {
-                    return Err(RequestError::Invalid {
-                        key: KeyPath(self.0[..=i].to_vec()).to_string(),
-                        reason: format!("expected a map, got {}", other.type_name()),
-                    })
-                }
-            }
-        }
-        Ok(None)
-    }
-}
-
-impl fmt::Display for KeyPath {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let mut parts = self.0.iter();
-        if let Some(first) = parts.next() {
-            write!(f, "'{first}'")?;
-        }
-        for p in parts {
-            write!(f, "['{p}']")?;
-        }
-        Ok(())
-    }
-}
-
-/// One request camera and the model slot it feeds.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CameraSpec {
-    /// Where the image is in the request.
-    pub key: KeyPath,
-    /// Model camera slot (pi0: 0 base, 1 left wrist, 2 right wrist).
-    pub slot: usize,
-    /// Whether a request without it is refused; otherwise the slot is left empty (masked).
-    #[serde(default = "yes")]
-    pub required: bool,
-}
-
-/// Image memory layout of the request.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum ImageLayout {
-    /// `[3, H, W]` when the first dim is 3 and the last is not, else `[H, W, 3]` (openpi's `_parse_image`
-    /// checks `shape[0] == 3`).
-    #[default]
-    Auto,
-    /// `[H, W, 3]` only.
-    Hwc,
-    /// `[3, H, W]` only.
-    Chw,
-}
-
-/// Accepted image shapes and types.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ImageSpec {
-    /// Required `[height, width]`; `null` accepts any size (then the policy must resize).
-    #[serde(default)]
-    pub height_width: Option<[usize; 2]>,
-    /// Memory layout.
-    #[serde(default)]
-    pub layout: ImageLayout,
-    /// Accept float images in [0, 1], converted like openpi: `(255 · x).astype(uint8)` (truncation;
-    /// we clamp to [0, 255] first, where numpy's cast of out-of-range values is undefined).
-    #[serde(default = "yes")]
-    pub allow_float: bool,
-}
-
-impl Default for ImageSpec {
-    fn default() -> Self {
-        ImageSpec {
-            height_width: None,
-            layout: ImageLayout::Auto,
-            allow_float: true,
-        }
-    }
-}
-
-/// Where the state comes from.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StateSpec {
-    /// Keys concatenated in order (each a numeric array of ≤ 1 dimension, a list of numbers, or a number).
-    pub keys: Vec<KeyPath>,
-    /// Required total length.
-    pub dim: usize,
-}
-
-/// Where the prompt comes from.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PromptSpec {
-    /// Request key of the prompt.
-    #[serde(default = "prompt_key")]
-    pub key: KeyPath,
-    /// Used when the request has none (openpi `InjectDefaultPrompt`); with no default a prompt is required.
-    #[serde(default)]
-    pub default: Option<String>,
-}
-
-impl Default for PromptSpec {
-    fn default() -> Self {
-        PromptSpec {
-            key: prompt_key(),
-            default: None,
-        }
-    }
-}
-
-/// A fixed, embodiment-specific transform that is code rather than data.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum EmbodimentTransform {
-    /// openpi `aloha_policy.py` with `adapt_to_pi=True`: flip joints 1, 2, 8, 9 and map the grippers
-    /// (dims 6, 13) between ALOHA's linear space and pi0's angular space. Needs 14-D state and actions.
-    AlohaAdaptToPi,
-}
-
-/// Element type of the returned `actions`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum ActionDtype {
-    /// `<f4` (compact; what AtVLA sends by default).
-    #[default]
-    F32,
-    /// `<f8` (what openpi most likely sends: float64 norm stats promote the output).
-    F64,
-}
-
-/// The serialisable description of an embodiment.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct AdapterSpec {
-    /// Name for logs and metadata.
-    pub name: String,
-    /// Number of model camera slots (`ModelInput::images.len()`).
-    #[serde(default = "three")]
-    pub num_slots: usize,
-    /// Request cameras.
-    pub cameras: Vec<CameraSpec>,
-    /// Image checks.
-    #[serde(default)]
-    pub image: ImageSpec,
-    /// State source.
-    pub state: StateSpec,
-    /// Prompt source.
-    #[serde(default)]
-    pub prompt: PromptSpec,
-    /// Action dimensions returned to the client (leading dims of the model output).
-    pub action_dim: usize,
-    /// Dims where the model predicts actions relative to the state (openpi `DeltaActions`); the
-    /// unnormalised state is added back. Empty: absolute actions.
-    #[serde(default)]
-    pub delta_action_mask: Vec<bool>,
-    /// Normalisation of state and actions.
-    #[serde(default)]
-    pub normalization: NormMode,
-    /// openpi `norm_stats.json`, relative to the adapter file.
-    #[serde(default)]
-    pub norm_stats_path: Option<PathBuf>,
-    /// Inline stats (instead of a path).
-    #[serde(default)]
-    pub norm_stats: Option<NormStats>,
-    /// Embodiment transform, if any.
-    #[serde(default)]
-    pub transform: Option<EmbodimentTransform>,
-    /// dtype of the returned actions.
-    #[serde(default)]
-    pub action_dtype: ActionDtype,
-    /// Merged into the connection's metadata message.
-    #[serde(default)]
-    pub metadata: Map<String, Value>,
-}
-
-fn yes() -> bool {
-    true
-}
-fn three() -> usize {
-    3
-}
-fn prompt_key() -> KeyPath {
-    KeyPath::key("prompt")
-}
-
-/// A problem with an adapter definition.
-#[derive(Debug, thiserror::Error)]
-pub enum AdapterError {
-    /// Unknown preset name.
-    #[error("unknown adapter preset {0:?} (known: libero, aloha, droid)")]
-    UnknownPreset(String),
-    /// The file could not be read.
-    #[error("cannot read adapter {path}: {source}")]
-    Io {
-        /// File path.
-        path: String,
-        /// Cause.
-        source: std::io::Error,
-    },
-    /// The JSON does not match the schema.
-    #[error("invalid adapter JSON: {0}")]
-    Json(#[from] serde_json::Error),
-    /// Normalisation stats are invalid.
-    #[error(transparent)]
-    Norm(#[from] NormError),
-    /// The spec is inconsistent.
-    #[error("invalid adapter {name:?}: {reason}")]
-    Invalid {
-        /// Adapter name.
-        name: String,
-        /// What is wrong.
-        reason: String,
-    },
-}
 
 /// A request the server refuses (reported to the client; the server carries on).
 #[derive(Debug, thiserror::Error)]
@@ -355,6 +41,25 @@ pub enum RequestError {
     },
 }
 
+/// The embodiment's typed image errors travel as `Invalid` with the same message.
+impl From<ImageError> for RequestError {
+    fn from(e: ImageError) -> Self {
+        RequestError::Invalid {
+            key: e.key().to_string(),
+            reason: e.reason(),
+        }
+    }
+}
+
+impl From<StateError> for RequestError {
+    fn from(e: StateError) -> Self {
+        RequestError::Invalid {
+            key: e.keys().to_string(),
+            reason: e.reason(),
+        }
+    }
+}
+
 impl RequestError {
     fn invalid(key: &KeyPath, reason: impl Into<String>) -> Self {
         RequestError::Invalid {
@@ -364,171 +69,92 @@ impl RequestError {
     }
 }
 
-/// The model input of one request plus what the output step needs.
-#[derive(Debug, Clone, PartialEq)]
+/// A prepared request: model input plus what the output mapping needs.
+#[derive(Debug, Clone)]
 pub struct Prepared {
-    /// What the policy gets.
+    /// What the policy receives.
     pub input: ModelInput,
-    /// The state after the embodiment transform, before normalisation (for delta actions).
+    /// The unnormalised state after the embodiment transform (delta actions are added to it).
     pub state: Vec<f64>,
 }
 
-/// Robot-space actions, row-major `[horizon, dim]`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Actions {
-    /// Rows.
-    pub horizon: usize,
-    /// Columns.
-    pub dim: usize,
-    /// Values.
-    pub data: Vec<f64>,
-}
-
-/// A validated adapter with its normalisation stats loaded.
+/// An embodiment bound to the wire format.
 #[derive(Debug, Clone)]
 pub struct Adapter {
-    spec: AdapterSpec,
+    embodiment: Embodiment,
+}
+
+impl From<Embodiment> for Adapter {
+    fn from(embodiment: Embodiment) -> Self {
+        Adapter { embodiment }
+    }
 }
 
 impl Adapter {
-    /// A built-in preset (see the module docs).
-    pub fn preset(name: &str) -> Result<Self, AdapterError> {
-        Self::from_spec(preset_spec(name)?)
+    /// Wraps an embodiment.
+    pub fn new(embodiment: Embodiment) -> Self {
+        Adapter { embodiment }
     }
 
-    /// Validates a spec. `norm_stats_path`, if set, is read relative to the current directory.
-    pub fn from_spec(spec: AdapterSpec) -> Result<Self, AdapterError> {
-        Self::from_spec_in(spec, None)
+    /// A built-in embodiment preset (`libero`, `aloha`, `droid`).
+    pub fn preset(name: &str) -> Result<Self, EmbodimentError> {
+        Embodiment::preset(name).map(Adapter::new)
     }
 
-    /// Parses a JSON spec; `base_dir` resolves a relative `norm_stats_path`.
-    pub fn from_json_str(json: &str, base_dir: Option<&Path>) -> Result<Self, AdapterError> {
-        Self::from_spec_in(serde_json::from_str(json)?, base_dir)
+    /// A preset name or an embodiment JSON file.
+    pub fn load(name_or_path: &str) -> Result<Self, EmbodimentError> {
+        Embodiment::load(name_or_path).map(Adapter::new)
     }
 
-    /// Reads a JSON spec file.
-    pub fn from_json_file(path: impl AsRef<Path>) -> Result<Self, AdapterError> {
-        let path = path.as_ref();
-        let s = std::fs::read_to_string(path).map_err(|source| AdapterError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
-        Self::from_json_str(&s, path.parent())
+    /// The embodiment.
+    pub fn embodiment(&self) -> &Embodiment {
+        &self.embodiment
     }
 
-    /// A preset name or a path to a JSON file.
-    pub fn load(preset_or_path: &str) -> Result<Self, AdapterError> {
-        if PRESETS.contains(&preset_or_path) {
-            Self::preset(preset_or_path)
-        } else {
-            Self::from_json_file(preset_or_path)
-        }
-    }
-
-    fn from_spec_in(mut spec: AdapterSpec, base_dir: Option<&Path>) -> Result<Self, AdapterError> {
-        if let Some(p) = spec.norm_stats_path.take() {
-            if spec.norm_stats.is_some() {
-                return Err(invalid(
-                    &spec,
-                    "set norm_stats or norm_stats_path, not both",
-                ));
-            }
-            let p = match base_dir {
-                Some(dir) if p.is_relative() => dir.join(p),
-                _ => p,
-            };
-            spec.norm_stats = Some(NormStats::from_json_file(&p)?);
-            spec.norm_stats_path = Some(p);
-        }
-        validate(&spec)?;
-        Ok(Adapter { spec })
-    }
-
-    /// Replaces the normalisation stats (e.g. with the checkpoint's `norm_stats.json`).
-    pub fn with_norm_stats(mut self, stats: NormStats) -> Result<Self, AdapterError> {
-        stats.validate(self.spec.normalization)?;
-        self.spec.norm_stats = Some(stats);
-        self.spec.norm_stats_path = None;
-        Ok(self)
-    }
-
-    /// Switches the normalisation mode (pi0: z-score; pi0.5 / FAST: quantile).
-    pub fn with_normalization(mut self, mode: NormMode) -> Result<Self, AdapterError> {
-        self.spec.normalization = mode;
-        validate(&self.spec)?;
-        Ok(self)
-    }
-
-    /// The spec.
-    pub fn spec(&self) -> &AdapterSpec {
-        &self.spec
-    }
-
-    /// True when normalisation stats are loaded (without them state and actions pass through).
-    pub fn has_norm_stats(&self) -> bool {
-        self.spec.norm_stats.is_some()
-    }
-
-    /// Metadata entries contributed by the adapter.
+    /// Metadata entries contributed by the embodiment.
     pub fn metadata(&self) -> Map<String, Value> {
-        self.spec.metadata.clone()
+        self.embodiment.spec().metadata.clone()
+    }
+
+    /// Checks every camera's image header in the raw frame (shape, size, dtype), before the frame is
+    /// decoded, so an image over `image.max_image_pixels` is refused by name without its pixels being
+    /// copied. Anything the peek cannot read is left to the decoder and [`Adapter::prepare`].
+    pub fn check_frame(&self, frame: &[u8]) -> Result<(), RequestError> {
+        let spec = self.embodiment.spec();
+        for cam in &spec.cameras {
+            let Some(h) = frame_peek::array_header(frame, &cam.key) else {
+                continue;
+            };
+            let dtype = match DType::parse(&h.dtype) {
+                Ok(d) => element_type(d),
+                // The decoder names an unknown dtype itself.
+                Err(_) => continue,
+            };
+            spec.image.check_header(&cam.key, &h.shape, &dtype)?;
+        }
+        Ok(())
     }
 
     /// Turns a decoded request into model input.
     pub fn prepare(&self, obs: &Dict) -> Result<Prepared, RequestError> {
-        let spec = &self.spec;
+        let spec = self.embodiment.spec();
         let mut images: Vec<Option<CameraImage>> = vec![None; spec.num_slots];
         for cam in &spec.cameras {
-            match cam.key.lookup(obs)? {
+            match lookup(&cam.key, obs)? {
                 Some(item) => images[cam.slot] = Some(self.image(&cam.key, item)?),
                 None if cam.required => return Err(missing(&cam.key, obs)),
                 None => {}
             }
         }
 
-        let mut state = Vec::with_capacity(spec.state.dim);
+        let mut raw = Vec::with_capacity(spec.state.dim);
         for key in &spec.state.keys {
-            let item = key.lookup(obs)?.ok_or_else(|| missing(key, obs))?;
-            numbers(key, item, &mut state)?;
+            let item = lookup(key, obs)?.ok_or_else(|| missing(key, obs))?;
+            numbers(key, item, &mut raw)?;
         }
-        if state.len() != spec.state.dim {
-            let key = spec
-                .state
-                .keys
-                .iter()
-                .map(|k| k.to_string())
-                .collect::<Vec<_>>()
-                .join(" + ");
-            return Err(RequestError::Invalid {
-                key,
-                reason: format!(
-                    "expected {} state values, got {}",
-                    spec.state.dim,
-                    state.len()
-                ),
-            });
-        }
-        if let Some(i) = state.iter().position(|x| !x.is_finite()) {
-            return Err(RequestError::Invalid {
-                key: spec
-                    .state
-                    .keys
-                    .iter()
-                    .map(|k| k.to_string())
-                    .collect::<Vec<_>>()
-                    .join(" + "),
-                reason: format!("state value {i} is {} (must be finite)", state[i]),
-            });
-        }
-        if spec.transform == Some(EmbodimentTransform::AlohaAdaptToPi) {
-            aloha::decode_state(&mut state);
-        }
-        let mut normed = state.clone();
-        if let Some(stats) = spec.norm_stats.as_ref().and_then(|s| s.state.as_ref()) {
-            stats.normalize(spec.normalization, &mut normed);
-        }
+        let state = self.embodiment.state(raw)?;
 
-        let prompt = match spec.prompt.key.lookup(obs)? {
+        let prompt = match lookup(&spec.prompt.key, obs)? {
             Some(Item::Str(s)) => s.clone(),
             Some(Item::Bin(b)) => String::from_utf8(b.clone()).map_err(|_| {
                 RequestError::invalid(&spec.prompt.key, "prompt bytes are not UTF-8")
@@ -548,58 +174,18 @@ impl Adapter {
         Ok(Prepared {
             input: ModelInput {
                 images,
-                state: normed.iter().map(|&x| x as f32).collect(),
+                state: state.model,
                 prompt,
             },
-            state,
+            state: state.raw,
         })
     }
 
     /// Turns the model output into robot actions. Failures here are the policy's fault.
     pub fn finish(&self, out: &ModelOutput, state: &[f64]) -> Result<Actions, PolicyError> {
-        let spec = &self.spec;
-        if out.horizon == 0 || out.actions.len() != out.horizon.saturating_mul(out.action_dim) {
-            return Err(PolicyError::inference(format!(
-                "policy returned {} action values for shape [{}, {}]",
-                out.actions.len(),
-                out.horizon,
-                out.action_dim
-            )));
-        }
-        if out.action_dim < spec.action_dim {
-            return Err(PolicyError::inference(format!(
-                "policy returned {} action dims, adapter {:?} needs {}",
-                out.action_dim, spec.name, spec.action_dim
-            )));
-        }
-        let mut data = Vec::with_capacity(out.horizon * spec.action_dim);
-        for row in out.actions.chunks_exact(out.action_dim) {
-            let start = data.len();
-            data.extend(row[..spec.action_dim].iter().map(|&x| x as f64));
-            let row = &mut data[start..];
-            if row.iter().any(|x| !x.is_finite()) {
-                return Err(PolicyError::inference("policy returned non-finite actions"));
-            }
-            // Unnormalising before slicing (openpi's order) gives the same values: it is per-dim.
-            if let Some(stats) = spec.norm_stats.as_ref().and_then(|s| s.actions.as_ref()) {
-                stats.unnormalize(spec.normalization, row);
-            }
-            for (d, &on) in spec.delta_action_mask.iter().enumerate() {
-                if on {
-                    row[d] += state[d];
-                }
-            }
-        }
-        if spec.transform == Some(EmbodimentTransform::AlohaAdaptToPi) {
-            for row in data.chunks_exact_mut(spec.action_dim) {
-                aloha::encode_actions(row);
-            }
-        }
-        Ok(Actions {
-            horizon: out.horizon,
-            dim: spec.action_dim,
-            data,
-        })
+        self.embodiment
+            .actions(&out.actions, out.horizon, out.action_dim, state)
+            .map_err(PolicyError::inference)
     }
 
     fn image(&self, key: &KeyPath, item: &Item) -> Result<CameraImage, RequestError> {
@@ -612,99 +198,58 @@ impl Adapter {
                 ))
             }
             other => {
-                return Err(RequestError::invalid(key, format!("expected an image ndarray, got {}", other.type_name())))
-            }
-        };
-        let shape = arr.shape();
-        if shape.len() != 3 {
-            return Err(RequestError::invalid(
-                key,
-                format!("expected a [H, W, 3] or [3, H, W] image, got shape {shape:?}"),
-            ));
-        }
-        let chw = match self.spec.image.layout {
-            ImageLayout::Hwc => false,
-            ImageLayout::Chw => true,
-            ImageLayout::Auto => shape[0] == 3 && shape[2] != 3,
-        };
-        let (h, w, c) = if chw {
-            (shape[1], shape[2], shape[0])
-        } else {
-            (shape[0], shape[1], shape[2])
-        };
-        if c != 3 {
-            let want = if chw { "[3, H, W]" } else { "[H, W, 3]" };
-            return Err(RequestError::invalid(
-                key,
-                format!("expected a {want} RGB image, got shape {shape:?}"),
-            ));
-        }
-        if h == 0 || w == 0 {
-            return Err(RequestError::invalid(
-                key,
-                format!("empty image, shape {shape:?}"),
-            ));
-        }
-        if let Some([eh, ew]) = self.spec.image.height_width {
-            if (h, w) != (eh, ew) {
                 return Err(RequestError::invalid(
                     key,
-                    format!("expected a {eh}x{ew} image, got {h}x{w} (shape {shape:?}); resize on the client (openpi image_tools.resize_with_pad)"),
-                ));
-            }
-        }
-        let bytes: Vec<u8> = match arr.data() {
-            ArrayData::U8(v) => v.clone(),
-            ArrayData::F32(_) | ArrayData::F64(_) if self.spec.image.allow_float => {
-                float_image(key, arr)?
-            }
-            _ => {
-                return Err(RequestError::invalid(
-                    key,
-                    format!(
-                        "unsupported image dtype {} (send |u1{})",
-                        arr.dtype(),
-                        if self.spec.image.allow_float {
-                            ", <f4 or <f8"
-                        } else {
-                            ""
-                        }
-                    ),
+                    format!("expected an image ndarray, got {}", other.type_name()),
                 ))
             }
         };
-        let data = if chw {
-            let mut out = vec![0u8; bytes.len()];
-            let plane = h * w;
-            for (ch, src) in bytes.chunks_exact(plane).enumerate() {
-                for (p, &v) in src.iter().enumerate() {
-                    out[p * 3 + ch] = v;
-                }
+        let spec = &self.embodiment.spec().image;
+        let data = match arr.data() {
+            ArrayData::U8(v) => PixelData::U8(v),
+            ArrayData::F32(v) => PixelData::F32(v),
+            ArrayData::F64(v) => PixelData::F64(v),
+            _ => {
+                // Shape errors first, then the dtype, as for the supported types.
+                spec.check_header(key, arr.shape(), &element_type(arr.dtype()))?;
+                return Err(RequestError::invalid(key, "unsupported image dtype"));
             }
-            out
-        } else {
-            bytes
         };
+        let img = spec.to_rgb(key, arr.shape(), data)?;
         Ok(CameraImage {
-            height: h,
-            width: w,
-            data,
+            height: img.height,
+            width: img.width,
+            data: img.data,
         })
     }
 }
 
-fn float_image(key: &KeyPath, arr: &NdArray) -> Result<Vec<u8>, RequestError> {
-    let v = arr.to_f64_vec();
-    if v.iter().any(|x| !x.is_finite()) {
-        return Err(RequestError::invalid(
-            key,
-            "float image has non-finite values",
-        ));
+fn element_type(d: DType) -> ElementType {
+    match d {
+        DType::U8 => ElementType::U8,
+        DType::F32 => ElementType::F32,
+        DType::F64 => ElementType::F64,
+        other => ElementType::Other(other.numpy_str().to_string()),
     }
-    // openpi: (255 * image).astype(np.uint8), which truncates toward zero.
-    Ok(v.iter()
-        .map(|&x| (255.0 * x).clamp(0.0, 255.0) as u8)
-        .collect())
+}
+
+/// Looks a key up. `Ok(None)` when absent (or nil); an error when an intermediate is not a map.
+fn lookup<'a>(key: &KeyPath, obs: &'a Dict) -> Result<Option<&'a Item>, RequestError> {
+    let mut cur = obs;
+    for (i, part) in key.0.iter().enumerate() {
+        match cur.get(part) {
+            None | Some(Item::Nil) => return Ok(None),
+            Some(item) if i + 1 == key.0.len() => return Ok(Some(item)),
+            Some(Item::Map(d)) => cur = d,
+            Some(other) => {
+                return Err(RequestError::Invalid {
+                    key: key.prefix(i + 1).to_string(),
+                    reason: format!("expected a map, got {}", other.type_name()),
+                })
+            }
+        }
+    }
+    Ok(None)
 }
 
 fn numbers(key: &KeyPath, item: &Item, out: &mut Vec<f64>) -> Result<(), RequestError> {
@@ -716,13 +261,13 @@ fn numbers(key: &KeyPath, item: &Item, out: &mut Vec<f64>) -> Result<(), Request
                     format!("expected a 1-D state array, got shape {:?}", a.shape()),
                 ));
             }
-            if a.dtype() == crate::msgpack_numpy::DType::Bool {
+            if a.dtype() == DType::Bool {
                 return Err(RequestError::invalid(
                     key,
                     "state must be numeric, got a bool array",
                 ));
             }
-            out.extend(a.to_f64_vec());
+            out.extend(NdArray::to_f64_vec(a));
         }
         Item::Float(x) => out.push(*x),
         Item::Int(i) => out.push(*i as f64),
@@ -768,218 +313,6 @@ fn missing(key: &KeyPath, obs: &Dict) -> RequestError {
     RequestError::MissingKey {
         key: key.to_string(),
         present: cur.str_keys(),
-    }
-}
-
-fn invalid(spec: &AdapterSpec, reason: impl Into<String>) -> AdapterError {
-    AdapterError::Invalid {
-        name: spec.name.clone(),
-        reason: reason.into(),
-    }
-}
-
-fn validate(spec: &AdapterSpec) -> Result<(), AdapterError> {
-    if spec.num_slots == 0 {
-        return Err(invalid(spec, "num_slots must be at least 1"));
-    }
-    if spec.cameras.is_empty() {
-        return Err(invalid(spec, "at least one camera is needed"));
-    }
-    let mut used = vec![false; spec.num_slots];
-    for cam in &spec.cameras {
-        if cam.key.0.is_empty() {
-            return Err(invalid(spec, "empty camera key"));
-        }
-        if cam.slot >= spec.num_slots {
-            return Err(invalid(
-                spec,
-                format!(
-                    "camera {} uses slot {} of {}",
-                    cam.key, cam.slot, spec.num_slots
-                ),
-            ));
-        }
-        if std::mem::replace(&mut used[cam.slot], true) {
-            return Err(invalid(
-                spec,
-                format!("slot {} is fed by two cameras", cam.slot),
-            ));
-        }
-    }
-    if spec.state.keys.is_empty()
-        || spec.state.keys.iter().any(|k| k.0.is_empty())
-        || spec.state.dim == 0
-    {
-        return Err(invalid(
-            spec,
-            "state needs at least one key and a positive dim",
-        ));
-    }
-    if spec.prompt.key.0.is_empty() {
-        return Err(invalid(spec, "empty prompt key"));
-    }
-    if spec.action_dim == 0 {
-        return Err(invalid(spec, "action_dim must be positive"));
-    }
-    if spec.delta_action_mask.len() > spec.action_dim
-        || spec.delta_action_mask.len() > spec.state.dim
-    {
-        return Err(invalid(
-            spec,
-            "delta_action_mask is longer than the actions or the state",
-        ));
-    }
-    if matches!(spec.image.height_width, Some([0, _] | [_, 0])) {
-        return Err(invalid(spec, "image.height_width must be positive"));
-    }
-    if spec.transform == Some(EmbodimentTransform::AlohaAdaptToPi)
-        && (spec.state.dim != 14 || spec.action_dim != 14)
-    {
-        return Err(invalid(
-            spec,
-            "aloha_adapt_to_pi needs 14-D state and actions",
-        ));
-    }
-    if let Some(stats) = &spec.norm_stats {
-        stats.validate(spec.normalization)?;
-    }
-    Ok(())
-}
-
-/// The spec of a built-in preset.
-pub fn preset_spec(name: &str) -> Result<AdapterSpec, AdapterError> {
-    let cam = |key: KeyPath, slot, required| CameraSpec {
-        key,
-        slot,
-        required,
-    };
-    let image = ImageSpec {
-        height_width: Some([224, 224]),
-        layout: ImageLayout::Auto,
-        allow_float: true,
-    };
-    let base = |name: &str, cameras, state, action_dim, delta_action_mask| AdapterSpec {
-        name: name.into(),
-        num_slots: 3,
-        cameras,
-        image: image.clone(),
-        state,
-        prompt: PromptSpec::default(),
-        action_dim,
-        delta_action_mask,
-        normalization: NormMode::Zscore,
-        norm_stats_path: None,
-        norm_stats: None,
-        transform: None,
-        action_dtype: ActionDtype::F32,
-        metadata: Map::new(),
-    };
-    let mask = |dims: &[i32]| -> Vec<bool> {
-        // openpi transforms.make_bool_mask: positive n → n × true, negative n → |n| × false.
-        dims.iter()
-            .flat_map(|&d| std::iter::repeat_n(d > 0, d.unsigned_abs() as usize))
-            .collect()
-    };
-    Ok(match name {
-        "libero" => base(
-            "libero",
-            vec![
-                cam(KeyPath::key("observation/image"), 0, true),
-                cam(KeyPath::key("observation/wrist_image"), 1, true),
-            ],
-            StateSpec {
-                keys: vec![KeyPath::key("observation/state")],
-                dim: 8,
-            },
-            7,
-            mask(&[6, -1]),
-        ),
-        "aloha" => {
-            let mut s = base(
-                "aloha",
-                vec![
-                    cam(KeyPath::path(&["images", "cam_high"]), 0, true),
-                    cam(KeyPath::path(&["images", "cam_left_wrist"]), 1, false),
-                    cam(KeyPath::path(&["images", "cam_right_wrist"]), 2, false),
-                ],
-                StateSpec {
-                    keys: vec![KeyPath::key("state")],
-                    dim: 14,
-                },
-                14,
-                mask(&[6, -1, 6, -1]),
-            );
-            s.transform = Some(EmbodimentTransform::AlohaAdaptToPi);
-            s.metadata.insert(
-                "reset_pose".into(),
-                serde_json::json!([0, -1.5, 1.5, 0, 0, 0]),
-            );
-            s
-        }
-        "droid" => base(
-            "droid",
-            vec![
-                cam(KeyPath::key("observation/exterior_image_1_left"), 0, true),
-                cam(KeyPath::key("observation/wrist_image_left"), 1, true),
-            ],
-            StateSpec {
-                keys: vec![
-                    KeyPath::key("observation/joint_position"),
-                    KeyPath::key("observation/gripper_position"),
-                ],
-                dim: 8,
-            },
-            8,
-            vec![],
-        ),
-        other => return Err(AdapterError::UnknownPreset(other.to_string())),
-    })
-}
-
-/// openpi `aloha_policy.py` (`adapt_to_pi=True`), numerics in f64 like numpy.
-mod aloha {
-    const FLIP: [f64; 14] = [1., -1., -1., 1., 1., 1., 1., 1., -1., -1., 1., 1., 1., 1.];
-
-    fn normalize(x: f64, lo: f64, hi: f64) -> f64 {
-        (x - lo) / (hi - lo)
-    }
-
-    fn unnormalize(x: f64, lo: f64, hi: f64) -> f64 {
-        x * (hi - lo) + lo
-    }
-
-    /// `_gripper_to_angular`: ALOHA's linear gripper position → pi0's normalised angular space.
-    pub(super) fn gripper_to_angular(value: f64) -> f64 {
-        let v = unnormalize(value, 0.01844, 0.05800);
-        let (arm_length, horn_radius) = (0.036f64, 0.022f64);
-        let r = ((horn_radius.powi(2) + v.powi(2) - arm_length.powi(2)) / (2.0 * horn_radius * v))
-            .clamp(-1.0, 1.0);
-        normalize(r.asin(), 0.5476, 1.6296)
-    }
-
-    /// `_gripper_from_angular`: pi0 gripper → ALOHA gripper joint range.
-    pub(super) fn gripper_from_angular(value: f64) -> f64 {
-        normalize(value + 0.5476, -0.6213, 1.4910)
-    }
-
-    /// `_decode_state`.
-    pub(super) fn decode_state(state: &mut [f64]) {
-        for (x, f) in state.iter_mut().zip(FLIP) {
-            *x *= f;
-        }
-        for i in [6, 13] {
-            state[i] = gripper_to_angular(state[i]);
-        }
-    }
-
-    /// `_encode_actions` on one row.
-    pub(super) fn encode_actions(row: &mut [f64]) {
-        for (x, f) in row.iter_mut().zip(FLIP) {
-            *x *= f;
-        }
-        for i in [6, 13] {
-            row[i] = gripper_from_angular(row[i]);
-        }
     }
 }
 
@@ -1030,20 +363,6 @@ mod tests {
     }
 
     #[test]
-    fn presets_validate_and_roundtrip_through_json() {
-        for name in PRESETS {
-            let a = Adapter::preset(name).unwrap();
-            let json = serde_json::to_string_pretty(a.spec()).unwrap();
-            let b = Adapter::from_json_str(&json, None).unwrap();
-            assert_eq!(a.spec(), b.spec(), "{name}");
-        }
-        assert!(matches!(
-            Adapter::preset("franka"),
-            Err(AdapterError::UnknownPreset(_))
-        ));
-    }
-
-    #[test]
     fn libero_maps_slots_state_and_prompt() {
         let a = Adapter::preset("libero").unwrap();
         let p = a
@@ -1057,29 +376,6 @@ mod tests {
         assert_eq!(p.input.state, vec![1., 2., 3., 4., 5., 6., 7., 8.]);
         assert_eq!(p.input.prompt, "put the bowl on the plate");
         assert_eq!(p.input.images[0].as_ref().unwrap().data[..3], [0, 1, 2]);
-    }
-
-    #[test]
-    fn libero_delta_actions_add_unnormalised_state() {
-        let stats = NormStats::from_json_str(
-            r#"{"norm_stats": {"state": {"mean": [1,1,1,1,1,1,1,1], "std": [2,2,2,2,2,2,2,2]},
-                              "actions": {"mean": [0.5,0,0,0,0,0,0], "std": [1,1,1,1,1,1,3]}}}"#,
-        )
-        .unwrap();
-        let a = Adapter::preset("libero")
-            .unwrap()
-            .with_norm_stats(stats)
-            .unwrap();
-        let state = vec![3., 5., 1., 1., 1., 1., 9., 9.];
-        let p = a.prepare(&libero_obs(state.clone())).unwrap();
-        assert_eq!(p.input.state[0], ((3.0 - 1.0) / (2.0 + 1e-6)) as f32);
-        let out = a.finish(&output(4, 32, 1.0), &p.state).unwrap();
-        assert_eq!((out.horizon, out.dim, out.data.len()), (4, 7, 28));
-        // dim 0: unnormalise 1·(1+1e-6)+0.5, then + raw state 3.
-        assert!((out.data[0] - (1.0 * (1.0 + 1e-6) + 0.5 + 3.0)).abs() < 1e-12);
-        assert!((out.data[1] - (1.0 + 1e-6 + 5.0)).abs() < 1e-12);
-        // gripper (dim 6) is absolute: no state added.
-        assert!((out.data[6] - (1.0 * (3.0 + 1e-6))).abs() < 1e-12);
     }
 
     #[test]
@@ -1101,14 +397,27 @@ mod tests {
         assert!(e.contains("must be finite"), "{e}");
 
         let mut obs = libero_obs(vec![0.; 8]);
-        obs.0[0].1 = arr(&[256, 256, 3], ArrayData::U8(vec![0; 256 * 256 * 3]));
+        obs.0[0].1 = arr(&[0, 256, 3], ArrayData::U8(vec![]));
         let e = a.prepare(&obs).unwrap_err().to_string();
-        assert!(e.contains("expected a 224x224 image, got 256x256"), "{e}");
+        assert!(e.contains("'observation/image': empty image"), "{e}");
+
+        let mut obs = libero_obs(vec![0.; 8]);
+        obs.0[1].1 = arr(&[4, 4, 3], ArrayData::F32(vec![2.0; 48]));
+        let e = a.prepare(&obs).unwrap_err().to_string();
+        assert!(
+            e.contains(
+                "'observation/wrist_image': float image value 2 at index 0 is outside [0, 1]"
+            ),
+            "{e}"
+        );
 
         let mut obs = libero_obs(vec![0.; 8]);
         obs.0[0].1 = arr(&[224, 224, 3], ArrayData::I32(vec![0; 224 * 224 * 3]));
         let e = a.prepare(&obs).unwrap_err().to_string();
-        assert!(e.contains("unsupported image dtype <i4"), "{e}");
+        assert!(
+            e.contains("'observation/image': unsupported image dtype <i4"),
+            "{e}"
+        );
 
         let mut obs = libero_obs(vec![0.; 8]);
         obs.0[0].1 = arr(&[224, 224], ArrayData::U8(vec![0; 224 * 224]));
@@ -1201,20 +510,22 @@ mod tests {
         assert_eq!(p.state[1], -0.1);
         assert_eq!(p.state[3], 0.1);
         assert_eq!(p.state[9], -0.1);
-        assert!((p.state[6] - aloha::gripper_to_angular(0.5)).abs() < 1e-15);
+        assert!((p.state[6] - atvla_embodiment::aloha::gripper_to_angular(0.5)).abs() < 1e-15);
         // Reference value computed with numpy from openpi's _gripper_to_angular(0.5).
         assert!(
-            (aloha::gripper_to_angular(0.5) - -0.1400559217021429).abs() < 1e-12,
+            (atvla_embodiment::aloha::gripper_to_angular(0.5) - -0.1400559217021429).abs() < 1e-12,
             "{}",
-            aloha::gripper_to_angular(0.5)
+            atvla_embodiment::aloha::gripper_to_angular(0.5)
         );
-        assert!((aloha::gripper_from_angular(0.0) - 0.5533778345878898).abs() < 1e-12);
+        assert!(
+            (atvla_embodiment::aloha::gripper_from_angular(0.0) - 0.5533778345878898).abs() < 1e-12
+        );
         // Output: zeros + state on the joint dims (delta), then flip and gripper encode.
         let out = a.finish(&output(2, 32, 0.0), &p.state).unwrap();
         assert_eq!(out.dim, 14);
         assert!((out.data[1] - 0.1).abs() < 1e-6, "flip(-0.1 + 0) = 0.1");
         assert!(
-            (out.data[6] - aloha::gripper_from_angular(0.0)).abs() < 1e-12,
+            (out.data[6] - atvla_embodiment::aloha::gripper_from_angular(0.0)).abs() < 1e-12,
             "gripper is absolute"
         );
         let missing_high = dict(vec![
@@ -1255,55 +566,55 @@ mod tests {
     }
 
     #[test]
-    fn json_file_with_relative_norm_stats_and_default_prompt() {
-        let dir = std::env::temp_dir().join(format!("atvla-serve-adapter-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(
-            dir.join("norm_stats.json"),
-            r#"{"norm_stats": {"state": {"mean": [0,0], "std": [1,1], "q01": [-1,-1], "q99": [1,1]},
-                               "actions": {"mean": [0], "std": [1], "q01": [0], "q99": [2]}}}"#,
-        )
-        .unwrap();
-        std::fs::write(
-            dir.join("adapter.json"),
-            r#"{"name": "toy", "num_slots": 1,
-                "cameras": [{"key": ["obs", "rgb"], "slot": 0}],
-                "image": {"height_width": null, "layout": "hwc"},
-                "state": {"keys": ["obs/qpos"], "dim": 2},
-                "prompt": {"default": "do the thing"},
-                "action_dim": 1, "normalization": "quantile", "norm_stats_path": "norm_stats.json",
-                "action_dtype": "f64"}"#,
-        )
-        .unwrap();
-        let a = Adapter::from_json_file(dir.join("adapter.json")).unwrap();
-        let obs = dict(vec![
-            (
-                "obs",
-                Item::Map(dict(vec![(
-                    "rgb",
-                    arr(&[2, 5, 3], ArrayData::U8(vec![1; 30])),
-                )])),
-            ),
-            ("obs/qpos", Item::List(vec![Item::Float(0.0), Item::Int(1)])),
-        ]);
+    fn full_resolution_frames_pass_through_unresized() {
+        let a = Adapter::preset("libero").unwrap();
+        let mut obs = libero_obs(vec![0.; 8]);
+        let (h, w) = (256, 320);
+        let px: Vec<u8> = (0..h * w * 3).map(|i| (i % 253) as u8).collect();
+        obs.0[0].1 = arr(&[h, w, 3], ArrayData::U8(px.clone()));
         let p = a.prepare(&obs).unwrap();
-        assert_eq!(p.input.prompt, "do the thing");
-        assert_eq!(p.input.images.len(), 1);
-        assert!((p.input.state[1] - (2.0 / (2.0 + 1e-6) * 2.0 - 1.0) as f32).abs() < 1e-7);
-        let out = a.finish(&output(1, 1, 0.0), &p.state).unwrap();
-        assert!((out.data[0] - (0.5 * (2.0 + 1e-6))).abs() < 1e-12);
-        std::fs::remove_dir_all(&dir).ok();
+        let base = p.input.images[0].as_ref().unwrap();
+        assert_eq!((base.height, base.width), (h, w));
+        assert_eq!(base.data, px, "the original pixels reach the policy");
+    }
 
-        let bad = r#"{"name": "x", "cameras": [{"key": "a", "slot": 5}], "state": {"keys": ["s"], "dim": 1}, "action_dim": 1}"#;
-        assert!(matches!(
-            Adapter::from_json_str(bad, None),
-            Err(AdapterError::Invalid { .. })
-        ));
-        let unknown =
-            r#"{"name": "x", "camras": [], "state": {"keys": ["s"], "dim": 1}, "action_dim": 1}"#;
-        assert!(matches!(
-            Adapter::from_json_str(unknown, None),
-            Err(AdapterError::Json(_))
-        ));
+    #[test]
+    fn oversized_image_header_is_refused_by_name_before_decoding() {
+        use crate::msgpack_numpy::{decode_map, pack};
+        use rmpv::Value;
+        // The header claims 20000 × 20000 × 3; the payload is 16 bytes.
+        let huge = Value::Map(vec![
+            (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+            (Value::Binary(b"data".to_vec()), Value::Binary(vec![0; 16])),
+            (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
+            (
+                Value::Binary(b"shape".to_vec()),
+                Value::Array(vec![Value::from(20000), Value::from(20000), Value::from(3)]),
+            ),
+        ]);
+        let frame = pack(&Value::Map(vec![
+            (Value::from("observation/image"), huge),
+            (Value::from("prompt"), Value::from("x")),
+        ]));
+        let a = Adapter::preset("libero").unwrap();
+        let e = a.check_frame(&frame).unwrap_err();
+        let RequestError::Invalid { key, reason } = &e else {
+            panic!("{e:?}")
+        };
+        assert_eq!(key, "'observation/image'");
+        assert!(
+            reason.starts_with("image of 20000x20000 has more than the 16777216 pixels allowed"),
+            "{reason}"
+        );
+        // Without the peek the decoder would refuse it too, but only as a length mismatch.
+        assert!(decode_map(&frame).is_err());
+        // A normal frame passes the peek.
+        let ok = pack(&Value::Map(vec![(
+            Value::from("observation/image"),
+            crate::msgpack_numpy::ndarray_value(
+                &NdArray::new(vec![256, 256, 3], ArrayData::U8(vec![0; 256 * 256 * 3])).unwrap(),
+            ),
+        )]));
+        a.check_frame(&ok).unwrap();
     }
 }

@@ -3,9 +3,10 @@
 //! - [`policy`]: the [`Policy`] trait the model implements (model-space tensors only) and a
 //!   [`StubPolicy`] for tests and load benchmarks.
 //! - [`msgpack_numpy`]: openpi's msgpack-numpy wire codec.
-//! - [`adapter`]: embodiment adapters as data (request keys → camera slots, state, prompt;
-//!   normalisation; delta actions), with `libero`, `aloha` and `droid` presets.
-//! - [`norm`]: openpi `norm_stats.json` and z-score / quantile normalisation.
+//! - [`adapter`]: an [`Embodiment`] (from the candle-free `atvla-embodiment` crate: presets
+//!   `libero`, `aloha`, `droid` or a JSON file) bound to the wire: request keys → camera slots,
+//!   state, prompt; model actions → the reply.
+//! - [`frame_peek`]: reads image headers from a raw frame so oversized images are refused before decoding.
 //! - [`server`]: the axum server (`/healthz` plus a websocket on every other path) with limits.
 //!
 //! ```no_run
@@ -18,13 +19,15 @@
 //! ```
 
 pub mod adapter;
+pub mod frame_peek;
 pub mod msgpack_numpy;
-pub mod norm;
 pub mod policy;
 pub mod server;
 
-pub use adapter::{Adapter, AdapterError, AdapterSpec, RequestError};
-pub use norm::{NormMode, NormStats};
+pub use adapter::{Adapter, Prepared, RequestError};
+pub use atvla_embodiment::{
+    AtvlaParams, Embodiment, EmbodimentError, EmbodimentSpec, ImageError, NormMode, NormStats,
+};
 pub use policy::{
     CameraImage, ModelInput, ModelOutput, Policy, PolicyError, StubFailure, StubPolicy,
 };

@@ -1,7 +1,7 @@
 //! The policy interface the server drives, and a stub policy for tests and load benchmarks.
 //!
 //! The server owns everything embodiment-specific (request keys, image layout, normalisation, delta
-//! actions; see [`crate::adapter`]); a [`Policy`] only sees model-space tensors: camera slots, a
+//! actions; see [`crate::adapter`] and the `atvla-embodiment` crate); a [`Policy`] only sees model-space tensors: camera slots, a
 //! normalised state and a prompt in, normalised actions out. That keeps this crate free of candle and
 //! lets the CLI plug in the real pi0.
 
@@ -10,7 +10,8 @@ use std::time::Duration;
 
 use serde_json::{Map, Value};
 
-/// One camera image, HWC RGB `u8` (what pi0's SigLIP preprocessing starts from).
+/// One camera image, HWC RGB `u8` at the resolution the client sent (the policy resizes for the
+/// encoder and crops from these pixels).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct CameraImage {
     /// Rows.

@@ -1,4 +1,5 @@
-//! The websocket server: openpi's wire protocol (see `shared/reference/serving-protocol.md`) with limits.
+//! The websocket server: openpi's wire protocol (`openpi: src/openpi/serving/websocket_policy_server.py`,
+//! client `packages/openpi-client/src/openpi_client/websocket_client_policy.py`) with limits.
 //!
 //! One port serves `GET /healthz` (200 `OK\n`) and a websocket on every other path. Per connection:
 //! the metadata message first, then strictly one reply per request. Errors follow openpi (a text frame
@@ -137,12 +138,12 @@ impl Server {
                 source,
             })?;
         let local_addr = listener.local_addr()?;
-        if !adapter.has_norm_stats() {
-            warn!(adapter = %adapter.spec().name, "no normalisation stats: state and actions pass through unnormalised");
+        if !adapter.embodiment().has_norm_stats() {
+            warn!(embodiment = %adapter.embodiment().name(), "no normalisation stats: state and actions pass through unnormalised");
         }
         info!(
             %local_addr,
-            adapter = %adapter.spec().name,
+            embodiment = %adapter.embodiment().name(),
             max_concurrent_inferences = config.max_concurrent_inferences,
             max_message_bytes = config.max_message_bytes,
             auth = config.api_key.is_some(),
@@ -374,6 +375,9 @@ async fn run_job(shared: Arc<Shared>, data: Bytes) -> Result<JobOk, Failure> {
         // A 16 MiB message takes milliseconds to decode: too long to hold a runtime worker.
         let prepared = tokio::task::spawn_blocking(move || {
             let _permit = permit;
+            // Image sizes are checked on the headers first: a too-large image is refused by name
+            // before the decoder copies its pixels.
+            s.adapter.check_frame(&data)?;
             let obs = msgpack_numpy::decode_map(&data)?;
             s.adapter.prepare(&obs)
         })
@@ -560,7 +564,7 @@ async fn handle_connection(mut socket: WebSocket, shared: Arc<Shared>) {
                 match result {
                     Ok(ok) => {
                         let (decode_ms, queue_ms, infer_ms, policy_ms) = (ok.decode_ms, ok.queue_ms, ok.infer_ms, ok.policy_ms);
-                        let bytes = reply_bytes(ok, prev_total_ms, shared.adapter.spec().action_dtype);
+                        let bytes = reply_bytes(ok, prev_total_ms, shared.adapter.embodiment().spec().action_dtype);
                         let reply_len = bytes.len();
                         if let Err(e) = socket.send(Message::Binary(bytes.into())).await {
                             info!(request = f.request, outcome = "client_gone", error = %e, "reply could not be sent");

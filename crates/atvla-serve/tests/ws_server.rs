@@ -351,7 +351,17 @@ async fn bad_requests_get_an_error_and_the_server_survives() {
         m[1].1 = Value::Binary(vec![0; 60]);
         Value::Map(m)
     };
-    let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+    let huge_header = Value::Map(vec![
+        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+        (Value::Binary(b"data".to_vec()), Value::Binary(vec![0; 16])),
+        (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(vec![Value::from(20000), Value::from(20000), Value::from(3)]),
+        ),
+    ]);
+    let cases: Vec<(&str, Vec<u8>, &str)> =
+        vec![
         (
             "garbage bytes",
             b"\xde\xad\xbe\xef not msgpack".to_vec(),
@@ -415,6 +425,32 @@ async fn bad_requests_get_an_error_and_the_server_survives() {
             "short ndarray data",
             with_replaced("observation/state", short_data),
             "needs 64",
+        ),
+        (
+            "float image above 1",
+            with_replaced(
+                "observation/wrist_image",
+                arr(&[8, 8, 3], ArrayData::F32(vec![1.25; 8 * 8 * 3])),
+            ),
+            "'observation/wrist_image': float image value 1.25 at index 0 is outside [0, 1]",
+        ),
+        (
+            "NaN image",
+            with_replaced(
+                "observation/image",
+                arr(&[8, 8, 3], ArrayData::F64(vec![f64::NAN; 8 * 8 * 3])),
+            ),
+            "'observation/image': float image value NaN at index 0 is not finite",
+        ),
+        (
+            "zero-sized image",
+            with_replaced("observation/image", arr(&[0, 224, 3], ArrayData::U8(vec![]))),
+            "'observation/image': empty image",
+        ),
+        (
+            "20000x20000 header over a tiny payload",
+            with_replaced("observation/image", huge_header),
+            "'observation/image': image of 20000x20000 has more than the 16777216 pixels allowed",
         ),
     ];
     for (name, bytes, expected) in cases {
@@ -629,4 +665,19 @@ async fn aloha_preset_over_the_wire() {
             Item::Bool(true)
         ]))
     );
+}
+
+#[tokio::test]
+async fn full_resolution_frames_are_served() {
+    // LIBERO renders 256×256 (openpi's client resizes to 224 before sending; ours need not), and a
+    // wrist camera at 480×640 CHW float in [0, 1]: both are accepted as they are.
+    let addr = start_default(StubPolicy::new(10, 32)).await;
+    let (mut ws, _) = connect(addr).await;
+    let mut pairs = libero_pairs(vec![0.5; 8]);
+    pairs[0].1 = arr(&[256, 256, 3], ArrayData::U8(vec![7; 256 * 256 * 3]));
+    pairs[1].1 = arr(&[3, 480, 640], ArrayData::F32(vec![0.25; 3 * 480 * 640]));
+    let reply = infer(&mut ws, msgpack_numpy::pack(&Value::Map(pairs)))
+        .await
+        .expect("a full-resolution request is served");
+    assert_eq!(actions(&reply).shape(), &[10, 7]);
 }
