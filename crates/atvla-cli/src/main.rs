@@ -397,3 +397,69 @@ fn init_random(a: InitRandomArgs) -> Result<()> {
     let _ = load_config(&out)?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    fn serve(extra: &[&str]) -> Result<serve::ServeArgs, clap::Error> {
+        let mut argv = vec!["atvla", "serve", "--checkpoint", "DIR"];
+        argv.extend_from_slice(extra);
+        match Cli::try_parse_from(argv)?.cmd {
+            Cmd::Serve(a) => Ok(a),
+            _ => unreachable!("parsed the serve subcommand"),
+        }
+    }
+
+    #[test]
+    fn cli_definition_is_consistent() {
+        Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn serve_takes_the_flags_the_python_tests_use() {
+        let a = serve(&[
+            "--tokenizer",
+            "tok.json",
+            "--embodiment",
+            "libero",
+            "--mode",
+            "atvla",
+            "--samples",
+            "4",
+            "--tau",
+            "0",
+            "--port",
+            "9000",
+            "--api-key",
+            "KEY",
+            "--debug-delay-ms",
+            "250",
+            "--device",
+            "cpu",
+        ])
+        .unwrap();
+        assert_eq!(a.embodiment.embodiment, "libero");
+        assert_eq!(a.mode, serve::ServeMode::Atvla);
+        assert_eq!(a.embodiment.knobs.samples, Some(4));
+        assert_eq!(a.embodiment.knobs.tau, Some(0.0));
+        assert_eq!((a.port, a.debug_delay_ms), (9000, 250));
+        assert_eq!(a.api_key.as_deref(), Some("KEY"));
+        assert_eq!(a.device, DeviceArg::Cpu);
+        // The old flag still works; modes the protocol cannot feed are not offered.
+        assert_eq!(
+            serve(&["--adapter", "aloha"])
+                .unwrap()
+                .embodiment
+                .embodiment,
+            "aloha"
+        );
+        assert!(serve(&["--mode", "external-crop"]).is_err());
+        assert!(serve(&["--tau", "0.1", "--force-refine"]).is_err());
+        assert_eq!(
+            serve(&["--device", "cuda:1"]).unwrap().device,
+            DeviceArg::Cuda(1)
+        );
+    }
+}
