@@ -91,6 +91,10 @@ pub struct ServeArgs {
     pub debug_delay_ms: u64,
 }
 
+/// Diagnostics fields not sent in the reply's `atvla` map: boxes in other frames than `box`, and the
+/// camera (sent as `box_camera`).
+const WIRE_OMITTED: &[&str] = &["box_original", "box_input", "box_normalized", "view"];
+
 /// The library policy behind the server's interface: embodiment output in, model-space actions and
 /// AtVLA diagnostics out.
 struct ServedPolicy {
@@ -140,10 +144,15 @@ impl atvla_serve::Policy for ServedPolicy {
         // `box_camera` as the client sent it (LIBERO's overlay draws it when that is camera 0).
         diagnostics.insert("box".into(), json!(d.box_normalized));
         diagnostics.insert("box_camera".into(), json!(d.view));
-        diagnostics.insert(
-            "atvla".into(),
-            serde_json::to_value(d).map_err(|e| PolicyError::inference(e.to_string()))?,
-        );
+        let mut full =
+            serde_json::to_value(d).map_err(|e| PolicyError::inference(e.to_string()))?;
+        if let Value::Object(m) = &mut full {
+            // One box type on the wire (`box` above): the pixel-frame copies stay in the server.
+            for k in WIRE_OMITTED {
+                m.remove(*k);
+            }
+        }
+        diagnostics.insert("atvla".into(), full);
         Ok(ModelOutput {
             actions: out.actions,
             horizon: out.horizon,
