@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
-/// SigLIP vision tower (§2 of the π0 notes), plus AtVLA's register tokens (eq. 1–2).
+/// SigLIP vision tower (Hugging Face `SiglipVisionConfig`), plus AtVLA's register tokens (eq. 1–2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VisionConfig {
     pub hidden_size: usize,

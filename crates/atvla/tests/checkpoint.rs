@@ -125,7 +125,7 @@ fn saved_layouts_round_trip_and_keep_the_full_key_set() {
     let w = Weights::open(&fixture().join("model.safetensors")).unwrap();
     let cfg = base_model.cfg.clone();
     let mut params = std::collections::BTreeMap::new();
-    for (name, shape) in checkpoint::param_specs(&cfg) {
+    for (name, shape) in atvla::model::param_shapes(&cfg, &Device::Cpu).unwrap() {
         let t = atvla::model::checkpoint::TensorSource::tensor(
             &w,
             &name,
@@ -155,6 +155,42 @@ fn saved_layouts_round_trip_and_keep_the_full_key_set() {
             assert_eq!(ours, theirs);
         }
     }
+}
+
+/// The keys the layers read (the shape walk) are exactly LeRobot's state dict, less the two
+/// `lm_head`s π0 never reads (the tied one and the expert's).
+#[test]
+fn walked_keys_equal_lerobots_state_dict() {
+    let cfg = atvla::model::load_config(&fixture()).unwrap();
+    let walked: std::collections::BTreeSet<String> = atvla::model::param_shapes(&cfg, &Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .map(|(n, _)| format!("model.{n}"))
+        .collect();
+    let mut theirs: std::collections::BTreeSet<String> = tensors().into_keys().collect();
+    for k in [checkpoint::LM_HEAD, checkpoint::EXPERT_LM_HEAD] {
+        assert!(theirs.remove(&format!("model.{k}")), "{k}");
+    }
+    assert_eq!(walked, theirs);
+}
+
+#[test]
+fn random_init_is_reproducible_from_the_seed() {
+    let cfg = atvla::Pi0Config::tiny().with_registers(2);
+    let a = checkpoint::random_params(&cfg, 9, &Device::Cpu).unwrap();
+    let b = checkpoint::random_params(&cfg, 9, &Device::Cpu).unwrap();
+    let c = checkpoint::random_params(&cfg, 10, &Device::Cpu).unwrap();
+    let shapes = atvla::model::param_shapes(&cfg, &Device::Cpu).unwrap();
+    assert_eq!(a.len(), shapes.len());
+    for (name, shape) in &shapes {
+        assert_eq!(a[name].dims(), shape.as_slice(), "{name}");
+        assert_eq!(max_abs(&a[name], &b[name]), 0.0, "{name}");
+    }
+    let name = &shapes[0].0;
+    assert!(
+        max_abs(&a[name], &c[name]) > 0.0,
+        "another seed draws other weights"
+    );
 }
 
 #[test]

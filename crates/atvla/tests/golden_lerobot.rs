@@ -4,14 +4,14 @@
 //! policies saved with LeRobot's own `save_pretrained`, inputs, and LeRobot's intermediate
 //! outputs. Every fixture directory is loaded through the normal loader (`Pi0Model::from_dir`)
 //! and every intermediate is compared at valid positions (invalid rows hold implementation-defined
-//! garbage, see π0 notes §5). Tolerances: max-abs error ≤ 1e-5 on final actions (the issue asks ≤ 1e-4; we reach ≈1e-6), and ≤ 1e-5
+//! garbage: the reference masks them out of every softmax). Tolerances: max-abs error ≤ 1e-5 on final actions (the issue asks ≤ 1e-4; we reach ≈1e-6), and ≤ 1e-5
 //! relative to each tensor's scale on intermediates (f32).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use atvla::model::Pi0Model;
-use atvla::model::{PrefillOptions, PrefixInputs, SampleOptions};
+use atvla::model::{Kernels, PrefillOptions, PrefixInputs, SampleOptions};
 use candle_core::{DType, Device, IndexOp, Tensor};
 
 fn fixtures() -> Vec<PathBuf> {
@@ -116,12 +116,24 @@ fn masks(t: &Tensor) -> Vec<Vec<bool>> {
         .collect()
 }
 
+/// Inference on the differentiable primitives (the training path's kernels).
 #[test]
 fn golden_parity_with_lerobot() {
+    golden_parity(Kernels::Differentiable);
+}
+
+/// Inference on candle-nn's fused norms and softmax: same bounds.
+#[test]
+fn golden_parity_with_lerobot_fused_kernels() {
+    golden_parity(Kernels::Fused);
+}
+
+fn golden_parity(kernels: Kernels) {
     for dir in fixtures() {
-        println!("fixture {}", dir.display());
+        println!("fixture {} ({kernels:?} kernels)", dir.display());
         let g = Golden::load(&dir);
-        let model = Pi0Model::from_dir(&dir, DType::F32, &Device::Cpu).unwrap();
+        let mut model = Pi0Model::from_dir(&dir, DType::F32, &Device::Cpu).unwrap();
+        model.kernels = kernels;
         let cfg = model.cfg.clone();
         let images = u8_images_to_model(g.get("inputs.images"));
         let inp = PrefixInputs {
@@ -239,10 +251,14 @@ fn golden_parity_with_lerobot() {
         let (d, _) = diff(&out.actions, g.get("actions"), None);
         println!("  {:<28} max|Δ| = {d:.3e}   (bound 1e-5)", "actions");
         assert!(d <= 1e-5, "actions differ by {d}");
-        // Training loss (one uncached joint forward), element-wise like LeRobot.
+        // Training loss (one uncached joint forward), element-wise like LeRobot, always on
+        // differentiable kernels.
+        let train_prefix = model
+            .embed_prefix_with(&inp, Kernels::Differentiable)
+            .unwrap();
         let loss = model
             .loss(
-                &prefix,
+                &train_prefix,
                 &state,
                 g.get("loss.actions"),
                 g.get("loss.noise"),

@@ -4,7 +4,7 @@
 //! uncached forward over the extended prefix; dropping all-masked views changes nothing valid.
 
 use atvla::model::Pi0Model;
-use atvla::model::{PrefillOptions, Prefix, PrefixInputs, SampleOptions};
+use atvla::model::{Kernels, PrefillOptions, Prefix, PrefixInputs, SampleOptions};
 use atvla::Pi0Config;
 use candle_core::{DType, Device, Tensor, Var};
 
@@ -133,6 +133,7 @@ fn crop_prefill_on_cache_equals_uncached_extended_prefix() {
         vision_features: vec![],
         vision_pre_norm: vec![],
         vision_secs: 0.0,
+        kernels: prefix.kernels,
     };
     let dt = -1.0 / cfg.num_steps as f64;
     let mut x = noise.clone();
@@ -190,24 +191,13 @@ fn dropping_all_masked_views_keeps_valid_outputs() {
 fn loss_gradients_reach_every_trainable_group() {
     let cfg = Pi0Config::tiny().with_registers(2);
     let params = atvla::model::checkpoint::random_params(&cfg, 3, &Device::Cpu).unwrap();
+    let pg = "paligemma_with_expert.paligemma.model";
     let watched = [
-        atvla::model::checkpoint::REGISTERS.to_string(),
-        format!(
-            "{}.encoder.layers.1.self_attn.q_proj.weight",
-            atvla::model::checkpoint::VISION
-        ),
-        format!(
-            "{}.multi_modal_projector.linear.weight",
-            atvla::model::checkpoint::P
-        ),
-        format!(
-            "{}.language_model.layers.0.mlp.up_proj.weight",
-            atvla::model::checkpoint::P
-        ),
-        format!(
-            "{}.layers.1.self_attn.k_proj.weight",
-            atvla::model::checkpoint::E
-        ),
+        format!("{pg}.vision_tower.vision_model.embeddings.register_tokens"),
+        format!("{pg}.vision_tower.vision_model.encoder.layers.1.self_attn.q_proj.weight"),
+        format!("{pg}.multi_modal_projector.linear.weight"),
+        format!("{pg}.language_model.layers.0.mlp.up_proj.weight"),
+        "paligemma_with_expert.gemma_expert.model.layers.1.self_attn.k_proj.weight".to_string(),
         "action_time_mlp_in.weight".to_string(),
         "state_proj.bias".to_string(),
     ];
@@ -218,18 +208,23 @@ fn loss_gradients_reach_every_trainable_group() {
         params.insert(name.clone(), v.as_tensor().clone());
         vars.push(v);
     }
-    let m = Pi0Model::load(&params, &cfg, DType::F32, &Device::Cpu).unwrap();
+    let mut m = Pi0Model::load(&params, &cfg, DType::F32, &Device::Cpu).unwrap();
+    // The loss runs differentiable kernels whatever the inference kernels are...
+    m.kernels = Kernels::Fused;
     let inp = inputs(&cfg, 2, 2, 40);
-    let prefix = m.embed_prefix(&inp).unwrap();
     let (h, a) = (cfg.action_horizon, cfg.max_action_dim);
+    let (st, act, eps) = (
+        det(&[2, cfg.max_state_dim], 41, 1.0),
+        det(&[2, h, a], 42, 1.0),
+        det(&[2, h, a], 43, 1.0),
+    );
+    // ...and refuses a prefix embedded by gradient-dropping kernels.
+    let fused = m.embed_prefix(&inp).unwrap();
+    let e = m.loss(&fused, &st, &act, &eps, &[0.3, 0.8]).err().unwrap();
+    assert!(e.to_string().contains("Differentiable"), "{e}");
+    let prefix = m.embed_prefix_with(&inp, Kernels::Differentiable).unwrap();
     let loss = m
-        .loss(
-            &prefix,
-            &det(&[2, cfg.max_state_dim], 41, 1.0),
-            &det(&[2, h, a], 42, 1.0),
-            &det(&[2, h, a], 43, 1.0),
-            &[0.3, 0.8],
-        )
+        .loss(&prefix, &st, &act, &eps, &[0.3, 0.8])
         .unwrap()
         .mean_all()
         .unwrap();
@@ -259,7 +254,8 @@ fn fused_projections_equal_separate_ones() {
     let fused = m
         .joint_velocity(&prefix, &state, &x_t, &[0.6, 0.6])
         .unwrap();
-    for l in m.llm.layers.iter_mut().chain(m.expert.layers.iter_mut()) {
+    let bb = &mut m.backbone;
+    for l in bb.llm.layers.iter_mut().chain(bb.expert.layers.iter_mut()) {
         assert!(l.qkv.is_some() && l.gate_up.is_some());
         l.qkv = None;
         l.gate_up = None;
@@ -269,4 +265,56 @@ fn fused_projections_equal_separate_ones() {
         .unwrap();
     let d = max_abs(&fused, &separate);
     assert!(d < 1e-5, "{d}");
+}
+
+/// Sampling end to end (prefix embedding, prefill, 10 Euler steps, the crop prefill) on fused
+/// kernels equals the differentiable kernels. Bound: 1e-5 max-abs on actions of scale ~1 (each
+/// fused op is within ~1e-6 relative; the steps compound it a little).
+#[test]
+fn fused_sampling_equals_differentiable() {
+    let (mut m, cfg) = model(4);
+    let inp = inputs(&cfg, 2, 2, 60);
+    let state = det(&[2, cfg.max_state_dim], 61, 1.0);
+    let noise = det(&[2 * 2, cfg.action_horizon, cfg.max_action_dim], 62, 1.0);
+    let s = cfg.vision.image_size;
+    let crop = det(&[1, 3, s, s], 63, 1.0);
+    let mut run = |kernels: Kernels| {
+        m.kernels = kernels;
+        let prefix = m.embed_prefix(&inp).unwrap();
+        let cache = m.prefill(&prefix, PrefillOptions::default()).unwrap();
+        let base = m
+            .sample(&cache, &state, &noise, 2, &SampleOptions::default())
+            .unwrap()
+            .actions;
+        let one = Prefix {
+            embs: prefix.embs.narrow(0, 0, 1).unwrap(),
+            valid: vec![prefix.valid[0].clone()],
+            ar: prefix.ar.clone(),
+            layout: prefix.layout.clone(),
+            vision_features: vec![],
+            vision_pre_norm: vec![],
+            vision_secs: 0.0,
+            kernels,
+        };
+        let c1 = m.prefill(&one, PrefillOptions::default()).unwrap();
+        let toks = m.embed_crop(&crop, [0.1, 0.2, 0.6, 0.7]).unwrap();
+        let n = toks.dim(1).unwrap();
+        let ext = m.extend_cache(&c1, &toks, &[vec![true; n]], 0).unwrap();
+        let refined = m
+            .sample(
+                &ext,
+                &state.narrow(0, 0, 1).unwrap(),
+                &noise.narrow(0, 0, 1).unwrap(),
+                1,
+                &SampleOptions::default(),
+            )
+            .unwrap()
+            .actions;
+        (base, refined)
+    };
+    let (fb, fr) = run(Kernels::Fused);
+    let (db, dr) = run(Kernels::Differentiable);
+    let (d1, d2) = (max_abs(&fb, &db), max_abs(&fr, &dr));
+    println!("fused vs differentiable: base {d1:.2e}, crop-refined {d2:.2e}");
+    assert!(d1 < 1e-5 && d2 < 1e-5, "{d1} {d2}");
 }

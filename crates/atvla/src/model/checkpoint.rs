@@ -11,19 +11,20 @@ use candle_core::{DType, Device, Tensor};
 
 use crate::config::Pi0Config;
 use crate::error::{Error, Result};
+use crate::model::pi0;
+use crate::model::prefix::EMBED_TOKENS;
 
-pub const P: &str = "paligemma_with_expert.paligemma.model";
-pub const E: &str = "paligemma_with_expert.gemma_expert.model";
-pub const VISION: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
-pub const EMBED: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
-/// Tied to `EMBED`; safetensors' `save_model` keeps only this name in released checkpoints.
+/// PaliGemma's `lm_head`, tied to the token embedder; released files keep only this name
+/// (safetensors' `save_model` drops the duplicate), LeRobot's state dict has both.
 pub const LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
-/// AtVLA's register tokens `r_1..r_Nr` (eq. 1), `[N_r, d_v]`, next to the other embeddings.
-pub const REGISTERS: &str =
-    "paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.register_tokens";
 
-/// AtVLA's crop-position MLP (eq. aug-prefix), top level like π0's own projections.
-pub const CROP_POS: &str = "crop_pos_mlp";
+/// The action expert's `lm_head`: in LeRobot's and openpi's state dicts, unused by π0.
+pub const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
+
+/// The token embedder's key, the tensor `LM_HEAD` is tied to.
+fn embed_key() -> String {
+    format!("{}.{}.weight", pi0::PALIGEMMA, EMBED_TOKENS)
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CheckpointLayout {
@@ -83,105 +84,6 @@ pub fn canonical_name(key: &str) -> Option<String> {
         }
     }
     Some(k)
-}
-
-/// Every parameter π0 (+ registers) needs: canonical name and shape.
-pub fn param_specs(cfg: &Pi0Config) -> Vec<(String, Vec<usize>)> {
-    let mut s: Vec<(String, Vec<usize>)> = Vec::new();
-    let v = &cfg.vision;
-    let dv = v.hidden_size;
-    let p = v.patch_size;
-    let mut add = |name: String, shape: Vec<usize>| s.push((name, shape));
-    add(
-        format!("{VISION}.embeddings.patch_embedding.weight"),
-        vec![dv, 3, p, p],
-    );
-    add(
-        format!("{VISION}.embeddings.patch_embedding.bias"),
-        vec![dv],
-    );
-    add(
-        format!("{VISION}.embeddings.position_embedding.weight"),
-        vec![v.num_patches(), dv],
-    );
-    if v.num_registers > 0 {
-        add(REGISTERS.to_string(), vec![v.num_registers, dv]);
-    }
-    for i in 0..v.num_layers {
-        let l = format!("{VISION}.encoder.layers.{i}");
-        for n in ["layer_norm1", "layer_norm2"] {
-            add(format!("{l}.{n}.weight"), vec![dv]);
-            add(format!("{l}.{n}.bias"), vec![dv]);
-        }
-        for n in ["q_proj", "k_proj", "v_proj", "out_proj"] {
-            add(format!("{l}.self_attn.{n}.weight"), vec![dv, dv]);
-            add(format!("{l}.self_attn.{n}.bias"), vec![dv]);
-        }
-        add(format!("{l}.mlp.fc1.weight"), vec![v.intermediate_size, dv]);
-        add(format!("{l}.mlp.fc1.bias"), vec![v.intermediate_size]);
-        add(format!("{l}.mlp.fc2.weight"), vec![dv, v.intermediate_size]);
-        add(format!("{l}.mlp.fc2.bias"), vec![dv]);
-    }
-    add(format!("{VISION}.post_layernorm.weight"), vec![dv]);
-    add(format!("{VISION}.post_layernorm.bias"), vec![dv]);
-    add(
-        format!("{P}.multi_modal_projector.linear.weight"),
-        vec![cfg.llm.width, dv],
-    );
-    add(
-        format!("{P}.multi_modal_projector.linear.bias"),
-        vec![cfg.llm.width],
-    );
-    add(EMBED.to_string(), vec![cfg.llm.vocab_size, cfg.llm.width]);
-    for (prefix, g) in [
-        (format!("{P}.language_model"), &cfg.llm),
-        (E.to_string(), &cfg.expert),
-    ] {
-        let qd = g.num_heads * g.head_dim;
-        let kvd = g.num_kv_heads * g.head_dim;
-        for i in 0..g.depth {
-            let l = format!("{prefix}.layers.{i}");
-            add(format!("{l}.self_attn.q_proj.weight"), vec![qd, g.width]);
-            add(format!("{l}.self_attn.k_proj.weight"), vec![kvd, g.width]);
-            add(format!("{l}.self_attn.v_proj.weight"), vec![kvd, g.width]);
-            add(format!("{l}.self_attn.o_proj.weight"), vec![g.width, qd]);
-            add(
-                format!("{l}.mlp.gate_proj.weight"),
-                vec![g.mlp_dim, g.width],
-            );
-            add(format!("{l}.mlp.up_proj.weight"), vec![g.mlp_dim, g.width]);
-            add(
-                format!("{l}.mlp.down_proj.weight"),
-                vec![g.width, g.mlp_dim],
-            );
-            add(format!("{l}.input_layernorm.weight"), vec![g.width]);
-            add(
-                format!("{l}.post_attention_layernorm.weight"),
-                vec![g.width],
-            );
-        }
-        add(format!("{prefix}.norm.weight"), vec![g.width]);
-    }
-    let de = cfg.expert.width;
-    let a = cfg.max_action_dim;
-    for (n, out, inp) in [
-        ("state_proj", de, cfg.max_state_dim),
-        ("action_in_proj", de, a),
-        ("action_out_proj", a, de),
-        ("action_time_mlp_in", de, 2 * de),
-        ("action_time_mlp_out", de, de),
-    ] {
-        add(format!("{n}.weight"), vec![out, inp]);
-        add(format!("{n}.bias"), vec![out]);
-    }
-    if cfg.crop_pos_hidden > 0 {
-        let hdim = cfg.crop_pos_hidden;
-        add(format!("{CROP_POS}.fc1.weight"), vec![hdim, 4]);
-        add(format!("{CROP_POS}.fc1.bias"), vec![hdim]);
-        add(format!("{CROP_POS}.fc2.weight"), vec![cfg.llm.width, hdim]);
-        add(format!("{CROP_POS}.fc2.bias"), vec![cfg.llm.width]);
-    }
-    s
 }
 
 /// Where model tensors come from: a file, or an in-memory map (random init, training state).
@@ -286,14 +188,14 @@ impl Weights {
         self.resolve(canonical).is_some()
     }
 
-    /// Keys on disk that π0 does not use (e.g. a typo'd or foreign key).
-    pub fn unknown_keys(&self, cfg: &Pi0Config) -> Vec<String> {
-        let known: std::collections::HashSet<String> =
-            param_specs(cfg).into_iter().map(|(n, _)| n).collect();
+    /// Keys on disk outside `known` (canonical names; see `model::pi0::param_shapes`), e.g. a
+    /// typo'd or foreign key. The tied `lm_head` is known whenever the embedder is.
+    pub fn unknown_keys<'k>(&self, known: impl IntoIterator<Item = &'k str>) -> Vec<String> {
+        let known: std::collections::HashSet<&str> = known.into_iter().collect();
         let mut out: Vec<String> = self
             .keys
             .iter()
-            .filter(|(c, _)| !known.contains(*c) && c.as_str() != LM_HEAD)
+            .filter(|(c, _)| !known.contains(c.as_str()) && c.as_str() != LM_HEAD)
             .map(|(_, disk)| disk.clone())
             .collect();
         out.sort();
@@ -309,7 +211,7 @@ impl Weights {
     fn resolve(&self, canonical: &str) -> Option<&String> {
         self.keys.get(canonical).or_else(|| {
             // Tied embeddings: released files keep only `lm_head.weight`.
-            if canonical == EMBED {
+            if canonical == embed_key() {
                 self.keys.get(LM_HEAD)
             } else {
                 None
@@ -420,7 +322,7 @@ pub fn random_params(
     use rand_distr::{Distribution, Normal};
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut out = BTreeMap::new();
-    for (name, shape) in param_specs(cfg) {
+    for (name, shape) in pi0::param_shapes(cfg, device)? {
         let n: usize = shape.iter().product();
         let std = if shape.len() == 1 { 0.1 } else { 0.02 };
         let dist = Normal::new(0f32, std).map_err(|e| Error::config(e.to_string()))?;
@@ -429,9 +331,6 @@ pub fn random_params(
     }
     Ok(out)
 }
-
-/// The action expert's unused `lm_head` (present in LeRobot's and openpi's state dicts).
-pub const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
 
 /// Writes `params` (canonical names) as `model.safetensors` in `layout`.
 ///
@@ -444,17 +343,18 @@ pub fn save(
     dtype: DType,
     path: &Path,
 ) -> Result<()> {
+    let embed = embed_key();
     let mut named: Vec<(String, Tensor)> = Vec::with_capacity(params.len() + 2);
     for (name, t) in params {
         let t = t.to_dtype(dtype)?;
-        if name == EMBED {
+        if *name == embed {
             named.push((layout.disk_name(LM_HEAD), t.clone()));
         }
         named.push((layout.disk_name(name), t));
     }
-    if let Some(embed) = params.get(EMBED) {
+    if let Some(embed) = params.get(&embed) {
         let de = params
-            .get(&format!("{E}.norm.weight"))
+            .get(&format!("{}.norm.weight", pi0::EXPERT))
             .map(|t| t.dims()[0])
             .unwrap_or(0);
         let vocab = embed.dims()[0];
@@ -492,7 +392,7 @@ mod tests {
                 "paligemma_with_expert.paligemma.vision_tower.vision_model.post_layernorm.bias"
             )
             .unwrap(),
-            format!("{VISION}.post_layernorm.bias")
+            "paligemma_with_expert.paligemma.model.vision_tower.vision_model.post_layernorm.bias"
         );
         assert!(
             canonical_name("model.paligemma_with_expert.gemma_expert.lm_head.weight").is_none()
@@ -501,11 +401,12 @@ mod tests {
 
     #[test]
     fn real_size_parameter_count() {
-        let n: usize = param_specs(&Pi0Config::pi0())
+        let n: usize = pi0::param_shapes(&Pi0Config::pi0(), &candle_core::Device::Cpu)
+            .unwrap()
             .iter()
             .map(|(_, s)| s.iter().product::<usize>())
             .sum();
-        // π0 uses ≈3.24 B parameters (pi0.md §9; the unused expert lm_head is not counted).
+        // π0 uses ≈3.24 B parameters (the π0 paper's 3.3 B; the unused expert lm_head is not counted).
         assert!((3.2e9..3.3e9).contains(&(n as f64)), "{n}");
     }
 }

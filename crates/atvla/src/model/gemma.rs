@@ -1,18 +1,19 @@
-//! Gemma layers and π0's joint two-stream attention (π0 notes §4).
+//! Gemma layers and π0's joint two-stream attention (openpi `src/openpi/models/gemma.py`,
+//! `Module.__call__` over a list of optional expert inputs; LeRobot
+//! `PaliGemmaWithExpertModel.forward` in `src/lerobot/policies/pi0/modeling_pi0.py`).
 //!
 //! In every layer each stream (backbone prefix, width 2048; action expert suffix, width 1024)
 //! applies its own RMSNorm and Q/K/V into the shared head space; the streams' Q, K, V are joined
 //! along the sequence, one RoPE and one masked softmax run over all keys, and each stream's part
 //! of the output goes through its own o_proj, residual, RMSNorm, MLP and residual.
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 
 use crate::config::GemmaConfig;
 use crate::error::Result;
-use crate::model::checkpoint::TensorSource;
-use crate::nn::norm::gemma_rms_norm;
+use crate::model::params::Params;
 use crate::nn::rope::apply_rope;
-use crate::nn::{act, attention, KvBlock, Linear};
+use crate::nn::{act, attention, AttentionOptions, Kernels, KvBlock, Linear};
 
 pub struct GemmaLayer {
     /// `[W_q; W_k; W_v]` and `[W_gate; W_up]` stacked along the output axis. `q`/`k`/`v` and
@@ -39,69 +40,58 @@ pub struct GemmaStream {
     pub final_norm: Tensor,
 }
 
-impl GemmaStream {
-    /// Loads `{prefix}.layers.{i}.…` and `{prefix}.norm.weight`. Matrices in `dtype`, norms in f32
-    /// (as LeRobot/openpi keep them).
-    pub fn load(
-        src: &dyn TensorSource,
-        prefix: &str,
-        cfg: &GemmaConfig,
-        dtype: DType,
-        dev: &Device,
-    ) -> Result<Self> {
+impl GemmaLayer {
+    /// Reads one decoder layer (`self_attn.{q,k,v,o}_proj`, `mlp.{gate,up,down}_proj`, the two
+    /// norms) under `p`. Matrices in `dtype`, norm scales in f32 (as LeRobot/openpi keep them).
+    pub fn load(p: &Params, cfg: &GemmaConfig, dtype: DType) -> Result<Self> {
         let qd = cfg.num_heads * cfg.head_dim;
         let kvd = cfg.num_kv_heads * cfg.head_dim;
-        let w = cfg.width;
-        let m = |name: String, out: usize, inp: usize| -> Result<Linear> {
-            Ok(Linear::new(
-                src.tensor(&name, &[out, inp], dtype, dev)?,
-                None,
-            ))
-        };
-        let mut layers = Vec::with_capacity(cfg.depth);
-        for i in 0..cfg.depth {
-            let l = format!("{prefix}.layers.{i}");
-            let t = |name: String, out: usize| src.tensor(&name, &[out, w], dtype, dev);
-            let (qkv, parts) = stack(&[
-                t(format!("{l}.self_attn.q_proj.weight"), qd)?,
-                t(format!("{l}.self_attn.k_proj.weight"), kvd)?,
-                t(format!("{l}.self_attn.v_proj.weight"), kvd)?,
-            ])?;
-            let [q, k, v]: [Tensor; 3] = parts
-                .try_into()
-                .map_err(|_| crate::error::Error::internal("qkv split"))?;
-            let (gate_up, parts) = stack(&[
-                t(format!("{l}.mlp.gate_proj.weight"), cfg.mlp_dim)?,
-                t(format!("{l}.mlp.up_proj.weight"), cfg.mlp_dim)?,
-            ])?;
-            let [gate, up]: [Tensor; 2] = parts
-                .try_into()
-                .map_err(|_| crate::error::Error::internal("gate/up split"))?;
-            layers.push(GemmaLayer {
-                input_norm: src.tensor(
-                    &format!("{l}.input_layernorm.weight"),
-                    &[w],
-                    DType::F32,
-                    dev,
-                )?,
-                post_attn_norm: src.tensor(
-                    &format!("{l}.post_attention_layernorm.weight"),
-                    &[w],
-                    DType::F32,
-                    dev,
-                )?,
-                qkv: Some(qkv),
-                gate_up: Some(gate_up),
-                q: Linear::new(q, None),
-                k: Linear::new(k, None),
-                v: Linear::new(v, None),
-                o: m(format!("{l}.self_attn.o_proj.weight"), w, qd)?,
-                gate: Linear::new(gate, None),
-                up: Linear::new(up, None),
-                down: m(format!("{l}.mlp.down_proj.weight"), w, cfg.mlp_dim)?,
-            });
-        }
-        let final_norm = src.tensor(&format!("{prefix}.norm.weight"), &[w], DType::F32, dev)?;
+        let (w, m) = (cfg.width, cfg.mlp_dim);
+        let attn = p.pp("self_attn");
+        let mlp = p.pp("mlp");
+        Ok(Self {
+            q: attn.pp("q_proj").linear_no_bias(qd, w, dtype)?,
+            k: attn.pp("k_proj").linear_no_bias(kvd, w, dtype)?,
+            v: attn.pp("v_proj").linear_no_bias(kvd, w, dtype)?,
+            o: attn.pp("o_proj").linear_no_bias(w, qd, dtype)?,
+            gate: mlp.pp("gate_proj").linear_no_bias(m, w, dtype)?,
+            up: mlp.pp("up_proj").linear_no_bias(m, w, dtype)?,
+            down: mlp.pp("down_proj").linear_no_bias(w, m, dtype)?,
+            input_norm: p.pp("input_layernorm").get("weight", &[w], DType::F32)?,
+            post_attn_norm: p
+                .pp("post_attention_layernorm")
+                .get("weight", &[w], DType::F32)?,
+            qkv: None,
+            gate_up: None,
+        })
+    }
+
+    /// Stacks `[W_q; W_k; W_v]` and `[W_gate; W_up]` and makes the separate matrices views of
+    /// the stacks (no second copy).
+    pub fn stack_projections(&mut self) -> Result<()> {
+        let (qkv, parts) = stack(&[&self.q.weight, &self.k.weight, &self.v.weight])?;
+        let [q, k, v]: [Tensor; 3] = parts
+            .try_into()
+            .map_err(|_| crate::error::Error::internal("qkv split"))?;
+        let (gate_up, parts) = stack(&[&self.gate.weight, &self.up.weight])?;
+        let [gate, up]: [Tensor; 2] = parts
+            .try_into()
+            .map_err(|_| crate::error::Error::internal("gate/up split"))?;
+        (self.q.weight, self.k.weight, self.v.weight) = (q, k, v);
+        (self.gate.weight, self.up.weight) = (gate, up);
+        self.qkv = Some(qkv);
+        self.gate_up = Some(gate_up);
+        Ok(())
+    }
+}
+
+impl GemmaStream {
+    /// Reads `layers.{i}.…` and `norm.weight` under `p` (a `GemmaModel` without its embedder).
+    pub fn load(p: &Params, cfg: &GemmaConfig, dtype: DType) -> Result<Self> {
+        let layers = (0..cfg.depth)
+            .map(|i| GemmaLayer::load(&p.pp("layers").pp(i), cfg, dtype))
+            .collect::<Result<Vec<_>>>()?;
+        let final_norm = p.pp("norm").get("weight", &[cfg.width], DType::F32)?;
         Ok(Self {
             cfg: cfg.clone(),
             layers,
@@ -109,13 +99,21 @@ impl GemmaStream {
         })
     }
 
-    pub fn final_norm(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(gemma_rms_norm(x, &self.final_norm, self.cfg.rms_norm_eps)?)
+    /// See [`GemmaLayer::stack_projections`]; done once after loading real weights.
+    pub fn stack_projections(&mut self) -> Result<()> {
+        self.layers
+            .iter_mut()
+            .try_for_each(GemmaLayer::stack_projections)
+    }
+
+    /// The stack's final RMSNorm.
+    pub fn final_norm(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
+        Ok(kernels.gemma_rms_norm(x, &self.final_norm, self.cfg.rms_norm_eps)?)
     }
 }
 
 /// Stacks matrices along their output axis and returns the stack and its row blocks (views).
-fn stack(parts: &[Tensor]) -> Result<(Tensor, Vec<Tensor>)> {
+fn stack(parts: &[&Tensor]) -> Result<(Tensor, Vec<Tensor>)> {
     let all = Tensor::cat(parts, 0)?;
     let mut views = Vec::with_capacity(parts.len());
     let mut off = 0;
@@ -167,17 +165,28 @@ pub struct JointOut {
     pub probs: Option<Tensor>,
 }
 
+/// Everything one joint layer call shares across its streams.
+pub struct LayerContext<'a> {
+    /// RoPE tables `[Bq, S, head_dim]` of the call's tokens.
+    pub cos: &'a Tensor,
+    pub sin: &'a Tensor,
+    /// Additive mask `[Bq, 1, S, S_past + S]`.
+    pub mask: &'a Tensor,
+    /// Query batches per cache batch.
+    pub groups: usize,
+    /// Return the attention probabilities.
+    pub probs: bool,
+    pub kernels: Kernels,
+}
+
 /// One joint-attention layer over the concatenation of `streams` (in order), optionally
-/// attending to a cached block shared by `groups` query batches.
+/// attending to a cached block shared by `ctx.groups` query batches.
 pub fn joint_layer(
     streams: &[StreamIn<'_>],
-    cos: &Tensor,
-    sin: &Tensor,
+    ctx: &LayerContext<'_>,
     past: Option<&KvBlock>,
-    groups: usize,
-    mask: &Tensor,
-    want_probs: bool,
 ) -> Result<JointOut> {
+    let kn = ctx.kernels;
     let cfg0 = streams[0].cfg;
     let (nh, nkv, hd) = (cfg0.num_heads, cfg0.num_kv_heads, cfg0.head_dim);
     let mut qs = Vec::with_capacity(streams.len());
@@ -186,7 +195,7 @@ pub fn joint_layer(
     let mut lens = Vec::with_capacity(streams.len());
     for s in streams {
         let (b, t, _) = s.x.dims3()?;
-        let h = gemma_rms_norm(s.x, &s.layer.input_norm, s.cfg.rms_norm_eps)?;
+        let h = kn.gemma_rms_norm(s.x, &s.layer.input_norm, s.cfg.rms_norm_eps)?;
         let h = h.to_dtype(s.layer.q.weight.dtype())?;
         let heads_first = |y: Tensor, heads: usize| -> Result<Tensor> {
             Ok(y.contiguous()?
@@ -222,12 +231,18 @@ pub fn joint_layer(
             Tensor::cat(xs, 2)?
         })
     };
-    let q = apply_rope(&cat(&qs)?, cos, sin)?;
-    let k = apply_rope(&cat(&ks)?, cos, sin)?;
+    let q = apply_rope(&cat(&qs)?, ctx.cos, ctx.sin)?;
+    let k = apply_rope(&cat(&ks)?, ctx.cos, ctx.sin)?;
     let v = cat(&vs)?;
     let new = KvBlock { k, v };
     let scale = (hd as f64).powf(-0.5);
-    let a = attention(&q, &new, past, groups, Some(mask), scale, want_probs)?;
+    let opts = AttentionOptions {
+        groups: ctx.groups,
+        scale,
+        probs: ctx.probs,
+        kernels: kn,
+    };
+    let a = attention(&q, &new, past, Some(ctx.mask), &opts)?;
     let mut xs = Vec::with_capacity(streams.len());
     let mut start = 0;
     for (s, &t) in streams.iter().zip(&lens) {
@@ -236,7 +251,7 @@ pub fn joint_layer(
         let part = part.to_dtype(s.layer.o.weight.dtype())?;
         let attn = s.layer.o.forward(&part)?.to_dtype(s.x.dtype())?;
         let x = (s.x + attn)?;
-        let h = gemma_rms_norm(&x, &s.layer.post_attn_norm, s.cfg.rms_norm_eps)?;
+        let h = kn.gemma_rms_norm(&x, &s.layer.post_attn_norm, s.cfg.rms_norm_eps)?;
         let h = h.to_dtype(s.layer.up.weight.dtype())?;
         let ff = s.layer.mlp(&h)?;
         xs.push((x + ff.to_dtype(s.x.dtype())?)?);

@@ -1,4 +1,5 @@
-//! π0's attention mask and position rules (π0 notes §5), as small pure host functions.
+//! π0's attention mask and position rules (openpi `make_attn_mask` in
+//! `src/openpi/models/pi0.py`; LeRobot `make_att_2d_masks`), as small pure host functions.
 //!
 //! Mask rule (prefix-LM, from big_vision): with `c = cumsum(ar)`,
 //! `attend[q, k] = c[k] ≤ c[q] ∧ valid[q] ∧ valid[k]`. Positions are `cumsum(valid) − 1`.

@@ -1,16 +1,27 @@
-//! The π0 model with AtVLA's register tokens: vision tower, projector, Gemma backbone and action
-//! expert joined in two-stream attention, π0's masks and positions, flow matching.
+//! The π0 model with AtVLA's register tokens, by component (as openpi's `Pi0`): the prefix
+//! encoder (vision tower + registers, projector, text embedding), the joint backbone (Gemma +
+//! action expert in one attention, one runner over optional streams), the action head, the
+//! crop embedding, the Euler sampler, and `Pi0Model` composing them.
 
+pub mod action_head;
+pub mod backbone;
+pub mod cache;
 pub mod checkpoint;
+pub mod crop_embedding;
 pub mod gemma;
 pub mod masks;
+pub mod params;
 pub mod pi0;
+pub mod prefix;
+pub mod sampler;
 pub mod time;
 pub mod vision;
 
 pub use checkpoint::{CheckpointLayout, Weights};
 // The model's public surface: callers import from `atvla::model`, not from the file a type lives in.
-pub use pi0::{
-    gaussian_noise, load_config, Pi0Model, PrefillOptions, Prefix, PrefixCache, PrefixInputs,
-    SampleOptions, SampleOutput, SampleTrace,
-};
+pub use crate::nn::Kernels;
+pub use cache::{PrefillOptions, PrefixCache};
+pub use crop_embedding::CropPositionMlp;
+pub use pi0::{load_config, param_shapes, Pi0Model};
+pub use prefix::{Prefix, PrefixInputs, PrefixLayout};
+pub use sampler::{gaussian_noise, SampleOptions, SampleOutput, SampleTrace};

@@ -1,4 +1,5 @@
-//! Sine–cosine time embedding of the flow-matching time (π0 notes §5, `posemb_sincos`).
+//! Sine–cosine time embedding of the flow-matching time (openpi `posemb_sincos` in
+//! `src/openpi/models/pi0.py`; LeRobot `create_sinusoidal_pos_embedding`).
 
 /// `fraction = linspace(0, 1, dim/2)`, `period = min·(max/min)^fraction`,
 /// `[sin(2π t / period) | cos(2π t / period)]`, computed in f64 and rounded to f32 as LeRobot does.

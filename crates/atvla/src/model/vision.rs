@@ -1,16 +1,21 @@
-//! SigLIP vision tower (π0 notes §2) with AtVLA's register tokens (paper eq. 1–2).
+//! SigLIP vision tower (Hugging Face `transformers/models/siglip/modeling_siglip.py`,
+//! `SiglipVisionTransformer`; π0 uses So400m/14 at 224², no pooling head) with AtVLA's register
+//! tokens (paper eq. 1–2).
 //!
 //! `X = [r_1..r_Nr ; p_1..p_Nb]`: SigLIP in π0 has no class token, so the registers lead.
 //! They get no position embedding (as in DINOv2 / timm `no_embed_class`), and their outputs
 //! `R_t` are kept (eq. 3) rather than discarded.
 
-use candle_core::{DType, Device, Result as CResult, Tensor};
+use candle_core::{DType, Result as CResult, Tensor};
 
 use crate::config::VisionConfig;
 use crate::error::Result;
-use crate::model::checkpoint::{TensorSource, REGISTERS, VISION};
-use crate::nn::norm::layer_norm;
-use crate::nn::{act, attention, KvBlock, Linear};
+use crate::model::params::Params;
+use crate::nn::{act, attention, AttentionOptions, Kernels, KvBlock, Linear};
+
+/// Where the register tokens `r_1..r_Nr` sit under the tower (next to the other embeddings);
+/// `Pi0Model::from_dir` reads `N_r` from this tensor's shape.
+pub const REGISTER_TOKENS: &str = "embeddings.register_tokens";
 
 pub struct SiglipLayer {
     ln1: (Tensor, Tensor),
@@ -36,71 +41,59 @@ pub struct VisionTower {
 
 /// What one forward of the tower returns.
 pub struct VisionOutput {
-    /// `[B, N_r + N_b, d_v]` after `post_layernorm`: registers first, then patches.
+    /// `[B, N_r + N_b, d_v]` after `post_layernorm`: registers first, then patches (eq. 2).
     pub tokens: Tensor,
     /// Residual stream before the final LayerNorm (the high-norm artifacts live here).
     pub pre_norm: Tensor,
-    /// Per layer `[B, heads, T, T]` when requested.
-    pub probs: Option<Vec<Tensor>>,
 }
 
-fn lin(src: &dyn TensorSource, name: &str, out: usize, inp: usize, dev: &Device) -> Result<Linear> {
-    let w = src.tensor(&format!("{name}.weight"), &[out, inp], DType::F32, dev)?;
-    let b = src.tensor(&format!("{name}.bias"), &[out], DType::F32, dev)?;
-    Ok(Linear::new(w, Some(b)))
-}
-
-fn ln(src: &dyn TensorSource, name: &str, d: usize, dev: &Device) -> Result<(Tensor, Tensor)> {
+/// `weight`, `bias` of a LayerNorm of width `d`.
+fn ln(p: &Params, d: usize) -> Result<(Tensor, Tensor)> {
     Ok((
-        src.tensor(&format!("{name}.weight"), &[d], DType::F32, dev)?,
-        src.tensor(&format!("{name}.bias"), &[d], DType::F32, dev)?,
+        p.get("weight", &[d], DType::F32)?,
+        p.get("bias", &[d], DType::F32)?,
     ))
 }
 
+impl SiglipLayer {
+    fn load(p: &Params, cfg: &VisionConfig) -> Result<Self> {
+        let (dv, f32) = (cfg.hidden_size, DType::F32);
+        let attn = p.pp("self_attn");
+        Ok(Self {
+            ln1: ln(&p.pp("layer_norm1"), dv)?,
+            ln2: ln(&p.pp("layer_norm2"), dv)?,
+            q: attn.pp("q_proj").linear(dv, dv, f32)?,
+            k: attn.pp("k_proj").linear(dv, dv, f32)?,
+            v: attn.pp("v_proj").linear(dv, dv, f32)?,
+            o: attn.pp("out_proj").linear(dv, dv, f32)?,
+            fc1: p.pp("mlp.fc1").linear(cfg.intermediate_size, dv, f32)?,
+            fc2: p.pp("mlp.fc2").linear(dv, cfg.intermediate_size, f32)?,
+        })
+    }
+}
+
 impl VisionTower {
-    /// Loads the tower. LeRobot keeps the vision path in f32 in every precision, so do we.
-    pub fn load(src: &dyn TensorSource, cfg: &VisionConfig, dev: &Device) -> Result<Self> {
-        let dv = cfg.hidden_size;
-        let p = cfg.patch_size;
-        let w = src.tensor(
-            &format!("{VISION}.embeddings.patch_embedding.weight"),
-            &[dv, 3, p, p],
-            DType::F32,
-            dev,
-        )?;
-        let b = src.tensor(
-            &format!("{VISION}.embeddings.patch_embedding.bias"),
-            &[dv],
-            DType::F32,
-            dev,
-        )?;
-        let patch = Linear::new(w.reshape((dv, 3 * p * p))?, Some(b));
-        let pos = src.tensor(
-            &format!("{VISION}.embeddings.position_embedding.weight"),
-            &[cfg.num_patches(), dv],
-            DType::F32,
-            dev,
-        )?;
+    /// Reads a `SiglipVisionTransformer` under `p` (+ the registers). LeRobot keeps the vision
+    /// path in f32 in every precision, so do we.
+    pub fn load(p: &Params, cfg: &VisionConfig) -> Result<Self> {
+        let (dv, ps, f32) = (cfg.hidden_size, cfg.patch_size, DType::F32);
+        let emb = p.pp("embeddings");
+        let pe = emb.pp("patch_embedding");
+        let w = pe.get("weight", &[dv, 3, ps, ps], f32)?;
+        let b = pe.get("bias", &[dv], f32)?;
+        let patch = Linear::new(w.reshape((dv, 3 * ps * ps))?, Some(b));
+        let pos = emb
+            .pp("position_embedding")
+            .get("weight", &[cfg.num_patches(), dv], f32)?;
         let registers = if cfg.num_registers > 0 {
-            Some(src.tensor(REGISTERS, &[cfg.num_registers, dv], DType::F32, dev)?)
+            Some(p.get(REGISTER_TOKENS, &[cfg.num_registers, dv], f32)?)
         } else {
             None
         };
-        let mut layers = Vec::with_capacity(cfg.num_layers);
-        for i in 0..cfg.num_layers {
-            let l = format!("{VISION}.encoder.layers.{i}");
-            layers.push(SiglipLayer {
-                ln1: ln(src, &format!("{l}.layer_norm1"), dv, dev)?,
-                ln2: ln(src, &format!("{l}.layer_norm2"), dv, dev)?,
-                q: lin(src, &format!("{l}.self_attn.q_proj"), dv, dv, dev)?,
-                k: lin(src, &format!("{l}.self_attn.k_proj"), dv, dv, dev)?,
-                v: lin(src, &format!("{l}.self_attn.v_proj"), dv, dv, dev)?,
-                o: lin(src, &format!("{l}.self_attn.out_proj"), dv, dv, dev)?,
-                fc1: lin(src, &format!("{l}.mlp.fc1"), cfg.intermediate_size, dv, dev)?,
-                fc2: lin(src, &format!("{l}.mlp.fc2"), dv, cfg.intermediate_size, dev)?,
-            });
-        }
-        let post_ln = ln(src, &format!("{VISION}.post_layernorm"), dv, dev)?;
+        let layers = (0..cfg.num_layers)
+            .map(|i| SiglipLayer::load(&p.pp("encoder.layers").pp(i), cfg))
+            .collect::<Result<Vec<_>>>()?;
+        let post_ln = ln(&p.pp("post_layernorm"), dv)?;
         Ok(Self {
             cfg: cfg.clone(),
             patch,
@@ -124,7 +117,7 @@ impl VisionTower {
     }
 
     /// Eq. 1–2: `[R_t, P_t] = E_vis([r; p + pos])`.
-    pub fn forward(&self, images: &Tensor, want_probs: bool) -> Result<VisionOutput> {
+    pub fn forward(&self, images: &Tensor, kernels: Kernels) -> Result<VisionOutput> {
         let (b, c, h, w) = images.dims4()?;
         let s = self.cfg.image_size;
         if c != 3 || h != s || w != s {
@@ -146,9 +139,8 @@ impl VisionTower {
         let hd = self.cfg.head_dim();
         let scale = (hd as f64).powf(-0.5);
         let eps = self.cfg.layer_norm_eps;
-        let mut probs = want_probs.then(Vec::new);
         for l in &self.layers {
-            let hdn = layer_norm(&x, &l.ln1.0, &l.ln1.1, eps)?;
+            let hdn = kernels.layer_norm(&x, &l.ln1.0, &l.ln1.1, eps)?;
             let t = hdn.dim(1)?;
             let split = |lin: &Linear| -> CResult<Tensor> {
                 lin.forward(&hdn)?
@@ -161,20 +153,22 @@ impl VisionTower {
                 k: split(&l.k)?,
                 v: split(&l.v)?,
             };
-            let a = attention(&q, &kv, None, 1, None, scale, want_probs)?;
-            if let (Some(ps), Some(p)) = (probs.as_mut(), a.probs) {
-                ps.push(p);
-            }
+            let opts = AttentionOptions {
+                groups: 1,
+                scale,
+                probs: false,
+                kernels,
+            };
+            let a = attention(&q, &kv, None, None, &opts)?;
             x = (x + l.o.forward(&a.out)?)?;
-            let hdn = layer_norm(&x, &l.ln2.0, &l.ln2.1, eps)?;
+            let hdn = kernels.layer_norm(&x, &l.ln2.0, &l.ln2.1, eps)?;
             let m = l.fc2.forward(&act::gelu_tanh(&l.fc1.forward(&hdn)?)?)?;
             x = (x + m)?;
         }
-        let tokens = layer_norm(&x, &self.post_ln.0, &self.post_ln.1, eps)?;
+        let tokens = kernels.layer_norm(&x, &self.post_ln.0, &self.post_ln.1, eps)?;
         Ok(VisionOutput {
             tokens,
             pre_norm: x,
-            probs,
         })
     }
 }

@@ -8,7 +8,8 @@
 
 use candle_core::{Result, Tensor};
 
-use super::norm::{compute_dtype, softmax_last};
+use super::kernels::Kernels;
+use super::norm::compute_dtype;
 
 /// Keys and values of a block of tokens, `[B, kv_heads, S, head_dim]`, post-RoPE.
 #[derive(Debug, Clone)]
@@ -33,6 +34,18 @@ impl KvBlock {
     }
 }
 
+/// How one attention call runs.
+#[derive(Debug, Clone, Copy)]
+pub struct AttentionOptions {
+    /// Query batches per cache batch (the K samples sharing one prefix).
+    pub groups: usize,
+    /// Logit scale, `head_dim^-½`.
+    pub scale: f64,
+    /// Return the probabilities.
+    pub probs: bool,
+    pub kernels: Kernels,
+}
+
 pub struct AttentionOutput {
     /// `[Bq, Sq, heads·head_dim]`.
     pub out: Tensor,
@@ -52,11 +65,15 @@ pub fn attention(
     q: &Tensor,
     new: &KvBlock,
     past: Option<&KvBlock>,
-    groups: usize,
     mask: Option<&Tensor>,
-    scale: f64,
-    want_probs: bool,
+    opts: &AttentionOptions,
 ) -> Result<AttentionOutput> {
+    let AttentionOptions {
+        groups,
+        scale,
+        probs: want_probs,
+        kernels,
+    } = *opts;
     let (bq, h, sq, d) = q.dims4()?;
     let hkv = new.k.dim(1)?;
     let g = h / hkv;
@@ -89,8 +106,7 @@ pub fn attention(
     if let Some(m) = mask {
         logits = logits.broadcast_add(&m.to_dtype(logits.dtype())?)?;
     }
-    let probs = softmax_last(&logits)?;
-    let probs_f32 = probs;
+    let probs_f32 = kernels.softmax_last(&logits)?;
     let probs = probs_f32.to_dtype(new.v.dtype())?;
     let out = match past {
         None => probs.reshape((bq, hkv, g * sq, sn))?.matmul(&new.v)?,
@@ -130,7 +146,17 @@ pub fn attention(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::norm::softmax_last;
     use candle_core::{DType, Device};
+
+    fn opts(groups: usize, scale: f64, probs: bool) -> AttentionOptions {
+        AttentionOptions {
+            groups,
+            scale,
+            probs,
+            kernels: Kernels::Differentiable,
+        }
+    }
 
     fn rand(shape: &[usize], seed: u64) -> Tensor {
         let n: usize = shape.iter().product();
@@ -205,7 +231,7 @@ mod tests {
         let m = rand(&[bq, 1, sq, sp + sq], 6);
         let m = m.ge(-0.3).unwrap().to_dtype(DType::F32).unwrap();
         let m = ((m - 1.0).unwrap() * 2.381_976_3e38).unwrap();
-        let got = attention(&q, &new, Some(&past), groups, Some(&m), 0.3, true).unwrap();
+        let got = attention(&q, &new, Some(&past), Some(&m), &opts(groups, 0.3, true)).unwrap();
         // Reference: copy the cache per sample and concatenate.
         let idx: Vec<u32> = (0..bq as u32).map(|i| i / groups as u32).collect();
         let idx = Tensor::new(idx.as_slice(), &Device::Cpu).unwrap();
@@ -235,7 +261,7 @@ mod tests {
             v: rand(&[b, hkv, s, d], 13),
         };
         let m = Tensor::zeros((b, 1, s, s), DType::F32, &Device::Cpu).unwrap();
-        let got = attention(&q, &new, None, 1, Some(&m), 0.5, false).unwrap();
+        let got = attention(&q, &new, None, Some(&m), &opts(1, 0.5, false)).unwrap();
         let want = reference(&q, &new.k, &new.v, &m, 0.5);
         assert!(max_diff(&got.out, &want) < 1e-6);
     }

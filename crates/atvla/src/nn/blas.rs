@@ -178,6 +178,7 @@ impl CustomOp2 for XWt {
 /// `libmkl_rt` with its default interface; an ILP64 build would misread the arguments.
 pub fn x_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let usable = x.device().is_cpu()
+        && w.device().is_cpu()
         && x.dtype() == candle_core::DType::F32
         && w.dtype() == candle_core::DType::F32
         && x.dims()[0] <= i32::MAX as usize
@@ -203,19 +204,24 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
+    fn max_abs(a: &Tensor, b: &Tensor) -> Result<f32> {
+        (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()
+    }
+
+    /// The BLAS op against candle's matmul, forward and backward; only where a BLAS library
+    /// was found (without one `x_wt` *is* candle's matmul and there is nothing to compare).
     #[test]
-    fn matches_candle_matmul_and_backward() -> Result<()> {
+    fn blas_matches_candle_matmul_and_backward() -> Result<()> {
+        let Some(name) = backend() else {
+            println!("x_wt path: candle matmul (no BLAS library found; comparison skipped)");
+            return Ok(());
+        };
+        println!("x_wt path: BLAS ({name})");
         let d = Device::Cpu;
         let x = Tensor::randn(0f32, 1.0, (7, 33), &d)?;
         let w = Tensor::randn(0f32, 1.0, (19, 33), &d)?;
-        let want = x.matmul(&w.t()?)?;
-        let got = x_wt(&x, &w)?;
-        let diff = (want - &got)?
-            .abs()?
-            .flatten_all()?
-            .max(0)?
-            .to_scalar::<f32>()?;
-        assert!(diff < 1e-4, "{diff} (backend {:?})", backend());
+        // f32 sums of 33 N(0,1)² terms: both kernels round differently, far below 1e-4.
+        assert!(max_abs(&x.matmul(&w.t()?)?, &x_wt(&x, &w)?)? < 1e-4);
         let xv = candle_core::Var::from_tensor(&x)?;
         let wv = candle_core::Var::from_tensor(&w)?;
         let g = x_wt(xv.as_tensor(), wv.as_tensor())?
@@ -224,19 +230,8 @@ mod tests {
         let gx = g.get(xv.as_tensor()).expect("grad x");
         let gw = g.get(wv.as_tensor()).expect("grad w");
         let ones = Tensor::ones((7, 19), candle_core::DType::F32, &d)?;
-        let ex = ones.matmul(&w)?;
-        let ew = ones.t()?.matmul(&x)?;
-        let dx = (gx - ex)?
-            .abs()?
-            .flatten_all()?
-            .max(0)?
-            .to_scalar::<f32>()?;
-        let dw = (gw - ew)?
-            .abs()?
-            .flatten_all()?
-            .max(0)?
-            .to_scalar::<f32>()?;
-        assert!(dx < 1e-4 && dw < 1e-4);
+        assert!(max_abs(gx, &ones.matmul(&w)?)? < 1e-4);
+        assert!(max_abs(gw, &ones.t()?.matmul(&x)?)? < 1e-4);
         Ok(())
     }
 }

@@ -1,5 +1,6 @@
 //! Finite-difference gradient checks in f64, one per layer, and a guard against fused candle ops
-//! that silently drop gradients (candle-notes §2).
+//! that silently drop gradients (built with `apply_op*_no_bwd` in `candle-nn/src/ops.rs`) anywhere
+//! but behind `Kernels::Fused`.
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 
@@ -71,11 +72,11 @@ pub fn var(shape: &[usize], seed: u64) -> Result<Var> {
 mod tests {
     use super::*;
     use crate::config::GemmaConfig;
-    use crate::model::gemma::{joint_layer, GemmaLayer, StreamIn};
+    use crate::model::gemma::{joint_layer, GemmaLayer, LayerContext, StreamIn};
     use crate::model::masks::{additive, block_after_cache, make_att_2d};
     use crate::nn::norm::{gemma_rms_norm, layer_norm, softmax_last};
     use crate::nn::rope::{apply_rope, rope_tables};
-    use crate::nn::{attention, KvBlock, Linear, Lora};
+    use crate::nn::{attention, AttentionOptions, Kernels, KvBlock, Linear, Lora};
 
     const TOL: f64 = 1e-6;
 
@@ -185,10 +186,13 @@ mod tests {
                     k: kp.as_tensor().clone(),
                     v: vp.as_tensor().clone(),
                 }),
-                groups,
                 Some(&mask),
-                0.5,
-                false,
+                &AttentionOptions {
+                    groups,
+                    scale: 0.5,
+                    probs: false,
+                    kernels: Kernels::Differentiable,
+                },
             )?;
             weighted_sum(&a.out, 56)
         };
@@ -280,12 +284,15 @@ mod tests {
                         x: x1.as_tensor(),
                     },
                 ],
-                &c,
-                &s,
+                &LayerContext {
+                    cos: &c,
+                    sin: &s,
+                    mask: &mask,
+                    groups: 1,
+                    probs: false,
+                    kernels: Kernels::Differentiable,
+                },
                 None,
-                1,
-                &mask,
-                false,
             )
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
             // The invalid query (token 2) is left out: its fully masked row is numerically flat
@@ -302,7 +309,9 @@ mod tests {
         Ok(())
     }
 
-    /// Trainable code must not call candle's fused ops that have no backward pass.
+    /// Trainable code must not call candle's fused ops that have no backward pass: they may be
+    /// named only in `nn/kernels.rs`, inside `Kernels::Fused`, which the loss never selects
+    /// (`tests/model_equivalence.rs` checks the loss's gradients with `Fused` inference kernels).
     #[test]
     fn no_gradient_dropping_ops_in_sources() {
         let banned = [
@@ -323,7 +332,10 @@ mod tests {
                 let p = entry.unwrap().path();
                 if p.is_dir() {
                     stack.push(p);
-                } else if p.extension().is_some_and(|e| e == "rs") && !p.ends_with("gradcheck.rs") {
+                } else if p.extension().is_some_and(|e| e == "rs")
+                    && !p.ends_with("nn/gradcheck.rs")
+                    && !p.ends_with("nn/kernels.rs")
+                {
                     let text = std::fs::read_to_string(&p).unwrap();
                     // Comments may name the banned ops; code may not.
                     for line in text.lines().filter(|l| !l.trim_start().starts_with("//")) {
@@ -337,5 +349,24 @@ mod tests {
             }
         }
         assert!(hits.is_empty(), "gradient-dropping ops found: {hits:?}");
+    }
+
+    /// Inside `nn/kernels.rs`, each fused op sits in a `Kernels::Fused` arm.
+    #[test]
+    fn fused_ops_only_in_fused_arms() {
+        let text = include_str!("kernels.rs");
+        let code = &text[..text.find("#[cfg(test)]").unwrap_or(text.len())];
+        let mut arm = "";
+        for line in code.lines().filter(|l| !l.trim_start().starts_with("//")) {
+            if let Some(a) = ["Kernels::Fused =>", "Kernels::Differentiable =>"]
+                .into_iter()
+                .find(|a| line.contains(a))
+            {
+                arm = a;
+            }
+            if line.contains("candle_nn::ops::") {
+                assert_eq!(arm, "Kernels::Fused =>", "fused op outside its arm: {line}");
+            }
+        }
     }
 }

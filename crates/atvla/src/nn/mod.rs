@@ -1,15 +1,18 @@
-//! Differentiable primitives. Everything here is built from candle ops that carry gradients
-//! (candle-nn's fused RmsNorm / LayerNorm / softmax_last_dim / rope / sdpa silently drop them;
-//! see `reference/candle-notes.md` §2), so the same code serves inference and training.
+//! Layers from candle primitives that carry gradients, so the same code serves training and
+//! inference, plus a typed switch ([`Kernels`]) to candle-nn's fused, gradient-free ops for
+//! inference-only passes (those ops return no gradient: `apply_op*_no_bwd` in
+//! `candle-nn/src/ops.rs`).
 
 pub mod act;
 pub mod attention;
 pub mod blas;
 #[cfg(test)]
 pub mod gradcheck;
+pub mod kernels;
 pub mod linear;
 pub mod norm;
 pub mod rope;
 
-pub use attention::{attention, AttentionOutput, KvBlock};
+pub use attention::{attention, AttentionOptions, AttentionOutput, KvBlock};
+pub use kernels::Kernels;
 pub use linear::{Linear, Lora};

@@ -12,7 +12,8 @@ pub fn compute_dtype(d: DType) -> DType {
     }
 }
 
-/// Gemma RMSNorm: `y = x · rsqrt(mean(x²) + ε) · (1 + scale)`, computed in f32 (π0 notes §4).
+/// Gemma RMSNorm: `y = x · rsqrt(mean(x²) + ε) · (1 + scale)`, computed in f32
+/// (`GemmaRMSNorm` in Hugging Face `transformers/models/gemma/modeling_gemma.py`).
 pub fn gemma_rms_norm(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
     let dtype = x.dtype();
     let cd = compute_dtype(dtype);

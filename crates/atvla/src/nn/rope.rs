@@ -1,4 +1,5 @@
-//! Rotary position embedding, half-split (`rotate_half`) as in Gemma (π0 notes §4).
+//! Rotary position embedding, half-split (`rotate_half`) as in Gemma (`apply_rotary_pos_emb` in
+//! Hugging Face `transformers/models/gemma/modeling_gemma.py`).
 
 use candle_core::{Device, Result, Tensor};
 
