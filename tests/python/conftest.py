@@ -1,11 +1,16 @@
 """Fixtures that start the server under test on a free loopback port and stop it afterwards.
 
-Environment:
+Environment (tests/python/run.sh sets all of them for the real `atvla serve`):
 - ATVLA_SERVER_CMD: command line of the server under test. "{port}" is replaced by the port; without
   it, "--port PORT" is appended. Default: the atvla-serve stub_server example binary.
 - ATVLA_SLOW_SERVER_CMD: command line of a server whose inference takes "{sleep_ms}" milliseconds
   (placeholders "{port}" and "{sleep_ms}"). Default: the stub_server example with --sleep-ms.
+- ATVLA_EXPECT_REFINED=1: the server under test is `atvla serve --tau 0`: every reply must say that
+  refinement happened (fired, refined, a box), and its metadata must name an AtVLA policy.
 - CARGO_TARGET_DIR: where cargo put the example binary (default: <repo>/target).
+
+Flags both servers take (`--api-key`) are appended to the command line; the stub is also started
+beside the configured server for the tests that run against both.
 """
 
 from __future__ import annotations
@@ -41,6 +46,28 @@ def default_slow_cmd() -> str:
 
 def uses_default_server() -> bool:
     return not os.environ.get("ATVLA_SERVER_CMD")
+
+
+def expect_refined() -> bool:
+    return os.environ.get("ATVLA_EXPECT_REFINED", "") not in ("", "0")
+
+
+def server_template(kind: str) -> str:
+    """"configured": the server under test; "stub": the stub_server example."""
+    if kind == "stub":
+        return default_cmd()
+    return os.environ.get("ATVLA_SERVER_CMD") or default_cmd()
+
+
+def slow_server_template(kind: str) -> str:
+    if kind == "stub":
+        return default_slow_cmd()
+    return os.environ.get("ATVLA_SLOW_SERVER_CMD") or default_slow_cmd()
+
+
+def server_kinds() -> list[str]:
+    """The configured server, and the stub beside it when the configured one is something else."""
+    return ["configured"] if uses_default_server() else ["configured", "stub"]
 
 
 def free_port() -> int:
@@ -110,13 +137,21 @@ def server(tmp_path_factory):
     s.stop()
 
 
+def _require(template: str) -> None:
+    exe = shlex.split(template)[0]
+    if exe == str(stub_binary()) and not stub_binary().exists():
+        raise RuntimeError(f"{exe} not built (cargo build -p atvla-serve --example stub_server)")
+
+
 @pytest.fixture
 def slow_server_factory(tmp_path_factory):
-    """Starts servers whose inference takes sleep_ms (stopped at the end of the test)."""
+    """Starts servers whose inference takes sleep_ms (stopped at the end of the test); kind as in
+    server_template."""
     started: list[ServerProcess] = []
 
-    def start(sleep_ms: int) -> ServerProcess:
-        template = os.environ.get("ATVLA_SLOW_SERVER_CMD") or default_slow_cmd()
+    def start(sleep_ms: int, kind: str = "configured") -> ServerProcess:
+        template = slow_server_template(kind)
+        _require(template)
         s = ServerProcess(template, tmp_path_factory.mktemp("slow") / "server.log", sleep_ms=sleep_ms)
         started.append(s)
         return s
@@ -127,15 +162,14 @@ def slow_server_factory(tmp_path_factory):
 
 
 @pytest.fixture
-def stub_factory(tmp_path_factory):
-    """Starts the stub_server example with extra flags (for stub-only features such as --api-key)."""
-    if not stub_binary().exists():
-        pytest.skip("stub_server example not built")
+def server_factory(tmp_path_factory):
+    """Starts a server of the given kind with extra flags (e.g. --api-key)."""
     started: list[ServerProcess] = []
 
-    def start(*flags: str) -> ServerProcess:
-        template = default_cmd() + " " + " ".join(shlex.quote(f) for f in flags)
-        s = ServerProcess(template, tmp_path_factory.mktemp("stub") / "server.log")
+    def start(kind: str, *flags: str) -> ServerProcess:
+        template = server_template(kind) + " " + " ".join(shlex.quote(f) for f in flags)
+        _require(template)
+        s = ServerProcess(template, tmp_path_factory.mktemp(kind) / "server.log")
         started.append(s)
         return s
 

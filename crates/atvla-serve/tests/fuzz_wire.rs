@@ -1,6 +1,7 @@
-//! Fuzzing the request decoder on stable Rust: the function the server runs on every binary frame
-//! (`msgpack_numpy::decode_map`, then the LIBERO adapter's `prepare`) is driven with random bytes and
-//! with mutated valid LIBERO requests encoded the way `openpi_client.msgpack_numpy` packs them.
+//! Fuzzing the request decoder on stable Rust: what the server runs on every binary frame (the
+//! LIBERO adapter's `check_frame` header peek, `msgpack_numpy::decode_map`, then `prepare`) is driven
+//! with random bytes and with mutated valid LIBERO requests encoded the way
+//! `openpi_client.msgpack_numpy` packs them.
 //!
 //! Per case: the decoder returns (a panic fails the test; nothing catches it), every refusal is a
 //! `CodecError` / `RequestError` whose message names the problem, mutations with a known outcome
@@ -431,10 +432,16 @@ struct Stats {
     bytes: u64,
 }
 
-/// One case through the server's path; returns the decoder's result for targeted assertions.
+/// One case through the server's path (header peek, decode, prepare); returns the decoder's result
+/// for targeted assertions. The decoder runs even when the peek refuses the frame, so that every
+/// frame exercises it.
 fn run_case(adapter: &Adapter, frame: &[u8], st: &mut Stats) -> Result<(), CodecError> {
     st.cases += 1;
     st.bytes += frame.len() as u64;
+    let peek = adapter.check_frame(frame);
+    if let Err(e) = &peek {
+        check_request_error(e);
+    }
     let (res, peak) = measured(|| decode_map(frame));
     let bound = decode_allocation_bound(frame.len());
     assert!(
@@ -445,6 +452,9 @@ fn run_case(adapter: &Adapter, frame: &[u8], st: &mut Stats) -> Result<(), Codec
     match res {
         Ok(dict) => {
             st.accepted_by_decoder += 1;
+            if peek.is_err() {
+                return Ok(());
+            }
             match adapter.prepare(&dict) {
                 Ok(p) => {
                     st.accepted_by_adapter += 1;
