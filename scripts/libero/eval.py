@@ -1,19 +1,25 @@
 #!/usr/bin/env python3
 """Evaluate a policy server on LIBERO, headless, with the same client loop as openpi's LIBERO example.
 
-The per-step behaviour follows `openpi: examples/libero/main.py` (see shared/reference/libero.md §6):
-256² renders rotated 180°, `image_tools.resize_with_pad` to 224 + `convert_to_uint8`, state =
+The per-step behaviour follows openpi's `examples/libero/main.py`: renders rotated 180°, state =
 eef_pos ‖ axis-angle(eef_quat) ‖ gripper_qpos (float64 [8]), 10 settle steps of `[0]*6 + [-1]`, a new
 chunk every 5 steps (first 5 rows), suite step limits spatial 220 / object 280 / goal 300 /
 libero_10 520 / libero_90 400, `np.random.seed(7)` and `env.seed(7)`, `done` = success.
+
+One deliberate difference: the images are sent at the simulator's native resolution (`--resolution`,
+default 256 = openpi's LIBERO_ENV_RESOLUTION), never resized on the client. openpi's example shrinks
+them to 224 with `image_tools.resize_with_pad`; the server resizes to the model's 224 itself, and
+AtVLA's refinement cuts its crop from the full-resolution frame (see scripts/libero/README.md).
 
 Additions for CI and analysis (none change what the policy sees):
 - waits for the server's /healthz first (openpi-client 0.1.2 does not retry a refused connection);
 - task and episode selection; `--max-replans` ends an episode after that many policy calls (smoke runs);
 - one JSON per episode (success, steps, per-phase timing, server timings, diagnostics summary) and a
   per-task success table (also written as summary.json);
-- optional MP4 of the preprocessed agentview (10 fps, as openpi) with the AtVLA crop box drawn on the
-  frames whose action chunk came from a reply where refinement fired;
+- optional MP4 (10 fps, as openpi) of the native agentview and wrist frames side by side, with the
+  AtVLA crop box drawn on the camera it was cut from (reply `box_camera`) on the frames whose action
+  chunk came from a reply where refinement fired;
+- per policy call: request bytes and the reply's `fired` / `refined` / `box`;
 - after a connection error the next episode reconnects (openpi's loop would fail every later episode).
 
     MUJOCO_GL=egl python scripts/libero/eval.py --port 8000 --suite libero_spatial --tasks 0 --episodes 1
@@ -35,10 +41,11 @@ import urllib.request
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
-from openpi_client import image_tools  # noqa: E402
+from openpi_client import msgpack_numpy  # noqa: E402
 from openpi_client import websocket_client_policy  # noqa: E402
 
 LIBERO_DUMMY_ACTION = [0.0] * 6 + [-1.0]
+# openpi examples/libero/main.py: LIBERO_ENV_RESOLUTION = 256 (camera height and width).
 LIBERO_ENV_RESOLUTION = 256
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
 
@@ -107,11 +114,10 @@ def reply_box(reply: dict, fired_key: str, box_key: str):
 
 
 def draw_box(frame: np.ndarray, box, color=(255, 40, 40), width: int = 2) -> np.ndarray:
-    """Draws [x0, y0, x1, y1] (fractions of the frame when all ≤ 1, else pixels) on a copy."""
+    """Draws [x0, y0, x1, y1], fractions of the frame's width and height, on a copy."""
     h, w = frame.shape[:2]
     x0, y0, x1, y1 = box
-    if max(abs(v) for v in box) <= 1.0:
-        x0, x1, y0, y1 = x0 * w, x1 * w, y0 * h, y1 * h
+    x0, x1, y0, y1 = x0 * w, x1 * w, y0 * h, y1 * h
     x0, x1 = sorted((int(round(x0)), int(round(x1))))
     y0, y1 = sorted((int(round(y0)), int(round(y1))))
     x0, x1 = max(0, x0), min(w - 1, x1)
@@ -124,6 +130,16 @@ def draw_box(frame: np.ndarray, box, color=(255, 40, 40), width: int = 2) -> np.
     out[y0 : y1 + 1, x0 : x0 + width] = color
     out[y0 : y1 + 1, max(x0, x1 - width + 1) : x1 + 1] = color
     return out
+
+
+def video_frame(cams: tuple[np.ndarray, np.ndarray], box) -> np.ndarray:
+    """Agentview | wrist at native resolution, the crop box drawn on the camera it was cut from."""
+    cams = list(cams)
+    if box is not None:
+        b, camera = box
+        if 0 <= camera < len(cams):
+            cams[camera] = draw_box(cams[camera], b)
+    return np.concatenate(cams, axis=1)
 
 
 class Client:
@@ -155,12 +171,16 @@ def run_episode(args, env, task_description: str, init_state, client: Client, ma
         "capped": False,
         "error": None,
         "fired_calls": 0,
+        "refined_calls": 0,
+        "calls": [],
+        "resolution": args.resolution,
         "timing_s": collections.defaultdict(float),
         "rtt_ms": [],
+        "env_step_ms": [],
         "server_infer_ms": [],
         "policy_infer_ms": [],
     }
-    frames: list[np.ndarray] = []
+    frames: list[tuple[np.ndarray, np.ndarray]] = []
     boxes: list = []
     t0 = time.monotonic()
     env.reset()
@@ -182,15 +202,12 @@ def run_episode(args, env, task_description: str, init_state, client: Client, ma
                 continue
 
             t1 = time.monotonic()
+            # openpi's 180° rotation (the renders are upside down); no resize: the native pixels go out.
             img = np.ascontiguousarray(obs["agentview_image"][::-1, ::-1])
             wrist = np.ascontiguousarray(obs["robot0_eye_in_hand_image"][::-1, ::-1])
-            img = image_tools.convert_to_uint8(image_tools.resize_with_pad(img, args.resize_size, args.resize_size))
-            wrist = image_tools.convert_to_uint8(
-                image_tools.resize_with_pad(wrist, args.resize_size, args.resize_size)
-            )
             rec["timing_s"]["preprocess"] += time.monotonic() - t1
             if args.video:
-                frames.append(img)
+                frames.append((img, wrist))
                 boxes.append(current_box)
 
             if not action_plan:
@@ -205,6 +222,9 @@ def run_episode(args, env, task_description: str, init_state, client: Client, ma
                     ),
                     "prompt": str(task_description),
                 }
+                if not rec["calls"]:
+                    # Once per episode: what one request weighs on the wire (openpi's own encoding).
+                    rec["request_bytes"] = len(msgpack_numpy.packb(element))
                 t1 = time.monotonic()
                 reply = client.get().infer(element)
                 rtt = time.monotonic() - t1
@@ -217,9 +237,15 @@ def run_episode(args, env, task_description: str, init_state, client: Client, ma
                     rec["server_infer_ms"].append(float(st["infer_ms"]))
                 if "infer_ms" in pt:
                     rec["policy_infer_ms"].append(float(pt["infer_ms"]))
-                current_box = reply_box(reply, args.fired_key, args.box_key)
-                if current_box is not None:
-                    rec["fired_calls"] += 1
+                fired = bool(lookup(reply, args.fired_key))
+                refined = bool(lookup(reply, "refined"))
+                box = reply_box(reply, args.fired_key, args.box_key)
+                camera = lookup(reply, "box_camera")
+                camera = int(camera) if camera is not None else 0
+                rec["calls"].append({"fired": fired, "refined": refined, "box": box, "box_camera": camera})
+                rec["fired_calls"] += int(fired)
+                rec["refined_calls"] += int(refined)
+                current_box = (box, camera) if box is not None else None
                 if args.video and boxes:
                     boxes[-1] = current_box
                 chunk = reply["actions"]
@@ -231,7 +257,10 @@ def run_episode(args, env, task_description: str, init_state, client: Client, ma
             action = action_plan.popleft()
             t1 = time.monotonic()
             obs, _reward, done, _info = env.step(action.tolist())
-            rec["timing_s"]["env_step"] += time.monotonic() - t1
+            dt = time.monotonic() - t1
+            rec["timing_s"]["env_step"] += dt
+            # Physics plus the two renders: what the resolution costs per step.
+            rec["env_step_ms"].append(dt * 1000)
             if done:
                 rec["success"] = True
                 break
@@ -266,7 +295,12 @@ def main() -> int:
     ap.add_argument("--max-replans", type=int, default=None, help="end an episode after this many policy calls")
     ap.add_argument("--max-steps", type=int, default=None, help="override the suite's step limit")
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--resize-size", type=int, default=224)
+    ap.add_argument(
+        "--resolution",
+        type=int,
+        default=LIBERO_ENV_RESOLUTION,
+        help="camera height and width of the render, sent as is (openpi's LIBERO example renders 256)",
+    )
     ap.add_argument("--replan-steps", type=int, default=5)
     ap.add_argument("--num-steps-wait", type=int, default=10)
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("libero-out"))
@@ -276,6 +310,11 @@ def main() -> int:
     ap.add_argument("--healthz-timeout", type=float, default=600.0)
     ap.add_argument(
         "--strict", action="store_true", help="exit 1 if any episode ended on an exception (for CI smoke runs)"
+    )
+    ap.add_argument(
+        "--expect-refined",
+        action="store_true",
+        help="exit 1 unless every policy call reports fired and refined with a box (a server run with --tau 0)",
     )
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
@@ -298,6 +337,8 @@ def main() -> int:
 
     table: dict[int, dict] = {}
     errors = 0
+    not_refined = 0
+    total_calls = 0
     run_t0 = time.monotonic()
     for task_id in task_ids:
         task = suite.get_task(task_id)
@@ -306,7 +347,7 @@ def main() -> int:
         t0 = time.monotonic()
         bddl = pathlib.Path(get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
         env = OffScreenRenderEnv(
-            bddl_file_name=str(bddl), camera_heights=LIBERO_ENV_RESOLUTION, camera_widths=LIBERO_ENV_RESOLUTION
+            bddl_file_name=str(bddl), camera_heights=args.resolution, camera_widths=args.resolution
         )
         env.seed(args.seed)
         env_create_s = time.monotonic() - t0
@@ -326,6 +367,7 @@ def main() -> int:
                 wall_s=time.monotonic() - t0,
                 env_create_s=env_create_s if ep == episodes.start else 0.0,
                 rtt_ms=summarise(rec["rtt_ms"]),
+                env_step_ms=summarise(rec["env_step_ms"]),
                 server_infer_ms=summarise(rec["server_infer_ms"]),
                 policy_infer_ms=summarise(rec["policy_infer_ms"]),
             )
@@ -335,15 +377,18 @@ def main() -> int:
 
                 suffix = "success" if rec["success"] else "failure"
                 video = args.out / f"{stem}_{suffix}.mp4"
-                imageio.mimwrite(video, [draw_box(f, b) if b else f for f, b in zip(frames, boxes)], fps=10)
+                imageio.mimwrite(video, [video_frame(f, b) for f, b in zip(frames, boxes)], fps=10)
                 rec["video"] = str(video)
             (args.out / f"{stem}.json").write_text(json.dumps(rec, indent=2))
             row["episodes"] += 1
             row["successes"] += int(rec["success"])
             errors += int(rec["error"] is not None)
+            total_calls += rec["policy_calls"]
+            not_refined += sum(1 for c in rec["calls"] if not (c["fired"] and c["refined"] and c["box"]))
             log.info(
-                "  success=%s steps=%d calls=%d capped=%s wall=%.1fs",
-                rec["success"], rec["steps"], rec["policy_calls"], rec["capped"], rec["wall_s"],
+                "  success=%s steps=%d calls=%d fired=%d refined=%d capped=%s wall=%.1fs request=%s bytes",
+                rec["success"], rec["steps"], rec["policy_calls"], rec["fired_calls"], rec["refined_calls"],
+                rec["capped"], rec["wall_s"], rec.get("request_bytes"),
             )
         env.close()
         table[task_id] = row
@@ -369,7 +414,12 @@ def main() -> int:
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     if errors:
         print(f"{errors} episode(s) ended on an exception (see the per-episode JSON)")
-    return 1 if (errors and args.strict) else 0
+    if not_refined:
+        print(f"{not_refined} policy call(s) did not report fired + refined + box")
+    if args.expect_refined and not total_calls:
+        print("--expect-refined: no policy call was made")
+        not_refined += 1
+    return 1 if (errors and args.strict) or (not_refined and args.expect_refined) else 0
 
 
 if __name__ == "__main__":

@@ -8,8 +8,15 @@
 # The venv ($LIBERO_VENV, default .venv-libero at the repo root) is created on first use with
 # python3 -m venv (~360 MB download, ~70 s). Rendering: MUJOCO_GL=egl unless set.
 #
+# Images go out at the render's native resolution (eval.py --resolution, default 256); see README.md.
+#
 # Smoke run (one libero_spatial episode, 3 policy calls):
 #   scripts/libero/run.sh -- --suite libero_spatial --tasks 0 --episodes 1 --max-replans 3
+# AtVLA with the gate firing on every call, video with the crop box (a tiny random checkpoint):
+#   target/debug/atvla init-random --preset tiny-atvla --out /tmp/tiny-atvla
+#   scripts/libero/run.sh --video --server-cmd "target/debug/atvla serve --checkpoint /tmp/tiny-atvla \
+#       --tokenizer crates/atvla/tests/fixtures/tokenizer/tokenizer.json --embodiment libero --samples 4 \
+#       --tau 0 --port {port}" -- --suite libero_spatial --tasks 0 --episodes 1 --max-replans 3 --expect-refined
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 HERE="$ROOT/scripts/libero"
