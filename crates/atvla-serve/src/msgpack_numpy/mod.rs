@@ -513,8 +513,8 @@ mod tests {
 
     #[test]
     fn reply_bytes_match_protocol_reference() {
-        // serving-protocol.md §4: `82 a7 "actions" 84 c4 0b "__ndarray__" c3 c4 04 "data" c5 01 18 <280 bytes>
-        // c4 05 "dtype" a3 "<f4" c4 05 "shape" 92 0a 07 …` for 10×7 f32 actions.
+        // openpi-client 0.1.2 `msgpack_numpy.packb({"actions": a})` for 10×7 f32 actions: `82 a7 "actions" 84 c4 0b "__ndarray__" c3 c4 04 "data" c5 01 18 <280 bytes>
+        // c4 05 "dtype" a3 "<f4" c4 05 "shape" 92 0a 07 …`.
         let actions: Vec<f32> = (0..70).map(|i| i as f32 * 0.5).collect();
         let arr = NdArray::from_f32(vec![10, 7], actions.clone()).unwrap();
         let reply = Value::Map(vec![
