@@ -8,7 +8,7 @@ GEN="$ROOT/scripts/golden/gen_pi0_fixtures.py"
 FIX="$ROOT/crates/atvla/tests/fixtures"
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 OMP_NUM_THREADS=2 PYTHONHASHSEED=0
 
-# tiny sizes shared by cam1_h4 / cam3_h50 (the smallest widths LeRobot's PI0Policy accepts with 8 heads of dim 8)
+# tiny sizes shared by cam1_h4 / cam3_h50
 TINY=(--vision-width 32 --vision-layers 2 --vision-heads 2 --vision-mlp 64
       --llm-width 64 --llm-mlp 128 --expert-width 32 --expert-mlp 64
       --layers 2 --head-dim 8 --heads 8 --kv-heads 1 --vocab 512
