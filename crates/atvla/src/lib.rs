@@ -7,6 +7,7 @@ pub mod error;
 pub mod model;
 pub mod nn;
 pub mod policy;
+pub mod train;
 
 pub use config::{GemmaConfig, Pi0Config, VisionConfig};
 pub use error::{Error, Result};

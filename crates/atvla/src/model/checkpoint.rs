@@ -96,6 +96,12 @@ pub trait TensorSource {
         dtype: DType,
         device: &Device,
     ) -> Result<Tensor>;
+
+    /// The LoRA adapter of the affine layer whose weight is `canonical_weight`, if the source
+    /// carries one (training); checkpoints carry none.
+    fn lora(&self, _canonical_weight: &str) -> Result<Option<crate::nn::Lora>> {
+        Ok(None)
+    }
 }
 
 /// A memory-mapped `model.safetensors`.

@@ -61,15 +61,19 @@ impl<'a> Params<'a> {
 
     /// `weight: [out, inp]` and `bias: [out]` of an affine layer.
     pub fn linear(&self, out: usize, inp: usize, dtype: DType) -> Result<Linear> {
-        Ok(Linear::new(
+        let mut l = Linear::new(
             self.get("weight", &[out, inp], dtype)?,
             Some(self.get("bias", &[out], dtype)?),
-        ))
+        );
+        l.lora = self.src.lora(&self.name("weight"))?;
+        Ok(l)
     }
 
     /// `weight: [out, inp]` of a bias-free layer (Gemma's projections).
     pub fn linear_no_bias(&self, out: usize, inp: usize, dtype: DType) -> Result<Linear> {
-        Ok(Linear::new(self.get("weight", &[out, inp], dtype)?, None))
+        let mut l = Linear::new(self.get("weight", &[out, inp], dtype)?, None);
+        l.lora = self.src.lora(&self.name("weight"))?;
+        Ok(l)
     }
 }
 

@@ -87,6 +87,19 @@ impl Pi0Model {
         Ok(m)
     }
 
+    /// Loads for training: as [`Pi0Model::load`], without stacking the projections, so that
+    /// each layer reads its weights (possibly `Var`s an optimiser updates in place) directly
+    /// rather than a stacked copy taken at load time.
+    pub fn load_unstacked(
+        src: &dyn TensorSource,
+        cfg: &Pi0Config,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        cfg.validate()?;
+        Self::build(&Params::new(src, device), cfg, dtype)
+    }
+
     /// Random weights (tests, demos, benchmarks at the real shape), with the parameters.
     pub fn random(
         cfg: &Pi0Config,

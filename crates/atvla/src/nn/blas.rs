@@ -8,9 +8,17 @@
 //! with `ATVLA_BLAS=off`, candle's own kernel runs. Nothing links against it at build time, so
 //! the project builds and runs the same without it. The op has a backward pass (plain candle
 //! matmuls), so trainable paths keep their gradients.
+//!
+//! On the CPU every `x·Wᵀ` goes through this op, BLAS or not, because its backward computes
+//! only the gradients that something needs: a frozen weight (a plain `Tensor`, neither a `Var`
+//! nor computed from one, so `Tensor::track_op` is false) gets no gradient and costs no
+//! backward GEMM. candle's own `Matmul` backward (`backprop.rs`) always computes and stores
+//! both operands' gradients, which for a frozen π0 base would be gigabytes of unused weight
+//! gradients held until `backward` returns.
 
 use std::sync::OnceLock;
 
+use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
 type Sgemm = unsafe extern "C" fn(
@@ -97,7 +105,8 @@ pub fn backend() -> Option<&'static str> {
     blas().map(|b| b.name.as_str())
 }
 
-/// `y = x·Wᵀ` for `x: [m, k]`, `w: [n, k]`, both contiguous f32 on the CPU.
+/// `y = x·Wᵀ` for `x: [m, k]`, `w: [n, k]`, both contiguous, one dtype, on the CPU: OpenBLAS
+/// for f32 when loaded, else candle's CPU matmul kernel.
 struct XWt;
 
 impl CustomOp2 for XWt {
@@ -112,9 +121,18 @@ impl CustomOp2 for XWt {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let b = blas().ok_or_else(|| candle_core::Error::Msg("no BLAS".into()))?;
-        let (CpuStorage::F32(x), CpuStorage::F32(w)) = (xs, ws) else {
-            return Err(candle_core::Error::Msg("blas-x-wt: f32 only".into()));
+        let (m, k) = xl.shape().dims2()?;
+        let (n, k2) = wl.shape().dims2()?;
+        if k != k2 {
+            return Err(candle_core::Error::Msg(format!("blas-x-wt: k {k} vs {k2}")));
+        }
+        let (b, x, w) = match (blas(), xs, ws) {
+            (Some(b), CpuStorage::F32(x), CpuStorage::F32(w)) => (b, x, w),
+            _ => {
+                // candle's kernel, reading W through a transposed layout (as `x.matmul(&w.t())`).
+                let y = xs.matmul(ws, (1, m, n, k), xl, &wl.transpose(0, 1)?)?;
+                return Ok((y, Shape::from((m, n))));
+            }
         };
         let (xo, xe) = xl
             .contiguous_offsets()
@@ -122,11 +140,6 @@ impl CustomOp2 for XWt {
         let (wo, we) = wl
             .contiguous_offsets()
             .ok_or_else(|| candle_core::Error::Msg("blas-x-wt: w not contiguous".into()))?;
-        let (m, k) = xl.shape().dims2()?;
-        let (n, k2) = wl.shape().dims2()?;
-        if k != k2 {
-            return Err(candle_core::Error::Msg(format!("blas-x-wt: k {k} vs {k2}")));
-        }
         let (x, w) = (&x[xo..xe], &w[wo..we]);
         if m == 0 || n == 0 || k == 0 {
             return Ok((CpuStorage::F32(vec![0f32; m * n]), Shape::from((m, n))));
@@ -167,22 +180,36 @@ impl CustomOp2 for XWt {
         _y: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        // dL/dx = g·W, dL/dW = gᵀ·x (plain candle ops: gradients of gradients stay available).
-        Ok((Some(grad.matmul(w)?), Some(grad.t()?.matmul(x)?)))
+        // dL/dx = g·W, dL/dW = gᵀ·x (plain candle ops: gradients of gradients stay available),
+        // each only for an operand that leads back to a `Var`: a frozen operand's gradient would
+        // be computed, stored in the `GradStore` and never read.
+        Ok((
+            needs_grad(x).then(|| grad.matmul(w)).transpose()?,
+            needs_grad(w).then(|| grad.t()?.matmul(x)).transpose()?,
+        ))
     }
 }
 
-/// `x·Wᵀ` for a 2-D `x`, through BLAS when it can take it, else candle's matmul.
+/// Whether autograd reaches `t`: a `Var`, or a tensor computed from one.
+pub fn needs_grad(t: &Tensor) -> bool {
+    t.track_op()
+}
+
+/// `x·Wᵀ` for a 2-D `x`. On the CPU through [`XWt`] (BLAS when it can take it, and no
+/// gradient for a frozen operand); elsewhere candle's matmul, whose backward computes both
+/// operands' gradients.
 ///
 /// `ATVLA_BLAS=PATH` must name an LP64 (32-bit integer) CBLAS such as Debian's OpenBLAS or
 /// `libmkl_rt` with its default interface; an ILP64 build would misread the arguments.
 pub fn x_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let usable = x.device().is_cpu()
         && w.device().is_cpu()
-        && x.dtype() == candle_core::DType::F32
-        && w.dtype() == candle_core::DType::F32
+        && x.dtype() == w.dtype()
+        && x.rank() == 2
+        && w.rank() == 2
         && x.dims()[0] <= i32::MAX as usize
-        && blas().is_some();
+        && x.dims()[1] <= i32::MAX as usize
+        && w.dims()[0] <= i32::MAX as usize;
     if !usable {
         return x.matmul(&w.t()?);
     }
@@ -232,6 +259,49 @@ mod tests {
         let ones = Tensor::ones((7, 19), candle_core::DType::F32, &d)?;
         assert!(max_abs(gx, &ones.matmul(&w)?)? < 1e-4);
         assert!(max_abs(gw, &ones.t()?.matmul(&x)?)? < 1e-4);
+        Ok(())
+    }
+
+    /// A frozen operand (a plain tensor) gets no `GradStore` entry, on the BLAS path (f32, when
+    /// a library is loaded) and on candle's kernel (f64 always); the trainable operand's
+    /// gradient is still exact.
+    #[test]
+    fn frozen_operand_gets_no_gradient() -> Result<()> {
+        let d = Device::Cpu;
+        for dtype in [candle_core::DType::F32, candle_core::DType::F64] {
+            let x = Tensor::randn(0f32, 1.0, (6, 9), &d)?.to_dtype(dtype)?;
+            let w = Tensor::randn(0f32, 1.0, (4, 9), &d)?.to_dtype(dtype)?;
+            let ones = Tensor::ones((6, 4), dtype, &d)?;
+            let tol = 1e-4;
+
+            // Trainable x, frozen W.
+            let xv = candle_core::Var::from_tensor(&x)?;
+            let g = x_wt(xv.as_tensor(), &w)?.sum_all()?.backward()?;
+            assert!(g.get(&w).is_none(), "{dtype:?}: frozen W got a gradient");
+            let gx = g.get(xv.as_tensor()).expect("x is a Var");
+            let diff = (gx - ones.matmul(&w)?)?.abs()?.flatten_all()?.max(0)?;
+            assert!(diff.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()? < tol);
+
+            // Frozen x, trainable W.
+            let wv = candle_core::Var::from_tensor(&w)?;
+            let g = x_wt(&x, wv.as_tensor())?.sum_all()?.backward()?;
+            assert!(g.get(&x).is_none(), "{dtype:?}: frozen x got a gradient");
+            let gw = g.get(wv.as_tensor()).expect("W is a Var");
+            let diff = (gw - ones.t()?.matmul(&x)?)?.abs()?.flatten_all()?.max(0)?;
+            assert!(diff.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()? < tol);
+        }
+        Ok(())
+    }
+
+    /// Off the BLAS path the op is candle's own kernel: bit-identical to `x.matmul(&w.t())`.
+    #[test]
+    fn candle_kernel_path_is_bitwise_candle_matmul() -> Result<()> {
+        let d = Device::Cpu;
+        let x = Tensor::randn(0f64, 1.0, (7, 33), &d)?;
+        let w = Tensor::randn(0f64, 1.0, (19, 33), &d)?;
+        let a = x.matmul(&w.t()?)?.flatten_all()?.to_vec1::<f64>()?;
+        let b = x_wt(&x, &w)?.flatten_all()?.to_vec1::<f64>()?;
+        assert_eq!(a, b);
         Ok(())
     }
 }

@@ -44,7 +44,8 @@ impl Linear {
         let x2 = x.reshape((rows, last))?;
         let mut y = super::blas::x_wt(&x2, &self.weight)?;
         if let Some(lora) = &self.lora {
-            let low = x2.matmul(&lora.a.t()?)?.matmul(&lora.b.t()?)?;
+            // Through `x_wt` too: a frozen input then costs no gradient of its own here.
+            let low = super::blas::x_wt(&super::blas::x_wt(&x2, &lora.a)?, &lora.b)?;
             y = (y + (low * lora.scale)?)?;
         }
         if let Some(b) = &self.bias {
@@ -55,6 +56,30 @@ impl Linear {
             *l = self.out_dim();
         }
         y.reshape(out_dims)
+    }
+}
+
+impl Lora {
+    /// `(α/r)·B·A`, the adapter's update of the weight, in f32.
+    pub fn delta(&self) -> Result<Tensor> {
+        let a = self.a.to_dtype(candle_core::DType::F32)?;
+        let b = self.b.to_dtype(candle_core::DType::F32)?;
+        b.matmul(&a)? * self.scale
+    }
+}
+
+impl Linear {
+    /// The plain layer equal to this one with its adapter folded in, `W + (α/r)·B·A`, in the
+    /// weight's dtype (the merge-and-export of a LoRA fine-tune).
+    pub fn merged(&self) -> Result<Linear> {
+        let weight = match &self.lora {
+            None => self.weight.clone(),
+            Some(l) => {
+                let dt = self.weight.dtype();
+                (self.weight.to_dtype(candle_core::DType::F32)? + l.delta()?)?.to_dtype(dt)?
+            }
+        };
+        Ok(Linear::new(weight, self.bias.clone()))
     }
 }
 
@@ -90,6 +115,77 @@ mod tests {
         let x = Tensor::new(&[[1f32, 2., 3.]], &d)?;
         let y = l.forward(&x)?.to_vec2::<f32>()?;
         assert_eq!(y, vec![vec![6.0, 9.0]]);
+        Ok(())
+    }
+
+    /// A frozen base under trainable LoRA factors: the `GradStore` holds entries for `A` and
+    /// `B` and none for the base weight, the bias or the (frozen) input.
+    #[test]
+    fn frozen_base_gets_no_gradient_under_lora() -> Result<()> {
+        let d = Device::Cpu;
+        for dtype in [DType::F32, DType::F64] {
+            let w = Tensor::randn(0f32, 1.0, (5, 4), &d)?.to_dtype(dtype)?;
+            let bias = Tensor::randn(0f32, 1.0, 5, &d)?.to_dtype(dtype)?;
+            let a = candle_core::Var::from_tensor(
+                &Tensor::randn(0f32, 1.0, (2, 4), &d)?.to_dtype(dtype)?,
+            )?;
+            let b = candle_core::Var::from_tensor(
+                &Tensor::randn(0f32, 1.0, (5, 2), &d)?.to_dtype(dtype)?,
+            )?;
+            let mut l = Linear::new(w.clone(), Some(bias.clone()));
+            l.lora = Some(Lora {
+                a: a.as_tensor().clone(),
+                b: b.as_tensor().clone(),
+                scale: 2.0,
+            });
+            let x = Tensor::randn(0f32, 1.0, (2, 3, 4), &d)?.to_dtype(dtype)?;
+            let grads = l.forward(&x)?.sqr()?.sum_all()?.backward()?;
+            assert!(
+                grads.get(a.as_tensor()).is_some(),
+                "{dtype:?}: A has a gradient"
+            );
+            assert!(
+                grads.get(b.as_tensor()).is_some(),
+                "{dtype:?}: B has a gradient"
+            );
+            assert!(
+                grads.get(&w).is_none(),
+                "{dtype:?}: frozen weight got a gradient"
+            );
+            assert!(
+                grads.get(&bias).is_none(),
+                "{dtype:?}: frozen bias got a gradient"
+            );
+            assert!(
+                grads.get(&x).is_none(),
+                "{dtype:?}: frozen input got a gradient"
+            );
+        }
+        Ok(())
+    }
+
+    /// Folding the adapter into the weight gives the unmerged layer's outputs.
+    #[test]
+    fn merged_lora_gives_unmerged_outputs() -> Result<()> {
+        let d = Device::Cpu;
+        let mut l = Linear::new(
+            Tensor::randn(0f32, 1.0, (6, 5), &d)?,
+            Some(Tensor::randn(0f32, 1.0, 6, &d)?),
+        );
+        l.lora = Some(Lora {
+            a: Tensor::randn(0f32, 1.0, (3, 5), &d)?,
+            b: Tensor::randn(0f32, 1.0, (6, 3), &d)?,
+            scale: 0.75,
+        });
+        let x = Tensor::randn(0f32, 1.0, (4, 5), &d)?;
+        let m = l.merged()?;
+        assert!(m.lora.is_none());
+        let diff = (l.forward(&x)? - m.forward(&x)?)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?;
+        // Two f32 summation orders of O(10) terms of O(1).
+        assert!(diff.to_scalar::<f32>()? < 1e-4);
         Ok(())
     }
 }

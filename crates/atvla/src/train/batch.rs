@@ -1,0 +1,141 @@
+//! The trainer's input: one batch of observations and action chunks, and where batches come
+//! from.
+
+use candle_core::Tensor;
+
+use crate::config::Pi0Config;
+use crate::error::{Error, Result};
+use crate::model::prefix::PrefixInputs;
+
+/// One training batch, already normalised and padded to the model's sizes.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// `[B, C, 3, S, S]` f32 in `[-1, 1]`, `C` camera views.
+    pub images: Tensor,
+    /// `[B][C]`: false for a missing camera.
+    pub image_masks: Vec<Vec<bool>>,
+    /// `[B][L]` token ids and `[B][L]` validity.
+    pub lang_tokens: Vec<Vec<u32>>,
+    pub lang_masks: Vec<Vec<bool>>,
+    /// `[B, max_state_dim]`.
+    pub state: Tensor,
+    /// `[B, H, max_action_dim]`.
+    pub actions: Tensor,
+    /// `[B][H]`: true where the chunk ran past the episode's end (LeRobot's
+    /// `action_is_pad`). π0's loss does not mask these (LeRobot 0.6.1 `PI0Policy.forward`
+    /// trains on the repeated last action), so they are carried for other objectives.
+    pub action_is_pad: Vec<Vec<bool>>,
+    /// The dataset's real action dimension (`≤ max_action_dim`): the loss is truncated to it.
+    pub action_dim: usize,
+    /// Fixed flow-matching noise `[B, H, max_action_dim]` (tests, parity); sampled if `None`.
+    pub noise: Option<Tensor>,
+    /// Fixed times, one per row; sampled if `None`.
+    pub time: Option<Vec<f32>>,
+}
+
+impl Batch {
+    /// Rows in the batch.
+    pub fn len(&self) -> usize {
+        self.lang_tokens.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.lang_tokens.is_empty()
+    }
+
+    /// Checks every shape against `cfg`, naming the first mismatch.
+    pub fn validate(&self, cfg: &Pi0Config) -> Result<()> {
+        let b = self.len();
+        if b == 0 {
+            return Err(Error::input("batch: no rows"));
+        }
+        let (h, a, s) = (cfg.action_horizon, cfg.max_action_dim, cfg.max_state_dim);
+        let img = self.images.dims();
+        let px = cfg.vision.image_size;
+        if img.len() != 5 || img[0] != b || img[2] != 3 || img[3] != px || img[4] != px {
+            return Err(Error::input(format!(
+                "batch: images are {img:?}, the model takes [{b}, cameras, 3, {px}, {px}]"
+            )));
+        }
+        let cams = img[1];
+        if self.image_masks.len() != b || self.image_masks.iter().any(|m| m.len() != cams) {
+            return Err(Error::input(format!(
+                "batch: image_masks must be [{b}][{cams}] (one flag per row and camera)"
+            )));
+        }
+        if self.lang_masks.len() != b
+            || self
+                .lang_tokens
+                .iter()
+                .zip(&self.lang_masks)
+                .any(|(t, m)| t.len() != m.len())
+        {
+            return Err(Error::input(
+                "batch: lang_masks must match lang_tokens row by row",
+            ));
+        }
+        if self.state.dims() != [b, s] {
+            return Err(Error::input(format!(
+                "batch: state is {:?}, the model takes [{b}, {s}] (pad the robot state to {s})",
+                self.state.dims()
+            )));
+        }
+        if self.actions.dims() != [b, h, a] {
+            return Err(Error::input(format!(
+                "batch: actions are {:?}, the model takes [{b}, {h}, {a}] (horizon {h}, padded to {a})",
+                self.actions.dims()
+            )));
+        }
+        if self.action_dim == 0 || self.action_dim > a {
+            return Err(Error::input(format!(
+                "batch: the dataset's action dimension {} does not fit the model's {a}",
+                self.action_dim
+            )));
+        }
+        if self.action_is_pad.len() != b || self.action_is_pad.iter().any(|p| p.len() != h) {
+            return Err(Error::input(format!(
+                "batch: action_is_pad must be [{b}][{h}]"
+            )));
+        }
+        if let Some(n) = &self.noise {
+            if n.dims() != [b, h, a] {
+                return Err(Error::input(format!(
+                    "batch: noise is {:?}, the actions are [{b}, {h}, {a}]",
+                    n.dims()
+                )));
+            }
+        }
+        if let Some(t) = &self.time {
+            if t.len() != b {
+                return Err(Error::input(format!(
+                    "batch: {} times for {b} rows",
+                    t.len()
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// The prefix inputs of the model (one `[B, 3, S, S]` tensor per camera).
+    pub fn prefix_inputs(&self) -> Result<PrefixInputs> {
+        let cams = self.images.dim(1)?;
+        let images = (0..cams)
+            .map(|c| self.images.narrow(1, c, 1)?.squeeze(1))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(PrefixInputs {
+            images,
+            image_masks: self.image_masks.clone(),
+            lang_tokens: self.lang_tokens.clone(),
+            lang_masks: self.lang_masks.clone(),
+        })
+    }
+}
+
+/// Where batches come from (a LeRobot dataset reader, a fixture). The position makes a run
+/// resumable: after `seek(p)` the source yields what it yielded after `position() == p`.
+pub trait BatchSource {
+    fn next_batch(&mut self) -> Result<Batch>;
+    /// Batches handed out so far (or any position the source can return to).
+    fn position(&self) -> u64;
+    fn seek(&mut self, position: u64) -> Result<()>;
+}

@@ -1,0 +1,20 @@
+//! Training π0 for its flow-matching objective over a frozen base: trainable sets by name
+//! ([`select`]), f32 parameters and LoRA adapters over the base ([`params`]), the loss as
+//! LeRobot computes it ([`loss`]), AdamW with groups and clipping ([`optim`]), learning-rate
+//! schedules ([`schedule`]), per-block recomputation ([`remat`]), and the batch interface
+//! ([`batch`]).
+
+pub mod batch;
+pub mod loss;
+pub mod optim;
+pub mod params;
+pub mod remat;
+pub mod schedule;
+pub mod select;
+
+pub use batch::{Batch, BatchSource};
+pub use loss::flow_matching_loss;
+pub use optim::{AdamW, AdamWConfig, GradReducer, Grads, ParamGroup, SingleProcess};
+pub use params::TrainableParams;
+pub use schedule::Schedule;
+pub use select::{LoraSpec, TrainableSpec};

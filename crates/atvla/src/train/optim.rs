@@ -1,0 +1,386 @@
+//! AdamW with parameter groups, global-norm clipping, gradient accumulation, and the one
+//! interface through which gradients are reduced across processes.
+//!
+//! candle-nn's `AdamW` (`candle-nn/src/optim.rs`) has one parameter set and no clipping; this
+//! one follows PyTorch's `torch.optim.AdamW` update (as LeRobot trains PI0) per group.
+
+use candle_core::backprop::GradStore;
+use candle_core::{Tensor, Var};
+
+use crate::error::{Error, Result};
+
+/// Trainable tensors that share a learning-rate multiplier and a weight decay.
+#[derive(Debug, Clone)]
+pub struct ParamGroup {
+    pub name: String,
+    /// `(key, var)`: keys are the checkpoint's parameter names.
+    pub params: Vec<(String, Var)>,
+    /// Multiplies the schedule's rate for this group.
+    pub lr_scale: f64,
+    pub weight_decay: f64,
+}
+
+/// AdamW's constants (per-group decay lives in [`ParamGroup`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdamWConfig {
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Clip the global gradient norm to this value (PyTorch `clip_grad_norm_`); `None`: off.
+    pub max_grad_norm: Option<f64>,
+}
+
+impl AdamWConfig {
+    /// LeRobot PI0's optimiser preset: betas (0.9, 0.95), eps 1e-8, clip 1.0 (decay 0.01 in
+    /// the groups).
+    pub fn lerobot_pi0() -> Self {
+        Self {
+            beta1: 0.9,
+            beta2: 0.95,
+            eps: 1e-8,
+            max_grad_norm: Some(1.0),
+        }
+    }
+}
+
+/// One gradient (or none) per parameter, in the optimiser's group order.
+#[derive(Debug, Clone)]
+pub struct Grads(pub Vec<Vec<Option<Tensor>>>);
+
+impl Grads {
+    /// Picks the groups' gradients out of a backward pass.
+    pub fn from_store(groups: &[ParamGroup], store: &GradStore) -> Self {
+        Grads(
+            groups
+                .iter()
+                .map(|g| {
+                    g.params
+                        .iter()
+                        .map(|(_, v)| store.get(v.as_tensor()).cloned())
+                        .collect()
+                })
+                .collect(),
+        )
+    }
+
+    /// Adds `other` (a later micro-batch) into `self`.
+    pub fn accumulate(&mut self, other: &Grads) -> Result<()> {
+        if self.0.len() != other.0.len() {
+            return Err(Error::internal(
+                "gradient accumulation: group count differs",
+            ));
+        }
+        for (a, b) in self.0.iter_mut().zip(&other.0) {
+            if a.len() != b.len() {
+                return Err(Error::internal("gradient accumulation: group size differs"));
+            }
+            for (x, y) in a.iter_mut().zip(b) {
+                *x = match (x.take(), y) {
+                    (Some(x), Some(y)) => Some((x + y)?),
+                    (None, Some(y)) => Some(y.clone()),
+                    (x, None) => x,
+                };
+            }
+        }
+        Ok(())
+    }
+
+    /// Multiplies every gradient by `c` (`1/n` after accumulating `n` micro-batches).
+    pub fn scale(&mut self, c: f64) -> Result<()> {
+        for g in self.0.iter_mut().flatten().flatten() {
+            *g = (&*g * c)?;
+        }
+        Ok(())
+    }
+
+    /// `‖g‖₂` over every gradient, summed in f64.
+    pub fn global_norm(&self) -> Result<f64> {
+        let mut sq = 0f64;
+        for g in self.0.iter().flatten().flatten() {
+            sq += g
+                .to_dtype(candle_core::DType::F64)?
+                .sqr()?
+                .sum_all()?
+                .to_scalar::<f64>()?;
+        }
+        Ok(sq.sqrt())
+    }
+
+    /// Scales the gradients so that their global norm is at most `max` (PyTorch
+    /// `clip_grad_norm_`: coefficient `max/(‖g‖+1e-6)`, clamped to 1). Returns the norm before
+    /// clipping.
+    pub fn clip_global_norm(&mut self, max: f64) -> Result<f64> {
+        let norm = self.global_norm()?;
+        let coef = max / (norm + 1e-6);
+        if coef < 1.0 {
+            self.scale(coef)?;
+        }
+        Ok(norm)
+    }
+}
+
+/// How the gradients of one step become the same mean gradient on every process. The trainer
+/// calls only this, so a multi-GPU backend (an NCCL all-reduce) plugs in here.
+pub trait GradReducer {
+    /// Replaces each gradient by its mean over all processes.
+    fn all_reduce_mean(&self, grads: &mut Grads) -> Result<()>;
+    /// How many processes take part.
+    fn world_size(&self) -> usize;
+}
+
+/// One process: the reduction is the identity.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SingleProcess;
+
+impl GradReducer for SingleProcess {
+    fn all_reduce_mean(&self, _grads: &mut Grads) -> Result<()> {
+        Ok(())
+    }
+    fn world_size(&self) -> usize {
+        1
+    }
+}
+
+/// First and second moments of one parameter.
+#[derive(Debug, Clone)]
+pub struct Moments {
+    pub m: Tensor,
+    pub v: Tensor,
+}
+
+/// What one update did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepStats {
+    /// Global gradient norm before clipping.
+    pub grad_norm: f64,
+    /// The base learning rate used (before each group's multiplier).
+    pub lr: f64,
+}
+
+/// AdamW over parameter groups.
+#[derive(Debug)]
+pub struct AdamW {
+    pub cfg: AdamWConfig,
+    pub groups: Vec<ParamGroup>,
+    /// Moments per parameter, created at the first update that sees its gradient.
+    pub moments: Vec<Vec<Option<Moments>>>,
+    /// Updates taken so far (PyTorch's `step`, shared by all parameters here).
+    pub step: u64,
+}
+
+impl AdamW {
+    pub fn new(cfg: AdamWConfig, groups: Vec<ParamGroup>) -> Result<Self> {
+        if !(0.0..1.0).contains(&cfg.beta1) || !(0.0..1.0).contains(&cfg.beta2) {
+            return Err(Error::config(format!(
+                "AdamW: betas must lie in [0, 1), got ({}, {})",
+                cfg.beta1, cfg.beta2
+            )));
+        }
+        if cfg.eps <= 0.0 {
+            return Err(Error::config(format!(
+                "AdamW: eps must be > 0, got {}",
+                cfg.eps
+            )));
+        }
+        let moments = groups.iter().map(|g| vec![None; g.params.len()]).collect();
+        Ok(Self {
+            cfg,
+            groups,
+            moments,
+            step: 0,
+        })
+    }
+
+    /// One update with base rate `lr`: clips `grads` if configured, then per parameter with a
+    /// gradient `θ ← θ(1 − η·λ)`, `m ← β₁m + (1−β₁)g`, `v ← β₂v + (1−β₂)g²`,
+    /// `θ ← θ − (η/(1−β₁ᵗ))·m/(√v/√(1−β₂ᵗ) + ε)` (PyTorch `_single_tensor_adamw`), with
+    /// `η = lr·lr_scale`. Parameters without a gradient are left untouched.
+    pub fn step(&mut self, grads: &mut Grads, lr: f64) -> Result<StepStats> {
+        if grads.0.len() != self.groups.len() {
+            return Err(Error::internal("AdamW: gradients do not match the groups"));
+        }
+        let grad_norm = match self.cfg.max_grad_norm {
+            Some(max) => grads.clip_global_norm(max)?,
+            None => grads.global_norm()?,
+        };
+        if !grad_norm.is_finite() {
+            return Err(Error::input(format!(
+                "AdamW: the gradient norm is {grad_norm} at update {}; parameters left unchanged",
+                self.step + 1
+            )));
+        }
+        self.step += 1;
+        let t = self.step as i32;
+        let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
+        let bc1 = 1.0 - b1.powi(t);
+        let bc2_sqrt = (1.0 - b2.powi(t)).sqrt();
+        for ((group, gs), ms) in self.groups.iter().zip(&grads.0).zip(&mut self.moments) {
+            if gs.len() != group.params.len() {
+                return Err(Error::internal("AdamW: gradients do not match a group"));
+            }
+            let eta = lr * group.lr_scale;
+            for (((_, var), g), mom) in group.params.iter().zip(gs).zip(ms.iter_mut()) {
+                let Some(g) = g else { continue };
+                let g = g.detach().to_dtype(var.dtype())?;
+                let theta = var.as_tensor().detach();
+                let prev = match mom.take() {
+                    Some(p) => p,
+                    None => Moments {
+                        m: theta.zeros_like()?,
+                        v: theta.zeros_like()?,
+                    },
+                };
+                let m = ((&prev.m * b1)? + (&g * (1.0 - b1))?)?;
+                let v = ((&prev.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+                let decayed = (&theta * (1.0 - eta * group.weight_decay))?;
+                let denom = ((v.sqrt()? / bc2_sqrt)? + self.cfg.eps)?;
+                let upd = ((&m / denom)? * (eta / bc1))?;
+                var.set(&(decayed - upd)?)?;
+                *mom = Some(Moments { m, v });
+            }
+        }
+        Ok(StepStats { grad_norm, lr })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    /// Scalar float64 AdamW, written from PyTorch's documented algorithm.
+    struct Hyper {
+        lr: f64,
+        b1: f64,
+        b2: f64,
+        eps: f64,
+        wd: f64,
+    }
+
+    fn reference(theta: &mut [f64], m: &mut [f64], v: &mut [f64], g: &[f64], t: i32, h: &Hyper) {
+        for (((th, m), v), &g) in theta.iter_mut().zip(m).zip(v).zip(g) {
+            *th *= 1.0 - h.lr * h.wd;
+            *m = h.b1 * *m + (1.0 - h.b1) * g;
+            *v = h.b2 * *v + (1.0 - h.b2) * g * g;
+            let mhat = *m / (1.0 - h.b1.powi(t));
+            let vhat = *v / (1.0 - h.b2.powi(t));
+            *th -= h.lr * mhat / (vhat.sqrt() + h.eps);
+        }
+    }
+
+    fn grads_of(vals: &[Vec<f64>]) -> Grads {
+        Grads(vec![vals
+            .iter()
+            .map(|g| Some(Tensor::new(g.as_slice(), &Device::Cpu).unwrap()))
+            .collect()])
+    }
+
+    #[test]
+    fn matches_float64_reference_over_steps() -> Result<()> {
+        let init = vec![vec![0.5f64, -1.0, 2.0], vec![0.1, 0.0]];
+        let vars: Vec<Var> = init
+            .iter()
+            .map(|x| Var::from_tensor(&Tensor::new(x.as_slice(), &Device::Cpu)?))
+            .collect::<candle_core::Result<_>>()?;
+        let group = ParamGroup {
+            name: "all".into(),
+            params: vars
+                .iter()
+                .enumerate()
+                .map(|(i, v)| (format!("p{i}"), v.clone()))
+                .collect(),
+            lr_scale: 0.5,
+            weight_decay: 0.01,
+        };
+        let cfg = AdamWConfig {
+            beta1: 0.9,
+            beta2: 0.95,
+            eps: 1e-8,
+            max_grad_norm: None,
+        };
+        let mut opt = AdamW::new(cfg, vec![group])?;
+        let mut theta = init.clone();
+        let mut m: Vec<Vec<f64>> = init.iter().map(|x| vec![0.0; x.len()]).collect();
+        let mut v = m.clone();
+        for t in 1..=5 {
+            let g: Vec<Vec<f64>> = theta
+                .iter()
+                .map(|x| x.iter().map(|&a| 2.0 * a - 0.3 * t as f64).collect())
+                .collect();
+            let lr = 1e-2 * t as f64;
+            opt.step(&mut grads_of(&g), lr)?;
+            let h = Hyper {
+                lr: lr * 0.5,
+                b1: 0.9,
+                b2: 0.95,
+                eps: 1e-8,
+                wd: 0.01,
+            };
+            for (((th, m), v), g) in theta.iter_mut().zip(&mut m).zip(&mut v).zip(&g) {
+                reference(th, m, v, g, t, &h);
+            }
+        }
+        for (var, want) in vars.iter().zip(&theta) {
+            let got = var.as_tensor().to_vec1::<f64>()?;
+            for (a, b) in got.iter().zip(want) {
+                assert!((a - b).abs() <= 1e-12 * b.abs().max(1.0), "{a} vs {b}");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn clipping_scales_to_the_max_norm_and_reports_the_raw_norm() -> Result<()> {
+        let mut g = grads_of(&[vec![3.0, 0.0], vec![4.0]]);
+        let n = g.clip_global_norm(1.0)?;
+        assert!((n - 5.0).abs() < 1e-12);
+        assert!((g.global_norm()? - 5.0 / (5.0 + 1e-6)).abs() < 1e-12);
+        // Below the limit: untouched.
+        let mut small = grads_of(&[vec![0.3, 0.4]]);
+        small.clip_global_norm(1.0)?;
+        let got = small.0[0][0]
+            .as_ref()
+            .map(|t| t.to_vec1::<f64>())
+            .transpose()?;
+        assert_eq!(got, Some(vec![0.3, 0.4]));
+        Ok(())
+    }
+
+    #[test]
+    fn accumulation_then_mean_equals_the_mean_gradient() -> Result<()> {
+        let mut acc = grads_of(&[vec![1.0, 2.0]]);
+        acc.accumulate(&grads_of(&[vec![3.0, -2.0]]))?;
+        acc.scale(0.5)?;
+        let got = acc.0[0][0]
+            .as_ref()
+            .map(|t| t.to_vec1::<f64>())
+            .transpose()?;
+        assert_eq!(got, Some(vec![2.0, 0.0]));
+        Ok(())
+    }
+
+    #[test]
+    fn parameters_without_gradient_do_not_move_and_nan_stops() -> Result<()> {
+        let a = Var::from_tensor(&Tensor::new(&[1f32, 2.0], &Device::Cpu)?)?;
+        let b = Var::from_tensor(&Tensor::new(&[3f32], &Device::Cpu)?)?;
+        let group = ParamGroup {
+            name: "g".into(),
+            params: vec![("a".into(), a.clone()), ("b".into(), b.clone())],
+            lr_scale: 1.0,
+            weight_decay: 0.01,
+        };
+        let mut opt = AdamW::new(AdamWConfig::lerobot_pi0(), vec![group])?;
+        let ga = Tensor::new(&[0.5f32, -0.5], &Device::Cpu)?;
+        opt.step(&mut Grads(vec![vec![Some(ga), None]]), 1e-3)?;
+        assert_eq!(b.as_tensor().to_vec1::<f32>()?, vec![3.0]);
+        assert_ne!(a.as_tensor().to_vec1::<f32>()?, vec![1.0, 2.0]);
+        let before = a.as_tensor().to_vec1::<f32>()?;
+        let bad = Tensor::new(&[f32::NAN, 0.0], &Device::Cpu)?.to_dtype(DType::F32)?;
+        let e = opt
+            .step(&mut Grads(vec![vec![Some(bad), None]]), 1e-3)
+            .err();
+        assert!(e.is_some_and(|e| e.to_string().contains("NaN")));
+        assert_eq!(a.as_tensor().to_vec1::<f32>()?, before);
+        Ok(())
+    }
+}

@@ -1,0 +1,213 @@
+//! Training on the tiny π0: the loss falls, exactly the trainable set moves, frozen tensors get
+//! no gradient, and a merged LoRA checkpoint gives the unmerged model's outputs.
+
+mod common;
+
+use std::collections::BTreeMap;
+
+use atvla::model::checkpoint::random_params;
+use atvla::model::pi0::Pi0Model;
+use atvla::train::optim::Grads;
+use atvla::train::{
+    flow_matching_loss, AdamW, AdamWConfig, Batch, LoraSpec, Schedule, TrainableParams,
+    TrainableSpec,
+};
+use atvla::Pi0Config;
+use candle_core::{DType, Device, Tensor};
+use common::{det, max_abs};
+
+fn batch(cfg: &Pi0Config, b: usize) -> Batch {
+    let s = cfg.vision.image_size;
+    let l = cfg.max_token_len;
+    let (h, a) = (cfg.action_horizon, cfg.max_action_dim);
+    Batch {
+        images: det(&[b, 2, 3, s, s], 11, 1.0),
+        image_masks: vec![vec![true, true]; b],
+        lang_tokens: (0..b)
+            .map(|bi| (0..l).map(|i| ((i * 5 + bi + 1) % 400) as u32).collect())
+            .collect(),
+        lang_masks: (0..b)
+            .map(|bi| (0..l).map(|i| i < l - bi).collect())
+            .collect(),
+        state: det(&[b, cfg.max_state_dim], 12, 1.0),
+        actions: det(&[b, h, a], 13, 1.0),
+        action_is_pad: vec![vec![false; h]; b],
+        action_dim: a - 2,
+        noise: Some(det(&[b, h, a], 14, 1.0)),
+        time: Some((0..b).map(|i| 0.2 + 0.5 * i as f32).collect()),
+    }
+}
+
+fn spec() -> TrainableSpec {
+    TrainableSpec {
+        registers: true,
+        last_siglip_blocks: 1,
+        projector: true,
+        action_head: true,
+        crop_pos_mlp: false,
+        lora: Some(LoraSpec {
+            rank: 4,
+            alpha: 8.0,
+            ..Default::default()
+        }),
+    }
+}
+
+/// Whether a loss gradient can reach the adapter of `key`: the last Gemma layer's prefix
+/// stream only provides keys and values to the suffix, so its query, output and MLP
+/// projections do not affect the loss (as in π0, whose prefix output is discarded).
+fn reaches_loss(cfg: &Pi0Config, key: &str) -> bool {
+    let last = format!(
+        "paligemma_with_expert.paligemma.model.language_model.layers.{}.",
+        cfg.llm.depth - 1
+    );
+    !key.starts_with(&last) || key.contains("k_proj") || key.contains("v_proj")
+}
+
+fn values(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+fn trainable_keys(p: &TrainableParams) -> Vec<String> {
+    p.groups
+        .iter()
+        .filter(|g| g.name != "lora")
+        .flat_map(|g| g.params.iter().map(|(k, _)| k.clone()))
+        .collect()
+}
+
+#[test]
+fn loss_falls_and_only_the_trainable_set_changes() {
+    let cfg = Pi0Config::tiny().with_registers(2);
+    let d = Device::Cpu;
+    let base = random_params(&cfg, 5, &d).unwrap();
+    let before: BTreeMap<String, Vec<f32>> =
+        base.iter().map(|(k, t)| (k.clone(), values(t))).collect();
+    // With decay on: SigLIP's key bias has an exactly zero gradient (a constant shift of every
+    // key's logit cancels in the softmax), so only the decay moves it.
+    let p = TrainableParams::new(base, &cfg, &spec(), 0.01, 9).unwrap();
+    let full = trainable_keys(&p);
+    assert!(full.len() > 10, "{full:?}");
+    let mut opt = AdamW::new(AdamWConfig::lerobot_pi0(), p.groups.clone()).unwrap();
+    let sched = Schedule::Constant { lr: 3e-3 };
+    let b = batch(&cfg, 2);
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(1);
+    let mut losses = Vec::new();
+    for step in 0..6 {
+        let m = p.model(&cfg, DType::F32, &d).unwrap();
+        let loss = flow_matching_loss(&m, &b, &mut rng).unwrap();
+        losses.push(loss.to_scalar::<f32>().unwrap());
+        let store = loss.backward().unwrap();
+        let mut g = Grads::from_store(&opt.groups, &store);
+        opt.step(&mut g, sched.lr(step)).unwrap();
+    }
+    println!("losses: {losses:?}");
+    assert!(losses.iter().all(|l| l.is_finite()));
+    assert!(losses[5] < 0.9 * losses[0], "loss did not fall: {losses:?}");
+    // Every fully trained tensor moved; every other checkpoint tensor is bit-identical.
+    for (k, t) in &p.tensors {
+        let now = values(t);
+        if full.contains(k) {
+            assert_ne!(now, before[k], "{k} is trainable but did not change");
+        } else {
+            assert_eq!(now, before[k], "{k} is frozen but changed");
+        }
+    }
+    // Both factors of every adapter moved (B from zero; A once B is non-zero).
+    assert!(!p.adapters.is_empty());
+    for (k, l) in &p.adapters {
+        let moved = values(l.b.as_tensor()).iter().any(|&x| x != 0.0);
+        assert_eq!(moved, reaches_loss(&cfg, k), "{k}: B moved = {moved}");
+    }
+    // The merged export changes exactly the adapted weights and the trained keys.
+    let merged = p.merged().unwrap();
+    for (k, t) in &merged {
+        let same = values(t) == before[k];
+        let should_change =
+            full.contains(k) || (p.adapters.contains_key(k) && reaches_loss(&cfg, k));
+        assert_eq!(same, !should_change, "{k}");
+    }
+}
+
+#[test]
+fn frozen_tensors_get_no_gradient() {
+    let cfg = Pi0Config::tiny().with_registers(2);
+    let d = Device::Cpu;
+    let base = random_params(&cfg, 6, &d).unwrap();
+    let p = TrainableParams::new(base, &cfg, &spec(), 0.0, 3).unwrap();
+    let full = trainable_keys(&p);
+    let m = p.model(&cfg, DType::F32, &d).unwrap();
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(2);
+    let store = flow_matching_loss(&m, &batch(&cfg, 2), &mut rng)
+        .unwrap()
+        .backward()
+        .unwrap();
+    let mut with_grad = Vec::new();
+    for (k, t) in &p.tensors {
+        let has = store.get(t).is_some();
+        if full.contains(k) {
+            assert!(has, "{k} is trainable but has no gradient");
+        } else if has {
+            with_grad.push(k.clone());
+        }
+    }
+    assert!(
+        with_grad.is_empty(),
+        "frozen tensors with a gradient: {with_grad:?}"
+    );
+    let mut unreached = 0;
+    for (k, l) in &p.adapters {
+        let (a, b) = (store.get(l.a.as_tensor()), store.get(l.b.as_tensor()));
+        if reaches_loss(&cfg, k) {
+            assert!(a.is_some() && b.is_some(), "{k}: no gradient for A or B");
+            // B starts at zero, so A's first gradient is zero and B's is not.
+            assert!(
+                b.is_some_and(|b| values(b).iter().any(|&x| x != 0.0)),
+                "{k}: zero dB"
+            );
+        } else {
+            // Absent, or (the last layer's queries, whose attention runs jointly with the
+            // suffix's) exactly zero.
+            let zero = |t: Option<&Tensor>| t.is_none_or(|t| values(t).iter().all(|&x| x == 0.0));
+            assert!(
+                zero(a) && zero(b),
+                "{k}: unreachable adapter got a gradient"
+            );
+            unreached += 1;
+        }
+    }
+    // q, o, gate, up, down of the last Gemma layer.
+    assert_eq!(unreached, 5);
+}
+
+#[test]
+fn merged_lora_checkpoint_gives_the_unmerged_outputs() {
+    let cfg = Pi0Config::tiny().with_registers(2);
+    let d = Device::Cpu;
+    let base = random_params(&cfg, 8, &d).unwrap();
+    let p = TrainableParams::new(base, &cfg, &spec(), 0.0, 4).unwrap();
+    // Non-zero B everywhere, so every adapter contributes.
+    for (i, l) in p.adapters.values().enumerate() {
+        let dims = l.b.as_tensor().dims().to_vec();
+        l.b.set(&det(&dims, 100 + i as u64, 0.05)).unwrap();
+    }
+    let adapted = p.model(&cfg, DType::F32, &d).unwrap();
+    let merged = Pi0Model::load(&p.merged().unwrap(), &cfg, DType::F32, &d).unwrap();
+    let plain = Pi0Model::load(&p.tensors, &cfg, DType::F32, &d).unwrap();
+    let b = batch(&cfg, 2);
+    let inp = b.prefix_inputs().unwrap();
+    let x_t = det(b.actions.dims(), 21, 1.0);
+    let v = |m: &Pi0Model| {
+        let prefix = m.embed_prefix(&inp).unwrap();
+        m.joint_velocity(&prefix, &b.state, &x_t, &[0.3, 0.7])
+            .unwrap()
+    };
+    let (va, vm, vp) = (v(&adapted), v(&merged), v(&plain));
+    let diff = max_abs(&va, &vm);
+    println!(
+        "merged vs unmerged: max |Δv| = {diff:e}; adapters vs none: {:e}",
+        max_abs(&va, &vp)
+    );
+    assert!(max_abs(&va, &vp) > 1e-3, "the adapters change nothing");
+    assert!(diff < 1e-5, "{diff}");
+}
