@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 use atvla::model::checkpoint::random_params;
 use atvla::model::pi0::Pi0Model;
 use atvla::train::optim::Grads;
+use atvla::train::remat::Recomputation;
 use atvla::train::{
     flow_matching_loss, AdamW, AdamWConfig, Batch, LoraSpec, Schedule, TrainableParams,
     TrainableSpec,
@@ -15,6 +16,8 @@ use atvla::train::{
 use atvla::Pi0Config;
 use candle_core::{DType, Device, Tensor};
 use common::{det, max_abs};
+
+const EXPERT_Q: &str = "paligemma_with_expert.gemma_expert.model.layers.0.self_attn.q_proj.weight";
 
 fn batch(cfg: &Pi0Config, b: usize) -> Batch {
     let s = cfg.vision.image_size;
@@ -210,4 +213,73 @@ fn merged_lora_checkpoint_gives_the_unmerged_outputs() {
     );
     assert!(max_abs(&va, &vp) > 1e-3, "the adapters change nothing");
     assert!(diff < 1e-5, "{diff}");
+}
+
+#[test]
+fn recomputation_gives_the_plain_graphs_gradients() {
+    let cfg = Pi0Config::tiny().with_registers(2);
+    let d = Device::Cpu;
+    let base = random_params(&cfg, 12, &d).unwrap();
+    let p = TrainableParams::new(base, &cfg, &spec(), 0.0, 5).unwrap();
+    // Non-zero B, so the A factors get non-zero gradients too.
+    for (i, l) in p.adapters.values().enumerate() {
+        let dims = l.b.as_tensor().dims().to_vec();
+        l.b.set(&det(&dims, 300 + i as u64, 0.05)).unwrap();
+    }
+    let vars: Vec<_> = p
+        .groups
+        .iter()
+        .flat_map(|g| g.params.iter().map(|(k, v)| (k.clone(), v.clone())))
+        .collect();
+    let b = batch(&cfg, 2);
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3);
+
+    let plain_model = p.model(&cfg, DType::F32, &d).unwrap();
+    let plain_loss = flow_matching_loss(&plain_model, &b, &mut rng).unwrap();
+    let plain = plain_loss.backward().unwrap();
+
+    let mut re_model = p.model(&cfg, DType::F32, &d).unwrap();
+    let remat = Recomputation {
+        vars: vars.iter().map(|(_, v)| v.clone()).collect(),
+        ..Default::default()
+    };
+    re_model.recompute = Some(remat.clone());
+    let re_loss = flow_matching_loss(&re_model, &b, &mut rng).unwrap();
+    assert_eq!(
+        plain_loss.to_scalar::<f32>().unwrap(),
+        re_loss.to_scalar::<f32>().unwrap()
+    );
+    let mut re = re_loss.backward().unwrap();
+    // The backbone's parameter gradients came through the recomputation, not the graph.
+    let backbone_var = &p.adapters[EXPERT_Q].a;
+    assert!(re.get(backbone_var.as_tensor()).is_none());
+    assert!(remat.sink.len() > 20, "{}", remat.sink.len());
+    remat.sink.drain_into(&mut re).unwrap();
+    assert!(re.get(backbone_var.as_tensor()).is_some());
+
+    let mut worst = 0f32;
+    let mut compared = 0;
+    for (k, v) in &vars {
+        match (plain.get(v.as_tensor()), re.get(v.as_tensor())) {
+            (Some(a), Some(g)) => {
+                let scale = a.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+                let scale = scale.to_scalar::<f32>().unwrap().max(1e-12);
+                worst = worst.max(max_abs(a, g) / scale);
+                compared += 1;
+            }
+            (None, None) => {}
+            // The last Gemma layer's prefix output is unused: the recomputed block returns it
+            // with a zero incoming gradient, so its weights may get explicit zeros.
+            (a, g) => {
+                let t = a.or(g).unwrap();
+                assert!(
+                    values(t).iter().all(|&x| x == 0.0),
+                    "{k}: only one graph has a non-zero gradient"
+                );
+            }
+        }
+    }
+    println!("recomputed vs plain: {compared} gradients, worst max-relative error {worst:e}");
+    assert!(compared > 50, "{compared}");
+    assert!(worst <= 1e-6, "{worst}");
 }

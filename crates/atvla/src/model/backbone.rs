@@ -4,6 +4,8 @@
 //! prefill is `[prefix, None]`, a denoising step `[None, suffix]` + cache, the crop prefill
 //! `[crop, None]` + cache, training `[prefix, suffix]`.
 
+use std::sync::Arc;
+
 use candle_core::{DType, Device, Tensor};
 
 use crate::config::Pi0Config;
@@ -13,6 +15,7 @@ use crate::model::masks::additive;
 use crate::model::params::Params;
 use crate::nn::rope::rope_tables;
 use crate::nn::{Kernels, KvBlock};
+use crate::train::remat::{Block, Recomputation};
 
 /// The two Gemma stacks of π0 (same depth and head geometry, checked by `Pi0Config::validate`).
 pub struct JointBackbone {
@@ -97,6 +100,61 @@ impl JointBackbone {
     pub fn stack_projections(&mut self) -> Result<()> {
         self.llm.stack_projections()?;
         self.expert.stack_projections()
+    }
+
+    /// The training pass `[prefix, suffix]` (no cache, differentiable kernels) with each joint
+    /// layer recomputed in the backward ([`crate::train::remat`], as openpi's `nn.remat` per
+    /// layer): only each layer's input and output stay alive between forward and backward.
+    /// Returns both streams' last hidden states.
+    pub fn forward_recomputed(
+        &self,
+        prefix: &Tensor,
+        suffix: &Tensor,
+        layout: &AttentionLayout,
+        remat: &Recomputation,
+    ) -> Result<(Tensor, Tensor)> {
+        let (pd, sd) = (prefix.dims().to_vec(), suffix.dims().to_vec());
+        let np = prefix.elem_count();
+        // One tensor through the recomputation op: both streams, flattened and joined.
+        let mut x = Tensor::cat(&[prefix.flatten_all()?, suffix.flatten_all()?], 0)?;
+        for (lp, le) in self.llm.layers.iter().zip(&self.expert.layers) {
+            let (lp, le) = (lp.clone(), le.clone());
+            let (cp, ce) = (self.llm.cfg.clone(), self.expert.cfg.clone());
+            let (cos, sin) = (layout.cos.clone(), layout.sin.clone());
+            let mask = layout.mask.clone();
+            let (pd, sd) = (pd.clone(), sd.clone());
+            let block: Block = Arc::new(move |x: &Tensor| {
+                let xp = x.narrow(0, 0, np)?.reshape(pd.as_slice())?;
+                let xs = x.narrow(0, np, x.dim(0)? - np)?.reshape(sd.as_slice())?;
+                let ctx = LayerContext {
+                    cos: &cos,
+                    sin: &sin,
+                    mask: &mask,
+                    groups: 1,
+                    probs: false,
+                    kernels: Kernels::Differentiable,
+                };
+                let ins = [
+                    StreamIn {
+                        layer: &lp,
+                        cfg: &cp,
+                        x: &xp,
+                    },
+                    StreamIn {
+                        layer: &le,
+                        cfg: &ce,
+                        x: &xs,
+                    },
+                ];
+                let out = joint_layer(&ins, &ctx, None)
+                    .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+                Tensor::cat(&[out.xs[0].flatten_all()?, out.xs[1].flatten_all()?], 0)
+            });
+            x = remat.checkpoint(block, &x)?;
+        }
+        let xp = x.narrow(0, 0, np)?.reshape(pd.as_slice())?;
+        let xs = x.narrow(0, np, x.dim(0)? - np)?.reshape(sd.as_slice())?;
+        Ok((xp, xs))
     }
 
     /// Every layer over the present streams, joined in one attention per layer.

@@ -15,6 +15,7 @@ use crate::model::params::Params;
 use crate::nn::rope::apply_rope;
 use crate::nn::{act, attention, AttentionOptions, Kernels, KvBlock, Linear};
 
+#[derive(Clone)]
 pub struct GemmaLayer {
     /// `[W_q; W_k; W_v]` and `[W_gate; W_up]` stacked along the output axis. `q`/`k`/`v` and
     /// `gate`/`up` are row blocks of these (same storage), so one product per group replaces

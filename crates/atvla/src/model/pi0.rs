@@ -39,6 +39,9 @@ pub struct Pi0Model {
     pub action_head: ActionHead,
     /// AtVLA's crop-position MLP (eq. aug-prefix), when the checkpoint has one.
     pub crop_pos: Option<CropPositionMlp>,
+    /// Training only: recompute each joint layer in the backward of [`Self::loss`]
+    /// (`train::remat`); `None` keeps the plain graph.
+    pub recompute: Option<crate::train::remat::Recomputation>,
 }
 
 /// PaliGemma's `model` node and the expert's, under openpi's `paligemma_with_expert` module.
@@ -71,6 +74,7 @@ impl Pi0Model {
                     cfg.llm.width,
                 )?),
             },
+            recompute: None,
         })
     }
 
@@ -475,6 +479,14 @@ impl Pi0Model {
             prefix: Some(&prefix.embs),
             suffix: Some(&suffix),
         };
+        if let (Some(r), false, false) = (&self.recompute, fwd.probs, fwd.hidden) {
+            if fwd.kernels == Kernels::Differentiable {
+                let (_, xs) =
+                    self.backbone
+                        .forward_recomputed(&prefix.embs, &suffix, &layout, r)?;
+                return Ok((self.read_velocity(Some(xs), fwd.kernels)?, None));
+            }
+        }
         let out = self.backbone.forward(streams, &layout, None, fwd)?;
         Ok((self.read_velocity(out.suffix, fwd.kernels)?, out.probs))
     }

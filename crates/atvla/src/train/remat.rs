@@ -39,6 +39,15 @@ impl GradSink {
         Ok(())
     }
 
+    /// How many parameters have gathered gradients.
+    pub fn len(&self) -> usize {
+        self.inner.lock().map(|v| v.len()).unwrap_or(0)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
     /// Adds the gathered gradients into `store` and empties the sink.
     pub fn drain_into(&self, store: &mut GradStore) -> Result<()> {
         let mut v = self
@@ -53,6 +62,21 @@ impl GradSink {
             store.insert(var.as_tensor(), sum);
         }
         Ok(())
+    }
+}
+
+/// What a recomputed forward needs: every trainable `Var` (a block reports the gradients of
+/// those it reads) and the sink their gradients go to.
+#[derive(Clone, Default)]
+pub struct Recomputation {
+    pub vars: Vec<Var>,
+    pub sink: GradSink,
+}
+
+impl Recomputation {
+    /// [`checkpoint`] with these vars and this sink.
+    pub fn checkpoint(&self, block: Block, x: &Tensor) -> Result<Tensor> {
+        checkpoint(block, self.vars.clone(), &self.sink, x)
     }
 }
 
