@@ -48,7 +48,8 @@ impl AdamWConfig {
 pub struct Grads(pub Vec<Vec<Option<Tensor>>>);
 
 impl Grads {
-    /// Picks the groups' gradients out of a backward pass.
+    /// Picks the groups' gradients out of a backward pass, detached (candle's gradients carry
+    /// op history that would keep the forward graph alive).
     pub fn from_store(groups: &[ParamGroup], store: &GradStore) -> Self {
         Grads(
             groups
@@ -56,7 +57,7 @@ impl Grads {
                 .map(|g| {
                     g.params
                         .iter()
-                        .map(|(_, v)| store.get(v.as_tensor()).cloned())
+                        .map(|(_, v)| store.get(v.as_tensor()).map(Tensor::detach))
                         .collect()
                 })
                 .collect(),

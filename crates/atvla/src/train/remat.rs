@@ -128,13 +128,15 @@ impl CustomOp3 for Recompute {
         let y = (self.block)(xv.as_tensor())?;
         // d⟨y, g⟩/dθ = gᵀ·∂y/∂θ: one backward through the recomputed block.
         let g = (y * grad.detach())?.sum_all()?.backward()?;
+        // Detached: candle's gradients are built from the graph's tensors and would keep the
+        // whole recomputed layer alive through their op history.
         for p in &self.params {
             if let Some(gp) = g.get(p.as_tensor()) {
-                self.sink.add(p, gp)?;
+                self.sink.add(p, &gp.detach())?;
             }
         }
         let gx = if x.track_op() {
-            g.get(xv.as_tensor()).cloned()
+            g.get(xv.as_tensor()).map(Tensor::detach)
         } else {
             None
         };
@@ -216,6 +218,9 @@ mod tests {
         for v in all {
             let a = plain.get(v.as_tensor()).expect("plain gradient");
             let b = re.get(v.as_tensor()).expect("recomputed gradient");
+            // Without op history: a gradient that tracked ops would keep the recomputed
+            // block's whole graph alive (the memory recomputation exists to free).
+            assert!(!b.track_op());
             let num = (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()?;
             let den = a.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()?;
             assert!(num <= 1e-12 * den.max(1.0), "rel {}", num / den);
