@@ -10,8 +10,8 @@ use atvla::model::pi0::Pi0Model;
 use atvla::train::optim::Grads;
 use atvla::train::remat::Recomputation;
 use atvla::train::{
-    flow_matching_loss, AdamW, AdamWConfig, Batch, LoraSpec, Schedule, TrainableParams,
-    TrainableSpec,
+    flow_matching_loss, train_step, AdamW, AdamWConfig, Batch, BatchSource, LoraSpec, Schedule,
+    SingleProcess, StepOptions, TrainableParams, TrainableSpec,
 };
 use atvla::Pi0Config;
 use candle_core::{DType, Device, Tensor};
@@ -282,4 +282,131 @@ fn recomputation_gives_the_plain_graphs_gradients() {
     println!("recomputed vs plain: {compared} gradients, worst max-relative error {worst:e}");
     assert!(compared > 50, "{compared}");
     assert!(worst <= 1e-6, "{worst}");
+}
+
+/// Fixed batches in a cycle; the position is the number handed out.
+struct Cycle {
+    batches: Vec<Batch>,
+    pos: u64,
+}
+
+impl BatchSource for Cycle {
+    fn next_batch(&mut self) -> atvla::Result<Batch> {
+        let b = self.batches[self.pos as usize % self.batches.len()].clone();
+        self.pos += 1;
+        Ok(b)
+    }
+    fn position(&self) -> u64 {
+        self.pos
+    }
+    fn seek(&mut self, position: u64) -> atvla::Result<()> {
+        self.pos = position;
+        Ok(())
+    }
+}
+
+#[test]
+fn accumulated_recomputed_steps_and_the_non_finite_guard() {
+    let cfg = Pi0Config::tiny().with_registers(2);
+    let d = Device::Cpu;
+    let good = batch(&cfg, 2);
+    let mut bad = good.clone();
+    let h = cfg.action_horizon;
+    bad.actions = (bad.actions.clone() * f64::NAN).unwrap();
+
+    // Two micro-batches of one row each give the gradient of the two-row batch.
+    let row = |i: usize| {
+        let mut b = good.clone();
+        b.images = b.images.narrow(0, i, 1).unwrap();
+        b.image_masks = vec![b.image_masks[i].clone()];
+        b.lang_tokens = vec![b.lang_tokens[i].clone()];
+        b.lang_masks = vec![b.lang_masks[i].clone()];
+        b.state = b.state.narrow(0, i, 1).unwrap();
+        b.actions = b.actions.narrow(0, i, 1).unwrap();
+        b.action_is_pad = vec![vec![false; h]];
+        b.noise = b.noise.as_ref().map(|n| n.narrow(0, i, 1).unwrap());
+        b.time = b.time.as_ref().map(|t| vec![t[i]]);
+        b
+    };
+    let run = |batches: Vec<Batch>, accumulation: usize, recompute: bool| {
+        let base = random_params(&cfg, 21, &d).unwrap();
+        let p = TrainableParams::new(base, &cfg, &spec(), 0.01, 2).unwrap();
+        let mut opt = AdamW::new(AdamWConfig::lerobot_pi0(), p.groups.clone()).unwrap();
+        let mut src = Cycle { batches, pos: 0 };
+        let opts = StepOptions {
+            accumulation,
+            recompute,
+            ..Default::default()
+        };
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(4);
+        let sched = Schedule::Constant { lr: 1e-3 };
+        let r = train_step(
+            &p,
+            &cfg,
+            &mut opt,
+            &sched,
+            &mut src,
+            &SingleProcess,
+            &opts,
+            &mut rng,
+        )
+        .unwrap();
+        let head = values(&p.tensors["action_out_proj.weight"]);
+        (r, head)
+    };
+    let (whole, w_whole) = run(vec![good.clone()], 1, false);
+    let (acc, w_acc) = run(vec![row(0), row(1)], 2, true);
+    assert_eq!(acc.positions, vec![0, 1]);
+    assert_eq!(whole.step, 1);
+    assert!(
+        (whole.loss - acc.loss).abs() <= 1e-6 * whole.loss,
+        "{whole:?} vs {acc:?}"
+    );
+    assert!((whole.grad_norm - acc.grad_norm).abs() <= 1e-5 * whole.grad_norm);
+    let dw = w_whole
+        .iter()
+        .zip(&w_acc)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(dw < 1e-6, "{dw}");
+
+    // A NaN batch stops the step, naming the step and the batch's data position.
+    let base = random_params(&cfg, 21, &d).unwrap();
+    let p = TrainableParams::new(base, &cfg, &spec(), 0.01, 2).unwrap();
+    let before = values(&p.tensors["action_out_proj.weight"]);
+    let mut opt = AdamW::new(AdamWConfig::lerobot_pi0(), p.groups.clone()).unwrap();
+    let mut src = Cycle {
+        batches: vec![good, bad],
+        pos: 0,
+    };
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(4);
+    let sched = Schedule::Constant { lr: 1e-3 };
+    let opts = StepOptions::default();
+    train_step(
+        &p,
+        &cfg,
+        &mut opt,
+        &sched,
+        &mut src,
+        &SingleProcess,
+        &opts,
+        &mut rng,
+    )
+    .unwrap();
+    let after_one = values(&p.tensors["action_out_proj.weight"]);
+    assert_ne!(after_one, before);
+    let e = train_step(
+        &p,
+        &cfg,
+        &mut opt,
+        &sched,
+        &mut src,
+        &SingleProcess,
+        &opts,
+        &mut rng,
+    )
+    .expect_err("NaN batch must stop the step")
+    .to_string();
+    assert!(e.contains("step 2") && e.contains("data position 1"), "{e}");
+    assert_eq!(values(&p.tensors["action_out_proj.weight"]), after_one);
 }

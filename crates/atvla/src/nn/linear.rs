@@ -44,8 +44,11 @@ impl Linear {
         let x2 = x.reshape((rows, last))?;
         let mut y = super::blas::x_wt(&x2, &self.weight)?;
         if let Some(lora) = &self.lora {
-            // Through `x_wt` too: a frozen input then costs no gradient of its own here.
-            let low = super::blas::x_wt(&super::blas::x_wt(&x2, &lora.a)?, &lora.b)?;
+            // Through `x_wt` too: a frozen input then costs no gradient of its own here. The
+            // f32 factors run in the base's dtype (a differentiable cast), so an adapter sits
+            // over a bf16 base unchanged.
+            let (a, b) = (lora.a.to_dtype(x2.dtype())?, lora.b.to_dtype(x2.dtype())?);
+            let low = super::blas::x_wt(&super::blas::x_wt(&x2, &a)?, &b)?;
             y = (y + (low * lora.scale)?)?;
         }
         if let Some(b) = &self.bias {
@@ -186,6 +189,32 @@ mod tests {
             .max(0)?;
         // Two f32 summation orders of O(10) terms of O(1).
         assert!(diff.to_scalar::<f32>()? < 1e-4);
+        Ok(())
+    }
+
+    /// f32 factors over a bf16 base: the forward runs, and the gradients reach the f32 `Var`s
+    /// in f32 while the bf16 weight gets none.
+    #[test]
+    fn f32_lora_over_bf16_base() -> Result<()> {
+        let d = Device::Cpu;
+        let w = Tensor::randn(0f32, 1.0, (5, 4), &d)?.to_dtype(DType::BF16)?;
+        let a = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 4), &d)?)?;
+        let b = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (5, 2), &d)?)?;
+        let mut l = Linear::new(w.clone(), None);
+        l.lora = Some(Lora {
+            a: a.as_tensor().clone(),
+            b: b.as_tensor().clone(),
+            scale: 1.0,
+        });
+        let x = Tensor::randn(0f32, 1.0, (3, 4), &d)?.to_dtype(DType::BF16)?;
+        let y = l.forward(&x)?;
+        assert_eq!(y.dtype(), DType::BF16);
+        let grads = y.to_dtype(DType::F32)?.sqr()?.sum_all()?.backward()?;
+        assert!(grads.get(&w).is_none());
+        for v in [&a, &b] {
+            let g = grads.get(v.as_tensor()).expect("factor gradient");
+            assert_eq!(g.dtype(), DType::F32);
+        }
         Ok(())
     }
 }

@@ -11,6 +11,7 @@ pub mod params;
 pub mod remat;
 pub mod schedule;
 pub mod select;
+pub mod step;
 
 pub use batch::{Batch, BatchSource};
 pub use loss::flow_matching_loss;
@@ -18,3 +19,4 @@ pub use optim::{AdamW, AdamWConfig, GradReducer, Grads, ParamGroup, SingleProces
 pub use params::TrainableParams;
 pub use schedule::Schedule;
 pub use select::{LoraSpec, TrainableSpec};
+pub use step::{train_step, StepOptions, StepReport};
