@@ -1,0 +1,16 @@
+//! LeRobot datasets (codebase v3.0 and v2.x) read exactly as `lerobot==0.6.1` reads them,
+//! written in v3.0, loaded on worker threads, and summarised into openpi's and LeRobot's
+//! normalisation statistics.
+
+pub mod chunk;
+pub mod dataset;
+pub mod error;
+pub mod image;
+pub mod info;
+pub mod meta;
+pub mod table;
+pub mod video;
+
+pub use dataset::{LeRobotDataset, Sample, SampleSpec, Values};
+pub use error::{DatasetError, Result};
+pub use image::ImageU8;

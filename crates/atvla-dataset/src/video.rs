@@ -1,0 +1,155 @@
+//! MP4 frames through Debian's `ffmpeg` binary (installed by `scripts/setup-system.sh`; it
+//! links libdav1d for LeRobot's default AV1). A query decodes only the needed range: ffmpeg
+//! seeks to the preceding keyframe and decodes forward, as LeRobot's PyAV path does, and
+//! `-copyts` keeps the file's own timestamps so the nearest frame can be matched to each query
+//! (LeRobot's `decode_video_frames`: nearest frame, `FrameTimestampError` beyond `tolerance_s`).
+//! On the fixtures the RGB24 conversion equals PyAV's bit for bit; the parity tests allow 1/255.
+
+use std::io::Read;
+use std::path::Path;
+use std::process::{Command, Stdio};
+
+use crate::error::{DatasetError, Result};
+use crate::image::ImageU8;
+
+/// Decodes the frames nearest to `times` (seconds in the file) from a `width`×`height` stream.
+pub fn decode_frames(
+    path: &Path,
+    key: &str,
+    episode: i64,
+    times: &[f64],
+    fps: f64,
+    tolerance_s: f64,
+    (height, width): (usize, usize),
+) -> Result<Vec<ImageU8>> {
+    if times.is_empty() {
+        return Ok(Vec::new());
+    }
+    if !path.is_file() {
+        return Err(DatasetError::MissingVideo {
+            path: path.to_owned(),
+            key: key.to_owned(),
+            episode,
+        });
+    }
+    let lo = times.iter().cloned().fold(f64::INFINITY, f64::min);
+    let hi = times.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    // Half a frame early so the first wanted frame is inside the range; two spare frames at the end.
+    let start = (lo - 0.5 / fps).max(0.0);
+    let count = ((hi - start) * fps).ceil() as usize + 2;
+    let (frames, pts) = run_ffmpeg(path, start, count, (height, width))?;
+    times
+        .iter()
+        .map(|&t| {
+            let (best, dist) = pts
+                .iter()
+                .enumerate()
+                .map(|(i, &p)| (i, (p - t).abs()))
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .ok_or_else(|| DatasetError::FrameTimestamp {
+                    path: path.to_owned(),
+                    key: key.to_owned(),
+                    episode,
+                    query: t,
+                    nearest: f64::NAN,
+                    tolerance_s,
+                })?;
+            if dist >= tolerance_s {
+                return Err(DatasetError::FrameTimestamp {
+                    path: path.to_owned(),
+                    key: key.to_owned(),
+                    episode,
+                    query: t,
+                    nearest: pts[best],
+                    tolerance_s,
+                });
+            }
+            Ok(frames[best].clone())
+        })
+        .collect()
+}
+
+fn run_ffmpeg(
+    path: &Path,
+    start: f64,
+    count: usize,
+    (height, width): (usize, usize),
+) -> Result<(Vec<ImageU8>, Vec<f64>)> {
+    let verr = |msg: String| DatasetError::Video {
+        path: path.to_owned(),
+        msg,
+    };
+    let mut child = Command::new("ffmpeg")
+        .args(["-hide_banner", "-nostdin", "-loglevel", "info", "-ss", &format!("{start:.6}"), "-copyts", "-i"])
+        .arg(path)
+        .args(["-frames:v", &count.to_string(), "-vf", "showinfo", "-fps_mode", "passthrough"])
+        .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "pipe:1"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| {
+            verr(format!(
+                "cannot run `ffmpeg` ({e}); install it with scripts/setup-system.sh (Debian package `ffmpeg`)"
+            ))
+        })?;
+    let mut stderr = child
+        .stderr
+        .take()
+        .ok_or_else(|| verr("no stderr pipe".into()))?;
+    // Drain stderr on a thread so a chatty ffmpeg cannot block on a full pipe.
+    let err_thread = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = stderr.read_to_string(&mut s);
+        s
+    });
+    let mut raw = Vec::new();
+    if let Some(mut out) = child.stdout.take() {
+        out.read_to_end(&mut raw)
+            .map_err(|e| verr(format!("reading frames: {e}")))?;
+    }
+    let status = child.wait().map_err(|e| verr(e.to_string()))?;
+    let log = err_thread.join().unwrap_or_default();
+    if !status.success() {
+        let tail: Vec<&str> = log.lines().rev().take(3).collect();
+        return Err(verr(format!(
+            "exit {status}: {}",
+            tail.into_iter().rev().collect::<Vec<_>>().join(" | ")
+        )));
+    }
+    let frame_bytes = height * width * 3;
+    if raw.len() % frame_bytes != 0 {
+        return Err(verr(format!("{} bytes of RGB is not a whole number of {width}x{height} frames (size differs from info.json?)", raw.len())));
+    }
+    let n = raw.len() / frame_bytes;
+    // showinfo may log one frame more than was written; the first n are the written ones.
+    let pts: Vec<f64> = log
+        .lines()
+        .filter(|l| l.contains("Parsed_showinfo") && l.contains("pts_time:"))
+        .filter_map(|l| {
+            l.split("pts_time:")
+                .nth(1)?
+                .split_whitespace()
+                .next()?
+                .parse()
+                .ok()
+        })
+        .take(n)
+        .collect();
+    if pts.len() != n {
+        return Err(verr(format!(
+            "{n} frames decoded but {} timestamps reported",
+            pts.len()
+        )));
+    }
+    let frames = raw
+        .chunks_exact(frame_bytes)
+        .map(|c| ImageU8 {
+            height,
+            width,
+            channels: 3,
+            data: c.to_vec(),
+        })
+        .collect();
+    Ok((frames, pts))
+}
