@@ -8,6 +8,7 @@ pub mod error;
 pub mod image;
 pub mod info;
 pub mod meta;
+pub mod stats;
 pub mod table;
 pub mod video;
 
