@@ -11,6 +11,9 @@ Datasets (3 episodes of 12/7/16 frames, 2 tasks, fps 10, cameras 32x40 and 24x36
   v21_images/  v2.1, made from v30_images with pyarrow (lerobot >= 0.4 cannot write v2.1); the
                expected samples are v30_images's, and this script checks that lerobot's own
                v2.1 -> v3.0 converter turns it back into a dataset that reads identically.
+  written_by_atvla/  v30_images rewritten by atvla-dataset's writer (`cargo run -p atvla-dataset
+               --example rewrite`); LeRobotDataset opens it unchanged and this script checks that its
+               samples equal v30_images's; its expected.safetensors is what LeRobotDataset returns.
 Each gets `expected.safetensors`: for the probed indices (episode starts, middles, ends) the
 tensors `{i}/<key>` as `__getitem__` returns them with PI0's delta_timestamps (action chunk of 50),
 images as u8 HWC; the task strings are in the metadata (`{i}/task`). `v30_images` also gets
@@ -189,12 +192,38 @@ def openpi_norm_stats(root: Path, normalize_py: Path) -> dict:
     return {"norm_stats": out}
 
 
+def check_written(out: Path) -> None:
+    """Our writer's dataset, read by LeRobotDataset, gives the samples of the dataset it copied."""
+    src, dst = out / "v30_images", out / "written_by_atvla"
+    if dst.exists():
+        shutil.rmtree(dst)
+    subprocess.run(["cargo", "run", "-q", "-p", "atvla-dataset", "--example", "rewrite", "--", str(src), str(dst)], check=True)
+    export_samples(dst)
+    from safetensors.numpy import load_file
+
+    x, y = load_file(str(dst / "expected.safetensors")), load_file(str(src / "expected.safetensors"))
+    assert x.keys() == y.keys(), set(x.keys()) ^ set(y.keys())
+    bad = [k for k in x if not np.array_equal(x[k], y[k])]
+    assert not bad, f"LeRobotDataset reads our written dataset differently: {bad[:5]}"
+    ours = json.loads((dst / "meta/stats.json").read_text())
+    theirs = json.loads((src / "meta/stats.json").read_text())
+    worst = max(
+        float(np.max(np.abs(np.asarray(ours[k][s], dtype=np.float64) - np.asarray(theirs[k][s], dtype=np.float64))))
+        for k in theirs for s in theirs[k]
+    )
+    print(f"written_by_atvla: LeRobotDataset reads it to the same samples; stats.json max abs diff {worst:.3g}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--openpi-normalize", type=Path, required=True, help="openpi's src/openpi/shared/normalize.py")
     p.add_argument("--work", type=Path, default=Path("target/fixture-work"))
+    p.add_argument("--written-only", action="store_true", help="only redo written_by_atvla")
     a = p.parse_args()
+    if a.written_only:
+        check_written(a.out)
+        return
     a.out.mkdir(parents=True, exist_ok=True)
     a.work.mkdir(parents=True, exist_ok=True)
     write_lerobot(a.out / "v30_images", video=False)
@@ -212,6 +241,7 @@ def main() -> None:
     print("v21_images: lerobot's converter output reads identically to v30_images")
     ns = openpi_norm_stats(a.out / "v30_images", a.openpi_normalize)
     (a.out / "v30_images/expected_norm_stats.json").write_text(json.dumps(ns, indent=2))
+    check_written(a.out)
     print("fixtures written to", a.out)
 
 

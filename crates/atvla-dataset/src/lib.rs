@@ -11,6 +11,7 @@ pub mod meta;
 pub mod stats;
 pub mod table;
 pub mod video;
+pub mod writer;
 
 pub use dataset::{LeRobotDataset, Sample, SampleSpec, Values};
 pub use error::{DatasetError, Result};

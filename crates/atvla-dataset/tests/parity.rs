@@ -150,3 +150,9 @@ fn episode_boundaries_and_tasks() {
         spans
     );
 }
+
+/// A dataset our writer produced (`examples/rewrite.rs` on v30_images), as LeRobotDataset read it.
+#[test]
+fn written_by_atvla_matches_lerobot() {
+    check("written_by_atvla", 0);
+}
