@@ -7,6 +7,7 @@ pub mod dataset;
 pub mod error;
 pub mod image;
 pub mod info;
+pub mod loader;
 pub mod meta;
 pub mod stats;
 pub mod table;
