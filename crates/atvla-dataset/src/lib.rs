@@ -2,13 +2,16 @@
 //! written in v3.0, loaded on worker threads, and summarised into openpi's and LeRobot's
 //! normalisation statistics.
 
+pub mod boxes;
 pub mod chunk;
 pub mod dataset;
 pub mod error;
+pub mod export;
 pub mod image;
 pub mod info;
 pub mod loader;
 pub mod meta;
+pub mod render;
 pub mod stats;
 pub mod table;
 pub mod video;

@@ -156,3 +156,38 @@ fn episode_boundaries_and_tasks() {
 fn written_by_atvla_matches_lerobot() {
     check("written_by_atvla", 0);
 }
+
+/// `atvla dataset sample` files use LeRobot's item keys: every tensor equals the one lerobot's
+/// `__getitem__` gave (pads as BOOL rather than the generator's u8).
+#[test]
+fn exported_sample_has_lerobot_names_and_values() {
+    let ds = LeRobotDataset::open(fixture("v30_images")).expect("open");
+    let exp = Expected::load("v30_images");
+    let spec = SampleSpec::action_chunk("action", exp.horizon(), ds.fps());
+    let i = exp.indices()[3];
+    let bytes = atvla_dataset::export::sample_to_safetensors(
+        &ds.get(i, &spec).expect("sample"),
+        "v30_images",
+    )
+    .expect("export");
+    let st = SafeTensors::deserialize(&bytes).expect("parse");
+    let (_, meta) = SafeTensors::read_metadata(&bytes).expect("meta");
+    assert_eq!(
+        meta.metadata().as_ref().expect("metadata")["task"],
+        exp.meta[&format!("{i}/task")]
+    );
+    let mut compared = 0;
+    for (name, t) in st.tensors() {
+        if name.ends_with(".query_rows") {
+            continue;
+        }
+        let (_, shape, data) = exp.tensor(&format!("{i}/{name}"));
+        assert_eq!(t.shape(), shape.as_slice(), "{name}");
+        assert_eq!(t.data(), data.as_slice(), "{name}");
+        compared += 1;
+    }
+    assert_eq!(
+        compared, 10,
+        "2 cameras, state, action, action_is_pad, 5 index/time scalars"
+    );
+}
