@@ -17,6 +17,7 @@ use atvla::policy::gate::Gate;
 use atvla::Pi0Config;
 
 mod bench;
+mod dataset;
 mod look;
 mod serve;
 
@@ -172,6 +173,10 @@ enum Cmd {
     BenchPolicy(bench::BenchArgs),
     /// Show where the policy looks: saliency over each camera, the chosen crop, diagnostics.
     Look(look::LookArgs),
+    /// LeRobot datasets: info, sample, show, boxes.
+    Dataset(dataset::DatasetArgs),
+    /// Normalisation statistics of a LeRobot dataset (openpi norm_stats.json or LeRobot stats.json).
+    Stats(dataset::StatsArgs),
     /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
     InitRandom {
         /// Size preset (pi0 | tiny) unless --config is given.
@@ -285,6 +290,8 @@ fn main() -> Result<()> {
         }),
         Cmd::BenchPolicy(args) => bench::run(args),
         Cmd::Look(args) => look::run(args),
+        Cmd::Dataset(args) => dataset::run(args),
+        Cmd::Stats(args) => dataset::run_stats(args),
         Cmd::InitRandom {
             preset,
             config,

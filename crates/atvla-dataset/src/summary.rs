@@ -43,7 +43,7 @@ pub fn summary(ds: &LeRobotDataset) -> String {
         ds.tasks.len()
     );
     let _ = writeln!(s, "\nfeatures:");
-    let _ = writeln!(s, "  {:<36} {:<8} {:<14} names", "key", "dtype", "shape");
+    let _ = writeln!(s, "  {:<36} {:<10} {:<14} names", "key", "dtype", "shape");
     for (k, f) in &i.features {
         let dtype = match &f.kind {
             FeatureKind::Image => "image".to_owned(),
@@ -62,7 +62,7 @@ pub fn summary(ds: &LeRobotDataset) -> String {
         let shape = format!("{:?}", f.shape);
         let _ = writeln!(
             s,
-            "  {k:<36} {dtype:<8} {shape:<14} {}",
+            "  {k:<36} {dtype:<10} {shape:<14} {}",
             names_summary(&f.names)
         );
     }
