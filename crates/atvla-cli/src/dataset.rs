@@ -175,10 +175,15 @@ pub fn run(a: DatasetArgs) -> Result<()> {
                 .and_then(|v| v.first())
                 .with_context(|| format!("`{camera}` is not a camera of the dataset"))?;
             let bbox = boxes.as_ref().and_then(|b| b.get(episode, frame, &camera));
-            let chunk = &s.values[&action_key];
+            let chunk = s.values.get(&action_key).with_context(|| {
+                format!("`{action_key}` is not a numeric feature of the dataset")
+            })?;
             let dim = chunk.shape.last().copied().unwrap_or(0);
             let n = steps.min(chunk.shape.first().copied().unwrap_or(0));
-            let pad = &s.pads[&format!("{action_key}_is_pad")];
+            let pad = s
+                .pads
+                .get(&format!("{action_key}_is_pad"))
+                .context("no padding mask for the action chunk")?;
             let pic = atvla_dataset::render::render_sample(
                 img,
                 bbox,

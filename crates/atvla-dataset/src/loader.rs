@@ -125,6 +125,8 @@ pub struct Loader {
     rx: Option<Receiver<(u64, Result<Sample>)>>,
     pending: BTreeMap<u64, Result<Sample>>,
     next: u64,
+    /// `next`, shared with the workers so none runs more than `window` samples ahead.
+    consumed: Arc<AtomicU64>,
     len: usize,
     stop: Arc<AtomicBool>,
     workers: Vec<JoinHandle<()>>,
@@ -161,6 +163,10 @@ impl Loader {
         let stop = Arc::new(AtomicBool::new(false));
         let (tx, rx) = sync_channel(cfg.queue.max(1));
         let indices = Arc::new(indices);
+        let consumed = Arc::new(AtomicU64::new(first));
+        // Samples finished out of order wait in `pending`; the window bounds them as the channel
+        // bounds the in-order ones, so a slow sample cannot let the others pile up.
+        let window = (cfg.queue.max(1) + cfg.workers.max(1)) as u64;
         let workers = (0..cfg.workers.max(1))
             .map(|_| {
                 let (ds, indices, counter, stop, tx, cfg) = (
@@ -171,11 +177,18 @@ impl Loader {
                     tx.clone(),
                     cfg.clone(),
                 );
+                let consumed = consumed.clone();
                 std::thread::spawn(move || {
                     // Each worker caches the order of the epoch it is in.
                     let mut cached: Option<(u64, Vec<usize>)> = None;
                     while !stop.load(Ordering::Relaxed) {
                         let k = counter.fetch_add(1, Ordering::Relaxed);
+                        while k >= consumed.load(Ordering::Acquire) + window {
+                            if stop.load(Ordering::Relaxed) {
+                                return;
+                            }
+                            std::thread::sleep(std::time::Duration::from_micros(200));
+                        }
                         let (epoch, pos) = (k / len as u64, (k % len as u64) as usize);
                         if cached.as_ref().is_none_or(|(e, _)| *e != epoch) {
                             cached =
@@ -193,6 +206,7 @@ impl Loader {
             rx: Some(rx),
             pending: BTreeMap::new(),
             next: first,
+            consumed,
             len,
             stop,
             workers,
@@ -215,6 +229,7 @@ impl Iterator for Loader {
         loop {
             if let Some(s) = self.pending.remove(&self.next) {
                 self.next += 1;
+                self.consumed.store(self.next, Ordering::Release);
                 return Some(s);
             }
             let (k, s) = self.rx.as_ref()?.recv().ok()?;
