@@ -11,6 +11,10 @@ Datasets (3 episodes of 12/7/16 frames, 2 tasks, fps 10, cameras 32x40 and 24x36
   v21_images/  v2.1, made from v30_images with pyarrow (lerobot >= 0.4 cannot write v2.1); the
                expected samples are v30_images's, and this script checks that lerobot's own
                v2.1 -> v3.0 converter turns it back into a dataset that reads identically.
+  v21_video/   v2.1 with one AV1 mp4 per episode and camera, made from v30_video (frames decoded
+               and re-encoded with PyAV's libsvtav1, LeRobot's encoder settings); its expected samples
+               are what LeRobotDataset returns for lerobot's own v2.1 -> v3.0 conversion of it (the
+               converter concatenates the episode files by stream copy, so the frames are the same).
   written_by_atvla/  v30_images rewritten by atvla-dataset's writer (`cargo run -p atvla-dataset
                --example rewrite`); LeRobotDataset opens it unchanged and this script checks that its
                samples equal v30_images's; its expected.safetensors is what LeRobotDataset returns.
@@ -112,8 +116,42 @@ def export_samples(root: Path, out_name: str = "expected.safetensors", source: P
     return {"indices": idx}
 
 
+def reencode_episode_videos(src: Path, dst: Path, info: dict) -> None:
+    """Per-episode mp4 files (v2.1 layout) from a v3.0 dataset's shared ones, pts 0..n-1 at 1/fps."""
+    from fractions import Fraction
+
+    import av
+    import pyarrow.parquet as pq
+
+    fps = info["fps"]
+    episodes = pq.read_table(src / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    for key, ft in info["features"].items():
+        if ft["dtype"] != "video":
+            continue
+        for ep in episodes:
+            e = ep["episode_index"]
+            a, b = ep[f"videos/{key}/from_timestamp"], ep[f"videos/{key}/to_timestamp"]
+            shared = src / f"videos/{key}/chunk-{ep[f'videos/{key}/chunk_index']:03d}/file-{ep[f'videos/{key}/file_index']:03d}.mp4"
+            with av.open(str(shared)) as c:
+                frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0) if a - 1e-4 <= f.time < b - 1e-4]
+            assert len(frames) == ep["length"], (key, e, len(frames))
+            out = dst / f"videos/chunk-000/{key}/episode_{e:06d}.mp4"
+            out.parent.mkdir(parents=True, exist_ok=True)
+            with av.open(str(out), "w") as c:
+                s = c.add_stream("libsvtav1", rate=fps, options={"g": "2", "crf": "30", "preset": "12"})
+                s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+                s.time_base = Fraction(1, fps)
+                for i, f in enumerate(frames):
+                    vf = av.VideoFrame.from_ndarray(f, format="rgb24")
+                    vf.pts, vf.time_base = i, Fraction(1, fps)
+                    for pkt in s.encode(vf):
+                        c.mux(pkt)
+                for pkt in s.encode():
+                    c.mux(pkt)
+
+
 def write_v21(src: Path, dst: Path) -> None:
-    """Splits a v3.0 PNG dataset into the v2.1 layout (per-episode parquet, jsonl metadata)."""
+    """Splits a v3.0 dataset into the v2.1 layout (per-episode parquet and mp4, jsonl metadata)."""
     import pyarrow.parquet as pq
 
     if dst.exists():
@@ -160,18 +198,24 @@ def write_v21(src: Path, dst: Path) -> None:
         "video_path": None,
         "features": {k: {kk: vv for kk, vv in v.items() if kk != "fps"} for k, v in info["features"].items()},
     }
+    n_videos = sum(1 for v in info["features"].values() if v["dtype"] == "video")
+    if n_videos:
+        v21["video_path"] = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+        v21["total_videos"] = n_videos * info["total_episodes"]
+        reencode_episode_videos(src, dst, info)
     (dst / "meta/info.json").write_text(json.dumps(v21, indent=4))
 
 
-def check_v21_converts(v21: Path, work: Path) -> None:
-    """lerobot's own converter turns the v2.1 fixture into v3.0 that reads like v30_images."""
-    conv = work / "v21_converted"
+def check_v21_converts(v21: Path, work: Path) -> Path:
+    """Runs lerobot's own v2.1 -> v3.0 converter on a copy of the fixture; returns the copy."""
+    conv = work / f"{v21.name}_converted"
     if conv.exists():
         shutil.rmtree(conv)
     shutil.copytree(v21, conv)
-    cmd = [sys.executable, "-m", "lerobot.scripts.convert_dataset_v21_to_v30", "--repo-id=atvla/v21_converted",
+    cmd = [sys.executable, "-m", "lerobot.scripts.convert_dataset_v21_to_v30", f"--repo-id=atvla/{conv.name}",
            f"--root={conv}", "--push-to-hub=false"]
     subprocess.run(cmd, check=True, capture_output=True)
+    return conv
 
 
 def openpi_norm_stats(root: Path, normalize_py: Path) -> dict:
@@ -190,6 +234,14 @@ def openpi_norm_stats(root: Path, normalize_py: Path) -> dict:
         ns = s.get_statistics()
         out[k] = {f: [float(x) for x in np.asarray(getattr(ns, f))] for f in ("mean", "std", "q01", "q99")}
     return {"norm_stats": out}
+
+
+def v21_video(out: Path, work: Path) -> None:
+    write_v21(out / "v30_video", out / "v21_video")
+    conv = check_v21_converts(out / "v21_video", work)
+    export_samples(conv)
+    shutil.copy(conv / "expected.safetensors", out / "v21_video/expected.safetensors")
+    print("v21_video: expected samples from LeRobotDataset on lerobot's conversion of it")
 
 
 def check_written(out: Path) -> None:
@@ -220,9 +272,13 @@ def main() -> None:
     p.add_argument("--openpi-normalize", type=Path, required=True, help="openpi's src/openpi/shared/normalize.py")
     p.add_argument("--work", type=Path, default=Path("target/fixture-work"))
     p.add_argument("--written-only", action="store_true", help="only redo written_by_atvla")
+    p.add_argument("--v21-video-only", action="store_true", help="only redo v21_video")
     a = p.parse_args()
     if a.written_only:
         check_written(a.out)
+        return
+    if a.v21_video_only:
+        v21_video(a.out, a.work)
         return
     a.out.mkdir(parents=True, exist_ok=True)
     a.work.mkdir(parents=True, exist_ok=True)
@@ -232,13 +288,14 @@ def main() -> None:
     export_samples(a.out / "v30_video")
     write_v21(a.out / "v30_images", a.out / "v21_images")
     shutil.copy(a.out / "v30_images/expected.safetensors", a.out / "v21_images/expected.safetensors")
-    check_v21_converts(a.out / "v21_images", a.work)
-    export_samples(a.work / "v21_converted", "expected.safetensors", None)
+    conv = check_v21_converts(a.out / "v21_images", a.work)
+    export_samples(conv)
     from safetensors.numpy import load_file
 
-    x, y = load_file(str(a.work / "v21_converted/expected.safetensors")), load_file(str(a.out / "v30_images/expected.safetensors"))
+    x, y = load_file(str(conv / "expected.safetensors")), load_file(str(a.out / "v30_images/expected.safetensors"))
     assert x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x), "v2.1 -> v3.0 conversion reads differently"
     print("v21_images: lerobot's converter output reads identically to v30_images")
+    v21_video(a.out, a.work)
     ns = openpi_norm_stats(a.out / "v30_images", a.openpi_normalize)
     (a.out / "v30_images/expected_norm_stats.json").write_text(json.dumps(ns, indent=2))
     check_written(a.out)

@@ -191,3 +191,8 @@ fn exported_sample_has_lerobot_names_and_values() {
         "2 cameras, state, action, action_is_pad, 5 index/time scalars"
     );
 }
+
+#[test]
+fn v21_video_matches_lerobot_within_one_level() {
+    check("v21_video", 1);
+}
