@@ -105,7 +105,14 @@ pub struct LeRobotDataset {
     files: Vec<DataFile>,
     rows: Vec<RowLoc>,
     cache: GroupCache,
+    videos: SpanCache,
 }
+
+/// (video file, span start) → the decoded frames of that episode's span.
+type SpanCache = Mutex<Vec<((PathBuf, u64), Arc<video::DecodedSpan>)>>;
+
+/// Decoded video kept for reuse: a few LIBERO episodes (256×256, ~200 frames) per camera.
+const VIDEO_CACHE_BYTES: usize = 512 << 20;
 
 const CACHE_GROUPS: usize = 8;
 
@@ -151,6 +158,7 @@ impl LeRobotDataset {
             files: Vec::new(),
             rows: Vec::new(),
             cache: Mutex::new(Vec::new()),
+            videos: Mutex::new(Vec::new()),
             info: info.clone(),
         };
         for (fi, path) in paths.iter().enumerate() {
@@ -383,14 +391,14 @@ impl LeRobotDataset {
                     .iter()
                     .map(|&r| span.from_timestamp + self.timestamp[r as usize] as f64)
                     .collect();
-                video::decode_frames(
+                let decoded = self.video_span(key, ep, (hwc.height, hwc.width))?;
+                video::pick_frames(
+                    &decoded,
                     &span.path,
                     key,
                     ep.episode_index,
                     &times,
-                    self.fps(),
                     tolerance_s,
-                    (hwc.height, hwc.width),
                 )?
             }
             _ => {
@@ -415,6 +423,42 @@ impl LeRobotDataset {
             }
         }
         Ok(out)
+    }
+
+    /// The decoded frames of camera `key` over episode `ep`'s span, from the cache when there.
+    fn video_span(
+        &self,
+        key: &str,
+        ep: &Episode,
+        hw: (usize, usize),
+    ) -> Result<Arc<video::DecodedSpan>> {
+        let span = ep.videos.get(key).ok_or_else(|| DatasetError::Episode {
+            episode: ep.episode_index,
+            msg: format!("no video span for camera `{key}`"),
+        })?;
+        let id = (span.path.clone(), span.from_timestamp.to_bits());
+        if let Ok(c) = self.videos.lock() {
+            if let Some((_, v)) = c.iter().find(|(k, _)| *k == id) {
+                return Ok(v.clone());
+            }
+        }
+        let range = (span.from_timestamp, span.to_timestamp);
+        let v = Arc::new(video::decode_span(
+            &span.path,
+            key,
+            ep.episode_index,
+            range,
+            self.fps(),
+            hw,
+        )?);
+        if let Ok(mut c) = self.videos.lock() {
+            c.push((id, v.clone()));
+            let mut total: usize = c.iter().map(|(_, s)| s.bytes()).sum();
+            while total > VIDEO_CACHE_BYTES && c.len() > 1 {
+                total -= c.remove(0).1.bytes();
+            }
+        }
+        Ok(v)
     }
 
     fn png_frame(&self, key: &str, row: usize) -> Result<ImageU8> {

@@ -1,8 +1,9 @@
 //! MP4 frames through Debian's `ffmpeg` binary (installed by `scripts/setup-system.sh`; it
-//! links libdav1d for LeRobot's default AV1). A query decodes only the needed range: ffmpeg
-//! seeks to the preceding keyframe and decodes forward, as LeRobot's PyAV path does, and
-//! `-copyts` keeps the file's own timestamps so the nearest frame can be matched to each query
-//! (LeRobot's `decode_video_frames`: nearest frame, `FrameTimestampError` beyond `tolerance_s`).
+//! links libdav1d for LeRobot's default AV1). A span is decoded in one run: ffmpeg seeks to the
+//! preceding keyframe and decodes forward, as LeRobot's PyAV path does, and `-copyts` keeps the
+//! file's own timestamps so the nearest frame can be matched to each query (LeRobot's
+//! `decode_video_frames`: nearest frame, `FrameTimestampError` beyond `tolerance_s`). Each run
+//! costs a process start (~0.1 s), so the dataset caches decoded episode spans.
 //! On the fixtures the RGB24 conversion equals PyAV's bit for bit; the parity tests allow 1/255.
 
 use std::io::Read;
@@ -12,19 +13,28 @@ use std::process::{Command, Stdio};
 use crate::error::{DatasetError, Result};
 use crate::image::ImageU8;
 
-/// Decodes the frames nearest to `times` (seconds in the file) from a `width`×`height` stream.
-pub fn decode_frames(
+/// The decoded frames of one stretch of a video file, with their timestamps (seconds).
+pub struct DecodedSpan {
+    pub frames: Vec<ImageU8>,
+    pub pts: Vec<f64>,
+}
+
+impl DecodedSpan {
+    pub fn bytes(&self) -> usize {
+        self.frames.iter().map(|f| f.data.len()).sum()
+    }
+}
+
+/// Decodes every frame with a timestamp in `[from, to)` (an episode's span in the file): one
+/// ffmpeg run per span, which a cache then serves every frame of the episode from.
+pub fn decode_span(
     path: &Path,
     key: &str,
     episode: i64,
-    times: &[f64],
+    (from, to): (f64, f64),
     fps: f64,
-    tolerance_s: f64,
-    (height, width): (usize, usize),
-) -> Result<Vec<ImageU8>> {
-    if times.is_empty() {
-        return Ok(Vec::new());
-    }
+    hw: (usize, usize),
+) -> Result<DecodedSpan> {
     if !path.is_file() {
         return Err(DatasetError::MissingVideo {
             path: path.to_owned(),
@@ -32,39 +42,43 @@ pub fn decode_frames(
             episode,
         });
     }
-    let lo = times.iter().cloned().fold(f64::INFINITY, f64::min);
-    let hi = times.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-    // Half a frame early so the first wanted frame is inside the range; two spare frames at the end.
-    let start = (lo - 0.5 / fps).max(0.0);
-    let count = ((hi - start) * fps).ceil() as usize + 2;
-    let (frames, pts) = run_ffmpeg(path, start, count, (height, width))?;
+    // Half a frame early so the first frame is inside the range; one spare frame at the end.
+    let start = (from - 0.5 / fps).max(0.0);
+    let count = ((to - start) * fps).ceil() as usize + 1;
+    let (frames, pts) = run_ffmpeg(path, start, count, hw)?;
+    Ok(DecodedSpan { frames, pts })
+}
+
+/// The frames nearest to `times` (LeRobot's `decode_video_frames`: nearest decoded frame,
+/// `FrameTimestampError` when it is `tolerance_s` or further away).
+pub fn pick_frames(
+    span: &DecodedSpan,
+    path: &Path,
+    key: &str,
+    episode: i64,
+    times: &[f64],
+    tolerance_s: f64,
+) -> Result<Vec<ImageU8>> {
     times
         .iter()
         .map(|&t| {
-            let (best, dist) = pts
+            let best = span
+                .pts
                 .iter()
                 .enumerate()
                 .map(|(i, &p)| (i, (p - t).abs()))
-                .min_by(|a, b| a.1.total_cmp(&b.1))
-                .ok_or_else(|| DatasetError::FrameTimestamp {
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            match best {
+                Some((i, d)) if d < tolerance_s => Ok(span.frames[i].clone()),
+                other => Err(DatasetError::FrameTimestamp {
                     path: path.to_owned(),
                     key: key.to_owned(),
                     episode,
                     query: t,
-                    nearest: f64::NAN,
+                    nearest: other.map(|(i, _)| span.pts[i]).unwrap_or(f64::NAN),
                     tolerance_s,
-                })?;
-            if dist >= tolerance_s {
-                return Err(DatasetError::FrameTimestamp {
-                    path: path.to_owned(),
-                    key: key.to_owned(),
-                    episode,
-                    query: t,
-                    nearest: pts[best],
-                    tolerance_s,
-                });
+                }),
             }
-            Ok(frames[best].clone())
         })
         .collect()
 }
