@@ -18,6 +18,7 @@ use atvla_embodiment::{Embodiment, NormStats};
 use crate::device::DeviceArg;
 
 mod bench;
+mod dataset;
 mod device;
 mod knobs;
 mod look;
@@ -95,6 +96,10 @@ enum Cmd {
     BenchPolicy(bench::BenchArgs),
     /// Show where the policy looks: saliency over each camera, the chosen crop, diagnostics.
     Look(look::LookArgs),
+    /// LeRobot datasets: info, sample, show, boxes.
+    Dataset(dataset::DatasetArgs),
+    /// Normalisation statistics of a LeRobot dataset (openpi norm_stats.json or LeRobot stats.json).
+    Stats(dataset::StatsArgs),
     /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
     InitRandom(InitRandomArgs),
 }
@@ -186,6 +191,8 @@ fn main() -> Result<()> {
         Cmd::Serve(args) => serve::run(args),
         Cmd::BenchPolicy(args) => bench::run(args),
         Cmd::Look(args) => look::run(args),
+        Cmd::Dataset(args) => dataset::run(args),
+        Cmd::Stats(args) => dataset::run_stats(args),
         Cmd::InitRandom(args) => init_random(args),
     }
 }
