@@ -3,10 +3,13 @@
 # cases), then the real openpi client and the real LIBERO simulator against `atvla serve` running a
 # tiny random AtVLA policy (register tokens + crop-position MLP) whose gate fires on every step
 # (--tau 0), so each reply goes through the whole refine path. Installs the Python environments it
-# needs from PyPI on a fresh machine.
+# needs from PyPI and the system packages from Debian (scripts/setup-system.sh) on a fresh machine.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 TARGET=${CARGO_TARGET_DIR:-target}
+
+echo "== system packages (OpenBLAS, ffmpeg)"
+scripts/setup-system.sh
 
 echo "== cargo test (workspace)"
 cargo test --workspace --locked
