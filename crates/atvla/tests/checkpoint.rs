@@ -240,7 +240,15 @@ fn unknown_tensor_is_named() {
             && e.contains("pi0.5"),
         "{e}"
     );
-    assert!(Pi0Model::from_dir_with(&dir, DType::F32, &Device::Cpu, true).is_ok());
+    assert!(Pi0Model::from_dir_with(
+        &dir,
+        DType::F32,
+        &Device::Cpu,
+        atvla::model::LoadOptions {
+            allow_unknown_keys: true
+        }
+    )
+    .is_ok());
 }
 
 #[test]

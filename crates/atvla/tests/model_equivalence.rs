@@ -49,7 +49,15 @@ fn cached_velocity_equals_uncached_joint_forward() {
         let cache = m.prefill(&prefix, PrefillOptions::default()).unwrap();
         let state = det(&[2, cfg.max_state_dim], 3, 1.0);
         let x_t = det(&[2, cfg.action_horizon, cfg.max_action_dim], 4, 1.0);
-        let (v_cached, _) = m.velocity(&cache, &state, &x_t, 0.7, 1, false).unwrap();
+        let (v_cached, _) = m
+            .velocity(
+                &cache,
+                &state,
+                &x_t,
+                0.7,
+                atvla::model::VelocityOptions::default(),
+            )
+            .unwrap();
         let v_joint = m
             .joint_velocity(&prefix, &state, &x_t, &[0.7, 0.7])
             .unwrap();

@@ -22,6 +22,6 @@ pub use checkpoint::{CheckpointLayout, Weights};
 pub use crate::nn::Kernels;
 pub use cache::{PrefillOptions, PrefixCache};
 pub use crop_embedding::CropPositionMlp;
-pub use pi0::{load_config, param_shapes, Pi0Model};
+pub use pi0::{load_config, param_shapes, LoadOptions, Pi0Model, VelocityOptions};
 pub use prefix::{Prefix, PrefixInputs, PrefixLayout};
 pub use sampler::{gaussian_noise, SampleOptions, SampleOutput, SampleTrace};

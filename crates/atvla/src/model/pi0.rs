@@ -48,6 +48,31 @@ pub struct Pi0Model {
 pub(crate) const PALIGEMMA: &str = "paligemma_with_expert.paligemma.model";
 pub(crate) const EXPERT: &str = "paligemma_with_expert.gemma_expert.model";
 
+/// How [`Pi0Model::from_dir_with`] treats the checkpoint.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct LoadOptions {
+    /// Accept (and ignore) keys π0 does not use; by default they are an error naming them.
+    pub allow_unknown_keys: bool,
+}
+
+/// One velocity evaluation of [`Pi0Model::velocity`].
+#[derive(Debug, Clone, Copy)]
+pub struct VelocityOptions {
+    /// Query rows per cache row (K samples share one cached prefix).
+    pub groups: usize,
+    /// Also return each layer's head-mean attention probabilities.
+    pub probs: bool,
+}
+
+impl Default for VelocityOptions {
+    fn default() -> Self {
+        Self {
+            groups: 1,
+            probs: false,
+        }
+    }
+}
+
 impl Pi0Model {
     /// Reads every part under the checkpoint root `root`, in checkpoint order (the order random
     /// initialisation draws in).
@@ -122,16 +147,17 @@ impl Pi0Model {
     /// Keys π0 does not use are an error naming them (a pi0.5 checkpoint, a typo, a foreign
     /// model).
     pub fn from_dir(dir: &Path, dtype: DType, device: &Device) -> Result<Self> {
-        Self::from_dir_with(dir, dtype, device, false)
+        Self::from_dir_with(dir, dtype, device, LoadOptions::default())
     }
 
-    /// As [`Self::from_dir`]; `allow_unknown` accepts (and ignores) keys π0 does not use.
+    /// As [`Self::from_dir`], with [`LoadOptions`].
     pub fn from_dir_with(
         dir: &Path,
         dtype: DType,
         device: &Device,
-        allow_unknown: bool,
+        opts: LoadOptions,
     ) -> Result<Self> {
+        let allow_unknown = opts.allow_unknown_keys;
         let mut cfg = load_config(dir)?;
         let weights = Weights::open(&dir.join("model.safetensors"))?;
         let vision = format!("{PALIGEMMA}.{VISION_TOWER}");
@@ -300,7 +326,7 @@ impl Pi0Model {
     }
 
     /// `v_θ(x_t, t | cache)`: the expert over the suffix (`[None, suffix]` + cache).
-    /// Query batch `b·groups + g` reads cache batch `b`. With `want_probs`, also each layer's
+    /// Query batch `b·groups + g` reads cache batch `b`. With `opts.probs`, also each layer's
     /// head-mean attention `[Bq, S_suffix, S_prefix + S_suffix]`.
     pub fn velocity(
         &self,
@@ -308,9 +334,12 @@ impl Pi0Model {
         state_q: &Tensor,
         x_t: &Tensor,
         t: f32,
-        groups: usize,
-        want_probs: bool,
+        opts: VelocityOptions,
     ) -> Result<(Tensor, Option<Vec<Tensor>>)> {
+        let VelocityOptions {
+            groups,
+            probs: want_probs,
+        } = opts;
         let (bq, h, _) = x_t.dims3()?;
         if bq != cache.batch() * groups {
             return Err(Error::input(format!(
@@ -379,7 +408,16 @@ impl Pi0Model {
         }
         let state_q = repeat_rows(state, groups)?;
         sampler::euler(noise, self.cfg.num_steps, opts, |x, t, capture| {
-            self.velocity(cache, &state_q, x, t, groups, capture)
+            self.velocity(
+                cache,
+                &state_q,
+                x,
+                t,
+                VelocityOptions {
+                    groups,
+                    probs: capture,
+                },
+            )
         })
     }
 
