@@ -394,10 +394,9 @@ fn init_random(a: InitRandomArgs) -> Result<()> {
     }
     let n: usize = params.values().map(|t| t.elem_count()).sum();
     println!(
-        "wrote {} ({} tensors, {:.3} B parameters) in {:.1} s",
+        "wrote {} ({} tensors, {n} parameters) in {:.1} s",
         out.display(),
         params.len(),
-        n as f64 / 1e9,
         t0.elapsed().as_secs_f64()
     );
     // The directory must open again through the normal loader.
