@@ -147,12 +147,7 @@ fn read_episodes_v3(root: &Path, info: &DatasetInfo) -> Result<Vec<Episode>> {
                     ("file_index", TemplateArg::Int(file)),
                 ];
                 vars.extend(extra);
-                format_template(t, &vars)
-                    .map(|p| root.join(p))
-                    .map_err(|msg| DatasetError::Info {
-                        path: info.path.clone(),
-                        msg,
-                    })
+                template_path(root, info, t, &vars)
             };
             let mut videos = BTreeMap::new();
             for (k, c, fi, a, z) in &vids {
@@ -233,12 +228,7 @@ fn read_episodes_v2(root: &Path, info: &DatasetInfo) -> Result<Vec<Episode>> {
         let expand = |t: &str, extra: Option<(&'static str, TemplateArg)>| -> Result<PathBuf> {
             let mut vars = base.clone();
             vars.extend(extra);
-            format_template(t, &vars)
-                .map(|p| root.join(p))
-                .map_err(|msg| DatasetError::Info {
-                    path: info.path.clone(),
-                    msg,
-                })
+            template_path(root, info, t, &vars)
         };
         let mut videos = BTreeMap::new();
         for k in info.video_keys() {
@@ -266,6 +256,22 @@ fn read_episodes_v2(root: &Path, info: &DatasetInfo) -> Result<Vec<Episode>> {
         from += len as i64;
     }
     Ok(out)
+}
+
+/// A file path from one of `info.json`'s templates, relative to the dataset root; a template the
+/// variables cannot fill names `info.json`.
+fn template_path(
+    root: &Path,
+    info: &DatasetInfo,
+    template: &str,
+    vars: &[(&str, TemplateArg)],
+) -> Result<PathBuf> {
+    format_template(template, vars)
+        .map(|p| root.join(p))
+        .map_err(|msg| DatasetError::Info {
+            path: info.path.clone(),
+            msg,
+        })
 }
 
 fn read_jsonl(path: &Path) -> Result<Vec<(usize, Value)>> {
