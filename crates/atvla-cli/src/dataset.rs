@@ -90,6 +90,11 @@ pub struct StatsArgs {
     /// Output file (default: stdout).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// `openpi` only: compute through this embodiment's transforms, as `atvla train` and
+    /// openpi's `compute_norm_stats` do (state after the embodiment transform, actions after
+    /// `DeltaActions`); keys from the detected key map. Without it: the raw dataset vectors.
+    #[arg(long)]
+    pub embodiment: Option<String>,
 }
 
 fn open(dir: &PathBuf) -> Result<LeRobotDataset> {
@@ -246,6 +251,21 @@ pub fn run(a: DatasetArgs) -> Result<()> {
 pub fn run_stats(a: StatsArgs) -> Result<()> {
     let ds = open(&a.dir)?;
     let json = match a.format {
+        StatsFormat::Openpi if a.embodiment.is_some() => {
+            let name = a.embodiment.as_deref().unwrap_or_default();
+            let emb = atvla_embodiment::Embodiment::load(name)?;
+            let data = atvla_train::config::DataConfig {
+                embodiment: name.to_owned(),
+                ..atvla_train::TrainConfig::paper_lora().data
+            };
+            let map = atvla_train::data::key_map(&data, &ds)?;
+            let mut model = atvla::Pi0Config::pi0();
+            model.action_horizon = a.horizon;
+            let layout = atvla_train::data::Layout::new(&ds, &map, &emb, &model)?;
+            let rows: Vec<usize> = (0..ds.len()).collect();
+            let st = atvla_train::data::norm_stats(&ds, &layout, &emb, &rows)?;
+            serde_json::json!({ "norm_stats": st })
+        }
         StatsFormat::Openpi => {
             let pb = progress(ds.len(), "samples");
             let st =

@@ -23,6 +23,7 @@ mod device;
 mod knobs;
 mod look;
 mod serve;
+mod train;
 
 /// mimalloc keeps freed pages for reuse: with glibc's allocator every large intermediate tensor
 /// (tens of MB at the published size) was a fresh mmap, page-faulted and zeroed by the kernel
@@ -98,6 +99,8 @@ enum Cmd {
     Look(look::LookArgs),
     /// LeRobot datasets: info, sample, show, boxes.
     Dataset(dataset::DatasetArgs),
+    /// Fine-tune a π0 checkpoint on a LeRobot dataset (flow matching; LoRA / named groups).
+    Train(train::TrainArgs),
     /// Normalisation statistics of a LeRobot dataset (openpi norm_stats.json or LeRobot stats.json).
     Stats(dataset::StatsArgs),
     /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
@@ -193,6 +196,7 @@ fn main() -> Result<()> {
         Cmd::Look(args) => look::run(args),
         Cmd::Dataset(args) => dataset::run(args),
         Cmd::Stats(args) => dataset::run_stats(args),
+        Cmd::Train(args) => train::run(args),
         Cmd::InitRandom(args) => init_random(args),
     }
 }

@@ -48,9 +48,35 @@ pub fn encode_actions(row: &mut [f64]) {
     }
 }
 
+/// `_gripper_from_angular_inv`: the exact inverse of [`gripper_from_angular`].
+pub fn gripper_from_angular_inv(value: f64) -> f64 {
+    unnormalize(value, -0.6213, 1.4910) - 0.5476
+}
+
+/// `_encode_actions_inv` on one 14-D action row: a recorded ALOHA action → pi0's space (training).
+pub fn encode_actions_inv(row: &mut [f64]) {
+    for (x, f) in row.iter_mut().zip(FLIP) {
+        *x *= f;
+    }
+    for i in GRIPPERS {
+        row[i] = gripper_from_angular_inv(row[i]);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn encode_actions_inv_inverts_encode_actions() {
+        let orig: Vec<f64> = (0..14).map(|i| 0.1 * i as f64 - 0.4).collect();
+        let mut row = orig.clone();
+        encode_actions_inv(&mut row);
+        encode_actions(&mut row);
+        for (a, b) in row.iter().zip(&orig) {
+            assert!((a - b).abs() < 1e-12, "{row:?}");
+        }
+    }
 
     #[test]
     fn gripper_conversions_match_openpi() {

@@ -440,6 +440,69 @@ impl Embodiment {
     }
 }
 
+impl Embodiment {
+    /// The training direction of [`Embodiment::actions`] before normalisation: recorded robot
+    /// actions `[horizon, action_dim]` → inverse embodiment transform (openpi
+    /// `_encode_actions_inv`) → `DeltaActions` against `raw_state` (the state after the
+    /// embodiment transform, [`State::raw`]).
+    pub fn delta_actions(
+        &self,
+        data: &[f64],
+        horizon: usize,
+        raw_state: &[f64],
+    ) -> Result<Vec<f64>, ActionError> {
+        let spec = &self.spec;
+        let dim = spec.action_dim;
+        if horizon == 0 || data.len() != horizon.saturating_mul(dim) {
+            return Err(ActionError::Shape {
+                len: data.len(),
+                horizon,
+                dim,
+            });
+        }
+        if raw_state.len() < spec.delta_action_mask.len() {
+            return Err(ActionError::State {
+                needed: spec.state.dim,
+                got: raw_state.len(),
+            });
+        }
+        let mut out = data.to_vec();
+        for row in out.chunks_exact_mut(dim) {
+            if row.iter().any(|x| !x.is_finite()) {
+                return Err(ActionError::NonFinite);
+            }
+            if spec.transform == Some(EmbodimentTransform::AlohaAdaptToPi) {
+                aloha::encode_actions_inv(row);
+            }
+            for (d, &on) in spec.delta_action_mask.iter().enumerate() {
+                if on {
+                    row[d] -= raw_state[d];
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Recorded robot actions → model space (`action_dim` wide; the model pads): the exact
+    /// inverse of [`Embodiment::actions`], as openpi's training transforms apply it
+    /// (`DeltaActions`, then `Normalize`).
+    pub fn actions_to_model(
+        &self,
+        data: &[f64],
+        horizon: usize,
+        raw_state: &[f64],
+    ) -> Result<Vec<f32>, ActionError> {
+        let spec = &self.spec;
+        let mut out = self.delta_actions(data, horizon, raw_state)?;
+        if let Some(stats) = spec.norm_stats.as_ref().and_then(|s| s.actions.as_ref()) {
+            for row in out.chunks_exact_mut(spec.action_dim) {
+                stats.normalize(spec.normalization, row);
+            }
+        }
+        Ok(out.iter().map(|&x| x as f32).collect())
+    }
+}
+
 fn invalid(spec: &EmbodimentSpec, reason: impl Into<String>) -> EmbodimentError {
     EmbodimentError::Invalid {
         name: spec.name.clone(),
@@ -450,6 +513,39 @@ fn invalid(spec: &EmbodimentSpec, reason: impl Into<String>) -> EmbodimentError 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn actions_to_model_inverts_actions() {
+        for name in PRESETS {
+            let e = Embodiment::preset(name).unwrap();
+            let spec = e.spec().clone();
+            let mean: Vec<f64> = (0..spec.action_dim).map(|i| 0.1 * i as f64).collect();
+            let std: Vec<f64> = (0..spec.action_dim).map(|i| 0.5 + 0.1 * i as f64).collect();
+            let e = e
+                .with_norm_stats(NormStats {
+                    state: None,
+                    actions: Some(norm::Stats {
+                        mean,
+                        std,
+                        q01: None,
+                        q99: None,
+                    }),
+                })
+                .unwrap();
+            let state = e
+                .state((0..spec.state.dim).map(|i| 0.3 - 0.05 * i as f64).collect())
+                .unwrap();
+            let h = 3;
+            let robot: Vec<f64> = (0..h * spec.action_dim)
+                .map(|i| 0.2 * (i as f64).sin())
+                .collect();
+            let model = e.actions_to_model(&robot, h, &state.raw).unwrap();
+            let back = e.actions(&model, h, spec.action_dim, &state.raw).unwrap();
+            for (a, b) in back.data.iter().zip(&robot) {
+                assert!((a - b).abs() < 1e-5, "{name}: {a} vs {b}");
+            }
+        }
+    }
 
     #[test]
     fn presets_load_validate_and_roundtrip_through_json() {

@@ -214,6 +214,18 @@ impl Weights {
         self.infos.get(key).map(|(_, s, _)| s.clone())
     }
 
+    /// dtype of a tensor on disk, by canonical name (`None` if absent or not a float type).
+    pub fn dtype(&self, canonical: &str) -> Option<DType> {
+        let key = self.resolve(canonical)?;
+        match self.infos.get(key)?.0 {
+            safetensors::Dtype::F32 => Some(DType::F32),
+            safetensors::Dtype::BF16 => Some(DType::BF16),
+            safetensors::Dtype::F16 => Some(DType::F16),
+            safetensors::Dtype::F64 => Some(DType::F64),
+            _ => None,
+        }
+    }
+
     fn resolve(&self, canonical: &str) -> Option<&String> {
         self.keys.get(canonical).or_else(|| {
             // Tied embeddings: released files keep only `lm_head.weight`.
@@ -334,6 +346,23 @@ pub fn random_params(
         let dist = Normal::new(0f32, std).map_err(|e| Error::config(e.to_string()))?;
         let data: Vec<f32> = (0..n).map(|_| dist.sample(&mut rng)).collect();
         out.insert(name, Tensor::from_vec(data, shape, device)?);
+    }
+    Ok(out)
+}
+
+/// Every parameter of `cfg` read from `weights` (canonical names), each in `dtype` or, when
+/// `None`, in the dtype it has on disk: the frozen base of a fine-tune.
+pub fn load_params(
+    weights: &Weights,
+    cfg: &Pi0Config,
+    dtype: Option<DType>,
+    device: &Device,
+) -> Result<BTreeMap<String, Tensor>> {
+    let mut out = BTreeMap::new();
+    for (name, shape) in pi0::param_shapes(cfg, device)? {
+        let dt = dtype.or_else(|| weights.dtype(&name)).unwrap_or(DType::F32);
+        let t = weights.tensor(&name, &shape, dt, device)?;
+        out.insert(name, t);
     }
     Ok(out)
 }

@@ -157,43 +157,7 @@ impl Pi0Model {
         device: &Device,
         opts: LoadOptions,
     ) -> Result<Self> {
-        let allow_unknown = opts.allow_unknown_keys;
-        let mut cfg = load_config(dir)?;
-        let weights = Weights::open(&dir.join("model.safetensors"))?;
-        let vision = format!("{PALIGEMMA}.{VISION_TOWER}");
-        if let Some([n, _]) = weights
-            .shape(&format!("{vision}.{REGISTER_TOKENS}"))
-            .as_deref()
-        {
-            cfg.vision.num_registers = *n;
-        }
-        if let Some([h, _]) = weights
-            .shape(&format!("{CROP_POS_MLP}.fc1.weight"))
-            .as_deref()
-        {
-            cfg.crop_pos_hidden = *h;
-        }
-        cfg.validate()?;
-        let known = param_shapes(&cfg, device)?;
-        let unknown = weights.unknown_keys(known.iter().map(|(n, _)| n.as_str()));
-        if !unknown.is_empty() && !allow_unknown {
-            let hint = if unknown
-                .iter()
-                .any(|k| k.contains("time_mlp_in") || k.contains(".dense."))
-            {
-                " (adaptive-norm / time-MLP keys: this looks like a pi0.5 checkpoint, which is not supported)"
-            } else {
-                ""
-            };
-            return Err(Error::Checkpoint {
-                path: weights.path().display().to_string(),
-                msg: format!(
-                    "{} unknown tensor(s), first `{}`{hint}",
-                    unknown.len(),
-                    unknown[0]
-                ),
-            });
-        }
+        let (cfg, weights) = open_checkpoint(dir, opts, device)?;
         Self::load(&weights, &cfg, dtype, device)
     }
 
@@ -596,6 +560,55 @@ fn repeat_rows(t: &Tensor, groups: usize) -> Result<Tensor> {
         .map(|i| i / groups as u32)
         .collect();
     Ok(t.index_select(&Tensor::from_vec(idx, (b * groups,), t.device())?, 0)?)
+}
+
+/// Opens a policy directory for reading: its configuration (`atvla.json` or LeRobot's
+/// `config.json`, with `N_r` and the crop-position MLP sized from the weights found) and its
+/// memory-mapped weights. Keys π0 does not use are an error naming them unless
+/// `opts.allow_unknown_keys` (a pi0.5 checkpoint, a typo, a foreign model).
+pub fn open_checkpoint(
+    dir: &Path,
+    opts: LoadOptions,
+    device: &Device,
+) -> Result<(Pi0Config, Weights)> {
+    let allow_unknown = opts.allow_unknown_keys;
+    let mut cfg = load_config(dir)?;
+    let weights = Weights::open(&dir.join("model.safetensors"))?;
+    let vision = format!("{PALIGEMMA}.{VISION_TOWER}");
+    if let Some([n, _]) = weights
+        .shape(&format!("{vision}.{REGISTER_TOKENS}"))
+        .as_deref()
+    {
+        cfg.vision.num_registers = *n;
+    }
+    if let Some([h, _]) = weights
+        .shape(&format!("{CROP_POS_MLP}.fc1.weight"))
+        .as_deref()
+    {
+        cfg.crop_pos_hidden = *h;
+    }
+    cfg.validate()?;
+    let known = param_shapes(&cfg, device)?;
+    let unknown = weights.unknown_keys(known.iter().map(|(n, _)| n.as_str()));
+    if !unknown.is_empty() && !allow_unknown {
+        let hint = if unknown
+            .iter()
+            .any(|k| k.contains("time_mlp_in") || k.contains(".dense."))
+        {
+            " (adaptive-norm / time-MLP keys: this looks like a pi0.5 checkpoint, which is not supported)"
+        } else {
+            ""
+        };
+        return Err(Error::Checkpoint {
+            path: weights.path().display().to_string(),
+            msg: format!(
+                "{} unknown tensor(s), first `{}`{hint}",
+                unknown.len(),
+                unknown[0]
+            ),
+        });
+    }
+    Ok((cfg, weights))
 }
 
 /// Reads `atvla.json` if present, else LeRobot's `config.json`.

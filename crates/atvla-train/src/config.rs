@@ -1,0 +1,494 @@
+//! The run's configuration: one JSON file (or a preset), fully resolved into the trainer's typed
+//! pieces (`atvla::train::{TrainableSpec, AdamWConfig, Schedule}`) and saved beside the run, so a
+//! resume can check it continues the same run.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use atvla::train::select::Group;
+use atvla::train::{AdamWConfig, LoraSpec, Schedule, TrainableSpec};
+use candle_core::DType;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+/// The preset names `--config` accepts besides a file.
+pub const PRESETS: [&str; 2] = ["lerobot-pi0-lora", "paper-lora"];
+
+/// Everything a run depends on besides the dataset and the base checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Optimiser updates in the whole run.
+    pub steps: u64,
+    /// Samples per micro-batch.
+    pub batch_size: usize,
+    /// Micro-batches averaged into one update.
+    #[serde(default = "one")]
+    pub accumulation: usize,
+    /// Seeds the data order, the LoRA initialisation and each step's noise and time.
+    #[serde(default)]
+    pub seed: u64,
+    /// dtype of the frozen base; trainable tensors are always f32.
+    #[serde(default)]
+    pub base_dtype: BaseDtype,
+    /// Recompute each joint layer in the backward (`atvla::train::remat`): activation memory
+    /// of one layer instead of all of them, for one extra forward.
+    #[serde(default = "yes")]
+    pub recompute: bool,
+    /// Write a checkpoint every this many updates (and after the last).
+    pub save_every: u64,
+    /// Append a metrics line every this many updates.
+    #[serde(default = "one_u64")]
+    pub log_every: u64,
+    pub trainable: TrainableConfig,
+    pub optimizer: OptimizerConfig,
+    pub schedule: ScheduleConfig,
+    pub data: DataConfig,
+}
+
+fn one() -> usize {
+    1
+}
+fn one_u64() -> u64 {
+    1
+}
+fn yes() -> bool {
+    true
+}
+
+/// The dtype the frozen base is held in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BaseDtype {
+    /// As stored in the checkpoint (π0 checkpoints ship bf16).
+    #[default]
+    Checkpoint,
+    F32,
+    Bf16,
+}
+
+impl BaseDtype {
+    /// The dtype, given the checkpoint's.
+    pub fn resolve(self, checkpoint: DType) -> DType {
+        match self {
+            BaseDtype::Checkpoint => checkpoint,
+            BaseDtype::F32 => DType::F32,
+            BaseDtype::Bf16 => DType::BF16,
+        }
+    }
+}
+
+/// Which parameters train (see `atvla::train::select`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainableConfig {
+    #[serde(default)]
+    pub registers: bool,
+    #[serde(default)]
+    pub last_siglip_blocks: usize,
+    #[serde(default)]
+    pub projector: bool,
+    #[serde(default)]
+    pub action_head: bool,
+    #[serde(default)]
+    pub crop_pos_mlp: bool,
+    #[serde(default)]
+    pub lora: Option<LoraConfig>,
+}
+
+/// LoRA on the attention and MLP projections of the chosen towers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoraConfig {
+    pub rank: usize,
+    pub alpha: f64,
+    #[serde(default = "yes")]
+    pub siglip: bool,
+    #[serde(default = "yes")]
+    pub gemma: bool,
+    #[serde(default = "yes")]
+    pub expert: bool,
+}
+
+/// AdamW's constants and the per-group multipliers of the schedule's rate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimizerConfig {
+    pub betas: [f64; 2],
+    pub eps: f64,
+    pub weight_decay: f64,
+    /// Global gradient-norm clip; `null`: off.
+    pub max_grad_norm: Option<f64>,
+    /// Group name (`registers`, `siglip_blocks`, `projector`, `action_head`, `crop_pos_mlp`,
+    /// `lora`) → multiplier of the schedule's rate.
+    #[serde(default)]
+    pub lr_scale: BTreeMap<String, f64>,
+}
+
+/// The learning-rate schedule.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ScheduleConfig {
+    Constant {
+        lr: f64,
+    },
+    WarmupCosine {
+        peak_lr: f64,
+        decay_lr: f64,
+        warmup_steps: u64,
+        decay_steps: u64,
+    },
+}
+
+/// How dataset samples become model inputs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Embodiment preset (`libero`, `aloha`, `droid`) or JSON file: cameras, state, action
+    /// dims, delta-action mask and normalisation, as `atvla serve` uses them.
+    pub embodiment: String,
+    /// Dataset keys → embodiment keys: a preset name (`lerobot-libero`, `openpi-libero`), an
+    /// inline map, or `null` to detect from the dataset's features.
+    #[serde(default)]
+    pub key_map: Option<KeyMapConfig>,
+    /// `openpi` (the default: openpi's prompt cleaning) or `lerobot` (`task + "\n"`).
+    #[serde(default = "openpi")]
+    pub prompt_style: String,
+    /// Threads decoding samples.
+    #[serde(default = "two")]
+    pub workers: usize,
+    /// Samples decoded ahead.
+    #[serde(default = "eight")]
+    pub queue: usize,
+    #[serde(default = "yes")]
+    pub shuffle: bool,
+    /// Whole episodes held out of training (for the gate's threshold calibration).
+    #[serde(default)]
+    pub calibration_fraction: f64,
+}
+
+fn openpi() -> String {
+    "openpi".into()
+}
+fn two() -> usize {
+    2
+}
+fn eight() -> usize {
+    8
+}
+
+/// A key-map preset by name or written out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum KeyMapConfig {
+    Preset(String),
+    Inline(atvla_dataset::keymap::KeyMap),
+}
+
+impl TrainConfig {
+    /// LeRobot PI0's optimiser and scheduler presets (`PI0Config.get_optimizer_preset`,
+    /// `get_scheduler_preset`: AdamW (0.9, 0.95), eps 1e-8, decay 0.01, clip 1.0; 1 000 warm-up
+    /// steps, cosine from 2.5e-5 to 2.5e-6 over 30 000) over LoRA rank 32 in all three towers
+    /// plus the action head, on LIBERO.
+    pub fn lerobot_pi0_lora() -> Self {
+        Self {
+            steps: 30_000,
+            batch_size: 4,
+            accumulation: 1,
+            seed: 0,
+            base_dtype: BaseDtype::Checkpoint,
+            recompute: true,
+            save_every: 1_000,
+            log_every: 10,
+            trainable: TrainableConfig {
+                registers: false,
+                last_siglip_blocks: 0,
+                projector: false,
+                action_head: true,
+                crop_pos_mlp: false,
+                lora: Some(LoraConfig {
+                    rank: 32,
+                    alpha: 32.0,
+                    siglip: true,
+                    gemma: true,
+                    expert: true,
+                }),
+            },
+            optimizer: OptimizerConfig {
+                betas: [0.9, 0.95],
+                eps: 1e-8,
+                weight_decay: 0.01,
+                max_grad_norm: Some(1.0),
+                lr_scale: BTreeMap::new(),
+            },
+            schedule: ScheduleConfig::WarmupCosine {
+                peak_lr: 2.5e-5,
+                decay_lr: 2.5e-6,
+                warmup_steps: 1_000,
+                decay_steps: 30_000,
+            },
+            data: DataConfig {
+                embodiment: "libero".into(),
+                key_map: None,
+                prompt_style: openpi(),
+                workers: 2,
+                queue: 8,
+                shuffle: true,
+                calibration_fraction: 0.0,
+            },
+        }
+    }
+
+    /// The paper's fine-tuning optimiser: AdamW at a constant 1e-4 (batch 4), same LoRA set.
+    pub fn paper_lora() -> Self {
+        Self {
+            schedule: ScheduleConfig::Constant { lr: 1e-4 },
+            ..Self::lerobot_pi0_lora()
+        }
+    }
+
+    /// A preset name or a JSON file.
+    pub fn load(name_or_path: &str) -> Result<Self> {
+        let cfg = match name_or_path {
+            "lerobot-pi0-lora" => Self::lerobot_pi0_lora(),
+            "paper-lora" => Self::paper_lora(),
+            path => {
+                let p = Path::new(path);
+                if !p.is_file() {
+                    return Err(TrainError::Config(format!(
+                        "`{path}` is neither a preset ({}) nor a file",
+                        PRESETS.join(", ")
+                    )));
+                }
+                let text = std::fs::read_to_string(p).map_err(|e| TrainError::io(p, e))?;
+                serde_json::from_str(&text).map_err(|e| TrainError::file(p, e.to_string()))?
+            }
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Every value in range, naming the first one that is not.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(TrainError::Config(m));
+        if self.steps == 0 {
+            return bad("steps must be at least 1".into());
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size must be at least 1".into());
+        }
+        if self.accumulation == 0 {
+            return bad("accumulation must be at least 1".into());
+        }
+        if self.save_every == 0 || self.log_every == 0 {
+            return bad("save_every and log_every must be at least 1".into());
+        }
+        let [b1, b2] = self.optimizer.betas;
+        if !(0.0..1.0).contains(&b1) || !(0.0..1.0).contains(&b2) {
+            return bad(format!(
+                "optimizer.betas must lie in [0, 1), got [{b1}, {b2}]"
+            ));
+        }
+        if self.optimizer.eps <= 0.0 || self.optimizer.weight_decay < 0.0 {
+            return bad("optimizer.eps must be > 0 and weight_decay ≥ 0".into());
+        }
+        if let Some(c) = self.optimizer.max_grad_norm {
+            if c <= 0.0 || !c.is_finite() {
+                return bad(format!("optimizer.max_grad_norm must be > 0, got {c}"));
+            }
+        }
+        let groups = [
+            Group::Registers,
+            Group::SiglipBlock,
+            Group::Projector,
+            Group::ActionHead,
+            Group::CropPosMlp,
+        ]
+        .map(Group::name);
+        for (g, s) in &self.optimizer.lr_scale {
+            if g != "lora" && !groups.contains(&g.as_str()) {
+                return bad(format!(
+                    "optimizer.lr_scale: unknown group `{g}` (groups: {}, lora)",
+                    groups.join(", ")
+                ));
+            }
+            if *s < 0.0 || !s.is_finite() {
+                return bad(format!("optimizer.lr_scale.{g} must be ≥ 0, got {s}"));
+            }
+        }
+        match self.schedule {
+            ScheduleConfig::Constant { lr } if lr < 0.0 || !lr.is_finite() => {
+                return bad(format!("schedule.lr must be ≥ 0, got {lr}"));
+            }
+            ScheduleConfig::WarmupCosine {
+                peak_lr,
+                decay_lr,
+                decay_steps,
+                ..
+            } if peak_lr <= 0.0 || decay_lr < 0.0 || decay_steps == 0 => {
+                return bad("schedule: peak_lr must be > 0, decay_lr ≥ 0, decay_steps ≥ 1".into());
+            }
+            _ => {}
+        }
+        if let Some(l) = &self.trainable.lora {
+            if l.rank == 0 || l.alpha <= 0.0 {
+                return bad("trainable.lora: rank must be ≥ 1 and alpha > 0".into());
+            }
+            if !(l.siglip || l.gemma || l.expert) {
+                return bad("trainable.lora: no tower selected (siglip, gemma, expert)".into());
+            }
+        }
+        let t = &self.trainable;
+        if !(t.registers
+            || t.last_siglip_blocks > 0
+            || t.projector
+            || t.action_head
+            || t.crop_pos_mlp
+            || t.lora.is_some())
+        {
+            return bad("trainable: nothing to train".into());
+        }
+        if !["openpi", "lerobot"].contains(&self.data.prompt_style.as_str()) {
+            return bad(format!(
+                "data.prompt_style must be `openpi` or `lerobot`, got `{}`",
+                self.data.prompt_style
+            ));
+        }
+        if self.data.workers == 0 || self.data.queue == 0 {
+            return bad("data.workers and data.queue must be at least 1".into());
+        }
+        if !(0.0..1.0).contains(&self.data.calibration_fraction) {
+            return bad(format!(
+                "data.calibration_fraction must lie in [0, 1), got {}",
+                self.data.calibration_fraction
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn trainable_spec(&self) -> TrainableSpec {
+        let t = &self.trainable;
+        TrainableSpec {
+            registers: t.registers,
+            last_siglip_blocks: t.last_siglip_blocks,
+            projector: t.projector,
+            action_head: t.action_head,
+            crop_pos_mlp: t.crop_pos_mlp,
+            lora: t.lora.as_ref().map(|l| LoraSpec {
+                rank: l.rank,
+                alpha: l.alpha,
+                siglip: l.siglip,
+                gemma: l.gemma,
+                expert: l.expert,
+            }),
+        }
+    }
+
+    pub fn adamw(&self) -> AdamWConfig {
+        let o = &self.optimizer;
+        AdamWConfig {
+            beta1: o.betas[0],
+            beta2: o.betas[1],
+            eps: o.eps,
+            max_grad_norm: o.max_grad_norm,
+        }
+    }
+
+    pub fn schedule(&self) -> Schedule {
+        match self.schedule {
+            ScheduleConfig::Constant { lr } => Schedule::Constant { lr },
+            ScheduleConfig::WarmupCosine {
+                peak_lr,
+                decay_lr,
+                warmup_steps,
+                decay_steps,
+            } => Schedule::WarmupCosine {
+                peak_lr,
+                decay_lr,
+                warmup_steps,
+                decay_steps,
+            },
+        }
+    }
+
+    /// The configuration with the run length removed: what must equal between a checkpoint
+    /// and the run resuming it (a resume may extend `steps`).
+    pub fn identity(&self) -> serde_json::Value {
+        let mut v = serde_json::to_value(self).unwrap_or_default();
+        if let Some(m) = v.as_object_mut() {
+            m.remove("steps");
+        }
+        v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_roundtrip_through_json() {
+        for name in PRESETS {
+            let c = TrainConfig::load(name).unwrap();
+            let back: TrainConfig =
+                serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+            assert_eq!(back, c);
+        }
+        assert_eq!(
+            TrainConfig::lerobot_pi0_lora().schedule(),
+            Schedule::lerobot_pi0()
+        );
+        assert_eq!(
+            TrainConfig::lerobot_pi0_lora().adamw(),
+            AdamWConfig::lerobot_pi0()
+        );
+        assert_eq!(
+            TrainConfig::paper_lora().schedule(),
+            Schedule::Constant { lr: 1e-4 }
+        );
+    }
+
+    #[test]
+    fn bad_values_are_named() {
+        let mut c = TrainConfig::paper_lora();
+        c.optimizer.lr_scale.insert("gemma".into(), 2.0);
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("unknown group `gemma`"));
+        let mut c = TrainConfig::paper_lora();
+        c.trainable = TrainableConfig {
+            registers: false,
+            last_siglip_blocks: 0,
+            projector: false,
+            action_head: false,
+            crop_pos_mlp: false,
+            lora: None,
+        };
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("nothing to train"));
+        let err = serde_json::from_str::<TrainConfig>(r#"{"steps": 1, "stepz": 2}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("stepz"), "{err}");
+        assert!(TrainConfig::load("no-such-preset")
+            .unwrap_err()
+            .to_string()
+            .contains("neither a preset"));
+    }
+
+    #[test]
+    fn resume_identity_ignores_only_the_run_length() {
+        let a = TrainConfig::paper_lora();
+        let mut b = a.clone();
+        b.steps += 10;
+        assert_eq!(a.identity(), b.identity());
+        b.seed += 1;
+        assert_ne!(a.identity(), b.identity());
+    }
+}

@@ -1,0 +1,551 @@
+//! Dataset samples → training batches, through the same embodiment `atvla serve` uses, run
+//! backwards: the server maps model actions to robot actions (unnormalise, add the state to the
+//! delta dims, embodiment transform); training maps recorded robot actions to model space by the
+//! exact inverse (openpi's `DeltaActions` then `Normalize`), so a checkpoint trained here is
+//! served with the same `--embodiment` and the `norm_stats.json` written beside it.
+//!
+//! Keys: the key map renames dataset features to the embodiment's request keys; a nested request
+//! key (`["images", "cam_high"]`) matches the mapped name with its parts joined by `/`
+//! (`images/cam_high`).
+
+use std::path::Path;
+use std::sync::Arc;
+
+use atvla::data::image::{resize_with_pad, ImageU8};
+use atvla::data::tokenizer::PromptTokenizer;
+use atvla::train::{Batch, BatchSource};
+use atvla::Pi0Config;
+use atvla_dataset::chunk::DEFAULT_TOLERANCE_S;
+use atvla_dataset::chunk::{chunk_delta_timestamps, delta_indices, query_indices};
+use atvla_dataset::keymap::KeyMap;
+use atvla_dataset::loader::{Loader, LoaderConfig, LoaderState};
+use atvla_dataset::stats::OpenpiRunningStats;
+use atvla_dataset::{LeRobotDataset, Sample, SampleSpec};
+use atvla_embodiment::{Embodiment, KeyPath, NormStats, Stats};
+use candle_core::{Device, Tensor};
+
+use crate::config::{DataConfig, KeyMapConfig};
+use crate::error::{Result, TrainError};
+
+/// The key map of `cfg` for `ds`: a preset, an inline map, or the preset whose keys `ds` has.
+pub fn key_map(cfg: &DataConfig, ds: &LeRobotDataset) -> Result<KeyMap> {
+    let m = match &cfg.key_map {
+        None => KeyMap::detect(&ds.info)?,
+        Some(KeyMapConfig::Inline(m)) => m.clone(),
+        Some(KeyMapConfig::Preset(name)) => match name.as_str() {
+            "lerobot-libero" => KeyMap::lerobot_libero(),
+            "openpi-libero" => KeyMap::openpi_libero(),
+            other => {
+                return Err(TrainError::Config(format!(
+                    "data.key_map: unknown preset `{other}` (lerobot-libero, openpi-libero, or a \
+                     map {{\"name\", \"keys\", \"action\"}})"
+                )))
+            }
+        },
+    };
+    m.check(&ds.info)?;
+    Ok(m)
+}
+
+fn joined(k: &KeyPath) -> String {
+    k.0.join("/")
+}
+
+/// The dataset key the key map renames to `request` (`None` if no key maps there).
+fn dataset_key<'m>(map: &'m KeyMap, request: &str) -> Option<&'m str> {
+    map.keys
+        .iter()
+        .find(|(_, v)| v.as_str() == request)
+        .map(|(k, _)| k.as_str())
+}
+
+/// Where each model input comes from in the dataset, checked once against the dataset, the
+/// embodiment and the model, with an error naming the first thing that does not fit.
+#[derive(Debug, Clone)]
+pub struct Layout {
+    /// Per model camera slot: the dataset camera feeding it (`None`: always masked).
+    pub slots: Vec<Option<String>>,
+    /// Dataset vector keys concatenated into the state, in the embodiment's order.
+    pub state_keys: Vec<String>,
+    /// The dataset key chunked as the action.
+    pub action_key: String,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub horizon: usize,
+}
+
+impl Layout {
+    pub fn new(
+        ds: &LeRobotDataset,
+        map: &KeyMap,
+        emb: &Embodiment,
+        model: &Pi0Config,
+    ) -> Result<Self> {
+        let spec = emb.spec();
+        let mis = |m: String| Err(TrainError::Mismatch(m));
+        let mut slots = vec![None; spec.num_slots];
+        for cam in &spec.cameras {
+            let req = joined(&cam.key);
+            match dataset_key(map, &req) {
+                Some(k) => {
+                    let f = ds.info.feature(k)?;
+                    if !matches!(
+                        f.kind,
+                        atvla_dataset::info::FeatureKind::Image
+                            | atvla_dataset::info::FeatureKind::Video
+                    ) {
+                        return mis(format!(
+                            "camera `{req}` of embodiment `{}` maps to dataset key `{k}`, which \
+                             is not an image or video feature",
+                            emb.name()
+                        ));
+                    }
+                    slots[cam.slot] = Some(k.to_owned());
+                }
+                None if cam.required => {
+                    return mis(format!(
+                        "embodiment `{}` requires camera `{req}`, and key map `{}` maps no \
+                         dataset key to it (dataset cameras: {:?})",
+                        emb.name(),
+                        map.name,
+                        camera_keys(ds)
+                    ))
+                }
+                None => {}
+            }
+        }
+        let mut state_keys = Vec::new();
+        let mut state_dim = 0;
+        for k in &spec.state.keys {
+            let req = joined(k);
+            let Some(dk) = dataset_key(map, &req) else {
+                return mis(format!(
+                    "embodiment `{}` reads the state from `{req}`, and key map `{}` maps no \
+                     dataset key to it",
+                    emb.name(),
+                    map.name
+                ));
+            };
+            let (d, _) = ds.vectors.get(dk).ok_or_else(|| {
+                TrainError::Mismatch(format!("dataset key `{dk}` (state) is not a vector"))
+            })?;
+            state_dim += d;
+            state_keys.push(dk.to_owned());
+        }
+        if state_dim != spec.state.dim {
+            return mis(format!(
+                "the dataset's state ({}) has {state_dim} dims, embodiment `{}` expects {}",
+                state_keys.join(" + "),
+                emb.name(),
+                spec.state.dim
+            ));
+        }
+        if state_dim > model.max_state_dim {
+            return mis(format!(
+                "the state has {state_dim} dims, the model takes at most {}",
+                model.max_state_dim
+            ));
+        }
+        let action_key = map.action.clone();
+        let (ad, _) = ds.vectors.get(&action_key).ok_or_else(|| {
+            TrainError::Mismatch(format!(
+                "dataset key `{action_key}` (action) is not a vector"
+            ))
+        })?;
+        if *ad != spec.action_dim {
+            return mis(format!(
+                "the dataset's actions (`{action_key}`) have {ad} dims, embodiment `{}` has {}",
+                emb.name(),
+                spec.action_dim
+            ));
+        }
+        if *ad > model.max_action_dim {
+            return mis(format!(
+                "the actions have {ad} dims, the model takes at most {}",
+                model.max_action_dim
+            ));
+        }
+        Ok(Self {
+            slots,
+            state_keys,
+            action_key,
+            state_dim,
+            action_dim: *ad,
+            horizon: model.action_horizon,
+        })
+    }
+
+    /// LeRobot's `delta_timestamps` for the action chunk.
+    pub fn sample_spec(&self, fps: f64) -> SampleSpec {
+        SampleSpec::action_chunk(&self.action_key, self.horizon, fps)
+    }
+
+    /// The concatenated state of dataset row `i` as f64.
+    fn state_row(&self, ds: &LeRobotDataset, i: usize) -> Vec<f64> {
+        let mut out = Vec::with_capacity(self.state_dim);
+        for k in &self.state_keys {
+            if let Some((d, v)) = ds.vectors.get(k) {
+                out.extend(v[i * d..(i + 1) * d].iter().map(|&x| x as f64));
+            }
+        }
+        out
+    }
+}
+
+fn camera_keys(ds: &LeRobotDataset) -> Vec<String> {
+    ds.info
+        .features
+        .iter()
+        .filter(|(_, f)| {
+            matches!(
+                f.kind,
+                atvla_dataset::info::FeatureKind::Image | atvla_dataset::info::FeatureKind::Video
+            )
+        })
+        .map(|(k, _)| k.clone())
+        .collect()
+}
+
+/// openpi's `compute_norm_stats` over `rows` of `ds` through the embodiment's transforms: the
+/// state after the embodiment transform, and the action chunks after `DeltaActions`, as openpi
+/// computes them (`scripts/compute_norm_stats.py` runs the data transforms up to `Normalize`).
+pub fn norm_stats(
+    ds: &LeRobotDataset,
+    layout: &Layout,
+    emb: &Embodiment,
+    rows: &[usize],
+) -> Result<NormStats> {
+    let (ad, actions) = ds
+        .vectors
+        .get(&layout.action_key)
+        .ok_or_else(|| TrainError::Mismatch(format!("no action vector `{}`", layout.action_key)))?;
+    let deltas = delta_indices(
+        &layout.action_key,
+        &chunk_delta_timestamps(layout.horizon, ds.fps()),
+        ds.fps(),
+        DEFAULT_TOLERANCE_S,
+    )?;
+    let (mut s_stats, mut a_stats) = (OpenpiRunningStats::default(), OpenpiRunningStats::default());
+    let bad = |m: String| TrainError::Mismatch(format!("norm stats: {m}"));
+    // Stats are taken before normalisation: drop any the embodiment carries.
+    let raw_emb = emb.clone().with_norm_stats(NormStats::default())?;
+    let mut chunk = Vec::with_capacity(layout.horizon * ad);
+    for &i in rows {
+        let ep = ds.episode(ds.episode_index[i])?;
+        let state = raw_emb
+            .state(layout.state_row(ds, i))
+            .map_err(|e| bad(format!("row {i}: {}", e.reason())))?;
+        let s32: Vec<f32> = state.raw.iter().map(|&x| x as f32).collect();
+        s_stats.update(&s32, s32.len()).map_err(bad)?;
+        let (q, _) = query_indices(ds.index[i], ep.from, ep.to, &deltas);
+        chunk.clear();
+        for r in q {
+            let r = (r - ds.index[0]) as usize;
+            chunk.extend(actions[r * ad..(r + 1) * ad].iter().map(|&x| x as f64));
+        }
+        let delta = raw_emb
+            .delta_actions(&chunk, layout.horizon, &state.raw)
+            .map_err(|e| bad(format!("row {i}: {e}")))?;
+        let d32: Vec<f32> = delta.iter().map(|&x| x as f32).collect();
+        a_stats.update(&d32, *ad).map_err(bad)?;
+    }
+    let to = |s: atvla_dataset::stats::NormStats| Stats {
+        mean: s.mean,
+        std: s.std,
+        q01: Some(s.q01),
+        q99: Some(s.q99),
+    };
+    Ok(NormStats {
+        state: Some(to(s_stats.finish().map_err(bad)?)),
+        actions: Some(to(a_stats.finish().map_err(bad)?)),
+    })
+}
+
+/// One sample in model space.
+#[derive(Debug, Clone)]
+pub struct Row {
+    /// Per slot: `[3, S, S]` in `[-1, 1]` (−1 where masked), and the mask.
+    pub images: Vec<Vec<f32>>,
+    pub image_masks: Vec<bool>,
+    pub lang_tokens: Vec<u32>,
+    pub lang_mask: Vec<bool>,
+    /// Normalised, zero-padded to the model's width.
+    pub state: Vec<f32>,
+    /// `[H, max_action_dim]`, normalised, zero-padded.
+    pub actions: Vec<f32>,
+    pub action_is_pad: Vec<bool>,
+}
+
+/// Turns samples into rows: images resized with padding (LeRobot `resize_with_pad`), the prompt
+/// tokenised, state and actions through the embodiment.
+pub struct RowBuilder {
+    pub layout: Layout,
+    pub embodiment: Embodiment,
+    pub tokenizer: PromptTokenizer,
+    pub image_size: usize,
+    pub max_state_dim: usize,
+    pub max_action_dim: usize,
+}
+
+impl RowBuilder {
+    /// The keys of `s` are the dataset's (the key map is applied by [`Layout`]).
+    pub fn row(&self, s: &Sample) -> Result<Row> {
+        let what = |m: String| {
+            TrainError::Mismatch(format!(
+                "sample {} (episode {}, frame {}): {m}",
+                s.index, s.episode_index, s.frame_index
+            ))
+        };
+        let px = self.image_size;
+        let mut images = Vec::with_capacity(self.layout.slots.len());
+        let mut masks = Vec::with_capacity(self.layout.slots.len());
+        for slot in &self.layout.slots {
+            match slot {
+                Some(k) => {
+                    let frame = s
+                        .images
+                        .get(k)
+                        .and_then(|f| f.first())
+                        .ok_or_else(|| what(format!("camera `{k}` has no frame")))?;
+                    if frame.channels != 3 {
+                        return Err(what(format!(
+                            "camera `{k}` has {} channels, the model takes RGB",
+                            frame.channels
+                        )));
+                    }
+                    let img = ImageU8::new(frame.height, frame.width, frame.data.clone())
+                        .map_err(|e| what(format!("camera `{k}`: {e}")))?;
+                    let (f, _) = resize_with_pad(&img, px, px)
+                        .map_err(|e| what(format!("camera `{k}`: {e}")))?;
+                    images.push(f.data);
+                    masks.push(true);
+                }
+                None => {
+                    images.push(vec![-1.0; 3 * px * px]);
+                    masks.push(false);
+                }
+            }
+        }
+        let mut raw = Vec::with_capacity(self.layout.state_dim);
+        for k in &self.layout.state_keys {
+            let v = s
+                .values
+                .get(k)
+                .ok_or_else(|| what(format!("no state value `{k}`")))?;
+            raw.extend(v.data.iter().map(|&x| x as f64));
+        }
+        let state = self
+            .embodiment
+            .state(raw)
+            .map_err(|e| what(format!("state: {}", e.reason())))?;
+        let key = &self.layout.action_key;
+        let a = s
+            .values
+            .get(key)
+            .ok_or_else(|| what(format!("no action chunk `{key}`")))?;
+        let h = self.layout.horizon;
+        if a.shape != [h, self.layout.action_dim] {
+            return Err(what(format!(
+                "action chunk `{key}` is {:?}, expected [{h}, {}]",
+                a.shape, self.layout.action_dim
+            )));
+        }
+        let robot: Vec<f64> = a.data.iter().map(|&x| x as f64).collect();
+        let model = self
+            .embodiment
+            .actions_to_model(&robot, h, &state.raw)
+            .map_err(|e| what(format!("actions: {e}")))?;
+        let ad = self.layout.action_dim;
+        let mut actions = vec![0f32; h * self.max_action_dim];
+        for (t, row) in model.chunks_exact(ad).enumerate() {
+            actions[t * self.max_action_dim..t * self.max_action_dim + ad].copy_from_slice(row);
+        }
+        let mut st = state.model.clone();
+        st.resize(self.max_state_dim, 0.0);
+        let p = self
+            .tokenizer
+            .encode(&s.task)
+            .map_err(|e| what(format!("prompt {:?}: {e}", s.task)))?;
+        let pads = s
+            .pads
+            .get(&format!("{key}_is_pad"))
+            .cloned()
+            .unwrap_or_else(|| vec![false; h]);
+        Ok(Row {
+            images,
+            image_masks: masks,
+            lang_tokens: p.ids,
+            lang_mask: p.mask,
+            state: st,
+            actions,
+            action_is_pad: pads,
+        })
+    }
+
+    /// Stacks rows into a batch on `device`.
+    pub fn batch(&self, rows: Vec<Row>, device: &Device) -> Result<Batch> {
+        let b = rows.len();
+        let cams = self.layout.slots.len();
+        let px = self.image_size;
+        let h = self.layout.horizon;
+        let mut images = Vec::with_capacity(b * cams * 3 * px * px);
+        let mut state = Vec::with_capacity(b * self.max_state_dim);
+        let mut actions = Vec::with_capacity(b * h * self.max_action_dim);
+        let mut out = Batch {
+            images: Tensor::zeros(1, candle_core::DType::F32, device)?,
+            image_masks: Vec::with_capacity(b),
+            lang_tokens: Vec::with_capacity(b),
+            lang_masks: Vec::with_capacity(b),
+            state: Tensor::zeros(1, candle_core::DType::F32, device)?,
+            actions: Tensor::zeros(1, candle_core::DType::F32, device)?,
+            action_is_pad: Vec::with_capacity(b),
+            action_dim: self.layout.action_dim,
+            noise: None,
+            time: None,
+        };
+        for r in rows {
+            for im in &r.images {
+                images.extend_from_slice(im);
+            }
+            state.extend_from_slice(&r.state);
+            actions.extend_from_slice(&r.actions);
+            out.image_masks.push(r.image_masks);
+            out.lang_tokens.push(r.lang_tokens);
+            out.lang_masks.push(r.lang_mask);
+            out.action_is_pad.push(r.action_is_pad);
+        }
+        out.images = Tensor::from_vec(images, (b, cams, 3, px, px), device)?;
+        out.state = Tensor::from_vec(state, (b, self.max_state_dim), device)?;
+        out.actions = Tensor::from_vec(actions, (b, h, self.max_action_dim), device)?;
+        Ok(out)
+    }
+}
+
+/// Batches from a LeRobot dataset, in the loader's seeded order. The position is the number of
+/// samples handed out; `seek` restarts the loader there, so a resumed run reads exactly the
+/// samples the uninterrupted run would have.
+pub struct DatasetSource {
+    ds: Arc<LeRobotDataset>,
+    pub rows: RowBuilder,
+    indices: Vec<usize>,
+    loader_cfg: LoaderConfig,
+    loader: Option<Loader>,
+    consumed: u64,
+    batch_size: usize,
+    device: Device,
+}
+
+impl DatasetSource {
+    pub fn new(
+        ds: Arc<LeRobotDataset>,
+        rows: RowBuilder,
+        indices: Vec<usize>,
+        cfg: &DataConfig,
+        seed: u64,
+        batch_size: usize,
+        device: Device,
+    ) -> Result<Self> {
+        if indices.is_empty() {
+            return Err(TrainError::Mismatch("no training samples".into()));
+        }
+        let loader_cfg = LoaderConfig {
+            spec: rows.layout.sample_spec(ds.fps()),
+            workers: cfg.workers,
+            queue: cfg.queue,
+            seed,
+            shuffle: cfg.shuffle,
+        };
+        Ok(Self {
+            ds,
+            rows,
+            indices,
+            loader_cfg,
+            loader: None,
+            consumed: 0,
+            batch_size,
+            device,
+        })
+    }
+
+    /// Samples in one epoch.
+    pub fn epoch_len(&self) -> usize {
+        self.indices.len()
+    }
+
+    /// The batch of dataset rows `indices` (in that order), built as training builds its batches.
+    pub fn batch_of(&self, indices: &[usize]) -> Result<Batch> {
+        let mut rows = Vec::with_capacity(indices.len());
+        for &i in indices {
+            let s = self.ds.get(i, &self.loader_cfg.spec)?;
+            rows.push(self.rows.row(&s)?);
+        }
+        self.rows.batch(rows, &self.device)
+    }
+
+    /// The loader's state at the current position.
+    pub fn loader_state(&self) -> LoaderState {
+        let len = self.indices.len() as u64;
+        LoaderState {
+            epoch: self.consumed / len,
+            position: (self.consumed % len) as usize,
+        }
+    }
+
+    fn loader(&mut self) -> Result<&mut Loader> {
+        if self.loader.is_none() {
+            self.loader = Some(Loader::new(
+                self.ds.clone(),
+                self.indices.clone(),
+                self.loader_cfg.clone(),
+                self.loader_state(),
+            )?);
+        }
+        self.loader
+            .as_mut()
+            .ok_or_else(|| TrainError::Config("loader did not start".into()))
+    }
+}
+
+impl BatchSource for DatasetSource {
+    fn next_batch(&mut self) -> atvla::Result<Batch> {
+        let to_model = |e: TrainError| atvla::Error::Input(e.to_string());
+        let mut rows = Vec::with_capacity(self.batch_size);
+        for _ in 0..self.batch_size {
+            let loader = self.loader().map_err(to_model)?;
+            let s = loader
+                .next()
+                .ok_or_else(|| atvla::Error::Internal("the sample loader stopped".into()))?
+                .map_err(|e| atvla::Error::Input(format!("dataset: {e}")))?;
+            rows.push(self.rows.row(&s).map_err(to_model)?);
+            self.consumed += 1;
+        }
+        self.rows
+            .batch(rows, &self.device)
+            .map_err(|e| atvla::Error::Input(e.to_string()))
+    }
+
+    fn position(&self) -> u64 {
+        self.consumed
+    }
+
+    fn seek(&mut self, position: u64) -> atvla::Result<()> {
+        self.loader = None;
+        self.consumed = position;
+        Ok(())
+    }
+}
+
+/// The tokenizer for `checkpoint`: `explicit`, else `tokenizer.json` beside the weights.
+pub fn tokenizer_path(checkpoint: &Path, explicit: Option<&Path>) -> Result<std::path::PathBuf> {
+    if let Some(p) = explicit {
+        return Ok(p.to_path_buf());
+    }
+    let p = checkpoint.join("tokenizer.json");
+    if p.is_file() {
+        return Ok(p);
+    }
+    Err(TrainError::Config(format!(
+        "no tokenizer: {} has no tokenizer.json; pass --tokenizer (PaliGemma's tokenizer.json)",
+        checkpoint.display()
+    )))
+}

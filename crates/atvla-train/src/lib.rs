@@ -1,0 +1,25 @@
+//! `atvla train`: π0's own flow-matching objective fine-tuned on a LeRobot dataset, over a frozen
+//! base checkpoint, with any set of trainable parameters (`atvla::train`).
+//!
+//! ```text
+//! LeRobot dataset ─ Loader (seeded order) ─ embodiment (state, delta actions, norm stats) ─▶ Batch
+//! Batch ─ atvla::train::train_step (loss, backward, reduce, AdamW) ─▶ metrics.jsonl, loss.png
+//! every save_every steps ─▶ checkpoints/NNNNNN/{pretrained_model, training_state}, last → NNNNNN
+//! ```
+//!
+//! A run is a pure function of (config, dataset, base checkpoint, step): the data order comes
+//! from the loader's seeded shuffle, the noise and time of step `s` from a generator seeded by
+//! (seed, s), so a run killed at any point and resumed from its last checkpoint retraces the
+//! uninterrupted run's losses bit for bit.
+
+pub mod config;
+pub mod data;
+pub mod error;
+pub mod metrics;
+pub mod plot;
+pub mod state;
+pub mod trainer;
+
+pub use config::TrainConfig;
+pub use error::{Result, TrainError};
+pub use trainer::{Trainer, TrainerPaths};

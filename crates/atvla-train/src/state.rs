@@ -1,0 +1,264 @@
+//! Checkpoints of a run, in LeRobot's layout (`lerobot/utils/train_utils.py`
+//! `save_checkpoint`):
+//!
+//! ```text
+//! OUT/checkpoints/000100/pretrained_model/   model.safetensors (LoRA merged), atvla.json,
+//!                                            config.json, norm_stats.json, tokenizer.json
+//! OUT/checkpoints/000100/training_state/     trainable.safetensors, optimizer.safetensors,
+//!                                            state.json (step, data position, seed, config)
+//! OUT/checkpoints/last -> 000100
+//! ```
+//!
+//! A checkpoint is written under a temporary name, synced, renamed into place, and only then is
+//! `last` switched to it (a symlink replaced by `rename`), so a kill at any moment leaves `last`
+//! naming a complete checkpoint.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use atvla::model::checkpoint::{self, CheckpointLayout};
+use atvla::train::optim::Moments;
+use atvla::train::{AdamW, TrainableParams};
+use atvla::Pi0Config;
+use atvla_embodiment::NormStats;
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+pub const CHECKPOINTS: &str = "checkpoints";
+pub const LAST: &str = "last";
+pub const PRETRAINED: &str = "pretrained_model";
+pub const TRAINING_STATE: &str = "training_state";
+
+/// Which dataset a run reads (checked on resume: a different dataset would not retrace it).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DatasetFingerprint {
+    pub total_episodes: usize,
+    pub total_frames: usize,
+    /// Samples in one training epoch (after the calibration hold-out).
+    pub train_samples: usize,
+}
+
+/// Where a run stands after `step` updates.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunState {
+    /// Updates taken.
+    pub step: u64,
+    /// Samples handed out by the data source.
+    pub data_position: u64,
+    /// The optimiser's own step counter (equals `step`; kept for the bias corrections).
+    pub optimizer_step: u64,
+    /// The run's configuration without its length (`TrainConfig::identity`).
+    pub config: serde_json::Value,
+    pub dataset: DatasetFingerprint,
+    /// The loss of the last update.
+    pub loss: f64,
+}
+
+/// What the servable `pretrained_model/` directory holds besides the merged weights.
+#[derive(Debug, Clone)]
+pub struct Export {
+    pub model: Pi0Config,
+    pub layout: CheckpointLayout,
+    /// dtype of the written weights (the base checkpoint's).
+    pub dtype: DType,
+    pub norm_stats: NormStats,
+    pub tokenizer: Option<PathBuf>,
+    /// The base checkpoint's LeRobot `config.json`, copied so LeRobot loads the export.
+    pub lerobot_config: Option<PathBuf>,
+}
+
+fn sync_file(path: &Path) -> Result<()> {
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| TrainError::io(path, e))
+}
+
+fn sync_dir(path: &Path) -> Result<()> {
+    // A directory fsync makes the renames inside it durable.
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| TrainError::io(path, e))
+}
+
+/// Writes `bytes` to `path` and syncs it.
+pub fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut f = std::fs::File::create(path).map_err(|e| TrainError::io(path, e))?;
+    f.write_all(bytes)
+        .and_then(|_| f.sync_all())
+        .map_err(|e| TrainError::io(path, e))
+}
+
+fn save_tensors(map: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
+    candle_core::safetensors::save(map, path).map_err(|e| TrainError::file(path, e.to_string()))?;
+    sync_file(path)
+}
+
+fn mkdir(path: &Path) -> Result<()> {
+    std::fs::create_dir_all(path).map_err(|e| TrainError::io(path, e))
+}
+
+fn json<T: Serialize>(v: &T) -> Result<Vec<u8>> {
+    serde_json::to_vec_pretty(v).map_err(|e| TrainError::Config(e.to_string()))
+}
+
+/// The servable directory: merged weights in the base's layout and dtype, the size description,
+/// normalisation stats and tokenizer, so `atvla serve --checkpoint DIR` (and LeRobot, through
+/// the copied `config.json`) loads it as it is.
+pub fn write_pretrained(dir: &Path, params: &TrainableParams, export: &Export) -> Result<()> {
+    mkdir(dir)?;
+    let merged = params.merged()?;
+    let weights = dir.join("model.safetensors");
+    checkpoint::save(&merged, export.layout, export.dtype, &weights)?;
+    sync_file(&weights)?;
+    write_synced(&dir.join("atvla.json"), &json(&export.model)?)?;
+    let stats = serde_json::json!({ "norm_stats": export.norm_stats });
+    write_synced(&dir.join("norm_stats.json"), &json(&stats)?)?;
+    for (src, name) in [
+        (&export.tokenizer, "tokenizer.json"),
+        (&export.lerobot_config, "config.json"),
+    ] {
+        if let Some(src) = src {
+            let dst = dir.join(name);
+            std::fs::copy(src, &dst).map_err(|e| TrainError::io(src, e))?;
+            sync_file(&dst)?;
+        }
+    }
+    Ok(())
+}
+
+/// The trainable tensors and AdamW's moments by parameter name.
+fn training_tensors(opt: &AdamW) -> (HashMap<String, Tensor>, HashMap<String, Tensor>) {
+    let mut params = HashMap::new();
+    let mut moments = HashMap::new();
+    for (g, group) in opt.groups.iter().enumerate() {
+        for (i, (name, var)) in group.params.iter().enumerate() {
+            params.insert(name.clone(), var.as_tensor().detach());
+            if let Some(Some(m)) = opt.moments.get(g).and_then(|ms| ms.get(i)) {
+                moments.insert(format!("m/{name}"), m.m.clone());
+                moments.insert(format!("v/{name}"), m.v.clone());
+            }
+        }
+    }
+    (params, moments)
+}
+
+/// The directory name of step `step` (LeRobot pads to 6 digits).
+pub fn step_dir_name(step: u64) -> String {
+    format!("{step:06}")
+}
+
+/// Writes checkpoint `state.step` atomically and points `last` at it. Returns its directory.
+pub fn save(
+    out: &Path,
+    params: &TrainableParams,
+    opt: &AdamW,
+    state: &RunState,
+    export: &Export,
+) -> Result<PathBuf> {
+    let root = out.join(CHECKPOINTS);
+    mkdir(&root)?;
+    let name = step_dir_name(state.step);
+    let tmp = root.join(format!(".{name}.tmp"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    }
+    let ts = tmp.join(TRAINING_STATE);
+    mkdir(&ts)?;
+    let (p, m) = training_tensors(opt);
+    save_tensors(&p, &ts.join("trainable.safetensors"))?;
+    save_tensors(&m, &ts.join("optimizer.safetensors"))?;
+    write_synced(&ts.join("state.json"), &json(state)?)?;
+    write_pretrained(&tmp.join(PRETRAINED), params, export)?;
+    sync_dir(&ts)?;
+    sync_dir(&tmp)?;
+    let fin = root.join(&name);
+    if fin.exists() {
+        // A resumed run re-reaching a step it saved before replaces that copy.
+        std::fs::remove_dir_all(&fin).map_err(|e| TrainError::io(&fin, e))?;
+    }
+    std::fs::rename(&tmp, &fin).map_err(|e| TrainError::io(&fin, e))?;
+    let link_tmp = root.join(".last.tmp");
+    let _ = std::fs::remove_file(&link_tmp);
+    std::os::unix::fs::symlink(&name, &link_tmp).map_err(|e| TrainError::io(&link_tmp, e))?;
+    std::fs::rename(&link_tmp, root.join(LAST)).map_err(|e| TrainError::io(&root, e))?;
+    sync_dir(&root)?;
+    Ok(fin)
+}
+
+/// The checkpoint `last` names and its state, or `None` when the run has none yet.
+pub fn load_last(out: &Path) -> Result<Option<(PathBuf, RunState)>> {
+    let last = out.join(CHECKPOINTS).join(LAST);
+    if std::fs::symlink_metadata(&last).is_err() {
+        return Ok(None);
+    }
+    let dir = std::fs::canonicalize(&last).map_err(|e| {
+        TrainError::file(&last, format!("does not name a checkpoint directory: {e}"))
+    })?;
+    let sp = dir.join(TRAINING_STATE).join("state.json");
+    let text = std::fs::read_to_string(&sp).map_err(|e| TrainError::io(&sp, e))?;
+    let state: RunState = serde_json::from_str(&text)
+        .map_err(|e| TrainError::file(&sp, format!("corrupt run state: {e}")))?;
+    Ok(Some((dir, state)))
+}
+
+fn load_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    candle_core::safetensors::load(path, device)
+        .map_err(|e| TrainError::file(path, format!("corrupt or unreadable tensors: {e}")))
+}
+
+/// Puts the checkpoint's trainable values and moments back into `opt`'s variables (the same
+/// `Var`s the model reads) and restores its step counter.
+pub fn restore(dir: &Path, opt: &mut AdamW, state: &RunState, device: &Device) -> Result<()> {
+    let ts = dir.join(TRAINING_STATE);
+    let pp = ts.join("trainable.safetensors");
+    let mp = ts.join("optimizer.safetensors");
+    let p = load_tensors(&pp, device)?;
+    let m = load_tensors(&mp, device)?;
+    for (g, group) in opt.groups.iter().enumerate() {
+        for (i, (name, var)) in group.params.iter().enumerate() {
+            let t = p.get(name).ok_or_else(|| {
+                TrainError::Resume(format!(
+                    "{} has no trainable tensor `{name}`: it was written with another trainable set",
+                    pp.display()
+                ))
+            })?;
+            if t.dims() != var.dims() || t.dtype() != var.dtype() {
+                return Err(TrainError::Resume(format!(
+                    "{}: `{name}` is {:?} {:?}, the run trains {:?} {:?}",
+                    pp.display(),
+                    t.dtype(),
+                    t.dims(),
+                    var.dtype(),
+                    var.dims()
+                )));
+            }
+            var.set(t)?;
+            opt.moments[g][i] = match (m.get(&format!("m/{name}")), m.get(&format!("v/{name}"))) {
+                (Some(a), Some(b)) => Some(Moments {
+                    m: a.clone(),
+                    v: b.clone(),
+                }),
+                (None, None) => None,
+                _ => {
+                    return Err(TrainError::Resume(format!(
+                        "{}: only one of the two moments of `{name}` is present",
+                        mp.display()
+                    )))
+                }
+            };
+        }
+    }
+    if p.len() != opt.groups.iter().map(|g| g.params.len()).sum::<usize>() {
+        return Err(TrainError::Resume(format!(
+            "{} holds {} tensors, the run trains {}",
+            pp.display(),
+            p.len(),
+            opt.groups.iter().map(|g| g.params.len()).sum::<usize>()
+        )));
+    }
+    opt.step = state.optimizer_step;
+    Ok(())
+}

@@ -1,0 +1,391 @@
+//! The run loop: open and check everything (dataset, embodiment, base checkpoint, tokenizer,
+//! normalisation), then update, log, and checkpoint until the configured step, resuming from
+//! the last checkpoint when asked.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
+use atvla::model::checkpoint::load_params;
+use atvla::model::pi0::open_checkpoint;
+use atvla::model::LoadOptions;
+use atvla::train::{
+    flow_matching_loss, train_step, AdamW, Batch, BatchSource, Schedule, SingleProcess,
+    StepOptions, StepReport, TrainableParams,
+};
+use atvla::Pi0Config;
+use atvla_dataset::loader::episode_split;
+use atvla_dataset::LeRobotDataset;
+use atvla_embodiment::{Embodiment, NormStats};
+use candle_core::{DType, Device};
+use rand::SeedableRng;
+
+use crate::config::TrainConfig;
+use crate::data::{key_map, norm_stats, tokenizer_path, DatasetSource, Layout, RowBuilder};
+use crate::error::{Result, TrainError};
+use crate::metrics::{MetricsLog, Record};
+use crate::state::{self, DatasetFingerprint, Export, RunState};
+
+/// The files a run reads and writes.
+#[derive(Debug, Clone)]
+pub struct TrainerPaths {
+    /// LeRobot dataset root (`meta/info.json`).
+    pub dataset: PathBuf,
+    /// Base policy directory (`model.safetensors` + `config.json` or `atvla.json`).
+    pub checkpoint: PathBuf,
+    /// Run directory: `train_config.json`, `metrics.jsonl`, `loss.png`, `checkpoints/`.
+    pub out: PathBuf,
+    /// `tokenizer.json`; default: the one in `checkpoint`.
+    pub tokenizer: Option<PathBuf>,
+    /// openpi `norm_stats.json`; default: the embodiment's, the checkpoint's, else computed
+    /// over the training episodes.
+    pub norm_stats: Option<PathBuf>,
+}
+
+/// What one finished update reports to the caller (progress bars, logs).
+#[derive(Debug, Clone)]
+pub struct Progress {
+    pub total_steps: u64,
+    pub report: StepReport,
+    pub record: Record,
+    /// Set when this update was followed by a checkpoint.
+    pub saved: Option<PathBuf>,
+}
+
+/// A training run, ready to step.
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    pub paths: TrainerPaths,
+    pub model_cfg: Pi0Config,
+    /// Where the normalisation statistics came from (for the log).
+    pub norm_stats_from: String,
+    params: TrainableParams,
+    opt: AdamW,
+    schedule: Schedule,
+    source: DatasetSource,
+    step_opts: StepOptions,
+    export: Export,
+    fingerprint: DatasetFingerprint,
+    metrics: MetricsLog,
+    last_loss: f64,
+}
+
+/// The seed of update `step`'s noise and time: a SplitMix64 finaliser over (seed, step), so
+/// the stream of any step is reproducible without replaying the ones before it.
+pub fn step_seed(seed: u64, step: u64) -> u64 {
+    let mut z = seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn read_norm_stats(path: &Path) -> Result<NormStats> {
+    NormStats::from_json_file(path).map_err(|e| TrainError::file(path, e.to_string()))
+}
+
+impl Trainer {
+    /// Opens a fresh run (`resume = false`: `out` must not hold one) or continues the run in
+    /// `out` from its last checkpoint (`resume = true`).
+    pub fn new(
+        cfg: TrainConfig,
+        paths: TrainerPaths,
+        resume: bool,
+        device: Device,
+    ) -> Result<Self> {
+        cfg.validate()?;
+        let out = &paths.out;
+        let cfg_path = out.join("train_config.json");
+        let last = if resume {
+            if !cfg_path.is_file() {
+                return Err(TrainError::Resume(format!(
+                    "{} holds no run (no train_config.json)",
+                    out.display()
+                )));
+            }
+            state::load_last(out)?
+        } else {
+            if cfg_path.exists() {
+                return Err(TrainError::Config(format!(
+                    "{} already holds a run: pass --resume to continue it, or choose another --out",
+                    out.display()
+                )));
+            }
+            None
+        };
+
+        let ds = Arc::new(LeRobotDataset::open(&paths.dataset)?);
+        let (model_cfg, weights) =
+            open_checkpoint(&paths.checkpoint, LoadOptions::default(), &device)?;
+        let embed = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+        let dtype = cfg
+            .base_dtype
+            .resolve(weights.dtype(embed).unwrap_or(DType::F32));
+        let map = key_map(&cfg.data, &ds)?;
+        let emb = Embodiment::load(&cfg.data.embodiment)?;
+        let layout = Layout::new(&ds, &map, &emb, &model_cfg)?;
+        let split = episode_split(&ds, cfg.data.calibration_fraction, cfg.seed)?;
+        let (stats, norm_stats_from) = if let Some(p) = &paths.norm_stats {
+            (read_norm_stats(p)?, p.display().to_string())
+        } else if emb.has_norm_stats() {
+            let s = emb.spec().norm_stats.clone().unwrap_or_default();
+            (s, format!("embodiment `{}`", emb.name()))
+        } else if let Some(p) = emb.norm_stats_in(&paths.checkpoint) {
+            (read_norm_stats(&p)?, p.display().to_string())
+        } else {
+            let s = norm_stats(&ds, &layout, &emb, &split.train)?;
+            let from = format!(
+                "computed over the {} training episodes",
+                split.train_episodes.len()
+            );
+            (s, from)
+        };
+        let emb = emb.with_norm_stats(stats.clone())?;
+        let tok_path = tokenizer_path(&paths.checkpoint, paths.tokenizer.as_deref())?;
+        let style = match cfg.data.prompt_style.as_str() {
+            "lerobot" => PromptStyle::LeRobot,
+            _ => PromptStyle::OpenPi,
+        };
+        let tokenizer = PromptTokenizer::from_file(&tok_path, model_cfg.max_token_len, style)?;
+        let rows = RowBuilder {
+            layout,
+            embodiment: emb,
+            tokenizer,
+            image_size: model_cfg.vision.image_size,
+            max_state_dim: model_cfg.max_state_dim,
+            max_action_dim: model_cfg.max_action_dim,
+        };
+
+        let base = load_params(&weights, &model_cfg, Some(dtype), &device)?;
+        let layout_kind = weights.layout();
+        drop(weights);
+        // The optimiser gets clones of the same `Var`s (shared storage): restoring or updating
+        // one updates the tensors the model is built from.
+        let mut params = TrainableParams::new(
+            base,
+            &model_cfg,
+            &cfg.trainable_spec(),
+            cfg.optimizer.weight_decay,
+            cfg.seed,
+        )?;
+        for g in params.groups.iter_mut() {
+            if let Some(s) = cfg.optimizer.lr_scale.get(&g.name) {
+                g.lr_scale = *s;
+            }
+        }
+        let mut opt = AdamW::new(cfg.adamw(), params.groups.clone())?;
+        let fingerprint = DatasetFingerprint {
+            total_episodes: ds.episodes.len(),
+            total_frames: ds.len(),
+            train_samples: split.train.len(),
+        };
+        let mut source = DatasetSource::new(
+            ds,
+            rows,
+            split.train,
+            &cfg.data,
+            cfg.seed,
+            cfg.batch_size,
+            device.clone(),
+        )?;
+        let lerobot_config = paths.checkpoint.join("config.json");
+        let export = Export {
+            model: model_cfg.clone(),
+            layout: layout_kind,
+            dtype,
+            norm_stats: stats,
+            tokenizer: Some(tok_path),
+            lerobot_config: lerobot_config.is_file().then_some(lerobot_config),
+        };
+
+        std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
+        let mut last_loss = f64::NAN;
+        let metrics_path = out.join("metrics.jsonl");
+        let metrics = match &last {
+            Some((dir, st)) => {
+                if st.config != cfg.identity() {
+                    return Err(TrainError::Resume(format!(
+                        "the configuration differs from the one {} was trained with (only \
+                         `steps` may change on resume); saved: {}",
+                        dir.display(),
+                        st.config
+                    )));
+                }
+                if st.dataset != fingerprint {
+                    return Err(TrainError::Resume(format!(
+                        "the dataset differs from the run's: saved {:?}, now {:?}",
+                        st.dataset, fingerprint
+                    )));
+                }
+                state::restore(dir, &mut opt, st, &device)?;
+                source.seek(st.data_position)?;
+                last_loss = st.loss;
+                tracing::info!(step = st.step, checkpoint = %dir.display(), "resuming");
+                MetricsLog::open(&metrics_path, Some(st.step))?
+            }
+            None => {
+                if resume {
+                    tracing::warn!(
+                        "{} has no checkpoint yet: starting the run from step 0",
+                        out.display()
+                    );
+                }
+                MetricsLog::open(&metrics_path, None)?
+            }
+        };
+        let cfg_json =
+            serde_json::to_vec_pretty(&cfg).map_err(|e| TrainError::Config(e.to_string()))?;
+        state::write_synced(&cfg_path, &cfg_json)?;
+        let step_opts = StepOptions {
+            accumulation: cfg.accumulation,
+            dtype,
+            recompute: cfg.recompute,
+        };
+        Ok(Self {
+            schedule: cfg.schedule(),
+            cfg,
+            paths,
+            model_cfg,
+            norm_stats_from,
+            params,
+            opt,
+            source,
+            step_opts,
+            export,
+            fingerprint,
+            metrics,
+            last_loss,
+        })
+    }
+
+    /// Updates taken so far.
+    pub fn step(&self) -> u64 {
+        self.opt.step
+    }
+
+    /// `(trainable, total)` parameter counts.
+    pub fn parameter_counts(&self) -> (usize, usize) {
+        let trainable: usize = self
+            .opt
+            .groups
+            .iter()
+            .flat_map(|g| g.params.iter())
+            .map(|(_, v)| v.elem_count())
+            .sum();
+        let lora: usize = self
+            .params
+            .adapters
+            .values()
+            .map(|a| a.a.elem_count() + a.b.elem_count())
+            .sum();
+        let base: usize = self.params.tensors.values().map(|t| t.elem_count()).sum();
+        (trainable, base + lora)
+    }
+
+    /// Samples in one training epoch.
+    pub fn epoch_len(&self) -> usize {
+        self.source.epoch_len()
+    }
+
+    /// The batch of dataset rows `indices`, built as the training batches are.
+    pub fn batch_of(&self, indices: &[usize]) -> Result<Batch> {
+        self.source.batch_of(indices)
+    }
+
+    /// The flow-matching loss of the current parameters on dataset rows `indices`, with noise
+    /// and time drawn from `seed` (the same for every call): an evaluation loss, no gradient
+    /// kept.
+    pub fn loss_on(&self, indices: &[usize], seed: u64) -> Result<f64> {
+        let batch = self.source.batch_of(indices)?;
+        let device = batch.actions.device().clone();
+        let model = self
+            .params
+            .model(&self.model_cfg, self.step_opts.dtype, &device)?;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let loss = flow_matching_loss(&model, &batch, &mut rng)?.detach();
+        Ok(loss.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+    }
+
+    fn save(&self) -> Result<PathBuf> {
+        let st = RunState {
+            step: self.opt.step,
+            data_position: self.source.position(),
+            optimizer_step: self.opt.step,
+            config: self.cfg.identity(),
+            dataset: self.fingerprint.clone(),
+            loss: self.last_loss,
+        };
+        let dir = state::save(&self.paths.out, &self.params, &self.opt, &st, &self.export)?;
+        let recs = crate::metrics::read(self.metrics.path())?;
+        crate::plot::render(&recs, &self.paths.out.join("loss.png"))?;
+        Ok(dir)
+    }
+
+    /// Runs updates until the configured step, calling `on_step` after each.
+    pub fn run(&mut self, on_step: &mut dyn FnMut(&Progress)) -> Result<()> {
+        let total = self.cfg.steps;
+        let epoch_len = self.source.epoch_len() as f64;
+        while self.opt.step < total {
+            let step = self.opt.step + 1;
+            let mut rng = rand::rngs::StdRng::seed_from_u64(step_seed(self.cfg.seed, step));
+            let t0 = Instant::now();
+            let report = train_step(
+                &self.params,
+                &self.model_cfg,
+                &mut self.opt,
+                &self.schedule,
+                &mut self.source,
+                &SingleProcess,
+                &self.step_opts,
+                &mut rng,
+            )?;
+            let dt = t0.elapsed().as_secs_f64();
+            self.last_loss = report.loss;
+            let samples = self.source.position();
+            let per_step = (self.cfg.batch_size * self.cfg.accumulation) as f64;
+            let record = Record {
+                step,
+                loss: report.loss,
+                grad_norm: report.grad_norm,
+                lr: report.lr,
+                epoch: samples as f64 / epoch_len,
+                samples,
+                step_s: dt,
+                samples_per_s: per_step / dt.max(1e-9),
+            };
+            if step.is_multiple_of(self.cfg.log_every) || step == total {
+                self.metrics.append(&record)?;
+            }
+            let saved = if step.is_multiple_of(self.cfg.save_every) || step == total {
+                let dir = self.save()?;
+                tracing::info!(step, checkpoint = %dir.display(), "saved");
+                Some(dir)
+            } else {
+                None
+            };
+            on_step(&Progress {
+                total_steps: total,
+                report,
+                record,
+                saved,
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn step_seeds_differ_per_step_and_seed() {
+        let a: Vec<u64> = (1..100).map(|s| step_seed(0, s)).collect();
+        let mut u = a.clone();
+        u.sort_unstable();
+        u.dedup();
+        assert_eq!(u.len(), a.len());
+        assert_ne!(step_seed(0, 1), step_seed(1, 1));
+        assert_eq!(step_seed(7, 3), step_seed(7, 3));
+    }
+}
