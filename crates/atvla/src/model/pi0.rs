@@ -167,8 +167,15 @@ impl Pi0Model {
     }
 
     /// Eq. base-prefix on the given kernels (`Differentiable` for a prefix the loss trains).
+    ///
+    /// With [`Self::recompute`] set and the differentiable kernels (training), SigLIP's blocks
+    /// are recomputed in the backward as the joint layers are.
     pub fn embed_prefix_with(&self, inp: &PrefixInputs, kernels: Kernels) -> Result<Prefix> {
-        self.encoder.embed_prefix(inp, kernels)
+        let remat = self
+            .recompute
+            .as_ref()
+            .filter(|_| kernels == Kernels::Differentiable);
+        self.encoder.embed_prefix_recomputed(inp, kernels, remat)
     }
 
     /// The crop segment of eq. aug-prefix: see [`crop_embedding::embed_crop`].

@@ -118,6 +118,16 @@ impl PrefixEncoder {
     /// invalid everywhere and positions skip invalid tokens, so valid outputs are unchanged
     /// (LIBERO's missing right-wrist camera costs nothing).
     pub fn embed_prefix(&self, inp: &PrefixInputs, kernels: Kernels) -> Result<Prefix> {
+        self.embed_prefix_recomputed(inp, kernels, None)
+    }
+
+    /// [`Self::embed_prefix`] with SigLIP's blocks recomputed in the backward (training).
+    pub fn embed_prefix_recomputed(
+        &self,
+        inp: &PrefixInputs,
+        kernels: Kernels,
+        remat: Option<&crate::train::remat::Recomputation>,
+    ) -> Result<Prefix> {
         let b = self.validate(inp)?;
         let d = self.width;
         let nr = self.vision.cfg.num_registers;
@@ -136,7 +146,7 @@ impl PrefixEncoder {
             // All present views in one batch: each is still encoded independently.
             let imgs: Vec<&Tensor> = present.iter().map(|&c| &inp.images[c]).collect();
             let stacked = Tensor::cat(&imgs, 0)?;
-            let out = self.vision.forward(&stacked, kernels)?;
+            let out = self.vision.forward_with(&stacked, kernels, remat)?;
             let proj = self
                 .projector
                 .forward(&out.tokens)?

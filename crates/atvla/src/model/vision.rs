@@ -12,11 +12,14 @@ use crate::config::VisionConfig;
 use crate::error::Result;
 use crate::model::params::Params;
 use crate::nn::{act, attention, AttentionOptions, Kernels, KvBlock, Linear};
+use crate::train::remat::{Block, Recomputation};
+use std::sync::Arc;
 
 /// Where the register tokens `r_1..r_Nr` sit under the tower (next to the other embeddings);
 /// `Pi0Model::from_dir` reads `N_r` from this tensor's shape.
 pub const REGISTER_TOKENS: &str = "embeddings.register_tokens";
 
+#[derive(Clone)]
 pub struct SiglipLayer {
     ln1: (Tensor, Tensor),
     ln2: (Tensor, Tensor),
@@ -72,6 +75,42 @@ impl SiglipLayer {
     }
 }
 
+impl SiglipLayer {
+    /// One pre-norm encoder block: `x + attn(LN₁ x)`, then `+ mlp(LN₂ ·)`.
+    fn forward(&self, x: &Tensor, cfg: &VisionConfig, kernels: Kernels) -> CResult<Tensor> {
+        let b = x.dim(0)?;
+        let heads = cfg.num_heads;
+        let hd = cfg.head_dim();
+        let eps = cfg.layer_norm_eps;
+        let hdn = kernels.layer_norm(x, &self.ln1.0, &self.ln1.1, eps)?;
+        let t = hdn.dim(1)?;
+        let split = |lin: &Linear| -> CResult<Tensor> {
+            lin.forward(&hdn)?
+                .reshape((b, t, heads, hd))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let q = split(&self.q)?;
+        let kv = KvBlock {
+            k: split(&self.k)?,
+            v: split(&self.v)?,
+        };
+        let opts = AttentionOptions {
+            groups: 1,
+            scale: (hd as f64).powf(-0.5),
+            probs: false,
+            kernels,
+        };
+        let a = attention(&q, &kv, None, None, &opts)?;
+        let x = (x + self.o.forward(&a.out)?)?;
+        let hdn = kernels.layer_norm(&x, &self.ln2.0, &self.ln2.1, eps)?;
+        let m = self
+            .fc2
+            .forward(&act::gelu_tanh(&self.fc1.forward(&hdn)?)?)?;
+        x + m
+    }
+}
+
 impl VisionTower {
     /// Reads a `SiglipVisionTransformer` under `p` (+ the registers). LeRobot keeps the vision
     /// path in f32 in every precision, so do we.
@@ -118,6 +157,18 @@ impl VisionTower {
 
     /// Eq. 1–2: `[R_t, P_t] = E_vis([r; p + pos])`.
     pub fn forward(&self, images: &Tensor, kernels: Kernels) -> Result<VisionOutput> {
+        self.forward_with(images, kernels, None)
+    }
+
+    /// [`Self::forward`], each encoder block recomputed in the backward when `remat` is given
+    /// (training: only each block's input is kept, as openpi's `nn.remat` over SigLIP's
+    /// `Encoder1DBlock`).
+    pub fn forward_with(
+        &self,
+        images: &Tensor,
+        kernels: Kernels,
+        remat: Option<&Recomputation>,
+    ) -> Result<VisionOutput> {
         let (b, c, h, w) = images.dims4()?;
         let s = self.cfg.image_size;
         if c != 3 || h != s || w != s {
@@ -135,36 +186,17 @@ impl VisionTower {
                 .broadcast_as((b, self.cfg.num_registers, dv))?;
             x = Tensor::cat(&[&r.contiguous()?, &x], 1)?;
         }
-        let heads = self.cfg.num_heads;
-        let hd = self.cfg.head_dim();
-        let scale = (hd as f64).powf(-0.5);
-        let eps = self.cfg.layer_norm_eps;
         for l in &self.layers {
-            let hdn = kernels.layer_norm(&x, &l.ln1.0, &l.ln1.1, eps)?;
-            let t = hdn.dim(1)?;
-            let split = |lin: &Linear| -> CResult<Tensor> {
-                lin.forward(&hdn)?
-                    .reshape((b, t, heads, hd))?
-                    .transpose(1, 2)?
-                    .contiguous()
+            x = match remat {
+                Some(r) => {
+                    let (l, cfg) = (l.clone(), self.cfg.clone());
+                    let block: Block = Arc::new(move |x: &Tensor| l.forward(x, &cfg, kernels));
+                    r.checkpoint(block, &x)?
+                }
+                None => l.forward(&x, &self.cfg, kernels)?,
             };
-            let q = split(&l.q)?;
-            let kv = KvBlock {
-                k: split(&l.k)?,
-                v: split(&l.v)?,
-            };
-            let opts = AttentionOptions {
-                groups: 1,
-                scale,
-                probs: false,
-                kernels,
-            };
-            let a = attention(&q, &kv, None, None, &opts)?;
-            x = (x + l.o.forward(&a.out)?)?;
-            let hdn = kernels.layer_norm(&x, &l.ln2.0, &l.ln2.1, eps)?;
-            let m = l.fc2.forward(&act::gelu_tanh(&l.fc1.forward(&hdn)?)?)?;
-            x = (x + m)?;
         }
+        let eps = self.cfg.layer_norm_eps;
         let tokens = kernels.layer_norm(&x, &self.post_ln.0, &self.post_ln.1, eps)?;
         Ok(VisionOutput {
             tokens,
