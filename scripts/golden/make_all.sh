@@ -14,7 +14,7 @@ TINY=(--vision-width 32 --vision-layers 2 --vision-heads 2 --vision-mlp 64
       --layers 2 --head-dim 8 --heads 8 --kv-heads 1 --vocab 512
       --batch 2 --tokens 8 --state-dim 32 --action-dim 32 --steps 10)
 
-rm -rf "$FIX/pi0/cam1_h4" "$FIX/pi0/cam3_h50" "$FIX/pi0/cam2_h10_wide" "$FIX/tokenizer"
+rm -rf "$FIX/pi0/cam1_h4" "$FIX/pi0/cam3_h50" "$FIX/pi0/cam2_h10_wide" "$FIX/tokenizer" "$FIX/grads"
 
 "$PY" "$GEN" --out "$FIX/pi0/cam1_h4" --seed 1 "${TINY[@]}" \
     --cameras 1 --masked-camera none --chunk 4 --image-size 224 \
@@ -31,6 +31,12 @@ rm -rf "$FIX/pi0/cam1_h4" "$FIX/pi0/cam3_h50" "$FIX/pi0/cam2_h10_wide" "$FIX/tok
     --cameras 2 --masked-camera 0 --chunk 10 --image-size 112 --published-layout \
     --preprocess-sizes 128x128,300x200,90x160
 
+# gradients of LeRobot's loss.backward() on two of the models above (real action dim < 32)
+GRADS="$ROOT/scripts/golden/gen_pi0_grads.py"
+"$PY" "$GRADS" --fixture "$FIX/pi0/cam1_h4" --out "$FIX/grads/cam1_h4" --seed 1 --action-dim 7
+"$PY" "$GRADS" --fixture "$FIX/pi0/cam2_h10_wide" --out "$FIX/grads/cam2_h10_wide" --seed 2 --action-dim 14 \
+    --expert-layer 2 --gemma-layer 1 --siglip-layer 1
+
 "$PY" "$ROOT/scripts/golden/gen_tokenizer_fixture.py" --out "$FIX/tokenizer" --vocab 512 --max-length 48
 
-du -sh "$FIX"/pi0/* "$FIX"/tokenizer
+du -sh "$FIX"/pi0/* "$FIX"/grads/* "$FIX"/tokenizer
