@@ -1,0 +1,322 @@
+//! Training-step benchmark (not a test): π0's flow-matching step over a frozen base with LoRA
+//! in all three towers, on a synthetic batch, printing one JSON object (samples/s, s/step,
+//! peak RSS from `/proc/self/status` `VmHWM`, trainable/total parameters).
+//!
+//! ```sh
+//! RAYON_NUM_THREADS=2 cargo run --release -p atvla --example bench_train -- \
+//!     --preset pi0 --dtype bf16 --lora-rank 32 --recompute on --batch 4 --cameras 1 --steps 3
+//! ```
+//!
+//! Options (defaults in brackets): `--preset tiny|pi0|atvla` [tiny] or `--checkpoint DIR`
+//! (a policy directory, as `Pi0Model::from_dir` reads), `--dtype f32|bf16` [bf16] (the frozen
+//! Gemma matrices; the vision path, norms, small projections and every trainable tensor stay
+//! f32), `--lora-rank R` [32] (0: no adapters), `--recompute on|off` [on], `--batch B` [4],
+//! `--cameras C` [1], `--steps N` [3], `--seed S` [0]. The action head trains in full as well.
+//! Progress and memory per phase go to stderr.
+
+use std::cell::RefCell;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use atvla::model::checkpoint::TensorSource;
+use atvla::model::{load_config, Pi0Model, Weights};
+use atvla::train::{
+    train_step, AdamW, AdamWConfig, Batch, BatchSource, LoraSpec, Schedule, SingleProcess,
+    StepOptions, TrainableParams, TrainableSpec,
+};
+use atvla::Pi0Config;
+use candle_core::{DType, Device, Tensor};
+
+struct Args {
+    preset: String,
+    checkpoint: Option<PathBuf>,
+    dtype: DType,
+    lora_rank: usize,
+    recompute: bool,
+    batch: usize,
+    cameras: usize,
+    steps: usize,
+    seed: u64,
+}
+
+fn parse_args() -> anyhow::Result<Args> {
+    let mut a = Args {
+        preset: "tiny".into(),
+        checkpoint: None,
+        dtype: DType::BF16,
+        lora_rank: 32,
+        recompute: true,
+        batch: 4,
+        cameras: 1,
+        steps: 3,
+        seed: 0,
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        let mut value = || it.next().with_context(|| format!("{flag} needs a value"));
+        match flag.as_str() {
+            "--preset" => a.preset = value()?,
+            "--checkpoint" => a.checkpoint = Some(PathBuf::from(value()?)),
+            "--dtype" => {
+                a.dtype = match value()?.as_str() {
+                    "f32" => DType::F32,
+                    "bf16" => DType::BF16,
+                    other => bail!("--dtype must be f32 or bf16, got `{other}`"),
+                }
+            }
+            "--lora-rank" => a.lora_rank = value()?.parse().context("--lora-rank")?,
+            "--recompute" => {
+                a.recompute = match value()?.as_str() {
+                    "on" => true,
+                    "off" => false,
+                    other => bail!("--recompute must be on or off, got `{other}`"),
+                }
+            }
+            "--batch" => a.batch = value()?.parse().context("--batch")?,
+            "--cameras" => a.cameras = value()?.parse().context("--cameras")?,
+            "--steps" => a.steps = value()?.parse().context("--steps")?,
+            "--seed" => a.seed = value()?.parse().context("--seed")?,
+            other => bail!("unknown option `{other}` (see the doc comment of bench_train.rs)"),
+        }
+    }
+    if a.batch == 0 || a.cameras == 0 || a.steps == 0 {
+        bail!("--batch, --cameras and --steps must be at least 1");
+    }
+    Ok(a)
+}
+
+/// A field of `/proc/self/status` in bytes (`VmHWM`: peak resident set, `VmRSS`: now).
+fn proc_status_bytes(field: &str) -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with(field))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+fn gib(b: Option<u64>) -> f64 {
+    b.map_or(f64::NAN, |b| b as f64 / (1u64 << 30) as f64)
+}
+
+fn phase(name: &str) {
+    eprintln!(
+        "[bench_train] {name}: RSS {:.2} GiB, peak {:.2} GiB",
+        gib(proc_status_bytes("VmRSS")),
+        gib(proc_status_bytes("VmHWM"))
+    );
+}
+
+/// Every tensor the model reads, kept in the dtype the model asks for (so building the model
+/// from the map copies nothing): from a checkpoint, or random like
+/// `checkpoint::random_params` (matrices `N(0, 0.02²)`, 1-D `N(0, 0.1²)`), drawn in f32 one
+/// tensor at a time.
+struct Materialize<'w> {
+    weights: Option<&'w Weights>,
+    seed: RefCell<u64>,
+    out: RefCell<BTreeMap<String, Tensor>>,
+}
+
+impl TensorSource for Materialize<'_> {
+    fn tensor(
+        &self,
+        canonical: &str,
+        shape: &[usize],
+        dtype: DType,
+        device: &Device,
+    ) -> atvla::Result<Tensor> {
+        if let Some(t) = self.out.borrow().get(canonical) {
+            return Ok(t.to_dtype(dtype)?);
+        }
+        let t = match self.weights {
+            Some(w) => w.tensor(canonical, shape, dtype, device)?,
+            None => {
+                let mut s = self.seed.borrow_mut();
+                *s += 1;
+                let std = if shape.len() == 1 { 0.1 } else { 0.02 };
+                random_normal(shape, std, *s, device)?.to_dtype(dtype)?
+            }
+        };
+        self.out
+            .borrow_mut()
+            .insert(canonical.to_string(), t.clone());
+        Ok(t)
+    }
+}
+
+/// `N(0, std²)` of `shape`, drawn in parallel 1 Mi-element chunks (each its own seeded stream,
+/// so the values do not depend on the thread count).
+fn random_normal(shape: &[usize], std: f32, seed: u64, dev: &Device) -> atvla::Result<Tensor> {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 20;
+    let n: usize = shape.iter().product();
+    let dist = Normal::new(0f32, std).map_err(|e| atvla::Error::Config(e.to_string()))?;
+    let mut v = vec![0f32; n];
+    v.par_chunks_mut(CHUNK).enumerate().for_each(|(i, c)| {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed.wrapping_mul(1 << 32) + i as u64);
+        c.iter_mut().for_each(|x| *x = dist.sample(&mut rng));
+    });
+    Ok(Tensor::from_vec(v, shape, dev)?)
+}
+
+/// The same synthetic batch every step; noise and time are drawn per step by the trainer.
+struct Synthetic {
+    batch: Batch,
+    pos: u64,
+}
+
+impl BatchSource for Synthetic {
+    fn next_batch(&mut self) -> atvla::Result<Batch> {
+        self.pos += 1;
+        Ok(self.batch.clone())
+    }
+    fn position(&self) -> u64 {
+        self.pos
+    }
+    fn seek(&mut self, position: u64) -> atvla::Result<()> {
+        self.pos = position;
+        Ok(())
+    }
+}
+
+fn synthetic_batch(cfg: &Pi0Config, b: usize, cams: usize, dev: &Device) -> anyhow::Result<Batch> {
+    let s = cfg.vision.image_size;
+    let l = cfg.max_token_len;
+    let (h, a) = (cfg.action_horizon, cfg.max_action_dim);
+    let vocab = cfg.llm.vocab_size as u32;
+    // A third of the prompt is padding, as short task strings are.
+    let valid = (2 * l / 3).max(1);
+    Ok(Batch {
+        images: Tensor::rand(-1f32, 1f32, (b, cams, 3, s, s), dev)?,
+        image_masks: vec![vec![true; cams]; b],
+        lang_tokens: (0..b)
+            .map(|bi| {
+                (0..l)
+                    .map(|i| {
+                        if i < valid {
+                            (3 + (i * 7919 + bi) as u32) % vocab
+                        } else {
+                            0
+                        }
+                    })
+                    .collect()
+            })
+            .collect(),
+        lang_masks: vec![(0..l).map(|i| i < valid).collect(); b],
+        state: Tensor::randn(0f32, 1f32, (b, cfg.max_state_dim), dev)?,
+        actions: Tensor::randn(0f32, 1f32, (b, h, a), dev)?,
+        action_is_pad: vec![vec![false; h]; b],
+        action_dim: a.min(14),
+        noise: None,
+        time: None,
+    })
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = parse_args()?;
+    let dev = Device::Cpu;
+    let t_load = Instant::now();
+    let weights = match &args.checkpoint {
+        Some(dir) => Some(Weights::open(&dir.join("model.safetensors"))?),
+        None => None,
+    };
+    let cfg = match &args.checkpoint {
+        Some(dir) => load_config(dir)?,
+        None => Pi0Config::preset(&args.preset)?,
+    };
+    let mat = Materialize {
+        weights: weights.as_ref(),
+        seed: RefCell::new(args.seed),
+        out: RefCell::new(BTreeMap::new()),
+    };
+    drop(Pi0Model::load_unstacked(&mat, &cfg, args.dtype, &dev)?);
+    let base = mat.out.into_inner();
+    let total: usize = base.values().map(|t| t.elem_count()).sum();
+    phase("base loaded");
+
+    let spec = TrainableSpec {
+        action_head: true,
+        lora: (args.lora_rank > 0).then(|| LoraSpec {
+            rank: args.lora_rank,
+            alpha: args.lora_rank as f64,
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let params = TrainableParams::new(base, &cfg, &spec, 0.01, args.seed)?;
+    let trainable: usize = params
+        .groups
+        .iter()
+        .flat_map(|g| g.params.iter().map(|(_, v)| v.elem_count()))
+        .sum();
+    let mut opt = AdamW::new(AdamWConfig::lerobot_pi0(), params.groups.clone())?;
+    let load_s = t_load.elapsed().as_secs_f64();
+    phase("trainable set built");
+
+    let mut source = Synthetic {
+        batch: synthetic_batch(&cfg, args.batch, args.cameras, &dev)?,
+        pos: 0,
+    };
+    let opts = StepOptions {
+        accumulation: 1,
+        dtype: args.dtype,
+        recompute: args.recompute,
+    };
+    let sched = Schedule::Constant { lr: 2.5e-5 };
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(args.seed);
+    let mut step_s = Vec::with_capacity(args.steps);
+    let mut losses = Vec::with_capacity(args.steps);
+    for i in 0..args.steps {
+        let t = Instant::now();
+        let r = train_step(
+            &params,
+            &cfg,
+            &mut opt,
+            &sched,
+            &mut source,
+            &SingleProcess,
+            &opts,
+            &mut rng,
+        )?;
+        step_s.push(t.elapsed().as_secs_f64());
+        losses.push(r.loss);
+        phase(&format!(
+            "step {} ({:.2} s, loss {:.4})",
+            i + 1,
+            step_s[i],
+            r.loss
+        ));
+    }
+    // The first step also pays for first-touch page faults of the moments and adapters.
+    let steady = if step_s.len() > 1 {
+        &step_s[1..]
+    } else {
+        &step_s[..]
+    };
+    let mean_s = steady.iter().sum::<f64>() / steady.len() as f64;
+    let report = serde_json::json!({
+        "impl": "atvla",
+        "preset": args.checkpoint.as_ref().map_or(args.preset.clone(), |d| d.display().to_string()),
+        "dtype": format!("{:?}", args.dtype).to_lowercase(),
+        "lora_rank": args.lora_rank,
+        "lora_towers": ["siglip", "gemma", "expert"],
+        "full_train": ["action_head"],
+        "recompute": args.recompute,
+        "batch": args.batch,
+        "cameras": args.cameras,
+        "steps": args.steps,
+        "threads": std::env::var("RAYON_NUM_THREADS").ok(),
+        "load_s": load_s,
+        "step_s": step_s,
+        "s_per_step": mean_s,
+        "samples_per_s": args.batch as f64 / mean_s,
+        "losses": losses,
+        "peak_rss_bytes": proc_status_bytes("VmHWM"),
+        "params_trainable": trainable,
+        "params_total": total,
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
