@@ -187,7 +187,7 @@ fn parity(fixture: &Path, recompute: bool) -> String {
             .unwrap_or_else(|| panic!("{key}: no gradient"));
         let (d, s) = diff(ours, reference);
         if analytically_zero(key) {
-            // Rounding only: both sides at most ~1e-7 of this layer's own weight gradient.
+            // Rounding only (≈ 6e-8 of this layer's weight gradient on both sides; bound 1e-6).
             let ws = max_abs(&g[&format!("grad.{}", name.replace(".bias", ".weight"))]);
             let o = max_abs(ours);
             let _ = writeln!(
