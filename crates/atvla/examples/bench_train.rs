@@ -29,6 +29,11 @@ use atvla::train::{
 use atvla::Pi0Config;
 use candle_core::{DType, Device, Tensor};
 
+/// The allocator the `atvla` binary uses: with glibc's, freed tensors below its mmap threshold
+/// stay in its arenas, and the measured peak RSS of a real-size step grew by ~4 GiB per step.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 struct Args {
     preset: String,
     checkpoint: Option<PathBuf>,
