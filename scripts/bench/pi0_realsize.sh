@@ -2,11 +2,15 @@
 # Real-size π0 (≈3.3 B parameters, random weights, LeRobot layout) on this CPU, side by side in one
 # run: LeRobot 0.6.1's PyTorch `sample_actions` and ours, 1 camera, 10 Euler steps, horizon 50,
 # the same inputs and noise, the same thread count. Prints both times, their ratio, peak memory,
-# and how far the two implementations' actions are apart. Not a test: it needs ~16 GB of disk,
-# ~18 GB of RAM at its peak (one process at a time) and several minutes.
+# and how far the two implementations' actions are apart, then a per-phase table and which GEMM
+# path atvla ran (`nn::gemm`: MKL AMX bf16 / MKL sgemm / candle fallback). Not a test: it needs
+# ~16 GB of disk, ~22 GB of RAM at its peak (one process at a time) and several minutes.
 #
 #   scripts/bench/pi0_realsize.sh            # f32 and bf16, 2 threads, 3 runs each
 #   THREADS=2 REPEAT=3 DTYPES="f32" scripts/bench/pi0_realsize.sh
+#   CKPT=/shared/pi0-random PY=/path/to/lerobot-venv/bin/python scripts/bench/pi0_realsize.sh
+#
+# Per-GEMM throughput on the same shapes: `cargo run --release -p atvla --example gemm`.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 THREADS=${THREADS:-2}
@@ -23,7 +27,8 @@ if [ ! -x "$PY" ]; then
   exit 1
 fi
 cargo build --release -q -p atvla-cli
-BIN=target/release/atvla
+BIN=${CARGO_TARGET_DIR:-target}/release/atvla
+echo "load: $(uptime)"
 [ -f "$CKPT/model.safetensors" ] || $BIN init-random --preset pi0 --out "$CKPT" --layout lerobot
 [ -f "$INPUTS" ] || $PY scripts/bench/lerobot_pi0.py --make-inputs "$INPUTS" > /dev/null
 
@@ -37,4 +42,5 @@ for dt in $DTYPES; do
       --dtype "$dt" --report "$OUT/atvla_$dt.json" --out "$OUT/atvla_actions_$dt.safetensors" \
       > "$OUT/atvla_$dt.log" 2>&1
 done
+echo "load: $(uptime)"
 $PY scripts/bench/compare_realsize.py "$OUT" $DTYPES

@@ -6,6 +6,8 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use crate::device::DeviceArg;
+use crate::DTypeArg;
 use anyhow::{Context, Result};
 use atvla::data::image::ImageU8;
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
@@ -14,9 +16,6 @@ use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PhaseTimes, PolicyCon
 use atvla::policy::cost::{cost_ratio, PhaseCosts};
 use atvla::policy::gate::Gate;
 use atvla::Pi0Config;
-use candle_core::DType;
-
-use crate::device::DeviceArg;
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
@@ -49,6 +48,9 @@ pub struct BenchArgs {
     /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: DeviceArg,
+    /// dtype of the Gemma matrices (bf16: π0's checkpoints; on the CPU the activations stay f32).
+    #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
+    pub dtype: DTypeArg,
 }
 
 /// A smooth synthetic RGB frame (gradients + a bright square) so the vision path sees structure.
@@ -90,19 +92,24 @@ impl Variant {
 pub fn run(a: BenchArgs) -> Result<()> {
     let dev = a.device.open()?;
     let t0 = Instant::now();
+    let dtype = a.dtype.dtype();
     let mut model = match &a.checkpoint {
-        Some(dir) => Pi0Model::from_dir(dir, DType::F32, &dev)?,
+        Some(dir) => Pi0Model::from_dir(dir, dtype, &dev)?,
         None => {
             let cfg = Pi0Config::preset(&a.preset)?;
-            Pi0Model::random(&cfg, 0, DType::F32, &dev)?.0
+            Pi0Model::random(&cfg, 0, dtype, &dev)?.0
         }
     };
     println!(
-        "model ready in {:.1} s ({} registers, crop MLP: {})",
+        "model ready in {:.1} s ({} registers, crop MLP: {}, weights {dtype:?}, activations {:?})",
         t0.elapsed().as_secs_f64(),
         model.cfg.vision.num_registers,
-        model.crop_pos.is_some()
+        model.crop_pos.is_some(),
+        model.activation_dtype()
     );
+    if dev.is_cpu() {
+        println!("gemm path: {}", atvla::nn::gemm::path().description);
+    }
     let tok_len = model.cfg.max_token_len;
     let obs = Observation {
         images: (0..a.cameras).map(|i| Some(frame(224, 224, i))).collect(),
@@ -201,7 +208,8 @@ pub fn run(a: BenchArgs) -> Result<()> {
     if let Some(p) = &a.report {
         let j = serde_json::json!({
             "preset": a.preset, "cameras": a.cameras, "samples": a.samples, "runs": a.runs,
-            "trigger_rate": r,
+            "trigger_rate": r, "dtype": format!("{dtype:?}"),
+            "gemm_path": dev.is_cpu().then(|| atvla::nn::gemm::path().description.clone()),
             "variants": results.iter().map(|v| serde_json::json!({
                 "name": v.name, "fired": v.fired, "refined": v.refined, "times": v.times,
             })).collect::<Vec<_>>(),

@@ -102,6 +102,12 @@ impl JointBackbone {
         self.expert.stack_projections()
     }
 
+    /// See [`crate::model::gemma::GemmaLayer::pack_weights`].
+    pub fn pack_weights(&mut self) -> Result<()> {
+        self.llm.pack_weights()?;
+        self.expert.pack_weights()
+    }
+
     /// The training pass `[prefix, suffix]` (no cache, differentiable kernels) with each joint
     /// layer recomputed in the backward ([`crate::train::remat`], as openpi's `nn.remat` per
     /// layer): only each layer's input and output stay alive between forward and backward.

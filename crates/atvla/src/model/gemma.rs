@@ -12,6 +12,7 @@ use candle_core::{DType, Tensor};
 use crate::config::GemmaConfig;
 use crate::error::Result;
 use crate::model::params::Params;
+use crate::nn::gemm::input_dtype;
 use crate::nn::rope::apply_rope;
 use crate::nn::{act, attention, AttentionOptions, Kernels, KvBlock, Linear};
 
@@ -21,8 +22,8 @@ pub struct GemmaLayer {
     /// `gate`/`up` are row blocks of these (same storage), so one product per group replaces
     /// three or two: fewer, wider matrix products run faster, most of all for the action expert's
     /// 51-row inputs. Used whenever those layers carry no LoRA adapter.
-    pub qkv: Option<Tensor>,
-    pub gate_up: Option<Tensor>,
+    pub qkv: Option<Linear>,
+    pub gate_up: Option<Linear>,
     pub input_norm: Tensor,
     pub post_attn_norm: Tensor,
     pub q: Linear,
@@ -80,9 +81,31 @@ impl GemmaLayer {
             .map_err(|_| crate::error::Error::internal("gate/up split"))?;
         (self.q.weight, self.k.weight, self.v.weight) = (q, k, v);
         (self.gate.weight, self.up.weight) = (gate, up);
-        self.qkv = Some(qkv);
-        self.gate_up = Some(gate_up);
+        self.qkv = Some(Linear::new(qkv, None));
+        self.gate_up = Some(Linear::new(gate_up, None));
         Ok(())
+    }
+
+    /// Packs the matrices the inference forward multiplies by ([`Linear::pack`]): the stacks
+    /// where present (not their row blocks too: each pack is a copy), `o` and `down`.
+    pub fn pack_weights(&mut self) -> Result<()> {
+        match self.qkv.as_mut() {
+            Some(l) => l.pack()?,
+            None => {
+                self.q.pack()?;
+                self.k.pack()?;
+                self.v.pack()?;
+            }
+        }
+        match self.gate_up.as_mut() {
+            Some(l) => l.pack()?,
+            None => {
+                self.gate.pack()?;
+                self.up.pack()?;
+            }
+        }
+        self.o.pack()?;
+        Ok(self.down.pack()?)
     }
 }
 
@@ -107,6 +130,13 @@ impl GemmaStream {
             .try_for_each(GemmaLayer::stack_projections)
     }
 
+    /// See [`GemmaLayer::pack_weights`]; done once after [`Self::stack_projections`].
+    pub fn pack_weights(&mut self) -> Result<()> {
+        self.layers
+            .iter_mut()
+            .try_for_each(GemmaLayer::pack_weights)
+    }
+
     /// The stack's final RMSNorm.
     pub fn final_norm(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
         Ok(kernels.gemma_rms_norm(x, &self.final_norm, self.cfg.rms_norm_eps)?)
@@ -127,11 +157,11 @@ fn stack(parts: &[&Tensor]) -> Result<(Tensor, Vec<Tensor>)> {
 }
 
 impl GemmaLayer {
-    fn fused_qkv(&self) -> Option<&Tensor> {
+    fn fused_qkv(&self) -> Option<&Linear> {
         let plain = self.q.lora.is_none() && self.k.lora.is_none() && self.v.lora.is_none();
         self.qkv.as_ref().filter(|_| plain)
     }
-    fn fused_gate_up(&self) -> Option<&Tensor> {
+    fn fused_gate_up(&self) -> Option<&Linear> {
         let plain = self.gate.lora.is_none() && self.up.lora.is_none();
         self.gate_up.as_ref().filter(|_| plain)
     }
@@ -139,9 +169,9 @@ impl GemmaLayer {
     /// `down(gelu(gate(h)) ⊙ up(h))`.
     fn mlp(&self, h: &Tensor) -> Result<Tensor> {
         let (g, u) = match self.fused_gate_up() {
-            Some(w) => {
+            Some(l) => {
                 let f = self.gate.out_dim();
-                let y = Linear::new(w.clone(), None).forward(h)?;
+                let y = l.forward(h)?;
                 (y.narrow(2, 0, f)?, y.narrow(2, f, f)?)
             }
             None => (self.gate.forward(h)?, self.up.forward(h)?),
@@ -197,7 +227,7 @@ pub fn joint_layer(
     for s in streams {
         let (b, t, _) = s.x.dims3()?;
         let h = kn.gemma_rms_norm(s.x, &s.layer.input_norm, s.cfg.rms_norm_eps)?;
-        let h = h.to_dtype(s.layer.q.weight.dtype())?;
+        let h = h.to_dtype(input_dtype(&s.layer.q.weight))?;
         let heads_first = |y: Tensor, heads: usize| -> Result<Tensor> {
             Ok(y.contiguous()?
                 .reshape((b, t, heads, hd))?
@@ -205,8 +235,8 @@ pub fn joint_layer(
                 .contiguous()?)
         };
         let (q, k, v) = match s.layer.fused_qkv() {
-            Some(w) => {
-                let y = Linear::new(w.clone(), None).forward(&h)?;
+            Some(l) => {
+                let y = l.forward(&h)?;
                 let (qd, kvd) = (nh * hd, nkv * hd);
                 (
                     y.narrow(2, 0, qd)?,
@@ -249,11 +279,11 @@ pub fn joint_layer(
     for (s, &t) in streams.iter().zip(&lens) {
         let part = a.out.narrow(1, start, t)?;
         start += t;
-        let part = part.to_dtype(s.layer.o.weight.dtype())?;
+        let part = part.to_dtype(input_dtype(&s.layer.o.weight))?;
         let attn = s.layer.o.forward(&part)?.to_dtype(s.x.dtype())?;
         let x = (s.x + attn)?;
         let h = kn.gemma_rms_norm(&x, &s.layer.post_attn_norm, s.cfg.rms_norm_eps)?;
-        let h = h.to_dtype(s.layer.up.weight.dtype())?;
+        let h = h.to_dtype(input_dtype(&s.layer.up.weight))?;
         let ff = s.layer.mlp(&h)?;
         xs.push((x + ff.to_dtype(s.x.dtype())?)?);
     }

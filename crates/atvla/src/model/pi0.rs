@@ -113,6 +113,7 @@ impl Pi0Model {
         cfg.validate()?;
         let mut m = Self::build(&Params::new(src, device), cfg, dtype)?;
         m.backbone.stack_projections()?;
+        m.backbone.pack_weights()?;
         Ok(m)
     }
 
@@ -214,14 +215,21 @@ impl Pi0Model {
             self.crop_pos.as_ref(),
             crop,
             box_normalized,
-            self.dtype,
+            self.activation_dtype(),
             self.kernels,
         )
     }
 
     /// Suffix tokens of π0: see [`ActionHead::embed_suffix`].
     pub fn embed_suffix(&self, state: &Tensor, x_t: &Tensor, t: &[f32]) -> Result<Tensor> {
-        self.action_head.embed_suffix(state, x_t, t, self.dtype)
+        self.action_head
+            .embed_suffix(state, x_t, t, self.activation_dtype())
+    }
+
+    /// The dtype of the residual stream: f32 on the CPU for bf16 weights (which only feed the
+    /// GEMMs, see `nn::gemm`), else [`Self::dtype`].
+    pub fn activation_dtype(&self) -> DType {
+        crate::nn::gemm::activation_dtype(self.dtype, &self.device)
     }
 
     /// Runs the backbone over the prefix once (`[prefix, None]`) and returns its KV cache.
@@ -287,7 +295,7 @@ impl Pi0Model {
             .map(|i| block_after_cache(&cache.valid[i], &valid[i], &ar))
             .collect();
         let layout = AttentionLayout::new(&masks, &pos, &self.cfg, &self.device)?;
-        let x = embs.to_dtype(self.dtype)?;
+        let x = embs.to_dtype(self.activation_dtype())?;
         let streams = Streams {
             prefix: Some(&x),
             suffix: None,

@@ -8,6 +8,7 @@ use crate::config::Pi0Config;
 use crate::error::{Error, Result};
 use crate::model::params::Params;
 use crate::model::vision::VisionTower;
+use crate::nn::gemm::input_dtype;
 use crate::nn::{Kernels, Linear};
 
 /// The token embedder under PaliGemma's `model` node (the checkpoint may store it only as the
@@ -140,7 +141,7 @@ impl PrefixEncoder {
             let proj = self
                 .projector
                 .forward(&out.tokens)?
-                .to_dtype(self.embed.dtype())?;
+                .to_dtype(input_dtype(&self.embed))?;
             for (i, &c) in present.iter().enumerate() {
                 views.push((c, i * per_view));
                 embs.push(proj.narrow(0, i * b, b)?);
@@ -156,9 +157,11 @@ impl PrefixEncoder {
         let l = inp.lang_tokens[0].len();
         let ids: Vec<u32> = inp.lang_tokens.iter().flatten().copied().collect();
         let ids = Tensor::from_vec(ids, (b * l,), self.embed.device())?;
-        // Only text embeddings are scaled, by √D, in the embedder's dtype (LeRobot `PI0Pytorch.embed_prefix`).
+        // Only text embeddings are scaled, by √D (LeRobot `PI0Pytorch.embed_prefix`), in the
+        // residual stream's dtype (`nn::gemm::activation_dtype`).
         let scale = (d as f64).sqrt() as f32;
-        let text = (self.embed.index_select(&ids, 0)?.reshape((b, l, d))? * scale as f64)?;
+        let rows = self.embed.index_select(&ids, 0)?.reshape((b, l, d))?;
+        let text = (rows.to_dtype(input_dtype(&self.embed))? * scale as f64)?;
         embs.push(text);
         for (bi, row) in valid.iter_mut().enumerate() {
             row.extend(inp.lang_masks[bi].iter().copied());

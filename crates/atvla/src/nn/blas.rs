@@ -1,25 +1,16 @@
-//! Optional CPU BLAS for the f32 matrix products of linear layers.
+//! Optional OpenBLAS for the f32 matrix products of linear layers, when MKL was not linked
+//! (see [`super::gemm`] for the path order).
 //!
 //! candle's CPU matmul (the `gemm` crate) is slow on the action expert's small products
 //! (51 rows × 1024 × 4096: ≈110 GFLOP/s, against ≈155 for OpenBLAS on the same two cores;
-//! `cargo run --release -p atvla --example kernels`),
-//! which is most of π0's 10-step sampling time. When an OpenBLAS shared library is present
-//! (Debian `libopenblas0-pthread`), it is opened at run time and used for `x·Wᵀ`; otherwise, or
-//! with `ATVLA_BLAS=off`, candle's own kernel runs. Nothing links against it at build time, so
-//! the project builds and runs the same without it. The op has a backward pass (plain candle
-//! matmuls), so trainable paths keep their gradients.
-//!
-//! On the CPU every `x·Wᵀ` goes through this op, BLAS or not, because its backward computes
-//! only the gradients that something needs: a frozen weight (a plain `Tensor`, neither a `Var`
-//! nor computed from one, so `Tensor::track_op` is false) gets no gradient and costs no
-//! backward GEMM. candle's own `Matmul` backward (`backprop.rs`) always computes and stores
-//! both operands' gradients, which for a frozen π0 base would be gigabytes of unused weight
-//! gradients held until `backward` returns.
+//! `cargo run --release -p atvla --example kernels`). When an OpenBLAS shared library is present
+//! (Debian `libopenblas0-pthread`), it is opened at run time; otherwise, or with
+//! `ATVLA_BLAS=off`, candle's own kernel runs. Nothing links against it at build time.
+//! The op itself, with its backward pass, is [`super::gemm::x_wt`] (re-exported here).
 
 use std::sync::OnceLock;
 
-use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+pub use super::gemm::{needs_grad, x_wt};
 
 type Sgemm = unsafe extern "C" fn(
     order: i32,
@@ -105,131 +96,49 @@ pub fn backend() -> Option<&'static str> {
     blas().map(|b| b.name.as_str())
 }
 
-/// `y = x·Wᵀ` for `x: [m, k]`, `w: [n, k]`, both contiguous, one dtype, on the CPU: OpenBLAS
-/// for f32 when loaded, else candle's CPU matmul kernel.
-struct XWt;
-
-impl CustomOp2 for XWt {
-    fn name(&self) -> &'static str {
-        "blas-x-wt"
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (m, k) = xl.shape().dims2()?;
-        let (n, k2) = wl.shape().dims2()?;
-        if k != k2 {
-            return Err(candle_core::Error::Msg(format!("blas-x-wt: k {k} vs {k2}")));
-        }
-        let (b, x, w) = match (blas(), xs, ws) {
-            (Some(b), CpuStorage::F32(x), CpuStorage::F32(w)) => (b, x, w),
-            _ => {
-                // candle's kernel, reading W through a transposed layout (as `x.matmul(&w.t())`).
-                let y = xs.matmul(ws, (1, m, n, k), xl, &wl.transpose(0, 1)?)?;
-                return Ok((y, Shape::from((m, n))));
-            }
-        };
-        let (xo, xe) = xl
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("blas-x-wt: x not contiguous".into()))?;
-        let (wo, we) = wl
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("blas-x-wt: w not contiguous".into()))?;
-        let (x, w) = (&x[xo..xe], &w[wo..we]);
-        if m == 0 || n == 0 || k == 0 {
-            return Ok((CpuStorage::F32(vec![0f32; m * n]), Shape::from((m, n))));
-        }
-        // With beta = 0, sgemm writes every element of y without reading it, so the output is
-        // left unzeroed (zeroing tens of MB per call showed up in profiles).
-        let mut y: Vec<f32> = Vec::with_capacity(m * n);
-        {
-            // SAFETY: x is m·k, w is n·k, y has capacity m·n, all row-major and in bounds
-            // (checked above); sgemm initialises all m·n outputs before set_len below.
-            unsafe {
-                (b.sgemm)(
-                    CBLAS_ROW_MAJOR,
-                    CBLAS_NO_TRANS,
-                    CBLAS_TRANS,
-                    m as i32,
-                    n as i32,
-                    k as i32,
-                    1.0,
-                    x.as_ptr(),
-                    k as i32,
-                    w.as_ptr(),
-                    k as i32,
-                    0.0,
-                    y.as_mut_ptr(),
-                    n as i32,
-                );
-                y.set_len(m * n);
-            }
-        }
-        Ok((CpuStorage::F32(y), Shape::from((m, n))))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _y: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        // dL/dx = g·W, dL/dW = gᵀ·x (plain candle ops: gradients of gradients stay available),
-        // each only for an operand that leads back to a `Var`: a frozen operand's gradient would
-        // be computed, stored in the `GradStore` and never read.
-        Ok((
-            needs_grad(x).then(|| grad.matmul(w)).transpose()?,
-            needs_grad(w).then(|| grad.t()?.matmul(x)).transpose()?,
-        ))
-    }
-}
-
-/// Whether autograd reaches `t`: a `Var`, or a tensor computed from one.
-pub fn needs_grad(t: &Tensor) -> bool {
-    t.track_op()
-}
-
-/// `x·Wᵀ` for a 2-D `x`. On the CPU through [`XWt`] (BLAS when it can take it, and no
-/// gradient for a frozen operand); elsewhere candle's matmul, whose backward computes both
-/// operands' gradients.
+/// `y = x·Wᵀ` in f32 through OpenBLAS (`x: [m, k]`, `w: [n, k]`, `y: [m, n]`, row-major), if a
+/// library is loaded and the sizes fit its 32-bit integers; `false` leaves `y` untouched.
 ///
 /// `ATVLA_BLAS=PATH` must name an LP64 (32-bit integer) CBLAS such as Debian's OpenBLAS or
 /// `libmkl_rt` with its default interface; an ILP64 build would misread the arguments.
-pub fn x_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    let usable = x.device().is_cpu()
-        && w.device().is_cpu()
-        && x.dtype() == w.dtype()
-        && x.rank() == 2
-        && w.rank() == 2
-        && x.dims()[0] <= i32::MAX as usize
-        && x.dims()[1] <= i32::MAX as usize
-        && w.dims()[0] <= i32::MAX as usize;
-    if !usable {
-        return x.matmul(&w.t()?);
+pub fn sgemm_x_wt(x: &[f32], w: &[f32], (m, n, k): (usize, usize, usize), y: &mut [f32]) -> bool {
+    let Some(b) = blas() else {
+        return false;
+    };
+    let fits = [m, n, k].iter().all(|&d| d <= i32::MAX as usize);
+    if !fits || x.len() != m * k || w.len() != n * k || y.len() != m * n {
+        return false;
     }
-    let x = if x.is_contiguous() {
-        x.clone()
-    } else {
-        x.contiguous()?
+    if m == 0 || n == 0 || k == 0 {
+        y.fill(0.0);
+        return true;
+    }
+    // SAFETY: x is m·k, w is n·k, y is m·n, all row-major and in bounds (checked above).
+    unsafe {
+        (b.sgemm)(
+            CBLAS_ROW_MAJOR,
+            CBLAS_NO_TRANS,
+            CBLAS_TRANS,
+            m as i32,
+            n as i32,
+            k as i32,
+            1.0,
+            x.as_ptr(),
+            k as i32,
+            w.as_ptr(),
+            k as i32,
+            0.0,
+            y.as_mut_ptr(),
+            n as i32,
+        )
     };
-    let w = if w.is_contiguous() {
-        w.clone()
-    } else {
-        w.contiguous()?
-    };
-    x.apply_op2(&w, XWt)
+    true
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
+    use candle_core::{Device, Result, Tensor};
 
     fn max_abs(a: &Tensor, b: &Tensor) -> Result<f32> {
         (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()

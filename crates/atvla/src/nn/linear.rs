@@ -1,6 +1,11 @@
 //! Affine layer `y = x·Wᵀ + b`, with an optional LoRA branch `+ (α/r)·(x·Aᵀ)·Bᵀ`.
 
+use std::sync::Arc;
+
 use candle_core::{Result, Tensor};
+
+use super::gemm;
+use super::mkl::PackedBf16;
 
 /// Low-rank adapter: `A` is `[r, in]`, `B` is `[out, r]`, `scale = α / r`.
 #[derive(Debug, Clone)]
@@ -16,6 +21,8 @@ pub struct Linear {
     pub weight: Tensor,
     pub bias: Option<Tensor>,
     pub lora: Option<Lora>,
+    /// `weight` in MKL's packed bf16 format ([`Linear::pack`]), serving the forward product.
+    packed: Option<Arc<PackedBf16>>,
 }
 
 impl Linear {
@@ -24,7 +31,21 @@ impl Linear {
             weight,
             bias,
             lora: None,
+            packed: None,
         }
+    }
+
+    /// Packs a frozen bf16 weight once for the CPU's bf16 GEMM (inference), where that path
+    /// runs ([`gemm::pack`]); a no-op otherwise. Call it after `weight` is final: the pack is
+    /// a copy (about the weight's size) and does not follow later changes of `weight`.
+    pub fn pack(&mut self) -> Result<()> {
+        self.packed = gemm::pack(&self.weight)?;
+        Ok(())
+    }
+
+    /// Whether [`Linear::pack`] made a packed copy.
+    pub fn is_packed(&self) -> bool {
+        self.packed.is_some()
     }
 
     pub fn out_dim(&self) -> usize {
@@ -42,17 +63,17 @@ impl Linear {
         let rows = x.elem_count() / last.max(1);
         // Flatten to one GEMM: candle's CPU matmul is fastest on a single 2-D product.
         let x2 = x.reshape((rows, last))?;
-        let mut y = super::blas::x_wt(&x2, &self.weight)?;
+        let mut y = gemm::x_wt_packed(&x2, &self.weight, self.packed.as_ref())?;
         if let Some(lora) = &self.lora {
             // Through `x_wt` too: a frozen input then costs no gradient of its own here. The
             // f32 factors run in the base's dtype (a differentiable cast), so an adapter sits
             // over a bf16 base unchanged.
             let (a, b) = (lora.a.to_dtype(x2.dtype())?, lora.b.to_dtype(x2.dtype())?);
-            let low = super::blas::x_wt(&super::blas::x_wt(&x2, &a)?, &b)?;
+            let low = gemm::x_wt(&gemm::x_wt(&x2, &a)?, &b)?;
             y = (y + (low * lora.scale)?)?;
         }
         if let Some(b) = &self.bias {
-            y = y.broadcast_add(b)?;
+            y = y.broadcast_add(&b.to_dtype(y.dtype())?)?;
         }
         let mut out_dims = dims;
         if let Some(l) = out_dims.last_mut() {

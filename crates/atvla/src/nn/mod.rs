@@ -6,10 +6,12 @@
 pub mod act;
 pub mod attention;
 pub mod blas;
+pub mod gemm;
 #[cfg(test)]
 pub mod gradcheck;
 pub mod kernels;
 pub mod linear;
+pub mod mkl;
 pub mod norm;
 pub mod rope;
 

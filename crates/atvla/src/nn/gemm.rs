@@ -1,0 +1,570 @@
+//! The CPU GEMM of every linear layer, `y = x·Wᵀ`, and which library runs it.
+//!
+//! - bf16 weights (π0's checkpoints): `x` stays f32, is rounded to bf16 as the GEMM's input, and
+//!   the product is accumulated and returned in f32 — oneMKL's `cblas_gemm_bf16bf16f32` on
+//!   AMX-BF16 or AVX512-BF16, with the weight packed once at load ([`Linear::pack`]). candle's
+//!   CPU matmul has no bf16 kernel (it widens both operands to f32 and rounds the product back
+//!   to bf16), ≈10× slower on π0's shapes; without MKL, or on a CPU without either ISA, that is
+//!   the fallback.
+//! - f32 weights: MKL's `sgemm`, else OpenBLAS when present ([`super::blas`]), else candle.
+//!
+//! Activations, norms, softmax and the residual stream therefore run in f32 on the CPU whatever
+//! the weights' dtype ([`activation_dtype`]); candle's bf16 elementwise ops are several times
+//! slower than its f32 ones. Other devices keep the weights' dtype throughout.
+//!
+//! The op has a backward pass: `dX = dY·W` through the same library (the f32 `dY` rounded to
+//! bf16 for a bf16 `W`), `dW = dYᵀ·X` with candle's matmul; each only for an operand that leads
+//! back to a `Var`. A frozen operand (a plain `Tensor`: `Tensor::track_op` is false) gets no
+//! gradient and costs no backward GEMM, unlike candle's own `Matmul` backward (`backprop.rs`),
+//! which computes and stores both operands' gradients.
+//!
+//! `ATVLA_GEMM=candle` forces candle's kernels (comparisons, debugging).
+
+use std::sync::{Arc, OnceLock};
+
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::blas;
+use super::mkl::{self, BLayout, PackedBf16};
+
+/// What the CPU GEMMs run on in this process.
+#[derive(Debug, Clone)]
+pub struct GemmPath {
+    /// bf16 weights go through MKL's bf16 GEMM.
+    pub mkl_bf16: bool,
+    /// f32 weights go through MKL's sgemm.
+    pub mkl_f32: bool,
+    /// One line for logs and benchmarks, e.g. "bf16: MKL AMX bf16 (packed); f32: MKL sgemm".
+    pub description: String,
+}
+
+/// Whether this CPU has AMX-BF16 (Linux's `/proc/cpuinfo` flag: the `amx-tile` feature test is
+/// unstable in Rust, and MKL itself asks the kernel for the tile permission).
+fn cpu_has_amx_bf16() -> bool {
+    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|s| {
+        s.lines()
+            .find(|l| l.starts_with("flags"))
+            .is_some_and(|l| l.split_whitespace().any(|f| f == "amx_bf16"))
+    })
+}
+
+fn cpu_has_avx512_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+fn detect() -> GemmPath {
+    let forced = std::env::var("ATVLA_GEMM").is_ok_and(|v| v == "candle");
+    let f32_other = || match blas::backend() {
+        Some(name) => format!("OpenBLAS sgemm ({name})"),
+        None => "candle matmul".to_string(),
+    };
+    if forced || !mkl::LINKED {
+        let why = if forced {
+            "ATVLA_GEMM=candle"
+        } else {
+            "no MKL at build time"
+        };
+        return GemmPath {
+            mkl_bf16: false,
+            mkl_f32: false,
+            description: format!("bf16: candle fallback ({why}); f32: {}", f32_other()),
+        };
+    }
+    let version = mkl::version().unwrap_or_default();
+    let (amx, avx) = (cpu_has_amx_bf16(), cpu_has_avx512_bf16());
+    let bf16 = if amx {
+        "MKL AMX bf16 (packed)".to_string()
+    } else if avx {
+        "MKL AVX512-BF16 (packed)".to_string()
+    } else {
+        "candle fallback (CPU lacks AMX/AVX512-BF16)".to_string()
+    };
+    GemmPath {
+        mkl_bf16: amx || avx,
+        mkl_f32: true,
+        description: format!("bf16: {bf16}; f32: MKL sgemm [{version}]"),
+    }
+}
+
+/// The GEMM path of this process, detected once; the first call logs it.
+pub fn path() -> &'static GemmPath {
+    static PATH: OnceLock<GemmPath> = OnceLock::new();
+    PATH.get_or_init(|| {
+        let p = detect();
+        tracing::info!("gemm: {}", p.description);
+        p
+    })
+}
+
+/// The dtype activations run in for weights of `weights` on `device`: f32 on the CPU for half
+/// precision weights (see the module doc), else the weights' own.
+pub fn activation_dtype(weights: DType, device: &Device) -> DType {
+    match weights {
+        DType::BF16 | DType::F16 if device.is_cpu() => DType::F32,
+        d => d,
+    }
+}
+
+/// The dtype a linear layer with weight `w` takes its input in.
+pub fn input_dtype(w: &Tensor) -> DType {
+    activation_dtype(w.dtype(), w.device())
+}
+
+/// f32 → bf16 bits, round to nearest even (NaN stays NaN), branch-free so it vectorises, over
+/// the thread pool (the cast of a GEMM input is on the critical path).
+pub fn to_bf16_bits(x: &[f32]) -> Vec<u16> {
+    #[inline(always)]
+    fn one(v: f32) -> u16 {
+        let b = v.to_bits();
+        let rounded = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;
+        let quiet_nan = ((b >> 16) as u16) | 0x40;
+        if v.is_nan() {
+            quiet_nan
+        } else {
+            rounded
+        }
+    }
+    let mut out = vec![0u16; x.len()];
+    out.par_chunks_mut(16384)
+        .zip(x.par_chunks(16384))
+        .for_each(|(o, s)| {
+            for (d, &v) in o.iter_mut().zip(s) {
+                *d = one(v);
+            }
+        });
+    out
+}
+
+fn bf16_bits(v: &[half::bf16]) -> &[u16] {
+    // SAFETY: `half::bf16` is `#[repr(transparent)]` over `u16`.
+    unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u16>(), v.len()) }
+}
+
+fn from_f32_to_bf16(v: &[f32]) -> Vec<half::bf16> {
+    v.par_iter().map(|&x| half::bf16::from_f32(x)).collect()
+}
+
+/// Packs a frozen bf16 weight `[n, k]` for [`PackedBf16::matmul`], when that path runs: on the
+/// CPU, MKL's bf16 GEMM available, and `w` not a `Var` (an optimiser would update it in place,
+/// leaving the pack stale). Otherwise `None`.
+pub fn pack(w: &Tensor) -> Result<Option<Arc<PackedBf16>>> {
+    if !w.device().is_cpu() || w.dtype() != DType::BF16 || w.rank() != 2 || w.track_op() {
+        return Ok(None);
+    }
+    if !path().mkl_bf16 {
+        return Ok(None);
+    }
+    let (n, k) = w.dims2()?;
+    let w = w.contiguous()?;
+    let (storage, layout) = w.storage_and_layout();
+    let candle_core::Storage::Cpu(CpuStorage::BF16(v)) = &*storage else {
+        return Ok(None);
+    };
+    let (s, e) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg("gemm pack: weight not contiguous".into()))?;
+    let p = PackedBf16::new(bf16_bits(&v[s..e]), n, k).map_err(mkl_err)?;
+    Ok(Some(Arc::new(p)))
+}
+
+fn mkl_err(e: mkl::MklError) -> candle_core::Error {
+    candle_core::Error::Msg(e.to_string())
+}
+
+fn contiguous_slice<'a, T>(v: &'a [T], l: &Layout, what: &str) -> Result<&'a [T]> {
+    let (s, e) = l
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg(format!("gemm: {what} not contiguous")))?;
+    Ok(&v[s..e])
+}
+
+/// candle's own kernel for `C = A·op(B)` on one dtype (the fallback).
+fn candle_matmul(
+    a: &CpuStorage,
+    al: &Layout,
+    b: &CpuStorage,
+    bl: &Layout,
+    layout: BLayout,
+    (m, n, k): (usize, usize, usize),
+) -> Result<CpuStorage> {
+    match layout {
+        BLayout::Nk => a.matmul(b, (1, m, n, k), al, &bl.transpose(0, 1)?),
+        BLayout::Kn => a.matmul(b, (1, m, n, k), al, bl),
+    }
+}
+
+/// `C = A·op(B)` for the CPU storages of a 2-D `A: [m, k]` and `B` (`[n, k]` or `[k, n]`),
+/// through the path of [`path`]. f32 `A` with bf16 `B` gives f32.
+fn cpu_gemm(
+    a: (&CpuStorage, &Layout),
+    b: (&CpuStorage, &Layout),
+    layout: BLayout,
+    mnk: (usize, usize, usize),
+    packed: Option<&PackedBf16>,
+) -> Result<CpuStorage> {
+    let (m, n, k) = mnk;
+    let ((sa, al), (sb, bl)) = (a, b);
+    let p = path();
+    // MKL writes every output (beta = 0); zeroed pages come from the OS for large buffers.
+    let zeros = || vec![0f32; m * n];
+    match (sa, sb) {
+        (CpuStorage::F32(x), CpuStorage::BF16(w)) => {
+            let x = contiguous_slice(x, al, "input")?;
+            if p.mkl_bf16 {
+                let mut y = zeros();
+                let xb = to_bf16_bits(x);
+                match packed.filter(|_| layout == BLayout::Nk) {
+                    Some(pk) => pk.matmul(&xb, m, &mut y).map_err(mkl_err)?,
+                    None => {
+                        let w = bf16_bits(contiguous_slice(w, bl, "weight")?);
+                        mkl::gemm_bf16(&xb, w, layout, mnk, &mut y).map_err(mkl_err)?
+                    }
+                }
+                Ok(CpuStorage::F32(y))
+            } else {
+                // candle's bf16 matmul on the rounded input, widened back.
+                let xb = CpuStorage::BF16(from_f32_to_bf16(x));
+                let yb = candle_matmul(&xb, &Layout::contiguous((m, k)), sb, bl, layout, mnk)?;
+                yb.to_dtype(&Layout::contiguous((m, n)), DType::F32)
+            }
+        }
+        (CpuStorage::BF16(x), CpuStorage::BF16(w)) if p.mkl_bf16 => {
+            let mut y = zeros();
+            let xb = bf16_bits(contiguous_slice(x, al, "input")?);
+            match packed.filter(|_| layout == BLayout::Nk) {
+                Some(pk) => pk.matmul(xb, m, &mut y).map_err(mkl_err)?,
+                None => {
+                    let w = bf16_bits(contiguous_slice(w, bl, "weight")?);
+                    mkl::gemm_bf16(xb, w, layout, mnk, &mut y).map_err(mkl_err)?
+                }
+            }
+            Ok(CpuStorage::BF16(from_f32_to_bf16(&y)))
+        }
+        (CpuStorage::F32(x), CpuStorage::F32(w)) if p.mkl_f32 => {
+            let (x, w) = (
+                contiguous_slice(x, al, "input")?,
+                contiguous_slice(w, bl, "weight")?,
+            );
+            let mut y = zeros();
+            mkl::sgemm(x, w, layout, mnk, &mut y).map_err(mkl_err)?;
+            Ok(CpuStorage::F32(y))
+        }
+        (CpuStorage::F32(x), CpuStorage::F32(w)) if layout == BLayout::Nk => {
+            let (x, w) = (
+                contiguous_slice(x, al, "input")?,
+                contiguous_slice(w, bl, "weight")?,
+            );
+            let mut y = zeros();
+            if blas::sgemm_x_wt(x, w, mnk, &mut y) {
+                Ok(CpuStorage::F32(y))
+            } else {
+                candle_matmul(sa, al, sb, bl, layout, mnk)
+            }
+        }
+        _ if sa.dtype() == sb.dtype() => candle_matmul(sa, al, sb, bl, layout, mnk),
+        _ => Err(candle_core::Error::Msg(format!(
+            "gemm: unsupported dtypes {:?} × {:?}",
+            sa.dtype(),
+            sb.dtype()
+        ))),
+    }
+}
+
+/// The output dtype of `x·W` for these operands: f32 for f32 activations over bf16 weights.
+fn out_dtype(x: DType, w: DType) -> DType {
+    if x == DType::F32 && w == DType::BF16 {
+        DType::F32
+    } else {
+        w
+    }
+}
+
+/// `y = x·Wᵀ` for `x: [m, k]`, `w: [n, k]`, both contiguous, on the CPU.
+struct XWt {
+    packed: Option<Arc<PackedBf16>>,
+}
+
+impl CustomOp2 for XWt {
+    fn name(&self) -> &'static str {
+        "gemm-x-wt"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (m, k) = xl.shape().dims2()?;
+        let (n, k2) = wl.shape().dims2()?;
+        if k != k2 {
+            return Err(candle_core::Error::Msg(format!("gemm x·Wᵀ: k {k} vs {k2}")));
+        }
+        let y = cpu_gemm(
+            (xs, xl),
+            (ws, wl),
+            BLayout::Nk,
+            (m, n, k),
+            self.packed.as_deref(),
+        )?;
+        Ok((y, Shape::from((m, n))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        // Each gradient only for an operand that leads back to a `Var`: a frozen operand's
+        // gradient would be computed, stored in the `GradStore` and never read.
+        let dx = needs_grad(x)
+            .then(|| x_w(grad, w)?.to_dtype(x.dtype()))
+            .transpose()?;
+        let dw = needs_grad(w)
+            .then(|| {
+                let g = grad.to_dtype(x.dtype())?;
+                g.t()?.matmul(x)?.to_dtype(w.dtype())
+            })
+            .transpose()?;
+        Ok((dx, dw))
+    }
+}
+
+/// `y = g·W` for `g: [m, n]`, `w: [n, k]` on the CPU (the input gradient of [`XWt`]).
+struct XW;
+
+impl CustomOp2 for XW {
+    fn name(&self) -> &'static str {
+        "gemm-x-w"
+    }
+
+    fn cpu_fwd(
+        &self,
+        gs: &CpuStorage,
+        gl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (m, n) = gl.shape().dims2()?;
+        let (n2, k) = wl.shape().dims2()?;
+        if n != n2 {
+            return Err(candle_core::Error::Msg(format!("gemm x·W: n {n} vs {n2}")));
+        }
+        // Here the product's inner dimension is `n` and its output width `k`.
+        let y = cpu_gemm((gs, gl), (ws, wl), BLayout::Kn, (m, k, n), None)?;
+        Ok((y, Shape::from((m, k))))
+    }
+
+    fn bwd(
+        &self,
+        g: &Tensor,
+        w: &Tensor,
+        _y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dg = needs_grad(g)
+            .then(|| x_wt(grad, w)?.to_dtype(g.dtype()))
+            .transpose()?;
+        let dw = needs_grad(w)
+            .then(|| {
+                let up = grad.to_dtype(g.dtype())?;
+                g.t()?.matmul(&up)?.to_dtype(w.dtype())
+            })
+            .transpose()?;
+        Ok((dg, dw))
+    }
+}
+
+/// Whether autograd reaches `t`: a `Var`, or a tensor computed from one.
+pub fn needs_grad(t: &Tensor) -> bool {
+    t.track_op()
+}
+
+fn cpu_2d_operands(x: &Tensor, w: &Tensor) -> bool {
+    let mixed_ok = x.dtype() == w.dtype() || (x.dtype() == DType::F32 && w.dtype() == DType::BF16);
+    x.device().is_cpu()
+        && w.device().is_cpu()
+        && mixed_ok
+        && x.rank() == 2
+        && w.rank() == 2
+        && x.dims()
+            .iter()
+            .chain(w.dims())
+            .all(|&d| d <= i32::MAX as usize)
+}
+
+fn contiguous(t: &Tensor) -> Result<Tensor> {
+    if t.is_contiguous() {
+        Ok(t.clone())
+    } else {
+        t.contiguous()
+    }
+}
+
+/// `x·Wᵀ` for a 2-D `x` and a `[n, k]` `w`. On the CPU through [`XWt`] (MKL, OpenBLAS or candle,
+/// see the module doc; no gradient for a frozen operand); elsewhere candle's matmul. An f32 `x`
+/// over a bf16 `w` gives f32.
+pub fn x_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    x_wt_packed(x, w, None)
+}
+
+/// As [`x_wt`], with `packed` (from [`pack`] of this `w`) serving the forward product.
+pub fn x_wt_packed(x: &Tensor, w: &Tensor, packed: Option<&Arc<PackedBf16>>) -> Result<Tensor> {
+    if !cpu_2d_operands(x, w) {
+        let xw = x.to_dtype(w.dtype())?;
+        return xw
+            .matmul(&w.t()?)?
+            .to_dtype(out_dtype(x.dtype(), w.dtype()));
+    }
+    let op = XWt {
+        packed: packed.cloned(),
+    };
+    contiguous(x)?.apply_op2(&contiguous(w)?, op)
+}
+
+/// `g·W` for a 2-D `g: [m, n]` and `w: [n, k]`, through the same path as [`x_wt`].
+pub fn x_w(g: &Tensor, w: &Tensor) -> Result<Tensor> {
+    if !cpu_2d_operands(g, w) {
+        let gw = g.to_dtype(w.dtype())?;
+        return gw.matmul(w)?.to_dtype(out_dtype(g.dtype(), w.dtype()));
+    }
+    contiguous(g)?.apply_op2(&contiguous(w)?, XW)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    fn det(shape: (usize, usize), seed: u64) -> Result<Tensor> {
+        let t = crate::nn::gradcheck::det_tensor(&[shape.0, shape.1], seed)?;
+        t.to_dtype(DType::F32)
+    }
+
+    fn max_abs(a: &Tensor, b: &Tensor) -> Result<f32> {
+        (a.to_dtype(DType::F32)? - b.to_dtype(DType::F32)?)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()
+    }
+
+    #[test]
+    fn path_is_described() {
+        let p = path();
+        println!("gemm path: {}", p.description);
+        assert!(p.description.starts_with("bf16: "));
+        assert_eq!(
+            p.mkl_f32,
+            mkl::LINKED && !p.description.contains("ATVLA_GEMM")
+        );
+    }
+
+    #[test]
+    fn bf16_rounding_matches_half() {
+        let xs = [
+            0.0f32,
+            -0.0,
+            1.0,
+            // Ties between two bf16 values: one rounds down to even, one up.
+            f32::from_bits(0x3f80_8000),
+            f32::from_bits(0x3f81_8000),
+            -3.3e38,
+            f32::INFINITY,
+            1e-40,
+            65504.0,
+            0.1,
+        ];
+        let got = to_bf16_bits(&xs);
+        for (x, g) in xs.iter().zip(&got) {
+            assert_eq!(*g, half::bf16::from_f32(*x).to_bits(), "{x}");
+        }
+        assert!(half::bf16::from_bits(to_bf16_bits(&[f32::NAN])[0]).is_nan());
+    }
+
+    /// f32 activations over a bf16 weight: the product of the bf16-rounded operands in f32,
+    /// plain and packed, forward and input gradient; the packed weight is used when present.
+    #[test]
+    fn mixed_bf16_matches_f32_product_of_rounded_inputs() -> Result<()> {
+        let x = (det((37, 70), 1)? * 2.0)?;
+        let w = det((130, 70), 2)?.to_dtype(DType::BF16)?;
+        let xr = x.to_dtype(DType::BF16)?.to_dtype(DType::F32)?;
+        let want = xr.matmul(&w.to_dtype(DType::F32)?.t()?)?;
+        let plain = x_wt(&x, &w)?;
+        assert_eq!(plain.dtype(), DType::F32);
+        // MKL: f32 sums of 70 products of size ≤ 2 (≈1e-5). candle's fallback rounds the
+        // product to bf16: 2⁻⁸ relative of outputs up to ≈20.
+        let tol = if path().mkl_bf16 { 1e-4 } else { 0.1 };
+        assert!(max_abs(&plain, &want)? < tol);
+        let packed = pack(&w)?;
+        assert_eq!(packed.is_some(), path().mkl_bf16);
+        let y = x_wt_packed(&x, &w, packed.as_ref())?;
+        assert!(max_abs(&y, &want)? < tol);
+        // dX = g·W through the frozen bf16 weight.
+        let xv = Var::from_tensor(&x)?;
+        let g = x_wt_packed(xv.as_tensor(), &w, packed.as_ref())?
+            .sum_all()?
+            .backward()?;
+        assert!(g.get(&w).is_none());
+        let gx = g.get(xv.as_tensor()).expect("x is a Var");
+        assert_eq!(gx.dtype(), DType::F32);
+        let ones = Tensor::ones((37, 130), DType::F32, &Device::Cpu)?;
+        let want_gx = ones.matmul(&w.to_dtype(DType::F32)?)?;
+        assert!(max_abs(gx, &want_gx)? < tol);
+        Ok(())
+    }
+
+    /// A `Var` weight is never packed (its pack would go stale), and gets its gradient in its
+    /// own dtype.
+    #[test]
+    fn var_weight_is_not_packed_and_gets_its_gradient() -> Result<()> {
+        let w = Var::from_tensor(&det((9, 5), 3)?.to_dtype(DType::BF16)?)?;
+        assert!(pack(w.as_tensor())?.is_none());
+        let x = det((4, 5), 4)?;
+        let g = x_wt(&x, w.as_tensor())?.sum_all()?.backward()?;
+        let gw = g.get(w.as_tensor()).expect("W is a Var");
+        assert_eq!(gw.dtype(), DType::BF16);
+        let want = Tensor::ones((4, 9), DType::F32, &Device::Cpu)?
+            .t()?
+            .matmul(&x)?;
+        // One bf16 rounding of values up to ≈4.
+        assert!(max_abs(gw, &want)? < 4.0 * 2f32.powi(-8));
+        Ok(())
+    }
+
+    /// `x_w` against candle's matmul in f32 and f64, with its own backward.
+    #[test]
+    fn x_w_matches_candle() -> Result<()> {
+        let g = det((6, 11), 5)?;
+        let w = det((11, 3), 6)?;
+        assert!(max_abs(&x_w(&g, &w)?, &g.matmul(&w)?)? < 1e-5);
+        let (g64, w64) = (g.to_dtype(DType::F64)?, w.to_dtype(DType::F64)?);
+        let a = x_w(&g64, &w64)?.flatten_all()?.to_vec1::<f64>()?;
+        let b = g64.matmul(&w64)?.flatten_all()?.to_vec1::<f64>()?;
+        assert_eq!(a, b);
+        let gv = Var::from_tensor(&g)?;
+        let grads = x_w(gv.as_tensor(), &w)?.sum_all()?.backward()?;
+        let dg = grads.get(gv.as_tensor()).expect("g is a Var");
+        let want = Tensor::ones((6, 3), DType::F32, &Device::Cpu)?.matmul(&w.t()?)?;
+        assert!(max_abs(dg, &want)? < 1e-5);
+        Ok(())
+    }
+
+    #[test]
+    fn activations_are_f32_on_cpu_for_half_weights() {
+        let cpu = Device::Cpu;
+        assert_eq!(activation_dtype(DType::BF16, &cpu), DType::F32);
+        assert_eq!(activation_dtype(DType::F32, &cpu), DType::F32);
+        assert_eq!(activation_dtype(DType::F64, &cpu), DType::F64);
+    }
+}
