@@ -14,6 +14,7 @@ fn mkl_lib_dir() -> Option<PathBuf> {
         Some(r) if !r.is_empty() => PathBuf::from(r),
         _ => Path::new(&std::env::var_os("CARGO_MANIFEST_DIR")?).join("../../.venv-mkl"),
     };
+    let root = root.canonicalize().ok()?;
     let lib = root.join("lib");
     LIBS.iter()
         .all(|l| lib.join(format!("lib{l}.a")).is_file())
@@ -31,10 +32,17 @@ fn main() {
     let target_ok = std::env::var("CARGO_CFG_TARGET_ARCH").is_ok_and(|a| a == "x86_64")
         && std::env::var("CARGO_CFG_TARGET_OS").is_ok_and(|o| o == "linux");
     let Some(lib) = mkl_lib_dir().filter(|_| !off && target_ok) else {
+        let why = if off {
+            "ATVLA_NO_MKL=1"
+        } else if !target_ok {
+            "not x86_64 Linux"
+        } else {
+            "no $MKLROOT or .venv-mkl with mkl-static; run scripts/setup-system.sh, then \
+             `touch crates/atvla/build.rs`"
+        };
         println!(
-            "cargo:warning=atvla: building without Intel MKL (no $MKLROOT or .venv-mkl with \
-             mkl-static; run scripts/setup-system.sh, then `touch crates/atvla/build.rs`): \
-             linear layers use candle's slower matmul"
+            "cargo:warning=atvla: building without Intel MKL ({why}): linear layers use \
+             candle's slower matmul"
         );
         return;
     };

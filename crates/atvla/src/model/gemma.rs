@@ -168,15 +168,12 @@ impl GemmaLayer {
 
     /// `down(gelu(gate(h)) ⊙ up(h))`.
     fn mlp(&self, h: &Tensor) -> Result<Tensor> {
-        let (g, u) = match self.fused_gate_up() {
-            Some(l) => {
-                let f = self.gate.out_dim();
-                let y = l.forward(h)?;
-                (y.narrow(2, 0, f)?, y.narrow(2, f, f)?)
-            }
-            None => (self.gate.forward(h)?, self.up.forward(h)?),
+        let inner = match self.fused_gate_up() {
+            // One pass over the stacked product `[gate(h), up(h)]`.
+            Some(l) => act::gelu_tanh_gated(&l.forward(h)?)?,
+            None => (act::gelu_tanh(&self.gate.forward(h)?)? * self.up.forward(h)?)?,
         };
-        Ok(self.down.forward(&(act::gelu_tanh(&g)? * u)?)?)
+        Ok(self.down.forward(&inner)?)
     }
 }
 

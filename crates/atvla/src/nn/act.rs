@@ -102,14 +102,7 @@ impl CustomOp1 for GeluTanh {
 
     /// `d/dx = 0.5(1 + t) + 0.5·x·(1 − t²)·√(2/π)·(1 + 3κx²)`, `t = tanh(√(2/π)(x + κx³))`.
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let x = arg.detach();
-        let x2 = x.sqr()?;
-        let inner = ((&x + (&x2 * &x)?.affine(KAPPA, 0.0)?)? * SQRT_2_OVER_PI)?;
-        let t = inner.tanh()?;
-        let dinner = (x2.affine(3.0 * KAPPA, 1.0)? * SQRT_2_OVER_PI)?;
-        let sech2 = t.sqr()?.affine(-1.0, 1.0)?;
-        let d = ((t.affine(0.5, 0.5))? + ((&x * 0.5)? * sech2)?.mul(&dinner)?)?;
-        Ok(Some(grad.mul(&d)?))
+        Ok(Some(grad.mul(&gelu_tanh_grad(&arg.detach())?)?))
     }
 }
 
@@ -131,6 +124,94 @@ pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
         return x.gelu();
     }
     x.apply_op1(GeluTanh)
+}
+
+/// `d gelu_tanh / dx` from primitives (the backward passes).
+fn gelu_tanh_grad(x: &Tensor) -> Result<Tensor> {
+    let x2 = x.sqr()?;
+    let inner = ((x + (&x2 * x)?.affine(KAPPA, 0.0)?)? * SQRT_2_OVER_PI)?;
+    let t = inner.tanh()?;
+    let dinner = (x2.affine(3.0 * KAPPA, 1.0)? * SQRT_2_OVER_PI)?;
+    let sech2 = t.sqr()?.affine(-1.0, 1.0)?;
+    (t.affine(0.5, 0.5))? + ((x * 0.5)? * sech2)?.mul(&dinner)?
+}
+
+/// `gelu(g) ⊙ u` for `y = [g, u]` split in halves along the last axis (Gemma's gated MLP over the
+/// stacked gate/up product): one pass over `y`, instead of copying the strided halves, running
+/// GELU and multiplying.
+struct GeluGated;
+
+impl CustomOp1 for GeluGated {
+    fn name(&self) -> &'static str {
+        "gelu-tanh-gated"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (start, end) = layout.contiguous_offsets().ok_or_else(|| {
+            candle_core::Error::Msg("gelu-gated: input must be contiguous".into())
+        })?;
+        let dims = layout.shape().dims();
+        let two_f = *dims.last().unwrap_or(&0);
+        let f = two_f / 2;
+        let mut out_dims = dims.to_vec();
+        if let Some(l) = out_dims.last_mut() {
+            *l = f;
+        }
+        let out = match storage {
+            CpuStorage::F32(v) => {
+                let src = &v[start..end];
+                let mut dst = vec![0f32; src.len() / 2];
+                if f > 0 {
+                    dst.par_chunks_mut(f)
+                        .zip(src.par_chunks(two_f))
+                        .for_each(|(d, row)| {
+                            let (g, u) = row.split_at(f);
+                            for ((o, &gv), &uv) in d.iter_mut().zip(g).zip(u) {
+                                *o = gelu_f32(gv) * uv;
+                            }
+                        });
+                }
+                CpuStorage::F32(dst)
+            }
+            _ => {
+                return Err(candle_core::Error::Msg(
+                    "gelu-gated: f32 input expected".into(),
+                ))
+            }
+        };
+        Ok((out, Shape::from(out_dims)))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let last = arg.rank() - 1;
+        let f = arg.dim(last)? / 2;
+        let x = arg.detach();
+        let (g, u) = (x.narrow(last, 0, f)?, x.narrow(last, f, f)?);
+        let dg = (grad * &u)?.mul(&gelu_tanh_grad(&g)?)?;
+        let du = (grad * gelu_tanh(&g)?)?;
+        Ok(Some(Tensor::cat(&[&dg, &du], last)?))
+    }
+}
+
+/// `gelu_tanh(y[…, :f]) ⊙ y[…, f:]` for `y` of last dimension `2f`.
+pub fn gelu_tanh_gated(y: &Tensor) -> Result<Tensor> {
+    let last = y.rank().saturating_sub(1);
+    let two_f = y.dim(last)?;
+    if two_f % 2 != 0 {
+        return Err(candle_core::Error::Msg(format!(
+            "gelu-gated: last dimension {two_f} is odd"
+        )));
+    }
+    if !y.device().is_cpu() || y.dtype() != DType::F32 {
+        let f = two_f / 2;
+        return gelu_tanh(&y.narrow(last, 0, f)?)? * y.narrow(last, f, f)?;
+    }
+    let y = if y.is_contiguous() {
+        y.clone()
+    } else {
+        y.contiguous()?
+    };
+    y.apply_op1(GeluGated)
 }
 
 /// `silu(x) = x·σ(x)` (π0's action–time MLP).
@@ -159,6 +240,37 @@ mod tests {
             worst = worst.max(rel);
         }
         assert!(worst < 3e-7, "{worst}");
+    }
+
+    /// The fused gated form equals GELU of the first half times the second, forward and backward.
+    #[test]
+    fn gated_gelu_equals_split_form() -> Result<()> {
+        let d = Device::Cpu;
+        let y = (Tensor::randn(0f32, 1.0, (2, 3, 14), &d)? * 2.0)?;
+        let want = (gelu_tanh(&y.narrow(2, 0, 7)?)? * y.narrow(2, 7, 7)?)?;
+        let got = gelu_tanh_gated(&y)?;
+        let diff = (&got - &want)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()?;
+        assert_eq!(diff, 0.0);
+        let yv = candle_core::Var::from_tensor(&y)?;
+        let w = Tensor::randn(0f32, 1.0, (2, 3, 7), &d)?;
+        let g1 = (gelu_tanh_gated(yv.as_tensor())? * &w)?
+            .sum_all()?
+            .backward()?;
+        let split =
+            |t: &Tensor| -> Result<Tensor> { gelu_tanh(&t.narrow(2, 0, 7)?)? * t.narrow(2, 7, 7)? };
+        let g2 = (split(yv.as_tensor())? * &w)?.sum_all()?.backward()?;
+        let (a, b) = (
+            g1.get(yv.as_tensor()).expect("grad"),
+            g2.get(yv.as_tensor()).expect("grad"),
+        );
+        let diff = (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(diff < 1e-5, "{diff}");
+        assert!(gelu_tanh_gated(&Tensor::zeros((2, 3), DType::F32, &d)?).is_err());
+        Ok(())
     }
 
     #[test]

@@ -42,6 +42,7 @@ pub fn column_blocks(n: usize, tasks: usize) -> Vec<(usize, usize)> {
 /// A raw output pointer handed to the column-block tasks: each writes a disjoint set of
 /// columns of `C`.
 #[derive(Clone, Copy)]
+#[cfg_attr(not(atvla_mkl), allow(dead_code))]
 struct OutPtr(*mut f32);
 // SAFETY: the tasks write disjoint columns (see `column_blocks`), and the pointer outlives them
 // (the caller's `&mut` borrow spans the parallel loop).
