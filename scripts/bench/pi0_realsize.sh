@@ -29,7 +29,11 @@ fi
 cargo build --release -q -p atvla-cli
 BIN=${CARGO_TARGET_DIR:-target}/release/atvla
 echo "load: $(uptime)"
-[ -f "$CKPT/model.safetensors" ] || $BIN init-random --preset pi0 --out "$CKPT" --layout lerobot
+# `.done` marks a complete checkpoint (a shared directory may be half-written by a killed run).
+if [ ! -f "$CKPT/.done" ]; then
+  $BIN init-random --preset pi0 --out "$CKPT" --layout lerobot
+  touch "$CKPT/.done"
+fi
 [ -f "$INPUTS" ] || $PY scripts/bench/lerobot_pi0.py --make-inputs "$INPUTS" > /dev/null
 
 for dt in $DTYPES; do
