@@ -8,7 +8,9 @@
 
 use candle_core::{Result, Tensor};
 
+use super::gemm::bmm;
 use super::kernels::Kernels;
+use super::mkl::BLayout::{Kn, Nk};
 use super::norm::compute_dtype;
 
 /// Keys and values of a block of tokens, `[B, kv_heads, S, head_dim]`, post-RoPE.
@@ -79,7 +81,7 @@ pub fn attention(
     let g = h / hkv;
     let sn = new.k.dim(2)?;
     let qg = q.reshape((bq, hkv, g * sq, d))?;
-    let logits_new = qg.matmul(&new.k.t()?)?.reshape((bq, h, sq, sn))?;
+    let logits_new = bmm(&qg, &new.k, Nk)?.reshape((bq, h, sq, sn))?;
     let logits = match past {
         None => logits_new,
         Some(p) => {
@@ -92,8 +94,7 @@ pub fn attention(
                 .transpose(1, 2)?
                 .contiguous()?
                 .reshape((bc, hkv, groups * g * sq, d))?;
-            let lp = qp
-                .matmul(&p.k.t()?)?
+            let lp = bmm(&qp, &p.k, Nk)?
                 .reshape((bc, hkv, groups, g * sq, sp))?
                 .transpose(1, 2)?
                 .contiguous()?
@@ -109,7 +110,7 @@ pub fn attention(
     let probs_f32 = kernels.softmax_last(&logits)?;
     let probs = probs_f32.to_dtype(new.v.dtype())?;
     let out = match past {
-        None => probs.reshape((bq, hkv, g * sq, sn))?.matmul(&new.v)?,
+        None => bmm(&probs.reshape((bq, hkv, g * sq, sn))?, &new.v, Kn)?,
         Some(p) => {
             let bc = bq / groups;
             let sp = p.k.dim(2)?;
@@ -119,8 +120,7 @@ pub fn attention(
                 .transpose(1, 2)?
                 .contiguous()?
                 .reshape((bc, hkv, groups * g * sq, sp))?;
-            let op = pp
-                .matmul(&p.v)?
+            let op = bmm(&pp, &p.v, Kn)?
                 .reshape((bc, hkv, groups, g * sq, d))?
                 .transpose(1, 2)?
                 .contiguous()?
@@ -129,7 +129,7 @@ pub fn attention(
                 .narrow(3, sp, sn)?
                 .contiguous()?
                 .reshape((bq, hkv, g * sq, sn))?;
-            (op + pn.matmul(&new.v)?)?
+            (op + bmm(&pn, &new.v, Kn)?)?
         }
     };
     let out = out

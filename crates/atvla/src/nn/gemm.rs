@@ -441,6 +441,106 @@ pub fn x_w(g: &Tensor, w: &Tensor) -> Result<Tensor> {
     contiguous(g)?.apply_op2(&contiguous(w)?, XW)
 }
 
+/// Batched `C = A·op(B)` over the two leading axes of 4-D f32 tensors on the CPU (attention's
+/// products): `a: [b0, b1, m, k]`, `b: [b0, b1, n, k]` (`Nk`) or `[b0, b1, k, n]` (`Kn`).
+struct BatchedMatmul(BLayout);
+
+impl CustomOp2 for BatchedMatmul {
+    fn name(&self) -> &'static str {
+        "gemm-batched"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sa: &CpuStorage,
+        al: &Layout,
+        sb: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b0, b1, m, k) = al.shape().dims4()?;
+        let (c0, c1, r, c) = bl.shape().dims4()?;
+        let (n, kb) = match self.0 {
+            BLayout::Nk => (r, c),
+            BLayout::Kn => (c, r),
+        };
+        if (b0, b1, k) != (c0, c1, kb) {
+            return Err(candle_core::Error::Msg(format!(
+                "gemm batched: {:?} × {:?}",
+                al.shape(),
+                bl.shape()
+            )));
+        }
+        let (CpuStorage::F32(a), CpuStorage::F32(b)) = (sa, sb) else {
+            return Err(candle_core::Error::Msg("gemm batched: f32 expected".into()));
+        };
+        let (a, b) = (
+            contiguous_slice(a, al, "lhs")?,
+            contiguous_slice(b, bl, "rhs")?,
+        );
+        let mut y = vec![0f32; b0 * b1 * m * n];
+        if m * n > 0 {
+            // Batches in parallel; each product also splits its columns (rayon nests).
+            y.par_chunks_mut(m * n)
+                .zip(a.par_chunks(m * k.max(1)))
+                .zip(b.par_chunks(n * k.max(1)))
+                .try_for_each(|((c, a), b)| mkl::sgemm(a, b, self.0, (m, n, k), c))
+                .map_err(mkl_err)?;
+        }
+        Ok((CpuStorage::F32(y), Shape::from((b0, b1, m, n))))
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _y: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let tr = |t: &Tensor| t.transpose(2, 3)?.contiguous();
+        let (da, db) = match self.0 {
+            // C = A·Bᵀ: dA = G·B, dB = Gᵀ·A.
+            BLayout::Nk => (
+                needs_grad(a).then(|| bmm(g, b, BLayout::Kn)).transpose()?,
+                needs_grad(b)
+                    .then(|| bmm(&tr(g)?, a, BLayout::Kn))
+                    .transpose()?,
+            ),
+            // C = A·B: dA = G·Bᵀ, dB = Aᵀ·G.
+            BLayout::Kn => (
+                needs_grad(a).then(|| bmm(g, b, BLayout::Nk)).transpose()?,
+                needs_grad(b)
+                    .then(|| bmm(&tr(a)?, g, BLayout::Kn))
+                    .transpose()?,
+            ),
+        };
+        Ok((da, db))
+    }
+}
+
+/// `a·bᵀ` (`Nk`) or `a·b` (`Kn`) for 4-D `a: [b0, b1, m, k]` and `b` (`[b0, b1, n, k]` or
+/// `[b0, b1, k, n]`): MKL's sgemm per batch for f32 on the CPU when linked, else candle's
+/// matmul. Differentiable either way.
+pub fn bmm(a: &Tensor, b: &Tensor, layout: BLayout) -> Result<Tensor> {
+    let mkl_ok = path().mkl_f32
+        && a.device().is_cpu()
+        && b.device().is_cpu()
+        && a.dtype() == DType::F32
+        && b.dtype() == DType::F32
+        && a.rank() == 4
+        && b.rank() == 4
+        && a.dims()
+            .iter()
+            .chain(b.dims())
+            .all(|&d| d <= i32::MAX as usize);
+    if !mkl_ok {
+        return match layout {
+            BLayout::Nk => a.matmul(&b.t()?),
+            BLayout::Kn => a.matmul(b),
+        };
+    }
+    contiguous(a)?.apply_op2(&contiguous(b)?, BatchedMatmul(layout))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -557,6 +657,39 @@ mod tests {
         let dg = grads.get(gv.as_tensor()).expect("g is a Var");
         let want = Tensor::ones((6, 3), DType::F32, &Device::Cpu)?.matmul(&w.t()?)?;
         assert!(max_abs(dg, &want)? < 1e-5);
+        Ok(())
+    }
+
+    /// Batched products against candle's matmul, forward and both gradients, both layouts.
+    #[test]
+    fn bmm_matches_candle_matmul() -> Result<()> {
+        let d = Device::Cpu;
+        let a = Tensor::randn(0f32, 1.0, (2, 3, 5, 7), &d)?;
+        let bn = Tensor::randn(0f32, 1.0, (2, 3, 70, 7), &d)?;
+        let bk = Tensor::randn(0f32, 1.0, (2, 3, 7, 70), &d)?;
+        for (b, layout) in [(&bn, BLayout::Nk), (&bk, BLayout::Kn)] {
+            let want_fn = |a: &Tensor, b: &Tensor| match layout {
+                BLayout::Nk => a.matmul(&b.t()?),
+                BLayout::Kn => a.matmul(b),
+            };
+            // f32 sums of 7 products of N(0,1) values.
+            assert!(max_abs(&bmm(&a, b, layout)?, &want_fn(&a, b)?)? < 1e-5);
+            let (av, bv) = (Var::from_tensor(&a)?, Var::from_tensor(b)?);
+            let w = Tensor::randn(0f32, 1.0, (2, 3, 5, 70), &d)?;
+            let g1 = (bmm(av.as_tensor(), bv.as_tensor(), layout)? * &w)?
+                .sum_all()?
+                .backward()?;
+            let g2 = (want_fn(av.as_tensor(), bv.as_tensor())? * &w)?
+                .sum_all()?
+                .backward()?;
+            for v in [&av, &bv] {
+                let (x, y) = (
+                    g1.get(v.as_tensor()).expect("grad"),
+                    g2.get(v.as_tensor()).expect("grad"),
+                );
+                assert!(max_abs(x, y)? < 1e-4, "{layout:?}");
+            }
+        }
         Ok(())
     }
 
