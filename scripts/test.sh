@@ -10,7 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 TARGET=${CARGO_TARGET_DIR:-target}
 
-echo "== system packages (OpenBLAS, ffmpeg)"
+echo "== system packages (OpenBLAS, ffmpeg) and oneMKL from PyPI"
 scripts/setup-system.sh
 
 echo "== cargo test (workspace)"
