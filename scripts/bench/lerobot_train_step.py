@@ -129,7 +129,7 @@ def apply_lora(policy, rank: int) -> None:
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", choices=["tiny", "real"], default="tiny")
-    ap.add_argument("--checkpoint", metavar="DIR", help="PI0Policy.from_pretrained(DIR) instead of random weights")
+    ap.add_argument("--checkpoint", metavar="DIR", help="local directory for PI0Policy.from_pretrained (offline) instead of random weights")
     ap.add_argument("--dtype", choices=["f32", "bf16"], default="bf16")
     ap.add_argument("--mode", choices=["lora", "expert-only", "full"], default="lora")
     ap.add_argument("--lora-rank", type=int, default=32)
@@ -146,6 +146,9 @@ def main():
     chunk, tokens = (4, 8) if a.sizes == "tiny" else (50, 48)
     pi0_sizes.install(sizes)
 
+    if a.checkpoint and not Path(a.checkpoint).is_dir():
+        # A local directory only: a hub id would be a download, which this benchmark never does.
+        sys.exit(f"--checkpoint {a.checkpoint}: not a local directory")
     t0 = time.perf_counter()
     config = make_config(a, chunk, tokens)
     with contextlib.redirect_stdout(sys.stderr):  # LeRobot prints banners; keep stdout pure JSON
