@@ -402,6 +402,8 @@ impl RowBuilder {
             action_dim: self.layout.action_dim,
             noise: None,
             time: None,
+            crop: None,
+            grounding: Vec::new(),
         };
         for r in rows {
             for im in &r.images {

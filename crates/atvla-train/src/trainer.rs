@@ -240,6 +240,7 @@ impl Trainer {
             accumulation: cfg.accumulation,
             dtype,
             recompute: cfg.recompute,
+            ..Default::default()
         };
         Ok(Self {
             schedule: cfg.schedule(),

@@ -216,6 +216,8 @@ fn synthetic_batch(cfg: &Pi0Config, b: usize, cams: usize, dev: &Device) -> anyh
         action_dim: a.min(14),
         noise: None,
         time: None,
+        crop: None,
+        grounding: Vec::new(),
     })
 }
 
@@ -268,6 +270,7 @@ fn main() -> anyhow::Result<()> {
         accumulation: 1,
         dtype: args.dtype,
         recompute: args.recompute,
+        ..Default::default()
     };
     let sched = Schedule::Constant { lr: 2.5e-5 };
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(args.seed);

@@ -123,26 +123,17 @@ fn crop_prefill_on_cache_equals_uncached_extended_prefix() {
         .sample(&ext, &state, &noise, 1, &SampleOptions::default())
         .unwrap()
         .actions;
-    // Uncached reference: the crop block after the base prefix with ar = [1, 0, …], i.e. the
-    // crop sees the base prefix and itself, the base prefix never sees the crop.
-    let mut ar = prefix.ar.clone();
-    ar.push(1);
-    ar.extend(std::iter::repeat_n(0, nc - 1));
-    let joint = Prefix {
-        embs: Tensor::cat(&[&prefix.embs, &crop], 1).unwrap(),
-        valid: prefix
-            .valid
-            .iter()
-            .zip(&crop_valid)
-            .map(|(a, c)| a.iter().chain(c.iter()).copied().collect())
-            .collect(),
-        ar,
-        layout: prefix.layout.clone(),
-        vision_features: vec![],
-        vision_pre_norm: vec![],
-        vision_secs: 0.0,
-        kernels: prefix.kernels,
-    };
+    // Uncached reference: the training-side `C_t^+` (the crop block after the base prefix with
+    // ar = [1, 0, …]: the crop sees the base prefix and itself, the base prefix never sees it).
+    let joint = m
+        .embed_prefix(&inp)
+        .unwrap()
+        .with_crop_segment(&crop, &[true, true], 0)
+        .unwrap();
+    assert_eq!(
+        joint.layout.crops,
+        vec![(0, prefix.embs.dim(1).unwrap(), nc)]
+    );
     let dt = -1.0 / cfg.num_steps as f64;
     let mut x = noise.clone();
     for step in 0..cfg.num_steps {
@@ -325,4 +316,58 @@ fn fused_sampling_equals_differentiable() {
     let (d1, d2) = (max_abs(&fb, &db), max_abs(&fr, &dr));
     println!("fused vs differentiable: base {d1:.2e}, crop-refined {d2:.2e}");
     assert!(d1 < 1e-5 && d2 < 1e-5, "{d1} {d2}");
+}
+
+#[test]
+fn a_dropped_crop_segment_is_the_base_only_path() {
+    let (m, cfg) = model(4);
+    let inp = inputs(&cfg, 2, 2, 30);
+    let nc = 16;
+    let crop = det(&[2, nc, cfg.llm.width], 31, 1.0);
+    let state = det(&[2, cfg.max_state_dim], 32, 1.0);
+    let x_t = det(&[2, cfg.action_horizon, cfg.max_action_dim], 33, 1.0);
+    let t = [0.35, 0.8];
+    let base = m
+        .joint_velocity(&m.embed_prefix(&inp).unwrap(), &state, &x_t, &t)
+        .unwrap();
+    // Row 0 keeps its crop, row 1's is dropped (crop dropout / an invalid rollout).
+    let aug = m
+        .embed_prefix(&inp)
+        .unwrap()
+        .with_crop_segment(&crop, &[true, false], 1)
+        .unwrap();
+    let v = m.joint_velocity(&aug, &state, &x_t, &t).unwrap();
+    let row = |x: &Tensor, i| x.narrow(0, i, 1).unwrap();
+    let d_dropped = max_abs(&row(&base, 1), &row(&v, 1));
+    assert!(
+        d_dropped < 1e-6,
+        "dropped row differs from the base path by {d_dropped}"
+    );
+    assert!(
+        max_abs(&row(&base, 0), &row(&v, 0)) > 1e-4,
+        "the kept crop changes row 0"
+    );
+}
+
+#[test]
+fn batched_crop_embedding_equals_one_crop_at_a_time() {
+    let mut cfg = Pi0Config::tiny().with_registers(4);
+    cfg.crop_pos_hidden = 8;
+    let (m, _) = Pi0Model::random(&cfg, 5, DType::F32, &Device::Cpu).unwrap();
+    let s = cfg.vision.image_size;
+    let crops = det(&[2, 3, s, s], 41, 1.0);
+    let boxes = [[0.1f32, 0.2, 0.5, 0.6], [0.3, 0.0, 0.9, 0.7]];
+    let both = m
+        .embed_crops_with(&crops, &boxes, Kernels::Differentiable)
+        .unwrap();
+    for (i, bx) in boxes.iter().enumerate() {
+        let one = m.embed_crop(&crops.narrow(0, i, 1).unwrap(), *bx).unwrap();
+        let d = max_abs(&one, &both.narrow(0, i, 1).unwrap());
+        assert!(d < 1e-5, "crop {i}: {d}");
+    }
+    // The position term depends on the box (the test can fail).
+    let moved = m
+        .embed_crops_with(&crops, &[boxes[1], boxes[0]], Kernels::Differentiable)
+        .unwrap();
+    assert!(max_abs(&moved, &both) > 1e-4);
 }

@@ -85,6 +85,8 @@ fn batch(g: &HashMap<String, Tensor>) -> Batch {
         action_dim: g["action_dim"].to_vec1::<i64>().unwrap()[0] as usize,
         noise: Some(g["noise"].clone()),
         time: Some(g["time"].to_vec1::<f32>().unwrap()),
+        crop: None,
+        grounding: Vec::new(),
     }
 }
 

@@ -38,6 +38,8 @@ fn batch(cfg: &Pi0Config, b: usize) -> Batch {
         action_dim: a - 2,
         noise: Some(det(&[b, h, a], 14, 1.0)),
         time: Some((0..b).map(|i| 0.2 + 0.5 * i as f32).collect()),
+        crop: None,
+        grounding: Vec::new(),
     }
 }
 

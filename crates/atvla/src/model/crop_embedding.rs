@@ -8,6 +8,7 @@ use crate::error::{Error, Result};
 use crate::model::params::Params;
 use crate::model::prefix::PrefixEncoder;
 use crate::nn::{act, Kernels, Linear};
+use crate::train::remat::Recomputation;
 
 /// Where AtVLA's crop-position MLP sits in the checkpoint (top level, like π0's projections);
 /// `Pi0Model::from_dir` reads its hidden width from `fc1.weight`.
@@ -47,19 +48,44 @@ pub fn embed_crop(
     dtype: DType,
     kernels: Kernels,
 ) -> Result<Tensor> {
-    if let Some(bad) = box_normalized.iter().find(|v| !v.is_finite()) {
+    embed_crops(encoder, mlp, crop, &[box_normalized], dtype, kernels, None)
+}
+
+/// [`embed_crop`] for a batch: `[B, 3, S, S]` crops with one normalised box each, giving
+/// `[B, N_c, D]`. Training passes the differentiable kernels (and SigLIP's recomputation).
+pub fn embed_crops(
+    encoder: &PrefixEncoder,
+    mlp: Option<&CropPositionMlp>,
+    crops: &Tensor,
+    boxes_normalized: &[[f32; 4]],
+    dtype: DType,
+    kernels: Kernels,
+    remat: Option<&Recomputation>,
+) -> Result<Tensor> {
+    let b = crops.dim(0)?;
+    if boxes_normalized.len() != b {
         return Err(Error::input(format!(
-            "crop box {box_normalized:?} has a non-finite coordinate {bad}"
+            "{} crop boxes for {b} crop images",
+            boxes_normalized.len()
         )));
     }
-    let out = encoder.vision.forward(crop, kernels)?;
+    if let Some(bad) = boxes_normalized
+        .iter()
+        .find(|bx| bx.iter().any(|v| !v.is_finite()))
+    {
+        return Err(Error::input(format!(
+            "crop box {bad:?} has a non-finite coordinate"
+        )));
+    }
+    let out = encoder.vision.forward_with(crops, kernels, remat)?;
     let nr = encoder.vision.cfg.num_registers;
     let np = encoder.vision.cfg.num_patches();
     let patches = out.tokens.narrow(1, nr, np)?;
     let mut toks = encoder.projector.forward(&patches)?;
     if let Some(mlp) = mlp {
-        let b = Tensor::from_vec(box_normalized.to_vec(), (1, 4), crop.device())?;
-        toks = toks.broadcast_add(&mlp.forward(&b)?.unsqueeze(1)?)?;
+        let flat: Vec<f32> = boxes_normalized.iter().flatten().copied().collect();
+        let bx = Tensor::from_vec(flat, (b, 4), crops.device())?;
+        toks = toks.broadcast_add(&mlp.forward(&bx)?.unsqueeze(1)?)?;
     }
     Ok(toks.to_dtype(dtype)?)
 }

@@ -191,6 +191,30 @@ impl Pi0Model {
         )
     }
 
+    /// The crop segments of a batch (`[B, 3, S, S]` crops, one normalised box each) on the
+    /// given kernels: see [`crop_embedding::embed_crops`]. Training recomputes SigLIP's blocks
+    /// as for the base views when [`Self::recompute`] is set.
+    pub fn embed_crops_with(
+        &self,
+        crops: &Tensor,
+        boxes_normalized: &[[f32; 4]],
+        kernels: Kernels,
+    ) -> Result<Tensor> {
+        let remat = self
+            .recompute
+            .as_ref()
+            .filter(|_| kernels == Kernels::Differentiable);
+        crop_embedding::embed_crops(
+            &self.encoder,
+            self.crop_pos.as_ref(),
+            crops,
+            boxes_normalized,
+            self.activation_dtype(),
+            kernels,
+            remat,
+        )
+    }
+
     /// Suffix tokens of π0: see [`ActionHead::embed_suffix`].
     pub fn embed_suffix(&self, state: &Tensor, x_t: &Tensor, t: &[f32]) -> Result<Tensor> {
         self.action_head
@@ -520,6 +544,36 @@ impl Pi0Model {
         noise: &Tensor,
         time: &[f32],
     ) -> Result<Tensor> {
+        Ok(self
+            .flow_matching_terms(prefix, state, actions, noise, time, false)?
+            .0)
+    }
+
+    /// As [`Self::loss`], also returning every layer's head-mean attention `[B, N, N]` over the
+    /// joint sequence `[prefix ; suffix]`, differentiable (the input of `L_ag`,
+    /// [`crate::train::grounding`]). The joint layers are not recomputed on this path (their
+    /// probabilities must stay alive for the loss); SigLIP's blocks still are.
+    pub fn loss_with_attention(
+        &self,
+        prefix: &Prefix,
+        state: &Tensor,
+        actions: &Tensor,
+        noise: &Tensor,
+        time: &[f32],
+    ) -> Result<(Tensor, Vec<Tensor>)> {
+        let (l, p) = self.flow_matching_terms(prefix, state, actions, noise, time, true)?;
+        Ok((l, p.unwrap_or_default()))
+    }
+
+    fn flow_matching_terms(
+        &self,
+        prefix: &Prefix,
+        state: &Tensor,
+        actions: &Tensor,
+        noise: &Tensor,
+        time: &[f32],
+        probs: bool,
+    ) -> Result<(Tensor, Option<Vec<Tensor>>)> {
         if prefix.kernels != Kernels::Differentiable {
             return Err(Error::input(format!(
                 "loss: the prefix was embedded with {:?} kernels, which return no gradient; \
@@ -536,8 +590,13 @@ impl Pi0Model {
         let t = Tensor::from_vec(time.to_vec(), (b, 1, 1), &self.device)?;
         let x_t = (t.broadcast_mul(noise)? + (1.0 - &t)?.broadcast_mul(actions)?)?;
         let u_t = (noise - actions)?;
-        let v_t = self.joint_velocity(prefix, state, &x_t, time)?;
-        Ok((u_t - v_t)?.sqr()?)
+        let fwd = ForwardOptions {
+            kernels: Kernels::Differentiable,
+            probs,
+            hidden: false,
+        };
+        let (v_t, p) = self.joint_forward(prefix, state, &x_t, time, fwd)?;
+        Ok(((u_t - v_t)?.sqr()?, p))
     }
 
     /// One action chunk per batch row from the observation inputs (no gate): the base π0 path

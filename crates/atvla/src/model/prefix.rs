@@ -69,7 +69,8 @@ pub struct Prefix {
     pub embs: Tensor,
     /// `[B][S]`
     pub valid: Vec<Vec<bool>>,
-    /// `[S]` autoregressive flags (all 0 in the prefix).
+    /// `[S]` autoregressive flags: 0 over the base prefix; a crop segment opens its own block
+    /// (1 on its first token, see [`Prefix::with_crop_segment`]).
     pub ar: Vec<u8>,
     pub layout: PrefixLayout,
     /// Per present view, the vision tower output `[B, N_r + N_b, d_v]` (post-LN).
@@ -82,6 +83,41 @@ pub struct Prefix {
     /// gradient to the vision tower, registers or projector).
     pub kernels: Kernels,
 }
+impl Prefix {
+    /// `C_t^+` of eq. aug-prefix: the crop segment `tokens` (`[B, N_c, D]`) appended after the
+    /// base prefix as its own attention block, exactly as [`crate::model::Pi0Model::extend_cache`]
+    /// appends it at inference (the crop sees the prefix and itself, the prefix never sees the
+    /// crop, positions continue after the prefix's valid tokens). Rows with `present[b] = false`
+    /// get invalid crop tokens: no query attends to them and positions skip them, so such a row
+    /// is the base-only path (crop dropout, an invalid rollout).
+    pub fn with_crop_segment(
+        mut self,
+        tokens: &Tensor,
+        present: &[bool],
+        camera: usize,
+    ) -> Result<Self> {
+        let (b, nc, d) = tokens.dims3()?;
+        let (pb, _, pd) = self.embs.dims3()?;
+        if b != pb || d != pd || present.len() != b {
+            return Err(Error::input(format!(
+                "crop segment {:?} with {} presence flags does not fit the prefix {:?}",
+                tokens.dims(),
+                present.len(),
+                self.embs.dims()
+            )));
+        }
+        let start = self.embs.dim(1)?;
+        self.embs = Tensor::cat(&[&self.embs, &tokens.to_dtype(self.embs.dtype())?], 1)?;
+        for (v, &p) in self.valid.iter_mut().zip(present) {
+            v.extend(std::iter::repeat_n(p, nc));
+        }
+        self.ar.push(1);
+        self.ar.extend(std::iter::repeat_n(0, nc.saturating_sub(1)));
+        self.layout.crops.push((camera, start, nc));
+        Ok(self)
+    }
+}
+
 /// Vision tower `E_vis` (with registers), projector `Π` and the Gemma token embedder.
 pub struct PrefixEncoder {
     pub vision: VisionTower,

@@ -29,7 +29,8 @@ use crate::error::{Error, Result};
 use crate::model::{gaussian_noise, Pi0Model, PrefillOptions, PrefixCache, SampleOptions};
 use crate::policy::diagnostics::{Phase, PhaseTimer};
 use crate::policy::gate::Gate;
-use crate::policy::locate::Located;
+use crate::policy::invalid::InvalidRollout;
+use crate::policy::locate::{Located, Selection};
 use crate::policy::observation::{prepare, Prepared};
 use crate::policy::refine::Refined;
 use crate::policy::rollout::RolloutConfig;
@@ -200,6 +201,30 @@ impl AtvlaPolicy {
             _ => None,
         };
         Ok(self.output(base, fired, located, refined, timer.finish()))
+    }
+
+    /// Where the policy would crop `obs`, without refining: prepare, encode and prefill, sample
+    /// K with attention captured at `Q`, locate (rollout → saliency → window). An invalid rollout
+    /// is the inner `Err`. The training curriculum's rollout crops (eq. crop-curriculum) come
+    /// from here, so they are the deployed path's crops on the current weights. Needs a gate
+    /// that can fire (the attention is captured only then).
+    pub fn locate_crop(
+        &self,
+        obs: &Observation,
+    ) -> Result<std::result::Result<Selection, InvalidRollout>> {
+        if !self.gate_can_fire() || self.cfg.mode != Mode::Atvla {
+            return Err(Error::config(
+                "locate_crop needs mode atvla with a gate that can fire (Gate::Always)",
+            ));
+        }
+        let mut timer = PhaseTimer::start();
+        let prep = prepare(&self.model, self.tokenizer.as_ref(), obs)?;
+        let cache = self.encode_and_prefill(&prep, &mut timer)?;
+        let noise = self.next_noise()?;
+        let base = self.sample_k(&cache, &prep, &noise)?;
+        Ok(self
+            .locate_by_attention(&cache, &base.probs, &prep.geoms, &mut timer)?
+            .crop)
     }
 
     /// Stage "encode and prefill": the base prefix (eq. base-prefix) and its KV cache, with the

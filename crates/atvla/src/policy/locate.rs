@@ -27,7 +27,7 @@ pub const STATE_TOKENS: usize = 1;
 
 /// The crop chosen for refinement.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Selection {
+pub struct Selection {
     pub camera: usize,
     /// In the original observation's pixels: what is cropped.
     pub box_original: PixelBox,

@@ -32,3 +32,4 @@ pub mod uncertainty;
 pub mod window;
 
 pub use invalid::InvalidRollout;
+pub use locate::Selection;

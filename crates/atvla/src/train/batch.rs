@@ -6,6 +6,21 @@ use candle_core::Tensor;
 use crate::config::Pi0Config;
 use crate::error::{Error, Result};
 use crate::model::prefix::PrefixInputs;
+use crate::train::grounding::PatchTarget;
+
+/// The crop inputs of a batch (eq. aug-prefix in training): one crop per row, cut from the row's
+/// original frame and resized to the model's input size, appended after the base prefix.
+#[derive(Debug, Clone)]
+pub struct CropBatch {
+    /// `[B, 3, S, S]` f32 in `[-1, 1]` (any content where `present` is false).
+    pub images: Tensor,
+    /// Per row `(x1/W, y1/H, x2/W, y2/H)` in the original frame: the crop-position MLP's input.
+    pub boxes: Vec<[f32; 4]>,
+    /// Per row: false takes the base-only path (crop dropout, an invalid rollout).
+    pub present: Vec<bool>,
+    /// The camera the crops are cut from.
+    pub camera: usize,
+}
 
 /// One training batch, already normalised and padded to the model's sizes.
 #[derive(Debug, Clone)]
@@ -31,6 +46,11 @@ pub struct Batch {
     pub noise: Option<Tensor>,
     /// Fixed times, one per row; sampled if `None`.
     pub time: Option<Vec<f32>>,
+    /// The crop segment, if the stage trains with crops.
+    pub crop: Option<CropBatch>,
+    /// Per row, the `L_ag` target `Ω(b_gt)` ([`crate::train::grounding`]); empty when the batch
+    /// carries none.
+    pub grounding: Vec<Option<PatchTarget>>,
 }
 
 impl Batch {
@@ -104,6 +124,29 @@ impl Batch {
                     n.dims()
                 )));
             }
+        }
+        if let Some(c) = &self.crop {
+            let cd = c.images.dims();
+            if cd != [b, 3, px, px] || c.boxes.len() != b || c.present.len() != b {
+                return Err(Error::input(format!(
+                    "batch: crops are {cd:?} with {} boxes and {} presence flags, the model takes \
+                     [{b}, 3, {px}, {px}] and {b} of each",
+                    c.boxes.len(),
+                    c.present.len()
+                )));
+            }
+            if c.camera >= cams {
+                return Err(Error::input(format!(
+                    "batch: crops are cut from camera {}, the batch has {cams}",
+                    c.camera
+                )));
+            }
+        }
+        if !self.grounding.is_empty() && self.grounding.len() != b {
+            return Err(Error::input(format!(
+                "batch: {} grounding targets for {b} rows",
+                self.grounding.len()
+            )));
         }
         if let Some(t) = &self.time {
             if t.len() != b {

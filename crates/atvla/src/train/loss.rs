@@ -1,13 +1,16 @@
 //! π0's flow-matching objective, as LeRobot's `PI0Policy.forward` (lerobot 0.6.1
-//! `policies/pi0/modeling_pi0.py`) computes it.
+//! `policies/pi0/modeling_pi0.py`) computes it, and AtVLA's objective of eq. training-objective
+//! over it (`L_π0 + λ_ag·L_ag`, with the crop segment of eq. aug-prefix in the prefix).
 
 use candle_core::{Device, Tensor};
 use rand::Rng;
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::model::pi0::Pi0Model;
 use crate::nn::Kernels;
+use crate::policy::rollout::action_rows;
 use crate::train::batch::Batch;
+use crate::train::grounding::{grounding_loss, AG_EPS};
 
 /// Beta(α, 1)'s first parameter in π0's time sampling.
 pub const TIME_BETA_ALPHA: f64 = 1.5;
@@ -42,11 +45,56 @@ pub fn truncated_mean(elementwise: &Tensor, action_dim: usize) -> Result<Tensor>
     Ok(elementwise.narrow(2, 0, action_dim)?.mean_all()?)
 }
 
-/// The scalar flow-matching loss of `batch`: prefix embedded with differentiable kernels, one
-/// joint pass over prefix and suffix, noise and time from the batch or drawn from `rng`.
-pub fn flow_matching_loss(model: &Pi0Model, batch: &Batch, rng: &mut impl Rng) -> Result<Tensor> {
+/// Which objectives of eq. training-objective a step optimises besides `L_π0`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Objectives {
+    /// `λ_ag` of `L_ag` (eq. ag-loss); 0 leaves it out (and keeps the recomputed joint layers).
+    pub lambda_ag: f64,
+    /// `h`: the near-term action tokens whose attention `L_ag` grounds.
+    pub near_term: usize,
+}
+
+impl Objectives {
+    /// `L_π0` alone (π0's fine-tuning; AtVLA's stages 0 and 1).
+    pub fn pi0() -> Self {
+        Self {
+            lambda_ag: 0.0,
+            near_term: 1,
+        }
+    }
+}
+
+impl Default for Objectives {
+    fn default() -> Self {
+        Self::pi0()
+    }
+}
+
+/// The terms of one batch's loss (scalars).
+#[derive(Debug, Clone)]
+pub struct LossTerms {
+    /// `L_π0 + λ_ag·L_ag`: what the backward runs on.
+    pub total: Tensor,
+    pub pi0: Tensor,
+    /// `L_ag`, when asked for and the batch has a target.
+    pub ag: Option<Tensor>,
+}
+
+/// The loss of `batch` under `obj`: the prefix embedded with differentiable kernels (with the
+/// batch's crop segment appended, eq. aug-prefix), one joint pass over prefix and suffix, noise
+/// and time from the batch or drawn from `rng`; `L_ag` from that pass's attention.
+pub fn training_loss(
+    model: &Pi0Model,
+    batch: &Batch,
+    obj: &Objectives,
+    rng: &mut impl Rng,
+) -> Result<LossTerms> {
     batch.validate(&model.cfg)?;
-    let prefix = model.embed_prefix_with(&batch.prefix_inputs()?, Kernels::Differentiable)?;
+    let mut prefix = model.embed_prefix_with(&batch.prefix_inputs()?, Kernels::Differentiable)?;
+    if let Some(c) = batch.crop.as_ref().filter(|c| c.present.iter().any(|&p| p)) {
+        let tokens = model.embed_crops_with(&c.images, &c.boxes, Kernels::Differentiable)?;
+        prefix = prefix.with_crop_segment(&tokens, &c.present, c.camera)?;
+    }
     let noise = match &batch.noise {
         Some(n) => n.clone(),
         None => sample_noise(rng, batch.actions.dims(), batch.actions.device())?,
@@ -55,8 +103,45 @@ pub fn flow_matching_loss(model: &Pi0Model, batch: &Batch, rng: &mut impl Rng) -
         Some(t) => t.clone(),
         None => sample_time(rng, batch.len()),
     };
-    let el = model.loss(&prefix, &batch.state, &batch.actions, &noise, &time)?;
-    truncated_mean(&el, batch.action_dim)
+    let want_ag = obj.lambda_ag > 0.0 && batch.grounding.iter().any(Option::is_some);
+    if !want_ag {
+        let el = model.loss(&prefix, &batch.state, &batch.actions, &noise, &time)?;
+        let pi0 = truncated_mean(&el, batch.action_dim)?;
+        return Ok(LossTerms {
+            total: pi0.clone(),
+            pi0,
+            ag: None,
+        });
+    }
+    if obj.near_term == 0 || obj.near_term > model.cfg.action_horizon {
+        return Err(Error::config(format!(
+            "L_ag over the first {} action tokens: must be 1..={} (the horizon)",
+            obj.near_term, model.cfg.action_horizon
+        )));
+    }
+    let (el, probs) =
+        model.loss_with_attention(&prefix, &batch.state, &batch.actions, &noise, &time)?;
+    let pi0 = truncated_mean(&el, batch.action_dim)?;
+    // The suffix is [state; actions]: π0's one state token, then the action tokens.
+    let rows = action_rows(prefix.embs.dim(1)?, 1, obj.near_term);
+    let layout = &prefix.layout;
+    let ag = grounding_loss(
+        &probs,
+        rows,
+        &batch.grounding,
+        |c| layout.patch_range(c),
+        AG_EPS,
+    )?;
+    let total = match &ag {
+        Some(a) => (&pi0 + (a.to_dtype(pi0.dtype())? * obj.lambda_ag)?)?,
+        None => pi0.clone(),
+    };
+    Ok(LossTerms { total, pi0, ag })
+}
+
+/// The scalar flow-matching loss `L_π0` of `batch` ([`training_loss`] without `L_ag`).
+pub fn flow_matching_loss(model: &Pi0Model, batch: &Batch, rng: &mut impl Rng) -> Result<Tensor> {
+    Ok(training_loss(model, batch, &Objectives::pi0(), rng)?.total)
 }
 
 #[cfg(test)]

@@ -7,7 +7,7 @@ use rand::Rng;
 use crate::config::Pi0Config;
 use crate::error::{Error, Result};
 use crate::train::batch::BatchSource;
-use crate::train::loss::flow_matching_loss;
+use crate::train::loss::{training_loss, Objectives};
 use crate::train::optim::{AdamW, GradReducer, Grads};
 use crate::train::params::TrainableParams;
 use crate::train::remat::Recomputation;
@@ -22,6 +22,8 @@ pub struct StepOptions {
     pub dtype: DType,
     /// Recompute each joint layer in the backward ([`crate::train::remat`]).
     pub recompute: bool,
+    /// The objectives besides `L_π0` (eq. training-objective).
+    pub objectives: Objectives,
 }
 
 impl Default for StepOptions {
@@ -30,6 +32,7 @@ impl Default for StepOptions {
             accumulation: 1,
             dtype: DType::F32,
             recompute: false,
+            objectives: Objectives::pi0(),
         }
     }
 }
@@ -39,8 +42,10 @@ impl Default for StepOptions {
 pub struct StepReport {
     /// The update's number (1 for the first).
     pub step: u64,
-    /// Mean loss over the micro-batches.
+    /// Mean loss over the micro-batches (the total of eq. training-objective).
     pub loss: f64,
+    /// Mean `L_ag` over the micro-batches that had one.
+    pub ag_loss: Option<f64>,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
     pub lr: f64,
@@ -74,6 +79,7 @@ pub fn train_step(
         .ok_or_else(|| Error::input("no parameters"))?;
     let mut acc: Option<Grads> = None;
     let mut loss_sum = 0f64;
+    let (mut ag_sum, mut ag_n) = (0f64, 0usize);
     let mut positions = Vec::with_capacity(opts.accumulation);
     for _ in 0..opts.accumulation {
         let pos = source.position();
@@ -89,8 +95,13 @@ pub fn train_step(
             ..Default::default()
         });
         model.recompute = remat.clone();
-        let loss = flow_matching_loss(&model, &batch, rng)?;
+        let terms = training_loss(&model, &batch, &opts.objectives, rng)?;
+        let loss = terms.total;
         let l = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        if let Some(ag) = &terms.ag {
+            ag_sum += ag.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+            ag_n += 1;
+        }
         if !l.is_finite() {
             return Err(Error::input(format!(
                 "non-finite loss {l} at step {step}, batch at data position {pos}; \
@@ -123,6 +134,7 @@ pub fn train_step(
     Ok(StepReport {
         step,
         loss: loss_sum / opts.accumulation as f64,
+        ag_loss: (ag_n > 0).then(|| ag_sum / ag_n as f64),
         grad_norm: stats.grad_norm,
         lr,
         positions,

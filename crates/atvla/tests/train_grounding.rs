@@ -1,0 +1,241 @@
+//! AtVLA's training objective on the tiny model: `L_ag`'s `A_p` is the inference rollout's
+//! saliency (same layers, heads, rows and patches), the crop segment and `L_ag` reach the
+//! parameters they should, and a batch whose crops are all dropped is the base-only loss.
+
+mod common;
+
+use atvla::model::pi0::Pi0Model;
+use atvla::model::{Kernels, PrefillOptions, PrefixInputs, VelocityOptions};
+use atvla::policy::rollout::{action_rows, layer_matrix, rollout_rows, saliency, TokenLayout};
+use atvla::train::grounding::{rollout_mean_rows, PatchTarget};
+use atvla::train::{
+    training_loss, Batch, CropBatch, LoraSpec, Objectives, TrainableParams, TrainableSpec,
+};
+use atvla::Pi0Config;
+use candle_core::{DType, Device, Tensor};
+use common::det;
+
+fn tiny() -> Pi0Config {
+    Pi0Config::preset("tiny-atvla").unwrap()
+}
+
+fn inputs(cfg: &Pi0Config, b: usize) -> PrefixInputs {
+    let s = cfg.vision.image_size;
+    let l = cfg.max_token_len;
+    PrefixInputs {
+        images: vec![det(&[b, 3, s, s], 1, 1.0), det(&[b, 3, s, s], 2, 1.0)],
+        image_masks: vec![vec![true, true]; b],
+        lang_tokens: (0..b)
+            .map(|bi| (0..l).map(|i| ((i * 3 + bi + 2) % 300) as u32).collect())
+            .collect(),
+        lang_masks: (0..b)
+            .map(|bi| (0..l).map(|i| i < l - 1 - bi).collect())
+            .collect(),
+    }
+}
+
+/// The training forward's rollout saliency equals the one the policy localises with, computed
+/// from the KV-cached inference passes (prefix pass + one denoising step at the same `t`).
+#[test]
+fn training_rollout_saliency_is_the_inference_saliency() {
+    let cfg = tiny();
+    let (m, _) = Pi0Model::random(&cfg, 3, DType::F32, &Device::Cpu).unwrap();
+    let inp = inputs(&cfg, 1);
+    let (h, a) = (cfg.action_horizon, cfg.max_action_dim);
+    let state = det(&[1, cfg.max_state_dim], 4, 1.0);
+    let actions = det(&[1, h, a], 5, 1.0);
+    let noise = det(&[1, h, a], 6, 1.0);
+    let t = 0.6f32;
+    let x_t = ((&noise * t as f64).unwrap() + (&actions * (1.0 - t as f64)).unwrap()).unwrap();
+    let near = 3;
+
+    let prefix = m.embed_prefix_with(&inp, Kernels::Differentiable).unwrap();
+    let p = prefix.embs.dim(1).unwrap();
+    let (_, probs) = m
+        .loss_with_attention(&prefix, &state, &actions, &noise, &[t])
+        .unwrap();
+    let rows = action_rows(p, 1, near);
+    let train = rollout_mean_rows(&probs, rows.clone()).unwrap();
+
+    // Inference: prefill with attention, one velocity call at t with attention.
+    let cache = m
+        .prefill(
+            &m.embed_prefix(&inp).unwrap(),
+            PrefillOptions {
+                probs: true,
+                hidden: false,
+            },
+        )
+        .unwrap();
+    let (_, step) = m
+        .velocity(
+            &cache,
+            &state,
+            &x_t,
+            t,
+            VelocityOptions {
+                groups: 1,
+                probs: true,
+            },
+        )
+        .unwrap();
+    let step = step.unwrap();
+    let sx = 1 + h;
+    let layout = TokenLayout::new(1, p, sx);
+    let mut valid = cache.valid[0].clone();
+    valid.extend(std::iter::repeat_n(true, sx));
+    let host = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let prefix_probs = cache.probs.as_ref().unwrap();
+    let layers: Vec<_> = prefix_probs
+        .iter()
+        .zip(&step)
+        .map(|(pp, st)| layer_matrix(&layout, &host(pp), &[&host(st)], &valid).unwrap())
+        .collect();
+    let rows_v: Vec<usize> = rows.collect();
+    let rr = rollout_rows(&layers, &rows_v).unwrap();
+    let cams: Vec<_> = (0..2)
+        .map(|c| cache.layout.patch_range(c).unwrap())
+        .collect();
+    let maps = saliency(&rr, &rows_v, &cams, cfg.vision.grid()).unwrap();
+    let train = train.to_vec2::<f32>().unwrap();
+    let mut worst = 0f32;
+    for (c, map) in cams.iter().zip(&maps) {
+        for (k, col) in c.clone().enumerate() {
+            worst = worst.max((train[0][col] - map.values[k]).abs());
+        }
+    }
+    // Fused inference kernels against the differentiable ones, f32: a few ulps of each entry.
+    assert!(worst < 1e-6, "training vs inference saliency: {worst}");
+    let mass: f32 = maps[0].values.iter().sum();
+    assert!(
+        mass > 1e-3,
+        "the saliency carries mass ({mass}): the test can fail"
+    );
+}
+
+fn batch(cfg: &Pi0Config, b: usize) -> Batch {
+    let s = cfg.vision.image_size;
+    let (h, a) = (cfg.action_horizon, cfg.max_action_dim);
+    let inp = inputs(cfg, b);
+    Batch {
+        images: Tensor::stack(&inp.images, 1).unwrap(),
+        image_masks: inp.image_masks,
+        lang_tokens: inp.lang_tokens,
+        lang_masks: inp.lang_masks,
+        state: det(&[b, cfg.max_state_dim], 12, 1.0),
+        actions: det(&[b, h, a], 13, 1.0),
+        action_is_pad: vec![vec![false; h]; b],
+        action_dim: 7,
+        noise: Some(det(&[b, h, a], 14, 1.0)),
+        time: Some((0..b).map(|i| 0.3 + 0.4 * i as f32).collect()),
+        crop: Some(CropBatch {
+            images: det(&[b, 3, s, s], 15, 1.0),
+            boxes: (0..b)
+                .map(|i| [0.1, 0.2 + 0.1 * i as f32, 0.5, 0.7])
+                .collect(),
+            present: vec![true; b],
+            camera: 0,
+        }),
+        grounding: (0..b)
+            .map(|i| {
+                let g = cfg.vision.grid();
+                Some(PatchTarget {
+                    camera: i % 2,
+                    inside: (0..g * g).map(|p| p % g < g / 2 && p / g < g / 2).collect(),
+                })
+            })
+            .collect(),
+    }
+}
+
+fn scalar(t: &Tensor) -> f64 {
+    t.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
+}
+
+#[test]
+fn crops_and_grounding_reach_the_parameters_they_train() {
+    let cfg = tiny();
+    let params = atvla::model::checkpoint::random_params(&cfg, 8, &Device::Cpu).unwrap();
+    let spec = TrainableSpec {
+        registers: true,
+        projector: true,
+        crop_pos_mlp: true,
+        lora: Some(LoraSpec {
+            rank: 2,
+            alpha: 2.0,
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let tp = TrainableParams::new(params, &cfg, &spec, 0.0, 1).unwrap();
+    // ‖∂ℓ/∂θ‖ over the vars of one parameter group (0 when none reached it).
+    let group_norm = |store: &candle_core::backprop::GradStore, name: &str| -> f64 {
+        let group = tp.groups.iter().find(|g| g.name == name).unwrap();
+        group
+            .params
+            .iter()
+            .filter_map(|(_, v)| store.get(v.as_tensor()))
+            .map(|g| scalar(&g.sqr().unwrap().sum_all().unwrap()))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let m = tp.model(&cfg, DType::F32, &Device::Cpu).unwrap();
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
+    let b = batch(&cfg, 2);
+    let obj = Objectives {
+        lambda_ag: 1.0,
+        near_term: 3,
+    };
+    let terms = training_loss(&m, &b, &obj, &mut rng).unwrap();
+    let ag = terms.ag.clone().expect("the batch has grounding targets");
+    let (total, pi0, ag_v) = (scalar(&terms.total), scalar(&terms.pi0), scalar(&ag));
+    assert!((total - (pi0 + ag_v)).abs() < 1e-6 * total.abs().max(1.0));
+    assert!(ag_v > 0.0 && ag_v.is_finite());
+
+    // L_ag alone reaches the registers and the projector (through the rollout's prefix rows)…
+    let store = ag.backward().unwrap();
+    for group in ["registers", "projector"] {
+        let norm = group_norm(&store, group);
+        assert!(norm > 0.0, "L_ag gives {group} no gradient");
+    }
+
+    // …and the total reaches the crop-position MLP through the crop segment.
+    let store = terms.total.backward().unwrap();
+    assert!(group_norm(&store, "crop_pos_mlp") > 0.0);
+
+    // λ_ag = 0: the π0 term alone, equal to the π0 term above.
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
+    let plain = training_loss(&m, &b, &Objectives::pi0(), &mut rng).unwrap();
+    assert!(plain.ag.is_none());
+    assert_eq!(scalar(&plain.total), pi0);
+}
+
+#[test]
+fn a_batch_with_every_crop_dropped_is_the_base_only_loss() {
+    let cfg = tiny();
+    let (m, _) = Pi0Model::random(&cfg, 9, DType::F32, &Device::Cpu).unwrap();
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
+    let mut with = batch(&cfg, 2);
+    let mut without = with.clone();
+    without.crop = None;
+    let base = scalar(
+        &training_loss(&m, &without, &Objectives::pi0(), &mut rng)
+            .unwrap()
+            .total,
+    );
+    let kept = scalar(
+        &training_loss(&m, &with, &Objectives::pi0(), &mut rng)
+            .unwrap()
+            .total,
+    );
+    assert!((kept - base).abs() > 1e-6, "the crop changes the loss");
+    if let Some(c) = with.crop.as_mut() {
+        c.present = vec![false, false];
+    }
+    let dropped = scalar(
+        &training_loss(&m, &with, &Objectives::pi0(), &mut rng)
+            .unwrap()
+            .total,
+    );
+    assert_eq!(dropped, base);
+}
