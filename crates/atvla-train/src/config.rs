@@ -93,6 +93,9 @@ pub struct TrainableConfig {
     pub action_head: bool,
     #[serde(default)]
     pub crop_pos_mlp: bool,
+    /// The box head of `L_cp` (`atvla::model::box_head`).
+    #[serde(default)]
+    pub box_head: bool,
     #[serde(default)]
     pub lora: Option<LoraConfig>,
 }
@@ -207,6 +210,7 @@ impl TrainConfig {
                 projector: false,
                 action_head: true,
                 crop_pos_mlp: false,
+                box_head: false,
                 lora: Some(LoraConfig {
                     rank: 32,
                     alpha: 32.0,
@@ -304,6 +308,7 @@ impl TrainConfig {
             Group::Projector,
             Group::ActionHead,
             Group::CropPosMlp,
+            Group::BoxHead,
         ]
         .map(Group::name);
         for (g, s) in &self.optimizer.lr_scale {
@@ -345,6 +350,7 @@ impl TrainConfig {
             || t.projector
             || t.action_head
             || t.crop_pos_mlp
+            || t.box_head
             || t.lora.is_some())
         {
             return bad("trainable: nothing to train".into());
@@ -375,6 +381,7 @@ impl TrainConfig {
             projector: t.projector,
             action_head: t.action_head,
             crop_pos_mlp: t.crop_pos_mlp,
+            box_head: t.box_head,
             lora: t.lora.as_ref().map(|l| LoraSpec {
                 rank: l.rank,
                 alpha: l.alpha,
@@ -465,6 +472,7 @@ mod tests {
             projector: false,
             action_head: false,
             crop_pos_mlp: false,
+            box_head: false,
             lora: None,
         };
         assert!(c

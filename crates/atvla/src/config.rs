@@ -62,6 +62,10 @@ pub struct Pi0Config {
     /// Hidden width of AtVLA's crop-position MLP `4 → h → d_LLM` (256 in the paper; 0 = none).
     #[serde(default)]
     pub crop_pos_hidden: usize,
+    /// Hidden width of the box head `d_LLM → h → 4` that `L_cp` trains (`model::box_head`;
+    /// 0 = none). Training only: inference never reads it.
+    #[serde(default)]
+    pub box_head_hidden: usize,
 }
 
 fn default_ln_eps() -> f64 {
@@ -162,6 +166,7 @@ impl Pi0Config {
             max_period: 4.0,
             rope_theta: 10_000.0,
             crop_pos_hidden: 0,
+            box_head_hidden: 0,
         }
     }
 
@@ -214,6 +219,7 @@ impl Pi0Config {
             max_period: 4.0,
             rope_theta: 10_000.0,
             crop_pos_hidden: 0,
+            box_head_hidden: 0,
         }
     }
 
@@ -379,6 +385,7 @@ impl Pi0Config {
             || self.vision.num_layers != published.vision.num_layers
             || self.vision.num_registers != 0
             || self.crop_pos_hidden != 0
+            || self.box_head_hidden != 0
         {
             return None;
         }

@@ -7,7 +7,7 @@ mod common;
 use atvla::model::pi0::Pi0Model;
 use atvla::model::{Kernels, PrefillOptions, PrefixInputs, VelocityOptions};
 use atvla::policy::rollout::{action_rows, layer_matrix, rollout_rows, saliency, TokenLayout};
-use atvla::train::grounding::{rollout_mean_rows, PatchTarget};
+use atvla::train::grounding::{rollout_mean_rows, RegionTarget};
 use atvla::train::{
     training_loss, Batch, CropBatch, LoraSpec, Objectives, TrainableParams, TrainableSpec,
 };
@@ -51,8 +51,10 @@ fn training_rollout_saliency_is_the_inference_saliency() {
 
     let prefix = m.embed_prefix_with(&inp, Kernels::Differentiable).unwrap();
     let p = prefix.embs.dim(1).unwrap();
-    let (_, probs) = m
-        .loss_with_attention(&prefix, &state, &actions, &noise, &[t])
+    let probs = m
+        .training_pass(&prefix, &state, &actions, &noise, &[t], true)
+        .unwrap()
+        .probs
         .unwrap();
     let rows = action_rows(p, 1, near);
     let train = rollout_mean_rows(&probs, rows.clone()).unwrap();
@@ -139,9 +141,10 @@ fn batch(cfg: &Pi0Config, b: usize) -> Batch {
         grounding: (0..b)
             .map(|i| {
                 let g = cfg.vision.grid();
-                Some(PatchTarget {
+                Some(RegionTarget {
                     camera: i % 2,
                     inside: (0..g * g).map(|p| p % g < g / 2 && p / g < g / 2).collect(),
+                    box_normalized: [0.0, 0.0, 0.5, 0.5],
                 })
             })
             .collect(),
@@ -184,6 +187,7 @@ fn crops_and_grounding_reach_the_parameters_they_train() {
     let b = batch(&cfg, 2);
     let obj = Objectives {
         lambda_ag: 1.0,
+        lambda_cp: 0.0,
         near_term: 3,
     };
     let terms = training_loss(&m, &b, &obj, &mut rng).unwrap();
@@ -238,4 +242,77 @@ fn a_batch_with_every_crop_dropped_is_the_base_only_loss() {
             .total,
     );
     assert_eq!(dropped, base);
+}
+
+#[test]
+fn box_head_reads_the_base_prefix_and_l_cp_trains_it() {
+    let mut cfg = tiny();
+    cfg.box_head_hidden = 16;
+    let params = atvla::model::checkpoint::random_params(&cfg, 10, &Device::Cpu).unwrap();
+    let spec = TrainableSpec {
+        box_head: true,
+        lora: Some(LoraSpec {
+            rank: 2,
+            alpha: 2.0,
+            siglip: false,
+            gemma: true,
+            expert: false,
+        }),
+        ..Default::default()
+    };
+    let tp = TrainableParams::new(params, &cfg, &spec, 0.0, 1).unwrap();
+    let m = tp.model(&cfg, DType::F32, &Device::Cpu).unwrap();
+    let b = batch(&cfg, 2);
+    let obj = Objectives {
+        lambda_ag: 0.0,
+        lambda_cp: 0.1,
+        near_term: 3,
+    };
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
+    let terms = training_loss(&m, &b, &obj, &mut rng).unwrap();
+    let cp = terms.cp.clone().expect("the batch has boxes");
+    let (total, pi0, cp_v) = (scalar(&terms.total), scalar(&terms.pi0), scalar(&cp));
+    assert!((total - (pi0 + 0.1 * cp_v)).abs() < 1e-6 * total.abs().max(1.0));
+    let store = cp.backward().unwrap();
+    for name in ["box_head", "lora"] {
+        let g: f64 = tp
+            .groups
+            .iter()
+            .filter(|g| g.name == name)
+            .flat_map(|g| g.params.iter())
+            .filter_map(|(_, v)| store.get(v.as_tensor()))
+            .map(|g| scalar(&g.sqr().unwrap().sum_all().unwrap()))
+            .sum();
+        assert!(g > 0.0, "L_cp gives {name} no gradient");
+    }
+
+    // The base prefix never attends to the crop: b̂ is the same with and without it.
+    let inp = b.prefix_inputs().unwrap();
+    let (h, a) = (cfg.action_horizon, cfg.max_action_dim);
+    let noise = det(&[2, h, a], 20, 1.0);
+    let box_of = |with_crop: bool| {
+        let mut prefix = m.embed_prefix_with(&inp, Kernels::Differentiable).unwrap();
+        if with_crop {
+            let c = b.crop.as_ref().unwrap();
+            let toks = m
+                .embed_crops_with(&c.images, &c.boxes, Kernels::Differentiable)
+                .unwrap();
+            prefix = prefix.with_crop_segment(&toks, &c.present, 0).unwrap();
+        }
+        let pass = m
+            .training_pass(&prefix, &b.state, &b.actions, &noise, &[0.4, 0.4], false)
+            .unwrap();
+        m.predict_box(&prefix, &pass.prefix_hidden.unwrap())
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap()
+    };
+    let (plain, cropped) = (box_of(false), box_of(true));
+    for (p, c) in plain.iter().flatten().zip(cropped.iter().flatten()) {
+        assert!((p - c).abs() < 1e-6, "{plain:?} vs {cropped:?}");
+    }
+    assert!(
+        plain.iter().all(|r| r[0] < r[2] && r[1] < r[3]),
+        "proper boxes: {plain:?}"
+    );
 }

@@ -50,6 +50,7 @@ fn spec() -> TrainableSpec {
         projector: true,
         action_head: true,
         crop_pos_mlp: false,
+        box_head: false,
         lora: Some(LoraSpec {
             rank: 4,
             alpha: 8.0,

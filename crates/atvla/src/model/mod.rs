@@ -5,6 +5,7 @@
 
 pub mod action_head;
 pub mod backbone;
+pub mod box_head;
 pub mod cache;
 pub mod checkpoint;
 pub mod crop_embedding;

@@ -14,6 +14,7 @@ use crate::config::Pi0Config;
 use crate::error::{Error, Result};
 use crate::model::action_head::ActionHead;
 use crate::model::backbone::{AttentionLayout, ForwardOptions, JointBackbone, Past, Streams};
+use crate::model::box_head::{self, BoxHead, BOX_HEAD};
 use crate::model::cache::{PrefillOptions, PrefixCache};
 use crate::model::checkpoint::{self, TensorSource, Weights};
 use crate::model::crop_embedding::{self, CropPositionMlp, CROP_POS_MLP};
@@ -39,6 +40,8 @@ pub struct Pi0Model {
     pub action_head: ActionHead,
     /// AtVLA's crop-position MLP (eq. aug-prefix), when the checkpoint has one.
     pub crop_pos: Option<CropPositionMlp>,
+    /// The box head `L_cp` trains, when the checkpoint has one.
+    pub box_head: Option<BoxHead>,
     /// Training only: recompute each joint layer in the backward of [`Self::loss`]
     /// (`train::remat`); `None` keeps the plain graph.
     pub recompute: Option<crate::train::remat::Recomputation>,
@@ -73,6 +76,16 @@ impl Default for VelocityOptions {
     }
 }
 
+/// One training forward ([`Pi0Model::training_pass`]).
+pub struct TrainingPass {
+    /// `(u_t − v_θ(x_t, t))²`, `[B, H, A]`.
+    pub elementwise: Tensor,
+    /// Per layer, head-mean attention `[B, N, N]` over `[prefix ; suffix]` (when asked).
+    pub probs: Option<Vec<Tensor>>,
+    /// Gemma's last hidden state over the prefix `[B, S_p, d_LLM]`, before its final norm.
+    pub prefix_hidden: Option<Tensor>,
+}
+
 impl Pi0Model {
     /// Reads every part under the checkpoint root `root`, in checkpoint order (the order random
     /// initialisation draws in).
@@ -98,6 +111,10 @@ impl Pi0Model {
                     h,
                     cfg.llm.width,
                 )?),
+            },
+            box_head: match cfg.box_head_hidden {
+                0 => None,
+                h => Some(BoxHead::load(&root.pp(BOX_HEAD), h, cfg.llm.width)?),
             },
             recompute: None,
         })
@@ -476,7 +493,7 @@ impl Pi0Model {
             probs: true,
             hidden: false,
         };
-        let (v, p) = self.joint_forward(prefix, state, x_t, t, fwd)?;
+        let (v, p, _) = self.joint_forward(prefix, state, x_t, t, fwd)?;
         Ok((v, p.unwrap_or_default()))
     }
 
@@ -488,7 +505,7 @@ impl Pi0Model {
         x_t: &Tensor,
         t: &[f32],
         fwd: ForwardOptions,
-    ) -> Result<(Tensor, Option<Vec<Tensor>>)> {
+    ) -> Result<(Tensor, Option<Vec<Tensor>>, Option<Tensor>)> {
         let b = prefix.valid.len();
         self.check_state(state, b)?;
         let (bx, h, _) = x_t.dims3()?;
@@ -522,14 +539,15 @@ impl Pi0Model {
         };
         if let (Some(r), false, false) = (&self.recompute, fwd.probs, fwd.hidden) {
             if fwd.kernels == Kernels::Differentiable {
-                let (_, xs) =
+                let (xp, xs) =
                     self.backbone
                         .forward_recomputed(&prefix.embs, &suffix, &layout, r)?;
-                return Ok((self.read_velocity(Some(xs), fwd.kernels)?, None));
+                return Ok((self.read_velocity(Some(xs), fwd.kernels)?, None, Some(xp)));
             }
         }
         let out = self.backbone.forward(streams, &layout, None, fwd)?;
-        Ok((self.read_velocity(out.suffix, fwd.kernels)?, out.probs))
+        let v = self.read_velocity(out.suffix, fwd.kernels)?;
+        Ok((v, out.probs, out.prefix))
     }
 
     /// Flow-matching loss, element-wise `[B, H, A]`: `(u_t − v_θ(x_t, t))²` with
@@ -545,27 +563,16 @@ impl Pi0Model {
         time: &[f32],
     ) -> Result<Tensor> {
         Ok(self
-            .flow_matching_terms(prefix, state, actions, noise, time, false)?
-            .0)
+            .training_pass(prefix, state, actions, noise, time, false)?
+            .elementwise)
     }
 
-    /// As [`Self::loss`], also returning every layer's head-mean attention `[B, N, N]` over the
-    /// joint sequence `[prefix ; suffix]`, differentiable (the input of `L_ag`,
-    /// [`crate::train::grounding`]). The joint layers are not recomputed on this path (their
-    /// probabilities must stay alive for the loss); SigLIP's blocks still are.
-    pub fn loss_with_attention(
-        &self,
-        prefix: &Prefix,
-        state: &Tensor,
-        actions: &Tensor,
-        noise: &Tensor,
-        time: &[f32],
-    ) -> Result<(Tensor, Vec<Tensor>)> {
-        let (l, p) = self.flow_matching_terms(prefix, state, actions, noise, time, true)?;
-        Ok((l, p.unwrap_or_default()))
-    }
-
-    fn flow_matching_terms(
+    /// The training forward of [`Self::loss`], with what AtVLA's objectives read besides the
+    /// element-wise loss: with `probs`, every layer's head-mean attention `[B, N, N]` over the
+    /// joint sequence, differentiable (`L_ag`, [`crate::train::grounding`]; the joint layers are
+    /// then not recomputed, their probabilities must stay alive), and Gemma's last prefix hidden
+    /// state (`L_cp`, [`crate::model::box_head`]).
+    pub fn training_pass(
         &self,
         prefix: &Prefix,
         state: &Tensor,
@@ -573,7 +580,7 @@ impl Pi0Model {
         noise: &Tensor,
         time: &[f32],
         probs: bool,
-    ) -> Result<(Tensor, Option<Vec<Tensor>>)> {
+    ) -> Result<TrainingPass> {
         if prefix.kernels != Kernels::Differentiable {
             return Err(Error::input(format!(
                 "loss: the prefix was embedded with {:?} kernels, which return no gradient; \
@@ -595,8 +602,31 @@ impl Pi0Model {
             probs,
             hidden: false,
         };
-        let (v_t, p) = self.joint_forward(prefix, state, &x_t, time, fwd)?;
-        Ok(((u_t - v_t)?.sqr()?, p))
+        let (v_t, probs, prefix_hidden) = self.joint_forward(prefix, state, &x_t, time, fwd)?;
+        Ok(TrainingPass {
+            elementwise: (u_t - v_t)?.sqr()?,
+            probs,
+            prefix_hidden,
+        })
+    }
+
+    /// `b̂` of the box head ([`crate::model::box_head`]) from a training pass's prefix hidden
+    /// state: Gemma's final norm, the mean over the valid base-prefix tokens (the crop segment
+    /// excluded), the MLP. `[B, 4]`, normalised `(x1, y1, x2, y2)`.
+    pub fn predict_box(&self, prefix: &Prefix, prefix_hidden: &Tensor) -> Result<Tensor> {
+        let head = self.box_head.as_ref().ok_or_else(|| {
+            Error::config("L_cp needs a box head (box_head_hidden > 0; `atvla train` adds one)")
+        })?;
+        let normed = self
+            .backbone
+            .llm
+            .final_norm(prefix_hidden, Kernels::Differentiable)?;
+        let base_len = prefix
+            .layout
+            .crops
+            .first()
+            .map_or(prefix.embs.dim(1)?, |&(_, start, _)| start);
+        head.forward(&box_head::masked_mean(&normed, &prefix.valid, base_len)?)
     }
 
     /// One action chunk per batch row from the observation inputs (no gate): the base π0 path
@@ -660,6 +690,9 @@ pub fn open_checkpoint(
         .as_deref()
     {
         cfg.crop_pos_hidden = *h;
+    }
+    if let Some([h, _]) = weights.shape(&format!("{BOX_HEAD}.fc1.weight")).as_deref() {
+        cfg.box_head_hidden = *h;
     }
     cfg.validate()?;
     let known = param_shapes(&cfg, device)?;

@@ -39,13 +39,16 @@ use crate::error::{Error, Result};
 /// Handling", uses the same value).
 pub const AG_EPS: f64 = 1e-6;
 
-/// One sample's grounding target: which view's patches, and `Ω(b_gt)` over its `grid²` patches
-/// (row-major, SigLIP's raster order).
+/// One sample's task-relevant region `b_gt`: the view it lies in, `Ω(b_gt)` over that view's
+/// `grid²` patches (row-major, SigLIP's raster order) for `L_ag`, and the box normalised by the
+/// view's original frame for `L_cp` ([`crate::model::box_head`]).
 #[derive(Debug, Clone, PartialEq)]
-pub struct PatchTarget {
+pub struct RegionTarget {
     /// Camera index (as in [`crate::model::PrefixLayout::views`]).
     pub camera: usize,
     pub inside: Vec<bool>,
+    /// `(x1/W, y1/H, x2/W, y2/H)` of `b_gt` in the camera's original `W × H` frame.
+    pub box_normalized: [f32; 4],
 }
 
 /// `Ω(b)`: the patches of a `grid × grid` layout (`patch` pixels each) whose centre lies in
@@ -135,7 +138,7 @@ pub fn ag_loss(a: &Tensor, omega: &Tensor, base: &Tensor, eps: f64) -> Result<Te
 pub fn grounding_loss(
     probs: &[Tensor],
     action_rows: Range<usize>,
-    targets: &[Option<PatchTarget>],
+    targets: &[Option<RegionTarget>],
     patch_columns: impl Fn(usize) -> Option<Range<usize>>,
     eps: f64,
 ) -> Result<Option<Tensor>> {
@@ -289,13 +292,15 @@ mod tests {
             .map(|l| gradcheck::var(&[b, n, n], 40 + l as u64))
             .collect::<candle_core::Result<_>>()?;
         let targets = vec![
-            Some(PatchTarget {
+            Some(RegionTarget {
                 camera: 0,
                 inside: vec![true, false, false, true],
+                box_normalized: [0.0, 0.0, 1.0, 1.0],
             }),
-            Some(PatchTarget {
+            Some(RegionTarget {
                 camera: 0,
                 inside: vec![false, true, false, false],
+                box_normalized: [0.0, 0.0, 1.0, 1.0],
             }),
         ];
         let rows = 5..7;
@@ -399,9 +404,10 @@ mod tests {
                 )
             })
             .collect::<candle_core::Result<_>>()?;
-        let t = PatchTarget {
+        let t = RegionTarget {
             camera: 0,
             inside: vec![true, false, false, false],
+            box_normalized: [0.0, 0.0, 1.0, 1.0],
         };
         let both = grounding_loss(&p, 4..6, &[None, Some(t.clone())], |_| Some(0..4), AG_EPS)?
             .unwrap()

@@ -1,16 +1,17 @@
 //! π0's flow-matching objective, as LeRobot's `PI0Policy.forward` (lerobot 0.6.1
 //! `policies/pi0/modeling_pi0.py`) computes it, and AtVLA's objective of eq. training-objective
-//! over it (`L_π0 + λ_ag·L_ag`, with the crop segment of eq. aug-prefix in the prefix).
+//! over it (`L_π0 + λ_cp·L_cp + λ_ag·L_ag`, with the crop segment of eq. aug-prefix in the prefix).
 
 use candle_core::{Device, Tensor};
 use rand::Rng;
 
 use crate::error::{Error, Result};
+use crate::model::box_head::box_loss;
 use crate::model::pi0::Pi0Model;
 use crate::nn::Kernels;
 use crate::policy::rollout::action_rows;
 use crate::train::batch::Batch;
-use crate::train::grounding::{grounding_loss, AG_EPS};
+use crate::train::grounding::{grounding_loss, RegionTarget, AG_EPS};
 
 /// Beta(α, 1)'s first parameter in π0's time sampling.
 pub const TIME_BETA_ALPHA: f64 = 1.5;
@@ -50,6 +51,8 @@ pub fn truncated_mean(elementwise: &Tensor, action_dim: usize) -> Result<Tensor>
 pub struct Objectives {
     /// `λ_ag` of `L_ag` (eq. ag-loss); 0 leaves it out (and keeps the recomputed joint layers).
     pub lambda_ag: f64,
+    /// `λ_cp` of `L_cp` (`model::box_head`); 0 leaves it out.
+    pub lambda_cp: f64,
     /// `h`: the near-term action tokens whose attention `L_ag` grounds.
     pub near_term: usize,
 }
@@ -59,6 +62,7 @@ impl Objectives {
     pub fn pi0() -> Self {
         Self {
             lambda_ag: 0.0,
+            lambda_cp: 0.0,
             near_term: 1,
         }
     }
@@ -78,11 +82,14 @@ pub struct LossTerms {
     pub pi0: Tensor,
     /// `L_ag`, when asked for and the batch has a target.
     pub ag: Option<Tensor>,
+    /// `L_cp`, when asked for and the batch has a target.
+    pub cp: Option<Tensor>,
 }
 
 /// The loss of `batch` under `obj`: the prefix embedded with differentiable kernels (with the
 /// batch's crop segment appended, eq. aug-prefix), one joint pass over prefix and suffix, noise
-/// and time from the batch or drawn from `rng`; `L_ag` from that pass's attention.
+/// and time from the batch or drawn from `rng`; `L_ag` from that pass's attention, `L_cp` from
+/// its prefix stream.
 pub fn training_loss(
     model: &Pi0Model,
     batch: &Batch,
@@ -103,40 +110,74 @@ pub fn training_loss(
         Some(t) => t.clone(),
         None => sample_time(rng, batch.len()),
     };
-    let want_ag = obj.lambda_ag > 0.0 && batch.grounding.iter().any(Option::is_some);
-    if !want_ag {
-        let el = model.loss(&prefix, &batch.state, &batch.actions, &noise, &time)?;
-        let pi0 = truncated_mean(&el, batch.action_dim)?;
-        return Ok(LossTerms {
-            total: pi0.clone(),
-            pi0,
-            ag: None,
-        });
-    }
-    if obj.near_term == 0 || obj.near_term > model.cfg.action_horizon {
+    let has_target = batch.grounding.iter().any(Option::is_some);
+    let want_ag = obj.lambda_ag > 0.0 && has_target;
+    let want_cp = obj.lambda_cp > 0.0 && has_target;
+    if want_ag && (obj.near_term == 0 || obj.near_term > model.cfg.action_horizon) {
         return Err(Error::config(format!(
             "L_ag over the first {} action tokens: must be 1..={} (the horizon)",
             obj.near_term, model.cfg.action_horizon
         )));
     }
-    let (el, probs) =
-        model.loss_with_attention(&prefix, &batch.state, &batch.actions, &noise, &time)?;
-    let pi0 = truncated_mean(&el, batch.action_dim)?;
-    // The suffix is [state; actions]: π0's one state token, then the action tokens.
-    let rows = action_rows(prefix.embs.dim(1)?, 1, obj.near_term);
-    let layout = &prefix.layout;
-    let ag = grounding_loss(
-        &probs,
-        rows,
-        &batch.grounding,
-        |c| layout.patch_range(c),
-        AG_EPS,
+    let pass = model.training_pass(
+        &prefix,
+        &batch.state,
+        &batch.actions,
+        &noise,
+        &time,
+        want_ag,
     )?;
-    let total = match &ag {
-        Some(a) => (&pi0 + (a.to_dtype(pi0.dtype())? * obj.lambda_ag)?)?,
-        None => pi0.clone(),
+    let pi0 = truncated_mean(&pass.elementwise, batch.action_dim)?;
+    let mut total = pi0.clone();
+    let ag = if want_ag {
+        // The suffix is [state; actions]: π0's one state token, then the action tokens.
+        let rows = action_rows(prefix.embs.dim(1)?, 1, obj.near_term);
+        let layout = &prefix.layout;
+        let probs = pass.probs.unwrap_or_default();
+        grounding_loss(
+            &probs,
+            rows,
+            &batch.grounding,
+            |c| layout.patch_range(c),
+            AG_EPS,
+        )?
+    } else {
+        None
     };
-    Ok(LossTerms { total, pi0, ag })
+    if let Some(a) = &ag {
+        total = (total + (a.to_dtype(pi0.dtype())? * obj.lambda_ag)?)?;
+    }
+    let cp = if want_cp {
+        let hidden = pass
+            .prefix_hidden
+            .ok_or_else(|| Error::internal("the training pass lost the prefix stream"))?;
+        Some(box_term(
+            &model.predict_box(&prefix, &hidden)?,
+            &batch.grounding,
+        )?)
+    } else {
+        None
+    };
+    if let Some(c) = &cp {
+        total = (total + (c.to_dtype(pi0.dtype())? * obj.lambda_cp)?)?;
+    }
+    Ok(LossTerms { total, pi0, ag, cp })
+}
+
+/// `L_cp` over the rows with a target: the mean of [`box_loss`] of `pred` (`[B, 4]`).
+fn box_term(pred: &Tensor, targets: &[Option<RegionTarget>]) -> Result<Tensor> {
+    let mut rows = Vec::new();
+    let mut boxes = Vec::new();
+    for (i, t) in targets.iter().enumerate() {
+        if let Some(t) = t {
+            rows.push(i as u32);
+            boxes.extend(t.box_normalized);
+        }
+    }
+    let n = rows.len();
+    let sel = Tensor::from_vec(rows, (n,), pred.device())?;
+    let target = Tensor::from_vec(boxes, (n, 4), pred.device())?.to_dtype(pred.dtype())?;
+    Ok(box_loss(&pred.index_select(&sel, 0)?, &target)?.mean_all()?)
 }
 
 /// The scalar flow-matching loss `L_π0` of `batch` ([`training_loss`] without `L_ag`).

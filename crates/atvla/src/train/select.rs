@@ -3,6 +3,7 @@
 //! LeRobot's leading `model.`).
 
 use crate::config::Pi0Config;
+use crate::model::box_head::BOX_HEAD;
 use crate::model::crop_embedding::CROP_POS_MLP;
 
 const PALIGEMMA: &str = "paligemma_with_expert.paligemma.model";
@@ -67,6 +68,8 @@ pub struct TrainableSpec {
     pub action_head: bool,
     /// The crop-position MLP.
     pub crop_pos_mlp: bool,
+    /// The box head of `L_cp` (`model::box_head`).
+    pub box_head: bool,
     pub lora: Option<LoraSpec>,
 }
 
@@ -78,6 +81,7 @@ pub enum Group {
     Projector,
     ActionHead,
     CropPosMlp,
+    BoxHead,
 }
 
 impl Group {
@@ -88,6 +92,7 @@ impl Group {
             Group::Projector => "projector",
             Group::ActionHead => "action_head",
             Group::CropPosMlp => "crop_pos_mlp",
+            Group::BoxHead => "box_head",
         }
     }
 }
@@ -127,6 +132,9 @@ pub fn group_of(spec: &TrainableSpec, cfg: &Pi0Config, key: &str) -> Option<Grou
     }
     if spec.crop_pos_mlp && key.starts_with(&format!("{CROP_POS_MLP}.")) {
         return Some(Group::CropPosMlp);
+    }
+    if spec.box_head && key.starts_with(&format!("{BOX_HEAD}.")) {
+        return Some(Group::BoxHead);
     }
     None
 }
