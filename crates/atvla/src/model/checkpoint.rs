@@ -350,6 +350,94 @@ pub fn random_params(
     Ok(out)
 }
 
+/// AtVLA's new modules for a checkpoint `have` that lacks them (a plain π0, or an earlier
+/// stage's export), to reach the sizes of `want`: register tokens, the crop-position MLP, the
+/// box head. Only these may differ, each from 0 (absent) to its size. New tensors are f32:
+///
+/// - register tokens `N(0, 10⁻¹²)`, timm's `VisionTransformer.init_weights` for `reg_token`;
+/// - `fc1` of both MLPs PyTorch's `nn.Linear` default, `U(±1/√fan_in)` for weight and bias;
+/// - `fc2` of both MLPs zero, so the crop-position term `e_b` starts at 0 and the box head at
+///   the centred half-size box `σ(0)`: the pretrained policy's outputs are unchanged until
+///   training moves them.
+///
+/// Returns the added keys.
+pub fn add_modules(
+    params: &mut BTreeMap<String, Tensor>,
+    have: &Pi0Config,
+    want: &Pi0Config,
+    seed: u64,
+    device: &Device,
+) -> Result<Vec<String>> {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal, Uniform};
+    let mut base = want.clone();
+    base.vision.num_registers = have.vision.num_registers;
+    base.crop_pos_hidden = have.crop_pos_hidden;
+    base.box_head_hidden = have.box_head_hidden;
+    if base != *have {
+        return Err(Error::config(
+            "only register tokens, the crop-position MLP and the box head can be added to a \
+             checkpoint; the rest of the model must match it",
+        ));
+    }
+    for (what, h, w) in [
+        (
+            "register tokens",
+            have.vision.num_registers,
+            want.vision.num_registers,
+        ),
+        (
+            "crop-position MLP width",
+            have.crop_pos_hidden,
+            want.crop_pos_hidden,
+        ),
+        ("box head width", have.box_head_hidden, want.box_head_hidden),
+    ] {
+        if h != 0 && h != w {
+            return Err(Error::config(format!(
+                "the checkpoint has {what} {h}, the configuration asks for {w}"
+            )));
+        }
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut added = Vec::new();
+    for (name, shape) in pi0::param_shapes(want, device)? {
+        if params.contains_key(&name) {
+            continue;
+        }
+        let n: usize = shape.iter().product();
+        let data: Vec<f32> = if name.ends_with(crate::model::vision::REGISTER_TOKENS) {
+            let d = Normal::new(0f32, 1e-6).map_err(|e| Error::config(e.to_string()))?;
+            (0..n).map(|_| d.sample(&mut rng)).collect()
+        } else if name.contains(".fc1.") {
+            let fan_in = want_fan_in(want, &name)?;
+            let b = 1.0 / (fan_in as f32).sqrt();
+            let d = Uniform::new(-b, b).map_err(|e| Error::config(e.to_string()))?;
+            (0..n).map(|_| d.sample(&mut rng)).collect()
+        } else if name.contains(".fc2.") {
+            vec![0.0; n]
+        } else {
+            return Err(Error::internal(format!(
+                "`{name}` is missing from the checkpoint and is not an addable module"
+            )));
+        };
+        params.insert(name.clone(), Tensor::from_vec(data, shape, device)?);
+        added.push(name);
+    }
+    Ok(added)
+}
+
+/// `fan_in` of an added `fc1` (the MLP's input width).
+fn want_fan_in(cfg: &Pi0Config, name: &str) -> Result<usize> {
+    if name.starts_with(crate::model::crop_embedding::CROP_POS_MLP) {
+        Ok(4)
+    } else if name.starts_with(crate::model::box_head::BOX_HEAD) {
+        Ok(cfg.llm.width)
+    } else {
+        Err(Error::internal(format!("no fan-in known for `{name}`")))
+    }
+}
+
 /// Every parameter of `cfg` read from `weights` (canonical names), each in `dtype` or, when
 /// `None`, in the dtype it has on disk: the frozen base of a fine-tune.
 pub fn load_params(
@@ -408,6 +496,62 @@ pub fn save(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn add_modules_adds_exactly_the_new_tensors() -> Result<()> {
+        let d = Device::Cpu;
+        let have = Pi0Config::tiny();
+        let mut want = Pi0Config::preset("tiny-atvla")?;
+        want.action_horizon = have.action_horizon;
+        want.box_head_hidden = 8;
+        let mut params = random_params(&have, 1, &d)?;
+        let before = params.clone();
+        let added = add_modules(&mut params, &have, &want, 5, &d)?;
+        let mut names: Vec<&str> = added.iter().map(String::as_str).collect();
+        names.sort_unstable();
+        let vision = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
+        let mut expected = vec![
+            "box_head.fc1.bias".to_string(),
+            "box_head.fc1.weight".into(),
+            "box_head.fc2.bias".into(),
+            "box_head.fc2.weight".into(),
+            "crop_pos_mlp.fc1.bias".into(),
+            "crop_pos_mlp.fc1.weight".into(),
+            "crop_pos_mlp.fc2.bias".into(),
+            "crop_pos_mlp.fc2.weight".into(),
+            format!("{vision}.embeddings.register_tokens"),
+        ];
+        expected.sort_unstable();
+        assert_eq!(
+            names,
+            expected.iter().map(String::as_str).collect::<Vec<_>>()
+        );
+        for (k, t) in &before {
+            let same = (t - &params[k])?.abs()?.sum_all()?.to_scalar::<f32>()?;
+            assert_eq!(same, 0.0, "{k} changed");
+        }
+        let abs_max = |k: &str| -> Result<f32> {
+            Ok(params[k].abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?)
+        };
+        assert_eq!(abs_max("crop_pos_mlp.fc2.weight")?, 0.0);
+        assert_eq!(abs_max("box_head.fc2.bias")?, 0.0);
+        let reg = abs_max(&format!("{vision}.embeddings.register_tokens"))?;
+        assert!(reg > 0.0 && reg < 1e-5, "{reg}");
+        let fc1 = abs_max("crop_pos_mlp.fc1.weight")?;
+        assert!(fc1 > 0.1 && fc1 <= 0.5, "U(±1/√4): {fc1}");
+        // The model loads with the added tensors.
+        crate::model::Pi0Model::load(&params, &want, DType::F32, &d)?;
+
+        // A size that differs from the checkpoint's, or any other change, is refused.
+        let mut two = have.clone().with_registers(2);
+        let mut p2 = random_params(&two, 1, &d)?;
+        assert!(add_modules(&mut p2, &two, &want, 5, &d).is_err());
+        two.vision.num_registers = 0;
+        let mut wider = want.clone();
+        wider.llm.mlp_dim *= 2;
+        assert!(add_modules(&mut random_params(&two, 1, &d)?, &two, &wider, 5, &d).is_err());
+        Ok(())
+    }
 
     #[test]
     fn canonical_names() {
