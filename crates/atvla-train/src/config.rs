@@ -45,6 +45,73 @@ pub struct TrainConfig {
     pub optimizer: OptimizerConfig,
     pub schedule: ScheduleConfig,
     pub data: DataConfig,
+    /// AtVLA's modules added to the base checkpoint when it lacks them (a plain π0 in stage 0).
+    #[serde(default, skip_serializing_if = "AddModules::is_empty")]
+    pub add: AddModules,
+    /// AtVLA's crop branch and objectives (stages 1 and 2); absent: π0's objective on the base
+    /// view.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub atvla: Option<AtvlaConfig>,
+}
+
+/// Sizes of AtVLA's modules to add (`atvla::model::checkpoint::add_modules`); 0 adds nothing.
+/// A module the checkpoint already has must have the same size.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AddModules {
+    /// Register tokens `N_r` (4 in the paper).
+    #[serde(default)]
+    pub registers: usize,
+    /// Hidden width of the crop-position MLP (256 in the paper).
+    #[serde(default)]
+    pub crop_pos_mlp: usize,
+    /// Hidden width of the box head of `L_cp`.
+    #[serde(default)]
+    pub box_head: usize,
+}
+
+impl AddModules {
+    pub fn is_empty(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
+/// Where each sample's crop comes from (Appendix "Training Paradigm").
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "source", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum CropsConfig {
+    /// Base view only (stage 0).
+    None,
+    /// The annotated box, no dropout (stage 1).
+    GroundTruth,
+    /// Eq. crop-curriculum (stage 2): `α` (rollout instead of ground truth) and `p_drop` (crop
+    /// dropout) are 0 until `ramp_start` of the run, rise linearly to `alpha_max` and
+    /// `p_drop_max` at `ramp_end`, then stay.
+    Curriculum {
+        ramp_start: f64,
+        ramp_end: f64,
+        alpha_max: f64,
+        p_drop_max: f64,
+    },
+}
+
+/// AtVLA's crop branch and objectives (eq. training-objective).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AtvlaConfig {
+    /// The box sidecar (JSON Lines, `atvla_dataset::boxes`); a relative path is read from the
+    /// dataset root.
+    pub boxes: String,
+    /// The dataset camera the boxes and crops belong to (default: the only camera with boxes).
+    #[serde(default)]
+    pub camera: Option<String>,
+    pub crops: CropsConfig,
+    /// `λ_ag` of eq. ag-loss (1.0 in stage 2; 0 = off).
+    #[serde(default)]
+    pub lambda_ag: f64,
+    /// `λ_cp` of the box loss (0.1 in eq. training-objective; 0 = off).
+    #[serde(default)]
+    pub lambda_cp: f64,
 }
 
 fn one() -> usize {
@@ -241,6 +308,8 @@ impl TrainConfig {
                 shuffle: true,
                 calibration_fraction: 0.0,
             },
+            add: AddModules::default(),
+            atvla: None,
         }
     }
 
@@ -369,6 +438,40 @@ impl TrainConfig {
                 "data.calibration_fraction must lie in [0, 1), got {}",
                 self.data.calibration_fraction
             ));
+        }
+        if let Some(a) = &self.atvla {
+            for (name, v) in [
+                ("atvla.lambda_ag", a.lambda_ag),
+                ("atvla.lambda_cp", a.lambda_cp),
+            ] {
+                if !(v.is_finite() && v >= 0.0) {
+                    return bad(format!("{name} must be a finite number ≥ 0, got {v}"));
+                }
+            }
+            if let CropsConfig::Curriculum {
+                ramp_start,
+                ramp_end,
+                alpha_max,
+                p_drop_max,
+            } = a.crops
+            {
+                if !(0.0 <= ramp_start && ramp_start < ramp_end && ramp_end <= 1.0) {
+                    return bad(format!(
+                        "atvla.crops: need 0 ≤ ramp_start < ramp_end ≤ 1, got {ramp_start} and \
+                         {ramp_end}"
+                    ));
+                }
+                for (name, v) in [("alpha_max", alpha_max), ("p_drop_max", p_drop_max)] {
+                    if !(0.0..=1.0).contains(&v) {
+                        return bad(format!("atvla.crops.{name} must lie in [0, 1], got {v}"));
+                    }
+                }
+            }
+            if a.lambda_cp > 0.0 && !t.box_head && self.add.box_head == 0 {
+                tracing::warn!(
+                    "atvla.lambda_cp > 0 with a frozen box head: L_cp trains only the towers"
+                );
+            }
         }
         Ok(())
     }

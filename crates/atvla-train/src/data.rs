@@ -11,10 +11,11 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use atvla::data::image::{resize_with_pad, ImageU8};
+use atvla::data::image::{resize_with_pad, ImageU8, PixelBox};
 use atvla::data::tokenizer::PromptTokenizer;
 use atvla::train::{Batch, BatchSource};
 use atvla::Pi0Config;
+use atvla_dataset::boxes::Boxes;
 use atvla_dataset::chunk::DEFAULT_TOLERANCE_S;
 use atvla_dataset::chunk::{chunk_delta_timestamps, delta_indices, query_indices};
 use atvla_dataset::keymap::KeyMap;
@@ -25,6 +26,7 @@ use atvla_embodiment::{Embodiment, KeyPath, NormStats, Stats};
 use candle_core::{Device, Tensor};
 
 use crate::config::{DataConfig, KeyMapConfig};
+use crate::crops::RowRegion;
 use crate::error::{Result, TrainError};
 
 /// The key map of `cfg` for `ds`: a preset, an inline map, or the preset whose keys `ds` has.
@@ -274,6 +276,17 @@ pub struct Row {
     /// `[H, max_action_dim]`, normalised, zero-padded.
     pub actions: Vec<f32>,
     pub action_is_pad: Vec<bool>,
+    /// The crop branch's inputs, when the run has one ([`RowBuilder::regions`]).
+    pub region: Option<RowRegion>,
+}
+
+/// Where the crop branch's boxes come from.
+#[derive(Debug, Clone)]
+pub struct RegionSource {
+    pub boxes: Arc<Boxes>,
+    /// The dataset camera key the boxes belong to, and its model camera slot.
+    pub camera: String,
+    pub slot: usize,
 }
 
 /// Turns samples into rows: images resized with padding (LeRobot `resize_with_pad`), the prompt
@@ -285,6 +298,8 @@ pub struct RowBuilder {
     pub image_size: usize,
     pub max_state_dim: usize,
     pub max_action_dim: usize,
+    /// Keep each row's original frames and `b_gt` for the crop branch (`crate::crops`).
+    pub regions: Option<RegionSource>,
 }
 
 impl RowBuilder {
@@ -299,6 +314,8 @@ impl RowBuilder {
         let px = self.image_size;
         let mut images = Vec::with_capacity(self.layout.slots.len());
         let mut masks = Vec::with_capacity(self.layout.slots.len());
+        let mut originals = Vec::with_capacity(self.layout.slots.len());
+        let mut geoms = Vec::with_capacity(self.layout.slots.len());
         for slot in &self.layout.slots {
             match slot {
                 Some(k) => {
@@ -315,14 +332,18 @@ impl RowBuilder {
                     }
                     let img = ImageU8::new(frame.height, frame.width, frame.data.clone())
                         .map_err(|e| what(format!("camera `{k}`: {e}")))?;
-                    let (f, _) = resize_with_pad(&img, px, px)
+                    let (f, g) = resize_with_pad(&img, px, px)
                         .map_err(|e| what(format!("camera `{k}`: {e}")))?;
                     images.push(f.data);
                     masks.push(true);
+                    geoms.push(Some(g));
+                    originals.push(self.regions.is_some().then_some(img));
                 }
                 None => {
                     images.push(vec![-1.0; 3 * px * px]);
                     masks.push(false);
+                    geoms.push(None);
+                    originals.push(None);
                 }
             }
         }
@@ -371,6 +392,27 @@ impl RowBuilder {
             .get(&format!("{key}_is_pad"))
             .cloned()
             .unwrap_or_else(|| vec![false; h]);
+        let region = match &self.regions {
+            None => None,
+            Some(src) => {
+                let geom = geoms.get(src.slot).copied().flatten().ok_or_else(|| {
+                    what(format!("the crop camera `{}` has no frame", src.camera))
+                })?;
+                let gt = src
+                    .boxes
+                    .get(s.episode_index, s.frame_index, &src.camera)
+                    .map(|[x1, y1, x2, y2]| {
+                        PixelBox::new(x1 as f64, y1 as f64, x2 as f64, y2 as f64)
+                    });
+                Some(RowRegion {
+                    frames: originals,
+                    geom,
+                    gt,
+                    state: state.model.clone(),
+                    prompt: s.task.clone(),
+                })
+            }
+        };
         Ok(Row {
             images,
             image_masks: masks,
@@ -379,6 +421,7 @@ impl RowBuilder {
             state: st,
             actions,
             action_is_pad: pads,
+            region,
         })
     }
 
@@ -508,19 +551,31 @@ impl DatasetSource {
     }
 }
 
-impl BatchSource for DatasetSource {
-    fn next_batch(&mut self) -> atvla::Result<Batch> {
-        let to_model = |e: TrainError| atvla::Error::Input(e.to_string());
+impl DatasetSource {
+    /// The next micro-batch's rows, in the loader's order.
+    pub fn next_rows(&mut self) -> Result<Vec<Row>> {
         let mut rows = Vec::with_capacity(self.batch_size);
         for _ in 0..self.batch_size {
-            let loader = self.loader().map_err(to_model)?;
-            let s = loader
+            let s = self
+                .loader()?
                 .next()
-                .ok_or_else(|| atvla::Error::Internal("the sample loader stopped".into()))?
-                .map_err(|e| atvla::Error::Input(format!("dataset: {e}")))?;
-            rows.push(self.rows.row(&s).map_err(to_model)?);
+                .ok_or_else(|| TrainError::Config("the sample loader stopped".into()))??;
+            rows.push(self.rows.row(&s)?);
             self.consumed += 1;
         }
+        Ok(rows)
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+}
+
+impl BatchSource for DatasetSource {
+    fn next_batch(&mut self) -> atvla::Result<Batch> {
+        let rows = self
+            .next_rows()
+            .map_err(|e| atvla::Error::Input(e.to_string()))?;
         self.rows
             .batch(rows, &self.device)
             .map_err(|e| atvla::Error::Input(e.to_string()))

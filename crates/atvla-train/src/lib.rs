@@ -13,6 +13,7 @@
 //! uninterrupted run's losses bit for bit.
 
 pub mod config;
+pub mod crops;
 pub mod data;
 pub mod error;
 pub mod metrics;

@@ -25,6 +25,15 @@ pub struct Record {
     /// Wall time of this update.
     pub step_s: f64,
     pub samples_per_s: f64,
+    /// `L_ag` (eq. ag-loss), when the run trains it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ag_loss: Option<f64>,
+    /// `L_cp` (the box loss), when the run trains it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cp_loss: Option<f64>,
+    /// Where this update's crops came from (eq. crop-curriculum), when the run has crops.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub crops: Option<crate::crops::CropCounts>,
 }
 
 /// Reads every complete record of `path` (none if the file does not exist). A last line cut by
@@ -121,6 +130,9 @@ mod tests {
             samples: step * 4,
             step_s: 0.2,
             samples_per_s: 20.0,
+            ag_loss: None,
+            cp_loss: None,
+            crops: None,
         }
     }
 

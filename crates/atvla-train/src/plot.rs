@@ -237,6 +237,9 @@ mod tests {
                 samples: s,
                 step_s: 0.1,
                 samples_per_s: 10.0,
+                ag_loss: None,
+                cp_loss: None,
+                crops: None,
             })
             .collect();
         let dir = tempfile::tempdir().unwrap();

@@ -7,22 +7,29 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
-use atvla::model::checkpoint::load_params;
+use atvla::model::checkpoint::{add_modules, load_params};
 use atvla::model::pi0::open_checkpoint;
 use atvla::model::LoadOptions;
+use atvla::policy::atvla::{AtvlaPolicy, Mode, PolicyConfig};
+use atvla::policy::gate::Gate;
+use atvla::policy::window::WindowConfig;
 use atvla::train::{
-    flow_matching_loss, train_step, AdamW, Batch, BatchSource, Schedule, SingleProcess,
+    flow_matching_loss, train_step, AdamW, Batch, BatchSource, Objectives, Schedule, SingleProcess,
     StepOptions, StepReport, TrainableParams,
 };
 use atvla::Pi0Config;
+use atvla_dataset::boxes::Boxes;
 use atvla_dataset::loader::episode_split;
 use atvla_dataset::LeRobotDataset;
 use atvla_embodiment::{Embodiment, NormStats};
 use candle_core::{DType, Device};
 use rand::SeedableRng;
 
-use crate::config::TrainConfig;
-use crate::data::{key_map, norm_stats, tokenizer_path, DatasetSource, Layout, RowBuilder};
+use crate::config::{AtvlaConfig, CropsConfig, TrainConfig};
+use crate::crops::{CropAssembler, CropCounts, ReadyBatches};
+use crate::data::{
+    key_map, norm_stats, tokenizer_path, DatasetSource, Layout, RegionSource, RowBuilder,
+};
 use crate::error::{Result, TrainError};
 use crate::metrics::{MetricsLog, Record};
 use crate::state::{self, DatasetFingerprint, Export, RunState};
@@ -69,7 +76,23 @@ pub struct Trainer {
     fingerprint: DatasetFingerprint,
     metrics: MetricsLog,
     last_loss: f64,
+    /// The crop branch (runs with `atvla.crops`), with what its rollout crops need.
+    crops: Option<CropBranch>,
 }
+
+/// The crop branch of a run: the assembler and the deployed locate stage's settings.
+struct CropBranch {
+    assembler: CropAssembler,
+    policy: PolicyConfig,
+    tokenizer: PathBuf,
+    max_token_len: usize,
+    style: PromptStyle,
+}
+
+/// Separates the rollout policies' noise stream from the other streams.
+const ROLLOUT_STREAM: u64 = 0x5A11_E7C7_0B5E_55ED;
+/// Seeds the initialisation of added modules (independent of the LoRA initialisation).
+const ADD_STREAM: u64 = 0x0ADD_0ADD_0ADD_0ADD;
 
 /// The seed of update `step`'s noise and time: a SplitMix64 finaliser over (seed, step), so
 /// the stream of any step is reproducible without replaying the ones before it.
@@ -115,8 +138,18 @@ impl Trainer {
         };
 
         let ds = Arc::new(LeRobotDataset::open(&paths.dataset)?);
-        let (model_cfg, weights) =
+        let (base_cfg, weights) =
             open_checkpoint(&paths.checkpoint, LoadOptions::default(), &device)?;
+        let mut model_cfg = base_cfg.clone();
+        if cfg.add.registers > 0 {
+            model_cfg.vision.num_registers = cfg.add.registers;
+        }
+        if cfg.add.crop_pos_mlp > 0 {
+            model_cfg.crop_pos_hidden = cfg.add.crop_pos_mlp;
+        }
+        if cfg.add.box_head > 0 {
+            model_cfg.box_head_hidden = cfg.add.box_head;
+        }
         let embed = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
         let dtype = cfg
             .base_dtype
@@ -147,6 +180,48 @@ impl Trainer {
             _ => PromptStyle::OpenPi,
         };
         let tokenizer = PromptTokenizer::from_file(&tok_path, model_cfg.max_token_len, style)?;
+        let regions = match &cfg.atvla {
+            Some(a) => Some(region_source(a, &ds, &paths.dataset, &layout)?),
+            None => None,
+        };
+        let mut step_objectives = Objectives::pi0();
+        let mut crops = None;
+        if let (Some(a), Some(src)) = (&cfg.atvla, &regions) {
+            let p = emb.atvla();
+            step_objectives = Objectives {
+                lambda_ag: a.lambda_ag,
+                lambda_cp: a.lambda_cp,
+                near_term: p.executed_horizon,
+            };
+            check_atvla(a, &model_cfg, p.executed_horizon, cfg.recompute)?;
+            if a.crops != CropsConfig::None {
+                crops = Some(CropBranch {
+                    assembler: CropAssembler {
+                        crops: a.crops,
+                        slot: src.slot,
+                        image_size: model_cfg.vision.image_size,
+                        grid: model_cfg.vision.grid(),
+                        patch: model_cfg.vision.patch_size,
+                        seed: cfg.seed,
+                    },
+                    policy: PolicyConfig {
+                        mode: Mode::Atvla,
+                        samples: p.samples,
+                        horizon_executed: p.executed_horizon,
+                        gate: Gate::Always,
+                        translational_dims: p.translational_dims.clone(),
+                        window: WindowConfig::for_input(
+                            model_cfg.vision.image_size,
+                            model_cfg.vision.patch_size,
+                        ),
+                        ..PolicyConfig::default()
+                    },
+                    tokenizer: tok_path.clone(),
+                    max_token_len: model_cfg.max_token_len,
+                    style,
+                });
+            }
+        }
         let rows = RowBuilder {
             layout,
             embodiment: emb,
@@ -154,9 +229,23 @@ impl Trainer {
             image_size: model_cfg.vision.image_size,
             max_state_dim: model_cfg.max_state_dim,
             max_action_dim: model_cfg.max_action_dim,
+            regions,
         };
 
-        let base = load_params(&weights, &model_cfg, Some(dtype), &device)?;
+        let mut base = load_params(&weights, &base_cfg, Some(dtype), &device)?;
+        if model_cfg != base_cfg {
+            let added = add_modules(
+                &mut base,
+                &base_cfg,
+                &model_cfg,
+                cfg.seed ^ ADD_STREAM,
+                &device,
+            )?;
+            tracing::info!(
+                added = added.len(),
+                "added AtVLA modules to the checkpoint: {added:?}"
+            );
+        }
         let layout_kind = weights.layout();
         drop(weights);
         // The optimiser gets clones of the same `Var`s (shared storage): restoring or updating
@@ -240,7 +329,7 @@ impl Trainer {
             accumulation: cfg.accumulation,
             dtype,
             recompute: cfg.recompute,
-            ..Default::default()
+            objectives: step_objectives,
         };
         Ok(Self {
             schedule: cfg.schedule(),
@@ -256,6 +345,7 @@ impl Trainer {
             fingerprint,
             metrics,
             last_loss,
+            crops,
         })
     }
 
@@ -307,6 +397,63 @@ impl Trainer {
         Ok(loss.to_dtype(DType::F64)?.to_scalar::<f64>()?)
     }
 
+    /// The next update's micro-batches with their crop segments and region targets. Rollout
+    /// crops run the deployed locate stage on a model over the current weights (inference
+    /// kernels, no gradient), its noise seeded by the batch's data position.
+    fn crop_batches(
+        &mut self,
+        branch: &CropBranch,
+        progress: f64,
+    ) -> Result<(ReadyBatches, CropCounts)> {
+        let mut ready = ReadyBatches::default();
+        let mut counts = CropCounts::default();
+        for _ in 0..self.cfg.accumulation {
+            let first = self.source.position();
+            let rows = self.source.next_rows()?;
+            let device = self.source.device().clone();
+            let mut policy: Option<AtvlaPolicy> = None;
+            let mut locate = |obs: &atvla::policy::atvla::Observation| -> Result<_> {
+                if policy.is_none() {
+                    let model =
+                        self.params
+                            .model(&self.model_cfg, self.step_opts.dtype, &device)?;
+                    let tok = PromptTokenizer::from_file(
+                        &branch.tokenizer,
+                        branch.max_token_len,
+                        branch.style,
+                    )?;
+                    let cfg = PolicyConfig {
+                        seed: step_seed(self.cfg.seed ^ ROLLOUT_STREAM, first),
+                        ..branch.policy.clone()
+                    };
+                    policy = Some(AtvlaPolicy::new(model, Some(tok), cfg)?);
+                }
+                match &policy {
+                    Some(p) => Ok(p.locate_crop(obs)?),
+                    None => Err(TrainError::Config("no rollout policy".into())),
+                }
+            };
+            let regions = rows
+                .iter()
+                .map(|r| {
+                    r.region.as_ref().ok_or_else(|| {
+                        TrainError::Config("a row of a crop run carries no region".into())
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let (crop, targets, c) =
+                branch
+                    .assembler
+                    .assemble(&regions, first, progress, &mut locate, &device)?;
+            counts.merge(&c);
+            let mut batch = self.source.rows.batch(rows, &device)?;
+            batch.crop = crop;
+            batch.grounding = targets;
+            ready.push(first, batch, self.source.position());
+        }
+        Ok((ready, counts))
+    }
+
     fn save(&self) -> Result<PathBuf> {
         let st = RunState {
             step: self.opt.step,
@@ -324,22 +471,53 @@ impl Trainer {
 
     /// Runs updates until the configured step, calling `on_step` after each.
     pub fn run(&mut self, on_step: &mut dyn FnMut(&Progress)) -> Result<()> {
+        self.run_until(self.cfg.steps, on_step)
+    }
+
+    /// As [`Self::run`], stopping after update `last` (at most the configured steps); schedules
+    /// and the crop curriculum stay those of the whole run, whose progress is `step / steps`
+    /// (so changing `steps` on resume stretches what remains of them).
+    pub fn run_until(&mut self, last: u64, on_step: &mut dyn FnMut(&Progress)) -> Result<()> {
         let total = self.cfg.steps;
+        let last = last.min(total);
         let epoch_len = self.source.epoch_len() as f64;
-        while self.opt.step < total {
+        while self.opt.step < last {
             let step = self.opt.step + 1;
             let mut rng = rand::rngs::StdRng::seed_from_u64(step_seed(self.cfg.seed, step));
             let t0 = Instant::now();
-            let report = train_step(
-                &self.params,
-                &self.model_cfg,
-                &mut self.opt,
-                &self.schedule,
-                &mut self.source,
-                &SingleProcess,
-                &self.step_opts,
-                &mut rng,
-            )?;
+            let (report, crop_counts) = match self.crops.take() {
+                None => {
+                    let r = train_step(
+                        &self.params,
+                        &self.model_cfg,
+                        &mut self.opt,
+                        &self.schedule,
+                        &mut self.source,
+                        &SingleProcess,
+                        &self.step_opts,
+                        &mut rng,
+                    )?;
+                    (r, None)
+                }
+                Some(branch) => {
+                    // Crops are chosen before the step, on the weights the step starts from.
+                    let progress = (step - 1) as f64 / total as f64;
+                    let prepared = self.crop_batches(&branch, progress);
+                    self.crops = Some(branch);
+                    let (mut ready, counts) = prepared?;
+                    let r = train_step(
+                        &self.params,
+                        &self.model_cfg,
+                        &mut self.opt,
+                        &self.schedule,
+                        &mut ready,
+                        &SingleProcess,
+                        &self.step_opts,
+                        &mut rng,
+                    )?;
+                    (r, Some(counts))
+                }
+            };
             let dt = t0.elapsed().as_secs_f64();
             self.last_loss = report.loss;
             let samples = self.source.position();
@@ -353,6 +531,9 @@ impl Trainer {
                 samples,
                 step_s: dt,
                 samples_per_s: per_step / dt.max(1e-9),
+                ag_loss: report.ag_loss,
+                cp_loss: report.cp_loss,
+                crops: crop_counts,
             };
             if step.is_multiple_of(self.cfg.log_every) || step == total {
                 self.metrics.append(&record)?;
@@ -373,6 +554,93 @@ impl Trainer {
         }
         Ok(())
     }
+}
+
+/// The box sidecar of `a` and the camera it annotates, checked against the dataset and the
+/// model's camera slots.
+fn region_source(
+    a: &AtvlaConfig,
+    ds: &LeRobotDataset,
+    root: &Path,
+    layout: &Layout,
+) -> Result<RegionSource> {
+    let path = {
+        let p = Path::new(&a.boxes);
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            root.join(p)
+        }
+    };
+    let boxes = Boxes::read(&path, ds)?;
+    let camera = match &a.camera {
+        Some(c) => c.clone(),
+        None => {
+            let mut cams: Vec<&str> = boxes.boxes.keys().map(|k| k.camera.as_str()).collect();
+            cams.dedup();
+            cams.sort_unstable();
+            cams.dedup();
+            match cams.as_slice() {
+                [one] => one.to_string(),
+                [] => {
+                    return Err(TrainError::file(&path, "the box sidecar holds no box"));
+                }
+                many => {
+                    return Err(TrainError::Config(format!(
+                        "{}: boxes for several cameras ({}): set atvla.camera",
+                        path.display(),
+                        many.join(", ")
+                    )))
+                }
+            }
+        }
+    };
+    let slot = layout
+        .slots
+        .iter()
+        .position(|s| s.as_deref() == Some(camera.as_str()))
+        .ok_or_else(|| {
+            TrainError::Mismatch(format!(
+                "the crop camera `{camera}` feeds no model camera slot (slots: {:?})",
+                layout.slots
+            ))
+        })?;
+    Ok(RegionSource {
+        boxes: Arc::new(boxes),
+        camera,
+        slot,
+    })
+}
+
+/// What the AtVLA objectives need of the model.
+fn check_atvla(a: &AtvlaConfig, m: &Pi0Config, near_term: usize, recompute: bool) -> Result<()> {
+    if a.lambda_cp > 0.0 && m.box_head_hidden == 0 {
+        return Err(TrainError::Config(
+            "atvla.lambda_cp > 0 needs a box head: the checkpoint has none; add one with \
+             add.box_head"
+                .into(),
+        ));
+    }
+    if a.lambda_ag > 0.0 && (near_term == 0 || near_term > m.action_horizon) {
+        return Err(TrainError::Config(format!(
+            "L_ag reads the first h = {near_term} action tokens: the embodiment's \
+             executed_horizon must be 1..={}",
+            m.action_horizon
+        )));
+    }
+    if a.crops != CropsConfig::None && m.crop_pos_hidden == 0 {
+        tracing::warn!(
+            "the model has no crop-position MLP (add.crop_pos_mlp): crop tokens carry no box \
+             embedding"
+        );
+    }
+    if a.lambda_ag > 0.0 && recompute {
+        tracing::info!(
+            "L_ag keeps every joint layer's attention: the joint layers are not recomputed \
+             (SigLIP still is)"
+        );
+    }
+    Ok(())
 }
 
 #[cfg(test)]

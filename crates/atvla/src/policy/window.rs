@@ -76,6 +76,25 @@ impl Default for WindowConfig {
 }
 
 impl WindowConfig {
+    /// The paper's configuration scaled to a `size`-pixel input with `patch`-pixel patches (a
+    /// smaller test model): window sides and the minimum side in proportion to 224, the stride
+    /// one patch. `for_input(224, 14)` is [`WindowConfig::default`].
+    pub fn for_input(size: usize, patch: usize) -> Self {
+        let paper = Self::default();
+        let scale = size as f64 / paper.input_size as f64;
+        Self {
+            input_size: size,
+            sides: paper
+                .sides
+                .iter()
+                .map(|&s| ((s as f64 * scale).round() as usize).max(1))
+                .collect(),
+            stride: patch,
+            min_side: paper.min_side * scale,
+            ..paper
+        }
+    }
+
     /// Pixels added on each side of a window of side `side` to form `ρ(b)` (see "Ring rounding").
     pub fn ring_margin(&self, side: usize) -> usize {
         ((self.context_scale - 1.0) * side as f64 * 0.5 + 0.5).floor() as usize
@@ -394,6 +413,14 @@ pub fn select_crop(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn scaled_configuration_keeps_the_papers_at_224() {
+        assert_eq!(WindowConfig::for_input(224, 14), WindowConfig::default());
+        let small = WindowConfig::for_input(56, 14);
+        assert_eq!(small.sides, vec![21, 28, 35]);
+        assert_eq!((small.stride, small.min_side), (14, 14.0));
+    }
     use rand::{Rng, SeedableRng};
 
     /// An integer-edged box (the windows live on the pixel grid).

@@ -46,6 +46,8 @@ pub struct StepReport {
     pub loss: f64,
     /// Mean `L_ag` over the micro-batches that had one.
     pub ag_loss: Option<f64>,
+    /// Mean `L_cp` over the micro-batches that had one.
+    pub cp_loss: Option<f64>,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
     pub lr: f64,
@@ -80,6 +82,7 @@ pub fn train_step(
     let mut acc: Option<Grads> = None;
     let mut loss_sum = 0f64;
     let (mut ag_sum, mut ag_n) = (0f64, 0usize);
+    let (mut cp_sum, mut cp_n) = (0f64, 0usize);
     let mut positions = Vec::with_capacity(opts.accumulation);
     for _ in 0..opts.accumulation {
         let pos = source.position();
@@ -101,6 +104,10 @@ pub fn train_step(
         if let Some(ag) = &terms.ag {
             ag_sum += ag.to_dtype(DType::F64)?.to_scalar::<f64>()?;
             ag_n += 1;
+        }
+        if let Some(cp) = &terms.cp {
+            cp_sum += cp.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+            cp_n += 1;
         }
         if !l.is_finite() {
             return Err(Error::input(format!(
@@ -135,6 +142,7 @@ pub fn train_step(
         step,
         loss: loss_sum / opts.accumulation as f64,
         ag_loss: (ag_n > 0).then(|| ag_sum / ag_n as f64),
+        cp_loss: (cp_n > 0).then(|| cp_sum / cp_n as f64),
         grad_norm: stats.grad_norm,
         lr,
         positions,

@@ -1,0 +1,327 @@
+//! AtVLA's training stages on the lerobot-written fixture dataset with a box sidecar, over the
+//! tiny π0: modules are added to a plain checkpoint, each stage trains exactly its parameters,
+//! crops come from the annotation or the model's own rollout (eq. crop-curriculum), `L_ag` and
+//! `L_cp` are logged, a run with crops resumes bit for bit, and the final export refines.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use atvla::model::checkpoint::{self, CheckpointLayout};
+use atvla::Pi0Config;
+use atvla_train::config::{AddModules, AtvlaConfig, CropsConfig, LoraConfig, ScheduleConfig};
+use atvla_train::{TrainConfig, Trainer, TrainerPaths};
+use candle_core::{DType, Device, Tensor};
+
+const CAMERA: &str = "observation.images.image";
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn dataset() -> PathBuf {
+    root().join("crates/atvla-dataset/tests/fixtures/v30_images")
+}
+
+fn tokenizer() -> PathBuf {
+    root().join("crates/atvla/tests/fixtures/tokenizer/tokenizer.json")
+}
+
+/// A plain tiny π0 (no registers, no crop MLP, no box head) at 224² with horizon 10.
+fn plain_checkpoint(dir: &Path) {
+    let mut cfg = Pi0Config::tiny();
+    cfg.action_horizon = 10;
+    let params = checkpoint::random_params(&cfg, 0, &Device::Cpu).unwrap();
+    std::fs::create_dir_all(dir).unwrap();
+    checkpoint::save(
+        &params,
+        CheckpointLayout::LeRobot,
+        DType::F32,
+        &dir.join("model.safetensors"),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("atvla.json"),
+        serde_json::to_string_pretty(&cfg).unwrap(),
+    )
+    .unwrap();
+}
+
+/// A box on the main camera (40×32) of every frame but the first of each episode, drifting
+/// with the frame index.
+fn boxes(path: &Path) {
+    let ds = atvla_dataset::LeRobotDataset::open(dataset()).unwrap();
+    let mut out = String::new();
+    for ep in &ds.episodes {
+        for f in 1..ep.length as i64 {
+            let x = 4 + f % 12;
+            out.push_str(&format!(
+                "{{\"episode_index\": {}, \"frame_index\": {f}, \"camera\": \"{CAMERA}\", \
+                 \"box\": [{x}, 6, {}, 22]}}\n",
+                ep.episode_index,
+                x + 16
+            ));
+        }
+    }
+    std::fs::write(path, out).unwrap();
+}
+
+fn base_config(steps: u64) -> TrainConfig {
+    let mut c = TrainConfig::paper_lora();
+    c.steps = steps;
+    c.batch_size = 2;
+    c.save_every = steps;
+    c.log_every = 1;
+    c.seed = 3;
+    c.trainable.action_head = false;
+    c.trainable.lora = None;
+    c.schedule = ScheduleConfig::Constant { lr: 1e-3 };
+    c
+}
+
+fn atvla(boxes: &Path, crops: CropsConfig, lambda_ag: f64, lambda_cp: f64) -> Option<AtvlaConfig> {
+    Some(AtvlaConfig {
+        boxes: boxes.display().to_string(),
+        camera: None,
+        crops,
+        lambda_ag,
+        lambda_cp,
+    })
+}
+
+fn lora(gemma: bool, expert: bool, siglip: bool) -> Option<LoraConfig> {
+    Some(LoraConfig {
+        rank: 2,
+        alpha: 2.0,
+        siglip,
+        gemma,
+        expert,
+    })
+}
+
+fn paths(base: &Path, out: &Path) -> TrainerPaths {
+    TrainerPaths {
+        dataset: dataset(),
+        checkpoint: base.to_path_buf(),
+        out: out.to_path_buf(),
+        tokenizer: Some(tokenizer()),
+        norm_stats: None,
+    }
+}
+
+fn export(out: &Path) -> PathBuf {
+    out.join("checkpoints/last/pretrained_model")
+}
+
+fn tensors(dir: &Path) -> BTreeMap<String, Tensor> {
+    let w = checkpoint::Weights::open(&dir.join("model.safetensors")).unwrap();
+    let cfg =
+        atvla::model::pi0::open_checkpoint(dir, atvla::model::LoadOptions::default(), &Device::Cpu)
+            .unwrap()
+            .0;
+    checkpoint::load_params(&w, &cfg, Some(DType::F32), &Device::Cpu).unwrap()
+}
+
+fn same(a: &Tensor, b: &Tensor) -> bool {
+    a.dims() == b.dims()
+        && (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            == 0.0
+}
+
+/// The keys that differ between two exports (a key only in `after` counts as changed).
+fn changed(before: &BTreeMap<String, Tensor>, after: &BTreeMap<String, Tensor>) -> Vec<String> {
+    after
+        .iter()
+        .filter(|(k, t)| before.get(*k).is_none_or(|b| !same(b, t)))
+        .map(|(k, _)| k.clone())
+        .collect()
+}
+
+fn run(cfg: TrainConfig, p: TrainerPaths) -> Vec<atvla_train::metrics::Record> {
+    let mut t = Trainer::new(cfg, p.clone(), false, Device::Cpu).unwrap();
+    t.run(&mut |_| {}).unwrap();
+    atvla_train::metrics::read(&p.out.join("metrics.jsonl")).unwrap()
+}
+
+#[test]
+fn three_stages_train_their_parameters_and_the_export_refines() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    plain_checkpoint(&t.join("pi0"));
+    boxes(&t.join("boxes.jsonl"));
+    let bx = t.join("boxes.jsonl");
+    let vision = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
+    let registers = format!("{vision}.embeddings.register_tokens");
+
+    // Stage 0: registers added to the plain π0 and trained alone, base view only.
+    let mut c0 = base_config(3);
+    c0.add = AddModules {
+        registers: 4,
+        crop_pos_mlp: 16,
+        box_head: 16,
+    };
+    c0.trainable.registers = true;
+    let m0 = run(c0, paths(&t.join("pi0"), &t.join("s0")));
+    assert!(m0.iter().all(|r| r.crops.is_none() && r.ag_loss.is_none()));
+    let pi0 = tensors(&t.join("pi0"));
+    let s0 = tensors(&export(&t.join("s0")));
+    let ch0 = changed(&pi0, &s0);
+    let mut added: Vec<&str> = ch0.iter().map(String::as_str).collect();
+    added.sort_unstable();
+    // Every base tensor is bit-identical; the added ones are new, and only the registers moved
+    // away from their initialisation (the MLPs' fc2 stay at their zero init).
+    assert_eq!(added.len(), 9, "{added:?}");
+    assert!(ch0.iter().all(|k| !pi0.contains_key(k)));
+    let zero = |t: &Tensor| {
+        t.abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            == 0.0
+    };
+    assert!(zero(&s0["crop_pos_mlp.fc2.weight"]) && zero(&s0["box_head.fc2.weight"]));
+    let reg_max = s0[&registers]
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(
+        reg_max > 1e-4,
+        "registers trained away from N(0, 1e-6): {reg_max}"
+    );
+
+    // Stage 1: ground-truth crops, crop MLP + box head + LoRA in Gemma and the expert, L_cp.
+    let mut c1 = base_config(3);
+    c1.trainable.crop_pos_mlp = true;
+    c1.trainable.box_head = true;
+    c1.trainable.lora = lora(true, true, false);
+    c1.atvla = atvla(&bx, CropsConfig::GroundTruth, 0.0, 0.1);
+    let m1 = run(c1, paths(&export(&t.join("s0")), &t.join("s1")));
+    for r in &m1 {
+        let c = r.crops.expect("a crop stage logs its sources");
+        assert_eq!(c.ground_truth + c.no_box, 2, "{c:?}");
+        assert_eq!(c.rollout + c.invalid_rollout + c.dropped, 0);
+        assert!(r.cp_loss.is_some_and(f64::is_finite) && r.ag_loss.is_none());
+    }
+    let s1 = tensors(&export(&t.join("s1")));
+    let ch1 = changed(&s0, &s1);
+    assert!(ch1.iter().any(|k| k.starts_with("crop_pos_mlp.")));
+    assert!(ch1.iter().any(|k| k.starts_with("box_head.")));
+    for k in &ch1 {
+        let ok = k.starts_with("crop_pos_mlp.")
+            || k.starts_with("box_head.")
+            || k.contains(".language_model.layers.")
+            || k.contains(".gemma_expert.model.layers.");
+        assert!(ok, "stage 1 changed {k}");
+    }
+    assert!(
+        same(&s0[&registers], &s1[&registers]),
+        "SigLIP and registers stay frozen"
+    );
+
+    // Stage 2: the crop curriculum (α ramps to 1 by mid-run so rollouts run), L_ag, LoRA in
+    // all three towers + registers + projector + crop MLP.
+    let mut c2 = base_config(4);
+    c2.trainable.registers = true;
+    c2.trainable.projector = true;
+    c2.trainable.crop_pos_mlp = true;
+    c2.trainable.lora = lora(true, true, true);
+    c2.atvla = atvla(
+        &bx,
+        CropsConfig::Curriculum {
+            ramp_start: 0.0,
+            ramp_end: 0.5,
+            alpha_max: 1.0,
+            p_drop_max: 0.3,
+        },
+        1.0,
+        0.0,
+    );
+    let m2 = run(c2.clone(), paths(&export(&t.join("s1")), &t.join("s2")));
+    let late: Vec<_> = m2.iter().filter_map(|r| r.crops).skip(2).collect();
+    assert!(
+        late.iter().all(|c| c.ground_truth == 0),
+        "α = 1 after the ramp: no ground-truth crop, {late:?}"
+    );
+    assert!(
+        late.iter().any(|c| c.rollout + c.invalid_rollout > 0),
+        "rollout crops ran: {late:?}"
+    );
+    assert!(m2.iter().all(|r| r.ag_loss.is_some_and(f64::is_finite)));
+    let s2 = tensors(&export(&t.join("s2")));
+    for k in changed(&s1, &s2) {
+        assert!(
+            !k.starts_with("box_head.") && !k.starts_with("state_proj"),
+            "stage 2 changed {k}"
+        );
+    }
+
+    // A run with rollout crops resumes bit for bit: stopped after 2 of its 4 steps (a
+    // checkpoint every step), then resumed by a new trainer.
+    let mut stopped = c2.clone();
+    stopped.save_every = 1;
+    let out = t.join("s2-resumed");
+    let p2 = paths(&export(&t.join("s1")), &out);
+    let mut first = Trainer::new(stopped.clone(), p2.clone(), false, Device::Cpu).unwrap();
+    first.run_until(2, &mut |_| {}).unwrap();
+    drop(first);
+    let mut tr = Trainer::new(stopped, p2, true, Device::Cpu).unwrap();
+    tr.run(&mut |_| {}).unwrap();
+    let again = atvla_train::metrics::read(&out.join("metrics.jsonl")).unwrap();
+    assert_eq!(again.len(), m2.len());
+    for (a, b) in again.iter().zip(&m2) {
+        assert_eq!(
+            (a.loss, a.grad_norm, a.ag_loss, a.crops),
+            (b.loss, b.grad_norm, b.ag_loss, b.crops),
+            "step {}",
+            a.step
+        );
+    }
+
+    // The export serves: the policy refines with it (or names the invalid rollout).
+    let model =
+        atvla::model::Pi0Model::from_dir(&export(&t.join("s2")), DType::F32, &Device::Cpu).unwrap();
+    assert!(model.crop_pos.is_some() && model.cfg.vision.num_registers == 4);
+    let tok = atvla::data::tokenizer::PromptTokenizer::from_file(
+        &tokenizer(),
+        model.cfg.max_token_len,
+        Default::default(),
+    )
+    .unwrap();
+    let policy = atvla::policy::atvla::AtvlaPolicy::new(
+        model,
+        Some(tok),
+        atvla::policy::atvla::PolicyConfig {
+            gate: atvla::policy::gate::Gate::Always,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let img = atvla::data::image::ImageU8::filled(32, 40, [120, 60, 30]).unwrap();
+    let out = policy
+        .infer(&atvla::policy::atvla::Observation {
+            images: vec![Some(img.clone()), Some(img)],
+            state: vec![0.0; 8],
+            prompt: "pick up the block".into(),
+            external_box: None,
+            crop_camera: 0,
+        })
+        .unwrap();
+    let d = out.diagnostics;
+    assert!(d.fired);
+    assert!(d.refined || d.invalid_reason.is_some(), "{d:?}");
+}
