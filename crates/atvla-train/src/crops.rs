@@ -158,7 +158,8 @@ impl CropAssembler {
     }
 
     /// The crop segment (`None` when the stage has no crops) and the per-row regions of
-    /// `regions` (rows at data positions `first..`), with how many rows took each source.
+    /// `regions` (rows at data positions `first..`), with how many rows took each source (none
+    /// counted when the stage has no crops).
     /// `locate` runs the deployed locate stage on the current weights.
     pub fn assemble(
         &self,
@@ -191,6 +192,9 @@ impl CropAssembler {
                 Some(b) => Some(self.target(frame, &r.geom, b)?),
                 None => None,
             });
+            if self.crops == CropsConfig::None {
+                continue;
+            }
             let mut chosen: Option<(PixelBox, [f32; 4])> = None;
             let source = self.draw(first + i as u64, progress, r.gt.is_some(), &mut || {
                 let obs = Observation {

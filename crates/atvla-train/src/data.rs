@@ -519,12 +519,15 @@ impl DatasetSource {
 
     /// The batch of dataset rows `indices` (in that order), built as training builds its batches.
     pub fn batch_of(&self, indices: &[usize]) -> Result<Batch> {
-        let mut rows = Vec::with_capacity(indices.len());
-        for &i in indices {
-            let s = self.ds.get(i, &self.loader_cfg.spec)?;
-            rows.push(self.rows.row(&s)?);
-        }
-        self.rows.batch(rows, &self.device)
+        self.rows.batch(self.rows_of(indices)?, &self.device)
+    }
+
+    /// The rows of dataset rows `indices` (in that order).
+    pub fn rows_of(&self, indices: &[usize]) -> Result<Vec<Row>> {
+        indices
+            .iter()
+            .map(|&i| self.rows.row(&self.ds.get(i, &self.loader_cfg.spec)?))
+            .collect()
     }
 
     /// The loader's state at the current position.

@@ -14,8 +14,8 @@ use atvla::policy::atvla::{AtvlaPolicy, Mode, PolicyConfig};
 use atvla::policy::gate::Gate;
 use atvla::policy::window::WindowConfig;
 use atvla::train::{
-    flow_matching_loss, train_step, AdamW, Batch, BatchSource, Objectives, Schedule, SingleProcess,
-    StepOptions, StepReport, TrainableParams,
+    flow_matching_loss, train_step, training_loss, AdamW, Batch, BatchSource, Objectives, Schedule,
+    SingleProcess, StepOptions, StepReport, TrainableParams,
 };
 use atvla::Pi0Config;
 use atvla_dataset::boxes::Boxes;
@@ -194,7 +194,7 @@ impl Trainer {
                 near_term: p.executed_horizon,
             };
             check_atvla(a, &model_cfg, p.executed_horizon, cfg.recompute)?;
-            if a.crops != CropsConfig::None {
+            {
                 crops = Some(CropBranch {
                     assembler: CropAssembler {
                         crops: a.crops,
@@ -386,14 +386,45 @@ impl Trainer {
     /// The flow-matching loss of the current parameters on dataset rows `indices`, with noise
     /// and time drawn from `seed` (the same for every call): an evaluation loss, no gradient
     /// kept.
+    ///
+    /// A run with AtVLA's objectives evaluates them all (`L_π0 + λ_cp·L_cp + λ_ag·L_ag`), with
+    /// the ground-truth crop of every annotated row (the curriculum at its start: no rollout, no
+    /// dropout), so the value does not depend on the draws.
     pub fn loss_on(&self, indices: &[usize], seed: u64) -> Result<f64> {
-        let batch = self.source.batch_of(indices)?;
-        let device = batch.actions.device().clone();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let device = self.source.device().clone();
         let model = self
             .params
             .model(&self.model_cfg, self.step_opts.dtype, &device)?;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-        let loss = flow_matching_loss(&model, &batch, &mut rng)?.detach();
+        let Some(branch) = &self.crops else {
+            let batch = self.source.batch_of(indices)?;
+            let loss = flow_matching_loss(&model, &batch, &mut rng)?.detach();
+            return Ok(loss.to_dtype(DType::F64)?.to_scalar::<f64>()?);
+        };
+        let rows = self.source.rows_of(indices)?;
+        let regions = rows
+            .iter()
+            .map(|r| {
+                r.region.as_ref().ok_or_else(|| {
+                    TrainError::Config("a row of a crop run carries no region".into())
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut no_rollout = |_: &atvla::policy::atvla::Observation| -> Result<_> {
+            Err(TrainError::Config(
+                "an evaluation at the curriculum's start draws no rollout crop".into(),
+            ))
+        };
+        let (crop, targets, _) =
+            branch
+                .assembler
+                .assemble(&regions, 0, 0.0, &mut no_rollout, &device)?;
+        let mut batch = self.source.rows.batch(rows, &device)?;
+        batch.crop = crop;
+        batch.grounding = targets;
+        let loss = training_loss(&model, &batch, &self.step_opts.objectives, &mut rng)?
+            .total
+            .detach();
         Ok(loss.to_dtype(DType::F64)?.to_scalar::<f64>()?)
     }
 
@@ -505,6 +536,10 @@ impl Trainer {
                     let prepared = self.crop_batches(&branch, progress);
                     self.crops = Some(branch);
                     let (mut ready, counts) = prepared?;
+                    let has_crops = self
+                        .crops
+                        .as_ref()
+                        .is_some_and(|b| b.assembler.crops != CropsConfig::None);
                     let r = train_step(
                         &self.params,
                         &self.model_cfg,
@@ -515,7 +550,7 @@ impl Trainer {
                         &self.step_opts,
                         &mut rng,
                     )?;
-                    (r, Some(counts))
+                    (r, has_crops.then_some(counts))
                 }
             };
             let dt = t0.elapsed().as_secs_f64();

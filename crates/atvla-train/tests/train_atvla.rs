@@ -145,9 +145,19 @@ fn changed(before: &BTreeMap<String, Tensor>, after: &BTreeMap<String, Tensor>) 
         .collect()
 }
 
+/// Runs a stage; its evaluation loss (the stage's whole objective on fixed rows, noise and
+/// time, ground-truth crops) must fall.
 fn run(cfg: TrainConfig, p: TrainerPaths) -> Vec<atvla_train::metrics::Record> {
     let mut t = Trainer::new(cfg, p.clone(), false, Device::Cpu).unwrap();
+    let eval: Vec<usize> = (0..6).map(|i| 2 + i * 5).collect();
+    let before = t.loss_on(&eval, 5).unwrap();
     t.run(&mut |_| {}).unwrap();
+    let after = t.loss_on(&eval, 5).unwrap();
+    println!(
+        "{}: evaluation loss {before:.8} → {after:.8}",
+        p.out.display()
+    );
+    assert!(after < before, "{}: {before} → {after}", p.out.display());
     atvla_train::metrics::read(&p.out.join("metrics.jsonl")).unwrap()
 }
 
@@ -162,7 +172,10 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
     let registers = format!("{vision}.embeddings.register_tokens");
 
     // Stage 0: registers added to the plain π0 and trained alone, base view only.
-    let mut c0 = base_config(3);
+    // Registers reach the loss only through the frozen random towers: a larger rate (the
+    // evaluation loss moves by ~1e-5 here: 1.988668 → 1.988654 when written).
+    let mut c0 = base_config(8);
+    c0.schedule = ScheduleConfig::Constant { lr: 3e-2 };
     c0.add = AddModules {
         registers: 4,
         crop_pos_mlp: 16,
@@ -235,7 +248,7 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
 
     // Stage 2: the crop curriculum (α ramps to 1 by mid-run so rollouts run), L_ag, LoRA in
     // all three towers + registers + projector + crop MLP.
-    let mut c2 = base_config(4);
+    let mut c2 = base_config(8);
     c2.trainable.registers = true;
     c2.trainable.projector = true;
     c2.trainable.crop_pos_mlp = true;
@@ -243,8 +256,8 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
     c2.atvla = atvla(
         &bx,
         CropsConfig::Curriculum {
-            ramp_start: 0.0,
-            ramp_end: 0.5,
+            ramp_start: 0.4,
+            ramp_end: 0.9,
             alpha_max: 1.0,
             p_drop_max: 0.3,
         },
@@ -252,14 +265,19 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
         0.0,
     );
     let m2 = run(c2.clone(), paths(&export(&t.join("s1")), &t.join("s2")));
-    let late: Vec<_> = m2.iter().filter_map(|r| r.crops).skip(2).collect();
+    // Steps 1–4 lie before the ramp (α = p_drop = 0): ground truth only. Steps 5–8 have
+    // α = 0.2 … 0.95: rollout crops run.
+    let counts: Vec<_> = m2.iter().map(|r| r.crops.expect("crop counts")).collect();
+    for c in &counts[..4] {
+        assert_eq!(c.rollout + c.invalid_rollout + c.dropped, 0, "{c:?}");
+    }
     assert!(
-        late.iter().all(|c| c.ground_truth == 0),
-        "α = 1 after the ramp: no ground-truth crop, {late:?}"
-    );
-    assert!(
-        late.iter().any(|c| c.rollout + c.invalid_rollout > 0),
-        "rollout crops ran: {late:?}"
+        counts[4..]
+            .iter()
+            .map(|c| c.rollout + c.invalid_rollout)
+            .sum::<u32>()
+            > 0,
+        "rollout crops ran: {counts:?}"
     );
     assert!(m2.iter().all(|r| r.ag_loss.is_some_and(f64::is_finite)));
     let s2 = tensors(&export(&t.join("s2")));
@@ -270,14 +288,14 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
         );
     }
 
-    // A run with rollout crops resumes bit for bit: stopped after 2 of its 4 steps (a
+    // A run with rollout crops resumes bit for bit: stopped after 5 of its 8 steps (a
     // checkpoint every step), then resumed by a new trainer.
     let mut stopped = c2.clone();
     stopped.save_every = 1;
     let out = t.join("s2-resumed");
     let p2 = paths(&export(&t.join("s1")), &out);
     let mut first = Trainer::new(stopped.clone(), p2.clone(), false, Device::Cpu).unwrap();
-    first.run_until(2, &mut |_| {}).unwrap();
+    first.run_until(5, &mut |_| {}).unwrap();
     drop(first);
     let mut tr = Trainer::new(stopped, p2, true, Device::Cpu).unwrap();
     tr.run(&mut |_| {}).unwrap();
