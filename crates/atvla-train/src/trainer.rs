@@ -193,7 +193,7 @@ impl Trainer {
                 lambda_cp: a.lambda_cp,
                 near_term: p.executed_horizon,
             };
-            check_atvla(a, &model_cfg, p.executed_horizon, cfg.recompute)?;
+            check_atvla(a, &model_cfg, p.executed_horizon)?;
             {
                 crops = Some(CropBranch {
                     assembler: CropAssembler {
@@ -648,7 +648,7 @@ fn region_source(
 }
 
 /// What the AtVLA objectives need of the model.
-fn check_atvla(a: &AtvlaConfig, m: &Pi0Config, near_term: usize, recompute: bool) -> Result<()> {
+fn check_atvla(a: &AtvlaConfig, m: &Pi0Config, near_term: usize) -> Result<()> {
     if a.lambda_cp > 0.0 && m.box_head_hidden == 0 {
         return Err(TrainError::Config(
             "atvla.lambda_cp > 0 needs a box head: the checkpoint has none; add one with \
@@ -667,12 +667,6 @@ fn check_atvla(a: &AtvlaConfig, m: &Pi0Config, near_term: usize, recompute: bool
         tracing::warn!(
             "the model has no crop-position MLP (add.crop_pos_mlp): crop tokens carry no box \
              embedding"
-        );
-    }
-    if a.lambda_ag > 0.0 && recompute {
-        tracing::info!(
-            "L_ag keeps every joint layer's attention: the joint layers are not recomputed \
-             (SigLIP still is)"
         );
     }
     Ok(())

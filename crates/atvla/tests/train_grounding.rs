@@ -316,3 +316,83 @@ fn box_head_reads_the_base_prefix_and_l_cp_trains_it() {
         "proper boxes: {plain:?}"
     );
 }
+
+/// With the joint layers recomputed, `L_ag`'s attention leaves each recomputed layer beside its
+/// outputs: the loss and every gradient equal the plain graph's.
+#[test]
+fn grounding_under_recomputation_gives_the_plain_graphs_gradients() {
+    let cfg = tiny();
+    let params = atvla::model::checkpoint::random_params(&cfg, 21, &Device::Cpu).unwrap();
+    let spec = TrainableSpec {
+        registers: true,
+        projector: true,
+        lora: Some(LoraSpec {
+            rank: 2,
+            alpha: 2.0,
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let tp = TrainableParams::new(params, &cfg, &spec, 0.0, 1).unwrap();
+    // Non-zero B so that every factor gets a gradient.
+    for (i, l) in tp.adapters.values().enumerate() {
+        let dims = l.b.as_tensor().dims().to_vec();
+        l.b.set(&det(&dims, 500 + i as u64, 0.05)).unwrap();
+    }
+    let vars: Vec<_> = tp
+        .groups
+        .iter()
+        .flat_map(|g| g.params.iter().map(|(_, v)| v.clone()))
+        .collect();
+    let mut b = batch(&cfg, 2);
+    b.crop = None;
+    let obj = Objectives {
+        lambda_ag: 1.0,
+        lambda_cp: 0.0,
+        near_term: 3,
+    };
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
+    let plain_m = tp.model(&cfg, DType::F32, &Device::Cpu).unwrap();
+    let plain = training_loss(&plain_m, &b, &obj, &mut rng).unwrap();
+    let plain_g = plain.ag.clone().unwrap().backward().unwrap();
+
+    let mut re_m = tp.model(&cfg, DType::F32, &Device::Cpu).unwrap();
+    let remat = atvla::train::remat::Recomputation {
+        vars: vars.clone(),
+        ..Default::default()
+    };
+    re_m.recompute = Some(remat.clone());
+    let re = training_loss(&re_m, &b, &obj, &mut rng).unwrap();
+    assert_eq!(scalar(&plain.total), scalar(&re.total));
+    assert_eq!(
+        scalar(plain.ag.as_ref().unwrap()),
+        scalar(re.ag.as_ref().unwrap())
+    );
+    let mut re_g = re.ag.unwrap().backward().unwrap();
+    remat.sink.drain_into(&mut re_g).unwrap();
+    let mut reached = 0;
+    let zero_like = |v: &candle_core::Var| v.as_tensor().zeros_like().unwrap();
+    for v in &vars {
+        // A parameter that cannot reach the attention (the last layer's MLP) has no gradient in
+        // the plain graph and a zero one from the recomputation.
+        let a = plain_g
+            .get(v.as_tensor())
+            .cloned()
+            .unwrap_or_else(|| zero_like(v));
+        let r = re_g
+            .get(v.as_tensor())
+            .cloned()
+            .unwrap_or_else(|| zero_like(v));
+        let max = |t: &Tensor| scalar(&t.abs().unwrap().flatten_all().unwrap().max(0).unwrap());
+        let d = max(&(&a - &r).unwrap());
+        let scale = max(&a);
+        assert!(
+            d <= 1e-5 * scale.max(1e-9),
+            "gradient differs by {d} (scale {scale})"
+        );
+        if scale > 0.0 {
+            reached += 1;
+        }
+    }
+    assert!(reached > 20, "{reached} gradients compared");
+}

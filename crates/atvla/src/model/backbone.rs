@@ -111,16 +111,22 @@ impl JointBackbone {
     /// The training pass `[prefix, suffix]` (no cache, differentiable kernels) with each joint
     /// layer recomputed in the backward ([`crate::train::remat`], as openpi's `nn.remat` per
     /// layer): only each layer's input and output stay alive between forward and backward.
-    /// Returns both streams' last hidden states.
+    /// Returns both streams' last hidden states, and with `probs` each layer's head-mean
+    /// attention `[B, S, S]` (differentiable: it leaves each recomputed block beside the hidden
+    /// states, in their dtype, so a loss on it backpropagates through the recomputation).
     pub fn forward_recomputed(
         &self,
         prefix: &Tensor,
         suffix: &Tensor,
         layout: &AttentionLayout,
         remat: &Recomputation,
-    ) -> Result<(Tensor, Tensor)> {
+        probs: bool,
+    ) -> Result<(Tensor, Tensor, Option<Vec<Tensor>>)> {
         let (pd, sd) = (prefix.dims().to_vec(), suffix.dims().to_vec());
         let np = prefix.elem_count();
+        let nh = np + suffix.elem_count();
+        let (b, s) = (pd[0], pd[1] + sd[1]);
+        let mut kept = probs.then(Vec::new);
         // One tensor through the recomputation op: both streams, flattened and joined.
         let mut x = Tensor::cat(&[prefix.flatten_all()?, suffix.flatten_all()?], 0)?;
         for (lp, le) in self.llm.layers.iter().zip(&self.expert.layers) {
@@ -137,7 +143,7 @@ impl JointBackbone {
                     sin: &sin,
                     mask: &mask,
                     groups: 1,
-                    probs: false,
+                    probs,
                     kernels: Kernels::Differentiable,
                 };
                 let ins = [
@@ -154,13 +160,23 @@ impl JointBackbone {
                 ];
                 let out = joint_layer(&ins, &ctx, None)
                     .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-                Tensor::cat(&[out.xs[0].flatten_all()?, out.xs[1].flatten_all()?], 0)
+                let mut parts = vec![out.xs[0].flatten_all()?, out.xs[1].flatten_all()?];
+                if let Some(p) = &out.probs {
+                    parts.push(p.mean(1)?.to_dtype(parts[0].dtype())?.flatten_all()?);
+                }
+                Tensor::cat(&parts, 0)
             });
-            x = remat.checkpoint(block, &x)?;
+            let y = remat.checkpoint(block, &x)?;
+            if let Some(k) = kept.as_mut() {
+                k.push(y.narrow(0, nh, b * s * s)?.reshape((b, s, s))?);
+                x = y.narrow(0, 0, nh)?;
+            } else {
+                x = y;
+            }
         }
         let xp = x.narrow(0, 0, np)?.reshape(pd.as_slice())?;
-        let xs = x.narrow(0, np, x.dim(0)? - np)?.reshape(sd.as_slice())?;
-        Ok((xp, xs))
+        let xs = x.narrow(0, np, nh - np)?.reshape(sd.as_slice())?;
+        Ok((xp, xs, kept))
     }
 
     /// Every layer over the present streams, joined in one attention per layer.

@@ -354,7 +354,7 @@ pub fn random_params(
 /// stage's export), to reach the sizes of `want`: register tokens, the crop-position MLP, the
 /// box head. Only these may differ, each from 0 (absent) to its size. New tensors are f32:
 ///
-/// - register tokens `N(0, 10⁻¹²)`, timm's `VisionTransformer.init_weights` for `reg_token`;
+/// - register tokens normal with std 10⁻⁶, timm's `VisionTransformer.init_weights` for `reg_token`;
 /// - `fc1` of both MLPs PyTorch's `nn.Linear` default, `U(±1/√fan_in)` for weight and bias;
 /// - `fc2` of both MLPs zero, so the crop-position term `e_b` starts at 0 and the box head at
 ///   the centred half-size box `σ(0)`: the pretrained policy's outputs are unchanged until

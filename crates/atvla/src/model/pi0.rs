@@ -537,12 +537,16 @@ impl Pi0Model {
             prefix: Some(&prefix.embs),
             suffix: Some(&suffix),
         };
-        if let (Some(r), false, false) = (&self.recompute, fwd.probs, fwd.hidden) {
+        if let (Some(r), false) = (&self.recompute, fwd.hidden) {
             if fwd.kernels == Kernels::Differentiable {
-                let (xp, xs) =
-                    self.backbone
-                        .forward_recomputed(&prefix.embs, &suffix, &layout, r)?;
-                return Ok((self.read_velocity(Some(xs), fwd.kernels)?, None, Some(xp)));
+                let (xp, xs, probs) = self.backbone.forward_recomputed(
+                    &prefix.embs,
+                    &suffix,
+                    &layout,
+                    r,
+                    fwd.probs,
+                )?;
+                return Ok((self.read_velocity(Some(xs), fwd.kernels)?, probs, Some(xp)));
             }
         }
         let out = self.backbone.forward(streams, &layout, None, fwd)?;
@@ -569,8 +573,8 @@ impl Pi0Model {
 
     /// The training forward of [`Self::loss`], with what AtVLA's objectives read besides the
     /// element-wise loss: with `probs`, every layer's head-mean attention `[B, N, N]` over the
-    /// joint sequence, differentiable (`L_ag`, [`crate::train::grounding`]; the joint layers are
-    /// then not recomputed, their probabilities must stay alive), and Gemma's last prefix hidden
+    /// joint sequence, differentiable (`L_ag`, [`crate::train::grounding`]; with recomputation
+    /// they leave each recomputed layer beside its outputs), and Gemma's last prefix hidden
     /// state (`L_cp`, [`crate::model::box_head`]).
     pub fn training_pass(
         &self,

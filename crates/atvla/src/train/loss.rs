@@ -49,7 +49,7 @@ pub fn truncated_mean(elementwise: &Tensor, action_dim: usize) -> Result<Tensor>
 /// Which objectives of eq. training-objective a step optimises besides `L_π0`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Objectives {
-    /// `λ_ag` of `L_ag` (eq. ag-loss); 0 leaves it out (and keeps the recomputed joint layers).
+    /// `λ_ag` of `L_ag` (eq. ag-loss); 0 leaves it out.
     pub lambda_ag: f64,
     /// `λ_cp` of `L_cp` (`model::box_head`); 0 leaves it out.
     pub lambda_cp: f64,
