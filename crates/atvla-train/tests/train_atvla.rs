@@ -12,8 +12,6 @@ use atvla_train::config::{AddModules, AtvlaConfig, CropsConfig, LoraConfig, Sche
 use atvla_train::{TrainConfig, Trainer, TrainerPaths};
 use candle_core::{DType, Device, Tensor};
 
-const CAMERA: &str = "observation.images.image";
-
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
@@ -46,23 +44,10 @@ fn plain_checkpoint(dir: &Path) {
     .unwrap();
 }
 
-/// A box on the main camera (40×32) of every frame but the first of each episode, drifting
-/// with the frame index.
-fn boxes(path: &Path) {
-    let ds = atvla_dataset::LeRobotDataset::open(dataset()).unwrap();
-    let mut out = String::new();
-    for ep in &ds.episodes {
-        for f in 1..ep.length as i64 {
-            let x = 4 + f % 12;
-            out.push_str(&format!(
-                "{{\"episode_index\": {}, \"frame_index\": {f}, \"camera\": \"{CAMERA}\", \
-                 \"box\": [{x}, 6, {}, 22]}}\n",
-                ep.episode_index,
-                x + 16
-            ));
-        }
-    }
-    std::fs::write(path, out).unwrap();
+/// The committed sidecar: a box on the main camera (40×32) of every frame but the first of each
+/// episode (those frames have no box), drifting with the frame index.
+fn boxes() -> PathBuf {
+    root().join("crates/atvla-train/tests/fixtures/v30_images.boxes.jsonl")
 }
 
 fn base_config(steps: u64) -> TrainConfig {
@@ -166,8 +151,7 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
     let tmp = tempfile::tempdir().unwrap();
     let t = tmp.path();
     plain_checkpoint(&t.join("pi0"));
-    boxes(&t.join("boxes.jsonl"));
-    let bx = t.join("boxes.jsonl");
+    let bx = boxes();
     let vision = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
     let registers = format!("{vision}.embeddings.register_tokens");
 
