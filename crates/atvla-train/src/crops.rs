@@ -195,7 +195,8 @@ impl CropAssembler {
             if self.crops == CropsConfig::None {
                 continue;
             }
-            let mut chosen: Option<(PixelBox, [f32; 4])> = None;
+            // (view, box in its original pixels, normalised box) of a valid rollout.
+            let mut chosen: Option<(usize, PixelBox, [f32; 4])> = None;
             let source = self.draw(first + i as u64, progress, r.gt.is_some(), &mut || {
                 let obs = Observation {
                     images: r.frames.clone(),
@@ -204,26 +205,36 @@ impl CropAssembler {
                     external_box: None,
                     crop_camera: self.slot,
                 };
+                // Any view the window search picks, as at deployment (one crop per step).
                 Ok(match locate(&obs)? {
-                    Ok(sel) if sel.camera == self.slot => {
-                        chosen = Some((sel.box_original, sel.box_normalized));
+                    Ok(sel) => {
+                        chosen = Some((sel.camera, sel.box_original, sel.box_normalized));
                         true
                     }
-                    // The rollout picked another view: crops train on one camera's segment.
-                    Ok(_) | Err(_) => false,
+                    Err(_) => false,
                 })
             })?;
             counts.add(source);
             let crop = match source {
                 CropSource::GroundTruth => r.gt.map(|b| {
                     let padded = pad_clip(b, frame.w, frame.h);
-                    (padded, padded.normalized(frame.w, frame.h))
+                    (frame, padded, padded.normalized(frame.w, frame.h))
                 }),
-                CropSource::Rollout => chosen,
+                CropSource::Rollout => match chosen {
+                    Some((view, b, norm)) => {
+                        let f = r.frames.get(view).and_then(Option::as_ref).ok_or_else(|| {
+                            TrainError::Mismatch(format!(
+                                "the rollout cropped view {view}, which has no frame"
+                            ))
+                        })?;
+                        Some((f, b, norm))
+                    }
+                    None => None,
+                },
                 _ => None,
             };
             match crop {
-                Some((b, norm)) => {
+                Some((frame, b, norm)) => {
                     let img = crop_and_resize(frame, b, px)
                         .map_err(|e| TrainError::Mismatch(format!("crop {b}: {e}")))?;
                     images.extend_from_slice(&img.data);

@@ -18,7 +18,8 @@ pub struct CropBatch {
     pub boxes: Vec<[f32; 4]>,
     /// Per row: false takes the base-only path (crop dropout, an invalid rollout).
     pub present: Vec<bool>,
-    /// The camera the crops are cut from.
+    /// The annotated camera (the crop segment's bookkeeping in [`crate::model::PrefixLayout`]);
+    /// a rollout crop may come from another view, as at deployment.
     pub camera: usize,
 }
 
