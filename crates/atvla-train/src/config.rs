@@ -56,6 +56,9 @@ fn one_u64() -> u64 {
 fn yes() -> bool {
     true
 }
+fn is_false(b: &bool) -> bool {
+    !*b
+}
 
 /// The dtype the frozen base is held in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -93,6 +96,12 @@ pub struct TrainableConfig {
     pub action_head: bool,
     #[serde(default)]
     pub crop_pos_mlp: bool,
+    /// The crop-box predictor, trained by `L_cp` (main text eq. training-objective). The model
+    /// has no box head yet, so a single run refuses it (see [`TrainConfig::validate`]); the
+    /// curriculum (`crate::curriculum`) names it for stages 1 and 2. Not written when false,
+    /// so runs saved before the field existed keep their resume identity.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub box_head: bool,
     #[serde(default)]
     pub lora: Option<LoraConfig>,
 }
@@ -207,6 +216,7 @@ impl TrainConfig {
                 projector: false,
                 action_head: true,
                 crop_pos_mlp: false,
+                box_head: false,
                 lora: Some(LoraConfig {
                     rank: 32,
                     alpha: 32.0,
@@ -269,8 +279,22 @@ impl TrainConfig {
         Ok(cfg)
     }
 
-    /// Every value in range, naming the first one that is not.
+    /// Every value in range and everything asked for trainable by this trainer, naming the
+    /// first that is not.
     pub fn validate(&self) -> Result<()> {
+        self.validate_values()?;
+        if self.trainable.box_head {
+            return Err(TrainError::Config(
+                "trainable.box_head: the model has no box head (L_cp) yet, so a run cannot train it"
+                    .into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Every value in range, naming the first one that is not (the checks a curriculum phase
+    /// shares with a single run).
+    pub(crate) fn validate_values(&self) -> Result<()> {
         let bad = |m: String| Err(TrainError::Config(m));
         if self.steps == 0 {
             return bad("steps must be at least 1".into());
@@ -345,6 +369,7 @@ impl TrainConfig {
             || t.projector
             || t.action_head
             || t.crop_pos_mlp
+            || t.box_head
             || t.lora.is_some())
         {
             return bad("trainable: nothing to train".into());
@@ -465,6 +490,7 @@ mod tests {
             projector: false,
             action_head: false,
             crop_pos_mlp: false,
+            box_head: false,
             lora: None,
         };
         assert!(c
@@ -480,6 +506,22 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("neither a preset"));
+    }
+
+    #[test]
+    fn a_box_head_is_refused_until_the_model_has_one() {
+        let mut c = TrainConfig::paper_lora();
+        c.trainable.box_head = true;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("trainable.box_head"), "{e}");
+        c.validate_values().unwrap();
+        // Off, it is not written: a run saved before the field existed keeps its identity.
+        let v = serde_json::to_value(TrainConfig::paper_lora()).unwrap();
+        assert!(v["trainable"].get("box_head").is_none(), "{v}");
+        assert_eq!(
+            serde_json::to_value(&c).unwrap()["trainable"]["box_head"],
+            true
+        );
     }
 
     #[test]

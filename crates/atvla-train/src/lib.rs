@@ -11,8 +11,12 @@
 //! from the loader's seeded shuffle, the noise and time of step `s` from a generator seeded by
 //! (seed, s), so a run killed at any point and resumed from its last checkpoint retraces the
 //! uninterrupted run's losses bit for bit.
+//!
+//! AtVLA's staged post-training (`curriculum`) is a sequence of such runs, one per phase, each
+//! starting from the model the one before exported.
 
 pub mod config;
+pub mod curriculum;
 pub mod data;
 pub mod error;
 pub mod metrics;
@@ -21,5 +25,6 @@ pub mod state;
 pub mod trainer;
 
 pub use config::TrainConfig;
+pub use curriculum::Curriculum;
 pub use error::{Result, TrainError};
 pub use trainer::{Trainer, TrainerPaths};
