@@ -10,6 +10,7 @@ use atvla::train::{AdamWConfig, LoraSpec, Schedule, TrainableSpec};
 use candle_core::DType;
 use serde::{Deserialize, Serialize};
 
+use crate::curriculum::CropInput;
 use crate::error::{Result, TrainError};
 
 /// The preset names `--config` accepts besides a file.
@@ -76,25 +77,6 @@ impl AddModules {
     }
 }
 
-/// Where each sample's crop comes from (Appendix "Training Paradigm").
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "source", rename_all = "kebab-case", deny_unknown_fields)]
-pub enum CropsConfig {
-    /// Base view only (stage 0).
-    None,
-    /// The annotated box, no dropout (stage 1).
-    GroundTruth,
-    /// Eq. crop-curriculum (stage 2): `α` (rollout instead of ground truth) and `p_drop` (crop
-    /// dropout) are 0 until `ramp_start` of the run, rise linearly to `alpha_max` and
-    /// `p_drop_max` at `ramp_end`, then stay.
-    Curriculum {
-        ramp_start: f64,
-        ramp_end: f64,
-        alpha_max: f64,
-        p_drop_max: f64,
-    },
-}
-
 /// AtVLA's crop branch and objectives (eq. training-objective).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -105,7 +87,9 @@ pub struct AtvlaConfig {
     /// The dataset camera the boxes and crops belong to (default: the only camera with boxes).
     #[serde(default)]
     pub camera: Option<String>,
-    pub crops: CropsConfig,
+    /// Where each sample's crop comes from: none (base view only), the annotation, or eq.
+    /// crop-curriculum.
+    pub crops: CropInput,
     /// `λ_ag` of eq. ag-loss (1.0 in stage 2; 0 = off).
     #[serde(default)]
     pub lambda_ag: f64,
@@ -122,6 +106,9 @@ fn one_u64() -> u64 {
 }
 fn yes() -> bool {
     true
+}
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 /// The dtype the frozen base is held in.
@@ -160,8 +147,9 @@ pub struct TrainableConfig {
     pub action_head: bool,
     #[serde(default)]
     pub crop_pos_mlp: bool,
-    /// The box head of `L_cp` (`atvla::model::box_head`).
-    #[serde(default)]
+    /// The box head of `L_cp` (`atvla::model::box_head`; main text eq. training-objective). Not
+    /// written when false, so runs saved before the field existed keep their resume identity.
+    #[serde(default, skip_serializing_if = "is_false")]
     pub box_head: bool,
     #[serde(default)]
     pub lora: Option<LoraConfig>,
@@ -344,6 +332,12 @@ impl TrainConfig {
 
     /// Every value in range, naming the first one that is not.
     pub fn validate(&self) -> Result<()> {
+        self.validate_values()
+    }
+
+    /// Every value in range, naming the first one that is not (the checks a curriculum phase
+    /// shares with a single run).
+    pub(crate) fn validate_values(&self) -> Result<()> {
         let bad = |m: String| Err(TrainError::Config(m));
         if self.steps == 0 {
             return bad("steps must be at least 1".into());
@@ -448,24 +442,9 @@ impl TrainConfig {
                     return bad(format!("{name} must be a finite number ≥ 0, got {v}"));
                 }
             }
-            if let CropsConfig::Curriculum {
-                ramp_start,
-                ramp_end,
-                alpha_max,
-                p_drop_max,
-            } = a.crops
-            {
-                if !(0.0 <= ramp_start && ramp_start < ramp_end && ramp_end <= 1.0) {
-                    return bad(format!(
-                        "atvla.crops: need 0 ≤ ramp_start < ramp_end ≤ 1, got {ramp_start} and \
-                         {ramp_end}"
-                    ));
-                }
-                for (name, v) in [("alpha_max", alpha_max), ("p_drop_max", p_drop_max)] {
-                    if !(0.0..=1.0).contains(&v) {
-                        return bad(format!("atvla.crops.{name} must lie in [0, 1], got {v}"));
-                    }
-                }
+            if let CropInput::Curriculum(c) = &a.crops {
+                c.validate()
+                    .map_err(|m| TrainError::Config(format!("atvla.crops: {m}")))?;
             }
             if a.lambda_cp > 0.0 && !t.box_head && self.add.box_head == 0 {
                 tracing::warn!(
@@ -591,6 +570,20 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("neither a preset"));
+    }
+
+    #[test]
+    fn an_untrained_box_head_is_not_written() {
+        // Off, it is not written: a run saved before the field existed keeps its identity.
+        let v = serde_json::to_value(TrainConfig::paper_lora()).unwrap();
+        assert!(v["trainable"].get("box_head").is_none(), "{v}");
+        let mut c = TrainConfig::paper_lora();
+        c.trainable.box_head = true;
+        c.validate().unwrap();
+        assert_eq!(
+            serde_json::to_value(&c).unwrap()["trainable"]["box_head"],
+            true
+        );
     }
 
     #[test]

@@ -18,10 +18,9 @@ use atvla::policy::{InvalidRollout, Selection};
 use atvla::train::grounding::{patch_mask, RegionTarget};
 use atvla::train::{Batch, BatchSource, CropBatch};
 use candle_core::{Device, Tensor};
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use crate::config::CropsConfig;
+use crate::curriculum::{CropInput, CropSampler, CropSource};
 use crate::error::{Result, TrainError};
 use crate::trainer::step_seed;
 
@@ -46,19 +45,6 @@ pub struct RowRegion {
     pub prompt: String,
 }
 
-/// Where one sample's crop came from (eq. crop-curriculum's three cases, plus no annotation).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum CropSource {
-    GroundTruth,
-    Rollout,
-    /// `u < α` and the rollout was invalid: base-only, never a ground-truth fallback.
-    InvalidRollout,
-    /// Crop dropout: the whole crop segment removed.
-    Dropped,
-    /// No box for this frame and a ground-truth crop was drawn: base-only.
-    NoBox,
-}
-
 /// How many samples of a step took each source.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CropCounts {
@@ -70,13 +56,15 @@ pub struct CropCounts {
 }
 
 impl CropCounts {
-    fn add(&mut self, s: CropSource) {
-        match s {
+    /// Counts one sample: `source` as drawn, a ground-truth draw on a frame without a box as
+    /// `no_box` (base-only).
+    fn add(&mut self, source: CropSource, has_box: bool) {
+        match source {
+            CropSource::GroundTruth if !has_box => self.no_box += 1,
             CropSource::GroundTruth => self.ground_truth += 1,
             CropSource::Rollout => self.rollout += 1,
-            CropSource::InvalidRollout => self.invalid_rollout += 1,
+            CropSource::BaseOnlyInvalidRollout => self.invalid_rollout += 1,
             CropSource::Dropped => self.dropped += 1,
-            CropSource::NoBox => self.no_box += 1,
         }
     }
 
@@ -89,28 +77,10 @@ impl CropCounts {
     }
 }
 
-/// `(α, p_drop)` at `progress ∈ [0, 1]` of the stage (eq. crop-curriculum): 0 before
-/// `ramp_start`, linear to their maxima at `ramp_end`, then constant.
-pub fn schedule(cfg: &CropsConfig, progress: f64) -> (f64, f64) {
-    match *cfg {
-        CropsConfig::None => (0.0, 0.0),
-        CropsConfig::GroundTruth => (0.0, 0.0),
-        CropsConfig::Curriculum {
-            ramp_start,
-            ramp_end,
-            alpha_max,
-            p_drop_max,
-        } => {
-            let r = ((progress - ramp_start) / (ramp_end - ramp_start)).clamp(0.0, 1.0);
-            (alpha_max * r, p_drop_max * r)
-        }
-    }
-}
-
 /// Builds each batch's crop segment and region targets.
 #[derive(Debug, Clone)]
 pub struct CropAssembler {
-    pub crops: CropsConfig,
+    pub crops: CropInput,
     /// The model camera slot the crops and boxes belong to.
     pub slot: usize,
     pub image_size: usize,
@@ -120,41 +90,31 @@ pub struct CropAssembler {
 }
 
 impl CropAssembler {
-    /// The source of the sample at data position `position` (eq. crop-curriculum), asking
-    /// `rollout_valid` only when the draw selects a rollout crop.
+    /// The source of the sample at data position `position` (eq. crop-curriculum through
+    /// [`CropSampler`], seeded by (seed, position) so a resumed run draws the same), asking
+    /// `rollout_valid` only when the draw uses the rollout. `None` when the stage has no crops.
     pub fn draw(
         &self,
         position: u64,
         progress: f64,
-        has_box: bool,
         rollout_valid: &mut dyn FnMut() -> Result<bool>,
-    ) -> Result<CropSource> {
-        let mut rng =
-            rand::rngs::StdRng::seed_from_u64(step_seed(self.seed ^ CROP_STREAM, position));
-        let (u_drop, u): (f64, f64) = (rng.random(), rng.random());
-        let gt = if has_box {
-            CropSource::GroundTruth
-        } else {
-            CropSource::NoBox
+    ) -> Result<Option<CropSource>> {
+        let Some((alpha, p_drop)) = self.crops.probabilities(progress) else {
+            return Ok(None);
         };
-        Ok(match self.crops {
-            CropsConfig::None => CropSource::Dropped,
-            CropsConfig::GroundTruth => gt,
-            CropsConfig::Curriculum { .. } => {
-                let (alpha, p_drop) = schedule(&self.crops, progress);
-                if u_drop < p_drop {
-                    CropSource::Dropped
-                } else if u < alpha {
-                    if rollout_valid()? {
-                        CropSource::Rollout
-                    } else {
-                        CropSource::InvalidRollout
-                    }
-                } else {
-                    gt
-                }
+        let mut sampler = CropSampler::new(step_seed(self.seed ^ CROP_STREAM, position));
+        let mut failed = None;
+        let source = sampler.draw(alpha, p_drop, || match rollout_valid() {
+            Ok(v) => v,
+            Err(e) => {
+                failed = Some(e);
+                false
             }
-        })
+        });
+        match failed {
+            Some(e) => Err(e),
+            None => Ok(Some(source)),
+        }
     }
 
     /// The crop segment (`None` when the stage has no crops) and the per-row regions of
@@ -192,12 +152,9 @@ impl CropAssembler {
                 Some(b) => Some(self.target(frame, &r.geom, b)?),
                 None => None,
             });
-            if self.crops == CropsConfig::None {
-                continue;
-            }
             // (view, box in its original pixels, normalised box) of a valid rollout.
             let mut chosen: Option<(usize, PixelBox, [f32; 4])> = None;
-            let source = self.draw(first + i as u64, progress, r.gt.is_some(), &mut || {
+            let drawn = self.draw(first + i as u64, progress, &mut || {
                 let obs = Observation {
                     images: r.frames.clone(),
                     state: r.state.clone(),
@@ -214,7 +171,10 @@ impl CropAssembler {
                     Err(_) => false,
                 })
             })?;
-            counts.add(source);
+            let Some(source) = drawn else {
+                continue;
+            };
+            counts.add(source, r.gt.is_some());
             let crop = match source {
                 CropSource::GroundTruth => r.gt.map(|b| {
                     let padded = pad_clip(b, frame.w, frame.h);
@@ -249,7 +209,7 @@ impl CropAssembler {
             }
         }
         let crop = match self.crops {
-            CropsConfig::None => None,
+            CropInput::None => None,
             _ => Some(CropBatch {
                 images: Tensor::from_vec(images, (regions.len(), 3, px, px), device)?,
                 boxes,
@@ -315,35 +275,9 @@ impl BatchSource for ReadyBatches {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::curriculum::CropCurriculum;
 
-    fn curriculum() -> CropsConfig {
-        CropsConfig::Curriculum {
-            ramp_start: 0.4,
-            ramp_end: 0.9,
-            alpha_max: 1.0,
-            p_drop_max: 0.3,
-        }
-    }
-
-    #[test]
-    fn alpha_and_p_drop_at_the_papers_milestones() {
-        let c = curriculum();
-        for (p, a, d) in [
-            (0.0, 0.0, 0.0),
-            (0.4, 0.0, 0.0),
-            (0.65, 0.5, 0.15),
-            (0.9, 1.0, 0.3),
-            (1.0, 1.0, 0.3),
-        ] {
-            let (alpha, p_drop) = schedule(&c, p);
-            assert!(
-                (alpha - a).abs() < 1e-12 && (p_drop - d).abs() < 1e-12,
-                "{p}"
-            );
-        }
-    }
-
-    fn asm(crops: CropsConfig) -> CropAssembler {
+    fn asm(crops: CropInput) -> CropAssembler {
         CropAssembler {
             crops,
             slot: 0,
@@ -354,63 +288,49 @@ mod tests {
         }
     }
 
-    /// Over many positions the sources follow eq. crop-curriculum: P(drop) = p_drop,
-    /// P(rollout) = (1 − p_drop)·α·v, P(invalid) = (1 − p_drop)·α·(1 − v),
-    /// P(gt) = (1 − p_drop)(1 − α), with v the rollout validity rate; an invalid rollout never
-    /// becomes a ground-truth crop. Bound: 5 binomial standard deviations.
+    /// The draw of a position is a function of (seed, position): the same on a resumed run,
+    /// whatever was drawn before; the rollout runs only for the samples that use it.
     #[test]
-    fn sources_follow_the_crop_curriculum() -> Result<()> {
-        let n = 100_000u64;
-        for (progress, v) in [(0.2, 0.5), (0.65, 0.7), (0.95, 0.4)] {
-            let a = asm(curriculum());
-            let (alpha, p_drop) = schedule(&a.crops, progress);
-            let mut counts = CropCounts::default();
-            let mut calls = 0u64;
-            for pos in 0..n {
-                // A validity that does not depend on the draw: a hash of the position.
-                let valid = (step_seed(99, pos) as f64 / u64::MAX as f64) < v;
-                let s = a.draw(pos, progress, true, &mut || {
-                    calls += 1;
-                    Ok(valid)
-                })?;
-                counts.add(s);
-            }
-            let check = |got: u32, p: f64, what: &str| {
-                let sd = (n as f64 * p * (1.0 - p)).sqrt().max(1.0);
-                let want = n as f64 * p;
-                assert!(
-                    (got as f64 - want).abs() <= 5.0 * sd,
-                    "progress {progress}: {what} {got}, expected {want:.0} ± {:.0}",
-                    5.0 * sd
-                );
-            };
-            check(counts.dropped, p_drop, "dropped");
-            check(counts.rollout, (1.0 - p_drop) * alpha * v, "rollout");
-            check(
-                counts.invalid_rollout,
-                (1.0 - p_drop) * alpha * (1.0 - v),
-                "invalid",
-            );
-            check(
-                counts.ground_truth,
-                (1.0 - p_drop) * (1.0 - alpha),
-                "ground truth",
-            );
-            // The rollout runs only for the samples that drew it.
-            assert_eq!(calls, (counts.rollout + counts.invalid_rollout) as u64);
+    fn draws_depend_on_the_position_alone() -> Result<()> {
+        let a = asm(CropInput::Curriculum(CropCurriculum::paper()));
+        let mut calls = 0u32;
+        let mut valid = || -> Result<bool> {
+            calls += 1;
+            Ok(true)
+        };
+        let forward: Vec<_> = (0..200u64)
+            .map(|p| a.draw(p, 0.8, &mut valid))
+            .collect::<Result<_>>()?;
+        let used = forward
+            .iter()
+            .filter(|s| **s == Some(CropSource::Rollout))
+            .count() as u32;
+        assert_eq!(calls, used);
+        assert!(used > 0 && used < 200);
+        let mut always = || -> Result<bool> { Ok(true) };
+        for p in (0..200u64).rev() {
+            assert_eq!(a.draw(p, 0.8, &mut always)?, forward[p as usize]);
         }
+        // A failing rollout is an error, not an invalid crop.
+        let mut broken = || -> Result<bool> { Err(TrainError::Config("boom".into())) };
+        let errs = (0..200u64)
+            .filter(|&p| a.draw(p, 1.0, &mut broken).is_err())
+            .count();
+        assert!(errs > 0);
         Ok(())
     }
 
     #[test]
     fn ground_truth_stage_and_missing_boxes() -> Result<()> {
-        let a = asm(CropsConfig::GroundTruth);
+        let a = asm(CropInput::GroundTruth);
         let mut never = || -> Result<bool> { panic!("no rollout in a ground-truth stage") };
-        assert_eq!(a.draw(0, 0.5, true, &mut never)?, CropSource::GroundTruth);
-        assert_eq!(a.draw(1, 0.5, false, &mut never)?, CropSource::NoBox);
-        // Early in the curriculum (α = 0, p_drop = 0) a sample without a box is base-only.
-        let c = asm(curriculum());
-        assert_eq!(c.draw(2, 0.1, false, &mut never)?, CropSource::NoBox);
+        assert_eq!(a.draw(0, 0.5, &mut never)?, Some(CropSource::GroundTruth));
+        assert_eq!(asm(CropInput::None).draw(0, 0.5, &mut never)?, None);
+        let mut c = CropCounts::default();
+        c.add(CropSource::GroundTruth, false);
+        c.add(CropSource::GroundTruth, true);
+        c.add(CropSource::BaseOnlyInvalidRollout, true);
+        assert_eq!((c.no_box, c.ground_truth, c.invalid_rollout), (1, 1, 1));
         Ok(())
     }
 

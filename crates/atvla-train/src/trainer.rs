@@ -12,7 +12,6 @@ use atvla::model::pi0::open_checkpoint;
 use atvla::model::LoadOptions;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, PolicyConfig};
 use atvla::policy::gate::Gate;
-use atvla::policy::window::WindowConfig;
 use atvla::train::{
     flow_matching_loss, train_step, training_loss, AdamW, Batch, BatchSource, Objectives, Schedule,
     SingleProcess, StepOptions, StepReport, TrainableParams,
@@ -25,8 +24,9 @@ use atvla_embodiment::{Embodiment, NormStats};
 use candle_core::{DType, Device};
 use rand::SeedableRng;
 
-use crate::config::{AtvlaConfig, CropsConfig, TrainConfig};
+use crate::config::{AtvlaConfig, TrainConfig};
 use crate::crops::{CropAssembler, CropCounts, ReadyBatches};
+use crate::curriculum::CropInput;
 use crate::data::{
     key_map, norm_stats, tokenizer_path, DatasetSource, Layout, RegionSource, RowBuilder,
 };
@@ -210,10 +210,6 @@ impl Trainer {
                         horizon_executed: p.executed_horizon,
                         gate: Gate::Always,
                         translational_dims: p.translational_dims.clone(),
-                        window: WindowConfig::for_input(
-                            model_cfg.vision.image_size,
-                            model_cfg.vision.patch_size,
-                        ),
                         ..PolicyConfig::default()
                     },
                     tokenizer: tok_path.clone(),
@@ -539,7 +535,7 @@ impl Trainer {
                     let has_crops = self
                         .crops
                         .as_ref()
-                        .is_some_and(|b| b.assembler.crops != CropsConfig::None);
+                        .is_some_and(|b| b.assembler.crops != CropInput::None);
                     let r = train_step(
                         &self.params,
                         &self.model_cfg,
@@ -607,6 +603,13 @@ fn region_source(
             root.join(p)
         }
     };
+    if a.boxes.is_empty() {
+        return Err(TrainError::Config(
+            "atvla.boxes: no box sidecar given (crops, L_ag and L_cp read the task-relevant \
+             boxes; `atvla train --boxes FILE`)"
+                .into(),
+        ));
+    }
     let boxes = Boxes::read(&path, ds)?;
     let camera = match &a.camera {
         Some(c) => c.clone(),
@@ -663,7 +666,7 @@ fn check_atvla(a: &AtvlaConfig, m: &Pi0Config, near_term: usize) -> Result<()> {
             m.action_horizon
         )));
     }
-    if a.crops != CropsConfig::None && m.crop_pos_hidden == 0 {
+    if a.crops != CropInput::None && m.crop_pos_hidden == 0 {
         tracing::warn!(
             "the model has no crop-position MLP (add.crop_pos_mlp): crop tokens carry no box \
              embedding"

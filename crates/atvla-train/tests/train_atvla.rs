@@ -8,7 +8,8 @@ use std::path::{Path, PathBuf};
 
 use atvla::model::checkpoint::{self, CheckpointLayout};
 use atvla::Pi0Config;
-use atvla_train::config::{AddModules, AtvlaConfig, CropsConfig, LoraConfig, ScheduleConfig};
+use atvla_train::config::{AddModules, AtvlaConfig, LoraConfig, ScheduleConfig};
+use atvla_train::curriculum::{CropCurriculum, CropInput};
 use atvla_train::{TrainConfig, Trainer, TrainerPaths};
 use candle_core::{DType, Device, Tensor};
 
@@ -63,7 +64,7 @@ fn base_config(steps: u64) -> TrainConfig {
     c
 }
 
-fn atvla(boxes: &Path, crops: CropsConfig, lambda_ag: f64, lambda_cp: f64) -> Option<AtvlaConfig> {
+fn atvla(boxes: &Path, crops: CropInput, lambda_ag: f64, lambda_cp: f64) -> Option<AtvlaConfig> {
     Some(AtvlaConfig {
         boxes: boxes.display().to_string(),
         camera: None,
@@ -206,7 +207,7 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
     c1.trainable.crop_pos_mlp = true;
     c1.trainable.box_head = true;
     c1.trainable.lora = lora(true, true, false);
-    c1.atvla = atvla(&bx, CropsConfig::GroundTruth, 0.0, 0.1);
+    c1.atvla = atvla(&bx, CropInput::GroundTruth, 0.0, 0.1);
     let m1 = run(c1, paths(&export(&t.join("s0")), &t.join("s1")));
     for r in &m1 {
         let c = r.crops.expect("a crop stage logs its sources");
@@ -239,12 +240,7 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
     c2.trainable.lora = lora(true, true, true);
     c2.atvla = atvla(
         &bx,
-        CropsConfig::Curriculum {
-            ramp_start: 0.4,
-            ramp_end: 0.9,
-            alpha_max: 1.0,
-            p_drop_max: 0.3,
-        },
+        CropInput::Curriculum(CropCurriculum::paper()),
         1.0,
         0.0,
     );

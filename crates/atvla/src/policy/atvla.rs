@@ -66,6 +66,8 @@ pub struct PolicyConfig {
     /// `D_tr`, translational action dims (default the first three).
     pub translational_dims: Vec<usize>,
     pub rollout: RolloutConfig,
+    /// The window search; the default (the paper's, on 224 px) is scaled to another model input
+    /// size ([`WindowConfig::for_input`]).
     pub window: WindowConfig,
     /// Return the saliency maps in the diagnostics.
     pub return_saliency: bool,
@@ -145,6 +147,11 @@ impl AtvlaPolicy {
         cfg.rollout
             .step_indices()
             .map_err(|e| Error::config(e.to_string()))?;
+        // The paper's windows are defined on 224 px; on another model input they scale.
+        let size = model.cfg.vision.image_size;
+        if cfg.window == WindowConfig::default() && size != cfg.window.input_size {
+            cfg.window = WindowConfig::for_input(size, model.cfg.vision.patch_size);
+        }
         if cfg.window.input_size != model.cfg.vision.image_size {
             return Err(Error::config(format!(
                 "window search runs on the {} px model input, configured for {}",
