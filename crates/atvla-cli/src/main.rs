@@ -22,6 +22,8 @@ mod dataset;
 mod device;
 mod knobs;
 mod look;
+mod offline;
+mod policy_load;
 mod serve;
 mod train;
 
@@ -105,6 +107,13 @@ enum Cmd {
     Stats(dataset::StatsArgs),
     /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
     InitRandom(InitRandomArgs),
+    /// Calibrate the gate's τ on held-out episodes (eq. threshold-selection): every step runs
+    /// the base and the forced-crop path; writes calibration.json, samples.jsonl,
+    /// u_vs_delta_e.png and the embodiment spec with atvla.tau set.
+    Calibrate(offline::CalibrateArgs),
+    /// Action error of a checkpoint on held-out episodes per variant (pi0, registers, atvla
+    /// with its trigger rate): a table on stdout and eval.json.
+    EvalOffline(offline::EvalArgs),
 }
 
 /// Base π0 sampling on a prepared inputs file (no gate, no crop: τ, D_tr, h and K do not apply).
@@ -198,6 +207,8 @@ fn main() -> Result<()> {
         Cmd::Stats(args) => dataset::run_stats(args),
         Cmd::Train(args) => train::run(args),
         Cmd::InitRandom(args) => init_random(args),
+        Cmd::Calibrate(args) => offline::calibrate(args),
+        Cmd::EvalOffline(args) => offline::eval_offline(args),
     }
 }
 

@@ -4,18 +4,17 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use atvla::data::image::ImageU8;
-use atvla::data::tokenizer::PromptTokenizer;
-use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
 use atvla::policy::gate::Gate;
-use atvla_serve::{Adapter, ModelInput, ModelOutput, NormStats, PolicyError, Server, ServerConfig};
+use atvla_serve::{Adapter, ModelInput, ModelOutput, PolicyError, Server, ServerConfig};
 use clap::ValueEnum;
 use serde_json::{json, Map, Value};
 
 use crate::device::DeviceArg;
 use crate::knobs::EmbodimentArgs;
+use crate::policy_load;
 use crate::{DTypeArg, StyleArg};
 
 /// The policy variants `serve` offers (the paper's Tables 1–2). External-crop is not offered: the
@@ -163,7 +162,7 @@ impl atvla_serve::Policy for ServedPolicy {
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
-    let (mut embodiment, knobs) = a.embodiment.load()?;
+    let (embodiment, knobs) = a.embodiment.load()?;
     let policy_cfg = PolicyConfig {
         mode: a.mode.into(),
         samples: knobs.samples,
@@ -180,30 +179,16 @@ pub fn run(a: ServeArgs) -> Result<()> {
             policy_cfg.samples
         );
     }
-    let stats = a
-        .norm_stats
-        .clone()
-        .or_else(|| embodiment.norm_stats_in(&a.checkpoint));
-    if let Some(p) = &stats {
-        embodiment = embodiment
-            .with_norm_stats(NormStats::from_json_file(p)?)
-            .with_context(|| format!("norm stats {}", p.display()))?;
-    }
+    let (embodiment, stats) =
+        policy_load::with_norm_stats(embodiment, a.norm_stats.as_deref(), &a.checkpoint)?;
     let dev = a.device.open()?;
-    let model = Pi0Model::from_dir(&a.checkpoint, a.dtype.dtype(), &dev)
-        .with_context(|| format!("loading {}", a.checkpoint.display()))?;
-    let tok_path = a
-        .tokenizer
-        .clone()
-        .unwrap_or_else(|| a.checkpoint.join("tokenizer.json"));
-    if !tok_path.exists() {
-        bail!(
-            "no tokenizer: {} does not exist (pass --tokenizer PATH/tokenizer.json)",
-            tok_path.display()
-        );
-    }
-    let tok =
-        PromptTokenizer::from_file(&tok_path, model.cfg.max_token_len, a.prompt_style.into())?;
+    let (model, tok) = policy_load::model_and_tokenizer(
+        &a.checkpoint,
+        a.tokenizer.as_deref(),
+        a.prompt_style.into(),
+        a.dtype.dtype(),
+        &dev,
+    )?;
     let metadata = json!({
         "policy": "atvla",
         "mode": policy_cfg.mode,

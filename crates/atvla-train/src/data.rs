@@ -287,36 +287,115 @@ pub struct RowBuilder {
     pub max_action_dim: usize,
 }
 
+/// Where a sample went wrong, for error messages.
+fn sample_error(s: &Sample, m: String) -> TrainError {
+    TrainError::Mismatch(format!(
+        "sample {} (episode {}, frame {}): {m}",
+        s.index, s.episode_index, s.frame_index
+    ))
+}
+
+/// The recorded targets of one sample, through the embodiment.
+#[derive(Debug, Clone)]
+pub struct Targets {
+    /// The state in both spaces ([`atvla_embodiment::State`]).
+    pub state: atvla_embodiment::State,
+    /// `[H, action_dim]` in model space (delta actions, normalised), not padded.
+    pub actions: Vec<f32>,
+    /// Per chunk step: past the episode's end (LeRobot `action_is_pad`).
+    pub action_is_pad: Vec<bool>,
+}
+
+impl Layout {
+    /// Per model camera slot: the sample's frame at its original size (`None`: masked).
+    pub fn frames(&self, s: &Sample) -> Result<Vec<Option<ImageU8>>> {
+        self.slots
+            .iter()
+            .map(|slot| {
+                let Some(k) = slot else { return Ok(None) };
+                let frame = s
+                    .images
+                    .get(k)
+                    .and_then(|f| f.first())
+                    .ok_or_else(|| sample_error(s, format!("camera `{k}` has no frame")))?;
+                if frame.channels != 3 {
+                    return Err(sample_error(
+                        s,
+                        format!(
+                            "camera `{k}` has {} channels, the model takes RGB",
+                            frame.channels
+                        ),
+                    ));
+                }
+                ImageU8::new(frame.height, frame.width, frame.data.clone())
+                    .map(Some)
+                    .map_err(|e| sample_error(s, format!("camera `{k}`: {e}")))
+            })
+            .collect()
+    }
+
+    /// The sample's state and recorded action chunk in model space (the exact inverse of what
+    /// `atvla serve` applies to the model's output).
+    pub fn targets(&self, s: &Sample, emb: &Embodiment) -> Result<Targets> {
+        let mut raw = Vec::with_capacity(self.state_dim);
+        for k in &self.state_keys {
+            let v = s
+                .values
+                .get(k)
+                .ok_or_else(|| sample_error(s, format!("no state value `{k}`")))?;
+            raw.extend(v.data.iter().map(|&x| x as f64));
+        }
+        let state = emb
+            .state(raw)
+            .map_err(|e| sample_error(s, format!("state: {}", e.reason())))?;
+        let key = &self.action_key;
+        let a = s
+            .values
+            .get(key)
+            .ok_or_else(|| sample_error(s, format!("no action chunk `{key}`")))?;
+        let h = self.horizon;
+        if a.shape != [h, self.action_dim] {
+            return Err(sample_error(
+                s,
+                format!(
+                    "action chunk `{key}` is {:?}, expected [{h}, {}]",
+                    a.shape, self.action_dim
+                ),
+            ));
+        }
+        let robot: Vec<f64> = a.data.iter().map(|&x| x as f64).collect();
+        let actions = emb
+            .actions_to_model(&robot, h, &state.raw)
+            .map_err(|e| sample_error(s, format!("actions: {e}")))?;
+        let action_is_pad = s
+            .pads
+            .get(&format!("{key}_is_pad"))
+            .cloned()
+            .unwrap_or_else(|| vec![false; h]);
+        Ok(Targets {
+            state,
+            actions,
+            action_is_pad,
+        })
+    }
+}
+
 impl RowBuilder {
     /// The keys of `s` are the dataset's (the key map is applied by [`Layout`]).
     pub fn row(&self, s: &Sample) -> Result<Row> {
-        let what = |m: String| {
-            TrainError::Mismatch(format!(
-                "sample {} (episode {}, frame {}): {m}",
-                s.index, s.episode_index, s.frame_index
-            ))
-        };
+        let what = |m: String| sample_error(s, m);
         let px = self.image_size;
         let mut images = Vec::with_capacity(self.layout.slots.len());
         let mut masks = Vec::with_capacity(self.layout.slots.len());
-        for slot in &self.layout.slots {
-            match slot {
-                Some(k) => {
-                    let frame = s
-                        .images
-                        .get(k)
-                        .and_then(|f| f.first())
-                        .ok_or_else(|| what(format!("camera `{k}` has no frame")))?;
-                    if frame.channels != 3 {
-                        return Err(what(format!(
-                            "camera `{k}` has {} channels, the model takes RGB",
-                            frame.channels
-                        )));
-                    }
-                    let img = ImageU8::new(frame.height, frame.width, frame.data.clone())
-                        .map_err(|e| what(format!("camera `{k}`: {e}")))?;
-                    let (f, _) = resize_with_pad(&img, px, px)
-                        .map_err(|e| what(format!("camera `{k}`: {e}")))?;
+        for (slot, frame) in self.layout.frames(s)?.into_iter().enumerate() {
+            match frame {
+                Some(img) => {
+                    let (f, _) = resize_with_pad(&img, px, px).map_err(|e| {
+                        what(format!(
+                            "camera `{}`: {e}",
+                            self.layout.slots[slot].as_deref().unwrap_or("?")
+                        ))
+                    })?;
                     images.push(f.data);
                     masks.push(true);
                 }
@@ -326,35 +405,12 @@ impl RowBuilder {
                 }
             }
         }
-        let mut raw = Vec::with_capacity(self.layout.state_dim);
-        for k in &self.layout.state_keys {
-            let v = s
-                .values
-                .get(k)
-                .ok_or_else(|| what(format!("no state value `{k}`")))?;
-            raw.extend(v.data.iter().map(|&x| x as f64));
-        }
-        let state = self
-            .embodiment
-            .state(raw)
-            .map_err(|e| what(format!("state: {}", e.reason())))?;
-        let key = &self.layout.action_key;
-        let a = s
-            .values
-            .get(key)
-            .ok_or_else(|| what(format!("no action chunk `{key}`")))?;
+        let Targets {
+            state,
+            actions: model,
+            action_is_pad: pads,
+        } = self.layout.targets(s, &self.embodiment)?;
         let h = self.layout.horizon;
-        if a.shape != [h, self.layout.action_dim] {
-            return Err(what(format!(
-                "action chunk `{key}` is {:?}, expected [{h}, {}]",
-                a.shape, self.layout.action_dim
-            )));
-        }
-        let robot: Vec<f64> = a.data.iter().map(|&x| x as f64).collect();
-        let model = self
-            .embodiment
-            .actions_to_model(&robot, h, &state.raw)
-            .map_err(|e| what(format!("actions: {e}")))?;
         let ad = self.layout.action_dim;
         let mut actions = vec![0f32; h * self.max_action_dim];
         for (t, row) in model.chunks_exact(ad).enumerate() {
@@ -366,11 +422,6 @@ impl RowBuilder {
             .tokenizer
             .encode(&s.task)
             .map_err(|e| what(format!("prompt {:?}: {e}", s.task)))?;
-        let pads = s
-            .pads
-            .get(&format!("{key}_is_pad"))
-            .cloned()
-            .unwrap_or_else(|| vec![false; h]);
         Ok(Row {
             images,
             image_masks: masks,

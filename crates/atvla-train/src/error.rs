@@ -9,6 +9,8 @@ pub enum TrainError {
     Candle(#[from] candle_core::Error),
     #[error("dataset: {0}")]
     Dataset(#[from] atvla_dataset::DatasetError),
+    #[error("calibration: {0}")]
+    Calibration(#[from] atvla::policy::calibrate::CalibrationError),
     #[error("embodiment: {0}")]
     Embodiment(#[from] atvla_embodiment::EmbodimentError),
     #[error("i/o error on {path}: {source}")]

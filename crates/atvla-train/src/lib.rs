@@ -15,8 +15,11 @@
 pub mod config;
 pub mod data;
 pub mod error;
+pub mod heldout;
 pub mod metrics;
+pub mod offline;
 pub mod plot;
+pub mod scatter;
 pub mod state;
 pub mod trainer;
 

@@ -15,7 +15,6 @@ use atvla::train::{
     StepOptions, StepReport, TrainableParams,
 };
 use atvla::Pi0Config;
-use atvla_dataset::loader::episode_split;
 use atvla_dataset::LeRobotDataset;
 use atvla_embodiment::{Embodiment, NormStats};
 use candle_core::{DType, Device};
@@ -24,6 +23,7 @@ use rand::SeedableRng;
 use crate::config::TrainConfig;
 use crate::data::{key_map, norm_stats, tokenizer_path, DatasetSource, Layout, RowBuilder};
 use crate::error::{Result, TrainError};
+use crate::heldout::run_split;
 use crate::metrics::{MetricsLog, Record};
 use crate::state::{self, DatasetFingerprint, Export, RunState};
 
@@ -124,7 +124,7 @@ impl Trainer {
         let map = key_map(&cfg.data, &ds)?;
         let emb = Embodiment::load(&cfg.data.embodiment)?;
         let layout = Layout::new(&ds, &map, &emb, &model_cfg)?;
-        let split = episode_split(&ds, cfg.data.calibration_fraction, cfg.seed)?;
+        let split = run_split(&ds, &cfg)?;
         let (stats, norm_stats_from) = if let Some(p) = &paths.norm_stats {
             (read_norm_stats(p)?, p.display().to_string())
         } else if emb.has_norm_stats() {

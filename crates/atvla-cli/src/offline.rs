@@ -1,0 +1,554 @@
+//! `atvla calibrate` and `atvla eval-offline`: the policy scored against the recorded actions of
+//! held-out episodes (`atvla_train::offline` defines the error).
+//!
+//! * `calibrate` runs every held-out step with refinement forced, so one call yields `U_t`, the
+//!   base chunk and the crop-refined chunk; `τ*` then follows eq. threshold-selection under the
+//!   trigger budget (Appendix "Threshold Calibration"), and is written into a copy of the
+//!   embodiment's spec (`atvla.tau`), one τ per embodiment.
+//! * `eval-offline` scores the chunk each policy variant returns (pi0, registers, atvla with its
+//!   gate at τ).
+//!
+//! The held-out episodes are those the training run held out (`data.calibration_fraction`,
+//! read from the run's `train_config.json` beside an `atvla train` export), or given.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
+use atvla::model::Pi0Model;
+use atvla::policy::atvla::{AtvlaPolicy, Mode, PolicyConfig, PolicyOutput};
+use atvla::policy::gate::Gate;
+use atvla_dataset::loader::episode_split;
+use atvla_dataset::LeRobotDataset;
+use atvla_embodiment::{AtvlaParams, Embodiment, EmbodimentSpec};
+use atvla_train::config::DataConfig;
+use atvla_train::data::key_map;
+use atvla_train::heldout::{
+    episode_rows, run_config_of, run_split, strided, HeldOut, HeldOutSample,
+};
+use atvla_train::offline::{
+    calibrate_records, calibrated_spec, score, score_forced, summarize, table, write_spec,
+    SampleId, Scoring,
+};
+use atvla_train::TrainConfig;
+use clap::ValueEnum;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::{json, Value};
+
+use crate::device::DeviceArg;
+use crate::knobs::{KnobArgs, Resolved};
+use crate::policy_load;
+use crate::{DTypeArg, StyleArg};
+
+/// What `calibrate` and `eval-offline` share: the policy, the dataset and the held-out frames.
+#[derive(clap::Args, Debug)]
+pub struct OfflineArgs {
+    /// Policy directory (an `atvla train` export: RUN/checkpoints/NNNNNN/pretrained_model).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// LeRobot dataset root (codebase v3.0 or v2.1).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Embodiment preset or JSON spec (default: the run's `data.embodiment`, else libero).
+    #[arg(long)]
+    pub embodiment: Option<String>,
+    /// K: chunks sampled for U_t (default: the embodiment's).
+    #[arg(long)]
+    pub samples: Option<usize>,
+    /// h: near-term actions scored and covered by U_t (default: the embodiment's).
+    #[arg(long)]
+    pub executed: Option<usize>,
+    /// D_tr, comma-separated (default: the embodiment's).
+    #[arg(long, value_delimiter = ',')]
+    pub translational_dims: Option<Vec<usize>>,
+    /// Evaluate these episodes, comma-separated (instead of the run's held-out ones).
+    #[arg(long, value_delimiter = ',', conflicts_with = "calibration_fraction")]
+    pub episodes: Option<Vec<i64>>,
+    /// Hold out this fraction of the episodes as `atvla train` does (with --split-seed).
+    #[arg(long)]
+    pub calibration_fraction: Option<f64>,
+    /// Seed of the episode shuffle for --calibration-fraction (default: the run's seed, else 0).
+    #[arg(long)]
+    pub split_seed: Option<u64>,
+    /// The run's train_config.json (default: RUN/train_config.json beside an export).
+    #[arg(long)]
+    pub train_config: Option<PathBuf>,
+    /// Score every N-th frame of each episode (frame index a multiple of N).
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Score at most this many frames (the first ones, after the stride).
+    #[arg(long)]
+    pub max_samples: Option<usize>,
+    /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
+    /// Prompt style (default: the run's `data.prompt_style`, else openpi).
+    #[arg(long, value_enum)]
+    pub prompt_style: Option<StyleArg>,
+    /// openpi norm_stats.json (default: as `atvla serve` finds it).
+    #[arg(long)]
+    pub norm_stats: Option<PathBuf>,
+    /// Seed of the sampler noise (advanced on every step, in frame order).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
+    pub dtype: DTypeArg,
+    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceArg,
+    /// No progress bar.
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+/// Pick τ* for the uncertainty gate on held-out episodes.
+#[derive(clap::Args, Debug)]
+pub struct CalibrateArgs {
+    #[command(flatten)]
+    pub common: OfflineArgs,
+    /// Trigger-rate budget: Pr(U_t > τ) ≤ BUDGET.
+    #[arg(long, default_value_t = atvla::policy::calibrate::DEFAULT_TRIGGER_BUDGET)]
+    pub budget: f64,
+    /// Output directory: calibration.json, samples.jsonl, u_vs_delta_e.png, the spec.
+    #[arg(long, default_value = "calibrate-out")]
+    pub out: PathBuf,
+    /// Where to write the embodiment spec with atvla.tau set (default: OUT/<embodiment>.json).
+    #[arg(long)]
+    pub spec_out: Option<PathBuf>,
+}
+
+/// The variants `eval-offline` scores. On one checkpoint `pi0` and `registers` run identically
+/// (the checkpoint decides whether register tokens exist; `registers` only insists on them): the
+/// paper's π0 vs π0 + Registers comparison is between two checkpoints, one evaluation each.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum EvalMode {
+    /// One chunk, no gate.
+    Pi0,
+    /// As pi0; the checkpoint must carry register tokens.
+    Registers,
+    /// K samples, refine when U_t > τ.
+    Atvla,
+}
+
+impl EvalMode {
+    fn mode(self) -> Mode {
+        match self {
+            EvalMode::Pi0 => Mode::Pi0,
+            EvalMode::Registers => Mode::Registers,
+            EvalMode::Atvla => Mode::Atvla,
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            EvalMode::Pi0 => "pi0",
+            EvalMode::Registers => "registers",
+            EvalMode::Atvla => "atvla",
+        }
+    }
+}
+
+/// Action error of a checkpoint on held-out episodes, per policy variant.
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    pub common: OfflineArgs,
+    /// Variants, comma-separated (default: pi0, registers when the checkpoint has them, atvla).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub modes: Option<Vec<EvalMode>>,
+    /// τ of the atvla gate (default: the embodiment's calibrated τ).
+    #[arg(long)]
+    pub tau: Option<f64>,
+    /// Output directory: eval.json, eval_samples.jsonl.
+    #[arg(long, default_value = "eval-out")]
+    pub out: PathBuf,
+}
+
+/// Everything loaded once for a command.
+struct Setup {
+    held: HeldOut,
+    model: Pi0Model,
+    tokenizer: PromptTokenizer,
+    knobs: Resolved,
+    /// The spec as given (before the checkpoint's norm stats were attached).
+    spec: EmbodimentSpec,
+    scoring: Scoring,
+    /// Metadata of the run for the JSON outputs.
+    info: Value,
+}
+
+fn data_config(run: Option<&TrainConfig>, embodiment: &str) -> DataConfig {
+    run.map(|r| r.data.clone()).unwrap_or_else(|| DataConfig {
+        embodiment: embodiment.to_string(),
+        key_map: None,
+        prompt_style: "openpi".into(),
+        workers: 1,
+        queue: 1,
+        shuffle: false,
+        calibration_fraction: 0.0,
+    })
+}
+
+/// The held-out rows and how they were chosen.
+fn held_out_rows(
+    a: &OfflineArgs,
+    ds: &LeRobotDataset,
+    run: Option<(&TrainConfig, &Path)>,
+) -> Result<(Vec<usize>, String)> {
+    if let Some(eps) = &a.episodes {
+        return Ok((episode_rows(ds, eps)?, "episodes given (--episodes)".into()));
+    }
+    if let Some(f) = a.calibration_fraction {
+        if f <= 0.0 {
+            bail!("--calibration-fraction must be in (0, 1), got {f}");
+        }
+        let seed = a.split_seed.or(run.map(|(r, _)| r.seed)).unwrap_or(0);
+        let s = episode_split(ds, f, seed)?;
+        let how = format!("calibration fraction {f}, split seed {seed}");
+        return Ok((s.calibration, how));
+    }
+    let Some((cfg, path)) = run else {
+        bail!(
+            "which episodes are held out? {} is not an `atvla train` export (no \
+             train_config.json beside it): pass --train-config RUN/train_config.json, \
+             --calibration-fraction F [--split-seed S] or --episodes LIST",
+            a.checkpoint.display()
+        );
+    };
+    if cfg.data.calibration_fraction <= 0.0 {
+        bail!(
+            "the run of {} held out no episodes (data.calibration_fraction = 0): every episode \
+             was trained on. Pass --episodes LIST or --calibration-fraction F to choose the \
+             evaluation episodes",
+            path.display()
+        );
+    }
+    let s = run_split(ds, cfg)?;
+    let how = format!(
+        "held out by the run ({}: data.calibration_fraction {}, seed {})",
+        path.display(),
+        cfg.data.calibration_fraction,
+        cfg.seed
+    );
+    Ok((s.calibration, how))
+}
+
+fn setup(a: &OfflineArgs, knob_args: KnobArgs) -> Result<Setup> {
+    let run_path = a
+        .train_config
+        .clone()
+        .or_else(|| run_config_of(&a.checkpoint));
+    let run = match &run_path {
+        Some(p) => Some(
+            TrainConfig::load(&p.display().to_string())
+                .with_context(|| format!("reading the run's {}", p.display()))?,
+        ),
+        None => None,
+    };
+    let emb_name = a
+        .embodiment
+        .clone()
+        .or_else(|| run.as_ref().map(|r| r.data.embodiment.clone()))
+        .unwrap_or_else(|| "libero".into());
+    let embodiment = Embodiment::load(&emb_name)?;
+    let spec = embodiment.spec().clone();
+    let knobs = knob_args.resolve(embodiment.atvla())?;
+    if let Some(&d) = knobs
+        .translational_dims
+        .iter()
+        .find(|&&d| d >= spec.action_dim)
+    {
+        bail!(
+            "D_tr has dim {d}, embodiment `{}` has {} action dims",
+            spec.name,
+            spec.action_dim
+        );
+    }
+    let (embodiment, stats) =
+        policy_load::with_norm_stats(embodiment, a.norm_stats.as_deref(), &a.checkpoint)?;
+    if !embodiment.has_norm_stats() {
+        tracing::warn!(
+            "no norm stats for embodiment `{}`: errors are measured on unnormalised actions",
+            spec.name
+        );
+    }
+    let ds = LeRobotDataset::open(&a.dataset)
+        .with_context(|| format!("opening dataset {}", a.dataset.display()))?;
+    let data_cfg = data_config(run.as_ref(), &emb_name);
+    let map = key_map(&data_cfg, &ds)?;
+    let run_ref = run.as_ref().zip(run_path.as_deref());
+    let (rows, split) = held_out_rows(a, &ds, run_ref)?;
+    let mut rows = strided(&ds, &rows, a.stride)?;
+    if let Some(m) = a.max_samples {
+        rows.truncate(m);
+    }
+    let style = match a.prompt_style {
+        Some(s) => s.into(),
+        None if data_cfg.prompt_style == "lerobot" => PromptStyle::LeRobot,
+        None => PromptStyle::OpenPi,
+    };
+    let dev = a.device.open()?;
+    let (model, tokenizer) = policy_load::model_and_tokenizer(
+        &a.checkpoint,
+        a.tokenizer.as_deref(),
+        style,
+        a.dtype.dtype(),
+        &dev,
+    )?;
+    let held = HeldOut::new(ds, &map, embodiment, &model.cfg, rows)?;
+    tracing::info!(
+        frames = held.len(),
+        episodes = ?held.episodes(),
+        split = %split,
+        "held-out frames"
+    );
+    let scoring = Scoring::new(
+        knobs.executed,
+        &knobs.translational_dims,
+        model.cfg.action_horizon,
+        spec.action_dim,
+        model.cfg.max_action_dim,
+    );
+    let info = json!({
+        "checkpoint": a.checkpoint.display().to_string(),
+        "dataset": a.dataset.display().to_string(),
+        "embodiment": spec.name,
+        "norm_stats": stats.map(|p| p.display().to_string()),
+        "split": split,
+        "episodes": held.episodes(),
+        "stride": a.stride,
+        "seed": a.seed,
+        "samples_k": knobs.samples,
+        "executed_horizon": knobs.executed,
+        "translational_dims": knobs.translational_dims,
+        "error": "mean |a_pred - a_gt| (L1) in the model's normalised action space; near-term: \
+                  first h actions x D_tr; full chunk: all H actions x all action dims; padded \
+                  steps left out",
+    });
+    Ok(Setup {
+        held,
+        model,
+        tokenizer,
+        knobs,
+        spec,
+        scoring,
+        info,
+    })
+}
+
+fn bar(len: usize, msg: &str, hidden: bool) -> ProgressBar {
+    let pb = if hidden {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(len as u64)
+    };
+    if let Ok(style) = ProgressStyle::with_template(
+        "{msg} {bar:40} {pos}/{len} [{elapsed_precise} < {eta_precise}]",
+    ) {
+        pb.set_style(style);
+    }
+    pb.set_message(msg.to_string());
+    pb
+}
+
+/// Runs `policy` on every held-out frame in order, handing each output to `f`.
+fn each_step<T>(
+    held: &HeldOut,
+    policy: &AtvlaPolicy,
+    pb: &ProgressBar,
+    mut f: impl FnMut(&HeldOutSample, &PolicyOutput) -> Result<T>,
+) -> Result<Vec<T>> {
+    let mut out = Vec::with_capacity(held.len());
+    for k in 0..held.len() {
+        let s = held.get(k)?;
+        let o = policy
+            .infer(&s.observation)
+            .with_context(|| format!("policy on episode {} frame {}", s.episode, s.frame))?;
+        out.push(f(&s, &o)?);
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    Ok(out)
+}
+
+fn id(s: &HeldOutSample) -> SampleId {
+    SampleId {
+        episode: s.episode,
+        frame: s.frame,
+        index: s.index,
+    }
+}
+
+fn write_json(path: &Path, v: &Value) -> Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(v)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+fn merge(mut a: Value, b: Value) -> Value {
+    if let (Value::Object(m), Value::Object(n)) = (&mut a, b) {
+        m.extend(n);
+    }
+    a
+}
+
+pub fn calibrate(a: CalibrateArgs) -> Result<()> {
+    if !(0.0..=1.0).contains(&a.budget) {
+        bail!("--budget must lie in [0, 1], got {}", a.budget);
+    }
+    let c = &a.common;
+    let knob_args = KnobArgs {
+        tau: None,
+        force_refine: true,
+        translational_dims: c.translational_dims.clone(),
+        executed: c.executed,
+        samples: c.samples,
+    };
+    let st = setup(c, knob_args)?;
+    if st.knobs.samples < 2 {
+        bail!("calibration needs U_t, hence K ≥ 2 samples (--samples)");
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let spec_out = a
+        .spec_out
+        .clone()
+        .unwrap_or_else(|| a.out.join(format!("{}.json", st.spec.name)));
+    let policy = AtvlaPolicy::new(
+        st.model,
+        Some(st.tokenizer),
+        PolicyConfig {
+            mode: Mode::Atvla,
+            samples: st.knobs.samples,
+            horizon_executed: st.knobs.executed,
+            gate: Gate::Always,
+            translational_dims: st.knobs.translational_dims.clone(),
+            seed: c.seed,
+            ..PolicyConfig::default()
+        },
+    )?;
+    let samples_path = a.out.join("samples.jsonl");
+    let mut lines = std::io::BufWriter::new(
+        std::fs::File::create(&samples_path)
+            .with_context(|| format!("creating {}", samples_path.display()))?,
+    );
+    let pb = bar(st.held.len(), "calibrate", c.no_progress);
+    let records = each_step(&st.held, &policy, &pb, |s, o| {
+        let r = score_forced(id(s), o, &s.targets, &st.scoring)?;
+        writeln!(lines, "{}", serde_json::to_string(&r)?)?;
+        Ok(r)
+    })?;
+    lines.flush()?;
+    let report = calibrate_records(&records, a.budget)?;
+    let png = a.out.join("u_vs_delta_e.png");
+    atvla_train::scatter::render(&records, &report, &png)?;
+    let params = AtvlaParams {
+        tau: Some(report.tau),
+        translational_dims: st.knobs.translational_dims.clone(),
+        executed_horizon: st.knobs.executed,
+        samples: st.knobs.samples,
+    };
+    let spec = calibrated_spec(&st.spec, params)?;
+    write_spec(&spec, &spec_out)?;
+    let j = merge(
+        merge(serde_json::to_value(&report)?, st.info),
+        json!({"spec": spec_out.display().to_string()}),
+    );
+    write_json(&a.out.join("calibration.json"), &j)?;
+    println!(
+        "tau* = {:.6} (trigger rate {:.3} ≤ budget {}, expected benefit {:.6}); initial tau \
+         (p70) = {:.6} (benefit {:.6}); {} samples, {} invalid rollouts",
+        report.tau,
+        report.trigger_rate,
+        report.budget,
+        report.expected_benefit,
+        report.initial_tau,
+        report.initial_benefit,
+        report.samples,
+        report.invalid_rollouts
+    );
+    println!(
+        "wrote {}, {}, {} and the spec {}",
+        a.out.join("calibration.json").display(),
+        samples_path.display(),
+        png.display(),
+        spec_out.display()
+    );
+    Ok(())
+}
+
+pub fn eval_offline(a: EvalArgs) -> Result<()> {
+    let c = &a.common;
+    let knob_args = KnobArgs {
+        tau: a.tau,
+        force_refine: false,
+        translational_dims: c.translational_dims.clone(),
+        executed: c.executed,
+        samples: c.samples,
+    };
+    let st = setup(c, knob_args)?;
+    let modes = a.modes.clone().unwrap_or_else(|| {
+        let mut m = vec![EvalMode::Pi0];
+        if st.model.cfg.vision.num_registers > 0 {
+            m.push(EvalMode::Registers);
+        }
+        m.push(EvalMode::Atvla);
+        m
+    });
+    let tau = st.knobs.gate.tau();
+    if modes.contains(&EvalMode::Atvla) && tau.is_none() {
+        bail!(
+            "mode atvla needs τ: embodiment `{}` has none calibrated. Run `atvla calibrate` and \
+             pass the spec it writes as --embodiment, or give --tau",
+            st.spec.name
+        );
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let samples_path = a.out.join("eval_samples.jsonl");
+    let mut lines = std::io::BufWriter::new(
+        std::fs::File::create(&samples_path)
+            .with_context(|| format!("creating {}", samples_path.display()))?,
+    );
+    let (mut model, mut tokenizer) = (Some(st.model), Some(st.tokenizer));
+    let mut summaries = Vec::new();
+    for m in modes {
+        let (Some(mo), tok) = (model.take(), tokenizer.take()) else {
+            bail!("the model was not handed back by the previous mode");
+        };
+        let gate = match m {
+            EvalMode::Atvla => st.knobs.gate,
+            EvalMode::Pi0 | EvalMode::Registers => Gate::Never,
+        };
+        let mut policy = AtvlaPolicy::new(
+            mo,
+            tok,
+            PolicyConfig {
+                mode: m.mode(),
+                samples: st.knobs.samples,
+                horizon_executed: st.knobs.executed,
+                gate,
+                translational_dims: st.knobs.translational_dims.clone(),
+                seed: c.seed,
+                ..PolicyConfig::default()
+            },
+        )
+        .with_context(|| format!("mode {} (drop it from --modes)", m.name()))?;
+        let pb = bar(st.held.len(), m.name(), c.no_progress);
+        let records = each_step(&st.held, &policy, &pb, |s, o| {
+            let r = score(id(s), o, &s.targets, &st.scoring)?;
+            let line = merge(json!({"mode": m.name()}), serde_json::to_value(&r)?);
+            writeln!(lines, "{}", serde_json::to_string(&line)?)?;
+            Ok(r)
+        })?;
+        let gate_tau = (m == EvalMode::Atvla).then_some(tau).flatten();
+        summaries.push(summarize(m.name(), gate_tau, &records)?);
+        tokenizer = policy.tokenizer.take();
+        model = Some(policy.into_model());
+    }
+    lines.flush()?;
+    print!("{}", table(&summaries));
+    let j = merge(st.info, json!({"modes": summaries}));
+    let path = a.out.join("eval.json");
+    write_json(&path, &j)?;
+    println!("wrote {} and {}", path.display(), samples_path.display());
+    Ok(())
+}

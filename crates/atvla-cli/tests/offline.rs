@@ -1,0 +1,320 @@
+//! `atvla calibrate` and `atvla eval-offline` end to end: a tiny random AtVLA (registers + crop
+//! MLP) on the lerobot-written fixture dataset, a few strided frames of the held-out episodes.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use atvla::model::checkpoint::{self, CheckpointLayout};
+use atvla::Pi0Config;
+use atvla_dataset::loader::episode_split;
+use atvla_dataset::LeRobotDataset;
+use atvla_embodiment::Embodiment;
+use candle_core::{DType, Device};
+use serde_json::Value;
+
+const BIN: &str = env!("CARGO_BIN_EXE_atvla");
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn fixture() -> PathBuf {
+    root().join("crates/atvla-dataset/tests/fixtures/v30_images")
+}
+
+/// A random `tiny-atvla` policy directory with the test tokenizer.
+fn tiny_policy(dir: &Path) -> PathBuf {
+    let cfg = Pi0Config::preset("tiny-atvla").unwrap();
+    std::fs::create_dir_all(dir).unwrap();
+    let params = checkpoint::random_params(&cfg, 0, &Device::Cpu).unwrap();
+    checkpoint::save(
+        &params,
+        CheckpointLayout::LeRobot,
+        DType::F32,
+        &dir.join("model.safetensors"),
+    )
+    .unwrap();
+    std::fs::write(dir.join("atvla.json"), serde_json::to_string(&cfg).unwrap()).unwrap();
+    std::fs::copy(
+        root().join("crates/atvla/tests/fixtures/tokenizer/tokenizer.json"),
+        dir.join("tokenizer.json"),
+    )
+    .unwrap();
+    dir.to_path_buf()
+}
+
+fn atvla(args: &[&str], paths: &[(&str, &Path)]) -> Output {
+    let mut c = Command::new(BIN);
+    c.args(["--threads", "2"]).args(args);
+    for (flag, p) in paths {
+        c.arg(flag).arg(p);
+    }
+    c.env("RUST_LOG", "warn");
+    c.output().unwrap()
+}
+
+fn ok(o: &Output) -> String {
+    let out = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(
+        o.status.success(),
+        "stdout:\n{out}\nstderr:\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    out
+}
+
+fn read_json(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+#[test]
+fn calibrate_then_eval_offline_on_held_out_episodes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = tiny_policy(&tmp.path().join("policy"));
+    let out = tmp.path().join("cal");
+    let o = atvla(
+        &[
+            "calibrate",
+            "--no-progress",
+            "--embodiment",
+            "libero",
+            "--calibration-fraction",
+            "0.34",
+            "--split-seed",
+            "3",
+            "--stride",
+            "2",
+            "--budget",
+            "0.3",
+        ],
+        &[
+            ("--checkpoint", &ckpt),
+            ("--dataset", &fixture()),
+            ("--out", &out),
+        ],
+    );
+    let stdout = ok(&o);
+    assert!(stdout.contains("tau* ="), "{stdout}");
+    // Deterministic under the seed: a second run scores every sample identically.
+    let again = tmp.path().join("cal-again");
+    ok(&atvla(
+        &[
+            "calibrate",
+            "--no-progress",
+            "--calibration-fraction",
+            "0.34",
+            "--split-seed",
+            "3",
+            "--stride",
+            "2",
+        ],
+        &[
+            ("--checkpoint", &ckpt),
+            ("--dataset", &fixture()),
+            ("--out", &again),
+        ],
+    ));
+    assert_eq!(
+        std::fs::read(out.join("samples.jsonl")).unwrap(),
+        std::fs::read(again.join("samples.jsonl")).unwrap()
+    );
+
+    // The held-out episodes are the trainer's split for that fraction and seed.
+    let ds = LeRobotDataset::open(fixture()).unwrap();
+    let split = episode_split(&ds, 0.34, 3).unwrap();
+    let cal = read_json(&out.join("calibration.json"));
+    let episodes: Vec<i64> = cal["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_i64().unwrap())
+        .collect();
+    assert_eq!(episodes, split.calibration_episodes);
+    let expected_n = split
+        .calibration
+        .iter()
+        .filter(|&&r| ds.frame_index[r] % 2 == 0)
+        .count();
+    assert_eq!(cal["samples"].as_u64().unwrap() as usize, expected_n);
+
+    // Every sample line parses, belongs to a held-out episode, and Δe = 0 on invalid rollouts.
+    let lines: Vec<Value> = std::fs::read_to_string(out.join("samples.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), expected_n);
+    for l in &lines {
+        assert!(episodes.contains(&l["episode"].as_i64().unwrap()));
+        assert_eq!(l["frame"].as_i64().unwrap() % 2, 0);
+        let (u, eb, ec) = (
+            l["u"].as_f64().unwrap(),
+            l["e_base"].as_f64().unwrap(),
+            l["e_crop"].as_f64().unwrap(),
+        );
+        assert!(u.is_finite() && u >= 0.0 && eb >= 0.0 && ec >= 0.0, "{l}");
+        if !l["refined"].as_bool().unwrap() {
+            assert_eq!(eb, ec);
+        }
+    }
+    let invalid = lines
+        .iter()
+        .filter(|l| !l["refined"].as_bool().unwrap())
+        .count();
+    assert_eq!(cal["invalid_rollouts"].as_u64().unwrap() as usize, invalid);
+
+    // τ* is one of the observed U, and the budget holds.
+    let tau = cal["tau"].as_f64().unwrap();
+    let rate = cal["trigger_rate"].as_f64().unwrap();
+    assert!(rate <= 0.3, "{cal}");
+    let fired = lines
+        .iter()
+        .filter(|l| l["u"].as_f64().unwrap() > tau)
+        .count();
+    assert_eq!(fired as f64 / lines.len() as f64, rate);
+    assert!(lines.iter().any(|l| l["u"].as_f64().unwrap() == tau));
+    assert!(cal["initial_tau"].as_f64().unwrap().is_finite());
+
+    // The scatter decodes.
+    let png = image::open(out.join("u_vs_delta_e.png")).unwrap();
+    assert!(png.width() > 100 && png.height() > 100);
+
+    // The spec carries τ* and reads back through the embodiment loader.
+    let spec_path = out.join("libero.json");
+    let emb = Embodiment::load(&spec_path.display().to_string()).unwrap();
+    assert_eq!(emb.atvla().tau, Some(tau));
+    assert_eq!(emb.atvla().executed_horizon, 5);
+
+    // eval-offline with the calibrated spec: the same frames, seed and τ, so the atvla gate fires
+    // on exactly the calibrated fraction.
+    let eval_out = tmp.path().join("eval");
+    let o = atvla(
+        &[
+            "eval-offline",
+            "--no-progress",
+            "--calibration-fraction",
+            "0.34",
+            "--split-seed",
+            "3",
+            "--stride",
+            "2",
+        ],
+        &[
+            ("--checkpoint", &ckpt),
+            ("--dataset", &fixture()),
+            ("--embodiment", &spec_path),
+            ("--out", &eval_out),
+        ],
+    );
+    let stdout = ok(&o);
+    assert!(
+        stdout.contains("| mode |") && stdout.contains("| atvla |"),
+        "{stdout}"
+    );
+    let ev = read_json(&eval_out.join("eval.json"));
+    let modes = ev["modes"].as_array().unwrap();
+    let names: Vec<&str> = modes.iter().map(|m| m["mode"].as_str().unwrap()).collect();
+    assert_eq!(names, ["pi0", "registers", "atvla"]);
+    for m in modes {
+        assert_eq!(m["samples"].as_u64().unwrap() as usize, expected_n);
+        assert!(m["near_term_error"].as_f64().unwrap() >= 0.0);
+        assert!(m["full_chunk_error"].as_f64().unwrap() >= 0.0);
+    }
+    assert!(modes[0]["trigger_rate"].is_null());
+    assert_eq!(modes[2]["tau"].as_f64().unwrap(), tau);
+    assert_eq!(modes[2]["trigger_rate"].as_f64().unwrap(), rate);
+    let eval_lines = std::fs::read_to_string(eval_out.join("eval_samples.jsonl")).unwrap();
+    assert_eq!(eval_lines.lines().count(), 3 * expected_n);
+}
+
+#[test]
+fn calibrate_reads_the_split_of_the_training_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let base = tiny_policy(&tmp.path().join("base"));
+    let config = tmp.path().join("train.json");
+    std::fs::write(
+        &config,
+        r#"{"steps": 1, "batch_size": 1, "accumulation": 1, "seed": 4, "base_dtype": "f32",
+            "recompute": false, "save_every": 1, "log_every": 1,
+            "trainable": {"action_head": true},
+            "optimizer": {"betas": [0.9, 0.95], "eps": 1e-8, "weight_decay": 0.0,
+                          "max_grad_norm": 1.0},
+            "schedule": {"kind": "constant", "lr": 1e-3},
+            "data": {"embodiment": "libero", "workers": 1, "queue": 2,
+                     "calibration_fraction": 0.34}}"#,
+    )
+    .unwrap();
+    let run = tmp.path().join("run");
+    ok(&atvla(
+        &["train", "--no-progress"],
+        &[
+            ("--config", &config),
+            ("--checkpoint", &base),
+            ("--dataset", &fixture()),
+            ("--out", &run),
+        ],
+    ));
+    let export = run.join("checkpoints/last/pretrained_model");
+    let out = tmp.path().join("cal");
+    ok(&atvla(
+        &["calibrate", "--no-progress", "--stride", "5"],
+        &[
+            ("--checkpoint", &export),
+            ("--dataset", &fixture()),
+            ("--out", &out),
+        ],
+    ));
+    let cal = read_json(&out.join("calibration.json"));
+    let ds = LeRobotDataset::open(fixture()).unwrap();
+    let split = episode_split(&ds, 0.34, 4).unwrap();
+    let episodes: Vec<i64> = cal["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_i64().unwrap())
+        .collect();
+    assert_eq!(episodes, split.calibration_episodes);
+    assert!(cal["split"]
+        .as_str()
+        .unwrap()
+        .contains("held out by the run"));
+    // Training saw exactly the other episodes' frames.
+    let state = read_json(&run.join("checkpoints/last/training_state/state.json"));
+    assert_eq!(
+        state["dataset"]["train_samples"].as_u64().unwrap() as usize,
+        ds.len() - split.calibration.len()
+    );
+    assert!(cal["trigger_rate"].as_f64().unwrap() <= 0.3);
+
+    // A checkpoint that is no run export needs the episodes spelled out.
+    let o = atvla(
+        &["calibrate", "--no-progress"],
+        &[
+            ("--checkpoint", &base),
+            ("--dataset", &fixture()),
+            ("--out", &tmp.path().join("none")),
+        ],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--calibration-fraction"), "{err}");
+    // eval-offline's atvla mode needs a τ.
+    let o = atvla(
+        &[
+            "eval-offline",
+            "--no-progress",
+            "--episodes",
+            "0",
+            "--modes",
+            "atvla",
+        ],
+        &[
+            ("--checkpoint", &base),
+            ("--dataset", &fixture()),
+            ("--out", &tmp.path().join("eval")),
+        ],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("needs τ"), "{err}");
+}
