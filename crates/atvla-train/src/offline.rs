@@ -8,8 +8,9 @@
 //! `|a_pred − a_gt|`, an L1 (mean absolute) error in the model's normalised action space, the
 //! space the model predicts in (delta actions, z-scored by the run's norm stats). That is the
 //! space `U_t` is computed in (eq. uncertainty-app), so `τ` and `Δe` are read on the one scale the
-//! gate sees, and the z-scoring weighs Δx, Δy, Δz alike whatever the robot's units; in robot
-//! space the same error is this one rescaled per dim by the action std. The paper does not name
+//! gate sees, and the normalisation weighs Δx, Δy, Δz alike whatever the robot's units; in robot
+//! space the same error is this one rescaled per dim by the normalisation's scale (the action std
+//! under z-scoring). The paper does not name
 //! the norm; L1 has the per-element mean form of `U_t` and is not dominated by a rare outlier.
 //! Chunk steps past the episode's end (LeRobot `action_is_pad`) are left out.
 
