@@ -20,8 +20,11 @@ pub mod crops;
 pub mod curriculum;
 pub mod data;
 pub mod error;
+pub mod heldout;
 pub mod metrics;
+pub mod offline;
 pub mod plot;
+pub mod scatter;
 pub mod state;
 pub mod trainer;
 
