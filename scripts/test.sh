@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The project's test command (README): Rust tests (the wire-decoder fuzz test among them, 10^5
-# cases), then a few `atvla train` steps of a tiny random AtVLA policy (register tokens +
-# crop-position MLP) on a lerobot-written dataset, then the real openpi client and the real LIBERO
-# simulator against `atvla serve` running that training run's export, with the gate firing on
-# every step (--tau 0) so each reply goes through the whole refine path. Installs the Python
+# cases), then AtVLA's three training stages from a plain tiny random π0 on a lerobot-written
+# dataset with a box sidecar, `atvla calibrate` and `atvla eval-offline` on the result, then the
+# real openpi client and the real LIBERO simulator against `atvla serve` running that export,
+# with the gate firing on every step (--tau 0) so each reply goes through the whole refine path. Installs the Python
 # environments it needs from PyPI and the system packages from Debian (scripts/setup-system.sh)
 # on a fresh machine.
 set -euo pipefail
@@ -19,16 +19,33 @@ cargo test --workspace --locked
 echo "== build atvla and the stub server"
 cargo build --locked -p atvla-cli
 cargo build --locked -p atvla-serve --example stub_server
-CKPT=$TARGET/test-sh/tiny-atvla
-rm -rf "$CKPT"
-"$TARGET/debug/atvla" init-random --preset tiny-atvla --seed 0 --out "$CKPT"
 TOK=crates/atvla/tests/fixtures/tokenizer/tokenizer.json
-echo "== atvla train: a few LoRA steps of the tiny AtVLA on a lerobot-written LIBERO-keyed dataset; the export is what gets served"
+DATA=crates/atvla-dataset/tests/fixtures/v30_images
+BOXES=crates/atvla-train/tests/fixtures/v30_images.boxes.jsonl
+# A plain tiny π0 (no registers, crop MLP or box head; horizon 10, LIBERO executes 5 per query).
+PI0=$TARGET/test-sh/tiny-pi0
+rm -rf "$PI0" "$TARGET/test-sh/tiny-cfg"
+"$TARGET/debug/atvla" init-random --preset tiny-atvla --seed 0 --out "$TARGET/test-sh/tiny-cfg"
+python3 - "$TARGET/test-sh/tiny-cfg/atvla.json" "$TARGET/test-sh/tiny-pi0.json" <<'PY'
+import json, sys
+c = json.load(open(sys.argv[1]))
+c["vision"]["num_registers"] = 0
+c["crop_pos_hidden"] = 0
+json.dump(c, open(sys.argv[2], "w"))
+PY
+"$TARGET/debug/atvla" init-random --config "$TARGET/test-sh/tiny-pi0.json" --seed 0 --out "$PI0"
+echo "== atvla train --curriculum atvla-tiny --stage all: the three stages from the plain π0 on a lerobot-written LIBERO-keyed dataset with a box sidecar; the export is what gets served"
 RUN=$TARGET/test-sh/train
 rm -rf "$RUN"
-"$TARGET/debug/atvla" train --config crates/atvla-train/presets/smoke-tiny.json --no-progress \
-    --dataset crates/atvla-dataset/tests/fixtures/v30_images --checkpoint "$CKPT" --tokenizer "$TOK" --out "$RUN"
-CKPT=$RUN/checkpoints/last/pretrained_model
+"$TARGET/debug/atvla" train --curriculum atvla-tiny --stage all --no-progress --boxes "$BOXES" \
+    --dataset "$DATA" --checkpoint "$PI0" --tokenizer "$TOK" --out "$RUN"
+CKPT=$RUN/stage2/phase-a/checkpoints/last/pretrained_model
+echo "== atvla calibrate and eval-offline on the export (episode 1, every second frame)"
+"$TARGET/debug/atvla" calibrate --checkpoint "$CKPT" --dataset "$DATA" --embodiment libero \
+    --episodes 1 --stride 2 --no-progress --out "$TARGET/test-sh/calibrate"
+"$TARGET/debug/atvla" eval-offline --checkpoint "$CKPT" --dataset "$DATA" \
+    --embodiment "$TARGET/test-sh/calibrate/libero.json" --episodes 1 --stride 2 --no-progress \
+    --out "$TARGET/test-sh/eval-offline"
 SERVE="$TARGET/debug/atvla serve --checkpoint $CKPT --tokenizer $TOK --embodiment libero --mode atvla --samples 4 --tau 0 --device cpu --port {port}"
 export ATVLA_TEST_CHECKPOINT=$CKPT
 export ATVLA_SERVER_CMD=$SERVE
