@@ -24,10 +24,10 @@ use candle_core::{DType, Device};
 use rand::SeedableRng;
 
 use crate::config::{AtvlaConfig, TrainConfig};
-use crate::crops::{CropAssembler, CropCounts, ReadyBatches};
+use crate::crops::{CropAssembler, CropCounts, ReadyBatches, RowRegion};
 use crate::curriculum::CropInput;
 use crate::data::{
-    key_map, norm_stats, tokenizer_path, DatasetSource, Layout, RegionSource, RowBuilder,
+    key_map, norm_stats, tokenizer_path, DatasetSource, Layout, RegionSource, Row, RowBuilder,
 };
 use crate::error::{Result, TrainError};
 use crate::heldout::run_split;
@@ -398,14 +398,7 @@ impl Trainer {
             return Ok(loss.to_dtype(DType::F64)?.to_scalar::<f64>()?);
         };
         let rows = self.source.rows_of(indices)?;
-        let regions = rows
-            .iter()
-            .map(|r| {
-                r.region.as_ref().ok_or_else(|| {
-                    TrainError::Config("a row of a crop run carries no region".into())
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let regions = regions_of(&rows)?;
         let mut no_rollout = |_: &atvla::policy::atvla::Observation| -> Result<_> {
             Err(TrainError::Config(
                 "an evaluation at the curriculum's start draws no rollout crop".into(),
@@ -460,14 +453,7 @@ impl Trainer {
                     None => Err(TrainError::Config("no rollout policy".into())),
                 }
             };
-            let regions = rows
-                .iter()
-                .map(|r| {
-                    r.region.as_ref().ok_or_else(|| {
-                        TrainError::Config("a row of a crop run carries no region".into())
-                    })
-                })
-                .collect::<Result<Vec<_>>>()?;
+            let regions = regions_of(&rows)?;
             let (crop, targets, c) =
                 branch
                     .assembler
@@ -585,6 +571,17 @@ impl Trainer {
         }
         Ok(())
     }
+}
+
+/// The crop branch's inputs of each row (rows of a crop run always carry them).
+fn regions_of(rows: &[Row]) -> Result<Vec<&RowRegion>> {
+    rows.iter()
+        .map(|r| {
+            r.region
+                .as_ref()
+                .ok_or_else(|| TrainError::Config("a row of a crop run carries no region".into()))
+        })
+        .collect()
 }
 
 /// The box sidecar of `a` and the camera it annotates, checked against the dataset and the
