@@ -24,6 +24,10 @@
 //!   state = `observation/joint_position` (7) ‖ `observation/gripper_position` (1); 8 absolute joint
 //!   velocity actions. h = 8 (`open_loop_horizon` of `examples/droid/main.py`); D_tr = the seven arm
 //!   joint velocities (our choice, as for ALOHA).
+//! - `tabletop` (the embedded demo task of `atvla-sim`): `observation/image` (448×448) → slot 0,
+//!   `observation/wrist_image` (128×128) → slot 1; state `observation/state` (4: x, y, z, gripper);
+//!   4 actions (Δx, Δy, Δz, gripper) that are already per-step deltas, so no delta mask. h = 5,
+//!   D_tr = Δx, Δy, Δz (dims 0–2).
 //!
 //! No preset carries a τ: the paper calibrates one per embodiment on held-out data
 //! (eq. threshold-selection, starting from the 70th percentile of `U_t`), so a preset's gate never
@@ -56,7 +60,7 @@ pub use spec::{
 };
 
 /// Names of the built-in presets.
-pub const PRESETS: &[&str] = &["libero", "aloha", "droid"];
+pub const PRESETS: &[&str] = &["libero", "aloha", "droid", "tabletop"];
 
 /// The JSON text of a built-in preset.
 pub fn preset_json(name: &str) -> Option<&'static str> {
@@ -64,6 +68,7 @@ pub fn preset_json(name: &str) -> Option<&'static str> {
         "libero" => Some(include_str!("../presets/libero.json")),
         "aloha" => Some(include_str!("../presets/aloha.json")),
         "droid" => Some(include_str!("../presets/droid.json")),
+        "tabletop" => Some(include_str!("../presets/tabletop.json")),
         _ => None,
     }
 }
@@ -73,7 +78,7 @@ pub fn preset_json(name: &str) -> Option<&'static str> {
 pub enum EmbodimentError {
     /// Not a preset name, and no such file.
     #[error(
-        "unknown embodiment {0:?}: not a preset (libero, aloha, droid) nor an existing JSON file"
+        "unknown embodiment {0:?}: not a preset (libero, aloha, droid, tabletop) nor an existing JSON file"
     )]
     UnknownPreset(String),
     /// The file could not be read.
@@ -214,7 +219,7 @@ pub struct Embodiment {
 }
 
 impl Embodiment {
-    /// A built-in preset (`libero`, `aloha`, `droid`).
+    /// A built-in preset (`libero`, `aloha`, `droid`, `tabletop`).
     pub fn preset(name: &str) -> Result<Self, EmbodimentError> {
         let json =
             preset_json(name).ok_or_else(|| EmbodimentError::UnknownPreset(name.to_string()))?;
@@ -576,6 +581,13 @@ mod tests {
                 .executed_horizon,
             8
         );
+        let tabletop = Embodiment::preset("tabletop").unwrap();
+        assert_eq!(
+            (tabletop.spec().state.dim, tabletop.spec().action_dim),
+            (4, 4)
+        );
+        assert!(tabletop.spec().delta_action_mask.iter().all(|d| !d));
+        assert_eq!(tabletop.atvla().translational_dims, vec![0, 1, 2]);
         assert!(matches!(
             Embodiment::load("franka"),
             Err(EmbodimentError::UnknownPreset(_))

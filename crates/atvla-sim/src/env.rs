@@ -1,0 +1,280 @@
+//! The tabletop task as a closed loop: `reset(seed)` → [`Observation`], `step(action)` →
+//! [`StepResult`]. An action is `[Δx, Δy, Δz, gripper]` in normalised units: each translation is
+//! clipped to [−1, 1] and scaled by [`XY_STEP`] / [`Z_STEP`] (world units per step); the gripper is
+//! closed while `gripper > 0`. The episode ends at the first step that leaves the effector at or
+//! below [`Z_CONTACT`] with the gripper closed (a touch: success iff it is within
+//! [`SUCCESS_RADIUS_PX`] main-camera pixels of the target's dot), or after [`MAX_STEPS`] steps.
+
+use atvla_dataset::ImageU8;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+use crate::render::{render_main, render_wrist, Effector};
+use crate::scene::{Scene, MAIN_SIZE, SUCCESS_RADIUS_PX};
+use crate::SimError;
+
+/// Largest horizontal move per step and axis (world units; 26.9 main px).
+pub const XY_STEP: f64 = 0.06;
+/// Largest vertical move per step (world units).
+pub const Z_STEP: f64 = 0.06;
+/// Heights at or below this are contact with the table.
+pub const Z_CONTACT: f64 = 0.04;
+/// Highest the effector goes.
+pub const Z_MAX: f64 = 1.0;
+/// Episode limit, in steps.
+pub const MAX_STEPS: usize = 60;
+/// Start heights are drawn from this range; start x, y from `[0.1, 0.9]`.
+pub const START_Z: std::ops::Range<f64> = 0.5..0.8;
+/// Dimensions of `observation.state` (`x, y, z, gripper`) and of the action.
+pub const STATE_DIM: usize = 4;
+pub const ACTION_DIM: usize = 4;
+
+/// What the policy sees, and what the recorder and evaluator read.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    /// Main camera, 448×448 RGB u8 HWC.
+    pub image: ImageU8,
+    /// Wrist camera, 128×128 RGB u8 HWC.
+    pub wrist_image: ImageU8,
+    /// `[x, y, z, gripper]`: position in world units, gripper 1 closed / 0 open.
+    pub state: [f32; STATE_DIM],
+    /// b^gt of this frame in main-camera pixels `[x0, y0, x1, y1]`.
+    pub task_box: [f32; 4],
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepResult {
+    pub obs: Observation,
+    pub done: bool,
+    pub success: bool,
+}
+
+/// Episode progress after an action, without rendering.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Progress {
+    pub done: bool,
+    pub success: bool,
+    /// Steps taken so far.
+    pub steps: usize,
+}
+
+pub struct Env {
+    scene: Scene,
+    effector: Effector,
+    steps: usize,
+    done: bool,
+    success: bool,
+}
+
+impl Env {
+    /// A fresh episode of `seed` (the layout and the effector's start).
+    pub fn new(seed: u64) -> Self {
+        let scene = Scene::generate(seed);
+        // A separate stream so the start does not shift when the layout sampler changes.
+        let mut rng = StdRng::seed_from_u64(seed ^ 0x0e1f_ec70_5747_a127);
+        let effector = Effector {
+            pos: [
+                rng.random_range(0.1..0.9),
+                rng.random_range(0.1..0.9),
+                rng.random_range(START_Z),
+            ],
+            closed: false,
+        };
+        Self {
+            scene,
+            effector,
+            steps: 0,
+            done: false,
+            success: false,
+        }
+    }
+
+    /// Starts episode `seed` and returns its first observation.
+    pub fn reset(&mut self, seed: u64) -> Observation {
+        *self = Self::new(seed);
+        self.observe()
+    }
+
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    pub fn instruction(&self) -> &str {
+        &self.scene.instruction
+    }
+
+    pub fn effector(&self) -> &Effector {
+        &self.effector
+    }
+
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Renders both cameras for the current state.
+    pub fn observe(&self) -> Observation {
+        let [x, y, z] = self.effector.pos;
+        Observation {
+            image: render_main(&self.scene, &self.effector),
+            wrist_image: render_wrist(&self.scene, &self.effector),
+            state: [
+                x as f32,
+                y as f32,
+                z as f32,
+                if self.effector.closed { 1.0 } else { 0.0 },
+            ],
+            task_box: self.scene.task_box(),
+        }
+    }
+
+    /// Applies one action and checks for a touch, without rendering (the expert and success-rate
+    /// checks run thousands of steps).
+    pub fn advance(&mut self, action: [f32; ACTION_DIM]) -> Result<Progress, SimError> {
+        if self.done {
+            return Err(SimError::EpisodeOver { steps: self.steps });
+        }
+        if let Some(i) = action.iter().position(|a| !a.is_finite()) {
+            return Err(SimError::BadAction {
+                index: i,
+                value: action[i],
+            });
+        }
+        let c = |a: f32| (a as f64).clamp(-1.0, 1.0);
+        let p = &mut self.effector.pos;
+        p[0] = (p[0] + c(action[0]) * XY_STEP).clamp(0.0, 1.0);
+        p[1] = (p[1] + c(action[1]) * XY_STEP).clamp(0.0, 1.0);
+        p[2] = (p[2] + c(action[2]) * Z_STEP).clamp(0.0, Z_MAX);
+        self.effector.closed = action[3] > 0.0;
+        self.steps += 1;
+        if self.effector.pos[2] <= Z_CONTACT && self.effector.closed {
+            self.done = true;
+            self.success = is_hit(&self.scene, &self.effector);
+        } else if self.steps >= MAX_STEPS {
+            self.done = true;
+        }
+        Ok(Progress {
+            done: self.done,
+            success: self.success,
+            steps: self.steps,
+        })
+    }
+
+    /// [`Env::advance`], then the new observation.
+    pub fn step(&mut self, action: [f32; ACTION_DIM]) -> Result<StepResult, SimError> {
+        let p = self.advance(action)?;
+        Ok(StepResult {
+            obs: self.observe(),
+            done: p.done,
+            success: p.success,
+        })
+    }
+}
+
+/// Horizontal distance from the effector to the target's dot, in main-camera pixels.
+pub fn detail_distance_px(scene: &Scene, e: &Effector) -> f64 {
+    let d = scene.detail_point();
+    (e.pos[0] - d[0]).hypot(e.pos[1] - d[1]) * MAIN_SIZE as f64
+}
+
+/// Whether a touch at the effector's position hits the target's dot.
+pub fn is_hit(scene: &Scene, e: &Effector) -> bool {
+    detail_distance_px(scene, e) <= SUCCESS_RADIUS_PX
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::PX;
+
+    /// Drives the effector straight to `goal` (world x, y) at hover height, then touches down.
+    fn touch_at(env: &mut Env, goal: [f64; 2]) -> Progress {
+        loop {
+            let e = env.effector().pos;
+            let a = |d: f64, s: f64| (d / s).clamp(-1.0, 1.0) as f32;
+            let (dx, dy) = (goal[0] - e[0], goal[1] - e[1]);
+            let aligned = dx.hypot(dy) < 1e-6;
+            let dz = if aligned { -1.0 } else { a(0.1 - e[2], Z_STEP) };
+            let p = env
+                .advance([
+                    a(dx, XY_STEP),
+                    a(dy, XY_STEP),
+                    dz,
+                    if aligned { 1.0 } else { -1.0 },
+                ])
+                .unwrap();
+            if p.done {
+                return p;
+            }
+        }
+    }
+
+    #[test]
+    fn a_touch_on_the_dot_succeeds_and_a_near_miss_fails() {
+        for seed in 0..20 {
+            let d = Env::new(seed).scene().detail_point();
+            let mut hit = Env::new(seed);
+            let p = touch_at(&mut hit, [d[0] + 2.5 * PX, d[1] - 2.5 * PX]);
+            assert!(p.done && p.success, "seed {seed}: 3.5 px off is a hit");
+            let mut miss = Env::new(seed);
+            let p = touch_at(&mut miss, [d[0] + 3.0 * PX, d[1] + 3.0 * PX]);
+            assert!(p.done && !p.success, "seed {seed}: 4.2 px off is a miss");
+            // The object's centre is on the target but not on its detail.
+            let mut centre = Env::new(seed);
+            let c = centre.scene().target().centre;
+            let p = touch_at(&mut centre, c);
+            assert!(p.done && !p.success, "seed {seed}: the centre is a miss");
+        }
+    }
+
+    #[test]
+    fn lowering_without_closing_is_no_touch_and_the_limit_ends_the_episode() {
+        let mut env = Env::new(3);
+        for t in 1..=MAX_STEPS {
+            let p = env.advance([0.0, 0.0, -1.0, -1.0]).unwrap();
+            assert_eq!(p.done, t == MAX_STEPS);
+            assert!(!p.success);
+        }
+        assert_eq!(env.effector().pos[2], 0.0);
+        assert!(matches!(
+            env.advance([0.0; 4]),
+            Err(SimError::EpisodeOver { steps: 60 })
+        ));
+        let mut env = Env::new(3);
+        let e = env
+            .advance([0.0, f32::NAN, 0.0, 0.0])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("action[1]") && e.contains("NaN"), "{e}");
+    }
+
+    #[test]
+    fn actions_are_clipped_per_step() {
+        let mut env = Env::new(5);
+        let before = env.effector().pos;
+        env.advance([7.0, -7.0, 0.5, -1.0]).unwrap();
+        let after = env.effector().pos;
+        let moved = |i: usize| after[i] - before[i];
+        // Clamped to the table edge at most, never more than one step.
+        assert!(moved(0) <= XY_STEP + 1e-12 && moved(0) > 0.0);
+        assert!(-moved(1) <= XY_STEP + 1e-12 && moved(1) < 0.0);
+        assert!((moved(2) - 0.5 * Z_STEP).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_frames() {
+        let run = |seed: u64| {
+            let mut env = Env::new(seed);
+            let mut obs = vec![env.reset(seed)];
+            for a in [[0.3, -0.2, -0.5, -1.0], [-1.0, 0.4, 0.2, 1.0]] {
+                obs.push(env.step(a).unwrap().obs);
+            }
+            obs
+        };
+        let (a, b) = (run(11), run(11));
+        assert_eq!(a, b);
+        let c = run(12);
+        assert_ne!(a[0].image, c[0].image);
+        assert_eq!(a[0].image.data.len(), 448 * 448 * 3);
+        assert_eq!(a[0].wrist_image.data.len(), 128 * 128 * 3);
+    }
+}

@@ -1,0 +1,102 @@
+//! Recorded demonstrations open as a LeRobot dataset with a valid box sidecar, and replaying an
+//! episode's recorded actions reproduces its frames bit for bit.
+
+use atvla_dataset::boxes::Boxes;
+use atvla_dataset::keymap::KeyMap;
+use atvla_dataset::{LeRobotDataset, SampleSpec};
+use atvla_embodiment::{Embodiment, KeyPath};
+use atvla_sim::env::{ACTION_DIM, STATE_DIM};
+use atvla_sim::expert::rollout;
+use atvla_sim::record::{
+    record_demos, RecordConfig, ACTION_KEY, BOXES_FILE, MAIN_CAMERA, SEEDS_FILE, STATE_KEY,
+    WRIST_CAMERA,
+};
+use atvla_sim::{Env, ExpertConfig, SimError};
+
+#[test]
+fn demonstrations_round_trip_through_lerobot() {
+    let cfg = RecordConfig::default();
+    let failing = (0..400)
+        .find(|&s| !rollout(s, &ExpertConfig::default()).unwrap().0)
+        .expect("the noisy expert misses some seed");
+    let seeds = [failing, 1000, 1001];
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("tabletop");
+    let sum = record_demos(&root, &seeds, &cfg).unwrap();
+    assert_eq!(sum.failed_seeds, vec![failing]);
+    assert_eq!(sum.episode_seeds, vec![1000, 1001]);
+
+    let ds = LeRobotDataset::open(&root).unwrap();
+    assert_eq!(ds.len(), sum.frames);
+    assert_eq!(ds.episodes.len(), 2);
+    assert_eq!(ds.fps(), 10.0);
+    assert_eq!(KeyMap::detect(&ds.info).unwrap(), KeyMap::lerobot_libero());
+    let boxes = Boxes::read(&root.join(BOXES_FILE), &ds).unwrap();
+    assert_eq!(boxes.boxes.len(), sum.frames);
+    let seeds_json: Vec<u64> =
+        serde_json::from_str(&std::fs::read_to_string(root.join(SEEDS_FILE)).unwrap()).unwrap();
+    assert_eq!(seeds_json, sum.episode_seeds);
+
+    let spec = SampleSpec::default();
+    for (ep, &seed) in sum.episode_seeds.iter().enumerate() {
+        let e = ds.episode(ep as i64).unwrap();
+        let mut env = Env::new(seed);
+        let mut obs = env.observe();
+        let rows: Vec<usize> = (0..ds.len())
+            .filter(|&i| ds.episode_index[i] == ep as i64)
+            .collect();
+        assert_eq!(rows.len(), e.length);
+        for (t, &i) in rows.iter().enumerate() {
+            let s = ds.get(i, &spec).unwrap();
+            assert_eq!(s.task, env.instruction());
+            assert_eq!(s.frame_index, t as i64);
+            assert_eq!(
+                s.images[MAIN_CAMERA][0], obs.image,
+                "episode {ep} frame {t}"
+            );
+            assert_eq!(
+                s.images[WRIST_CAMERA][0], obs.wrist_image,
+                "episode {ep} frame {t}"
+            );
+            assert_eq!(s.values[STATE_KEY].data, obs.state.to_vec());
+            assert_eq!(
+                boxes.get(ep as i64, t as i64, MAIN_CAMERA),
+                Some(obs.task_box)
+            );
+            let a = &s.values[ACTION_KEY].data;
+            let r = env.step([a[0], a[1], a[2], a[3]]).unwrap();
+            // The last recorded action is the expert's successful touch.
+            assert_eq!(r.done, t + 1 == rows.len(), "episode {ep} frame {t}");
+            assert_eq!(r.success, r.done);
+            obs = r.obs;
+        }
+    }
+}
+
+#[test]
+fn bad_requests_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let e = record_demos(&dir.path().join("x"), &[], &RecordConfig::default()).unwrap_err();
+    assert!(matches!(e, SimError::NoSeeds), "{e}");
+    std::fs::write(dir.path().join("f"), "x").unwrap();
+    let e = record_demos(dir.path(), &[0], &RecordConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not empty"), "{e}");
+}
+
+/// The `tabletop` embodiment reads exactly what the `lerobot-libero` key map makes of our features.
+#[test]
+fn the_tabletop_embodiment_fits_the_recorded_keys() {
+    let e = Embodiment::preset("tabletop").unwrap();
+    let spec = e.spec();
+    let map = KeyMap::lerobot_libero();
+    let mapped = |k: &str| KeyPath::key(&map.keys[k]);
+    assert_eq!(spec.cameras[0].key, mapped(MAIN_CAMERA));
+    assert_eq!(spec.cameras[1].key, mapped(WRIST_CAMERA));
+    assert_eq!((spec.cameras[0].slot, spec.cameras[1].slot), (0, 1));
+    assert_eq!(spec.state.keys, vec![mapped(STATE_KEY)]);
+    assert_eq!(spec.state.dim, STATE_DIM);
+    assert_eq!(spec.action_dim, ACTION_DIM);
+    assert_eq!(map.action, ACTION_KEY);
+}
