@@ -9,7 +9,7 @@ use atvla_embodiment::{AtvlaParams, Embodiment};
 /// `--embodiment` plus overrides of the AtVLA parameters it carries.
 #[derive(clap::Args, Debug, Clone)]
 pub struct EmbodimentArgs {
-    /// Embodiment: a built-in preset (libero, aloha, droid) or an embodiment JSON file. It maps
+    /// Embodiment: a built-in preset (libero, aloha, droid, tabletop) or an embodiment JSON file. It maps
     /// request keys to camera slots and supplies the norm stats location, τ, D_tr, h and K.
     #[arg(long, default_value = "libero", alias = "adapter")]
     pub embodiment: String,

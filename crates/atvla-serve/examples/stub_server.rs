@@ -22,7 +22,7 @@ struct Args {
     /// Port (0 picks a free one).
     #[arg(long, default_value_t = 8000)]
     port: u16,
-    /// Embodiment preset (libero, aloha, droid) or path to an embodiment JSON file.
+    /// Embodiment preset (libero, aloha, droid, tabletop) or path to an embodiment JSON file.
     #[arg(long, default_value = "libero", alias = "adapter")]
     embodiment: String,
     /// openpi norm_stats.json to use instead of the embodiment's.
