@@ -181,6 +181,13 @@ impl AtvlaPolicy {
         })
     }
 
+    /// Restarts the sampler noise stream at `seed` (closed-loop evaluation: each episode's noise
+    /// then depends on its own seed, not on the episodes before it).
+    pub fn reset_noise(&mut self, seed: u64) {
+        self.cfg.seed = seed;
+        self.calls.store(0, Ordering::Relaxed);
+    }
+
     /// Gives the model back (e.g. to run it under another configuration).
     pub fn into_model(self) -> Pi0Model {
         self.model

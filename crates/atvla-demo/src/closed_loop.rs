@@ -1,0 +1,344 @@
+//! Episodes of the tabletop task under a controller, replanning every `h` steps as a deployed
+//! chunked policy does (LIBERO's clients execute 5 of π0's 50 actions per query).
+
+use std::time::Instant;
+
+use atvla::data::image::ImageU8;
+use atvla::policy::atvla::{AtvlaPolicy, Observation as PolicyObservation};
+use atvla_embodiment::Embodiment;
+use atvla_sim::env::{Env, Observation, ACTION_DIM};
+use atvla_sim::expert::{Expert, ExpertConfig};
+use serde::Serialize;
+
+use crate::{DemoError, Result};
+
+/// What one controller call decided.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Call {
+    /// The gate fired (`U_t > τ`, or always).
+    pub fired: bool,
+    /// The chunk came from the refined (crop-augmented) path.
+    pub refined: bool,
+    /// The gate fired but the rollout was invalid (the base chunk was executed).
+    pub invalid: bool,
+    /// `U_t`, when K ≥ 2.
+    pub uncertainty: Option<f64>,
+    /// The crop box as fractions of the main camera's original frame, when the crop was taken
+    /// from it.
+    pub crop_box: Option<[f32; 4]>,
+    /// Wall time of the call.
+    pub secs: f64,
+}
+
+/// One call's actions and what it decided.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// Robot actions `[Δx, Δy, Δz, gripper]`, in execution order.
+    pub actions: Vec<[f32; ACTION_DIM]>,
+    pub call: Call,
+}
+
+/// Something that answers an observation with a chunk of robot actions.
+pub trait Controller {
+    /// Called before episode `seed` starts.
+    fn reset(&mut self, seed: u64);
+    fn plan(&mut self, env: &Env, obs: &Observation) -> Result<Plan>;
+}
+
+/// The policy as `atvla serve` runs it: the embodiment's state transform, `AtvlaPolicy::infer`,
+/// the embodiment's action transform (unnormalise, keep the robot's dims).
+pub struct PolicyController {
+    pub policy: AtvlaPolicy,
+    pub embodiment: Embodiment,
+}
+
+/// A simulator frame (RGB, HWC) as the policy's image type.
+fn rgb(src: &atvla_sim::env::Observation, wrist: bool) -> Result<ImageU8> {
+    let f = if wrist { &src.wrist_image } else { &src.image };
+    if f.channels != 3 {
+        return Err(DemoError::Config(format!(
+            "the simulator rendered {} channels, the policy takes RGB",
+            f.channels
+        )));
+    }
+    Ok(ImageU8::new(f.height, f.width, f.data.clone())?)
+}
+
+impl Controller for PolicyController {
+    /// The sampler noise of episode `seed` starts from the seed (episodes are independent of the
+    /// order they run in).
+    fn reset(&mut self, seed: u64) {
+        self.policy.reset_noise(seed);
+    }
+
+    fn plan(&mut self, env: &Env, obs: &Observation) -> Result<Plan> {
+        let t0 = Instant::now();
+        let raw: Vec<f64> = obs.state.iter().map(|&v| v as f64).collect();
+        let state = self
+            .embodiment
+            .state(raw)
+            .map_err(|e| DemoError::Embodiment(e.to_string()))?;
+        let out = self.policy.infer(&PolicyObservation {
+            images: vec![Some(rgb(obs, false)?), Some(rgb(obs, true)?)],
+            state: state.model.clone(),
+            prompt: env.instruction().to_string(),
+            external_box: None,
+            crop_camera: 0,
+        })?;
+        let acts = self
+            .embodiment
+            .actions(&out.actions, out.horizon, out.action_dim, &state.raw)
+            .map_err(|e| DemoError::Embodiment(e.to_string()))?;
+        if acts.dim != ACTION_DIM {
+            return Err(DemoError::Config(format!(
+                "the embodiment gives {}-dim actions, the tabletop takes {ACTION_DIM}",
+                acts.dim
+            )));
+        }
+        let actions = acts
+            .data
+            .chunks_exact(ACTION_DIM)
+            .map(|r| [r[0] as f32, r[1] as f32, r[2] as f32, r[3] as f32])
+            .collect();
+        let d = &out.diagnostics;
+        Ok(Plan {
+            actions,
+            call: Call {
+                fired: d.fired,
+                refined: d.refined,
+                invalid: d.invalid_reason.is_some(),
+                uncertainty: d.uncertainty,
+                crop_box: d.box_normalized.filter(|_| d.view == Some(0)),
+                secs: t0.elapsed().as_secs_f64(),
+            },
+        })
+    }
+}
+
+/// The scripted expert (privileged: it reads the scene), one action per call: the reference that
+/// checks the loop itself.
+pub struct ExpertController {
+    cfg: ExpertConfig,
+    expert: Expert,
+}
+
+impl ExpertController {
+    pub fn new(cfg: ExpertConfig) -> Self {
+        Self {
+            expert: Expert::new(0, cfg.clone()),
+            cfg,
+        }
+    }
+}
+
+impl Controller for ExpertController {
+    /// The expert of episode `seed` (its noise stream is the episode's, as when recording).
+    fn reset(&mut self, seed: u64) {
+        self.expert = Expert::new(seed, self.cfg.clone());
+    }
+
+    fn plan(&mut self, env: &Env, _obs: &Observation) -> Result<Plan> {
+        Ok(Plan {
+            actions: vec![self.expert.act(env.scene(), env.effector())],
+            call: Call::default(),
+        })
+    }
+}
+
+/// How episodes run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoopConfig {
+    /// `h`: actions executed per call (fewer if the chunk is shorter).
+    pub replan: usize,
+    /// Keep the frame each call saw (for [`crate::filmstrip`]).
+    pub keep_frames: bool,
+}
+
+/// One episode.
+#[derive(Debug, Clone, Serialize)]
+pub struct Episode {
+    pub seed: u64,
+    pub success: bool,
+    pub steps: usize,
+    pub instruction: String,
+    pub calls: Vec<Call>,
+    /// The main-camera frame each call saw (when kept).
+    #[serde(skip)]
+    pub frames: Vec<ImageU8>,
+}
+
+/// Runs episode `seed` to its end (a touch or the step limit).
+pub fn run_episode(ctrl: &mut dyn Controller, seed: u64, cfg: &LoopConfig) -> Result<Episode> {
+    if cfg.replan == 0 {
+        return Err(DemoError::Config("replan must be at least 1 action".into()));
+    }
+    ctrl.reset(seed);
+    let mut env = Env::new(seed);
+    let mut obs = env.observe();
+    let mut calls = Vec::new();
+    let mut frames = Vec::new();
+    loop {
+        let plan = ctrl.plan(&env, &obs)?;
+        if plan.actions.is_empty() {
+            return Err(DemoError::Config(
+                "the controller returned no action".into(),
+            ));
+        }
+        if cfg.keep_frames {
+            frames.push(rgb(&obs, false)?);
+        }
+        calls.push(plan.call);
+        for a in plan.actions.iter().take(cfg.replan) {
+            let r = env.step(*a)?;
+            obs = r.obs;
+            if r.done {
+                return Ok(Episode {
+                    seed,
+                    success: r.success,
+                    steps: env.steps(),
+                    instruction: env.instruction().to_string(),
+                    calls,
+                    frames,
+                });
+            }
+        }
+    }
+}
+
+/// The Wilson score interval of `k` successes in `n` trials at normal quantile `z` (1.96 for
+/// 95 %): unlike the normal approximation it stays inside [0, 1] and is informative at 0 or n.
+pub fn wilson_interval(k: usize, n: usize, z: f64) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (k, n) = (k as f64, n as f64);
+    let p = k / n;
+    let z2 = z * z;
+    let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
+    let half = z / (1.0 + z2 / n) * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+/// What a set of episodes measured.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    pub episodes: usize,
+    pub successes: usize,
+    pub success_rate: f64,
+    /// 95 % Wilson interval of the success rate.
+    pub success_ci95: (f64, f64),
+    pub calls: usize,
+    /// Calls whose gate fired / all calls.
+    pub trigger_rate: f64,
+    /// Calls that executed a refined chunk / all calls.
+    pub refine_rate: f64,
+    /// Fired calls whose rollout was invalid.
+    pub invalid_rollouts: usize,
+    pub steps: usize,
+    /// Controller wall time per environment step (s).
+    pub secs_per_step: f64,
+    /// Mean wall time of calls that did not / did refine (s; `None` without such calls).
+    pub secs_per_base_call: Option<f64>,
+    pub secs_per_refined_call: Option<f64>,
+}
+
+impl Summary {
+    pub fn of(episodes: &[Episode]) -> Self {
+        let n = episodes.len();
+        let successes = episodes.iter().filter(|e| e.success).count();
+        let calls: Vec<&Call> = episodes.iter().flat_map(|e| &e.calls).collect();
+        let steps: usize = episodes.iter().map(|e| e.steps).sum();
+        let frac = |k: usize| {
+            if calls.is_empty() {
+                0.0
+            } else {
+                k as f64 / calls.len() as f64
+            }
+        };
+        let mean = |f: &dyn Fn(&Call) -> bool| {
+            let xs: Vec<f64> = calls.iter().filter(|c| f(c)).map(|c| c.secs).collect();
+            (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64)
+        };
+        let total: f64 = calls.iter().map(|c| c.secs).sum();
+        Self {
+            episodes: n,
+            successes,
+            success_rate: if n == 0 {
+                0.0
+            } else {
+                successes as f64 / n as f64
+            },
+            success_ci95: wilson_interval(successes, n, 1.96),
+            calls: calls.len(),
+            trigger_rate: frac(calls.iter().filter(|c| c.fired).count()),
+            refine_rate: frac(calls.iter().filter(|c| c.refined).count()),
+            invalid_rollouts: calls.iter().filter(|c| c.invalid).count(),
+            steps,
+            secs_per_step: if steps == 0 {
+                0.0
+            } else {
+                total / steps as f64
+            },
+            secs_per_base_call: mean(&|c| !c.refined),
+            secs_per_refined_call: mean(&|c| c.refined),
+        }
+    }
+}
+
+/// Runs every seed with `ctrl`, calling `on_episode` after each.
+pub fn evaluate(
+    seeds: &[u64],
+    cfg: &LoopConfig,
+    ctrl: &mut dyn Controller,
+    on_episode: &mut dyn FnMut(&Episode),
+) -> Result<(Vec<Episode>, Summary)> {
+    let mut episodes = Vec::with_capacity(seeds.len());
+    for &seed in seeds {
+        let ep = run_episode(ctrl, seed, cfg)?;
+        on_episode(&ep);
+        episodes.push(ep);
+    }
+    let summary = Summary::of(&episodes);
+    Ok((episodes, summary))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_interval_known_values() {
+        // Standard table values (Wilson 1927; e.g. Newcombe 1998, Table I).
+        let (lo, hi) = wilson_interval(0, 10, 1.96);
+        assert!(lo == 0.0 && (hi - 0.2775).abs() < 1e-4, "{lo} {hi}");
+        let (lo, hi) = wilson_interval(5, 10, 1.96);
+        assert!(
+            (lo - 0.2366).abs() < 1e-4 && (hi - 0.7634).abs() < 1e-4,
+            "{lo} {hi}"
+        );
+        let (lo, hi) = wilson_interval(10, 10, 1.96);
+        assert!((lo - 0.7225).abs() < 1e-4 && hi == 1.0, "{lo} {hi}");
+        assert_eq!(wilson_interval(0, 0, 1.96), (0.0, 1.0));
+    }
+
+    /// The loop with the scripted expert reproduces the expert's own success rate: stepping,
+    /// termination and success come through unchanged.
+    #[test]
+    fn the_expert_through_the_loop_succeeds_as_it_does_alone() -> Result<()> {
+        let cfg = LoopConfig {
+            replan: 1,
+            keep_frames: false,
+        };
+        let seeds: Vec<u64> = (1000..1020).collect();
+        let mut expert = ExpertController::new(ExpertConfig::default());
+        let (eps, s) = evaluate(&seeds, &cfg, &mut expert, &mut |_| {})?;
+        for e in &eps {
+            let (ok, steps) = atvla_sim::expert::rollout(e.seed, &ExpertConfig::default())?;
+            assert_eq!((e.success, e.steps), (ok, steps), "seed {}", e.seed);
+            assert_eq!(e.calls.len(), e.steps, "one call per step at replan 1");
+        }
+        assert!(s.success_rate >= 0.9, "{s:?}");
+        assert_eq!(s.calls, s.steps);
+        Ok(())
+    }
+}

@@ -1,0 +1,34 @@
+//! The embedded demo's closed loop (issue 11): an AtVLA policy drives the tabletop task of
+//! `atvla-sim` through the same path `atvla serve` takes — the embodiment maps the robot state
+//! into model space, [`atvla::policy::atvla::AtvlaPolicy::infer`] answers, the embodiment maps
+//! the chunk back to robot actions — replanning every `h` steps, on held-out seeds.
+//!
+//! - [`closed_loop`]: controllers (the policy, or the scripted expert as a reference), episodes
+//!   and their summary (success with a Wilson interval, trigger rate, policy time per step);
+//! - [`filmstrip`]: one PNG per episode, the frames the policy saw with the crop box drawn
+//!   whenever refinement fired.
+
+pub mod closed_loop;
+pub mod filmstrip;
+
+pub use closed_loop::{
+    evaluate, run_episode, wilson_interval, Call, Controller, Episode, ExpertController,
+    LoopConfig, Plan, PolicyController, Summary,
+};
+
+/// What stops a closed-loop evaluation.
+#[derive(Debug, thiserror::Error)]
+pub enum DemoError {
+    #[error(transparent)]
+    Model(#[from] atvla::Error),
+    #[error(transparent)]
+    Sim(#[from] atvla_sim::SimError),
+    #[error("embodiment: {0}")]
+    Embodiment(String),
+    #[error("image: {0}")]
+    Image(#[from] atvla::data::image::ImageOpsError),
+    #[error("{0}")]
+    Config(String),
+}
+
+pub type Result<T> = std::result::Result<T, DemoError>;

@@ -1,0 +1,93 @@
+//! The policy in the tabletop's closed loop (a tiny random AtVLA, the `tabletop` embodiment, the
+//! gate always firing): calls replan every h steps, every call fires and either refines or names
+//! its invalid rollout, episodes are reproducible and independent of their order, and the
+//! filmstrip decodes.
+
+use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
+use atvla::model::Pi0Model;
+use atvla::policy::atvla::{AtvlaPolicy, PolicyConfig};
+use atvla::policy::gate::Gate;
+use atvla::Pi0Config;
+use atvla_demo::{evaluate, Episode, LoopConfig, PolicyController};
+use atvla_embodiment::{Embodiment, NormStats, Stats};
+use candle_core::{DType, Device};
+
+fn controller() -> PolicyController {
+    let cfg = Pi0Config::preset("tiny-atvla").unwrap();
+    let (model, _) = Pi0Model::random(&cfg, 3, DType::F32, &Device::Cpu).unwrap();
+    let tok = PromptTokenizer::from_file(
+        &std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../atvla/tests/fixtures/tokenizer/tokenizer.json"),
+        cfg.max_token_len,
+        PromptStyle::OpenPi,
+    )
+    .unwrap();
+    let unit = |n: usize| Stats {
+        mean: vec![0.0; n],
+        std: vec![1.0; n],
+        q01: None,
+        q99: None,
+    };
+    let embodiment = Embodiment::preset("tabletop")
+        .unwrap()
+        .with_norm_stats(NormStats {
+            state: Some(unit(4)),
+            actions: Some(unit(4)),
+        })
+        .unwrap();
+    let h = embodiment.atvla().executed_horizon;
+    let policy = AtvlaPolicy::new(
+        model,
+        Some(tok),
+        PolicyConfig {
+            gate: Gate::Always,
+            horizon_executed: h,
+            ..PolicyConfig::default()
+        },
+    )
+    .unwrap();
+    PolicyController { policy, embodiment }
+}
+
+/// What an episode decided, timings left out (they differ run to run).
+fn key(e: &Episode) -> String {
+    let calls: Vec<_> = e
+        .calls
+        .iter()
+        .map(|c| (c.refined, c.invalid, c.crop_box))
+        .collect();
+    format!("{} {} {} {calls:?}", e.seed, e.success, e.steps)
+}
+
+#[test]
+fn the_policy_drives_the_tabletop_through_the_serving_path() {
+    let mut ctrl = controller();
+    let h = ctrl.embodiment.atvla().executed_horizon;
+    let cfg = LoopConfig {
+        replan: h,
+        keep_frames: true,
+    };
+    let (eps, s) = evaluate(&[11, 12], &cfg, &mut ctrl, &mut |_| {}).unwrap();
+    for e in &eps {
+        assert_eq!(e.calls.len(), e.steps.div_ceil(h), "seed {}", e.seed);
+        assert_eq!(e.frames.len(), e.calls.len());
+        assert!(e
+            .calls
+            .iter()
+            .all(|c| c.fired && (c.refined != c.invalid) && c.uncertainty.is_some()));
+    }
+    assert_eq!(s.trigger_rate, 1.0);
+    assert_eq!(s.calls, eps.iter().map(|e| e.calls.len()).sum::<usize>());
+    assert!(s.secs_per_step > 0.0);
+
+    // Reproducible, and each episode independent of the ones before it.
+    let (again, _) = evaluate(&[12, 11], &cfg, &mut ctrl, &mut |_| {}).unwrap();
+    assert_eq!(key(&eps[0]), key(&again[1]));
+    assert_eq!(key(&eps[1]), key(&again[0]));
+
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("seed11.png");
+    atvla_demo::filmstrip::write(&eps[0], &p, 6, 4).unwrap();
+    let bytes = std::fs::read(&p).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
+}
