@@ -19,6 +19,7 @@ use crate::device::DeviceArg;
 
 mod bench;
 mod dataset;
+mod demo;
 mod device;
 mod knobs;
 mod look;
@@ -114,6 +115,9 @@ enum Cmd {
     /// Action error of a checkpoint on held-out episodes per variant (pi0, registers, atvla
     /// with its trigger rate): a table on stdout and eval.json.
     EvalOffline(offline::EvalArgs),
+    /// The embedded tabletop task: record expert demonstrations (LeRobot v3.0 + box sidecar),
+    /// evaluate a checkpoint in closed loop.
+    Demo(demo::DemoArgs),
 }
 
 /// Base π0 sampling on a prepared inputs file (no gate, no crop: τ, D_tr, h and K do not apply).
@@ -209,6 +213,7 @@ fn main() -> Result<()> {
         Cmd::InitRandom(args) => init_random(args),
         Cmd::Calibrate(args) => offline::calibrate(args),
         Cmd::EvalOffline(args) => offline::eval_offline(args),
+        Cmd::Demo(args) => demo::run(args),
     }
 }
 
