@@ -8,7 +8,7 @@
 # ~10-20 GB of RAM and minutes per step on 2 cores.
 #
 #   scripts/bench/train_realsize.sh                       # batch 4, 1 camera, bf16 base, 3 steps
-#   BATCH=4 STEPS=2 DTYPE=bf16 LOCK=/tmp/bench.lock scripts/bench/train_realsize.sh
+#   BATCH=4 STEPS=2 DTYPE=bf16 LOCK=target/bench.lock scripts/bench/train_realsize.sh
 #   SIDES="atvla" scripts/bench/train_realsize.sh         # one side only
 #
 # LOCK: a file to `flock` around each run (a shared machine where one big process runs at a

@@ -6,7 +6,7 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use atvla::policy::atvla::{AtvlaPolicy, PolicyConfig};
+use atvla::policy::atvla::AtvlaPolicy;
 use atvla_demo::{evaluate, LoopConfig, PolicyController, Summary};
 use atvla_sim::{record_demos, RecordConfig};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -126,15 +126,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         a.dtype.dtype(),
         &dev,
     )?;
-    let cfg = PolicyConfig {
-        mode: a.mode.into(),
-        samples: knobs.samples,
-        horizon_executed: knobs.executed,
-        gate: knobs.gate,
-        translational_dims: knobs.translational_dims.clone(),
-        ..PolicyConfig::default()
-    };
-    let policy = AtvlaPolicy::new(model, Some(tok), cfg)?;
+    let policy = AtvlaPolicy::new(model, Some(tok), knobs.policy_config(a.mode.into(), 0))?;
     let mut ctrl = PolicyController { policy, embodiment };
     let seeds: Vec<u64> = (a.seed_start..a.seed_start + a.episodes).collect();
     let loop_cfg = LoopConfig {

@@ -3,6 +3,7 @@
 //! h and D_tr follow the robot's replanning and action space), each overridable on the command line.
 
 use anyhow::Result;
+use atvla::policy::atvla::{Mode, PolicyConfig};
 use atvla::policy::gate::Gate;
 use atvla_embodiment::{AtvlaParams, Embodiment};
 
@@ -47,6 +48,21 @@ pub struct Resolved {
     pub translational_dims: Vec<usize>,
     pub executed: usize,
     pub samples: usize,
+}
+
+impl Resolved {
+    /// The policy configuration of `mode` under these knobs (the gate, K, h, D_tr) and `seed`.
+    pub fn policy_config(&self, mode: Mode, seed: u64) -> PolicyConfig {
+        PolicyConfig {
+            mode,
+            samples: self.samples,
+            horizon_executed: self.executed,
+            gate: self.gate,
+            translational_dims: self.translational_dims.clone(),
+            seed,
+            ..PolicyConfig::default()
+        }
+    }
 }
 
 impl KnobArgs {

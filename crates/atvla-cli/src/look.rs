@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use atvla::data::image::{crop_and_resize, overlay_saliency, resize_with_pad, to_png, ImageU8};
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
-use atvla::policy::atvla::{AtvlaPolicy, Observation, PolicyConfig};
+use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
 use candle_core::DType;
 
 use crate::device::DeviceArg;
@@ -83,12 +83,8 @@ pub fn run(a: LookArgs) -> Result<()> {
         model,
         Some(tok),
         PolicyConfig {
-            gate: knobs.gate,
             return_saliency: true,
-            horizon_executed: knobs.executed,
-            translational_dims: knobs.translational_dims,
-            samples: knobs.samples,
-            ..PolicyConfig::default()
+            ..knobs.policy_config(Mode::Atvla, 0)
         },
     )?;
     let obs = Observation {

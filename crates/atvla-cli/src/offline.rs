@@ -417,13 +417,8 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         st.model,
         Some(st.tokenizer),
         PolicyConfig {
-            mode: Mode::Atvla,
-            samples: st.knobs.samples,
-            horizon_executed: st.knobs.executed,
             gate: Gate::Always,
-            translational_dims: st.knobs.translational_dims.clone(),
-            seed: c.seed,
-            ..PolicyConfig::default()
+            ..st.knobs.policy_config(Mode::Atvla, c.seed)
         },
     )?;
     let samples_path = a.out.join("samples.jsonl");
@@ -522,13 +517,8 @@ pub fn eval_offline(a: EvalArgs) -> Result<()> {
             mo,
             tok,
             PolicyConfig {
-                mode: m.mode(),
-                samples: st.knobs.samples,
-                horizon_executed: st.knobs.executed,
                 gate,
-                translational_dims: st.knobs.translational_dims.clone(),
-                seed: c.seed,
-                ..PolicyConfig::default()
+                ..st.knobs.policy_config(m.mode(), c.seed)
             },
         )
         .with_context(|| format!("mode {} (drop it from --modes)", m.name()))?;

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use anyhow::Result;
 use atvla::data::image::ImageU8;
-use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
+use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation};
 use atvla::policy::gate::Gate;
 use atvla_serve::{Adapter, ModelInput, ModelOutput, PolicyError, Server, ServerConfig};
 use clap::ValueEnum;
@@ -163,15 +163,7 @@ impl atvla_serve::Policy for ServedPolicy {
 
 pub fn run(a: ServeArgs) -> Result<()> {
     let (embodiment, knobs) = a.embodiment.load()?;
-    let policy_cfg = PolicyConfig {
-        mode: a.mode.into(),
-        samples: knobs.samples,
-        horizon_executed: knobs.executed,
-        gate: knobs.gate,
-        translational_dims: knobs.translational_dims.clone(),
-        seed: a.seed,
-        ..PolicyConfig::default()
-    };
+    let policy_cfg = knobs.policy_config(a.mode.into(), a.seed);
     if policy_cfg.mode == Mode::Atvla && policy_cfg.gate == Gate::Never {
         tracing::warn!(
             embodiment = embodiment.name(),
