@@ -88,6 +88,10 @@ pub struct TrainArgs {
     /// by the phases with crops, L_ag or L_cp.
     #[arg(long, requires = "curriculum")]
     boxes: Option<PathBuf>,
+    /// Override the data's embodiment (a preset such as libero or tabletop, or a JSON spec):
+    /// how the dataset's state and actions map into model space.
+    #[arg(long)]
+    embodiment: Option<String>,
     /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
     #[arg(long)]
     tokenizer: Option<PathBuf>,
@@ -212,6 +216,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
     if let Some(s) = a.seed {
         cfg.seed = s;
     }
+    if let Some(e) = &a.embodiment {
+        cfg.data.embodiment = e.clone();
+    }
     if a.print_schedule {
         cfg.validate()?;
         print!("{}", render_plan(&plan_of_run(&cfg)));
@@ -232,6 +239,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
 
 fn run_curriculum(a: TrainArgs, name: &str) -> Result<()> {
     let mut cur = Curriculum::load(name)?;
+    if let Some(e) = &a.embodiment {
+        cur.data.embodiment = e.clone();
+    }
     cur.apply_overrides(&Overrides {
         step_scale: a.step_scale,
         phase_steps: a.phase_steps.clone(),

@@ -1,6 +1,6 @@
-//! `atvla demo record` writes expert demonstrations our reader and box check accept; `atvla demo
-//! eval` runs a checkpoint in the tabletop's closed loop and writes its summary, episodes and
-//! filmstrips.
+//! `atvla demo record` writes expert demonstrations our reader and box check accept; `atvla train`
+//! runs AtVLA's three stages on them with the tabletop's embodiment and boxes; `atvla demo eval`
+//! runs the result in the tabletop's closed loop and writes its summary, episodes and filmstrips.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -81,7 +81,33 @@ fn record_then_evaluate_in_closed_loop() {
     let boxes = atvla_dataset::boxes::Boxes::read(&data.join("boxes.jsonl"), &ds).unwrap();
     assert_eq!(boxes.boxes.len(), ds.len(), "one box per frame");
 
-    let policy = policy_dir(tmp.path());
+    // The three AtVLA stages on the demonstrations, the tabletop's embodiment, its boxes.
+    let base = policy_dir(tmp.path());
+    let run = tmp.path().join("run");
+    atvla(&[
+        "train",
+        "--no-progress",
+        "--curriculum",
+        "atvla-tiny",
+        "--stage",
+        "all",
+        "--embodiment",
+        "tabletop",
+        "--dataset",
+        &d,
+        "--boxes",
+        &data.join("boxes.jsonl").display().to_string(),
+        "--checkpoint",
+        &base.display().to_string(),
+        "--out",
+        &run.display().to_string(),
+    ]);
+    let policy = run.join("stage2/phase-a/checkpoints/last/pretrained_model");
+    let saved: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("stage2/phase-a/train_config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(saved["data"]["embodiment"], "tabletop");
     let out = tmp.path().join("eval");
     let table = atvla(&[
         "demo",
