@@ -87,6 +87,9 @@ struct CropBranch {
     tokenizer: PathBuf,
     max_token_len: usize,
     style: PromptStyle,
+    /// The rollout policy's tokenizer, handed back after each micro-batch: parsed once per run,
+    /// not once per step (PaliGemma's tokenizer.json is tens of MB of JSON).
+    loaded: Option<PromptTokenizer>,
 }
 
 /// Separates the rollout policies' noise stream from the other streams.
@@ -215,6 +218,7 @@ impl Trainer {
                     tokenizer: tok_path.clone(),
                     max_token_len: model_cfg.max_token_len,
                     style,
+                    loaded: None,
                 });
             }
         }
@@ -422,7 +426,7 @@ impl Trainer {
     /// kernels, no gradient), its noise seeded by the batch's data position.
     fn crop_batches(
         &mut self,
-        branch: &CropBranch,
+        branch: &mut CropBranch,
         progress: f64,
     ) -> Result<(ReadyBatches, CropCounts)> {
         let mut ready = ReadyBatches::default();
@@ -432,16 +436,18 @@ impl Trainer {
             let rows = self.source.next_rows()?;
             let device = self.source.device().clone();
             let mut policy: Option<AtvlaPolicy> = None;
+            let mut spare = branch.loaded.take();
+            let (tok_path, max_len, style) =
+                (&branch.tokenizer, branch.max_token_len, branch.style);
             let mut locate = |obs: &atvla::policy::atvla::Observation| -> Result<_> {
                 if policy.is_none() {
                     let model =
                         self.params
                             .model(&self.model_cfg, self.step_opts.dtype, &device)?;
-                    let tok = PromptTokenizer::from_file(
-                        &branch.tokenizer,
-                        branch.max_token_len,
-                        branch.style,
-                    )?;
+                    let tok = match spare.take() {
+                        Some(t) => t,
+                        None => PromptTokenizer::from_file(tok_path, max_len, style)?,
+                    };
                     let cfg = PolicyConfig {
                         seed: step_seed(self.cfg.seed ^ ROLLOUT_STREAM, first),
                         ..branch.policy.clone()
@@ -458,6 +464,7 @@ impl Trainer {
                 branch
                     .assembler
                     .assemble(&regions, first, progress, &mut locate, &device)?;
+            branch.loaded = policy.and_then(|mut p| p.tokenizer.take()).or(spare);
             counts.merge(&c);
             let mut batch = self.source.rows.batch(rows, &device)?;
             batch.crop = crop;
@@ -512,10 +519,10 @@ impl Trainer {
                     )?;
                     (r, None)
                 }
-                Some(branch) => {
+                Some(mut branch) => {
                     // Crops are chosen before the step, on the weights the step starts from.
                     let progress = (step - 1) as f64 / total as f64;
-                    let prepared = self.crop_batches(&branch, progress);
+                    let prepared = self.crop_batches(&mut branch, progress);
                     self.crops = Some(branch);
                     let (mut ready, counts) = prepared?;
                     let has_crops = self
