@@ -5,15 +5,11 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use atvla::model::checkpoint::{self, CheckpointLayout};
 use atvla::Pi0Config;
-use candle_core::{DType, Device};
+
+mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_atvla");
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
 
 fn atvla(args: &[&str]) -> String {
     let out = Command::new(BIN)
@@ -35,22 +31,7 @@ fn atvla(args: &[&str]) -> String {
 fn policy_dir(tmp: &Path) -> PathBuf {
     let mut cfg = Pi0Config::preset("tiny-atvla").unwrap();
     cfg.vision.image_size = 56;
-    let dir = tmp.join("policy");
-    std::fs::create_dir_all(&dir).unwrap();
-    let params = checkpoint::random_params(&cfg, 1, &Device::Cpu).unwrap();
-    checkpoint::save(
-        &params,
-        CheckpointLayout::LeRobot,
-        DType::F32,
-        &dir.join("model.safetensors"),
-    )
-    .unwrap();
-    std::fs::write(dir.join("atvla.json"), serde_json::to_string(&cfg).unwrap()).unwrap();
-    std::fs::copy(
-        root().join("crates/atvla/tests/fixtures/tokenizer/tokenizer.json"),
-        dir.join("tokenizer.json"),
-    )
-    .unwrap();
+    let dir = common::write_policy(&tmp.join("policy"), &cfg, 1);
     let unit = serde_json::json!({"mean": [0, 0, 0, 0], "std": [1, 1, 1, 1]});
     std::fs::write(
         dir.join("norm_stats.json"),

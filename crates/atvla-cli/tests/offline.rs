@@ -4,19 +4,16 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use atvla::model::checkpoint::{self, CheckpointLayout};
 use atvla::Pi0Config;
 use atvla_dataset::loader::episode_split;
 use atvla_dataset::LeRobotDataset;
 use atvla_embodiment::Embodiment;
-use candle_core::{DType, Device};
 use serde_json::Value;
 
-const BIN: &str = env!("CARGO_BIN_EXE_atvla");
+mod common;
+use common::root;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+const BIN: &str = env!("CARGO_BIN_EXE_atvla");
 
 fn fixture() -> PathBuf {
     root().join("crates/atvla-dataset/tests/fixtures/v30_images")
@@ -24,23 +21,7 @@ fn fixture() -> PathBuf {
 
 /// A random `tiny-atvla` policy directory with the test tokenizer.
 fn tiny_policy(dir: &Path) -> PathBuf {
-    let cfg = Pi0Config::preset("tiny-atvla").unwrap();
-    std::fs::create_dir_all(dir).unwrap();
-    let params = checkpoint::random_params(&cfg, 0, &Device::Cpu).unwrap();
-    checkpoint::save(
-        &params,
-        CheckpointLayout::LeRobot,
-        DType::F32,
-        &dir.join("model.safetensors"),
-    )
-    .unwrap();
-    std::fs::write(dir.join("atvla.json"), serde_json::to_string(&cfg).unwrap()).unwrap();
-    std::fs::copy(
-        root().join("crates/atvla/tests/fixtures/tokenizer/tokenizer.json"),
-        dir.join("tokenizer.json"),
-    )
-    .unwrap();
-    dir.to_path_buf()
+    common::write_policy(dir, &Pi0Config::preset("tiny-atvla").unwrap(), 0)
 }
 
 fn atvla(args: &[&str], paths: &[(&str, &Path)]) -> Output {

@@ -7,15 +7,13 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use atvla::model::checkpoint::{self, CheckpointLayout};
 use atvla::Pi0Config;
 use candle_core::{DType, Device, Tensor};
 
-const BIN: &str = env!("CARGO_BIN_EXE_atvla");
+mod common;
+use common::root;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+const BIN: &str = env!("CARGO_BIN_EXE_atvla");
 
 fn atvla(args: &[&str]) -> Output {
     Command::new(BIN)
@@ -155,23 +153,7 @@ fn base(tmp: &Path, registers: usize) -> PathBuf {
     let mut cfg = Pi0Config::tiny().with_registers(registers);
     cfg.vision.image_size = 56;
     cfg.action_horizon = 10;
-    let dir = tmp.join(format!("base-r{registers}"));
-    std::fs::create_dir_all(&dir).unwrap();
-    let params = checkpoint::random_params(&cfg, 0, &Device::Cpu).unwrap();
-    checkpoint::save(
-        &params,
-        CheckpointLayout::LeRobot,
-        DType::F32,
-        &dir.join("model.safetensors"),
-    )
-    .unwrap();
-    std::fs::write(dir.join("atvla.json"), serde_json::to_string(&cfg).unwrap()).unwrap();
-    std::fs::copy(
-        root().join("crates/atvla/tests/fixtures/tokenizer/tokenizer.json"),
-        dir.join("tokenizer.json"),
-    )
-    .unwrap();
-    dir
+    common::write_policy(&tmp.join(format!("base-r{registers}")), &cfg, 0)
 }
 
 fn run_stage(tmp: &Path, base: &Path, stage: &str, out: &str) -> Output {
