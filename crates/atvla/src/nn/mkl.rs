@@ -540,8 +540,10 @@ mod tests {
         }
     }
 
-    /// A weight packed once serves every `m`: each row equals the same row computed at the
-    /// largest `m` bit for bit, and the result matches the f64 reference.
+    /// A weight packed once serves every `m`: every `m` matches the f64 reference. (Not bit
+    /// for bit across `m`: MKL picks its kernel and K-blocking by `m` and by the threads it has
+    /// free, so the summation order, hence the last bit, may differ; a CI run saw m = 1 differ
+    /// in the last ulp.)
     #[test]
     fn packed_serves_any_m() {
         if !LINKED {
@@ -560,7 +562,7 @@ mod tests {
         for m in [1, 51, 204, 304] {
             let mut c = vec![f32::NAN; m * n];
             p.matmul(&a[..m * k], m, &mut c).unwrap();
-            assert_eq!(c, full[..m * n], "m = {m}");
+            assert!(max_err(&c, &r[..m * n]) < 1e-4, "m = {m}");
         }
     }
 
