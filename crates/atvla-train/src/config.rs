@@ -133,8 +133,8 @@ impl BaseDtype {
     }
 }
 
-/// Which parameters train (see `atvla::train::select`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Which parameters train (see `atvla::train::select`); the default trains nothing.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainableConfig {
     #[serde(default)]
@@ -151,8 +151,26 @@ pub struct TrainableConfig {
     /// written when false, so runs saved before the field existed keep their resume identity.
     #[serde(default, skip_serializing_if = "is_false")]
     pub box_head: bool,
+    /// Every parameter the named groups leave (LeRobot's default PI0 fine-tune; training from
+    /// scratch, as the embedded demo's base model). Not written when false.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub full: bool,
     #[serde(default)]
     pub lora: Option<LoraConfig>,
+}
+
+impl TrainableConfig {
+    /// Nothing trains.
+    pub fn is_empty(&self) -> bool {
+        !(self.registers
+            || self.last_siglip_blocks > 0
+            || self.projector
+            || self.action_head
+            || self.crop_pos_mlp
+            || self.box_head
+            || self.full
+            || self.lora.is_some())
+    }
 }
 
 /// LoRA on the attention and MLP projections of the chosen towers.
@@ -266,6 +284,7 @@ impl TrainConfig {
                 action_head: true,
                 crop_pos_mlp: false,
                 box_head: false,
+                full: false,
                 lora: Some(LoraConfig {
                     rank: 32,
                     alpha: 32.0,
@@ -372,6 +391,7 @@ impl TrainConfig {
             Group::ActionHead,
             Group::CropPosMlp,
             Group::BoxHead,
+            Group::Full,
         ]
         .map(Group::name);
         for (g, s) in &self.optimizer.lr_scale {
@@ -406,16 +426,16 @@ impl TrainConfig {
             if !(l.siglip || l.gemma || l.expert) {
                 return bad("trainable.lora: no tower selected (siglip, gemma, expert)".into());
             }
+            if self.trainable.full {
+                return bad(
+                    "trainable: `full` trains every weight already; drop `lora` (adapters on \
+                     trained weights only duplicate them)"
+                        .into(),
+                );
+            }
         }
         let t = &self.trainable;
-        if !(t.registers
-            || t.last_siglip_blocks > 0
-            || t.projector
-            || t.action_head
-            || t.crop_pos_mlp
-            || t.box_head
-            || t.lora.is_some())
-        {
+        if t.is_empty() {
             return bad("trainable: nothing to train".into());
         }
         if !["openpi", "lerobot"].contains(&self.data.prompt_style.as_str()) {
@@ -464,6 +484,7 @@ impl TrainConfig {
             action_head: t.action_head,
             crop_pos_mlp: t.crop_pos_mlp,
             box_head: t.box_head,
+            full: t.full,
             lora: t.lora.as_ref().map(|l| LoraSpec {
                 rank: l.rank,
                 alpha: l.alpha,
@@ -555,6 +576,7 @@ mod tests {
             action_head: false,
             crop_pos_mlp: false,
             box_head: false,
+            full: false,
             lora: None,
         };
         assert!(c

@@ -51,6 +51,7 @@ fn spec() -> TrainableSpec {
         action_head: true,
         crop_pos_mlp: false,
         box_head: false,
+        full: false,
         lora: Some(LoraSpec {
             rank: 4,
             alpha: 8.0,

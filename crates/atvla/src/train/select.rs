@@ -70,6 +70,9 @@ pub struct TrainableSpec {
     pub crop_pos_mlp: bool,
     /// The box head of `L_cp` (`model::box_head`).
     pub box_head: bool,
+    /// Every other parameter too (LeRobot's default PI0 fine-tune, `freeze_vision_encoder =
+    /// false`, `train_expert_only = false`; and training a model from scratch).
+    pub full: bool,
     pub lora: Option<LoraSpec>,
 }
 
@@ -82,6 +85,8 @@ pub enum Group {
     ActionHead,
     CropPosMlp,
     BoxHead,
+    /// Whatever no named group claims, under [`TrainableSpec::full`].
+    Full,
 }
 
 impl Group {
@@ -93,6 +98,7 @@ impl Group {
             Group::ActionHead => "action_head",
             Group::CropPosMlp => "crop_pos_mlp",
             Group::BoxHead => "box_head",
+            Group::Full => "full",
         }
     }
 }
@@ -115,7 +121,10 @@ pub fn group_of(spec: &TrainableSpec, cfg: &Pi0Config, key: &str) -> Option<Grou
             .vision
             .num_layers
             .saturating_sub(spec.last_siglip_blocks);
-        return (spec.last_siglip_blocks > 0 && i >= first).then_some(Group::SiglipBlock);
+        if spec.last_siglip_blocks > 0 && i >= first {
+            return Some(Group::SiglipBlock);
+        }
+        return spec.full.then_some(Group::Full);
     }
     if spec.projector && key.starts_with(&format!("{PALIGEMMA}.multi_modal_projector.")) {
         return Some(Group::Projector);
@@ -136,7 +145,7 @@ pub fn group_of(spec: &TrainableSpec, cfg: &Pi0Config, key: &str) -> Option<Grou
     if spec.box_head && key.starts_with(&format!("{BOX_HEAD}.")) {
         return Some(Group::BoxHead);
     }
-    None
+    spec.full.then_some(Group::Full)
 }
 
 /// The projections LoRA adapts: attention (`q/k/v/o`) and MLP in every tower (SigLIP's
@@ -283,5 +292,29 @@ mod tests {
             6 * cfg.vision.num_layers + 7 * cfg.llm.depth + 7 * cfg.expert.depth
         );
         assert!((LoraSpec::default().scale() - 1.0).abs() < 1e-15);
+    }
+
+    #[test]
+    fn full_claims_every_key_the_named_groups_leave() {
+        let cfg = Pi0Config::tiny().with_registers(2);
+        let spec = TrainableSpec {
+            registers: true,
+            last_siglip_blocks: 1,
+            full: true,
+            ..Default::default()
+        };
+        let all = keys(&cfg);
+        assert!(all.iter().all(|k| group_of(&spec, &cfg, k).is_some()));
+        let reg = format!("{PALIGEMMA}.vision_tower.vision_model.embeddings.register_tokens");
+        assert_eq!(group_of(&spec, &cfg, &reg), Some(Group::Registers));
+        let first_block = all.iter().find(|k| siglip_block(k) == Some(0)).unwrap();
+        assert_eq!(group_of(&spec, &cfg, first_block), Some(Group::Full));
+        let last_block = all
+            .iter()
+            .find(|k| siglip_block(k) == Some(cfg.vision.num_layers - 1))
+            .unwrap();
+        assert_eq!(group_of(&spec, &cfg, last_block), Some(Group::SiglipBlock));
+        let embed = all.iter().find(|k| k.contains("embed_tokens")).unwrap();
+        assert_eq!(group_of(&spec, &cfg, embed), Some(Group::Full));
     }
 }
