@@ -29,7 +29,47 @@ use crate::config::{
 use crate::error::{Result, TrainError};
 
 /// The preset names `--curriculum` accepts besides a file.
-pub const PRESETS: [&str; 2] = ["atvla-paper", "atvla-tiny"];
+pub const PRESETS: [&str; 4] = [
+    "atvla-paper",
+    "atvla-tiny",
+    "atvla-demo",
+    "atvla-demo-quick",
+];
+
+/// `atvla-demo`: demo updates per thousand of the paper's (the published numbers' setting).
+pub const DEMO_STEPS_PER_1K: f64 = 20.0;
+/// `atvla-demo-quick`: the setting `atvla demo train --quick` retrains in minutes.
+pub const DEMO_QUICK_STEPS_PER_1K: f64 = 4.0;
+
+/// The variants the paper compares (§Experiments): π0, π0 + registers, π0 with crops from a
+/// box that is not the policy's own attention, and AtVLA.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    Pi0,
+    Registers,
+    ExternalCrop,
+    Atvla,
+}
+
+impl Variant {
+    pub const ALL: [Variant; 4] = [
+        Variant::Pi0,
+        Variant::Registers,
+        Variant::ExternalCrop,
+        Variant::Atvla,
+    ];
+
+    /// The name in run directories, tables and `--mode`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Pi0 => "pi0",
+            Variant::Registers => "registers",
+            Variant::ExternalCrop => "external-crop",
+            Variant::Atvla => "atvla",
+        }
+    }
+}
 
 /// The whole post-training procedure: the settings every phase shares, and the stages in order.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -351,6 +391,7 @@ pub fn trainable_groups(t: &TrainableConfig) -> Vec<String> {
         (t.action_head, "action_head"),
         (t.crop_pos_mlp, "crop_pos_mlp"),
         (t.box_head, "box_head"),
+        (t.full, "full"),
     ] {
         if on {
             g.push(name.into());
@@ -578,6 +619,7 @@ impl Curriculum {
             action_head: false,
             crop_pos_mlp: false,
             box_head: false,
+            full: false,
             lora: None,
         };
         let phase = |name: &str, steps, lr, trainable, objectives, crop| Phase {
@@ -716,11 +758,104 @@ impl Curriculum {
         c
     }
 
+    /// The paper's structure for the embedded demo's model (`Pi0Config::demo`, trained from
+    /// scratch by `atvla demo train` before these stages): every phase at `steps_per_1k` updates
+    /// per thousand of the paper's (at least 1), batch 4, LoRA rank 16 (α = r, scale 1 as the
+    /// paper's), the last SigLIP block (of 4), an f32 base; the crop-position MLP and box head
+    /// 64 wide.
+    pub fn atvla_demo(steps_per_1k: f64) -> Self {
+        let mut c = Self::atvla_paper();
+        c.base_dtype = BaseDtype::F32;
+        c.save_every = 1_000_000;
+        c.log_every = 5;
+        c.data.workers = 2;
+        c.data.queue = 4;
+        c.add = AddModules {
+            registers: 4,
+            crop_pos_mlp: 64,
+            box_head: 64,
+        };
+        for stage in &mut c.stages {
+            for phase in &mut stage.phases {
+                phase.steps = ((phase.steps as f64 * steps_per_1k / 1000.0).round() as u64).max(1);
+                if phase.trainable.last_siglip_blocks > 0 {
+                    phase.trainable.last_siglip_blocks = 1;
+                }
+                if let Some(l) = &mut phase.trainable.lora {
+                    l.rank = 16;
+                    l.alpha = 16.0;
+                }
+            }
+        }
+        c
+    }
+
+    /// `self` (an AtVLA curriculum) with what variant `v` lacks taken out, phase by phase, so
+    /// that the paper's four variants differ only in what their names say:
+    /// - π0 ([`Variant::Pi0`]): no registers, no crop branch (no crops, `λ_ag = λ_cp = 0`, no
+    ///   crop-position MLP or box head added or trained);
+    /// - registers ([`Variant::Registers`]): the registers kept, the crop branch removed as for
+    ///   π0;
+    /// - external crop ([`Variant::ExternalCrop`]): no registers; every phase with crops sees the
+    ///   ground-truth crop (the box comes from outside the policy, as at inference), no `L_ag`
+    ///   (there is no attention to ground) and no box head (`λ_cp = 0`);
+    /// - AtVLA ([`Variant::Atvla`]): the curriculum as it is.
+    ///
+    /// A phase left with nothing to train is dropped (π0's stage 0 registers-only phase), and a
+    /// stage left with no phase; the steps of each variant are in its plan.
+    pub fn variant(&self, v: Variant) -> Self {
+        let mut c = self.clone();
+        let registers = matches!(v, Variant::Registers | Variant::Atvla);
+        let crops = matches!(v, Variant::ExternalCrop | Variant::Atvla);
+        if !registers {
+            c.add.registers = 0;
+        }
+        if !crops {
+            c.add.crop_pos_mlp = 0;
+        }
+        if v != Variant::Atvla {
+            c.add.box_head = 0;
+        }
+        for stage in &mut c.stages {
+            for phase in &mut stage.phases {
+                let t = &mut phase.trainable;
+                t.registers &= registers;
+                t.crop_pos_mlp &= crops;
+                match v {
+                    Variant::Atvla => {}
+                    Variant::Pi0 | Variant::Registers => {
+                        t.box_head = false;
+                        phase.crop = CropInput::None;
+                        phase.objectives = Objectives {
+                            lambda_cp: 0.0,
+                            lambda_ag: 0.0,
+                        };
+                    }
+                    Variant::ExternalCrop => {
+                        t.box_head = false;
+                        if phase.crop.uses_crops() {
+                            phase.crop = CropInput::GroundTruth;
+                        }
+                        phase.objectives = Objectives {
+                            lambda_cp: 0.0,
+                            lambda_ag: 0.0,
+                        };
+                    }
+                }
+            }
+            stage.phases.retain(|p| !p.trainable.is_empty());
+        }
+        c.stages.retain(|s| !s.phases.is_empty());
+        c
+    }
+
     /// A preset name or a JSON file, validated.
     pub fn load(name_or_path: &str) -> Result<Self> {
         let c = match name_or_path {
             "atvla-paper" => Self::atvla_paper(),
             "atvla-tiny" => Self::atvla_tiny(),
+            "atvla-demo" => Self::atvla_demo(DEMO_STEPS_PER_1K),
+            "atvla-demo-quick" => Self::atvla_demo(DEMO_QUICK_STEPS_PER_1K),
             path => {
                 let p = Path::new(path);
                 if !p.is_file() {
@@ -1393,5 +1528,69 @@ mod tests {
         let text = render_plan(&rows);
         assert!(text.contains("constant 1e-4"), "{text}");
         assert!(text.contains("total: 30000 steps in 1 phase(s)"), "{text}");
+    }
+
+    #[test]
+    fn variants_differ_only_in_what_their_names_say() {
+        let atvla = Curriculum::atvla_demo(DEMO_QUICK_STEPS_PER_1K);
+        atvla.validate().unwrap();
+        assert_eq!(atvla.variant(Variant::Atvla), atvla);
+        let phases = |c: &Curriculum| -> Vec<(String, Phase)> {
+            c.stages
+                .iter()
+                .flat_map(|s| {
+                    s.phases
+                        .iter()
+                        .map(|p| (Curriculum::phase_id(s, p), p.clone()))
+                })
+                .collect()
+        };
+        for v in Variant::ALL {
+            let c = atvla.variant(v);
+            c.validate().unwrap();
+            let regs = matches!(v, Variant::Registers | Variant::Atvla);
+            let crops = matches!(v, Variant::ExternalCrop | Variant::Atvla);
+            assert_eq!(c.add.registers > 0, regs, "{v:?}");
+            assert_eq!(c.add.crop_pos_mlp > 0, crops, "{v:?}");
+            assert_eq!(c.add.box_head > 0, v == Variant::Atvla, "{v:?}");
+            let ps = phases(&c);
+            for (id, p) in &ps {
+                assert!(!p.trainable.is_empty(), "{v:?} {id}");
+                assert!(!p.trainable.registers || regs, "{v:?} {id}");
+                assert!(!p.trainable.crop_pos_mlp || crops, "{v:?} {id}");
+                assert!(!p.crop.uses_crops() || crops, "{v:?} {id}");
+                if v == Variant::ExternalCrop && p.crop.uses_crops() {
+                    assert_eq!(p.crop, CropInput::GroundTruth, "{id}");
+                }
+                if v != Variant::Atvla {
+                    assert_eq!((p.objectives.lambda_ag, p.objectives.lambda_cp), (0.0, 0.0));
+                }
+                // Everything else about the phase is AtVLA's.
+                let (_, same) = phases(&atvla).into_iter().find(|(i, _)| i == id).unwrap();
+                assert_eq!(
+                    (p.steps, p.batch_size, &p.schedule, &p.trainable.lora),
+                    (
+                        same.steps,
+                        same.batch_size,
+                        &same.schedule,
+                        &same.trainable.lora
+                    ),
+                    "{v:?} {id}"
+                );
+                assert_eq!(
+                    p.trainable.last_siglip_blocks,
+                    same.trainable.last_siglip_blocks
+                );
+                assert_eq!(p.trainable.projector, same.trainable.projector);
+            }
+            // Only π0 and external-crop lose a phase: stage 0's registers-only one.
+            let ids: Vec<&str> = ps.iter().map(|(i, _)| i.as_str()).collect();
+            let want: &[&str] = if regs {
+                &["stage0.a", "stage0.b", "stage1.a", "stage2.a"]
+            } else {
+                &["stage0.b", "stage1.a", "stage2.a"]
+            };
+            assert_eq!(ids, want, "{v:?}");
+        }
     }
 }

@@ -223,6 +223,39 @@ impl Pi0Config {
         }
     }
 
+    /// The embedded demo's base π0 (`atvla demo`): the published structure at a 224² input,
+    /// small enough to train from scratch on two CPU cores (≈1.1 M parameters; 28-pixel
+    /// patches, 64 tokens per camera), a 10-action chunk and room for the tabletop's
+    /// instructions in the demo tokenizer.
+    pub fn demo() -> Self {
+        let tiny = Self::tiny();
+        let gemma = |width, mlp_dim, vocab_size| GemmaConfig {
+            width,
+            depth: 4,
+            mlp_dim,
+            num_heads: 4,
+            num_kv_heads: 1,
+            head_dim: 32,
+            vocab_size,
+            rms_norm_eps: 1e-6,
+        };
+        Self {
+            vision: VisionConfig {
+                hidden_size: 64,
+                intermediate_size: 128,
+                num_layers: 4,
+                num_heads: 4,
+                patch_size: 28,
+                ..tiny.vision
+            },
+            llm: gemma(128, 256, 512),
+            expert: gemma(64, 128, 0),
+            action_horizon: 10,
+            max_token_len: 32,
+            ..tiny
+        }
+    }
+
     pub fn with_registers(mut self, n: usize) -> Self {
         self.vision.num_registers = n;
         self
@@ -233,6 +266,7 @@ impl Pi0Config {
             "pi0" => Ok(Self::pi0()),
             "atvla" => Ok(Self::atvla()),
             "tiny" => Ok(Self::tiny()),
+            "demo" => Ok(Self::demo()),
             "tiny-atvla" => {
                 let mut c = Self::tiny().with_registers(4);
                 c.crop_pos_hidden = 16;
@@ -240,7 +274,7 @@ impl Pi0Config {
                 Ok(c)
             }
             other => Err(Error::config(format!(
-                "unknown preset `{other}` (known: pi0, atvla, tiny, tiny-atvla)"
+                "unknown preset `{other}` (known: pi0, atvla, tiny, tiny-atvla, demo)"
             ))),
         }
     }
