@@ -78,6 +78,18 @@ impl SiglipLayer {
 impl SiglipLayer {
     /// One pre-norm encoder block: `x + attn(LN₁ x)`, then `+ mlp(LN₂ ·)`.
     fn forward(&self, x: &Tensor, cfg: &VisionConfig, kernels: Kernels) -> CResult<Tensor> {
+        Ok(self.forward_probs(x, cfg, kernels, false)?.0)
+    }
+
+    /// [`Self::forward`], with the block's attention probabilities `[B, heads, T, T]` when
+    /// `probs`.
+    fn forward_probs(
+        &self,
+        x: &Tensor,
+        cfg: &VisionConfig,
+        kernels: Kernels,
+        probs: bool,
+    ) -> CResult<(Tensor, Option<Tensor>)> {
         let b = x.dim(0)?;
         let heads = cfg.num_heads;
         let hd = cfg.head_dim();
@@ -98,7 +110,7 @@ impl SiglipLayer {
         let opts = AttentionOptions {
             groups: 1,
             scale: (hd as f64).powf(-0.5),
-            probs: false,
+            probs,
             kernels,
         };
         let a = attention(&q, &kv, None, None, &opts)?;
@@ -107,7 +119,7 @@ impl SiglipLayer {
         let m = self
             .fc2
             .forward(&act::gelu_tanh(&self.fc1.forward(&hdn)?)?)?;
-        x + m
+        Ok(((x + m)?, a.probs))
     }
 }
 
@@ -160,15 +172,8 @@ impl VisionTower {
         self.forward_with(images, kernels, None)
     }
 
-    /// [`Self::forward`], each encoder block recomputed in the backward when `remat` is given
-    /// (training: only each block's input is kept, as openpi's `nn.remat` over SigLIP's
-    /// `Encoder1DBlock`).
-    pub fn forward_with(
-        &self,
-        images: &Tensor,
-        kernels: Kernels,
-        remat: Option<&Recomputation>,
-    ) -> Result<VisionOutput> {
+    /// `[r; p + pos]`: the registers, then the patch embeddings with their positions.
+    fn embed(&self, images: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = images.dims4()?;
         let s = self.cfg.image_size;
         if c != 3 || h != s || w != s {
@@ -186,6 +191,43 @@ impl VisionTower {
                 .broadcast_as((b, self.cfg.num_registers, dv))?;
             x = Tensor::cat(&[&r.contiguous()?, &x], 1)?;
         }
+        Ok(x)
+    }
+
+    /// What each register attends to in the last encoder block: `[B, N_r, N_b]`, the
+    /// head-averaged attention of the register queries over the patch keys (each row sums to
+    /// the share the register gives the patches; the rest goes to the registers). Inference
+    /// only (the analysis of Appendix "Register tokens": where the global information is read).
+    pub fn register_attention(&self, images: &Tensor, kernels: Kernels) -> Result<Tensor> {
+        let nr = self.cfg.num_registers;
+        if nr == 0 {
+            return Err(crate::error::Error::config(
+                "register attention of a tower without registers",
+            ));
+        }
+        let mut x = self.embed(images)?;
+        let Some((last, before)) = self.layers.split_last() else {
+            return Err(crate::error::Error::config("vision tower without layers"));
+        };
+        for l in before {
+            x = l.forward(&x, &self.cfg, kernels)?;
+        }
+        let (_, probs) = last.forward_probs(&x, &self.cfg, kernels, true)?;
+        let probs = probs.ok_or_else(|| crate::error::Error::internal("no attention probs"))?;
+        let t = probs.dim(3)?;
+        Ok(probs.mean(1)?.narrow(1, 0, nr)?.narrow(2, nr, t - nr)?)
+    }
+
+    /// [`Self::forward`], each encoder block recomputed in the backward when `remat` is given
+    /// (training: only each block's input is kept, as openpi's `nn.remat` over SigLIP's
+    /// `Encoder1DBlock`).
+    pub fn forward_with(
+        &self,
+        images: &Tensor,
+        kernels: Kernels,
+        remat: Option<&Recomputation>,
+    ) -> Result<VisionOutput> {
+        let mut x = self.embed(images)?;
         for l in &self.layers {
             x = match remat {
                 Some(r) => {
@@ -202,5 +244,49 @@ impl VisionTower {
             tokens,
             pre_norm: x,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device, Tensor};
+
+    use crate::model::Pi0Model;
+    use crate::nn::Kernels;
+    use crate::Pi0Config;
+
+    /// Register attention is the last block's head-mean softmax restricted to register queries
+    /// and patch keys: `[B, N_r, N_b]`, non-negative, each row at most 1 (the rest of the row
+    /// goes to the registers themselves); the same with either kernel set; refused without
+    /// registers.
+    #[test]
+    fn register_attention_is_the_last_blocks_register_rows() {
+        let cfg = Pi0Config::tiny().with_registers(3);
+        let (model, _) = Pi0Model::random(&cfg, 5, DType::F32, &Device::Cpu).unwrap();
+        let s = cfg.vision.image_size;
+        let img = Tensor::randn(0f32, 1.0, (2, 3, s, s), &Device::Cpu).unwrap();
+        let v = &model.encoder.vision;
+        let a = v.register_attention(&img, Kernels::Fused).unwrap();
+        assert_eq!(a.dims(), [2, 3, cfg.vision.num_patches()]);
+        let rows: Vec<Vec<f32>> = a.sum(2).unwrap().to_vec2().unwrap();
+        for r in rows.iter().flatten() {
+            assert!(*r > 0.0 && *r <= 1.0 + 1e-5, "{r}");
+        }
+        let d = v.register_attention(&img, Kernels::Differentiable).unwrap();
+        let diff: f32 = (a - d)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(diff < 1e-6, "{diff}");
+        let (plain, _) = Pi0Model::random(&Pi0Config::tiny(), 5, DType::F32, &Device::Cpu).unwrap();
+        assert!(plain
+            .encoder
+            .vision
+            .register_attention(&img, Kernels::Fused)
+            .is_err());
     }
 }
