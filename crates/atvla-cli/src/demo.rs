@@ -6,21 +6,26 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use atvla::policy::atvla::AtvlaPolicy;
+use atvla::policy::atvla::{AtvlaPolicy, Mode};
 use atvla_demo::{evaluate, LoopConfig, PolicyController, Summary};
 use atvla_sim::{record_demos, RecordConfig};
+use atvla_train::curriculum::Variant;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::device::DeviceArg;
 use crate::knobs::KnobArgs;
 use crate::policy_load;
-use crate::serve::ServeMode;
 use crate::{DTypeArg, StyleArg};
 
+/// Without a subcommand: the closed-loop report of the committed demo models (the README's
+/// first command).
 #[derive(clap::Args, Debug)]
+#[command(args_conflicts_with_subcommands = true)]
 pub struct DemoArgs {
     #[command(subcommand)]
-    cmd: DemoCmd,
+    cmd: Option<DemoCmd>,
+    #[command(flatten)]
+    report: crate::demo_report::ReportArgs,
 }
 
 #[derive(clap::Subcommand, Debug)]
@@ -40,6 +45,43 @@ enum DemoCmd {
     /// from the recorded ones): success with a 95 % interval, trigger rate, policy time per
     /// step; OUT/summary.json, OUT/episodes.jsonl and a filmstrip PNG per episode.
     Eval(EvalArgs),
+    /// Everything the committed demo models came from: record demonstrations, train a small π0
+    /// from scratch, post-train the paper's four variants (π0, + registers, π0 + cropping at an
+    /// external box, AtVLA) by the curriculum, calibrate τ, evaluate and write the report.
+    /// Interrupted runs continue where they stopped.
+    Train(crate::demo_train::DemoTrainArgs),
+}
+
+/// The paper's four variants as policy modes; `external-crop` crops every call at the frame's
+/// ground-truth task box (an oracle detector: a box that is not the policy's attention).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum DemoMode {
+    Pi0,
+    Registers,
+    ExternalCrop,
+    Atvla,
+}
+
+impl From<DemoMode> for Mode {
+    fn from(m: DemoMode) -> Self {
+        match m {
+            DemoMode::Pi0 => Mode::Pi0,
+            DemoMode::Registers => Mode::Registers,
+            DemoMode::ExternalCrop => Mode::ExternalCrop,
+            DemoMode::Atvla => Mode::Atvla,
+        }
+    }
+}
+
+impl From<Variant> for DemoMode {
+    fn from(v: Variant) -> Self {
+        match v {
+            Variant::Pi0 => DemoMode::Pi0,
+            Variant::Registers => DemoMode::Registers,
+            Variant::ExternalCrop => DemoMode::ExternalCrop,
+            Variant::Atvla => DemoMode::Atvla,
+        }
+    }
 }
 
 #[derive(clap::Args, Debug)]
@@ -54,8 +96,8 @@ struct EvalArgs {
     /// First held-out seed.
     #[arg(long, default_value_t = 100_000)]
     seed_start: u64,
-    #[arg(long, value_enum, default_value_t = ServeMode::Atvla)]
-    mode: ServeMode,
+    #[arg(long, value_enum, default_value_t = DemoMode::Atvla)]
+    mode: DemoMode,
     /// Embodiment: the tabletop's preset, or a JSON spec (e.g. one `atvla calibrate` wrote with
     /// its τ).
     #[arg(long, default_value = "tabletop")]
@@ -77,6 +119,9 @@ struct EvalArgs {
     /// No filmstrips.
     #[arg(long)]
     no_filmstrips: bool,
+    /// Filmstrips of the first N episodes only.
+    #[arg(long)]
+    max_filmstrips: Option<usize>,
     /// No progress bar.
     #[arg(long)]
     no_progress: bool,
@@ -84,11 +129,13 @@ struct EvalArgs {
 
 pub fn run(a: DemoArgs) -> Result<()> {
     match a.cmd {
-        DemoCmd::Record {
+        None => crate::demo_report::run(a.report),
+        Some(DemoCmd::Train(t)) => crate::demo_train::run(t),
+        Some(DemoCmd::Record {
             out,
             episodes,
             seed_start,
-        } => {
+        }) => {
             if episodes == 0 {
                 bail!("--episodes must be at least 1");
             }
@@ -106,7 +153,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             );
             Ok(())
         }
-        DemoCmd::Eval(e) => eval(e),
+        Some(DemoCmd::Eval(e)) => eval(e),
     }
 }
 
@@ -127,7 +174,11 @@ fn eval(a: EvalArgs) -> Result<()> {
         &dev,
     )?;
     let policy = AtvlaPolicy::new(model, Some(tok), knobs.policy_config(a.mode.into(), 0))?;
-    let mut ctrl = PolicyController { policy, embodiment };
+    let mut ctrl = PolicyController {
+        policy,
+        embodiment,
+        oracle_box: a.mode == DemoMode::ExternalCrop,
+    };
     let seeds: Vec<u64> = (a.seed_start..a.seed_start + a.episodes).collect();
     let loop_cfg = LoopConfig {
         replan: knobs.executed,
@@ -150,13 +201,15 @@ fn eval(a: EvalArgs) -> Result<()> {
     let mut lines = std::fs::File::create(a.out.join("episodes.jsonl"))?;
     let mut failure: Option<anyhow::Error> = None;
     let mut successes = 0usize;
+    let mut strips_left = a.max_filmstrips.unwrap_or(usize::MAX);
     let (_, summary) = evaluate(&seeds, &loop_cfg, &mut ctrl, &mut |ep| {
         successes += usize::from(ep.success);
         bar.inc(1);
         bar.set_message(format!("{successes} successes"));
         let mut write = || -> Result<()> {
             writeln!(lines, "{}", serde_json::to_string(ep)?)?;
-            if !ep.frames.is_empty() {
+            if !ep.frames.is_empty() && strips_left > 0 {
+                strips_left -= 1;
                 let p = strips.join(format!("seed{}.png", ep.seed));
                 atvla_demo::filmstrip::write(ep, &p, 8, 4)?;
             }
@@ -180,7 +233,7 @@ fn eval(a: EvalArgs) -> Result<()> {
 }
 
 /// The summary as a Markdown table.
-fn table(s: &Summary, mode: ServeMode) -> String {
+fn table(s: &Summary, mode: DemoMode) -> String {
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.3}", x));
     format!(
         "| mode | episodes | success | 95 % CI | trigger rate | refined | invalid rollouts | s/step | s/base call | s/refined call |\n\

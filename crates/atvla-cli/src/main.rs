@@ -20,6 +20,8 @@ use crate::device::DeviceArg;
 mod bench;
 mod dataset;
 mod demo;
+mod demo_report;
+mod demo_train;
 mod device;
 mod knobs;
 mod look;
@@ -202,7 +204,19 @@ fn main() -> Result<()> {
         // candle's CPU backend and gemm size their pools from this variable.
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
-    match cli.cmd {
+    dispatch(cli.cmd)
+}
+
+/// Runs `atvla ARGS…` in this process (the thread count stays this process's): the steps of
+/// `atvla demo train` are the commands a user would type, parsed and checked the same way.
+pub(crate) fn run_argv(args: &[String]) -> Result<()> {
+    let cli = Cli::try_parse_from(std::iter::once("atvla".to_string()).chain(args.iter().cloned()))
+        .map_err(|e| anyhow::anyhow!("atvla {}: {e}", args.join(" ")))?;
+    dispatch(cli.cmd)
+}
+
+fn dispatch(cmd: Cmd) -> Result<()> {
+    match cmd {
         Cmd::Infer(args) => infer(args),
         Cmd::Serve(args) => serve::run(args),
         Cmd::BenchPolicy(args) => bench::run(args),

@@ -115,3 +115,190 @@ fn record_then_evaluate_in_closed_loop() {
     let png = std::fs::read(out.join("filmstrips/seed100000.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
 }
+
+/// Every instruction the tabletop can give fits the demo model's prompt without truncation.
+#[test]
+fn the_demo_tokenizer_holds_every_instruction() {
+    use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
+    use atvla_sim::scene::{instruction, Relation, COLOURS, SHAPES};
+    let max = Pi0Config::demo().max_token_len;
+    let tok = PromptTokenizer::from_file(
+        &common::root().join("crates/atvla/tests/fixtures/tokenizer/tokenizer.json"),
+        max,
+        PromptStyle::OpenPi,
+    )
+    .unwrap();
+    let relations = [
+        Relation::Marked,
+        Relation::Left,
+        Relation::Right,
+        Relation::Upper,
+        Relation::Lower,
+    ];
+    for r in relations {
+        for c in COLOURS {
+            for s in SHAPES {
+                let text = instruction(r, c, s);
+                let p = tok.encode(&text).unwrap();
+                assert!(!p.truncated, "`{text}` needs more than {max} tokens");
+            }
+        }
+    }
+}
+
+fn atvla_err(args: &[&str]) -> String {
+    let out = Command::new(BIN)
+        .args(["--threads", "2"])
+        .args(args)
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "expected a failure: {args:?}");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// The paper's summary numbers of each row of a report, timings left out (they differ run to run).
+fn outcomes(summary: &Path) -> Vec<(String, u64, f64, f64)> {
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(summary).unwrap()).unwrap();
+    v.as_object()
+        .unwrap()
+        .iter()
+        .map(|(k, s)| {
+            (
+                k.clone(),
+                s["successes"].as_u64().unwrap(),
+                s["median_final_distance_px"].as_f64().unwrap(),
+                s["trigger_rate"].as_f64().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// `atvla demo train` at toy length: every step runs, writes its part of the run and the
+/// report; run again it skips what is done; `atvla demo` on its models reproduces the report's
+/// outcomes; another setting on the same directory is refused.
+#[test]
+fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let r = run.display().to_string();
+    let toy = [
+        "--demos",
+        "6",
+        "--pretrain-steps",
+        "2",
+        "--steps-per-1k",
+        "0.25",
+        "--eval-episodes",
+        "2",
+        "--no-progress",
+    ];
+    let mut args = vec!["demo", "train", "--out", r.as_str()];
+    args.extend(toy);
+    let out = Command::new(BIN)
+        .args(["--threads", "2"])
+        .args(&args)
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let table = String::from_utf8_lossy(&out.stdout);
+    for row in [
+        "| pi0 |",
+        "| registers |",
+        "| external-crop |",
+        "| atvla |",
+        "| expert",
+    ] {
+        assert!(table.contains(row), "{row} missing from\n{table}");
+    }
+    let report = run.join("report");
+    let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    assert!(md.contains("--demos 6 --pretrain-steps 2"), "{md}");
+    for png in [
+        "success",
+        "uncertainty",
+        "saliency",
+        "artifacts",
+        "registers",
+    ] {
+        let b = std::fs::read(report.join(format!("{png}.png"))).unwrap();
+        assert_eq!(&b[1..4], b"PNG", "{png}");
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("models/manifest.json")).unwrap())
+            .unwrap();
+    let models = manifest["models"].as_array().unwrap();
+    assert_eq!(models.len(), 4);
+    for m in models {
+        let dir = run.join("models").join(m["dir"].as_str().unwrap());
+        assert!(dir.join("model.safetensors").is_file(), "{}", dir.display());
+        assert!(dir.join("tokenizer.json").is_file());
+        assert!(dir.join("norm_stats.json").is_file());
+        assert_eq!(m["tau"].is_number(), m["variant"] == "atvla");
+    }
+    let script = std::fs::read_to_string(run.join("commands.sh")).unwrap();
+    assert_eq!(
+        script.lines().filter(|l| l.starts_with("atvla ")).count(),
+        9,
+        "{script}"
+    );
+
+    // Again: nothing retrains, the report is rewritten.
+    let out = Command::new(BIN)
+        .args(["--threads", "2"])
+        .args(&args)
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    let again = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{again}");
+    assert!(
+        again.contains("demonstrations: already recorded"),
+        "{again}"
+    );
+    assert_eq!(again.matches(": finished").count(), 5, "{again}");
+
+    // The report of `atvla demo` on the same models: the same outcomes.
+    let re = tmp.path().join("re");
+    atvla(&[
+        "demo",
+        "--models",
+        &run.join("models").display().to_string(),
+        "--out",
+        &re.display().to_string(),
+        "--no-progress",
+    ]);
+    assert_eq!(
+        outcomes(&re.join("summary.json")),
+        outcomes(&report.join("summary.json"))
+    );
+
+    let mut other = vec!["demo", "train", "--out", r.as_str(), "--seed", "1"];
+    other.extend(toy);
+    let e = atvla_err(&other);
+    assert!(e.contains("another setting or seed"), "{e}");
+}
+
+/// The README's first command on the committed models (one episode per variant here).
+#[test]
+fn the_committed_demo_models_report() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("report");
+    let table = atvla(&[
+        "demo",
+        "--models",
+        &common::root().join("demo/models").display().to_string(),
+        "--out",
+        &out.display().to_string(),
+        "--episodes",
+        "1",
+        "--no-progress",
+    ]);
+    assert!(table.contains("| atvla |"), "{table}");
+    assert!(out.join("report.md").is_file());
+    let e = atvla_err(&["demo", "--models", &tmp.path().display().to_string()]);
+    assert!(e.contains("has no manifest.json"), "{e}");
+}

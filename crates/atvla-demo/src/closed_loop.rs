@@ -3,17 +3,18 @@
 
 use std::time::Instant;
 
-use atvla::data::image::ImageU8;
+use atvla::data::image::{ImageU8, PixelBox};
 use atvla::policy::atvla::{AtvlaPolicy, Observation as PolicyObservation};
 use atvla_embodiment::Embodiment;
-use atvla_sim::env::{Env, Observation, ACTION_DIM};
+use atvla_sim::env::{detail_distance_px, Env, Observation, ACTION_DIM};
 use atvla_sim::expert::{Expert, ExpertConfig};
-use serde::Serialize;
+use atvla_train::crops::pad_clip;
+use serde::{Deserialize, Serialize};
 
 use crate::{DemoError, Result};
 
 /// What one controller call decided.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Call {
     /// The gate fired (`U_t > τ`, or always).
     pub fired: bool,
@@ -50,6 +51,11 @@ pub trait Controller {
 pub struct PolicyController {
     pub policy: AtvlaPolicy,
     pub embodiment: Embodiment,
+    /// Hand the policy the frame's ground-truth task box (`b^gt`, the box sidecar's), padded as
+    /// the ground-truth crops of training are (`atvla_train::crops::pad_clip`), as the external
+    /// box of mode `external-crop`: the paper's cropping baseline with a box that does not come
+    /// from the policy's attention (here an oracle detector).
+    pub oracle_box: bool,
 }
 
 /// A simulator frame (RGB, HWC) as the policy's image type.
@@ -82,7 +88,14 @@ impl Controller for PolicyController {
             images: vec![Some(rgb(obs, false)?), Some(rgb(obs, true)?)],
             state: state.model.clone(),
             prompt: env.instruction().to_string(),
-            external_box: None,
+            external_box: self.oracle_box.then(|| {
+                let [x1, y1, x2, y2] = obs.task_box.map(f64::from);
+                pad_clip(
+                    PixelBox::new(x1, y1, x2, y2),
+                    obs.image.width,
+                    obs.image.height,
+                )
+            }),
             crop_camera: 0,
         })?;
         let acts = self
@@ -155,12 +168,15 @@ pub struct LoopConfig {
 }
 
 /// One episode.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Episode {
     pub seed: u64,
     pub success: bool,
     pub steps: usize,
     pub instruction: String,
+    /// Horizontal distance from the effector to the target's dot when the episode ended (main
+    /// px; success needs a touch within `SUCCESS_RADIUS_PX`).
+    pub final_distance_px: f64,
     pub calls: Vec<Call>,
     /// The main-camera frame each call saw (when kept).
     #[serde(skip)]
@@ -197,6 +213,7 @@ pub fn run_episode(ctrl: &mut dyn Controller, seed: u64, cfg: &LoopConfig) -> Re
                     success: r.success,
                     steps: env.steps(),
                     instruction: env.instruction().to_string(),
+                    final_distance_px: detail_distance_px(env.scene(), env.effector()),
                     calls,
                     frames,
                 });
@@ -220,7 +237,7 @@ pub fn wilson_interval(k: usize, n: usize, z: f64) -> (f64, f64) {
 }
 
 /// What a set of episodes measured.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     pub episodes: usize,
     pub successes: usize,
@@ -240,6 +257,8 @@ pub struct Summary {
     /// Mean wall time of calls that did not / did refine (s; `None` without such calls).
     pub secs_per_base_call: Option<f64>,
     pub secs_per_refined_call: Option<f64>,
+    /// Median of [`Episode::final_distance_px`]: how close the misses came.
+    pub median_final_distance_px: f64,
 }
 
 impl Summary {
@@ -281,7 +300,23 @@ impl Summary {
             },
             secs_per_base_call: mean(&|c| !c.refined),
             secs_per_refined_call: mean(&|c| c.refined),
+            median_final_distance_px: median(episodes.iter().map(|e| e.final_distance_px)),
         }
+    }
+}
+
+/// The median (mean of the middle two for an even count; 0 for none).
+fn median(xs: impl Iterator<Item = f64>) -> f64 {
+    let mut v: Vec<f64> = xs.collect();
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
     }
 }
 

@@ -15,7 +15,7 @@ const BAR: usize = 4;
 const GAP: usize = 2;
 
 /// `img` shrunk by `f` (box filter over `f × f` blocks).
-fn shrink(img: &ImageU8, f: usize) -> ImageU8 {
+pub fn shrink(img: &ImageU8, f: usize) -> ImageU8 {
     let (h, w) = (img.h / f, img.w / f);
     let mut data = vec![0u8; h * w * 3];
     for r in 0..h {
@@ -42,7 +42,7 @@ fn put(img: &mut ImageU8, r: usize, c: usize, rgb: [u8; 3]) {
 }
 
 /// The outline of `b` (fractions of the frame), 1 px wide.
-fn draw_box(img: &mut ImageU8, b: [f32; 4], rgb: [u8; 3]) {
+pub fn draw_box(img: &mut ImageU8, b: [f32; 4], rgb: [u8; 3]) {
     let px = |v: f32, n: usize| ((v.clamp(0.0, 1.0) * n as f32) as usize).min(n.saturating_sub(1));
     let (x1, y1, x2, y2) = (
         px(b[0], img.w),
@@ -143,6 +143,7 @@ mod tests {
             success: false,
             steps: 2,
             instruction: String::new(),
+            final_distance_px: 10.0,
             calls: vec![
                 Call::default(),
                 Call {

@@ -46,7 +46,11 @@ fn controller() -> PolicyController {
         },
     )
     .unwrap();
-    PolicyController { policy, embodiment }
+    PolicyController {
+        policy,
+        embodiment,
+        oracle_box: false,
+    }
 }
 
 /// What an episode decided, timings left out (they differ run to run).
@@ -90,4 +94,39 @@ fn the_policy_drives_the_tabletop_through_the_serving_path() {
     atvla_demo::filmstrip::write(&eps[0], &p, 6, 4).unwrap();
     let bytes = std::fs::read(&p).unwrap();
     assert_eq!(&bytes[1..4], b"PNG");
+}
+
+/// Mode `external-crop` with the oracle box: every call refines at the frame's ground-truth task
+/// box padded as in training, which the diagnostics report back as fractions of the 448² frame.
+#[test]
+fn the_oracle_box_is_the_crop_of_every_call() {
+    let mut ctrl = controller();
+    ctrl.policy.cfg.mode = atvla::policy::atvla::Mode::ExternalCrop;
+    ctrl.oracle_box = true;
+    let cfg = LoopConfig {
+        replan: ctrl.embodiment.atvla().executed_horizon,
+        keep_frames: false,
+    };
+    let seed = 21;
+    let (eps, s) = evaluate(&[seed], &cfg, &mut ctrl, &mut |_| {}).unwrap();
+    assert_eq!(s.refine_rate, 1.0);
+    let [x1, y1, x2, y2] = atvla_sim::scene::Scene::generate(seed)
+        .task_box()
+        .map(f64::from);
+    let main = atvla_sim::scene::MAIN_SIZE;
+    let padded = atvla_train::crops::pad_clip(
+        atvla::data::image::PixelBox::new(x1, y1, x2, y2),
+        main,
+        main,
+    );
+    assert!(padded.width() > x2 - x1, "the box is padded");
+    let want = padded.normalized(main, main);
+    let got = eps[0].calls[0]
+        .crop_box
+        .expect("the first call cropped the main camera");
+    for (g, w) in got.iter().zip(want) {
+        assert!((g - w).abs() < 1e-6, "{got:?} vs {want:?}");
+    }
+    assert!(eps[0].final_distance_px.is_finite() && eps[0].final_distance_px >= 0.0);
+    assert_eq!(s.median_final_distance_px, eps[0].final_distance_px);
 }

@@ -15,9 +15,9 @@ const LEFT: i64 = 96;
 const RIGHT: i64 = 24;
 const TOP: i64 = 28;
 const BOTTOM: i64 = 36;
-pub(crate) const BG: Rgb<u8> = Rgb([255, 255, 255]);
-pub(crate) const AXIS: Rgb<u8> = Rgb([60, 60, 60]);
-pub(crate) const GRID: Rgb<u8> = Rgb([225, 225, 225]);
+pub const BG: Rgb<u8> = Rgb([255, 255, 255]);
+pub const AXIS: Rgb<u8> = Rgb([60, 60, 60]);
+pub const GRID: Rgb<u8> = Rgb([225, 225, 225]);
 const TEXT: Rgb<u8> = Rgb([30, 30, 30]);
 
 /// A value axis: linear, or log10 when the values span more than a factor of 30.
@@ -86,13 +86,13 @@ pub fn label(v: f64) -> String {
     }
 }
 
-pub(crate) fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
+pub fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
     if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
         img.put_pixel(x as u32, y as u32, c);
     }
 }
 
-pub(crate) fn text(img: &mut RgbImage, x: i64, y: i64, s: &str) {
+pub fn text(img: &mut RgbImage, x: i64, y: i64, s: &str) {
     for (i, ch) in s.chars().enumerate() {
         let glyph = BASIC_FONTS.get(ch).unwrap_or([0; 8]);
         for (r, bits) in glyph.iter().enumerate() {
@@ -105,7 +105,7 @@ pub(crate) fn text(img: &mut RgbImage, x: i64, y: i64, s: &str) {
     }
 }
 
-pub(crate) fn line(img: &mut RgbImage, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: Rgb<u8>) {
+pub fn line(img: &mut RgbImage, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: Rgb<u8>) {
     // Bresenham, drawn two pixels thick.
     let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
     let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });

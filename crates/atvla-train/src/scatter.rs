@@ -51,7 +51,7 @@ fn linear(values: impl Iterator<Item = f64>) -> Axis {
     }
 }
 
-fn dashed_vertical(img: &mut RgbImage, x: i64, y_top: i64, y_bot: i64, c: Rgb<u8>, dash: i64) {
+pub fn dashed_vertical(img: &mut RgbImage, x: i64, y_top: i64, y_bot: i64, c: Rgb<u8>, dash: i64) {
     let mut y = y_top;
     while y < y_bot {
         let end = (y + dash).min(y_bot);

@@ -1,0 +1,565 @@
+//! `atvla demo train`: the embedded demo end to end. Expert demonstrations of the tabletop
+//! (`atvla-sim`) as a LeRobot dataset with its box sidecar; a small π0 (`Pi0Config::demo`)
+//! trained from scratch on them, standing in for the published π0 checkpoint; the paper's four
+//! variants post-trained from it by the AtVLA curriculum with what each variant lacks taken
+//! out (`Curriculum::variant`); τ calibrated on held-out episodes; the models written to
+//! `OUT/models` with a manifest, and the closed-loop report of `atvla demo` on them.
+//!
+//! Every step is an `atvla` command, run in this process and written to `OUT/commands.sh`,
+//! so the run can be reproduced (or any step redone) by hand. A step whose output is complete
+//! is skipped and a training step resumes, so an interrupted `demo train` continues where it
+//! stopped.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use atvla::Pi0Config;
+use atvla_train::config::{
+    BaseDtype, DataConfig, OptimizerConfig, ScheduleConfig, TrainConfig, TrainableConfig,
+};
+use atvla_train::curriculum::{Variant, DEMO_QUICK_STEPS_PER_1K, DEMO_STEPS_PER_1K};
+use atvla_train::Curriculum;
+use serde::Serialize;
+
+use crate::demo_report::{self, Manifest, ModelEntry};
+
+/// The tokenizer of the demo models: the 512-piece BPE of the test fixtures, which covers the
+/// tabletop's instructions in ≤ 20 tokens (`atvla-cli/tests/demo.rs` checks).
+pub(crate) const TOKENIZER: &[u8] =
+    include_bytes!("../../atvla/tests/fixtures/tokenizer/tokenizer.json");
+
+/// Seeds the demonstrations start at; held-out evaluation seeds start at
+/// [`demo_report::EVAL_SEED_START`], far above.
+const DEMO_SEED_START: u64 = 0;
+
+/// How much data and training a setting uses.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Setting {
+    pub name: String,
+    /// Expert episodes recorded (failed expert episodes are left out).
+    pub demos: u64,
+    /// Updates of the from-scratch π0 (every parameter, batch 8).
+    pub pretrain_steps: u64,
+    /// Curriculum updates per thousand of the paper's (`Curriculum::atvla_demo`).
+    pub steps_per_1k: f64,
+    /// Held-out closed-loop episodes per variant.
+    pub eval_episodes: u64,
+}
+
+impl Setting {
+    /// The setting whose numbers the README reports.
+    pub fn full() -> Self {
+        Self {
+            name: "full".into(),
+            demos: 300,
+            pretrain_steps: 3_000,
+            steps_per_1k: DEMO_STEPS_PER_1K,
+            eval_episodes: 50,
+        }
+    }
+
+    /// `--quick`: everything retrained in about a quarter of an hour on 2 cores.
+    pub fn quick() -> Self {
+        Self {
+            name: "quick".into(),
+            demos: 60,
+            pretrain_steps: 500,
+            steps_per_1k: DEMO_QUICK_STEPS_PER_1K,
+            eval_episodes: 20,
+        }
+    }
+}
+
+/// Episodes held out of every training run, for the calibration of τ.
+const CALIBRATION_FRACTION: f64 = 0.15;
+const PRETRAIN_BATCH: usize = 8;
+
+#[derive(clap::Args, Debug)]
+pub struct DemoTrainArgs {
+    /// Run directory: data/, base/, pretrain/, variants/<v>/, calibration/, models/, report/,
+    /// commands.sh.
+    #[arg(long, default_value = "demo-run")]
+    out: PathBuf,
+    /// The quick setting (60 demonstrations, short runs, 20 evaluation episodes).
+    #[arg(long)]
+    quick: bool,
+    /// Seeds the model initialisation, data order, noise and crop draws of every run.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Override the setting's demonstrations (the setting is then named `custom`).
+    #[arg(long)]
+    demos: Option<u64>,
+    /// Override the from-scratch π0's updates.
+    #[arg(long)]
+    pretrain_steps: Option<u64>,
+    /// Override the curriculum's updates per thousand of the paper's.
+    #[arg(long)]
+    steps_per_1k: Option<f64>,
+    /// Override the evaluation episodes per variant.
+    #[arg(long)]
+    eval_episodes: Option<u64>,
+    /// Also copy OUT/models into this directory (e.g. demo/models, what `atvla demo` reads).
+    #[arg(long)]
+    publish: Option<PathBuf>,
+    /// No progress bars (log lines only).
+    #[arg(long)]
+    no_progress: bool,
+}
+
+/// The commands of a run, executed in order and appended to OUT/commands.sh.
+struct Steps {
+    script: PathBuf,
+    done: usize,
+    total: usize,
+}
+
+impl Steps {
+    fn run(&mut self, what: &str, args: Vec<String>) -> Result<()> {
+        self.done += 1;
+        let line = shell_line(&args);
+        eprintln!("== [{}/{}] {what}: atvla {line}", self.done, self.total);
+        use std::io::Write;
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.script)
+            .with_context(|| format!("opening {}", self.script.display()))?;
+        writeln!(f, "# {what}\natvla {line}")?;
+        crate::run_argv(&args).with_context(|| format!("demo step `{what}`"))
+    }
+
+    fn skip(&mut self, what: &str, why: &str) {
+        self.done += 1;
+        eprintln!("== [{}/{}] {what}: {why}", self.done, self.total);
+    }
+}
+
+/// `args` as one shell line (arguments with spaces quoted).
+fn shell_line(args: &[String]) -> String {
+    args.iter()
+        .map(|a| {
+            if a.is_empty() || a.contains(|c: char| c.is_whitespace() || c == '\'') {
+                format!("'{}'", a.replace('\'', r"'\''"))
+            } else {
+                a.clone()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+fn s(p: &Path) -> String {
+    p.display().to_string()
+}
+
+/// The from-scratch π0 run: every parameter, AdamW with LeRobot PI0's constants, warm-up then
+/// cosine from 1e-3 (a from-scratch transformer this small trains at 10× the rates of a
+/// fine-tune), π0's objective on the base view.
+pub fn pretrain_config(setting: &Setting, seed: u64) -> TrainConfig {
+    let steps = setting.pretrain_steps;
+    TrainConfig {
+        steps,
+        batch_size: PRETRAIN_BATCH,
+        accumulation: 1,
+        seed,
+        base_dtype: BaseDtype::F32,
+        recompute: false,
+        save_every: (steps / 4).max(1),
+        log_every: 5,
+        trainable: TrainableConfig {
+            full: true,
+            ..TrainableConfig::default()
+        },
+        optimizer: OptimizerConfig {
+            betas: [0.9, 0.95],
+            eps: 1e-8,
+            weight_decay: 0.01,
+            max_grad_norm: Some(1.0),
+            lr_scale: Default::default(),
+        },
+        schedule: ScheduleConfig::WarmupCosine {
+            peak_lr: 1e-3,
+            decay_lr: 1e-4,
+            warmup_steps: (steps / 10).max(1),
+            decay_steps: steps,
+        },
+        data: demo_data(),
+        add: Default::default(),
+        atvla: None,
+    }
+}
+
+fn demo_data() -> DataConfig {
+    DataConfig {
+        embodiment: "tabletop".into(),
+        key_map: None,
+        prompt_style: "openpi".into(),
+        workers: 2,
+        queue: 8,
+        shuffle: true,
+        calibration_fraction: CALIBRATION_FRACTION,
+    }
+}
+
+/// Variant `v`'s curriculum: `atvla-demo` at the setting's length, the run's seed and held-out
+/// fraction (the same episodes as the from-scratch run), ablated to the variant.
+pub fn variant_curriculum(setting: &Setting, seed: u64, v: Variant) -> Curriculum {
+    let mut c = Curriculum::atvla_demo(setting.steps_per_1k);
+    c.seed = seed;
+    c.data = demo_data();
+    c.variant(v)
+}
+
+/// The exported model of a curriculum run: its last phase's last checkpoint.
+fn curriculum_model(run: &Path, c: &Curriculum) -> Result<PathBuf> {
+    let stage = c.stages.last().context("empty curriculum")?;
+    let phase = stage.phases.last().context("empty stage")?;
+    let dir = run.join(&stage.name).join(format!("phase-{}", phase.name));
+    last_model(&dir)
+}
+
+/// RUN/checkpoints/last/pretrained_model of a finished trainer run.
+fn last_model(run: &Path) -> Result<PathBuf> {
+    let (dir, _) = atvla_train::state::load_last(run)?
+        .with_context(|| format!("{} holds no checkpoint", run.display()))?;
+    Ok(dir.join("pretrained_model"))
+}
+
+/// Whether trainer run `dir` reached `steps`.
+fn finished(dir: &Path, steps: u64) -> bool {
+    matches!(atvla_train::state::load_last(dir), Ok(Some((_, st))) if st.step >= steps)
+}
+
+fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    std::fs::write(path, serde_json::to_vec_pretty(v)?)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Copies the files of policy directory `from` (an export) into `to`.
+fn copy_policy(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
+    for e in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
+        let e = e?;
+        if e.file_type()?.is_file() {
+            std::fs::copy(e.path(), to.join(e.file_name()))
+                .with_context(|| format!("copying {}", e.path().display()))?;
+        }
+    }
+    Ok(())
+}
+
+fn copy_dir(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
+    for e in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
+        let e = e?;
+        let (src, dst) = (e.path(), to.join(e.file_name()));
+        if e.file_type()?.is_dir() {
+            copy_dir(&src, &dst)?;
+        } else {
+            std::fs::copy(&src, &dst).with_context(|| format!("copying {}", src.display()))?;
+        }
+    }
+    Ok(())
+}
+
+pub fn run(a: DemoTrainArgs) -> Result<()> {
+    let mut setting = if a.quick {
+        Setting::quick()
+    } else {
+        Setting::full()
+    };
+    let custom = [
+        a.demos.map(|v| setting.demos = v),
+        a.pretrain_steps.map(|v| setting.pretrain_steps = v),
+        a.steps_per_1k.map(|v| setting.steps_per_1k = v),
+        a.eval_episodes.map(|v| setting.eval_episodes = v),
+    ];
+    if custom.iter().any(Option::is_some) {
+        setting.name = "custom".into();
+    }
+    if setting.demos == 0 || setting.pretrain_steps == 0 || setting.eval_episodes == 0 {
+        bail!("--demos, --pretrain-steps and --eval-episodes must be at least 1");
+    }
+    if !(setting.steps_per_1k.is_finite() && setting.steps_per_1k > 0.0) {
+        bail!(
+            "--steps-per-1k must be a positive number, got {}",
+            setting.steps_per_1k
+        );
+    }
+    let out = std::path::absolute(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let setting_file = out.join("setting.json");
+    let this = serde_json::json!({"setting": setting, "seed": a.seed});
+    if setting_file.is_file() {
+        let saved: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(&setting_file)
+                .with_context(|| format!("reading {}", setting_file.display()))?,
+        )
+        .with_context(|| format!("{} is not JSON", setting_file.display()))?;
+        if saved != this {
+            bail!(
+                "{} holds a demo run of another setting or seed ({saved}): choose another --out",
+                out.display()
+            );
+        }
+    } else {
+        write_json(&setting_file, &this)?;
+    }
+    let progress = |mut v: Vec<String>| {
+        if a.no_progress {
+            v.push("--no-progress".into());
+        }
+        v
+    };
+    let mut steps = Steps {
+        script: out.join("commands.sh"),
+        done: 0,
+        total: 4 + Variant::ALL.len() + 1,
+    };
+    let (data, base, pretrain) = (out.join("data"), out.join("base"), out.join("pretrain"));
+
+    // 1. Demonstrations.
+    if data.join("seeds.json").is_file() {
+        steps.skip("demonstrations", "already recorded");
+    } else {
+        if data.exists() {
+            std::fs::remove_dir_all(&data)
+                .with_context(|| format!("removing the partial {}", data.display()))?;
+        }
+        steps.run(
+            "demonstrations",
+            vec![
+                "demo".into(),
+                "record".into(),
+                "--out".into(),
+                s(&data),
+                "--episodes".into(),
+                setting.demos.to_string(),
+                "--seed-start".into(),
+                DEMO_SEED_START.to_string(),
+            ],
+        )?;
+    }
+    let boxes = data.join("boxes.jsonl");
+
+    // 2. The untrained π0 of the demo's shape.
+    if base.join("model.safetensors").is_file() && base.join("tokenizer.json").is_file() {
+        steps.skip("initial model", "already written");
+    } else {
+        steps.run(
+            "initial model",
+            vec![
+                "init-random".into(),
+                "--preset".into(),
+                "demo".into(),
+                "--out".into(),
+                s(&base),
+                "--seed".into(),
+                a.seed.to_string(),
+            ],
+        )?;
+        std::fs::write(base.join("tokenizer.json"), TOKENIZER)
+            .with_context(|| format!("writing {}", base.join("tokenizer.json").display()))?;
+    }
+
+    // 3. π0 from scratch: the demo's stand-in for the published checkpoint.
+    let pre_cfg = pretrain_config(&setting, a.seed);
+    let pre_file = out.join("configs/pretrain.json");
+    write_json(&pre_file, &pre_cfg)?;
+    if finished(&pretrain, pre_cfg.steps) {
+        steps.skip("π0 from scratch", "finished");
+    } else {
+        let mut args = vec![
+            "train".into(),
+            "--config".into(),
+            s(&pre_file),
+            "--dataset".into(),
+            s(&data),
+            "--checkpoint".into(),
+            s(&base),
+            "--out".into(),
+            s(&pretrain),
+        ];
+        if pretrain.join("train_config.json").is_file() {
+            args.push("--resume".into());
+        }
+        steps.run("π0 from scratch", progress(args))?;
+    }
+    let pre_model = last_model(&pretrain)?;
+
+    // 4. The four variants, each post-trained from the same π0.
+    let mut trained = Vec::new();
+    for v in Variant::ALL {
+        let cur = variant_curriculum(&setting, a.seed, v);
+        let file = out.join(format!("configs/{}.json", v.name()));
+        write_json(&file, &cur)?;
+        let run = out.join("variants").join(v.name());
+        let what = format!("variant {}", v.name());
+        let done = cur.stages.last().and_then(|st| {
+            let p = st.phases.last()?;
+            let dir = run.join(&st.name).join(format!("phase-{}", p.name));
+            Some(finished(&dir, p.steps))
+        });
+        if done == Some(true) {
+            steps.skip(&what, "finished");
+        } else {
+            let mut args = vec![
+                "train".into(),
+                "--curriculum".into(),
+                s(&file),
+                "--stage".into(),
+                "all".into(),
+                "--dataset".into(),
+                s(&data),
+                "--boxes".into(),
+                s(&boxes),
+                "--checkpoint".into(),
+                s(&pre_model),
+                "--out".into(),
+                s(&run),
+            ];
+            if run.join("curriculum.json").is_file() {
+                args.push("--resume".into());
+            }
+            steps.run(&what, progress(args))?;
+        }
+        let model = curriculum_model(&run, &cur)?;
+        let steps_total = cur.total_steps();
+        trained.push((v, model, steps_total));
+    }
+
+    // 5. τ for the AtVLA model on the held-out episodes (eq. threshold-selection).
+    let calib = out.join("calibration");
+    let (_, atvla_model, _) = trained
+        .iter()
+        .find(|(v, ..)| *v == Variant::Atvla)
+        .context("the AtVLA variant did not train")?;
+    if calib.join("calibration.json").is_file() {
+        steps.skip("calibration", "already calibrated");
+    } else {
+        steps.run(
+            "calibration",
+            progress(vec![
+                "calibrate".into(),
+                "--checkpoint".into(),
+                s(atvla_model),
+                "--dataset".into(),
+                s(&data),
+                "--embodiment".into(),
+                "tabletop".into(),
+                "--out".into(),
+                s(&calib),
+                "--seed".into(),
+                a.seed.to_string(),
+            ]),
+        )?;
+    }
+    let tau = read_tau(&calib.join("calibration.json"))?;
+
+    // 6. The models and their manifest, then the report `atvla demo` writes.
+    let models = out.join("models");
+    let mut entries = Vec::new();
+    for (v, model, steps_total) in &trained {
+        copy_policy(model, &models.join(v.name()))?;
+        entries.push(ModelEntry {
+            variant: *v,
+            dir: v.name().to_string(),
+            curriculum_steps: *steps_total,
+            tau: (*v == Variant::Atvla).then_some(tau),
+        });
+    }
+    let manifest = Manifest {
+        setting: setting.name.clone(),
+        seed: a.seed,
+        demos: setting.demos,
+        pretrain_steps: setting.pretrain_steps,
+        eval_episodes: setting.eval_episodes,
+        eval_seed_start: demo_report::EVAL_SEED_START,
+        model: Pi0Config::demo(),
+        command: reproduce(&a),
+        models: entries,
+    };
+    write_json(&models.join("manifest.json"), &manifest)?;
+    steps.run(
+        "report",
+        progress(vec![
+            "demo".into(),
+            "--models".into(),
+            s(&models),
+            "--out".into(),
+            s(&out.join("report")),
+        ]),
+    )?;
+    if let Some(dst) = &a.publish {
+        copy_dir(&models, dst)?;
+        eprintln!("published the models to {}", dst.display());
+    }
+    eprintln!(
+        "demo train done ({} setting): report {}",
+        setting.name,
+        out.join("report/report.md").display()
+    );
+    Ok(())
+}
+
+/// The `atvla demo train` line that reproduces the models of `a`.
+fn reproduce(a: &DemoTrainArgs) -> String {
+    let mut v = vec!["atvla demo train".to_string()];
+    if a.quick {
+        v.push("--quick".into());
+    }
+    v.push(format!("--seed {}", a.seed));
+    let opt = |name: &str, x: Option<String>| x.map(|x| format!("--{name} {x}"));
+    v.extend(opt("demos", a.demos.map(|x| x.to_string())));
+    v.extend(opt(
+        "pretrain-steps",
+        a.pretrain_steps.map(|x| x.to_string()),
+    ));
+    v.extend(opt("steps-per-1k", a.steps_per_1k.map(|x| x.to_string())));
+    v.extend(opt("eval-episodes", a.eval_episodes.map(|x| x.to_string())));
+    v.join(" ")
+}
+
+/// τ* from `atvla calibrate`'s calibration.json.
+fn read_tau(path: &Path) -> Result<f64> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    v["tau"]
+        .as_f64()
+        .with_context(|| format!("{} has no numeric `tau`", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_setting_validates_and_variants_share_the_held_out_split() {
+        for setting in [Setting::quick(), Setting::full()] {
+            let pre = pretrain_config(&setting, 3);
+            pre.validate().unwrap();
+            for v in Variant::ALL {
+                let c = variant_curriculum(&setting, 3, v);
+                c.validate().unwrap();
+                assert_eq!(c.seed, pre.seed);
+                assert_eq!(c.data, pre.data);
+                for st in &c.stages {
+                    for p in &st.phases {
+                        assert_eq!(c.phase_config(p).data, pre.data);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn shell_lines_quote_what_needs_it() {
+        let a = ["train", "--out", "a b", "it's"].map(String::from);
+        assert_eq!(shell_line(&a), r"train --out 'a b' 'it'\''s'");
+    }
+}
