@@ -258,6 +258,8 @@ fn table(rows: &[Row]) -> String {
 /// What the AtVLA model did on the first frame of the first held-out episode, refinement forced.
 struct Looked {
     u: Option<f64>,
+    /// The camera the crop came from (0 top view, 1 wrist).
+    view: Option<usize>,
     box_original: Option<PixelBox>,
     invalid: Option<String>,
     target: [f32; 4],
@@ -284,8 +286,9 @@ fn load(dir: &Path) -> Result<(Pi0Model, PromptTokenizer)> {
     Ok((model, tok))
 }
 
-/// saliency.png (the rollout over the main camera's 448² frame, the chosen box drawn) and
-/// crop.png (the crop as re-encoded at 224), as `atvla look` writes them.
+/// saliency_cam{0,1}.png (the rollout over each camera's original frame, the chosen box drawn
+/// on its view, the ground-truth box on the top view) and crop.png (the crop as re-encoded at
+/// 224), as `atvla look` writes them.
 fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
     let (model, tok) = load(dir)?;
     let (size, grid) = (model.cfg.vision.image_size, model.cfg.vision.grid());
@@ -317,24 +320,29 @@ fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
         crop_camera: 0,
     })?;
     let d = &o.diagnostics;
-    let main_map = d.saliency.iter().flatten().find(|(cam, _)| *cam == 0);
-    if let Some((_, map)) = main_map {
-        let (_, geom) = resize_with_pad(&images[0], size, size)?;
-        let boxed = (d.view == Some(0)).then_some(d.box_original).flatten();
-        let mut over = overlay_saliency(&images[0], &map.values, grid, &geom, boxed, 0.55)?;
-        let (w, h) = (over.w as f32, over.h as f32);
-        let [x1, y1, x2, y2] = obs.task_box;
-        atvla_demo::filmstrip::draw_box(&mut over, [x1 / w, y1 / h, x2 / w, y2 / h], GREEN);
-        to_png(&over, out.join("saliency.png"))?;
+    // Every camera's saliency (the window search picks the view), the chosen box on its view,
+    // the ground-truth box on the top view.
+    for (cam, map) in d.saliency.iter().flatten() {
+        let img = &images[*cam];
+        let (_, geom) = resize_with_pad(img, size, size)?;
+        let boxed = (d.view == Some(*cam)).then_some(d.box_original).flatten();
+        let mut over = overlay_saliency(img, &map.values, grid, &geom, boxed, 0.55)?;
+        if *cam == 0 {
+            let (w, h) = (over.w as f32, over.h as f32);
+            let [x1, y1, x2, y2] = obs.task_box;
+            atvla_demo::filmstrip::draw_box(&mut over, [x1 / w, y1 / h, x2 / w, y2 / h], GREEN);
+        }
+        to_png(&over, out.join(format!("saliency_cam{cam}.png")))?;
     }
-    if let (Some(0), Some(b)) = (d.view, d.box_original) {
+    if let (Some(cam), Some(b)) = (d.view, d.box_original) {
         to_png(
-            &crop_and_resize(&images[0], b, size)?.to_u8(),
+            &crop_and_resize(&images[cam], b, size)?.to_u8(),
             out.join("crop.png"),
         )?;
     }
     Ok(Looked {
         u: d.uncertainty,
+        view: d.view,
         box_original: d.box_original,
         invalid: d.invalid_reason.as_ref().map(|r| r.to_string()),
         target: obs.task_box,
@@ -606,15 +614,25 @@ fn markdown(
         let _ = writeln!(
             s,
             "## Where the AtVLA policy looks\n\nFirst frame of seed {}, refinement forced: the \
-             rollout saliency over the 448² frame, the crop it chose (box), the ground-truth \
-             task box (green). U_t = {}; box {}; ground truth [{:.0}, {:.0}, {:.0}, {:.0}].{}\n\n\
-             ![saliency](saliency.png) ![crop](crop.png)\n",
+             rollout saliency over each camera's original frame (top view 448², wrist 128²), \
+             the crop the window search chose (box, on its camera), the ground-truth task box \
+             (green, top view). U_t = {}; crop {}; ground truth [{:.0}, {:.0}, {:.0}, {:.0}] \
+             on the top view.{}\n\n\
+             ![saliency, top view](saliency_cam0.png) ![saliency, wrist](saliency_cam1.png) \
+             ![crop](crop.png)\n",
             m.eval_seed_start,
             l.u.map_or("-".into(), label),
-            l.box_original.map_or("none".into(), |b| format!(
-                "[{:.0}, {:.0}, {:.0}, {:.0}]",
-                b.x1, b.y1, b.x2, b.y2
-            )),
+            match (l.view, l.box_original) {
+                (Some(v), Some(b)) => format!(
+                    "[{:.0}, {:.0}, {:.0}, {:.0}] on the {} camera",
+                    b.x1,
+                    b.y1,
+                    b.x2,
+                    b.y2,
+                    if v == 0 { "top-view" } else { "wrist" }
+                ),
+                _ => "none".into(),
+            },
             l.target[0],
             l.target[1],
             l.target[2],

@@ -26,8 +26,8 @@ pub struct TrainArgs {
     /// With --resume it defaults to the run's own OUT/train_config.json.
     #[arg(long, required_unless_present_any = ["resume", "curriculum"], conflicts_with = "curriculum")]
     config: Option<String>,
-    /// AtVLA's staged post-training: a preset (atvla-paper, atvla-tiny) or a JSON file (schema:
-    /// `atvla_train::curriculum`).
+    /// AtVLA's staged post-training: a preset (atvla-paper, atvla-tiny, atvla-demo,
+    /// atvla-demo-quick) or a JSON file (schema: `atvla_train::curriculum`).
     #[arg(long)]
     curriculum: Option<String>,
     /// Print the plan (each phase's global steps, batch, rate, trainable groups, objective and

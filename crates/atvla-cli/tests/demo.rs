@@ -11,19 +11,21 @@ mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_atvla");
 
-fn atvla(args: &[&str]) -> String {
+/// `atvla ARGS` (2 threads), which must succeed: (stdout, stderr).
+fn atvla_both(args: &[&str]) -> (String, String) {
     let out = Command::new(BIN)
         .args(["--threads", "2"])
         .args(args)
         .env("RUST_LOG", "error")
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{stderr}");
+    (String::from_utf8(out.stdout).unwrap(), stderr)
+}
+
+fn atvla(args: &[&str]) -> String {
+    atvla_both(args).0
 }
 
 /// A tiny random AtVLA (registers, crop MLP) at 56² with horizon 10, unit norm stats for the
@@ -196,15 +198,7 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
     ];
     let mut args = vec!["demo", "train", "--out", r.as_str()];
     args.extend(toy);
-    let out = Command::new(BIN)
-        .args(["--threads", "2"])
-        .args(&args)
-        .env("RUST_LOG", "error")
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
-    let table = String::from_utf8_lossy(&out.stdout);
+    let (table, _) = atvla_both(&args);
     for row in [
         "| pi0 |",
         "| registers |",
@@ -220,7 +214,7 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
     for png in [
         "success",
         "uncertainty",
-        "saliency",
+        "saliency_cam0",
         "artifacts",
         "registers",
     ] {
@@ -247,14 +241,7 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
     );
 
     // Again: nothing retrains, the report is rewritten.
-    let out = Command::new(BIN)
-        .args(["--threads", "2"])
-        .args(&args)
-        .env("RUST_LOG", "error")
-        .output()
-        .unwrap();
-    let again = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{again}");
+    let (_, again) = atvla_both(&args);
     assert!(
         again.contains("demonstrations: already recorded"),
         "{again}"

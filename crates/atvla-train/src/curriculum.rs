@@ -730,29 +730,14 @@ impl Curriculum {
     /// The paper's structure at toy size for the tiny model (CI): a few steps per phase,
     /// LoRA rank 4, the last SigLIP block (the tiny tower has two), f32 base.
     pub fn atvla_tiny() -> Self {
-        let mut c = Self::atvla_paper();
-        c.base_dtype = BaseDtype::F32;
+        let mut c = Self::atvla_paper().for_small_model(16, 4, 8.0);
         c.save_every = 1_000;
         c.log_every = 1;
-        c.data.workers = 2;
-        c.data.queue = 4;
-        c.add = AddModules {
-            registers: 4,
-            crop_pos_mlp: 16,
-            box_head: 16,
-        };
         let steps = [[3, 3], [3, 0], [10, 0]];
         for (stage, n) in c.stages.iter_mut().zip(steps) {
             for (phase, s) in stage.phases.iter_mut().zip(n) {
                 phase.steps = s;
                 phase.batch_size = 2;
-                if phase.trainable.last_siglip_blocks > 0 {
-                    phase.trainable.last_siglip_blocks = 1;
-                }
-                if let Some(l) = &mut phase.trainable.lora {
-                    l.rank = 4;
-                    l.alpha = 8.0;
-                }
             }
         }
         c
@@ -764,30 +749,41 @@ impl Curriculum {
     /// paper's), the last SigLIP block (of 4), an f32 base; the crop-position MLP and box head
     /// 64 wide.
     pub fn atvla_demo(steps_per_1k: f64) -> Self {
-        let mut c = Self::atvla_paper();
-        c.base_dtype = BaseDtype::F32;
+        let mut c = Self::atvla_paper().for_small_model(64, 16, 16.0);
         c.save_every = 1_000_000;
         c.log_every = 5;
-        c.data.workers = 2;
-        c.data.queue = 4;
-        c.add = AddModules {
-            registers: 4,
-            crop_pos_mlp: 64,
-            box_head: 64,
-        };
         for stage in &mut c.stages {
             for phase in &mut stage.phases {
                 phase.steps = ((phase.steps as f64 * steps_per_1k / 1000.0).round() as u64).max(1);
+            }
+        }
+        c
+    }
+
+    /// The paper's curriculum for a small model: f32 base, two data workers, 4 registers and
+    /// the crop-position MLP and box head `width` wide, LoRA rank `rank` with `alpha`, the
+    /// last SigLIP block where the paper trains the last four.
+    fn for_small_model(mut self, width: usize, rank: usize, alpha: f64) -> Self {
+        self.base_dtype = BaseDtype::F32;
+        self.data.workers = 2;
+        self.data.queue = 4;
+        self.add = AddModules {
+            registers: 4,
+            crop_pos_mlp: width,
+            box_head: width,
+        };
+        for stage in &mut self.stages {
+            for phase in &mut stage.phases {
                 if phase.trainable.last_siglip_blocks > 0 {
                     phase.trainable.last_siglip_blocks = 1;
                 }
                 if let Some(l) = &mut phase.trainable.lora {
-                    l.rank = 16;
-                    l.alpha = 16.0;
+                    l.rank = rank;
+                    l.alpha = alpha;
                 }
             }
         }
-        c
+        self
     }
 
     /// `self` (an AtVLA curriculum) with what variant `v` lacks taken out, phase by phase, so
