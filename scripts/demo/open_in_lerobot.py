@@ -3,7 +3,7 @@ reads: frame and episode counts, the camera shapes (448² top view, 128² wrist 
 action widths, the tasks, and that every frame's box sidecar entry names a frame LeRobot has.
 
     python -m venv target/venv-lerobot && target/venv-lerobot/bin/pip install 'lerobot[dataset]==0.6.1' numpydantic
-    target/atvla demo record --out runs/demos --episodes 10   # or any OUT/data of `atvla demo train`
+    target/release/atvla demo record --out runs/demos --episodes 10   # or any OUT/data of `atvla demo train`
     HF_HUB_OFFLINE=1 target/venv-lerobot/bin/python scripts/demo/open_in_lerobot.py runs/demos
 """
 
