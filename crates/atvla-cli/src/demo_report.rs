@@ -16,9 +16,11 @@ use atvla::data::image::{
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
-use atvla::policy::gate::Gate;
 use atvla::Pi0Config;
+use atvla_demo::closed_loop::rgb;
 use atvla_demo::{evaluate, Episode, ExpertController, LoopConfig, Summary};
+
+use crate::knobs::KnobArgs;
 use atvla_sim::env::Env;
 use atvla_sim::expert::ExpertConfig;
 use atvla_train::curriculum::Variant;
@@ -271,19 +273,14 @@ fn first_frame(seed: u64) -> Result<(atvla_sim::env::Observation, String)> {
     Ok((env.observe(), env.instruction().to_string()))
 }
 
-fn rgb(img: &atvla_dataset::ImageU8) -> Result<ImageU8> {
-    Ok(ImageU8::new(img.height, img.width, img.data.clone())?)
-}
-
 fn load(dir: &Path) -> Result<(Pi0Model, PromptTokenizer)> {
-    let model = Pi0Model::from_dir(dir, DType::F32, &Device::Cpu)
-        .with_context(|| format!("loading {}", dir.display()))?;
-    let tok = PromptTokenizer::from_file(
-        &dir.join("tokenizer.json"),
-        model.cfg.max_token_len,
+    crate::policy_load::model_and_tokenizer(
+        dir,
+        None,
         PromptStyle::OpenPi,
-    )?;
-    Ok((model, tok))
+        DType::F32,
+        &Device::Cpu,
+    )
 }
 
 /// saliency_cam{0,1}.png (the rollout over each camera's original frame, the chosen box drawn
@@ -294,24 +291,23 @@ fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
     let (size, grid) = (model.cfg.vision.image_size, model.cfg.vision.grid());
     let emb = atvla_embodiment::Embodiment::load("tabletop")?;
     let (emb, _) = crate::policy_load::with_norm_stats(emb, None, dir)?;
-    let params = emb.atvla().clone();
+    let knobs = KnobArgs {
+        force_refine: true,
+        ..KnobArgs::default()
+    }
+    .resolve(emb.atvla())?;
     let policy = AtvlaPolicy::new(
         model,
         Some(tok),
         PolicyConfig {
-            mode: Mode::Atvla,
-            samples: params.samples,
-            horizon_executed: params.executed_horizon,
-            gate: Gate::Always,
-            translational_dims: params.translational_dims.clone(),
             return_saliency: true,
-            ..PolicyConfig::default()
+            ..knobs.policy_config(Mode::Atvla, 0)
         },
     )?;
     let (obs, prompt) = first_frame(seed)?;
     let raw: Vec<f64> = obs.state.iter().map(|&v| v as f64).collect();
     let state = emb.state(raw)?;
-    let images = [rgb(&obs.image)?, rgb(&obs.wrist_image)?];
+    let images = [rgb(&obs, false)?, rgb(&obs, true)?];
     let o = policy.infer(&Observation {
         images: images.iter().cloned().map(Some).collect(),
         state: state.model.clone(),
@@ -373,7 +369,7 @@ fn patch_norms(model: &Pi0Model, img: &ImageU8) -> Result<Vec<f32>> {
 /// the same frame.
 fn artifact_maps(pi0: &Path, regs: &Path, seed: u64, path: &Path) -> Result<()> {
     let (obs, _) = first_frame(seed)?;
-    let img = rgb(&obs.image)?;
+    let img = rgb(&obs, false)?;
     let mut panels = Vec::new();
     for dir in [pi0, regs] {
         let (model, _) = load(dir)?;
@@ -425,7 +421,7 @@ fn grid_of(rows: &[Vec<ImageU8>]) -> Result<ImageU8> {
 /// the other pictures, at half resolution.
 fn register_maps(models: &[PathBuf], seed: u64, path: &Path) -> Result<()> {
     let (obs, _) = first_frame(seed)?;
-    let img = rgb(&obs.image)?;
+    let img = rgb(&obs, false)?;
     let mut rows = Vec::new();
     for dir in models {
         let (model, _) = load(dir)?;

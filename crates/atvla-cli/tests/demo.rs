@@ -11,14 +11,19 @@ mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_atvla");
 
-/// `atvla ARGS` (2 threads), which must succeed: (stdout, stderr).
-fn atvla_both(args: &[&str]) -> (String, String) {
-    let out = Command::new(BIN)
+/// `atvla ARGS` on 2 threads.
+fn run(args: &[&str]) -> std::process::Output {
+    Command::new(BIN)
         .args(["--threads", "2"])
         .args(args)
         .env("RUST_LOG", "error")
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+/// `atvla ARGS`, which must succeed: (stdout, stderr).
+fn atvla_both(args: &[&str]) -> (String, String) {
+    let out = run(args);
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{stderr}");
     (String::from_utf8(out.stdout).unwrap(), stderr)
@@ -149,12 +154,7 @@ fn the_demo_tokenizer_holds_every_instruction() {
 }
 
 fn atvla_err(args: &[&str]) -> String {
-    let out = Command::new(BIN)
-        .args(["--threads", "2"])
-        .args(args)
-        .env("RUST_LOG", "error")
-        .output()
-        .unwrap();
+    let out = run(args);
     assert!(!out.status.success(), "expected a failure: {args:?}");
     String::from_utf8_lossy(&out.stderr).into_owned()
 }

@@ -59,7 +59,7 @@ pub struct PolicyController {
 }
 
 /// A simulator frame (RGB, HWC) as the policy's image type.
-fn rgb(src: &atvla_sim::env::Observation, wrist: bool) -> Result<ImageU8> {
+pub fn rgb(src: &atvla_sim::env::Observation, wrist: bool) -> Result<ImageU8> {
     let f = if wrist { &src.wrist_image } else { &src.image };
     if f.channels != 3 {
         return Err(DemoError::Config(format!(
