@@ -6,11 +6,13 @@
 //! prefix keys without copying them. Logits of the cached part and of the new part are
 //! computed separately and joined before one softmax over all keys.
 
-use candle_core::{Result, Tensor};
+use candle_core::{CpuStorage, DType, Layout, Result, Storage, Tensor};
+use rayon::prelude::*;
 
-use super::gemm::bmm;
+use super::gemm::{bmm, sgemm_into};
 use super::kernels::Kernels;
 use super::mkl::BLayout::{Kn, Nk};
+use super::mkl::Strided;
 use super::norm::compute_dtype;
 
 /// Keys and values of a block of tokens, `[B, kv_heads, S, head_dim]`, post-RoPE.
@@ -76,6 +78,12 @@ pub fn attention(
         probs: want_probs,
         kernels,
     } = *opts;
+    if kernels == Kernels::Fused
+        && fused_enabled()
+        && fused_applies(q, new, past, mask, opts.groups)
+    {
+        return fused_cpu(q, new, past, mask, opts);
+    }
     let (bq, h, sq, d) = q.dims4()?;
     let hkv = new.k.dim(1)?;
     let g = h / hkv;
@@ -141,6 +149,213 @@ pub fn attention(
         out,
         probs: if want_probs { Some(probs_f32) } else { None },
     })
+}
+
+/// `ATVLA_ATTENTION=primitive` keeps inference on the primitive path (A/B comparisons).
+fn fused_enabled() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("ATVLA_ATTENTION").map_or(true, |v| v != "primitive"))
+}
+
+/// Whether [`fused_cpu`] can run this call: every operand f32 on the CPU, in the shapes
+/// [`attention`] documents (a mask broadcast otherwise takes the primitive path).
+fn fused_applies(
+    q: &Tensor,
+    new: &KvBlock,
+    past: Option<&KvBlock>,
+    mask: Option<&Tensor>,
+    groups: usize,
+) -> bool {
+    let mut ts = vec![q, &new.k, &new.v];
+    if let Some(p) = past {
+        ts.extend([&p.k, &p.v]);
+    }
+    ts.extend(mask);
+    let f32_cpu = ts
+        .iter()
+        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && t.rank() == 4);
+    if !f32_cpu {
+        return false;
+    }
+    let (qd, kd) = (q.dims(), new.k.dims());
+    let (bq, h, sq, d) = (qd[0], qd[1], qd[2], qd[3]);
+    let hkv = kd[1];
+    let heads_ok = hkv > 0 && h % hkv == 0 && kd == [bq, hkv, sq, d] && new.v.dims() == kd;
+    let sp = past.map_or(0, |p| p.k.dims()[2]);
+    let past_ok = past.is_none_or(|p| {
+        groups > 0
+            && bq % groups == 0
+            && p.k.dims() == [bq / groups, hkv, sp, d]
+            && p.v.dims() == p.k.dims()
+    });
+    let mask_ok = mask.is_none_or(|m| m.dims() == [bq, 1, sq, sp + sq]);
+    heads_ok && past_ok && mask_ok
+}
+
+/// The f32 values of a contiguous CPU tensor.
+fn f32_values<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (Storage::Cpu(CpuStorage::F32(v)), Some((s, e))) => Ok(&v[s..e]),
+        _ => Err(candle_core::Error::Msg(
+            "fused attention: contiguous f32 CPU operand expected".into(),
+        )),
+    }
+}
+
+/// [`attention`] for inference on the CPU in f32, with no intermediate tensors. Each query
+/// block (one query batch, the `g` heads of one kv head) multiplies the shared cache's keys
+/// and its own keys straight into one logits buffer `[Bq, H, Sq, Sp + Sq]`; scale, mask and
+/// softmax run in one pass per row; the probabilities multiply the values in place of the
+/// two key blocks (strided GEMMs, no concatenation); one copy puts heads last. The
+/// primitive path does the same in ~15 candle ops per layer, each a full pass and a fresh
+/// buffer; this saves 6 % of an action-expert step at K = 1 and 2 % at K = 4 on 2 AVX2 cores
+/// (`examples/expert_step.rs` with and without `ATVLA_ATTENTION=primitive`), where the
+/// products dominate. No gradient: reached through [`Kernels::Fused`] only.
+fn fused_cpu(
+    q: &Tensor,
+    new: &KvBlock,
+    past: Option<&KvBlock>,
+    mask: Option<&Tensor>,
+    opts: &AttentionOptions,
+) -> Result<AttentionOutput> {
+    // Shapes as `fused_applies` checked them.
+    let (bq, h, sq, d) = q.dims4()?;
+    let (hkv, sn) = (new.k.dim(1)?, new.k.dim(2)?);
+    let groups = opts.groups.max(1);
+    let (sp, bc) = match past {
+        Some(p) => (p.k.dim(2)?, p.k.dim(0)?),
+        None => (0, bq),
+    };
+    let st = sp + sn;
+    let g = h / hkv;
+    // `contiguous` is a cheap clone for the (usual) contiguous operand.
+    let (q, nk, nv) = (q.contiguous()?, new.k.contiguous()?, new.v.contiguous()?);
+    let (pk, pv) = match past {
+        Some(p) => (Some(p.k.contiguous()?), Some(p.v.contiguous()?)),
+        None => (None, None),
+    };
+    let mask = mask.map(Tensor::contiguous).transpose()?;
+    let (qs, ql) = q.storage_and_layout();
+    let (nks, nkl) = nk.storage_and_layout();
+    let (nvs, nvl) = nv.storage_and_layout();
+    let (qv, nkv, nvv) = (
+        f32_values(&qs, ql)?,
+        f32_values(&nks, nkl)?,
+        f32_values(&nvs, nvl)?,
+    );
+    let pk_g = pk.as_ref().map(|t| t.storage_and_layout());
+    let pv_g = pv.as_ref().map(|t| t.storage_and_layout());
+    let pkv = pk_g.as_ref().map(|(s, l)| f32_values(s, l)).transpose()?;
+    let pvv = pv_g.as_ref().map(|(s, l)| f32_values(s, l)).transpose()?;
+    let mask_g = mask.as_ref().map(|t| t.storage_and_layout());
+    let maskv = mask_g.as_ref().map(|(s, l)| f32_values(s, l)).transpose()?;
+
+    let rows = g * sq;
+    let mut logits = vec![0f32; bq * h * sq * st];
+    let mut o = vec![0f32; bq * h * sq * d];
+    let err = |e: super::mkl::MklError| candle_core::Error::Msg(e.to_string());
+    fn plain(data: &[f32], ld: usize) -> Strided<'_> {
+        Strided {
+            data,
+            ld,
+            trans: false,
+        }
+    }
+    fn transposed(data: &[f32], ld: usize) -> Strided<'_> {
+        Strided {
+            data,
+            ld,
+            trans: true,
+        }
+    }
+    // With one kv head (π0), the query blocks of all samples of a cache batch are adjacent
+    // rows (`[groups, H, Sq]`): one product against the shared keys serves them all.
+    let past_blocks: Vec<(usize, usize, usize)> = if hkv == 1 {
+        (0..bc).map(|b| (b * groups, b, groups * rows)).collect()
+    } else {
+        (0..bq)
+            .flat_map(|qb| (0..hkv).map(move |j| (qb, j, rows)))
+            .collect()
+    };
+    // (first query batch, kv head or cache batch, rows) → offsets of its query rows, its cache
+    // keys/values, its logits rows.
+    let past_at = |&(qb, x, _): &(usize, usize, usize)| {
+        let (j, b) = if hkv == 1 { (0, x) } else { (x, qb / groups) };
+        let row0 = (qb * h + j * g) * sq;
+        (row0 * d, (b * hkv + j) * sp * d, row0 * st)
+    };
+    // Logits: the cache's columns, then each query block's own keys.
+    if let Some(pk) = pkv {
+        for blk in &past_blocks {
+            let (q0, c0, l0) = past_at(blk);
+            let (q_blk, k_blk) = (plain(&qv[q0..], d), transposed(&pk[c0..], d));
+            sgemm_into((blk.2, sp, d), q_blk, k_blk, 0.0, &mut logits[l0..], st).map_err(err)?;
+        }
+    }
+    for qb in 0..bq {
+        for j in 0..hkv {
+            let q_blk = plain(&qv[(qb * h + j * g) * sq * d..], d);
+            let l0 = (qb * h + j * g) * sq * st;
+            let k_blk = transposed(&nkv[(qb * hkv + j) * sn * d..], d);
+            sgemm_into((rows, sn, d), q_blk, k_blk, 0.0, &mut logits[l0 + sp..], st)
+                .map_err(err)?;
+        }
+    }
+    // Scale, mask and softmax in one pass per row; row r is (query batch, head, query).
+    let scale = opts.scale as f32;
+    logits.par_chunks_mut(st).enumerate().for_each(|(r, row)| {
+        let (qb, s) = (r / (h * sq), r % sq);
+        let m = maskv.map(|m| &m[(qb * sq + s) * st..(qb * sq + s + 1) * st]);
+        let mut max = f32::NEG_INFINITY;
+        for (i, x) in row.iter_mut().enumerate() {
+            *x = *x * scale + m.map_or(0.0, |m| m[i]);
+            max = max.max(*x);
+        }
+        let mut sum = 0f32;
+        for x in row.iter_mut() {
+            *x = (*x - max).exp();
+            sum += *x;
+        }
+        let inv = 1.0 / sum;
+        for x in row.iter_mut() {
+            *x *= inv;
+        }
+    });
+    // Outputs: P_past·V_past + P_new·V_new per query block, `[Bq, H, Sq, d]`.
+    if let Some(pv) = pvv {
+        for blk in &past_blocks {
+            let (o0, c0, l0) = past_at(blk);
+            let (p_blk, v_blk) = (plain(&logits[l0..], st), plain(&pv[c0..], d));
+            sgemm_into((blk.2, d, sp), p_blk, v_blk, 0.0, &mut o[o0..], d).map_err(err)?;
+        }
+    }
+    let beta = if pvv.is_some() { 1.0 } else { 0.0 };
+    for qb in 0..bq {
+        for j in 0..hkv {
+            let l0 = (qb * h + j * g) * sq * st;
+            let o0 = (qb * h + j * g) * sq * d;
+            let v_blk = plain(&nvv[(qb * hkv + j) * sn * d..], d);
+            let p_blk = plain(&logits[l0 + sp..], st);
+            sgemm_into((rows, d, sn), p_blk, v_blk, beta, &mut o[o0..], d).map_err(err)?;
+        }
+    }
+    // Heads last: `[Bq, H, Sq, d]` → `[Bq, Sq, H·d]`.
+    let mut out = vec![0f32; bq * sq * h * d];
+    out.par_chunks_mut(h * d).enumerate().for_each(|(r, row)| {
+        let (qb, s) = (r / sq, r % sq);
+        for (hh, dst) in row.chunks_mut(d).enumerate() {
+            let src = ((qb * h + hh) * sq + s) * d;
+            dst.copy_from_slice(&o[src..src + d]);
+        }
+    });
+    let dev = q.device();
+    let out = Tensor::from_vec(out, (bq, sq, h * d), dev)?;
+    let probs = if opts.probs {
+        Some(Tensor::from_vec(logits, (bq, h, sq, st), dev)?)
+    } else {
+        None
+    };
+    Ok(AttentionOutput { out, probs })
 }
 
 #[cfg(test)]
@@ -250,6 +465,45 @@ mod tests {
             .to_vec1::<f32>()
             .unwrap();
         assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5));
+    }
+
+    /// The fused inference kernel against the primitive path: grouped heads (2 kv heads) and
+    /// one kv head (the merged-samples route), with and without a cache, probabilities too.
+    /// Tolerance 1e-6 absolute: the two differ only in summation order.
+    #[test]
+    fn fused_kernel_equals_primitives() {
+        let fused = |g: usize, p: bool| AttentionOptions {
+            kernels: Kernels::Fused,
+            ..opts(g, 0.3, p)
+        };
+        for (bc, groups, h, hkv, sq, sp, d) in [(2, 3, 4, 2, 5, 7, 8), (1, 4, 8, 1, 6, 9, 16)] {
+            let bq = bc * groups;
+            let q = rand(&[bq, h, sq, d], 21);
+            let new = KvBlock {
+                k: rand(&[bq, hkv, sq, d], 22),
+                v: rand(&[bq, hkv, sq, d], 23),
+            };
+            let past = KvBlock {
+                k: rand(&[bc, hkv, sp, d], 24),
+                v: rand(&[bc, hkv, sp, d], 25),
+            };
+            let m = rand(&[bq, 1, sq, sp + sq], 26).ge(-0.3).unwrap();
+            let m = ((m.to_dtype(DType::F32).unwrap() - 1.0).unwrap() * 2.381_976_3e38).unwrap();
+            // The fused kernel really runs (else this compares the primitive path with itself).
+            assert!(fused_applies(&q, &new, Some(&past), Some(&m), groups));
+            assert!(fused_applies(&q, &new, None, None, 1));
+            let want =
+                attention(&q, &new, Some(&past), Some(&m), &opts(groups, 0.3, true)).unwrap();
+            let got = attention(&q, &new, Some(&past), Some(&m), &fused(groups, true)).unwrap();
+            assert!(max_diff(&got.out, &want.out) < 1e-6, "cached, hkv {hkv}");
+            let (gp, wp) = (got.probs.unwrap(), want.probs.unwrap());
+            assert!(max_diff(&gp, &wp) < 1e-6, "cached probs, hkv {hkv}");
+            // Uncached (a prefill): one query batch per key batch, no mask.
+            let want = attention(&q, &new, None, None, &opts(1, 0.3, false)).unwrap();
+            let got = attention(&q, &new, None, None, &fused(1, false)).unwrap();
+            assert!(max_diff(&got.out, &want.out) < 1e-6, "uncached, hkv {hkv}");
+            assert!(got.probs.is_none());
+        }
     }
 
     #[test]

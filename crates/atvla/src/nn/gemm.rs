@@ -1,11 +1,12 @@
 //! The CPU GEMM of every linear layer, `y = x·Wᵀ`, and which library runs it.
 //!
 //! - bf16 weights (π0's checkpoints): `x` stays f32, is rounded to bf16 as the GEMM's input, and
-//!   the product is accumulated and returned in f32 — oneMKL's `cblas_gemm_bf16bf16f32` on
-//!   AMX-BF16 or AVX512-BF16, with the weight packed once at load ([`Linear::pack`]). candle's
-//!   CPU matmul has no bf16 kernel (it widens both operands to f32 and rounds the product back
-//!   to bf16), ≈10× slower on π0's shapes; without MKL, or on a CPU without either ISA, that is
-//!   the fallback.
+//!   the product is accumulated and returned in f32 — oneMKL's `cblas_gemm_bf16bf16f32`, with
+//!   the weight packed once at load ([`Linear::pack`]): native on AMX-BF16 or AVX512-BF16; on
+//!   other x86-64 CPUs MKL widens the bf16 panels to f32 itself and runs at about sgemm's
+//!   speed, with the weights still held in bf16. candle's CPU matmul has no bf16 kernel (it
+//!   widens both operands to f32 and rounds the product back to bf16), up to ≈10× slower on
+//!   π0's shapes; without MKL that is the fallback.
 //! - f32 weights: MKL's `sgemm`, else OpenBLAS when present ([`super::blas`]), else candle.
 //!
 //! Activations, norms, softmax and the residual stream therefore run in f32 on the CPU whatever
@@ -27,13 +28,19 @@ use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, T
 use rayon::prelude::*;
 
 use super::blas;
-use super::mkl::{self, BLayout, PackedBf16};
+use super::mkl::{self, BLayout, PackedBf16, Split};
 
 /// What the CPU GEMMs run on in this process.
 #[derive(Debug, Clone)]
 pub struct GemmPath {
     /// bf16 weights go through MKL's bf16 GEMM.
     pub mkl_bf16: bool,
+    /// bf16 weights are packed once at load (native kernels only: where MKL widens bf16 to
+    /// f32, its pack holds f32 panels, ≈2–3.6× the bf16 matrix, while the unpacked call runs at
+    /// 90–100 % of the packed one's speed).
+    pub bf16_pack: bool,
+    /// How that GEMM splits over the threads (by its kernel: native bf16 or widened).
+    pub bf16_split: Split,
     /// f32 weights go through MKL's sgemm.
     pub mkl_f32: bool,
     /// One line for logs and benchmarks, e.g. "bf16: MKL AMX bf16 (packed); f32: MKL sgemm".
@@ -73,6 +80,8 @@ fn detect() -> GemmPath {
         };
         return GemmPath {
             mkl_bf16: false,
+            bf16_pack: false,
+            bf16_split: Split::PerThread,
             mkl_f32: false,
             description: format!("bf16: candle fallback ({why}); f32: {}", f32_other()),
         };
@@ -80,14 +89,23 @@ fn detect() -> GemmPath {
     let version = mkl::version().unwrap_or_default();
     let (amx, avx) = (cpu_has_amx_bf16(), cpu_has_avx512_bf16());
     let bf16 = if amx {
-        "MKL AMX bf16 (packed)".to_string()
+        "MKL AMX bf16 (packed)"
     } else if avx {
-        "MKL AVX512-BF16 (packed)".to_string()
+        "MKL AVX512-BF16 (packed)"
     } else {
-        "candle fallback (CPU lacks AMX/AVX512-BF16)".to_string()
+        // MKL's bf16 GEMM runs on any x86-64: it widens the panels to f32 as it copies them,
+        // at 75–95 % of sgemm's speed on π0's shapes (AMD EPYC, AVX2), where candle's fallback
+        // reached 15–80 %.
+        "MKL bf16 (no AMX/AVX512-BF16: widened to f32 inside MKL, weights kept in bf16)"
     };
     GemmPath {
-        mkl_bf16: amx || avx,
+        mkl_bf16: true,
+        bf16_pack: amx || avx,
+        bf16_split: if amx || avx {
+            Split::PerThread
+        } else {
+            Split::Narrow
+        },
         mkl_f32: true,
         description: format!("bf16: {bf16}; f32: MKL sgemm [{version}]"),
     }
@@ -152,13 +170,13 @@ fn from_f32_to_bf16(v: &[f32]) -> Vec<half::bf16> {
 }
 
 /// Packs a frozen bf16 weight `[n, k]` for [`PackedBf16::matmul`], when that path runs: on the
-/// CPU, MKL's bf16 GEMM available, and `w` not a `Var` (an optimiser would update it in place,
+/// CPU, MKL's native bf16 GEMM available ([`GemmPath::bf16_pack`]), and `w` not a `Var` (an optimiser would update it in place,
 /// leaving the pack stale). Otherwise `None`.
 pub fn pack(w: &Tensor) -> Result<Option<Arc<PackedBf16>>> {
     if !w.device().is_cpu() || w.dtype() != DType::BF16 || w.rank() != 2 || w.track_op() {
         return Ok(None);
     }
-    if !path().mkl_bf16 {
+    if !path().bf16_pack {
         return Ok(None);
     }
     let (n, k) = w.dims2()?;
@@ -170,7 +188,7 @@ pub fn pack(w: &Tensor) -> Result<Option<Arc<PackedBf16>>> {
     let (s, e) = layout
         .contiguous_offsets()
         .ok_or_else(|| candle_core::Error::Msg("gemm pack: weight not contiguous".into()))?;
-    let p = PackedBf16::new(bf16_bits(&v[s..e]), n, k).map_err(mkl_err)?;
+    let p = PackedBf16::new(bf16_bits(&v[s..e]), n, k, path().bf16_split).map_err(mkl_err)?;
     Ok(Some(Arc::new(p)))
 }
 
@@ -224,7 +242,8 @@ fn cpu_gemm(
                     Some(pk) => pk.matmul(&xb, m, &mut y).map_err(mkl_err)?,
                     None => {
                         let w = bf16_bits(contiguous_slice(w, bl, "weight")?);
-                        mkl::gemm_bf16(&xb, w, layout, mnk, &mut y).map_err(mkl_err)?
+                        mkl::gemm_bf16(&xb, w, layout, mnk, &mut y, p.bf16_split)
+                            .map_err(mkl_err)?
                     }
                 }
                 Ok(CpuStorage::F32(y))
@@ -242,7 +261,7 @@ fn cpu_gemm(
                 Some(pk) => pk.matmul(xb, m, &mut y).map_err(mkl_err)?,
                 None => {
                     let w = bf16_bits(contiguous_slice(w, bl, "weight")?);
-                    mkl::gemm_bf16(xb, w, layout, mnk, &mut y).map_err(mkl_err)?
+                    mkl::gemm_bf16(xb, w, layout, mnk, &mut y, p.bf16_split).map_err(mkl_err)?
                 }
             }
             Ok(CpuStorage::BF16(from_f32_to_bf16(&y)))
@@ -517,6 +536,93 @@ impl CustomOp2 for BatchedMatmul {
     }
 }
 
+/// `C[m, n] = op(A)·op(B) + beta·C` in f32 on strided operands (`C` row-major with leading
+/// dimension `ldc`), on the CPU: MKL's sgemm when linked ([`mkl::sgemm_strided`]), else the
+/// `gemm` crate candle's own CPU matmul runs on. Inference kernels only (no autograd).
+pub fn sgemm_into(
+    mnk: (usize, usize, usize),
+    a: mkl::Strided<'_>,
+    b: mkl::Strided<'_>,
+    beta: f32,
+    c: &mut [f32],
+    ldc: usize,
+) -> std::result::Result<(), mkl::MklError> {
+    if path().mkl_f32 {
+        mkl::sgemm_strided(mnk, a, b, beta, c, ldc)
+    } else {
+        portable_sgemm_into(mnk, a, b, beta, c, ldc)
+    }
+}
+
+/// [`sgemm_into`] through the `gemm` crate.
+fn portable_sgemm_into(
+    mnk: (usize, usize, usize),
+    a: mkl::Strided<'_>,
+    b: mkl::Strided<'_>,
+    beta: f32,
+    c: &mut [f32],
+    ldc: usize,
+) -> std::result::Result<(), mkl::MklError> {
+    let (m, n, k) = mnk;
+    // Same bounds as the MKL route checks, so the raw pointers below stay in range.
+    let span = |rows: usize, cols: usize, ld: usize| {
+        if rows == 0 || cols == 0 {
+            0
+        } else {
+            (rows - 1) * ld + cols
+        }
+    };
+    let (ar, ac) = if a.trans { (k, m) } else { (m, k) };
+    let (br, bc) = if b.trans { (n, k) } else { (k, n) };
+    for (what, got, want) in [
+        ("sgemm A", a.data.len(), span(ar, ac, a.ld)),
+        ("sgemm B", b.data.len(), span(br, bc, b.ld)),
+        ("sgemm C", c.len(), span(m, n, ldc)),
+    ] {
+        if got < want {
+            return Err(mkl::MklError::Size { what, got, want });
+        }
+    }
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    // (row stride, column stride) of op(X) in elements.
+    let strides = |s: &mkl::Strided<'_>| {
+        if s.trans {
+            (1isize, s.ld as isize)
+        } else {
+            (s.ld as isize, 1isize)
+        }
+    };
+    let ((a_rs, a_cs), (b_rs, b_cs)) = (strides(&a), strides(&b));
+    // SAFETY: every operand's span was checked above; `gemm` computes
+    // dst = alpha·dst + beta·lhs·rhs, reading dst only when `read_dst`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            ldc as isize,
+            beta != 0.0,
+            a.data.as_ptr(),
+            a_cs,
+            a_rs,
+            b.data.as_ptr(),
+            b_cs,
+            b_rs,
+            beta,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::Rayon(rayon::current_num_threads()),
+        )
+    };
+    Ok(())
+}
+
 /// `a·bᵀ` (`Nk`) or `a·b` (`Kn`) for 4-D `a: [b0, b1, m, k]` and `b` (`[b0, b1, n, k]` or
 /// `[b0, b1, k, n]`): MKL's sgemm per batch for f32 on the CPU when linked, else candle's
 /// matmul. Differentiable either way.
@@ -545,6 +651,85 @@ pub fn bmm(a: &Tensor, b: &Tensor, layout: BLayout) -> Result<Tensor> {
 mod tests {
     use super::*;
     use candle_core::Var;
+
+    /// Both routes of [`sgemm_into`] (MKL when linked, the `gemm` crate) on operands inside
+    /// larger buffers, every transpose combination, beta 0 and 1, against an f64 reference.
+    #[test]
+    fn strided_sgemm_matches_reference() {
+        let (m, n, k) = (13, 70, 9);
+        let vals = |len: usize, seed: u32| -> Vec<f32> {
+            (0..len)
+                .map(|i| (((i as u32).wrapping_mul(2654435761) ^ seed) % 997) as f32 / 498.0 - 1.0)
+                .collect()
+        };
+        let (lda, ldb, ldc) = (k.max(m) + 3, n.max(k) + 5, n + 7);
+        let a = vals(lda * k.max(m), 1);
+        let b = vals(ldb * n.max(k), 2);
+        let c0 = vals(ldc * m, 3);
+        for (ta, tb, beta) in [
+            (false, false, 0.0),
+            (false, true, 1.0),
+            (true, false, 1.0),
+            (true, true, 0.0),
+        ] {
+            let at = |i: usize, p: usize| if ta { a[p * lda + i] } else { a[i * lda + p] };
+            let bt = |p: usize, j: usize| if tb { b[j * ldb + p] } else { b[p * ldb + j] };
+            let sa = mkl::Strided {
+                data: &a,
+                ld: lda,
+                trans: ta,
+            };
+            let sb = mkl::Strided {
+                data: &b,
+                ld: ldb,
+                trans: tb,
+            };
+            type Route = fn(
+                (usize, usize, usize),
+                mkl::Strided<'_>,
+                mkl::Strided<'_>,
+                f32,
+                &mut [f32],
+                usize,
+            ) -> std::result::Result<(), mkl::MklError>;
+            let mut routes: Vec<(&str, Route)> = vec![("gemm crate", portable_sgemm_into)];
+            if mkl::LINKED {
+                routes.push(("mkl", mkl::sgemm_strided));
+            }
+            for (name, route) in routes {
+                let mut c = c0.clone();
+                route((m, n, k), sa, sb, beta, &mut c, ldc).unwrap();
+                for i in 0..m {
+                    for j in 0..ldc {
+                        let want = if j < n {
+                            let dot: f64 = (0..k).map(|p| at(i, p) as f64 * bt(p, j) as f64).sum();
+                            dot + beta as f64 * c0[i * ldc + j] as f64
+                        } else {
+                            // Columns past n belong to someone else: untouched.
+                            c0[i * ldc + j] as f64
+                        };
+                        let got = c[i * ldc + j] as f64;
+                        assert!(
+                            (got - want).abs() < 1e-5,
+                            "{name} ta {ta} tb {tb}: {got} vs {want}"
+                        );
+                    }
+                }
+            }
+        }
+        let short = mkl::Strided {
+            data: &a[..5],
+            ld: lda,
+            trans: false,
+        };
+        let sb = mkl::Strided {
+            data: &b,
+            ld: ldb,
+            trans: false,
+        };
+        let mut c = c0.clone();
+        assert!(sgemm_into((m, n, k), short, sb, 0.0, &mut c, ldc).is_err());
+    }
 
     fn det(shape: (usize, usize), seed: u64) -> Result<Tensor> {
         let t = crate::nn::gradcheck::det_tensor(&[shape.0, shape.1], seed)?;

@@ -39,6 +39,40 @@ pub fn column_blocks(n: usize, tasks: usize) -> Vec<(usize, usize)> {
     out
 }
 
+/// Widest column block of an f32 product. Two 16384-column blocks of Gemma-2B's stacked
+/// gate/up (n = 32768, m = 308) ran sgemm at 120 GFLOP/s on 2 cores; 1024-column blocks (32
+/// tasks) at 157, and no other π0 shape changed (`examples/gemm.rs`, AMD EPYC with AVX2 only).
+/// The bf16 path keeps one block per thread: its AMX kernels were measured that way, and no AMX
+/// machine was at hand to measure another split.
+const F32_MAX_BLOCK: usize = 1024;
+
+/// Column blocks of an f32 product of width `n`: a multiple of the thread count, each at most
+/// [`F32_MAX_BLOCK`] wide where `n` allows.
+fn sgemm_blocks(n: usize) -> Vec<(usize, usize)> {
+    let t = rayon::current_num_threads().max(1);
+    column_blocks(n, t * n.div_ceil(t * F32_MAX_BLOCK))
+}
+
+/// How a bf16 product is split over the rayon tasks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Split {
+    /// One column block per thread: what MKL's native AMX / AVX512-BF16 kernels were measured
+    /// with.
+    PerThread,
+    /// As f32 products ([`sgemm_blocks`]): where MKL widens bf16 to f32 itself (no AMX or
+    /// AVX512-BF16) it behaves as sgemm does, gate/up 114 → 150 GFLOP/s (`examples/gemm.rs`).
+    Narrow,
+}
+
+impl Split {
+    fn blocks(self, n: usize) -> Vec<(usize, usize)> {
+        match self {
+            Split::PerThread => column_blocks(n, rayon::current_num_threads()),
+            Split::Narrow => sgemm_blocks(n),
+        }
+    }
+}
+
 /// A raw output pointer handed to the column-block tasks: each writes a disjoint set of
 /// columns of `C`.
 #[derive(Clone, Copy)]
@@ -210,39 +244,131 @@ pub fn sgemm(
         return Ok(());
     }
     let out = OutPtr(c.as_mut_ptr());
-    column_blocks(n, rayon::current_num_threads())
-        .into_par_iter()
-        .for_each(|(n0, n1)| {
-            let _ = (&a, &b, out, n0, n1, layout);
-            #[cfg(atvla_mkl)]
-            {
-                let (tb, boff, ldb) = match layout {
-                    BLayout::Nk => (ffi::TRANS, n0 * k, k),
-                    BLayout::Kn => (ffi::NO_TRANS, n0, n),
-                };
-                // SAFETY: shapes checked above (all fit i32); this task writes columns
-                // n0..n1 of C (ldc = n) and reads rows/columns n0..n1 of B, all in bounds.
-                unsafe {
-                    ffi::cblas_sgemm(
-                        ffi::ROW_MAJOR,
-                        ffi::NO_TRANS,
-                        tb,
-                        m as i32,
-                        (n1 - n0) as i32,
-                        k as i32,
-                        1.0,
-                        a.as_ptr(),
-                        k as i32,
-                        b.as_ptr().add(boff),
-                        ldb as i32,
-                        0.0,
-                        out.0.add(n0),
-                        n as i32,
-                    )
-                }
+    sgemm_blocks(n).into_par_iter().for_each(|(n0, n1)| {
+        let _ = (&a, &b, out, n0, n1, layout);
+        #[cfg(atvla_mkl)]
+        {
+            let (tb, boff, ldb) = match layout {
+                BLayout::Nk => (ffi::TRANS, n0 * k, k),
+                BLayout::Kn => (ffi::NO_TRANS, n0, n),
+            };
+            // SAFETY: shapes checked above (all fit i32); this task writes columns
+            // n0..n1 of C (ldc = n) and reads rows/columns n0..n1 of B, all in bounds.
+            unsafe {
+                ffi::cblas_sgemm(
+                    ffi::ROW_MAJOR,
+                    ffi::NO_TRANS,
+                    tb,
+                    m as i32,
+                    (n1 - n0) as i32,
+                    k as i32,
+                    1.0,
+                    a.as_ptr(),
+                    k as i32,
+                    b.as_ptr().add(boff),
+                    ldb as i32,
+                    0.0,
+                    out.0.add(n0),
+                    n as i32,
+                )
             }
-        });
+        }
+    });
     Ok(())
+}
+
+/// One f32 operand of [`sgemm_strided`]: a row-major matrix inside `data` with leading
+/// dimension `ld`, read as stored (`trans = false`) or transposed.
+#[derive(Clone, Copy)]
+pub struct Strided<'a> {
+    pub data: &'a [f32],
+    pub ld: usize,
+    pub trans: bool,
+}
+
+impl Strided<'_> {
+    /// Elements this operand spans when it serves as a `rows × cols` operand.
+    fn span(&self, rows: usize, cols: usize) -> usize {
+        let (r, c) = if self.trans {
+            (cols, rows)
+        } else {
+            (rows, cols)
+        };
+        if r == 0 || c == 0 {
+            0
+        } else {
+            (r - 1) * self.ld + c
+        }
+    }
+}
+
+/// `C[m, n] = op(A)·op(B) + beta·C` in f32 on strided operands (`C` with leading dimension
+/// `ldc`): attention's products read and write blocks of larger buffers in place. Split over
+/// rayon tasks by column block, as [`sgemm`].
+pub fn sgemm_strided(
+    (m, n, k): (usize, usize, usize),
+    a: Strided<'_>,
+    b: Strided<'_>,
+    beta: f32,
+    c: &mut [f32],
+    ldc: usize,
+) -> Result<(), MklError> {
+    for d in [m, n, k, a.ld, b.ld, ldc] {
+        i32_dim("sgemm strided", d)?;
+    }
+    check_span("sgemm strided A", a.data.len(), a.span(m, k))?;
+    check_span("sgemm strided B", b.data.len(), b.span(k, n))?;
+    let c_span = if m == 0 || n == 0 {
+        0
+    } else {
+        (m - 1) * ldc + n
+    };
+    check_span("sgemm strided C", c.len(), c_span)?;
+    if !LINKED {
+        return Err(MklError::NotLinked);
+    }
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let out = OutPtr(c.as_mut_ptr());
+    sgemm_blocks(n).into_par_iter().for_each(|(n0, n1)| {
+        let _ = (&a, &b, out, n0, n1, beta, ldc);
+        #[cfg(atvla_mkl)]
+        {
+            let t = |tr: bool| if tr { ffi::TRANS } else { ffi::NO_TRANS };
+            // Columns n0..n1 of op(B): rows n0.. of a transposed B, columns n0.. of a plain one.
+            let boff = if b.trans { n0 * b.ld } else { n0 };
+            // SAFETY: every dimension fits i32 and each operand's span was checked above; this
+            // task writes columns n0..n1 of C only.
+            unsafe {
+                ffi::cblas_sgemm(
+                    ffi::ROW_MAJOR,
+                    t(a.trans),
+                    t(b.trans),
+                    m as i32,
+                    (n1 - n0) as i32,
+                    k as i32,
+                    1.0,
+                    a.data.as_ptr(),
+                    a.ld as i32,
+                    b.data.as_ptr().add(boff),
+                    b.ld as i32,
+                    beta,
+                    out.0.add(n0),
+                    ldc as i32,
+                )
+            }
+        }
+    });
+    Ok(())
+}
+
+fn check_span(what: &'static str, got: usize, want: usize) -> Result<(), MklError> {
+    if got >= want {
+        Ok(())
+    } else {
+        Err(MklError::Size { what, got, want })
+    }
 }
 
 /// `C[m, n] = A[m, k] · op(B)` with bf16 inputs, f32 accumulation and output
@@ -253,6 +379,7 @@ pub fn gemm_bf16(
     layout: BLayout,
     (m, n, k): (usize, usize, usize),
     c: &mut [f32],
+    split: Split,
 ) -> Result<(), MklError> {
     check_shapes("bf16", (m, n, k), (a.len(), b.len(), c.len()))?;
     if !LINKED {
@@ -266,37 +393,35 @@ pub fn gemm_bf16(
         return Ok(());
     }
     let out = OutPtr(c.as_mut_ptr());
-    column_blocks(n, rayon::current_num_threads())
-        .into_par_iter()
-        .for_each(|(n0, n1)| {
-            let _ = (&a, &b, out, n0, n1, layout);
-            #[cfg(atvla_mkl)]
-            {
-                let (tb, boff, ldb) = match layout {
-                    BLayout::Nk => (ffi::TRANS, n0 * k, k),
-                    BLayout::Kn => (ffi::NO_TRANS, n0, n),
-                };
-                // SAFETY: as in `sgemm`.
-                unsafe {
-                    ffi::cblas_gemm_bf16bf16f32(
-                        ffi::ROW_MAJOR,
-                        ffi::NO_TRANS,
-                        tb,
-                        m as i32,
-                        (n1 - n0) as i32,
-                        k as i32,
-                        1.0,
-                        a.as_ptr(),
-                        k as i32,
-                        b.as_ptr().add(boff),
-                        ldb as i32,
-                        0.0,
-                        out.0.add(n0),
-                        n as i32,
-                    )
-                }
+    split.blocks(n).into_par_iter().for_each(|(n0, n1)| {
+        let _ = (&a, &b, out, n0, n1, layout);
+        #[cfg(atvla_mkl)]
+        {
+            let (tb, boff, ldb) = match layout {
+                BLayout::Nk => (ffi::TRANS, n0 * k, k),
+                BLayout::Kn => (ffi::NO_TRANS, n0, n),
+            };
+            // SAFETY: as in `sgemm`.
+            unsafe {
+                ffi::cblas_gemm_bf16bf16f32(
+                    ffi::ROW_MAJOR,
+                    ffi::NO_TRANS,
+                    tb,
+                    m as i32,
+                    (n1 - n0) as i32,
+                    k as i32,
+                    1.0,
+                    a.as_ptr(),
+                    k as i32,
+                    b.as_ptr().add(boff),
+                    ldb as i32,
+                    0.0,
+                    out.0.add(n0),
+                    n as i32,
+                )
             }
-        });
+        }
+    });
     Ok(())
 }
 
@@ -336,8 +461,8 @@ impl std::fmt::Debug for PackedBf16 {
 const PACK_M: usize = 256;
 
 impl PackedBf16 {
-    /// Packs `w: [n, k]` (bf16 bits, row-major).
-    pub fn new(w: &[u16], n: usize, k: usize) -> Result<Self, MklError> {
+    /// Packs `w: [n, k]` (bf16 bits, row-major), in column blocks as `split` says.
+    pub fn new(w: &[u16], n: usize, k: usize, split: Split) -> Result<Self, MklError> {
         check_shapes(
             "bf16 pack",
             (PACK_M, n, k),
@@ -346,7 +471,8 @@ impl PackedBf16 {
         if !LINKED {
             return Err(MklError::NotLinked);
         }
-        let blocks = column_blocks(n, rayon::current_num_threads())
+        let blocks = split
+            .blocks(n)
             .into_par_iter()
             .map(|(n0, n1)| {
                 let _ = (&w, k);
@@ -468,6 +594,21 @@ mod tests {
         }
     }
 
+    /// f32 products split into ≤ 1024-column blocks, a multiple of the threads, covering `n`.
+    #[test]
+    fn sgemm_blocks_are_narrow() {
+        let t = rayon::current_num_threads();
+        for n in [1, 64, 2048, 2560, 8192, 32768] {
+            let b = sgemm_blocks(n);
+            assert_eq!(b.first().map(|x| x.0), Some(0));
+            assert_eq!(b.last().map(|x| x.1), Some(n));
+            if n >= t * F32_MAX_BLOCK {
+                assert_eq!(b.len() % t, 0, "{n}");
+                assert!(b.iter().all(|&(a, z)| z - a <= F32_MAX_BLOCK), "{n}: {b:?}");
+            }
+        }
+    }
+
     fn bf16_bits(v: &[f32]) -> Vec<u16> {
         v.iter()
             .map(|&x| half::bf16::from_f32(x).to_bits())
@@ -513,19 +654,29 @@ mod tests {
     fn gemms_match_f64_reference() {
         if !LINKED {
             assert!(matches!(
-                gemm_bf16(&[0], &[0], BLayout::Nk, (1, 1, 1), &mut [0.0]),
+                gemm_bf16(
+                    &[0],
+                    &[0],
+                    BLayout::Nk,
+                    (1, 1, 1),
+                    &mut [0.0],
+                    Split::PerThread
+                ),
                 Err(MklError::NotLinked)
             ));
             return;
         }
-        let (m, n, k) = (7, 131, 45);
+        // n wide enough for several narrow blocks.
+        let (m, n, k) = (7, 2200, 45);
         let a = bf16_bits(&det(m * k, 1));
         let b = bf16_bits(&det(n * k, 2));
         for layout in [BLayout::Nk, BLayout::Kn] {
             let r = reference(&a, &b, layout, m, n, k);
-            let mut c = vec![f32::NAN; m * n];
-            gemm_bf16(&a, &b, layout, (m, n, k), &mut c).unwrap();
-            assert!(max_err(&c, &r) < 1e-4, "bf16 {layout:?}");
+            for split in [Split::PerThread, Split::Narrow] {
+                let mut c = vec![f32::NAN; m * n];
+                gemm_bf16(&a, &b, layout, (m, n, k), &mut c, split).unwrap();
+                assert!(max_err(&c, &r) < 1e-4, "bf16 {layout:?} {split:?}");
+            }
             let af: Vec<f32> = a
                 .iter()
                 .map(|&x| half::bf16::from_bits(x).to_f32())
@@ -547,12 +698,12 @@ mod tests {
     #[test]
     fn packed_serves_any_m() {
         if !LINKED {
-            assert!(PackedBf16::new(&[0], 1, 1).is_err());
+            assert!(PackedBf16::new(&[0], 1, 1, Split::PerThread).is_err());
             return;
         }
         let (n, k, mmax) = (300, 96, 817);
         let w = bf16_bits(&det(n * k, 3));
-        let p = PackedBf16::new(&w, n, k).unwrap();
+        let p = PackedBf16::new(&w, n, k, Split::PerThread).unwrap();
         assert!(p.bytes() >= n * k * 2);
         let a = bf16_bits(&det(mmax * k, 4));
         let mut full = vec![f32::NAN; mmax * n];
@@ -563,6 +714,17 @@ mod tests {
             let mut c = vec![f32::NAN; m * n];
             p.matmul(&a[..m * k], m, &mut c).unwrap();
             assert!(max_err(&c, &r[..m * n]) < 1e-4, "m = {m}");
+        }
+        // Narrow blocks: a width that splits into several.
+        let n = 2200;
+        let w = bf16_bits(&det(n * k, 5));
+        let p = PackedBf16::new(&w, n, k, Split::Narrow).unwrap();
+        assert!(p.blocks.len() > 2);
+        let r = reference(&a[..204 * k], &w, BLayout::Nk, 204, n, k);
+        for m in [1, 51, 204] {
+            let mut c = vec![f32::NAN; m * n];
+            p.matmul(&a[..m * k], m, &mut c).unwrap();
+            assert!(max_err(&c, &r[..m * n]) < 1e-4, "narrow, m = {m}");
         }
     }
 
