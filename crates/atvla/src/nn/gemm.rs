@@ -564,25 +564,8 @@ fn portable_sgemm_into(
     ldc: usize,
 ) -> std::result::Result<(), mkl::MklError> {
     let (m, n, k) = mnk;
-    // Same bounds as the MKL route checks, so the raw pointers below stay in range.
-    let span = |rows: usize, cols: usize, ld: usize| {
-        if rows == 0 || cols == 0 {
-            0
-        } else {
-            (rows - 1) * ld + cols
-        }
-    };
-    let (ar, ac) = if a.trans { (k, m) } else { (m, k) };
-    let (br, bc) = if b.trans { (n, k) } else { (k, n) };
-    for (what, got, want) in [
-        ("sgemm A", a.data.len(), span(ar, ac, a.ld)),
-        ("sgemm B", b.data.len(), span(br, bc, b.ld)),
-        ("sgemm C", c.len(), span(m, n, ldc)),
-    ] {
-        if got < want {
-            return Err(mkl::MklError::Size { what, got, want });
-        }
-    }
+    // The MKL route's bounds, so the raw pointers below stay in range.
+    mkl::check_strided(mnk, &a, &b, c.len(), ldc)?;
     if m == 0 || n == 0 {
         return Ok(());
     }

@@ -313,17 +313,7 @@ pub fn sgemm_strided(
     c: &mut [f32],
     ldc: usize,
 ) -> Result<(), MklError> {
-    for d in [m, n, k, a.ld, b.ld, ldc] {
-        i32_dim("sgemm strided", d)?;
-    }
-    check_span("sgemm strided A", a.data.len(), a.span(m, k))?;
-    check_span("sgemm strided B", b.data.len(), b.span(k, n))?;
-    let c_span = if m == 0 || n == 0 {
-        0
-    } else {
-        (m - 1) * ldc + n
-    };
-    check_span("sgemm strided C", c.len(), c_span)?;
+    check_strided((m, n, k), &a, &b, c.len(), ldc)?;
     if !LINKED {
         return Err(MklError::NotLinked);
     }
@@ -361,6 +351,28 @@ pub fn sgemm_strided(
         }
     });
     Ok(())
+}
+
+/// That every dimension fits MKL's `i32` and each operand of a strided product spans no more
+/// than its buffer (the bounds every route of such a product relies on).
+pub fn check_strided(
+    (m, n, k): (usize, usize, usize),
+    a: &Strided<'_>,
+    b: &Strided<'_>,
+    c_len: usize,
+    ldc: usize,
+) -> Result<(), MklError> {
+    for d in [m, n, k, a.ld, b.ld, ldc] {
+        i32_dim("sgemm strided", d)?;
+    }
+    check_span("sgemm strided A", a.data.len(), a.span(m, k))?;
+    check_span("sgemm strided B", b.data.len(), b.span(k, n))?;
+    let c_span = if m == 0 || n == 0 {
+        0
+    } else {
+        (m - 1) * ldc + n
+    };
+    check_span("sgemm strided C", c_len, c_span)
 }
 
 fn check_span(what: &'static str, got: usize, want: usize) -> Result<(), MklError> {
