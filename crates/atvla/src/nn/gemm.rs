@@ -775,7 +775,7 @@ mod tests {
         let tol = if path().mkl_bf16 { 1e-4 } else { 0.1 };
         assert!(max_abs(&plain, &want)? < tol);
         let packed = pack(&w)?;
-        assert_eq!(packed.is_some(), path().mkl_bf16);
+        assert_eq!(packed.is_some(), path().bf16_pack);
         let y = x_wt_packed(&x, &w, packed.as_ref())?;
         assert!(max_abs(&y, &want)? < tol);
         // dX = g·W through the frozen bf16 weight.
