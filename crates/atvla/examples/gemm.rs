@@ -68,7 +68,7 @@ fn main() -> anyhow::Result<()> {
         let l32 = Linear::new(w32.clone(), None);
         let lib = if l16.is_packed() {
             let wb = gemm::to_bf16_bits(&w16.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?);
-            let p = PackedBf16::new(&wb, n, k, gemm::path().bf16_split)?;
+            let p = PackedBf16::new(&wb, n, k, gemm::path().bf16_split())?;
             let xb = gemm::to_bf16_bits(&x.flatten_all()?.to_vec1()?);
             let mut c = vec![0f32; m * n];
             format!(

@@ -208,8 +208,8 @@ fn f32_values<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
 /// softmax run in one pass per row; the probabilities multiply the values in place of the
 /// two key blocks (strided GEMMs, no concatenation); one copy puts heads last. The
 /// primitive path does the same in ~15 candle ops per layer, each a full pass and a fresh
-/// buffer; this saves 6 % of an action-expert step at K = 1 and 2 % at K = 4 on 2 AVX2 cores
-/// (`examples/expert_step.rs` with and without `ATVLA_ATTENTION=primitive`), where the
+/// buffer; this saves 5–10 % of an action-expert step at K = 1 and 1–3 % at K = 4 on 2 AVX2
+/// cores (`examples/expert_step.rs` with and without `ATVLA_ATTENTION=primitive`), where the
 /// products dominate. No gradient: reached through [`Kernels::Fused`] only.
 fn fused_cpu(
     q: &Tensor,

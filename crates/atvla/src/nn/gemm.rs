@@ -1,10 +1,10 @@
 //! The CPU GEMM of every linear layer, `y = x·Wᵀ`, and which library runs it.
 //!
 //! - bf16 weights (π0's checkpoints): `x` stays f32, is rounded to bf16 as the GEMM's input, and
-//!   the product is accumulated and returned in f32 — oneMKL's `cblas_gemm_bf16bf16f32`, with
-//!   the weight packed once at load ([`Linear::pack`]): native on AMX-BF16 or AVX512-BF16; on
-//!   other x86-64 CPUs MKL widens the bf16 panels to f32 itself and runs at about sgemm's
-//!   speed, with the weights still held in bf16. candle's CPU matmul has no bf16 kernel (it
+//!   the product is accumulated and returned in f32 — oneMKL's `cblas_gemm_bf16bf16f32`: on
+//!   AMX-BF16 or AVX512-BF16 natively, with the weight packed once at load ([`Linear::pack`]);
+//!   on other x86-64 CPUs unpacked, MKL widening the bf16 panels to f32 itself at about
+//!   sgemm's speed, with the weights still held in bf16. candle's CPU matmul has no bf16 kernel (it
 //!   widens both operands to f32 and rounds the product back to bf16), up to ≈10× slower on
 //!   π0's shapes; without MKL that is the fallback.
 //! - f32 weights: MKL's `sgemm`, else OpenBLAS when present ([`super::blas`]), else candle.
@@ -35,16 +35,26 @@ use super::mkl::{self, BLayout, PackedBf16, Split};
 pub struct GemmPath {
     /// bf16 weights go through MKL's bf16 GEMM.
     pub mkl_bf16: bool,
-    /// bf16 weights are packed once at load (native kernels only: where MKL widens bf16 to
-    /// f32, its pack holds f32 panels, ≈2–3.6× the bf16 matrix, while the unpacked call runs at
-    /// 90–100 % of the packed one's speed).
-    pub bf16_pack: bool,
-    /// How that GEMM splits over the threads (by its kernel: native bf16 or widened).
-    pub bf16_split: Split,
+    /// That GEMM runs natively (AMX-BF16 or AVX512-BF16). Only then are bf16 weights packed
+    /// at load: where MKL widens bf16 to f32, its pack holds f32 panels (3.6× the bf16 bytes of
+    /// a 2048 × 1024 matrix), while the unpacked call runs at 90–100 % of the packed one's
+    /// speed (`examples/gemm.rs`, AMD EPYC).
+    pub bf16_native: bool,
     /// f32 weights go through MKL's sgemm.
     pub mkl_f32: bool,
     /// One line for logs and benchmarks, e.g. "bf16: MKL AMX bf16 (packed); f32: MKL sgemm".
     pub description: String,
+}
+
+impl GemmPath {
+    /// How a bf16 product splits over the threads: as measured for its kernel.
+    pub fn bf16_split(&self) -> Split {
+        if self.bf16_native {
+            Split::PerThread
+        } else {
+            Split::Narrow
+        }
+    }
 }
 
 /// Whether this CPU has AMX-BF16 (Linux's `/proc/cpuinfo` flag: the `amx-tile` feature test is
@@ -80,8 +90,7 @@ fn detect() -> GemmPath {
         };
         return GemmPath {
             mkl_bf16: false,
-            bf16_pack: false,
-            bf16_split: Split::PerThread,
+            bf16_native: false,
             mkl_f32: false,
             description: format!("bf16: candle fallback ({why}); f32: {}", f32_other()),
         };
@@ -94,18 +103,13 @@ fn detect() -> GemmPath {
         "MKL AVX512-BF16 (packed)"
     } else {
         // MKL's bf16 GEMM runs on any x86-64: it widens the panels to f32 as it copies them,
-        // at 75–95 % of sgemm's speed on π0's shapes (AMD EPYC, AVX2), where candle's fallback
-        // reached 15–80 %.
+        // at 78–97 % of sgemm's speed on π0's shapes (AMD EPYC, AVX2; `examples/gemm.rs`),
+        // where candle's fallback reached 17–78 %.
         "MKL bf16 (no AMX/AVX512-BF16: widened to f32 inside MKL, weights kept in bf16)"
     };
     GemmPath {
         mkl_bf16: true,
-        bf16_pack: amx || avx,
-        bf16_split: if amx || avx {
-            Split::PerThread
-        } else {
-            Split::Narrow
-        },
+        bf16_native: amx || avx,
         mkl_f32: true,
         description: format!("bf16: {bf16}; f32: MKL sgemm [{version}]"),
     }
@@ -170,13 +174,13 @@ fn from_f32_to_bf16(v: &[f32]) -> Vec<half::bf16> {
 }
 
 /// Packs a frozen bf16 weight `[n, k]` for [`PackedBf16::matmul`], when that path runs: on the
-/// CPU, MKL's native bf16 GEMM available ([`GemmPath::bf16_pack`]), and `w` not a `Var` (an optimiser would update it in place,
-/// leaving the pack stale). Otherwise `None`.
+/// CPU, MKL's native bf16 GEMM available ([`GemmPath::bf16_native`]), and `w` not a `Var` (an
+/// optimiser would update it in place, leaving the pack stale). Otherwise `None`.
 pub fn pack(w: &Tensor) -> Result<Option<Arc<PackedBf16>>> {
     if !w.device().is_cpu() || w.dtype() != DType::BF16 || w.rank() != 2 || w.track_op() {
         return Ok(None);
     }
-    if !path().bf16_pack {
+    if !path().bf16_native {
         return Ok(None);
     }
     let (n, k) = w.dims2()?;
@@ -188,7 +192,7 @@ pub fn pack(w: &Tensor) -> Result<Option<Arc<PackedBf16>>> {
     let (s, e) = layout
         .contiguous_offsets()
         .ok_or_else(|| candle_core::Error::Msg("gemm pack: weight not contiguous".into()))?;
-    let p = PackedBf16::new(bf16_bits(&v[s..e]), n, k, path().bf16_split).map_err(mkl_err)?;
+    let p = PackedBf16::new(bf16_bits(&v[s..e]), n, k, path().bf16_split()).map_err(mkl_err)?;
     Ok(Some(Arc::new(p)))
 }
 
@@ -242,7 +246,7 @@ fn cpu_gemm(
                     Some(pk) => pk.matmul(&xb, m, &mut y).map_err(mkl_err)?,
                     None => {
                         let w = bf16_bits(contiguous_slice(w, bl, "weight")?);
-                        mkl::gemm_bf16(&xb, w, layout, mnk, &mut y, p.bf16_split)
+                        mkl::gemm_bf16(&xb, w, layout, mnk, &mut y, p.bf16_split())
                             .map_err(mkl_err)?
                     }
                 }
@@ -261,7 +265,7 @@ fn cpu_gemm(
                 Some(pk) => pk.matmul(xb, m, &mut y).map_err(mkl_err)?,
                 None => {
                     let w = bf16_bits(contiguous_slice(w, bl, "weight")?);
-                    mkl::gemm_bf16(xb, w, layout, mnk, &mut y, p.bf16_split).map_err(mkl_err)?
+                    mkl::gemm_bf16(xb, w, layout, mnk, &mut y, p.bf16_split()).map_err(mkl_err)?
                 }
             }
             Ok(CpuStorage::BF16(from_f32_to_bf16(&y)))
@@ -775,7 +779,7 @@ mod tests {
         let tol = if path().mkl_bf16 { 1e-4 } else { 0.1 };
         assert!(max_abs(&plain, &want)? < tol);
         let packed = pack(&w)?;
-        assert_eq!(packed.is_some(), path().bf16_pack);
+        assert_eq!(packed.is_some(), path().bf16_native);
         let y = x_wt_packed(&x, &w, packed.as_ref())?;
         assert!(max_abs(&y, &want)? < tol);
         // dX = g·W through the frozen bf16 weight.

@@ -42,8 +42,9 @@ pub fn column_blocks(n: usize, tasks: usize) -> Vec<(usize, usize)> {
 /// Widest column block of an f32 product. Two 16384-column blocks of Gemma-2B's stacked
 /// gate/up (n = 32768, m = 308) ran sgemm at 120 GFLOP/s on 2 cores; 1024-column blocks (32
 /// tasks) at 157, and no other π0 shape changed (`examples/gemm.rs`, AMD EPYC with AVX2 only).
-/// The bf16 path keeps one block per thread: its AMX kernels were measured that way, and no AMX
-/// machine was at hand to measure another split.
+/// MKL-widened bf16 uses the same blocks ([`Split::Narrow`]); the native AMX / AVX512-BF16
+/// kernels keep one block per thread, as they were measured (no AMX machine was at hand to
+/// measure another split).
 const F32_MAX_BLOCK: usize = 1024;
 
 /// Column blocks of an f32 product of width `n`: a multiple of the thread count, each at most
@@ -236,45 +237,29 @@ pub fn sgemm(
     if !LINKED {
         return Err(MklError::NotLinked);
     }
-    if m == 0 || n == 0 {
-        return Ok(());
-    }
     if k == 0 {
         c.fill(0.0);
         return Ok(());
     }
-    let out = OutPtr(c.as_mut_ptr());
-    sgemm_blocks(n).into_par_iter().for_each(|(n0, n1)| {
-        let _ = (&a, &b, out, n0, n1, layout);
-        #[cfg(atvla_mkl)]
-        {
-            let (tb, boff, ldb) = match layout {
-                BLayout::Nk => (ffi::TRANS, n0 * k, k),
-                BLayout::Kn => (ffi::NO_TRANS, n0, n),
-            };
-            // SAFETY: shapes checked above (all fit i32); this task writes columns
-            // n0..n1 of C (ldc = n) and reads rows/columns n0..n1 of B, all in bounds.
-            unsafe {
-                ffi::cblas_sgemm(
-                    ffi::ROW_MAJOR,
-                    ffi::NO_TRANS,
-                    tb,
-                    m as i32,
-                    (n1 - n0) as i32,
-                    k as i32,
-                    1.0,
-                    a.as_ptr(),
-                    k as i32,
-                    b.as_ptr().add(boff),
-                    ldb as i32,
-                    0.0,
-                    out.0.add(n0),
-                    n as i32,
-                )
-            }
-        }
-    });
-    Ok(())
+    // The dense case of the strided product: A with ld = k, B `[n, k]` transposed or `[k, n]`.
+    let a = Strided {
+        data: a,
+        ld: k,
+        trans: false,
+    };
+    let b = match layout {
+        BLayout::Nk => Strided {
+            data: b,
+            ld: k,
+            trans: true,
+        },
+        BLayout::Kn => Strided {
+            data: b,
+            ld: n,
+            trans: false,
+        },
+    };
+    sgemm_strided((m, n, k), a, b, 0.0, c, n)
 }
 
 /// One f32 operand of [`sgemm_strided`]: a row-major matrix inside `data` with leading
