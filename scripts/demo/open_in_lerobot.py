@@ -1,5 +1,5 @@
 """Opens a dataset `atvla demo record` wrote with the real `lerobot` (0.6.1) and checks what it
-reads: frame and episode counts, the camera shapes (448² top view, 128² wrist view), state and
+reads: frame and episode counts, the one camera's shape (448², no wrist view), state and
 action widths, the tasks, and that every frame's box sidecar entry names a frame LeRobot has.
 
     python -m venv target/venv-lerobot && target/venv-lerobot/bin/pip install 'lerobot[dataset]==0.6.1' numpydantic
@@ -30,11 +30,11 @@ def main() -> None:
     assert ds.num_episodes == n_eps, (ds.num_episodes, n_eps)
     for i in [0, ds.num_frames // 2, ds.num_frames - 1]:
         item = ds[i]
-        top, wrist = item["observation.images.image"], item["observation.images.wrist_image"]
+        top = item["observation.images.image"]
         assert tuple(top.shape) == (3, 448, 448), top.shape
-        assert tuple(wrist.shape) == (3, 128, 128), wrist.shape
+        assert "observation.images.wrist_image" not in item
         assert item["observation.state"].shape[-1] == 4 and item["action"].shape[-1] == 4
-        assert item["task"].startswith("touch the dot on the"), item["task"]
+        assert item["task"] == "press the button on the red plate", item["task"]
         print(f"  frame {i}: episode {int(item['episode_index'])}, task {item['task']!r}")
     print("ok")
 

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use atvla::policy::atvla::{AtvlaPolicy, Mode};
-use atvla_demo::{evaluate, LoopConfig, PolicyController, Summary};
+use atvla_demo::{evaluate, CropSource, Episode, LoopConfig, PolicyController, Summary};
 use atvla_sim::{record_demos, RecordConfig};
 use atvla_train::curriculum::Variant;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -84,47 +84,95 @@ impl From<Variant> for DemoMode {
     }
 }
 
-#[derive(clap::Args, Debug)]
-struct EvalArgs {
+/// Where a fired call's crop comes from (`atvla_demo::CropSource`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum CropArg {
+    /// The policy's own (rollout → window search in mode atvla); the oracle box in mode
+    /// external-crop.
+    Policy,
+    /// The frame's ground-truth box b^gt, padded as in training (an oracle detector).
+    Oracle,
+    /// That window moved onto a grey distractor plate.
+    Distractor,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct EvalArgs {
     /// Policy directory (an `atvla train` export).
     #[arg(long)]
-    checkpoint: PathBuf,
+    pub checkpoint: PathBuf,
     #[arg(long)]
-    out: PathBuf,
+    pub out: PathBuf,
     #[arg(long, default_value_t = 20)]
-    episodes: u64,
+    pub episodes: u64,
     /// First held-out seed.
     #[arg(long, default_value_t = 100_000)]
-    seed_start: u64,
+    pub seed_start: u64,
+    /// pi0 / registers: one chunk. atvla: K chunks, their mean executed unless the gate fires
+    /// (without --tau, --force-refine or --random-gate it never does: "mean of K").
+    /// external-crop: every call refined at the crop of --crop (default the oracle box).
     #[arg(long, value_enum, default_value_t = DemoMode::Atvla)]
-    mode: DemoMode,
+    pub mode: DemoMode,
+    /// Where a fired call's crop comes from; oracle or distractor replace the policy's window
+    /// (the gate still decides when, in mode atvla).
+    #[arg(long, value_enum, default_value_t = CropArg::Policy)]
+    pub crop: CropArg,
+    /// Fire with this probability on every call, whatever U_t (the random gate at a given
+    /// trigger rate; draws seeded per episode). Mode atvla only.
+    #[arg(long, conflicts_with_all = ["tau", "force_refine"])]
+    pub random_gate: Option<f64>,
     /// Embodiment: the tabletop's preset, or a JSON spec (e.g. one `atvla calibrate` wrote with
     /// its τ).
     #[arg(long, default_value = "tabletop")]
-    embodiment: String,
+    pub embodiment: String,
     /// τ, h, K, D_tr overrides.
     #[command(flatten)]
-    knobs: KnobArgs,
+    pub knobs: KnobArgs,
     /// openpi norm_stats.json (default: the one beside the checkpoint).
     #[arg(long)]
-    norm_stats: Option<PathBuf>,
+    pub norm_stats: Option<PathBuf>,
     #[arg(long)]
-    tokenizer: Option<PathBuf>,
+    pub tokenizer: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = StyleArg::Openpi)]
-    prompt_style: StyleArg,
+    pub prompt_style: StyleArg,
     #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
-    dtype: DTypeArg,
+    pub dtype: DTypeArg,
     #[arg(long, default_value = "cpu")]
-    device: DeviceArg,
+    pub device: DeviceArg,
     /// No filmstrips.
     #[arg(long)]
-    no_filmstrips: bool,
+    pub no_filmstrips: bool,
     /// Filmstrips of the first N episodes only.
     #[arg(long)]
-    max_filmstrips: Option<usize>,
+    pub max_filmstrips: Option<usize>,
     /// No progress bar.
     #[arg(long)]
-    no_progress: bool,
+    pub no_progress: bool,
+}
+
+impl EvalArgs {
+    /// `mode` on `checkpoint`, every other flag at its default.
+    pub(crate) fn new(checkpoint: PathBuf, out: PathBuf, mode: DemoMode) -> Self {
+        Self {
+            checkpoint,
+            out,
+            episodes: 20,
+            seed_start: 100_000,
+            mode,
+            crop: CropArg::Policy,
+            random_gate: None,
+            embodiment: "tabletop".into(),
+            knobs: KnobArgs::default(),
+            norm_stats: None,
+            tokenizer: None,
+            prompt_style: StyleArg::Openpi,
+            dtype: DTypeArg::F32,
+            device: DeviceArg::Cpu,
+            no_filmstrips: false,
+            max_filmstrips: None,
+            no_progress: false,
+        }
+    }
 }
 
 pub fn run(a: DemoArgs) -> Result<()> {
@@ -153,13 +201,30 @@ pub fn run(a: DemoArgs) -> Result<()> {
             );
             Ok(())
         }
-        Some(DemoCmd::Eval(e)) => eval(e),
+        Some(DemoCmd::Eval(e)) => {
+            let (_, summary) = eval(&e)?;
+            print!("{}", table(&summary, e.mode));
+            println!("wrote {}", e.out.display());
+            Ok(())
+        }
     }
 }
 
-fn eval(a: EvalArgs) -> Result<()> {
+/// `atvla demo eval`: the episodes and their summary, written to OUT.
+pub(crate) fn eval(a: &EvalArgs) -> Result<(Vec<Episode>, Summary)> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
+    }
+    if let Some(p) = a.random_gate {
+        if !(0.0..=1.0).contains(&p) {
+            bail!("--random-gate is a probability in [0, 1], got {p}");
+        }
+        if a.mode != DemoMode::Atvla {
+            bail!("--random-gate needs --mode atvla (the other modes have no gate)");
+        }
+    }
+    if a.crop != CropArg::Policy && !matches!(a.mode, DemoMode::Atvla | DemoMode::ExternalCrop) {
+        bail!("--crop {:?} needs --mode atvla or external-crop", a.crop);
     }
     let embodiment = atvla_embodiment::Embodiment::load(&a.embodiment)?;
     let knobs = a.knobs.resolve(&embodiment.spec().atvla)?;
@@ -174,11 +239,12 @@ fn eval(a: EvalArgs) -> Result<()> {
         &dev,
     )?;
     let policy = AtvlaPolicy::new(model, Some(tok), knobs.policy_config(a.mode.into(), 0))?;
-    let mut ctrl = PolicyController {
-        policy,
-        embodiment,
-        oracle_box: a.mode == DemoMode::ExternalCrop,
+    let crop = match (a.crop, a.mode) {
+        (CropArg::Policy, DemoMode::ExternalCrop) | (CropArg::Oracle, _) => CropSource::Oracle,
+        (CropArg::Distractor, _) => CropSource::Distractor,
+        (CropArg::Policy, _) => CropSource::Policy,
     };
+    let mut ctrl = PolicyController::new(policy, embodiment, crop, a.random_gate);
     let seeds: Vec<u64> = (a.seed_start..a.seed_start + a.episodes).collect();
     let loop_cfg = LoopConfig {
         replan: knobs.executed,
@@ -202,7 +268,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let mut failure: Option<anyhow::Error> = None;
     let mut successes = 0usize;
     let mut strips_left = a.max_filmstrips.unwrap_or(usize::MAX);
-    let (_, summary) = evaluate(&seeds, &loop_cfg, &mut ctrl, &mut |ep| {
+    let (episodes, summary) = evaluate(&seeds, &loop_cfg, &mut ctrl, &mut |ep| {
         successes += usize::from(ep.success);
         bar.inc(1);
         bar.set_message(format!("{successes} successes"));
@@ -227,25 +293,25 @@ fn eval(a: EvalArgs) -> Result<()> {
         a.out.join("summary.json"),
         serde_json::to_vec_pretty(&summary)?,
     )?;
-    print!("{}", table(&summary, a.mode));
-    println!("wrote {}", a.out.display());
-    Ok(())
+    Ok((episodes, summary))
 }
 
 /// The summary as a Markdown table.
 fn table(s: &Summary, mode: DemoMode) -> String {
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.3}", x));
     format!(
-        "| mode | episodes | success | 95 % CI | trigger rate | refined | invalid rollouts | s/step | s/base call | s/refined call |\n\
-         |---|---:|---:|---|---:|---:|---:|---:|---:|---:|\n\
-         | {:?} | {} | {:.3} | [{:.3}, {:.3}] | {:.3} | {:.3} | {} | {:.3} | {} | {} |\n",
+        "| mode | episodes | success | 95 % CI | reach | trigger rate | refined | crop hit | invalid rollouts | s/step | s/base call | s/refined call |\n\
+         |---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|\n\
+         | {:?} | {} | {:.3} | [{:.3}, {:.3}] | {:.3} | {:.3} | {:.3} | {} | {} | {:.3} | {} | {} |\n",
         mode,
         s.episodes,
         s.success_rate,
         s.success_ci95.0,
         s.success_ci95.1,
+        s.reach_rate,
         s.trigger_rate,
         s.refine_rate,
+        opt(s.crop_hit_rate),
         s.invalid_rollouts,
         s.secs_per_step,
         opt(s.secs_per_base_call),

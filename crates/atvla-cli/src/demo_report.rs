@@ -20,6 +20,7 @@ use atvla::Pi0Config;
 use atvla_demo::closed_loop::rgb;
 use atvla_demo::{evaluate, Episode, ExpertController, LoopConfig, Summary};
 
+use crate::demo::{CropArg, DemoMode};
 use crate::knobs::KnobArgs;
 use atvla_sim::env::Env;
 use atvla_sim::expert::ExpertConfig;
@@ -68,12 +69,15 @@ pub struct ReportArgs {
     /// The models' directory (manifest.json + one policy directory per variant).
     #[arg(long, default_value = "demo/models")]
     models: PathBuf,
-    /// Report directory: report.md, PNGs, eval/<variant>/.
+    /// Report directory: report.md, PNGs, eval/<row>/.
     #[arg(long, default_value = "demo-report")]
     out: PathBuf,
-    /// Episodes per variant (default: the manifest's).
+    /// Episodes per row (default: the manifest's).
     #[arg(long)]
     episodes: Option<u64>,
+    /// First held-out seed (default: the manifest's); every row runs the same seeds.
+    #[arg(long)]
+    seed_start: Option<u64>,
     /// No progress bars.
     #[arg(long)]
     no_progress: bool,
@@ -98,66 +102,183 @@ fn read_json<T: for<'de> Deserialize<'de>>(p: &Path) -> Result<T> {
     serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
 }
 
-fn read_episodes(p: &Path) -> Result<Vec<Episode>> {
-    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .enumerate()
-        .map(|(i, l)| {
-            serde_json::from_str(l).with_context(|| format!("{} line {}", p.display(), i + 1))
-        })
-        .collect()
+/// When a row's gate fires.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum RowGate {
+    /// One chunk, no gate (modes pi0, registers) or every call (external-crop).
+    Mode,
+    /// K samples, their mean executed, never refined.
+    Never,
+    /// `U_t > τ*`.
+    Tau,
+    /// Every call.
+    Always,
+    /// At random, at the trigger rate the τ* row had in closed loop.
+    RandomAtTauRate,
+}
+
+/// One row of the report: which model, run how.
+struct RowSpec {
+    key: &'static str,
+    label: &'static str,
+    variant: Variant,
+    mode: DemoMode,
+    gate: RowGate,
+    crop: CropArg,
+}
+
+/// The rows, in the order they run (the random gate needs the τ* row's trigger rate).
+fn row_specs() -> Vec<RowSpec> {
+    let r = |key, label, variant, mode, gate, crop| RowSpec {
+        key,
+        label,
+        variant,
+        mode,
+        gate,
+        crop,
+    };
+    use CropArg::{Distractor, Policy};
+    use DemoMode as M;
+    use RowGate as G;
+    use Variant as V;
+    vec![
+        r("pi0", "π0 (1 sample)", V::Pi0, M::Pi0, G::Mode, Policy),
+        r(
+            "pi0-mean4",
+            "π0, mean of K = 4",
+            V::Pi0,
+            M::Atvla,
+            G::Never,
+            Policy,
+        ),
+        r(
+            "registers",
+            "+ registers",
+            V::Registers,
+            M::Registers,
+            G::Mode,
+            Policy,
+        ),
+        r(
+            "atvla-never",
+            "AtVLA, gate never fires (mean of K = 4)",
+            V::Atvla,
+            M::Atvla,
+            G::Never,
+            Policy,
+        ),
+        r(
+            "oracle",
+            "π0 + cropping at the oracle box (every call)",
+            V::ExternalCrop,
+            M::ExternalCrop,
+            G::Mode,
+            Policy,
+        ),
+        r(
+            "atvla-forced",
+            "AtVLA forced (refine every call)",
+            V::Atvla,
+            M::Atvla,
+            G::Always,
+            Policy,
+        ),
+        r(
+            "atvla",
+            "**AtVLA at τ\\***",
+            V::Atvla,
+            M::Atvla,
+            G::Tau,
+            Policy,
+        ),
+        r(
+            "atvla-random",
+            "AtVLA, random gate at τ\\*'s trigger rate",
+            V::Atvla,
+            M::Atvla,
+            G::RandomAtTauRate,
+            Policy,
+        ),
+        r(
+            "atvla-distractor",
+            "AtVLA at τ\\*, crop moved onto a grey plate",
+            V::Atvla,
+            M::Atvla,
+            G::Tau,
+            Distractor,
+        ),
+    ]
 }
 
 /// One row of the success table.
 struct Row {
-    name: String,
+    key: String,
+    label: String,
     steps: Option<u64>,
     summary: Summary,
     episodes: Vec<Episode>,
 }
 
+impl Row {
+    fn successes(&self) -> Vec<bool> {
+        self.episodes.iter().map(|e| e.success).collect()
+    }
+}
+
 pub fn run(a: ReportArgs) -> Result<()> {
     let m = read_manifest(&a.models)?;
     let episodes = a.episodes.unwrap_or(m.eval_episodes);
+    let seed_start = a.seed_start.unwrap_or(m.eval_seed_start);
     if episodes == 0 {
         bail!("--episodes must be at least 1");
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let seeds: Vec<u64> = (m.eval_seed_start..m.eval_seed_start + episodes).collect();
-    let mut rows = Vec::new();
-    for e in &m.models {
-        let dir = a.models.join(&e.dir);
-        let eval = a.out.join("eval").join(e.variant.name());
-        let mut args = vec![
-            "demo".to_string(),
-            "eval".into(),
-            "--checkpoint".into(),
-            dir.display().to_string(),
-            "--out".into(),
-            eval.display().to_string(),
-            "--episodes".into(),
-            episodes.to_string(),
-            "--seed-start".into(),
-            m.eval_seed_start.to_string(),
-            "--mode".into(),
-            e.variant.name().into(),
-            "--max-filmstrips".into(),
-            FILMSTRIPS.to_string(),
-        ];
-        if let Some(t) = e.tau {
-            args.extend(["--tau".into(), t.to_string()]);
+    let seeds: Vec<u64> = (seed_start..seed_start + episodes).collect();
+    let entry = |v: Variant| m.models.iter().find(|e| e.variant == v);
+    let tau = entry(Variant::Atvla).and_then(|e| e.tau);
+    let mut rows: Vec<Row> = Vec::new();
+    for spec in row_specs() {
+        let Some(e) = entry(spec.variant) else {
+            continue;
+        };
+        let mut args = crate::demo::EvalArgs::new(
+            a.models.join(&e.dir),
+            a.out.join("eval").join(spec.key),
+            spec.mode,
+        );
+        args.episodes = episodes;
+        args.seed_start = seed_start;
+        args.crop = spec.crop;
+        args.max_filmstrips = Some(FILMSTRIPS);
+        args.no_progress = a.no_progress;
+        match spec.gate {
+            RowGate::Mode | RowGate::Never => {}
+            RowGate::Always => args.knobs.force_refine = true,
+            RowGate::Tau => match tau {
+                Some(t) => args.knobs.tau = Some(t),
+                None => continue,
+            },
+            RowGate::RandomAtTauRate => {
+                let Some(r) = rows.iter().find(|r| r.key == "atvla") else {
+                    continue;
+                };
+                args.random_gate = Some(r.summary.trigger_rate);
+            }
         }
-        if a.no_progress {
-            args.push("--no-progress".into());
-        }
-        eprintln!("== {}: atvla {}", e.variant.name(), args.join(" "));
-        crate::run_argv(&args).with_context(|| format!("evaluating {}", dir.display()))?;
+        eprintln!("== {}: {}", spec.key, spec.label);
+        let (eps, summary) = crate::demo::eval(&args).with_context(|| {
+            format!(
+                "evaluating row {} ({})",
+                spec.key,
+                args.checkpoint.display()
+            )
+        })?;
         rows.push(Row {
-            name: e.variant.name().to_string(),
+            key: spec.key.into(),
+            label: spec.label.into(),
             steps: Some(e.curriculum_steps),
-            summary: read_json(&eval.join("summary.json"))?,
-            episodes: read_episodes(&eval.join("episodes.jsonl"))?,
+            summary,
+            episodes: eps,
         });
     }
     // The scripted expert on the same seeds: the loop's reference (privileged, reads the scene).
@@ -172,18 +293,17 @@ pub fn run(a: ReportArgs) -> Result<()> {
         &mut |_| {},
     )?;
     rows.push(Row {
-        name: "expert (scripted, privileged)".into(),
+        key: "expert".into(),
+        label: "scripted expert (privileged)".into(),
         steps: None,
         summary,
         episodes: eps,
     });
 
+    let tests = paired_tests(&rows);
     success_chart(&rows, &a.out.join("success.png"))?;
-    let atvla = m.models.iter().find(|e| e.variant == Variant::Atvla);
-    let tau = atvla.and_then(|e| e.tau);
-    let us: Vec<f64> = rows
-        .iter()
-        .find(|r| r.name == Variant::Atvla.name())
+    let at_tau = rows.iter().find(|r| r.key == "atvla");
+    let us: Vec<f64> = at_tau
         .map(|r| {
             r.episodes
                 .iter()
@@ -192,15 +312,17 @@ pub fn run(a: ReportArgs) -> Result<()> {
                 .collect()
         })
         .unwrap_or_default();
-    if let Some(t) = tau {
+    if let (Some(t), Some(r)) = (tau, at_tau) {
         histogram(&us, t, &a.out.join("uncertainty.png"))?;
+        u_vs_distance(&r.episodes, t, &a.out.join("u_vs_distance.png"))?;
     }
-    let look = match atvla {
-        Some(e) => Some(look_once(&a.models.join(&e.dir), seeds[0], &a.out)?),
-        None => None,
-    };
-    let with = |v: Variant| m.models.iter().find(|e| e.variant == v);
-    if let (Some(p), Some(r)) = (with(Variant::Pi0), with(Variant::Registers)) {
+    let mut looks = Vec::new();
+    if let Some(e) = entry(Variant::Atvla) {
+        for &seed in seeds.iter().take(3) {
+            looks.push(look_once(&a.models.join(&e.dir), seed, &a.out)?);
+        }
+    }
+    if let (Some(p), Some(r)) = (entry(Variant::Pi0), entry(Variant::Registers)) {
         artifact_maps(
             &a.models.join(&p.dir),
             &a.models.join(&r.dir),
@@ -210,26 +332,130 @@ pub fn run(a: ReportArgs) -> Result<()> {
     }
     let with_registers: Vec<PathBuf> = [Variant::Registers, Variant::Atvla]
         .iter()
-        .filter_map(|&v| with(v))
+        .filter_map(|&v| entry(v))
         .map(|e| a.models.join(&e.dir))
         .collect();
     if !with_registers.is_empty() {
         register_maps(&with_registers, seeds[0], &a.out.join("registers.png"))?;
     }
-    let md = markdown(&m, &rows, tau, &us, look.as_ref(), &a);
+    let probes = probe_rows(&m, &a.models, &seeds)?;
+    let calibration = read_calibration(&a.models);
+    let cal_png = a.models.join("calibration/u_vs_delta_e.png");
+    if cal_png.is_file() {
+        std::fs::copy(&cal_png, a.out.join("calibration_u_vs_delta_e.png"))?;
+    }
+    let md = markdown(&Report {
+        m: &m,
+        rows: &rows,
+        tests: &tests,
+        tau,
+        us: &us,
+        looks: &looks,
+        probes: &probes,
+        calibration: calibration.as_ref(),
+        models: &a.models,
+        seed_start,
+    });
     std::fs::write(a.out.join("report.md"), &md)?;
-    let js: BTreeMap<&str, &Summary> = rows.iter().map(|r| (r.name.as_str(), &r.summary)).collect();
-    std::fs::write(a.out.join("summary.json"), serde_json::to_vec_pretty(&js)?)?;
+    let js: BTreeMap<&str, &Summary> = rows.iter().map(|r| (r.key.as_str(), &r.summary)).collect();
+    std::fs::write(
+        a.out.join("summary.json"),
+        serde_json::to_vec_pretty(&serde_json::json!({"rows": js, "paired": tests}))?,
+    )?;
     print!("{}", table(&rows));
+    print!("{}", tests_table(&tests));
     println!("wrote {}", a.out.join("report.md").display());
     Ok(())
 }
 
-fn table(rows: &[Row]) -> String {
-    let base = rows.first().map(|r| r.summary.secs_per_step).unwrap_or(0.0);
+/// A paired comparison of two rows on the same seeds.
+#[derive(Debug, Clone, Serialize)]
+struct Test {
+    a: String,
+    b: String,
+    question: &'static str,
+    paired: atvla_demo::stats::Paired,
+}
+
+/// The comparisons the refutation criteria name (docs/demo.md), and the controls'.
+fn paired_tests(rows: &[Row]) -> Vec<Test> {
+    let pairs = [
+        (
+            "atvla",
+            "atvla-never",
+            "does gated refinement beat the same policy without it?",
+        ),
+        (
+            "atvla",
+            "pi0-mean4",
+            "does it beat averaging K samples of π0?",
+        ),
+        (
+            "atvla",
+            "atvla-random",
+            "is U better than chance at choosing when?",
+        ),
+        ("atvla", "atvla-distractor", "is it the crop's content?"),
+        (
+            "oracle",
+            "pi0-mean4",
+            "is the detail usable in a crop at this scale?",
+        ),
+        (
+            "atvla-forced",
+            "atvla-never",
+            "does refining every call help?",
+        ),
+    ];
+    pairs
+        .iter()
+        .filter_map(|&(x, y, q)| {
+            let ra = rows.iter().find(|r| r.key == x)?;
+            let rb = rows.iter().find(|r| r.key == y)?;
+            let paired = atvla_demo::stats::paired(&ra.successes(), &rb.successes(), 10_000, 17)?;
+            Some(Test {
+                a: ra.label.clone(),
+                b: rb.label.clone(),
+                question: q,
+                paired,
+            })
+        })
+        .collect()
+}
+
+fn tests_table(tests: &[Test]) -> String {
     let mut t = String::from(
-        "| variant | post-training updates | episodes | success | 95 % CI | median final distance to the dot (px at 448) | trigger rate | refined | policy s/step | cost vs π0 |\n\
-         |---|---:|---:|---:|---|---:|---:|---:|---:|---:|\n",
+        "| comparison (paired, same seeds) | question | only first succeeds | only second | difference | 95 % bootstrap CI | exact McNemar p |\n\
+         |---|---|---:|---:|---:|---|---:|\n",
+    );
+    for x in tests {
+        let p = &x.paired;
+        let _ = writeln!(
+            t,
+            "| {} vs {} | {} | {} | {} | {:+.3} | [{:+.3}, {:+.3}] | {:.4} |",
+            x.a,
+            x.b,
+            x.question,
+            p.only_a,
+            p.only_b,
+            p.difference,
+            p.difference_ci95.0,
+            p.difference_ci95.1,
+            p.p_value
+        );
+    }
+    t
+}
+
+fn table(rows: &[Row]) -> String {
+    let base = rows
+        .iter()
+        .find(|r| r.key == "pi0")
+        .map(|r| r.summary.secs_per_step)
+        .unwrap_or(0.0);
+    let mut t = String::from(
+        "| row | success | 95 % CI | reach (ends over the plate) | median miss (px at 448) | trigger rate | invalid rollouts | crop hit | cost vs π0 |\n\
+         |---|---:|---|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let s = &r.summary;
@@ -240,34 +466,58 @@ fn table(rows: &[Row]) -> String {
         };
         let _ = writeln!(
             t,
-            "| {} | {} | {} | {:.3} | [{:.3}, {:.3}] | {:.1} | {:.3} | {:.3} | {:.4} | {} |",
-            r.name,
-            r.steps.map_or("-".into(), |n| n.to_string()),
+            "| {} | {} / {} | [{:.2}, {:.2}] | {:.2} | {:.1} | {:.2} | {} | {} | {} |",
+            r.label,
+            s.successes,
             s.episodes,
-            s.success_rate,
             s.success_ci95.0,
             s.success_ci95.1,
+            s.reach_rate,
             s.median_final_distance_px,
             s.trigger_rate,
-            s.refine_rate,
-            s.secs_per_step,
+            s.invalid_rollouts,
+            s.crop_hit_rate.map_or("-".into(), |h| format!("{h:.2}")),
             cost
         );
     }
     t
 }
 
-/// What the AtVLA model did on the first frame of the first held-out episode, refinement forced.
+/// What the AtVLA model did on one frame with refinement forced.
 struct Looked {
+    seed: u64,
+    /// The frame's step in the expert's episode (the frame just before the final move).
+    step: usize,
     u: Option<f64>,
-    /// The camera the crop came from (0 top view, 1 wrist).
-    view: Option<usize>,
     box_original: Option<PixelBox>,
     invalid: Option<String>,
     target: [f32; 4],
+    button_in_crop: Option<bool>,
 }
 
-/// The first frame of episode `seed` as the policy's observation.
+/// The frame of episode `seed` where the scripted expert hovers over the plate's centre, about
+/// to make its final move: the frame on which looking closer decides (the first frame if the
+/// expert never pauses).
+fn decisive_frame(seed: u64) -> Result<(atvla_sim::env::Observation, String, usize)> {
+    let mut env = Env::new(seed);
+    let mut expert = atvla_sim::expert::Expert::new(seed, ExpertConfig::default());
+    let mut obs = env.observe();
+    for _ in 0..atvla_sim::env::MAX_STEPS {
+        let a = expert.act(env.scene(), env.effector());
+        if matches!(expert.phase(), atvla_sim::expert::Phase::Pause(_)) {
+            return Ok((obs, env.instruction().to_string(), env.steps()));
+        }
+        let r = env.step(a)?;
+        if r.done {
+            break;
+        }
+        obs = r.obs;
+    }
+    let env = Env::new(seed);
+    Ok((env.observe(), env.instruction().to_string(), 0))
+}
+
+/// The first frame of episode `seed`.
 fn first_frame(seed: u64) -> Result<(atvla_sim::env::Observation, String)> {
     let env = Env::new(seed);
     Ok((env.observe(), env.instruction().to_string()))
@@ -283,9 +533,9 @@ fn load(dir: &Path) -> Result<(Pi0Model, PromptTokenizer)> {
     )
 }
 
-/// saliency_cam{0,1}.png (the rollout over each camera's original frame, the chosen box drawn
-/// on its view, the ground-truth box on the top view) and crop.png (the crop as re-encoded at
-/// 224), as `atvla look` writes them.
+/// look_seed{S}.png for the decisive frame of episode `seed`: the rollout saliency over the 448
+/// frame with the chosen window (white) and b^gt (green); the crop as re-encoded at 224; the
+/// same region of the 224 base view the policy saw, enlarged alike (what looking closer adds).
 fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
     let (model, tok) = load(dir)?;
     let (size, grid) = (model.cfg.vision.image_size, model.cfg.vision.grid());
@@ -301,47 +551,64 @@ fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
         Some(tok),
         PolicyConfig {
             return_saliency: true,
-            ..knobs.policy_config(Mode::Atvla, 0)
+            ..knobs.policy_config(Mode::Atvla, seed)
         },
     )?;
-    let (obs, prompt) = first_frame(seed)?;
+    let (obs, prompt, step) = decisive_frame(seed)?;
     let raw: Vec<f64> = obs.state.iter().map(|&v| v as f64).collect();
     let state = emb.state(raw)?;
-    let images = [rgb(&obs, false)?, rgb(&obs, true)?];
+    let img = rgb(&obs)?;
     let o = policy.infer(&Observation {
-        images: images.iter().cloned().map(Some).collect(),
+        images: vec![Some(img.clone())],
         state: state.model.clone(),
         prompt,
         external_box: None,
         crop_camera: 0,
     })?;
     let d = &o.diagnostics;
-    // Every camera's saliency (the window search picks the view), the chosen box on its view,
-    // the ground-truth box on the top view.
-    for (cam, map) in d.saliency.iter().flatten() {
-        let img = &images[*cam];
-        let (_, geom) = resize_with_pad(img, size, size)?;
-        let boxed = (d.view == Some(*cam)).then_some(d.box_original).flatten();
-        let mut over = overlay_saliency(img, &map.values, grid, &geom, boxed, 0.55)?;
-        if *cam == 0 {
-            let (w, h) = (over.w as f32, over.h as f32);
-            let [x1, y1, x2, y2] = obs.task_box;
-            atvla_demo::filmstrip::draw_box(&mut over, [x1 / w, y1 / h, x2 / w, y2 / h], GREEN);
-        }
-        to_png(&over, out.join(format!("saliency_cam{cam}.png")))?;
+    let (base, geom) = resize_with_pad(&img, size, size)?;
+    let mut panels = Vec::new();
+    if let Some((_, map)) = d.saliency.iter().flatten().find(|(c, _)| *c == 0) {
+        let mut over = overlay_saliency(&img, &map.values, grid, &geom, d.box_original, 0.55)?;
+        let (w, h) = (over.w as f32, over.h as f32);
+        let [x1, y1, x2, y2] = obs.task_box;
+        atvla_demo::filmstrip::draw_box(&mut over, [x1 / w, y1 / h, x2 / w, y2 / h], GREEN);
+        panels.push(over);
     }
-    if let (Some(cam), Some(b)) = (d.view, d.box_original) {
+    if let (Some(b), Some(bi)) = (d.box_original, d.box_input) {
+        let crop = crop_and_resize(&img, b, size)?.to_u8();
+        let base_u8 = base.to_u8();
+        let same = crop_and_resize(&base_u8, bi, size)?.to_u8();
+        // Side by side at the 448 frame's height.
+        let pad = |p: ImageU8| -> Result<ImageU8> {
+            let mut c = ImageU8::filled(img.h, img.w, [255, 255, 255])?;
+            for r in 0..p.h.min(c.h) {
+                let n = p.w.min(c.w) * 3;
+                c.data[r * c.w * 3..r * c.w * 3 + n]
+                    .copy_from_slice(&p.data[r * p.w * 3..r * p.w * 3 + n]);
+            }
+            Ok(c)
+        };
+        panels.push(pad(crop)?);
+        panels.push(pad(same)?);
+    }
+    if !panels.is_empty() {
         to_png(
-            &crop_and_resize(&images[cam], b, size)?.to_u8(),
-            out.join("crop.png"),
+            &grid_of(&[panels])?,
+            out.join(format!("look_seed{seed}.png")),
         )?;
     }
+    let button = Env::new(seed).scene().detail_point();
     Ok(Looked {
+        seed,
+        step,
         u: d.uncertainty,
-        view: d.view,
         box_original: d.box_original,
         invalid: d.invalid_reason.as_ref().map(|r| r.to_string()),
         target: obs.task_box,
+        button_in_crop: d
+            .box_normalized
+            .map(|b| atvla_demo::closed_loop::box_contains(b, button)),
     })
 }
 
@@ -369,7 +636,7 @@ fn patch_norms(model: &Pi0Model, img: &ImageU8) -> Result<Vec<f32>> {
 /// the same frame.
 fn artifact_maps(pi0: &Path, regs: &Path, seed: u64, path: &Path) -> Result<()> {
     let (obs, _) = first_frame(seed)?;
-    let img = rgb(&obs, false)?;
+    let img = rgb(&obs)?;
     let mut panels = Vec::new();
     for dir in [pi0, regs] {
         let (model, _) = load(dir)?;
@@ -421,7 +688,7 @@ fn grid_of(rows: &[Vec<ImageU8>]) -> Result<ImageU8> {
 /// the other pictures, at half resolution.
 fn register_maps(models: &[PathBuf], seed: u64, path: &Path) -> Result<()> {
     let (obs, _) = first_frame(seed)?;
-    let img = rgb(&obs, false)?;
+    let img = rgb(&obs)?;
     let mut rows = Vec::new();
     for dir in models {
         let (model, _) = load(dir)?;
@@ -491,7 +758,7 @@ fn success_chart(rows: &[Row], path: &Path) -> Result<()> {
         line(&mut img, (xc, hi), (xc, lo), whisker);
         line(&mut img, (xc - 6, hi), (xc + 6, hi), whisker);
         line(&mut img, (xc - 6, lo), (xc + 6, lo), whisker);
-        let name: String = r.name.chars().take((slot / 8) as usize).collect();
+        let name: String = r.key.chars().take((slot / 8) as usize).collect();
         text(&mut img, xc - 4 * name.len() as i64, y_bot + 10, &name);
         let v = format!("{:.2}", s.success_rate);
         text(&mut img, xc - 4 * v.len() as i64, y_bot + 26, &v);
@@ -556,87 +823,371 @@ fn histogram(us: &[f64], tau: f64, path: &Path) -> Result<()> {
         .with_context(|| format!("writing {}", path.display()))
 }
 
-fn markdown(
-    m: &Manifest,
-    rows: &[Row],
+/// u_vs_distance.png: U_t of every call of the τ* row against the effector's distance to the
+/// red plate's centre, fired calls in red, τ* dashed.
+fn u_vs_distance(episodes: &[Episode], tau: f64, path: &Path) -> Result<()> {
+    const W: u32 = 900;
+    const H: u32 = 360;
+    let (left, right, top, bottom) = (64i64, 24i64, 36i64, 40i64);
+    let pts: Vec<(f64, f64, bool)> = episodes
+        .iter()
+        .flat_map(|e| &e.calls)
+        .filter_map(|c| c.uncertainty.map(|u| (c.plate_distance_px, u, c.fired)))
+        .collect();
+    let mut img = RgbImage::from_pixel(W, H, BG);
+    let x_hi = pts.iter().map(|p| p.0).fold(50.0, f64::max) * 1.02;
+    let u_hi = pts.iter().map(|p| p.1).fold(tau, f64::max).max(1e-12) * 1.05;
+    let (x0, x1, y0, y1) = (left, W as i64 - right, top, H as i64 - bottom);
+    let px = |d: f64| x0 + (d / x_hi * (x1 - x0) as f64).round() as i64;
+    let py = |u: f64| y1 - (u / u_hi * (y1 - y0) as f64).round() as i64;
+    for k in 0..=4 {
+        let f = k as f64 / 4.0;
+        line(&mut img, (x0, py(f * u_hi)), (x1, py(f * u_hi)), GRID);
+        let l = label(f * u_hi);
+        text(&mut img, x0 - 8 - 8 * l.len() as i64, py(f * u_hi) - 4, &l);
+        let l = format!("{:.0}", f * x_hi);
+        text(&mut img, px(f * x_hi) - 4 * l.len() as i64, y1 + 10, &l);
+    }
+    line(&mut img, (x0, y0), (x0, y1), AXIS);
+    line(&mut img, (x0, y1), (x1, y1), AXIS);
+    let (blue, red) = (Rgb([31, 119, 180]), Rgb([214, 39, 40]));
+    for &(d, u, fired) in &pts {
+        let (cx, cy) = (px(d), py(u));
+        for dx in -2..=2 {
+            for dy in -2..=2 {
+                put(&mut img, cx + dx, cy + dy, if fired { red } else { blue });
+            }
+        }
+    }
+    let yt = py(tau);
+    let mut x = x0;
+    while x < x1 {
+        line(
+            &mut img,
+            (x, yt),
+            ((x + 6).min(x1), yt),
+            atvla_train::scatter::TAU,
+        );
+        x += 12;
+    }
+    let title = format!(
+        "U_t against the distance to the red plate's centre (px at 448), {} AtVLA calls at tau* = {}; red: fired",
+        pts.len(),
+        label(tau)
+    );
+    text(&mut img, x0, 12, &title);
+    img.save(path)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// One linear probe: which tokens, of which model, and its held-out R² per target.
+struct Probe {
+    model: String,
+    features: &'static str,
+    dims: usize,
+    r2_plate: f64,
+    r2_button_offset: f64,
+}
+
+/// Ridge regression `y ≈ X·w + b` fitted on rows `fit` (features standardised on them, λ on the
+/// standardised weights, solved in float64 by Cholesky), scored on rows `score`: the R² of each
+/// target column, averaged.
+fn ridge_r2(x: &[Vec<f64>], y: &[[f64; 2]], fit: &[usize], score: &[usize], lambda: f64) -> f64 {
+    let d = x[0].len();
+    let nf = fit.len() as f64;
+    let mean: Vec<f64> = (0..d)
+        .map(|j| fit.iter().map(|&i| x[i][j]).sum::<f64>() / nf)
+        .collect();
+    let sd: Vec<f64> = (0..d)
+        .map(|j| {
+            let v = fit
+                .iter()
+                .map(|&i| (x[i][j] - mean[j]).powi(2))
+                .sum::<f64>()
+                / nf;
+            v.sqrt().max(1e-9)
+        })
+        .collect();
+    let zs: Vec<Vec<f64>> = x
+        .iter()
+        .map(|r| (0..d).map(|j| (r[j] - mean[j]) / sd[j]).collect())
+        .collect();
+    // A = ZᵀZ + λI (on centred features the intercept is the target's fitting mean).
+    let mut a = vec![0.0; d * d];
+    for &i in fit {
+        for p in 0..d {
+            for q in 0..=p {
+                a[p * d + q] += zs[i][p] * zs[i][q];
+            }
+        }
+    }
+    for p in 0..d {
+        for q in 0..p {
+            a[q * d + p] = a[p * d + q];
+        }
+        a[p * d + p] += lambda;
+    }
+    // Cholesky A = LLᵀ.
+    let mut l = vec![0.0; d * d];
+    for p in 0..d {
+        for q in 0..=p {
+            let s: f64 = (0..q).map(|k| l[p * d + k] * l[q * d + k]).sum();
+            l[p * d + q] = if p == q {
+                (a[p * d + p] - s).max(1e-12).sqrt()
+            } else {
+                (a[p * d + q] - s) / l[q * d + q]
+            };
+        }
+    }
+    let mut r2 = 0.0;
+    for t in [0usize, 1].map(|c| y.iter().map(|r| r[c]).collect::<Vec<f64>>()) {
+        let ym = fit.iter().map(|&i| t[i]).sum::<f64>() / nf;
+        let mut b: Vec<f64> = (0..d)
+            .map(|p| fit.iter().map(|&i| zs[i][p] * (t[i] - ym)).sum())
+            .collect();
+        for p in 0..d {
+            let s: f64 = (0..p).map(|k| l[p * d + k] * b[k]).sum();
+            b[p] = (b[p] - s) / l[p * d + p];
+        }
+        for p in (0..d).rev() {
+            let s: f64 = (p + 1..d).map(|k| l[k * d + p] * b[k]).sum();
+            b[p] = (b[p] - s) / l[p * d + p];
+        }
+        let pred = |i: usize| ym + (0..d).map(|p| zs[i][p] * b[p]).sum::<f64>();
+        let yt = score.iter().map(|&i| t[i]).sum::<f64>() / score.len() as f64;
+        let ss_res: f64 = score.iter().map(|&i| (t[i] - pred(i)).powi(2)).sum();
+        let ss_tot: f64 = score.iter().map(|&i| (t[i] - yt).powi(2)).sum();
+        r2 += 1.0 - ss_res / ss_tot.max(1e-12);
+    }
+    r2 / 2.0
+}
+
+/// The ridge probe's held-out R²: λ chosen from a grid by 5-fold cross-validation on the first
+/// `train` rows, then fitted on all of them and scored on the rest.
+fn probe_r2(x: &[Vec<f64>], y: &[[f64; 2]], train: usize) -> f64 {
+    const LAMBDAS: [f64; 6] = [0.1, 1.0, 10.0, 100.0, 1_000.0, 10_000.0];
+    let folds = 5;
+    let cv = |lambda: f64| -> f64 {
+        (0..folds)
+            .map(|k| {
+                let (val, fit): (Vec<usize>, Vec<usize>) = (0..train).partition(|i| i % folds == k);
+                ridge_r2(x, y, &fit, &val, lambda)
+            })
+            .sum::<f64>()
+            / folds as f64
+    };
+    let best = LAMBDAS
+        .iter()
+        .copied()
+        .max_by(|a, b| cv(*a).total_cmp(&cv(*b)))
+        .unwrap_or(1.0);
+    let fit: Vec<usize> = (0..train).collect();
+    let score: Vec<usize> = (train..x.len()).collect();
+    ridge_r2(x, y, &fit, &score, best)
+}
+
+/// The paper's register claim at this scale: linear probes of the red plate's position and of
+/// the button's offset from the plate's centre (px) from the register outputs, the pooled patch
+/// tokens and the first patch token, on the first frames of the held-out seeds (70 % to fit,
+/// 30 % to score), for each model that has registers and for π0.
+fn probe_rows(m: &Manifest, models: &Path, seeds: &[u64]) -> Result<Vec<Probe>> {
+    let mut out = Vec::new();
+    if seeds.len() < 20 {
+        return Ok(out);
+    }
+    let mut targets = Vec::new();
+    let mut frames = Vec::new();
+    for &seed in seeds {
+        let env = Env::new(seed);
+        let t = env.scene().target();
+        let px = atvla_sim::scene::MAIN_SIZE as f64;
+        targets.push((
+            [t.centre[0] * px, t.centre[1] * px],
+            [
+                (t.button[0] - t.centre[0]) * px,
+                (t.button[1] - t.centre[1]) * px,
+            ],
+        ));
+        frames.push(rgb(&env.observe())?);
+    }
+    let train = seeds.len() * 7 / 10;
+    for v in [Variant::Pi0, Variant::Registers, Variant::Atvla] {
+        let Some(e) = m.models.iter().find(|e| e.variant == v) else {
+            continue;
+        };
+        let (model, _) = load(&models.join(&e.dir))?;
+        let s = model.cfg.vision.image_size;
+        let nr = model.cfg.vision.num_registers;
+        let mut feats: [Vec<Vec<f64>>; 3] = Default::default();
+        for f in &frames {
+            let (x, _) = resize_with_pad(f, s, s)?;
+            let x = Tensor::from_vec(x.data, (1, 3, s, s), &model.device)?;
+            let tok = model
+                .encoder
+                .vision
+                .forward(&x, model.kernels)?
+                .tokens
+                .squeeze(0)?;
+            let n = tok.dim(0)?;
+            let row = |t: Tensor| -> Result<Vec<f64>> {
+                Ok(t.flatten_all()?
+                    .to_vec1::<f32>()?
+                    .into_iter()
+                    .map(f64::from)
+                    .collect())
+            };
+            if nr > 0 {
+                feats[0].push(row(tok.narrow(0, 0, nr)?)?);
+            }
+            feats[1].push(row(tok.narrow(0, nr, n - nr)?.mean(0)?)?);
+            feats[2].push(row(tok.narrow(0, nr, 1)?)?);
+        }
+        let names = [
+            "register outputs",
+            "pooled patch tokens",
+            "first patch token",
+        ];
+        for (k, f) in feats.iter().enumerate() {
+            if f.is_empty() {
+                continue;
+            }
+            let plate: Vec<[f64; 2]> = targets.iter().map(|t| t.0).collect();
+            let offset: Vec<[f64; 2]> = targets.iter().map(|t| t.1).collect();
+            out.push(Probe {
+                model: v.name().to_string(),
+                features: names[k],
+                dims: f[0].len(),
+                r2_plate: probe_r2(f, &plate, train),
+                r2_button_offset: probe_r2(f, &offset, train),
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// `models/calibration/calibration.json`, when `atvla demo train` copied it there.
+fn read_calibration(models: &Path) -> Option<serde_json::Value> {
+    read_json(&models.join("calibration/calibration.json")).ok()
+}
+
+struct Report<'a> {
+    m: &'a Manifest,
+    rows: &'a [Row],
+    tests: &'a [Test],
     tau: Option<f64>,
-    us: &[f64],
-    look: Option<&Looked>,
-    a: &ReportArgs,
-) -> String {
+    us: &'a [f64],
+    looks: &'a [Looked],
+    probes: &'a [Probe],
+    calibration: Option<&'a serde_json::Value>,
+    models: &'a Path,
+    seed_start: u64,
+}
+
+fn markdown(r: &Report) -> String {
+    let m = r.m;
+    let n = r.rows.first().map_or(0, |x| x.summary.episodes as u64);
     let mut s = String::new();
-    let _ = writeln!(s, "# AtVLA on the embedded tabletop\n");
+    let _ = writeln!(
+        s,
+        "# AtVLA on the embedded tabletop: press the button on the red plate\n"
+    );
     let _ = writeln!(
         s,
         "Models: `{}` ({} setting, seed {}; reproduced by `{}`). {} expert demonstrations; a \
          {}-parameter π0 of the published structure (`Pi0Config::demo`) trained from scratch \
          for {} updates, then each variant post-trained by the AtVLA curriculum with what it \
-         lacks removed. Closed loop on held-out seeds {}..{}, replanning every h = 5 actions, \
-         through the policy path `atvla serve` runs.\n",
-        a.models.display(),
+         lacks removed. Closed loop on held-out seeds {}..{} (the same seeds, paired, for every \
+         row), replanning every h = 5 actions, through the policy path `atvla serve` runs. \
+         Task, expectations and refutation criteria: docs/demo.md (written before training).\n",
+        r.models.display(),
         m.setting,
         m.seed,
         m.command,
         m.demos,
         approx_params(&m.model),
         m.pretrain_steps,
-        m.eval_seed_start,
-        m.eval_seed_start + rows.first().map_or(0, |r| r.summary.episodes as u64),
+        r.seed_start,
+        r.seed_start + n,
     );
-    s += &table(rows);
+    s += &table(r.rows);
     let _ = writeln!(
         s,
-        "\nSuccess is a touch within 4 px (at 448) of the target's 3-px dot (1.5 px at the \
-         policy's 224 input). `external-crop` crops every call at the frame's ground-truth \
-         task box (an oracle detector); `atvla` refines when U_t > τ = {}, with the crop its \
-         own attention rollout chose. Cost is policy wall time per environment step relative \
-         to π0, on this machine.\n",
-        tau.map_or("-".into(), label)
+        "\nSuccess: a press within 8 px (at 448) of the 4-px button (2 px at the policy's 224 \
+         input). Reach: the episode ends with the effector over the red plate (coarse \
+         localisation). Trigger rate: calls whose gate fired. Crop hit: refined calls whose crop \
+         contains the button. Cost: policy wall time per environment step against π0's, on this \
+         machine (±0.15 run to run). τ* = {}.\n",
+        r.tau.map_or("-".into(), label)
     );
     let _ = writeln!(s, "![success](success.png)\n");
-    s += &verdict(rows);
-    if tau.is_some() {
-        let above = tau.map_or(0, |t| us.iter().filter(|&&u| u > t).count());
+    let _ = writeln!(s, "## Paired tests\n");
+    s += &tests_table(r.tests);
+    s += &verdict(r);
+    if let Some(t) = r.tau {
+        let above = r.us.iter().filter(|&&u| u > t).count();
         let _ = writeln!(
             s,
-            "\n## Uncertainty against τ\n\n{} AtVLA calls, {} above τ (closed loop; τ was \
-             calibrated on held-out demonstration episodes under a 30 % trigger budget).\n\n\
-             ![U histogram](uncertainty.png)\n",
-            us.len(),
-            above
+            "\n## Uncertainty in closed loop\n\n{} calls of the τ* row, {} above τ* = {}.\n\n\
+             ![U histogram](uncertainty.png)\n\n![U against distance](u_vs_distance.png)\n",
+            r.us.len(),
+            above,
+            label(t)
         );
     }
-    if let Some(l) = look {
+    if let Some(c) = r.calibration {
+        s += &calibration_section(c);
+    }
+    if !r.looks.is_empty() {
         let _ = writeln!(
             s,
-            "## Where the AtVLA policy looks\n\nFirst frame of seed {}, refinement forced: the \
-             rollout saliency over each camera's original frame (top view 448², wrist 128²), \
-             the crop the window search chose (box, on its camera), the ground-truth task box \
-             (green, top view). U_t = {}; crop {}; ground truth [{:.0}, {:.0}, {:.0}, {:.0}] \
-             on the top view.{}\n\n\
-             ![saliency, top view](saliency_cam0.png) ![saliency, wrist](saliency_cam1.png) \
-             ![crop](crop.png)\n",
-            m.eval_seed_start,
-            l.u.map_or("-".into(), label),
-            match (l.view, l.box_original) {
-                (Some(v), Some(b)) => format!(
-                    "[{:.0}, {:.0}, {:.0}, {:.0}] on the {} camera",
-                    b.x1,
-                    b.y1,
-                    b.x2,
-                    b.y2,
-                    if v == 0 { "top-view" } else { "wrist" }
-                ),
-                _ => "none".into(),
-            },
-            l.target[0],
-            l.target[1],
-            l.target[2],
-            l.target[3],
-            l.invalid
-                .as_ref()
-                .map_or(String::new(), |r| format!(" Invalid rollout: {r}."))
+            "## Where the AtVLA policy looks\n\nThe frame of each episode where the scripted \
+             expert hovers over the plate's centre (the decisive one), refinement forced: the \
+             rollout saliency over the 448 frame with the window the search chose (white) and \
+             b^gt (green); the crop as re-encoded at 224; the same region of the 224 base view \
+             the policy otherwise sees, enlarged alike.\n"
         );
+        for l in r.looks {
+            let _ = writeln!(
+                s,
+                "- seed {} (step {}): U_t = {}, window {}, b^gt [{:.0}, {:.0}, {:.0}, {:.0}], \
+                 button in the crop: {}{}\n\n  ![look](look_seed{}.png)\n",
+                l.seed,
+                l.step,
+                l.u.map_or("-".into(), label),
+                l.box_original.map_or("none".into(), |b| format!(
+                    "[{:.0}, {:.0}, {:.0}, {:.0}]",
+                    b.x1, b.y1, b.x2, b.y2
+                )),
+                l.target[0],
+                l.target[1],
+                l.target[2],
+                l.target[3],
+                l.button_in_crop.map_or("-".into(), |h| h.to_string()),
+                l.invalid
+                    .as_ref()
+                    .map_or(String::new(), |r| format!("; invalid rollout: {r}")),
+                l.seed
+            );
+        }
+    }
+    if !r.probes.is_empty() {
+        let _ = writeln!(
+            s,
+            "## What the vision tokens hold (linear probes)\n\nRidge probes on standardised \
+             features (λ chosen by 5-fold cross-validation) fitted on the first frames of 70 % of \
+             the held-out seeds and scored (R², mean over x and y; 0 is the mean's, 1 perfect) on \
+             the other 30 %: the red plate's position and the button's offset from the plate's \
+             centre.\n\n\
+             | model | features | dims | R² plate position | R² button offset |\n|---|---|---:|---:|---:|"
+        );
+        for p in r.probes {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {:.3} | {:.3} |",
+                p.model, p.features, p.dims, p.r2_plate, p.r2_button_offset
+            );
+        }
+        s.push('\n');
     }
     let _ = writeln!(
         s,
@@ -650,10 +1201,83 @@ fn markdown(
     );
     let _ = writeln!(
         s,
-        "## Episodes\n\n`eval/<variant>/`: summary.json, episodes.jsonl (every call's U_t, \
-         gate, crop box, time) and filmstrips of the first {FILMSTRIPS} episodes (the frames \
-         each call saw, the crop box drawn when refinement fired)."
+        "## Episodes\n\n`eval/<row>/`: summary.json, episodes.jsonl (every call's U_t, gate, \
+         crop box, whether it holds the button, distance to the plate, time) and filmstrips of \
+         the first {FILMSTRIPS} episodes (the frames each call saw, the crop box drawn when \
+         refinement fired). `atvla demo eval` reproduces any row on other seeds \
+         (`--seed-start`, `--episodes`; `--mode`, `--tau`, `--force-refine`, `--random-gate`, \
+         `--crop`)."
     );
+    s
+}
+
+/// The offline evidence `atvla calibrate` measured on the held-out demonstration episodes.
+fn calibration_section(c: &serde_json::Value) -> String {
+    let mut s =
+        String::from("\n## Offline evidence (held-out demonstrations, `atvla calibrate`)\n\n");
+    let f = |k: &str| c[k].as_f64().map_or("-".into(), |v| format!("{v:.4}"));
+    let _ = writeln!(
+        s,
+        "{} held-out frames, refinement forced on each: mean e_base (K-mean) {}, e_crop {}, Δe \
+         {}; τ* = {} (trigger rate {} under the 30 % budget, expected benefit {}).\n",
+        c["samples"].as_u64().unwrap_or(0),
+        f("mean_e_base"),
+        f("mean_e_crop"),
+        f("mean_delta_e"),
+        f("tau"),
+        f("trigger_rate"),
+        f("expected_benefit"),
+    );
+    let ev = &c["gate_evidence"];
+    let a = |k: &str| ev[k].as_f64().map_or("-".into(), |v| format!("{v:.3}"));
+    let _ = writeln!(
+        s,
+        "AUROC of U_t for Δe > 0: {} (K-mean vs refined, as the gate decides), {} (one sample \
+         vs the refined sample, like for like); 0.5 is chance.\n\n\
+         | U decile | U range | frames | Δe as the gate decides [95 % CI] | Δe like for like [95 % CI] |\n|---:|---|---:|---|---|",
+        a("auroc_gate"),
+        a("auroc_one")
+    );
+    let ci = |v: &serde_json::Value| match (v[0].as_f64(), v[1].as_f64()) {
+        (Some(lo), Some(hi)) => format!("[{lo:+.3}, {hi:+.3}]"),
+        _ => "-".into(),
+    };
+    for (i, d) in ev["deciles"].as_array().into_iter().flatten().enumerate() {
+        let _ = writeln!(
+            s,
+            "| {} | {:.3}–{:.3} | {} | {:+.3} {} | {} {} |",
+            i + 1,
+            d["u_lo"].as_f64().unwrap_or(f64::NAN),
+            d["u_hi"].as_f64().unwrap_or(f64::NAN),
+            d["samples"].as_u64().unwrap_or(0),
+            d["delta_e_gate"].as_f64().unwrap_or(f64::NAN),
+            ci(&d["delta_e_gate_ci95"]),
+            d["delta_e_one"]
+                .as_f64()
+                .map_or("-".into(), |v| format!("{v:+.3}")),
+            ci(&d["delta_e_one_ci95"]),
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nExpected benefit E[Δe·1(U > τ)] against the trigger rate, with a random gate at the \
+         same rate:\n\n| trigger rate | U gate | random gate |\n|---:|---:|---:|"
+    );
+    for p in ev["benefit_curve"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .step_by(2)
+    {
+        let _ = writeln!(
+            s,
+            "| {:.2} | {:+.4} | {:+.4} |",
+            p[0].as_f64().unwrap_or(f64::NAN),
+            p[1].as_f64().unwrap_or(f64::NAN),
+            p[2].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    s += "\n![U against Δe](calibration_u_vs_delta_e.png)\n\n";
     s
 }
 
@@ -670,34 +1294,131 @@ fn approx_params(c: &Pi0Config) -> String {
     }
 }
 
-/// What the table says about the paper's claims, in words: differences whose 95 % intervals
-/// overlap are called unresolved.
-fn verdict(rows: &[Row]) -> String {
-    let get = |n: &str| rows.iter().find(|r| r.name == n).map(|r| &r.summary);
+/// What the rows say against the refutation criteria of docs/demo.md, in words.
+fn verdict(r: &Report) -> String {
+    let get = |k: &str| r.rows.iter().find(|x| x.key == k).map(|x| &x.summary);
     let mut s = String::from("\n");
-    let Some(base) = get(Variant::Pi0.name()) else {
-        return s;
+    if let Some(p) = get("pi0") {
+        if p.reach_rate < 0.9 {
+            let _ = writeln!(
+                s,
+                "- **π0 ends over the red plate in {:.0} % of the episodes (< 90 %): the base did \
+                 not learn the coarse part, so the rows below do not reach the precision question \
+                 the task asks.**",
+                100.0 * p.reach_rate
+            );
+        }
+    }
+    let disjoint = |x: &Summary, y: &Summary| {
+        x.success_ci95.0 > y.success_ci95.1 || y.success_ci95.0 > x.success_ci95.1
     };
-    for v in [Variant::Registers, Variant::ExternalCrop, Variant::Atvla] {
-        let Some(o) = get(v.name()) else { continue };
-        let d = 100.0 * (o.success_rate - base.success_rate);
-        let overlap =
-            o.success_ci95.0 <= base.success_ci95.1 && base.success_ci95.0 <= o.success_ci95.1;
+    if let (Some(o), Some(m4)) = (get("oracle"), get("pi0-mean4")) {
         let _ = writeln!(
             s,
-            "- {} vs π0: {:+.1} points of success ({}), median final distance {:.1} vs {:.1} px.",
-            v.name(),
-            d,
-            if overlap {
-                "the 95 % intervals overlap: not resolved at this number of episodes"
-            } else if d > 0.0 {
-                "better, intervals disjoint"
+            "- Oracle crop against π0 mean of 4: {:.2} vs {:.2}, 95 % intervals {}. {}",
+            o.success_rate,
+            m4.success_rate,
+            if disjoint(o, m4) {
+                "disjoint"
             } else {
-                "worse, intervals disjoint"
+                "overlapping"
             },
-            o.median_final_distance_px,
-            base.median_final_distance_px
+            if o.success_rate <= m4.success_rate {
+                "The crop's detail is not usable at this scale: inconclusive, not a refutation."
+            } else if disjoint(o, m4) {
+                "Looking closer at the right place helps at this scale."
+            } else {
+                "Not resolved at this number of episodes."
+            }
         );
     }
+    let pair = |a: &str, b: &str| {
+        let la = r.rows.iter().find(|x| x.key == a)?.label.clone();
+        let lb = r.rows.iter().find(|x| x.key == b)?.label.clone();
+        r.tests.iter().find(|t| t.a == la && t.b == lb)
+    };
+    for (b, what) in [
+        ("atvla-never", "the same policy with the gate closed"),
+        ("pi0-mean4", "π0's mean of 4"),
+        ("atvla-random", "a random gate at the same trigger rate"),
+    ] {
+        if let Some(t) = pair("atvla", b) {
+            let p = &t.paired;
+            let _ = writeln!(
+                s,
+                "- AtVLA at τ* against {what}: {:+.3} ({} vs {} discordant episodes, 95 % CI \
+                 [{:+.3}, {:+.3}], exact McNemar p = {:.4}): {}.",
+                p.difference,
+                p.only_a,
+                p.only_b,
+                p.difference_ci95.0,
+                p.difference_ci95.1,
+                p.p_value,
+                if p.p_value <= 0.05 && p.difference > 0.0 {
+                    "better"
+                } else if p.p_value <= 0.05 {
+                    "worse"
+                } else {
+                    "no significant difference"
+                }
+            );
+        }
+    }
+    let refuted_gate = pair("atvla", "atvla-never")
+        .is_some_and(|t| !(t.paired.p_value <= 0.05 && t.paired.difference > 0.0));
+    let refuted_u = pair("atvla", "atvla-random")
+        .is_some_and(|t| !(t.paired.p_value <= 0.05 && t.paired.difference > 0.0));
+    let _ = writeln!(
+        s,
+        "\nAgainst the criteria fixed before training: {}\n",
+        match (refuted_gate, refuted_u) {
+            (false, false) => "gated refinement beats the closed gate and the random gate: the \
+                               gating claim holds at this scale."
+                .to_string(),
+            (true, _) => "AtVLA at τ* is not significantly better than with its gate closed: \
+                          the gating claim is refuted at this scale."
+                .to_string(),
+            (false, true) => "AtVLA at τ* beats the closed gate, but U is not significantly \
+                              better than a random gate at the same rate: the claim that U \
+                              chooses when to look is refuted at this scale."
+                .to_string(),
+        }
+    );
+    if let Some(t) = get("atvla") {
+        if !(0.15..=0.45).contains(&t.trigger_rate) {
+            let _ = writeln!(
+                s,
+                "(The τ* row's closed-loop trigger rate, {:.2}, is outside the 15–45 % the \
+                 design asks for.)\n",
+                t.trigger_rate
+            );
+        }
+    }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A noiseless linear target is recovered (R² ≈ 1), and a target independent of the features
+    /// scores about 0 or below.
+    #[test]
+    fn the_probe_finds_a_linear_target_and_not_noise() {
+        let mut rng = 12345u64;
+        let mut next = || {
+            rng = rng
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let x: Vec<Vec<f64>> = (0..200).map(|_| (0..8).map(|_| next()).collect()).collect();
+        let y: Vec<[f64; 2]> = x
+            .iter()
+            .map(|r| [3.0 * r[0] - r[5] + 1.0, 0.5 * r[2]])
+            .collect();
+        assert!(probe_r2(&x, &y, 140) > 0.99);
+        let noise: Vec<[f64; 2]> = (0..200).map(|_| [next(), next()]).collect();
+        assert!(probe_r2(&x, &noise, 140) < 0.1);
+    }
 }

@@ -42,7 +42,10 @@ pub struct Setting {
     pub pretrain_steps: u64,
     /// Curriculum updates per thousand of the paper's (`Curriculum::atvla_demo`).
     pub steps_per_1k: f64,
-    /// Held-out closed-loop episodes per variant.
+    /// Multiplies every curriculum phase's rate (the paper's constant rates are a 3 B model's
+    /// fine-tuning rates; the demo's new modules start from zero on a model 3 000× smaller).
+    pub curriculum_lr_scale: f64,
+    /// Held-out closed-loop episodes per row of the report (the same seeds for every row).
     pub eval_episodes: u64,
 }
 
@@ -51,10 +54,11 @@ impl Setting {
     pub fn full() -> Self {
         Self {
             name: "full".into(),
-            demos: 300,
-            pretrain_steps: 3_000,
+            demos: 2_000,
+            pretrain_steps: 5_000,
             steps_per_1k: DEMO_STEPS_PER_1K,
-            eval_episodes: 50,
+            curriculum_lr_scale: 3.0,
+            eval_episodes: 200,
         }
     }
 
@@ -62,10 +66,11 @@ impl Setting {
     pub fn quick() -> Self {
         Self {
             name: "quick".into(),
-            demos: 60,
-            pretrain_steps: 500,
+            demos: 400,
+            pretrain_steps: 1_200,
             steps_per_1k: DEMO_QUICK_STEPS_PER_1K,
-            eval_episodes: 20,
+            curriculum_lr_scale: 3.0,
+            eval_episodes: 100,
         }
     }
 }
@@ -95,6 +100,9 @@ pub struct DemoTrainArgs {
     /// Override the curriculum's updates per thousand of the paper's.
     #[arg(long)]
     steps_per_1k: Option<f64>,
+    /// Override the multiplier of every curriculum phase's rate.
+    #[arg(long)]
+    curriculum_lr_scale: Option<f64>,
     /// Override the evaluation episodes per variant.
     #[arg(long)]
     eval_episodes: Option<u64>,
@@ -207,6 +215,13 @@ pub fn variant_curriculum(setting: &Setting, seed: u64, v: Variant) -> Curriculu
     let mut c = Curriculum::atvla_demo(setting.steps_per_1k);
     c.seed = seed;
     c.data = demo_data();
+    for stage in &mut c.stages {
+        for phase in &mut stage.phases {
+            if let ScheduleConfig::Constant { lr } = &mut phase.schedule {
+                *lr *= setting.curriculum_lr_scale;
+            }
+        }
+    }
     c.variant(v)
 }
 
@@ -251,6 +266,18 @@ fn copy_policy(from: &Path, to: &Path) -> Result<()> {
     Ok(())
 }
 
+/// `metrics.jsonl` and `loss.png` of trainer run `run` into `to` (those that exist).
+fn copy_training_logs(run: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
+    for f in ["metrics.jsonl", "loss.png"] {
+        if run.join(f).is_file() {
+            std::fs::copy(run.join(f), to.join(f))
+                .with_context(|| format!("copying {}", run.join(f).display()))?;
+        }
+    }
+    Ok(())
+}
+
 fn copy_dir(from: &Path, to: &Path) -> Result<()> {
     std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
     for e in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
@@ -275,6 +302,8 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
         a.demos.map(|v| setting.demos = v),
         a.pretrain_steps.map(|v| setting.pretrain_steps = v),
         a.steps_per_1k.map(|v| setting.steps_per_1k = v),
+        a.curriculum_lr_scale
+            .map(|v| setting.curriculum_lr_scale = v),
         a.eval_episodes.map(|v| setting.eval_episodes = v),
     ];
     if custom.iter().any(Option::is_some) {
@@ -282,6 +311,12 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
     }
     if setting.demos == 0 || setting.pretrain_steps == 0 || setting.eval_episodes == 0 {
         bail!("--demos, --pretrain-steps and --eval-episodes must be at least 1");
+    }
+    if !(setting.curriculum_lr_scale.is_finite() && setting.curriculum_lr_scale > 0.0) {
+        bail!(
+            "--curriculum-lr-scale must be a positive number, got {}",
+            setting.curriculum_lr_scale
+        );
     }
     if !(setting.steps_per_1k.is_finite() && setting.steps_per_1k > 0.0) {
         bail!(
@@ -471,6 +506,27 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
             tau: (*v == Variant::Atvla).then_some(tau),
         });
     }
+    // What a reader needs beside the weights: each run's curves and the calibration's evidence.
+    copy_training_logs(&pretrain, &models.join("training/pretrain"))?;
+    for (v, _, _) in &trained {
+        let run = out.join("variants").join(v.name());
+        let cur = variant_curriculum(&setting, a.seed, *v);
+        for st in &cur.stages {
+            for p in &st.phases {
+                let phase = format!("{}-phase-{}", st.name, p.name);
+                let dir = run.join(&st.name).join(format!("phase-{}", p.name));
+                copy_training_logs(&dir, &models.join("training").join(v.name()).join(phase))?;
+            }
+        }
+    }
+    let cal_dst = models.join("calibration");
+    std::fs::create_dir_all(&cal_dst)?;
+    for f in ["calibration.json", "u_vs_delta_e.png"] {
+        if calib.join(f).is_file() {
+            std::fs::copy(calib.join(f), cal_dst.join(f))
+                .with_context(|| format!("copying {}", calib.join(f).display()))?;
+        }
+    }
     let manifest = Manifest {
         setting: setting.name.clone(),
         seed: a.seed,
@@ -519,6 +575,10 @@ fn reproduce(a: &DemoTrainArgs) -> String {
         a.pretrain_steps.map(|x| x.to_string()),
     ));
     v.extend(opt("steps-per-1k", a.steps_per_1k.map(|x| x.to_string())));
+    v.extend(opt(
+        "curriculum-lr-scale",
+        a.curriculum_lr_scale.map(|x| x.to_string()),
+    ));
     v.extend(opt("eval-episodes", a.eval_episodes.map(|x| x.to_string())));
     v.join(" ")
 }

@@ -444,9 +444,14 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
     };
     let spec = calibrated_spec(&st.spec, params)?;
     write_spec(&spec, &spec_out)?;
+    // Δe by U decile, the AUROC of U and the benefit curve: the offline evidence for the gate.
+    let evidence = atvla_train::offline::gate_evidence(&records, c.seed);
     let j = merge(
         merge(serde_json::to_value(&report)?, st.info),
-        json!({"spec": spec_out.display().to_string()}),
+        json!({
+            "spec": spec_out.display().to_string(),
+            "gate_evidence": evidence,
+        }),
     );
     write_json(&a.out.join("calibration.json"), &j)?;
     println!(

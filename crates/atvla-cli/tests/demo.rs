@@ -110,6 +110,45 @@ fn record_then_evaluate_in_closed_loop() {
         "--no-progress",
     ]);
     assert!(table.contains("| Atvla | 1 |"), "{table}");
+    // The controls of the report run from the command line too: the random gate and the
+    // crop moved onto a grey plate.
+    for extra in [
+        &["--random-gate", "0.5"][..],
+        &["--force-refine", "--crop", "distractor"][..],
+    ] {
+        let o = tmp.path().join("eval-control");
+        let mut args = vec![
+            "demo",
+            "eval",
+            "--checkpoint",
+            policy.to_str().unwrap(),
+            "--out",
+            o.to_str().unwrap(),
+            "--episodes",
+            "1",
+            "--seed-start",
+            "7",
+            "--no-filmstrips",
+            "--no-progress",
+        ];
+        args.extend_from_slice(extra);
+        let t = atvla(&args);
+        assert!(t.contains("| Atvla | 1 |"), "{t}");
+    }
+    let s: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(tmp.path().join("eval-control/summary.json")).unwrap(),
+    )
+    .unwrap();
+    // The crop is the b^gt window moved onto the grey plate farthest from the red one (padded
+    // by 10 % a side, as ground-truth crops are): it holds the button only if that plate is near.
+    let scene = atvla_sim::scene::Scene::generate(7);
+    let grey = atvla_demo::closed_loop::farthest_distractor(&scene).unwrap();
+    let b = scene.window_on(grey);
+    let pad = 0.1 * (b[2] - b[0]);
+    let padded = [b[0] - pad, b[1] - pad, b[2] + pad, b[3] + pad].map(|v| v / 448.0);
+    let hit = atvla_demo::closed_loop::box_contains(padded, scene.detail_point());
+    assert_eq!(s["refine_rate"], 1.0);
+    assert_eq!(s["crop_hit_rate"], if hit { 1.0 } else { 0.0 });
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(s["episodes"], 1);
@@ -123,11 +162,10 @@ fn record_then_evaluate_in_closed_loop() {
     assert_eq!(&png[1..4], b"PNG");
 }
 
-/// Every instruction the tabletop can give fits the demo model's prompt without truncation.
+/// The tabletop's instruction fits the demo model's prompt without truncation.
 #[test]
-fn the_demo_tokenizer_holds_every_instruction() {
+fn the_demo_tokenizer_holds_the_instruction() {
     use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
-    use atvla_sim::scene::{instruction, Relation, COLOURS, SHAPES};
     let max = Pi0Config::demo().max_token_len;
     let tok = PromptTokenizer::from_file(
         &common::root().join("crates/atvla/tests/fixtures/tokenizer/tokenizer.json"),
@@ -135,22 +173,9 @@ fn the_demo_tokenizer_holds_every_instruction() {
         PromptStyle::OpenPi,
     )
     .unwrap();
-    let relations = [
-        Relation::Marked,
-        Relation::Left,
-        Relation::Right,
-        Relation::Upper,
-        Relation::Lower,
-    ];
-    for r in relations {
-        for c in COLOURS {
-            for s in SHAPES {
-                let text = instruction(r, c, s);
-                let p = tok.encode(&text).unwrap();
-                assert!(!p.truncated, "`{text}` needs more than {max} tokens");
-            }
-        }
-    }
+    let text = atvla_sim::scene::INSTRUCTION;
+    let p = tok.encode(text).unwrap();
+    assert!(!p.truncated, "`{text}` needs more than {max} tokens");
 }
 
 fn atvla_err(args: &[&str]) -> String {
@@ -163,7 +188,8 @@ fn atvla_err(args: &[&str]) -> String {
 fn outcomes(summary: &Path) -> Vec<(String, u64, f64, f64)> {
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(summary).unwrap()).unwrap();
-    v.as_object()
+    v["rows"]
+        .as_object()
         .unwrap()
         .iter()
         .map(|(k, s)| {
@@ -200,23 +226,31 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
     args.extend(toy);
     let (table, _) = atvla_both(&args);
     for row in [
-        "| pi0 |",
-        "| registers |",
-        "| external-crop |",
-        "| atvla |",
-        "| expert",
+        "| π0 (1 sample) |",
+        "| π0, mean of K = 4 |",
+        "| + registers |",
+        "| AtVLA, gate never fires",
+        "| π0 + cropping at the oracle box",
+        "| AtVLA forced",
+        "| **AtVLA at τ\\*** |",
+        "| AtVLA, random gate",
+        "| AtVLA at τ\\*, crop moved",
+        "| scripted expert",
     ] {
         assert!(table.contains(row), "{row} missing from\n{table}");
     }
     let report = run.join("report");
     let md = std::fs::read_to_string(report.join("report.md")).unwrap();
     assert!(md.contains("--demos 6 --pretrain-steps 2"), "{md}");
+    assert!(md.contains("exact McNemar p"), "{md}");
     for png in [
         "success",
         "uncertainty",
-        "saliency_cam0",
+        "u_vs_distance",
+        "look_seed100000",
         "artifacts",
         "registers",
+        "calibration_u_vs_delta_e",
     ] {
         let b = std::fs::read(report.join(format!("{png}.png"))).unwrap();
         assert_eq!(&b[1..4], b"PNG", "{png}");
@@ -232,7 +266,20 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
         assert!(dir.join("tokenizer.json").is_file());
         assert!(dir.join("norm_stats.json").is_file());
         assert_eq!(m["tau"].is_number(), m["variant"] == "atvla");
+        let logs = run.join("models/training").join(m["dir"].as_str().unwrap());
+        assert!(
+            std::fs::read_dir(&logs).unwrap().count() >= 1,
+            "{}",
+            logs.display()
+        );
     }
+    assert!(run.join("models/training/pretrain/metrics.jsonl").is_file());
+    assert!(run.join("models/training/pretrain/loss.png").is_file());
+    let cal: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("models/calibration/calibration.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(cal["gate_evidence"]["deciles"].is_array(), "{cal}");
     let script = std::fs::read_to_string(run.join("commands.sh")).unwrap();
     assert_eq!(
         script.lines().filter(|l| l.starts_with("atvla ")).count(),
@@ -284,7 +331,8 @@ fn the_committed_demo_models_report() {
         "1",
         "--no-progress",
     ]);
-    assert!(table.contains("| atvla |"), "{table}");
+    assert!(table.contains("| **AtVLA at τ\\*** |"), "{table}");
+    assert!(table.contains("exact McNemar p"), "{table}");
     assert!(out.join("report.md").is_file());
     let e = atvla_err(&["demo", "--models", &tmp.path().display().to_string()]);
     assert!(e.contains("has no manifest.json"), "{e}");

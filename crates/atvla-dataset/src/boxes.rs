@@ -7,6 +7,9 @@
 //! {"episode_index": 0, "frame_index": 3, "camera": "observation.images.image", "box": [x0, y0, x1, y1]}
 //! ```
 //!
+//! A line may also carry `"tight_box": [x0, y0, x1, y1]`, a second box for reporting (the embedded
+//! demo writes the target's tight box there, and a window around it as `box`); it is not read.
+//!
 //! `box` is in pixels of the original (native-resolution) camera image: x to the right, y down,
 //! (0, 0) the top-left corner of the top-left pixel, so a box covering the whole W×H image is
 //! `[0, 0, W, H]`. It needs `0 ≤ x0 < x1 ≤ W` and `0 ≤ y0 < y1 ≤ H`. A frame and camera appear at
@@ -46,6 +49,11 @@ struct Line {
     camera: String,
     #[serde(rename = "box")]
     bbox: PixelBox,
+    /// An optional second box of the same frame kept for reporting (e.g. the object's tight box
+    /// when `box` is a window around it); training reads `box` only.
+    #[serde(default)]
+    #[allow(dead_code)]
+    tight_box: Option<PixelBox>,
 }
 
 impl Boxes {

@@ -63,17 +63,36 @@ impl KeyMap {
         )
     }
 
-    /// The preset whose dataset keys are all present in `info`.
+    /// One camera under LeRobot's names (`observation.images.image`, `observation.state`,
+    /// `action`): LIBERO's keys without the wrist view, as the embedded tabletop records.
+    pub fn lerobot_single_camera() -> Self {
+        Self::preset(
+            "lerobot-single-camera",
+            &[
+                ("observation.images.image", "observation/image"),
+                ("observation.state", "observation/state"),
+                ("action", "actions"),
+            ],
+            "action",
+        )
+    }
+
+    /// The preset whose dataset keys are all present in `info` (the two-camera presets first,
+    /// so a LIBERO dataset keeps its wrist view).
     pub fn detect(info: &DatasetInfo) -> Result<Self> {
-        [Self::lerobot_libero(), Self::openpi_libero()]
-            .into_iter()
-            .find(|m| m.check(info).is_ok())
-            .ok_or_else(|| {
-                DatasetError::Invalid(format!(
-                    "no key-map preset fits the features {:?}",
-                    info.features.keys().collect::<Vec<_>>()
-                ))
-            })
+        [
+            Self::lerobot_libero(),
+            Self::openpi_libero(),
+            Self::lerobot_single_camera(),
+        ]
+        .into_iter()
+        .find(|m| m.check(info).is_ok())
+        .ok_or_else(|| {
+            DatasetError::Invalid(format!(
+                "no key-map preset fits the features {:?}",
+                info.features.keys().collect::<Vec<_>>()
+            ))
+        })
     }
 
     /// Every mapped dataset key must be a feature.

@@ -300,8 +300,9 @@ impl DatasetWriter {
                 FeatureSpec::Image { .. } => {
                     let mut bytes = BinaryBuilder::new();
                     let mut names = StringBuilder::new();
-                    for (t, f) in frames.iter().enumerate() {
-                        bytes.append_value(encode_png(&f.images[k], &self.root)?);
+                    let imgs: Vec<&ImageU8> = frames.iter().map(|f| &f.images[k]).collect();
+                    for (t, png) in encode_pngs(&imgs, &self.root)?.into_iter().enumerate() {
+                        bytes.append_value(png);
                         names.append_value(format!("frame-{t:06}.png"));
                     }
                     cols.push(Arc::new(StructArray::new(
@@ -542,13 +543,47 @@ fn data_schema(cfg: &WriterConfig) -> Schema {
     )]))
 }
 
+/// One lossless PNG per image, encoded on every core (order kept). Fast deflate: the frames
+/// are written once and read many times, and decoding does not depend on the level.
+fn encode_pngs(imgs: &[&ImageU8], root: &Path) -> Result<Vec<Vec<u8>>> {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let per = imgs.len().div_ceil(threads).max(1);
+    std::thread::scope(|s| {
+        let handles: Vec<_> = imgs
+            .chunks(per)
+            .map(|part| {
+                s.spawn(move || part.iter().map(|i| encode_png(i, root)).collect::<Vec<_>>())
+            })
+            .collect();
+        let mut out = Vec::with_capacity(imgs.len());
+        for h in handles {
+            let part = h
+                .join()
+                .map_err(|_| werr(root, "a PNG encoding thread panicked"))?;
+            for png in part {
+                out.push(png?);
+            }
+        }
+        Ok(out)
+    })
+}
+
 fn encode_png(img: &ImageU8, root: &Path) -> Result<Vec<u8>> {
-    let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.data.clone())
-        .ok_or_else(|| werr(root, "image buffer does not match its size"))?;
-    let mut out = std::io::Cursor::new(Vec::new());
-    buf.write_to(&mut out, image::ImageFormat::Png)
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+    use image::ImageEncoder;
+    if img.data.len() != img.width * img.height * 3 {
+        return Err(werr(root, "image buffer does not match its size"));
+    }
+    let mut out = Vec::new();
+    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Sub)
+        .write_image(
+            &img.data,
+            img.width as u32,
+            img.height as u32,
+            image::ExtendedColorType::Rgb8,
+        )
         .map_err(|e| werr(root, e))?;
-    Ok(out.into_inner())
+    Ok(out)
 }
 
 fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<()> {

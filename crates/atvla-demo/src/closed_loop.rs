@@ -5,10 +5,15 @@ use std::time::Instant;
 
 use atvla::data::image::{ImageU8, PixelBox};
 use atvla::policy::atvla::{AtvlaPolicy, Observation as PolicyObservation};
+use atvla::policy::gate::Gate;
 use atvla_embodiment::Embodiment;
-use atvla_sim::env::{detail_distance_px, Env, Observation, ACTION_DIM};
+use atvla_sim::env::{
+    detail_distance_px, over_plate, plate_distance_px, Env, Observation, ACTION_DIM,
+};
 use atvla_sim::expert::{Expert, ExpertConfig};
 use atvla_train::crops::pad_clip;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::{DemoError, Result};
@@ -24,9 +29,15 @@ pub struct Call {
     pub invalid: bool,
     /// `U_t`, when K ≥ 2.
     pub uncertainty: Option<f64>,
-    /// The crop box as fractions of the main camera's original frame, when the crop was taken
-    /// from it.
+    /// The crop box as fractions of the camera's original frame, when a crop was taken.
     pub crop_box: Option<[f32; 4]>,
+    /// Whether that crop contains the red plate's button.
+    #[serde(default)]
+    pub crop_hit: Option<bool>,
+    /// Horizontal distance from the effector to the red plate's centre when the call was made
+    /// (px at 448).
+    #[serde(default)]
+    pub plate_distance_px: f64,
     /// Wall time of the call.
     pub secs: f64,
 }
@@ -46,21 +57,54 @@ pub trait Controller {
     fn plan(&mut self, env: &Env, obs: &Observation) -> Result<Plan>;
 }
 
+/// Where the refinement crop of a fired call comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CropSource {
+    /// The policy's own: attention rollout → contrastive window search (mode `atvla`), or none.
+    Policy,
+    /// The frame's ground-truth box b^gt, padded as the ground-truth crops of training are
+    /// (`atvla_train::crops::pad_clip`): an oracle detector, the paper's cropping baseline with a
+    /// box that does not come from the policy's attention (the upper bound of looking closer).
+    Oracle,
+    /// The same window moved onto the grey plate farthest from the red one (is it the crop's
+    /// content that helps?).
+    Distractor,
+}
+
 /// The policy as `atvla serve` runs it: the embodiment's state transform, `AtvlaPolicy::infer`,
 /// the embodiment's action transform (unnormalise, keep the robot's dims).
 pub struct PolicyController {
     pub policy: AtvlaPolicy,
     pub embodiment: Embodiment,
-    /// Hand the policy the frame's ground-truth task box (`b^gt`, the box sidecar's), padded as
-    /// the ground-truth crops of training are (`atvla_train::crops::pad_clip`), as the external
-    /// box of mode `external-crop`: the paper's cropping baseline with a box that does not come
-    /// from the policy's attention (here an oracle detector).
-    pub oracle_box: bool,
+    pub crop: CropSource,
+    /// Fire with this probability on each call, whatever `U_t` is (the random gate at a given
+    /// trigger rate: is `U_t` better than chance at choosing when?). Draws come from the
+    /// episode's seed, so rows are paired and reproducible.
+    pub random_gate: Option<f64>,
+    rng: StdRng,
+}
+
+impl PolicyController {
+    pub fn new(
+        policy: AtvlaPolicy,
+        embodiment: Embodiment,
+        crop: CropSource,
+        random_gate: Option<f64>,
+    ) -> Self {
+        Self {
+            policy,
+            embodiment,
+            crop,
+            random_gate,
+            rng: StdRng::seed_from_u64(0),
+        }
+    }
 }
 
 /// A simulator frame (RGB, HWC) as the policy's image type.
-pub fn rgb(src: &atvla_sim::env::Observation, wrist: bool) -> Result<ImageU8> {
-    let f = if wrist { &src.wrist_image } else { &src.image };
+pub fn rgb(src: &atvla_sim::env::Observation) -> Result<ImageU8> {
+    let f = &src.image;
     if f.channels != 3 {
         return Err(DemoError::Config(format!(
             "the simulator rendered {} channels, the policy takes RGB",
@@ -70,32 +114,67 @@ pub fn rgb(src: &atvla_sim::env::Observation, wrist: bool) -> Result<ImageU8> {
     Ok(ImageU8::new(f.height, f.width, f.data.clone())?)
 }
 
+/// `b` (camera pixels) padded and clipped as a ground-truth crop.
+fn padded(b: [f32; 4], w: usize, h: usize) -> PixelBox {
+    let [x1, y1, x2, y2] = b.map(f64::from);
+    pad_clip(PixelBox::new(x1, y1, x2, y2), w, h)
+}
+
+/// The grey plate farthest from the red one (its window is the least likely to still hold the
+/// red plate's button; the report's crop-hit column says how often it does).
+pub fn farthest_distractor(scene: &atvla_sim::Scene) -> Option<usize> {
+    let t = scene.target().centre;
+    (0..scene.plates.len())
+        .filter(|&i| i != scene.target)
+        .max_by(|&a, &b| {
+            let d = |i: usize| {
+                let c = scene.plates[i].centre;
+                (c[0] - t[0]).hypot(c[1] - t[1])
+            };
+            d(a).total_cmp(&d(b))
+        })
+}
+
+/// Whether normalised box `b` (fractions of a 448² frame) contains world point `p`.
+pub fn box_contains(b: [f32; 4], p: [f64; 2]) -> bool {
+    let [x1, y1, x2, y2] = b.map(f64::from);
+    (x1..=x2).contains(&p[0]) && (y1..=y2).contains(&p[1])
+}
+
 impl Controller for PolicyController {
-    /// The sampler noise of episode `seed` starts from the seed (episodes are independent of the
-    /// order they run in).
+    /// The sampler noise (and the random gate) of episode `seed` start from the seed, so
+    /// episodes are independent of the order they run in.
     fn reset(&mut self, seed: u64) {
         self.policy.reset_noise(seed);
+        self.rng = StdRng::seed_from_u64(seed ^ 0x7a4d_0c9a_7e11_9a7e);
     }
 
     fn plan(&mut self, env: &Env, obs: &Observation) -> Result<Plan> {
         let t0 = Instant::now();
+        if let Some(p) = self.random_gate {
+            let fire = self.rng.random::<f64>() < p;
+            self.policy.cfg.gate = if fire { Gate::Always } else { Gate::Never };
+        }
         let raw: Vec<f64> = obs.state.iter().map(|&v| v as f64).collect();
         let state = self
             .embodiment
             .state(raw)
             .map_err(|e| DemoError::Embodiment(e.to_string()))?;
+        let (w, h) = (obs.image.width, obs.image.height);
+        let external_box = match self.crop {
+            CropSource::Policy => None,
+            CropSource::Oracle => Some(padded(obs.task_box, w, h)),
+            CropSource::Distractor => {
+                let i = farthest_distractor(env.scene())
+                    .ok_or_else(|| DemoError::Config("the scene has no distractor".into()))?;
+                Some(padded(env.scene().window_on(i), w, h))
+            }
+        };
         let out = self.policy.infer(&PolicyObservation {
-            images: vec![Some(rgb(obs, false)?), Some(rgb(obs, true)?)],
+            images: vec![Some(rgb(obs)?)],
             state: state.model.clone(),
             prompt: env.instruction().to_string(),
-            external_box: self.oracle_box.then(|| {
-                let [x1, y1, x2, y2] = obs.task_box.map(f64::from);
-                pad_clip(
-                    PixelBox::new(x1, y1, x2, y2),
-                    obs.image.width,
-                    obs.image.height,
-                )
-            }),
+            external_box,
             crop_camera: 0,
         })?;
         let acts = self
@@ -114,6 +193,8 @@ impl Controller for PolicyController {
             .map(|r| [r[0] as f32, r[1] as f32, r[2] as f32, r[3] as f32])
             .collect();
         let d = &out.diagnostics;
+        let crop_box = d.box_normalized.filter(|_| d.view == Some(0));
+        let button = env.scene().detail_point();
         Ok(Plan {
             actions,
             call: Call {
@@ -121,7 +202,9 @@ impl Controller for PolicyController {
                 refined: d.refined,
                 invalid: d.invalid_reason.is_some(),
                 uncertainty: d.uncertainty,
-                crop_box: d.box_normalized.filter(|_| d.view == Some(0)),
+                crop_box,
+                crop_hit: crop_box.map(|b| box_contains(b, button)),
+                plate_distance_px: plate_distance_px(env.scene(), env.effector()),
                 secs: t0.elapsed().as_secs_f64(),
             },
         })
@@ -153,7 +236,10 @@ impl Controller for ExpertController {
     fn plan(&mut self, env: &Env, _obs: &Observation) -> Result<Plan> {
         Ok(Plan {
             actions: vec![self.expert.act(env.scene(), env.effector())],
-            call: Call::default(),
+            call: Call {
+                plate_distance_px: plate_distance_px(env.scene(), env.effector()),
+                ..Call::default()
+            },
         })
     }
 }
@@ -174,9 +260,12 @@ pub struct Episode {
     pub success: bool,
     pub steps: usize,
     pub instruction: String,
-    /// Horizontal distance from the effector to the target's dot when the episode ended (main
-    /// px; success needs a touch within `SUCCESS_RADIUS_PX`).
+    /// Horizontal distance from the effector to the button when the episode ended (px at 448;
+    /// success needs a press within `SUCCESS_RADIUS_PX`).
     pub final_distance_px: f64,
+    /// The episode ended with the effector over the red plate (coarse localisation succeeded).
+    #[serde(default)]
+    pub reached: bool,
     pub calls: Vec<Call>,
     /// The main-camera frame each call saw (when kept).
     #[serde(skip)]
@@ -201,7 +290,7 @@ pub fn run_episode(ctrl: &mut dyn Controller, seed: u64, cfg: &LoopConfig) -> Re
             ));
         }
         if cfg.keep_frames {
-            frames.push(rgb(&obs, false)?);
+            frames.push(rgb(&obs)?);
         }
         calls.push(plan.call);
         for a in plan.actions.iter().take(cfg.replan) {
@@ -214,6 +303,7 @@ pub fn run_episode(ctrl: &mut dyn Controller, seed: u64, cfg: &LoopConfig) -> Re
                     steps: env.steps(),
                     instruction: env.instruction().to_string(),
                     final_distance_px: detail_distance_px(env.scene(), env.effector()),
+                    reached: over_plate(env.scene(), env.effector()),
                     calls,
                     frames,
                 });
@@ -259,6 +349,13 @@ pub struct Summary {
     pub secs_per_refined_call: Option<f64>,
     /// Median of [`Episode::final_distance_px`]: how close the misses came.
     pub median_final_distance_px: f64,
+    /// Episodes that ended over the red plate / all (coarse localisation).
+    #[serde(default)]
+    pub reach_rate: f64,
+    /// Refined calls whose crop contains the button / refined calls with a crop (`None` without
+    /// such calls).
+    #[serde(default)]
+    pub crop_hit_rate: Option<f64>,
 }
 
 impl Summary {
@@ -301,6 +398,20 @@ impl Summary {
             secs_per_base_call: mean(&|c| !c.refined),
             secs_per_refined_call: mean(&|c| c.refined),
             median_final_distance_px: median(episodes.iter().map(|e| e.final_distance_px)),
+            reach_rate: if n == 0 {
+                0.0
+            } else {
+                episodes.iter().filter(|e| e.reached).count() as f64 / n as f64
+            },
+            crop_hit_rate: {
+                let hits: Vec<bool> = calls
+                    .iter()
+                    .filter(|c| c.refined)
+                    .filter_map(|c| c.crop_hit)
+                    .collect();
+                (!hits.is_empty())
+                    .then(|| hits.iter().filter(|&&h| h).count() as f64 / hits.len() as f64)
+            },
         }
     }
 }

@@ -144,6 +144,7 @@ mod tests {
             steps: 2,
             instruction: String::new(),
             final_distance_px: 10.0,
+            reached: false,
             calls: vec![
                 Call::default(),
                 Call {

@@ -8,7 +8,7 @@ use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, PolicyConfig};
 use atvla::policy::gate::Gate;
 use atvla::Pi0Config;
-use atvla_demo::{evaluate, Episode, LoopConfig, PolicyController};
+use atvla_demo::{evaluate, CropSource, Episode, LoopConfig, PolicyController};
 use atvla_embodiment::{Embodiment, NormStats, Stats};
 use candle_core::{DType, Device};
 
@@ -46,11 +46,7 @@ fn controller() -> PolicyController {
         },
     )
     .unwrap();
-    PolicyController {
-        policy,
-        embodiment,
-        oracle_box: false,
-    }
+    PolicyController::new(policy, embodiment, CropSource::Policy, None)
 }
 
 /// What an episode decided, timings left out (they differ run to run).
@@ -102,7 +98,7 @@ fn the_policy_drives_the_tabletop_through_the_serving_path() {
 fn the_oracle_box_is_the_crop_of_every_call() {
     let mut ctrl = controller();
     ctrl.policy.cfg.mode = atvla::policy::atvla::Mode::ExternalCrop;
-    ctrl.oracle_box = true;
+    ctrl.crop = CropSource::Oracle;
     let cfg = LoopConfig {
         replan: ctrl.embodiment.atvla().executed_horizon,
         keep_frames: false,
@@ -129,4 +125,61 @@ fn the_oracle_box_is_the_crop_of_every_call() {
     }
     assert!(eps[0].final_distance_px.is_finite() && eps[0].final_distance_px >= 0.0);
     assert_eq!(s.median_final_distance_px, eps[0].final_distance_px);
+}
+
+/// The misplaced-crop control: the gate fires as it would, but the crop is the oracle window
+/// moved onto the grey plate farthest from the red one, so it holds the button less often than
+/// the oracle's (which always does); the random gate fires at its rate whatever U_t is,
+/// reproducibly per episode.
+#[test]
+fn the_controls_move_the_crop_and_randomise_the_gate() {
+    use atvla_demo::closed_loop::{box_contains, farthest_distractor};
+    let mut ctrl = controller();
+    ctrl.crop = CropSource::Distractor;
+    let cfg = LoopConfig {
+        replan: ctrl.embodiment.atvla().executed_horizon,
+        keep_frames: false,
+    };
+    let seeds: Vec<u64> = (31..39).collect();
+    let (eps, s) = evaluate(&seeds, &cfg, &mut ctrl, &mut |_| {}).unwrap();
+    assert_eq!(s.refine_rate, 1.0);
+    let mut hits = 0;
+    for e in &eps {
+        let scene = atvla_sim::scene::Scene::generate(e.seed);
+        let grey = farthest_distractor(&scene).unwrap();
+        assert_ne!(grey, scene.target);
+        let c = scene.plates[grey].centre;
+        for call in &e.calls {
+            let b = call.crop_box.expect("every call cropped");
+            assert!(box_contains(b, c), "{b:?}");
+            assert_eq!(call.crop_hit, Some(box_contains(b, scene.detail_point())));
+            hits += usize::from(call.crop_hit == Some(true));
+        }
+    }
+    assert!(
+        s.crop_hit_rate.unwrap() < 0.5,
+        "{:?} ({hits} hits)",
+        s.crop_hit_rate
+    );
+    // The oracle crop always holds the button.
+    ctrl.crop = CropSource::Oracle;
+    let (_, s) = evaluate(&seeds, &cfg, &mut ctrl, &mut |_| {}).unwrap();
+    assert_eq!(s.crop_hit_rate, Some(1.0));
+
+    ctrl.crop = CropSource::Policy;
+    ctrl.random_gate = Some(0.5);
+    let seeds: Vec<u64> = (40..52).collect();
+    let (a, s) = evaluate(&seeds, &cfg, &mut ctrl, &mut |_| {}).unwrap();
+    assert!(
+        (0.2..0.8).contains(&s.trigger_rate),
+        "trigger rate {}",
+        s.trigger_rate
+    );
+    let (b, _) = evaluate(&seeds, &cfg, &mut ctrl, &mut |_| {}).unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(key(x), key(y));
+    }
+    ctrl.random_gate = Some(0.0);
+    let (_, s) = evaluate(&seeds[..3], &cfg, &mut ctrl, &mut |_| {}).unwrap();
+    assert_eq!(s.trigger_rate, 0.0);
 }

@@ -25,7 +25,7 @@
 //!   velocity actions. h = 8 (`open_loop_horizon` of `examples/droid/main.py`); D_tr = the seven arm
 //!   joint velocities (our choice, as for ALOHA).
 //! - `tabletop` (the embedded demo task of `atvla-sim`): `observation/image` (448×448) → slot 0,
-//!   `observation/wrist_image` (128×128) → slot 1; state `observation/state` (4: x, y, z, gripper);
+//!   the only camera (no wrist view); state `observation/state` (4: x, y, z, gripper);
 //!   4 actions (Δx, Δy, Δz, gripper) that are already per-step deltas, so no delta mask. h = 5,
 //!   D_tr = Δx, Δy, Δz (dims 0–2).
 //!

@@ -1,6 +1,6 @@
-//! Writes both camera views of a tabletop episode as PNGs for review: the first frame, the frame
-//! just before the expert's touch, and the first frame downsampled to the policy's 224 (2×2 box
-//! filter), where the detail dot is about 1.5 px.
+//! Writes a tabletop episode's camera frames as PNGs for review: the first frame, the frame just
+//! before the expert's press, and both downsampled to the policy's 224 (2×2 box filter), where
+//! the button is 2 px.
 //!
 //! `cargo run -p atvla-sim --example render -- SEED OUT_DIR`
 
@@ -61,17 +61,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (last, _) = &steps[steps.len() - 1];
     save(&first.image, &out.join(format!("seed{seed}_main.png")))?;
     save(
-        &first.wrist_image,
-        &out.join(format!("seed{seed}_wrist.png")),
-    )?;
-    save(
         &half(&first.image),
         &out.join(format!("seed{seed}_main224.png")),
     )?;
     save(&last.image, &out.join(format!("seed{seed}_main_last.png")))?;
     save(
-        &last.wrist_image,
-        &out.join(format!("seed{seed}_wrist_last.png")),
+        &half(&last.image),
+        &out.join(format!("seed{seed}_main224_last.png")),
     )?;
     Ok(())
 }

@@ -2,15 +2,15 @@
 //! [`StepResult`]. An action is `[Δx, Δy, Δz, gripper]` in normalised units: each translation is
 //! clipped to [−1, 1] and scaled by [`XY_STEP`] / [`Z_STEP`] (world units per step); the gripper is
 //! closed while `gripper > 0`. The episode ends at the first step that leaves the effector at or
-//! below [`Z_CONTACT`] with the gripper closed (a touch: success iff it is within
-//! [`SUCCESS_RADIUS_PX`] main-camera pixels of the target's dot), or after [`MAX_STEPS`] steps.
+//! below [`Z_CONTACT`] with the gripper closed (a press: success iff it is within
+//! [`SUCCESS_RADIUS_PX`] camera pixels of the red plate's button), or after [`MAX_STEPS`] steps.
 
 use atvla_dataset::ImageU8;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use crate::render::{render_main, render_wrist, Effector};
-use crate::scene::{Scene, MAIN_SIZE, SUCCESS_RADIUS_PX};
+use crate::render::{render_main, Effector};
+use crate::scene::{Scene, MAIN_SIZE, PLATE_RADIUS_PX, SUCCESS_RADIUS_PX};
 use crate::SimError;
 
 /// Largest horizontal move per step and axis (world units; 26.9 main px).
@@ -32,14 +32,15 @@ pub const ACTION_DIM: usize = 4;
 /// What the policy sees, and what the recorder and evaluator read.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Observation {
-    /// Main camera, 448×448 RGB u8 HWC.
+    /// The camera, 448×448 RGB u8 HWC.
     pub image: ImageU8,
-    /// Wrist camera, 128×128 RGB u8 HWC.
-    pub wrist_image: ImageU8,
     /// `[x, y, z, gripper]`: position in world units, gripper 1 closed / 0 open.
     pub state: [f32; STATE_DIM],
-    /// b^gt of this frame in main-camera pixels `[x0, y0, x1, y1]`.
+    /// b^gt of this frame in camera pixels `[x0, y0, x1, y1]` (the smallest window's square
+    /// around the red plate, `Scene::task_box`).
     pub task_box: [f32; 4],
+    /// The red plate's tight bounding box (for reporting).
+    pub tight_box: [f32; 4],
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -111,12 +112,11 @@ impl Env {
         self.steps
     }
 
-    /// Renders both cameras for the current state.
+    /// Renders the camera for the current state.
     pub fn observe(&self) -> Observation {
         let [x, y, z] = self.effector.pos;
         Observation {
             image: render_main(&self.scene, &self.effector),
-            wrist_image: render_wrist(&self.scene, &self.effector),
             state: [
                 x as f32,
                 y as f32,
@@ -124,6 +124,7 @@ impl Env {
                 if self.effector.closed { 1.0 } else { 0.0 },
             ],
             task_box: self.scene.task_box(),
+            tight_box: self.scene.tight_box(),
         }
     }
 
@@ -170,15 +171,26 @@ impl Env {
     }
 }
 
-/// Horizontal distance from the effector to the target's dot, in main-camera pixels.
+/// Horizontal distance from the effector to the red plate's button, in camera pixels.
 pub fn detail_distance_px(scene: &Scene, e: &Effector) -> f64 {
     let d = scene.detail_point();
     (e.pos[0] - d[0]).hypot(e.pos[1] - d[1]) * MAIN_SIZE as f64
 }
 
-/// Whether a touch at the effector's position hits the target's dot.
+/// Whether a press at the effector's position hits the button.
 pub fn is_hit(scene: &Scene, e: &Effector) -> bool {
     detail_distance_px(scene, e) <= SUCCESS_RADIUS_PX
+}
+
+/// Horizontal distance from the effector to the red plate's centre, in camera pixels.
+pub fn plate_distance_px(scene: &Scene, e: &Effector) -> f64 {
+    let c = scene.target().centre;
+    (e.pos[0] - c[0]).hypot(e.pos[1] - c[1]) * MAIN_SIZE as f64
+}
+
+/// Whether the effector is over the red plate ("reach": coarse localisation succeeded).
+pub fn over_plate(scene: &Scene, e: &Effector) -> bool {
+    plate_distance_px(scene, e) <= PLATE_RADIUS_PX
 }
 
 #[cfg(test)]
@@ -209,21 +221,35 @@ mod tests {
     }
 
     #[test]
-    fn a_touch_on_the_dot_succeeds_and_a_near_miss_fails() {
+    fn a_press_on_the_button_succeeds_and_a_near_miss_fails() {
         for seed in 0..20 {
             let d = Env::new(seed).scene().detail_point();
             let mut hit = Env::new(seed);
-            let p = touch_at(&mut hit, [d[0] + 2.5 * PX, d[1] - 2.5 * PX]);
-            assert!(p.done && p.success, "seed {seed}: 3.5 px off is a hit");
+            let p = touch_at(&mut hit, [d[0] + 5.5 * PX, d[1] - 5.5 * PX]);
+            assert!(p.done && p.success, "seed {seed}: 7.8 px off is a hit");
+            assert!(over_plate(hit.scene(), hit.effector()));
             let mut miss = Env::new(seed);
-            let p = touch_at(&mut miss, [d[0] + 3.0 * PX, d[1] + 3.0 * PX]);
-            assert!(p.done && !p.success, "seed {seed}: 4.2 px off is a miss");
-            // The object's centre is on the target but not on its detail.
+            let p = touch_at(&mut miss, [d[0] + 6.0 * PX, d[1] + 6.0 * PX]);
+            assert!(p.done && !p.success, "seed {seed}: 8.5 px off is a miss");
+        }
+        // The plate's centre is on the plate, and misses the button whenever it is > 8 px off.
+        let mut missed = 0;
+        for seed in 0..200 {
             let mut centre = Env::new(seed);
             let c = centre.scene().target().centre;
+            let far = detail_distance_px(
+                centre.scene(),
+                &Effector {
+                    pos: [c[0], c[1], 0.0],
+                    closed: true,
+                },
+            );
             let p = touch_at(&mut centre, c);
-            assert!(p.done && !p.success, "seed {seed}: the centre is a miss");
+            assert_eq!(p.success, far <= SUCCESS_RADIUS_PX, "seed {seed}");
+            assert!(over_plate(centre.scene(), centre.effector()));
+            missed += usize::from(!p.success);
         }
+        assert!(missed > 100, "{missed}");
     }
 
     #[test]
@@ -275,6 +301,5 @@ mod tests {
         let c = run(12);
         assert_ne!(a[0].image, c[0].image);
         assert_eq!(a[0].image.data.len(), 448 * 448 * 3);
-        assert_eq!(a[0].wrist_image.data.len(), 128 * 128 * 3);
     }
 }

@@ -1,10 +1,11 @@
-//! An embedded demonstration task for AtVLA, in Rust: a seeded tabletop seen from above at 448×448
-//! (plus a 128×128 wrist view), whose target is singled out by a detail of a few pixels that the
-//! policy's 224 input nearly loses, a scripted expert with realistic noise, and a recorder writing
-//! its demonstrations as a LeRobot v3.0 dataset with the task-relevant box b^gt of every frame.
+//! An embedded demonstration task for AtVLA, in Rust: "press the button on the red plate", a
+//! seeded tabletop seen by one camera from above at 448×448, where finding the plate is easy and
+//! the button that decides success is 2 px at the policy's 224 input; a scripted expert with
+//! realistic noise that stops over the plate before its final move; and a recorder writing its
+//! demonstrations as a LeRobot v3.0 dataset with the task-relevant box b^gt of every frame.
 //!
-//! - [`scene`]: the fixed task definition (objects, detail, instruction) and the colour of a world point.
-//! - [`render`]: both cameras as views of one scene (they agree geometrically by construction).
+//! - [`scene`]: the fixed task definition (plates, button, instruction) and the colour of a world point.
+//! - [`render`]: the camera as a view of the scene.
 //! - [`env`]: `Env::reset(seed)` → [`env::Observation`], `Env::step(action)` → [`env::StepResult`].
 //! - [`expert`]: the scripted expert.
 //! - [`record`]: `record_demos` → a LeRobot dataset plus `boxes.jsonl` in the `atvla_dataset::boxes` format.
@@ -30,6 +31,8 @@ pub enum SimError {
     BadAction { index: usize, value: f32 },
     #[error("no seeds to record")]
     NoSeeds,
+    #[error("a rendering thread panicked")]
+    RenderPanicked,
     #[error("the expert failed all {0} episodes: nothing to record")]
     NothingRecorded(usize),
     #[error("{path}: {source}")]

@@ -3,10 +3,10 @@
 //! `<root>/boxes.jsonl` (the `atvla_dataset::boxes` sidecar) and each episode's seed in
 //! `<root>/seeds.json`, so closed-loop evaluation can hold those layouts out.
 //!
-//! Feature keys are LeRobot's LIBERO names (`observation.images.image`,
-//! `observation.images.wrist_image`, `observation.state`, `action`), so
-//! `atvla_dataset::keymap::KeyMap::detect` picks the `lerobot-libero` key map and the `tabletop`
-//! embodiment preset reads the mapped keys.
+//! Feature keys are LeRobot's names (`observation.images.image`, `observation.state`, `action`),
+//! so `atvla_dataset::keymap::KeyMap::detect` picks the `lerobot-single-camera` key map and the
+//! `tabletop` embodiment preset reads the mapped keys. Each sidecar line carries b^gt (`box`, the
+//! smallest window's square around the red plate) and the plate's tight box (`tight_box`).
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -17,12 +17,10 @@ use serde_json::json;
 
 use crate::env::{Env, Observation, ACTION_DIM, MAX_STEPS, STATE_DIM};
 use crate::expert::{Expert, ExpertConfig};
-use crate::render::WRIST_SIZE;
 use crate::scene::MAIN_SIZE;
 use crate::SimError;
 
 pub const MAIN_CAMERA: &str = "observation.images.image";
-pub const WRIST_CAMERA: &str = "observation.images.wrist_image";
 pub const STATE_KEY: &str = "observation.state";
 pub const ACTION_KEY: &str = "action";
 pub const BOXES_FILE: &str = "boxes.jsonl";
@@ -59,7 +57,7 @@ pub struct RecordSummary {
     pub frames: usize,
 }
 
-/// The writer's features: both cameras at native size, state and action.
+/// The writer's features: the camera at native size, state and action.
 pub fn writer_config(fps: u32) -> WriterConfig {
     let names = |n: &[&str]| Some(n.iter().map(|s| (*s).to_owned()).collect());
     let features = BTreeMap::from([
@@ -68,13 +66,6 @@ pub fn writer_config(fps: u32) -> WriterConfig {
             FeatureSpec::Image {
                 height: MAIN_SIZE,
                 width: MAIN_SIZE,
-            },
-        ),
-        (
-            WRIST_CAMERA.to_owned(),
-            FeatureSpec::Image {
-                height: WRIST_SIZE,
-                width: WRIST_SIZE,
             },
         ),
         (
@@ -151,44 +142,50 @@ pub fn record_demos(
         failed_seeds: Vec::new(),
         frames: 0,
     };
-    for &seed in seeds {
-        let ExpertEpisode {
-            instruction: task,
-            steps,
-            success,
-            ..
-        } = expert_episode(seed, &cfg.expert)?;
-        if !success {
-            summary.failed_seeds.push(seed);
-            if !cfg.keep_failures {
-                continue;
+    // Episodes are rendered on every core in batches and written in seed order, so the dataset
+    // does not depend on the thread count.
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let episodes = seeds
+        .chunks(4 * threads)
+        .map(|part| render_batch(part, &cfg.expert, threads));
+    for batch in episodes {
+        for episode in batch? {
+            let ExpertEpisode {
+                seed,
+                instruction: task,
+                steps,
+                success,
+            } = episode;
+            if !success {
+                summary.failed_seeds.push(seed);
+                if !cfg.keep_failures {
+                    continue;
+                }
             }
+            let ep = summary.episode_seeds.len();
+            for (t, (obs, action)) in steps.into_iter().enumerate() {
+                let line = json!({
+                    "episode_index": ep,
+                    "frame_index": t,
+                    "camera": MAIN_CAMERA,
+                    "box": obs.task_box,
+                    "tight_box": obs.tight_box,
+                });
+                boxes.push_str(&line.to_string());
+                boxes.push('\n');
+                writer.add_frame(Frame {
+                    images: BTreeMap::from([(MAIN_CAMERA.to_owned(), obs.image)]),
+                    vectors: BTreeMap::from([
+                        (STATE_KEY.to_owned(), obs.state.to_vec()),
+                        (ACTION_KEY.to_owned(), action.to_vec()),
+                    ]),
+                    task: task.clone(),
+                })?;
+                summary.frames += 1;
+            }
+            writer.save_episode()?;
+            summary.episode_seeds.push(seed);
         }
-        let ep = summary.episode_seeds.len();
-        for (t, (obs, action)) in steps.into_iter().enumerate() {
-            let line = json!({
-                "episode_index": ep,
-                "frame_index": t,
-                "camera": MAIN_CAMERA,
-                "box": obs.task_box,
-            });
-            boxes.push_str(&line.to_string());
-            boxes.push('\n');
-            writer.add_frame(Frame {
-                images: BTreeMap::from([
-                    (MAIN_CAMERA.to_owned(), obs.image),
-                    (WRIST_CAMERA.to_owned(), obs.wrist_image),
-                ]),
-                vectors: BTreeMap::from([
-                    (STATE_KEY.to_owned(), obs.state.to_vec()),
-                    (ACTION_KEY.to_owned(), action.to_vec()),
-                ]),
-                task: task.clone(),
-            })?;
-            summary.frames += 1;
-        }
-        writer.save_episode()?;
-        summary.episode_seeds.push(seed);
     }
     if summary.episode_seeds.is_empty() {
         return Err(SimError::NothingRecorded(seeds.len()));
@@ -198,6 +195,32 @@ pub fn record_demos(
     let seeds_json = json!(summary.episode_seeds).to_string();
     write_file(&out_dir.join(SEEDS_FILE), seeds_json.as_bytes())?;
     Ok(summary)
+}
+
+/// The expert episodes of `seeds`, rendered on up to `threads` threads, in the order given.
+fn render_batch(
+    seeds: &[u64],
+    cfg: &ExpertConfig,
+    threads: usize,
+) -> Result<Vec<ExpertEpisode>, SimError> {
+    let per = seeds.len().div_ceil(threads.max(1)).max(1);
+    std::thread::scope(|s| {
+        let handles: Vec<_> = seeds
+            .chunks(per)
+            .map(|part| {
+                s.spawn(move || {
+                    part.iter()
+                        .map(|&seed| expert_episode(seed, cfg))
+                        .collect::<Result<Vec<_>, _>>()
+                })
+            })
+            .collect();
+        let mut out = Vec::with_capacity(seeds.len());
+        for h in handles {
+            out.extend(h.join().map_err(|_| SimError::RenderPanicked)??);
+        }
+        Ok(out)
+    })
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SimError> {

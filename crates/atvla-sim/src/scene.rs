@@ -1,168 +1,104 @@
-//! The scene description both cameras render: objects on a table, the target, and its instruction.
+//! The scene the camera renders: plates on a table, the target plate, its button, and the
+//! instruction — "press the button on the red plate".
 //!
 //! World coordinates: the table is the unit square, x to the right and y towards the viewer (down
-//! in the overhead camera), so world `(x, y)` is main-camera pixel `(x·448, y·448)`. Every size is
-//! fixed here, in main-camera pixels, before any policy is compared (issue 11: the task is not tuned
-//! afterwards).
+//! in the overhead camera), so world `(x, y)` is camera pixel `(x·448, y·448)`. Every size is
+//! fixed here, in camera pixels at 448, before any policy is compared (`docs/demo.md`, "The
+//! task"): the task is not tuned afterwards.
 //!
-//! The task-relevant detail is a dark 3×3-pixel dot at 448 (1.5 px at the policy's 224 input), set
-//! off the object's centre: the target is named by colour, shape and either "the one with the dot"
-//! (its twin of the same colour and shape has none) or a relation to that twin, and success needs
-//! contact within [`SUCCESS_RADIUS_PX`] of the dot. That is the paper's case for looking closer
-//! (§Method, "Uncertainty-Gated Refinement"): the crop is re-encoded at 224 from the original
-//! 448-pixel frame, where the dot is nine pixels instead of about two.
+//! The task isolates precision given coarse localisation, the case the paper's refinement is
+//! for (§Method, "Uncertainty-Gated Refinement"; its largest gain is on a single-view real-world
+//! benchmark). Finding the plate is easy: it is the only red one, Ø48 px (24 px at the policy's
+//! 224 input). Where to press is not: the button is a dark 4 × 4-px square anywhere within
+//! [`BUTTON_SPREAD_PX`] of the plate's centre, 2 px at the 224 input and ~5 px in a crop of the
+//! smallest window the contrastive search picks (84 of 224 → 168 of 448 → re-encoded at 224),
+//! and a press succeeds only within [`SUCCESS_RADIUS_PX`] of it. A policy that reaches the
+//! plate's centre without seeing the button succeeds about a third of the time by geometry.
 
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-/// Side of the overhead (main) camera image, in pixels.
+/// Side of the camera image, in pixels.
 pub const MAIN_SIZE: usize = 448;
-/// Objects on the table: the target, its twin, three distractors.
-pub const NUM_OBJECTS: usize = 5;
-/// Disc radius; squares have half-side 0.85× and triangles circumradius 1.15× this (main px).
-pub const OBJECT_RADIUS_PX: f64 = 22.0;
-/// Side of the square detail dot (main px): 1.5 px once downsampled to 224.
-pub const DOT_SIZE_PX: f64 = 3.0;
-/// Distance from an object's centre to its dot (main px), so touching the centre misses.
-pub const DOT_OFFSET_PX: f64 = 8.8;
-/// Contact counts as a hit within this horizontal distance of the target's dot (main px).
-pub const SUCCESS_RADIUS_PX: f64 = 4.0;
-/// Smallest distance between two object centres (main px): bounding boxes never overlap.
-pub const MIN_SPACING_PX: f64 = 67.0;
-/// Object centres lie in `[MARGIN, 1 − MARGIN]²` (world units).
-pub const MARGIN: f64 = 0.12;
+/// Plates on the table: the red target and grey distractors of the same size.
+pub const NUM_PLATES: usize = 3;
+/// Plate radius (px at 448): Ø48, 24 px at the 224 input.
+pub const PLATE_RADIUS_PX: f64 = 24.0;
+/// Side of the square button (px at 448): 2 px at the 224 input.
+pub const BUTTON_SIZE_PX: f64 = 4.0;
+/// The button's centre lies uniformly in a disc of this radius around its plate's centre.
+pub const BUTTON_SPREAD_PX: f64 = 14.0;
+/// A press counts as a hit within this horizontal distance of the target's button (px at 448).
+pub const SUCCESS_RADIUS_PX: f64 = 8.0;
+/// Smallest distance between two plate centres (px at 448).
+pub const MIN_SPACING_PX: f64 = 90.0;
+/// Plate centres lie in `[MARGIN, 1 − MARGIN]²` (world units), so the padded smallest window
+/// (202 px at 448) around any plate fits in the image.
+pub const MARGIN: f64 = 0.23;
+/// Side of b^gt (px at 448): the smallest window of the contrastive search (84 px at 224),
+/// centred on the target plate, so a ground-truth crop (`pad_clip(b^gt)`) is the crop of a
+/// perfectly placed smallest rollout window and both have the same zoom.
+pub const TASK_BOX_SIDE_PX: f64 = 168.0;
 
-/// One main-camera pixel in world units.
+/// One camera pixel in world units.
 pub const PX: f64 = 1.0 / MAIN_SIZE as f64;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Shape {
-    Disc,
-    Square,
-    Triangle,
-}
+/// The one instruction: nothing to ground but "red".
+pub const INSTRUCTION: &str = "press the button on the red plate";
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Colour {
-    Red,
-    Green,
-    Blue,
-    Yellow,
-}
-
-pub const SHAPES: [Shape; 3] = [Shape::Disc, Shape::Square, Shape::Triangle];
-pub const COLOURS: [Colour; 4] = [Colour::Red, Colour::Green, Colour::Blue, Colour::Yellow];
-
-impl Shape {
-    pub fn name(self) -> &'static str {
-        match self {
-            Shape::Disc => "disc",
-            Shape::Square => "square",
-            Shape::Triangle => "triangle",
-        }
-    }
-}
-
-impl Colour {
-    pub fn name(self) -> &'static str {
-        match self {
-            Colour::Red => "red",
-            Colour::Green => "green",
-            Colour::Blue => "blue",
-            Colour::Yellow => "yellow",
-        }
-    }
-
-    pub fn rgb(self) -> [u8; 3] {
-        match self {
-            Colour::Red => [210, 45, 45],
-            Colour::Green => [40, 160, 60],
-            Colour::Blue => [45, 85, 205],
-            Colour::Yellow => [225, 190, 35],
-        }
-    }
-}
-
-/// The detail dot's colour.
-pub const DOT_RGB: [u8; 3] = [20, 20, 20];
-/// The table, its faint grid lines (every 56 main px, so the wrist view shows motion) and the floor
-/// beyond the table's edge.
+pub const RED_RGB: [u8; 3] = [210, 45, 45];
+pub const GREY_RGB: [u8; 3] = [150, 150, 155];
+/// The button's colour.
+pub const BUTTON_RGB: [u8; 3] = [20, 20, 20];
+/// The table, its faint grid lines (every 56 px) and the floor beyond the table's edge.
 pub const TABLE_RGB: [u8; 3] = [205, 190, 160];
 pub const GRID_RGB: [u8; 3] = [190, 174, 142];
 pub const FLOOR_RGB: [u8; 3] = [45, 45, 45];
 
-/// How the instruction singles out the target from its twin (same colour and shape).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Relation {
-    /// Only the target has a dot: "touch the dot on the red square".
-    Marked,
-    /// Both have a dot: "touch the dot on the left red square" (and right, upper, lower).
-    Left,
-    Right,
-    Upper,
-    Lower,
-}
-
 #[derive(Debug, Clone, PartialEq)]
-pub struct Object {
-    pub shape: Shape,
-    pub colour: Colour,
-    /// Centre (world units); the centroid for triangles.
+pub struct Plate {
+    /// Centre (world units).
     pub centre: [f64; 2],
-    /// The detail dot's centre (world units), a main-camera pixel centre.
-    pub dot: Option<[f64; 2]>,
+    /// The button's centre (world units), on a pixel corner so it renders as exactly 4 × 4 px.
+    pub button: [f64; 2],
+    pub red: bool,
 }
 
-impl Object {
-    /// Whether world point `p` lies on the object (its dot included).
+impl Plate {
+    /// Whether world point `p` lies on the plate (its button included).
     pub fn contains(&self, p: [f64; 2]) -> bool {
-        let (dx, dy) = (p[0] - self.centre[0], p[1] - self.centre[1]);
-        let r = OBJECT_RADIUS_PX * PX;
-        match self.shape {
-            Shape::Disc => dx * dx + dy * dy <= r * r,
-            Shape::Square => dx.abs() <= 0.85 * r && dy.abs() <= 0.85 * r,
-            // Apex up (smaller y), centroid at the centre: base at y = ρ/2, slanted edges of slope √3.
-            Shape::Triangle => {
-                let rho = 1.15 * r;
-                dy <= 0.5 * rho && 3f64.sqrt() * dx.abs() - dy <= rho
-            }
-        }
+        let r = PLATE_RADIUS_PX * PX;
+        (p[0] - self.centre[0]).powi(2) + (p[1] - self.centre[1]).powi(2) <= r * r
     }
 
-    /// Whether `p` lies on the dot.
-    pub fn on_dot(&self, p: [f64; 2]) -> bool {
-        let h = 0.5 * DOT_SIZE_PX * PX;
-        self.dot
-            .is_some_and(|d| (p[0] - d[0]).abs() < h && (p[1] - d[1]).abs() < h)
+    /// Whether `p` lies on the button.
+    pub fn on_button(&self, p: [f64; 2]) -> bool {
+        let h = 0.5 * BUTTON_SIZE_PX * PX;
+        (p[0] - self.button[0]).abs() < h && (p[1] - self.button[1]).abs() < h
     }
 
     /// Tight bounding box `[x0, y0, x1, y1]` in world units.
     pub fn bounds(&self) -> [f64; 4] {
         let [cx, cy] = self.centre;
-        let r = OBJECT_RADIUS_PX * PX;
-        match self.shape {
-            Shape::Disc => [cx - r, cy - r, cx + r, cy + r],
-            Shape::Square => {
-                let h = 0.85 * r;
-                [cx - h, cy - h, cx + h, cy + h]
-            }
-            Shape::Triangle => {
-                let rho = 1.15 * r;
-                let hw = 0.5 * 3f64.sqrt() * rho;
-                [cx - hw, cy - rho, cx + hw, cy + 0.5 * rho]
-            }
+        let r = PLATE_RADIUS_PX * PX;
+        [cx - r, cy - r, cx + r, cy + r]
+    }
+
+    pub fn rgb(&self) -> [u8; 3] {
+        if self.red {
+            RED_RGB
+        } else {
+            GREY_RGB
         }
     }
 }
 
-/// One seeded layout: everything both cameras and the success check read.
+/// One seeded layout: everything the camera and the success check read.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scene {
-    pub objects: Vec<Object>,
-    /// Index of the target in `objects`; its twin is `objects[twin]`.
+    pub plates: Vec<Plate>,
+    /// Index of the red plate in `plates`.
     pub target: usize,
-    pub twin: usize,
-    pub relation: Relation,
     pub instruction: String,
 }
 
@@ -170,87 +106,49 @@ impl Scene {
     /// The layout of `seed`: all randomness from one `StdRng`.
     pub fn generate(seed: u64) -> Self {
         let mut rng = StdRng::seed_from_u64(seed);
-        let colour = COLOURS[rng.random_range(0..COLOURS.len())];
-        let shape = SHAPES[rng.random_range(0..SHAPES.len())];
-        let marked = rng.random_bool(0.5);
-        let mut kinds: Vec<(Shape, Colour, bool)> =
-            vec![(shape, colour, true), (shape, colour, !marked)];
-        while kinds.len() < NUM_OBJECTS {
-            let c = COLOURS[rng.random_range(0..COLOURS.len())];
-            let s = SHAPES[rng.random_range(0..SHAPES.len())];
-            if (s, c) != (shape, colour) {
-                kinds.push((s, c, rng.random_bool(0.5)));
-            }
-        }
-        let centres = loop {
-            let c = place(&mut rng);
-            // A relation needs the twins apart along its axis by at least one spacing.
-            let (dx, dy) = (c[1][0] - c[0][0], c[1][1] - c[0][1]);
-            if marked || dx.abs().max(dy.abs()) >= MIN_SPACING_PX * PX {
-                break c;
-            }
-        };
-        let objects: Vec<Object> = kinds
-            .iter()
-            .zip(&centres)
-            .map(|(&(shape, colour, dotted), &centre)| {
-                let mut o = Object {
-                    shape,
-                    colour,
-                    centre,
-                    dot: None,
-                };
-                if dotted {
-                    o.dot = Some(dot_position(&o, &mut rng));
-                }
-                o
+        let centres = place(&mut rng);
+        let plates = centres
+            .into_iter()
+            .enumerate()
+            .map(|(i, centre)| Plate {
+                centre,
+                button: button_position(centre, &mut rng),
+                red: i == 0,
             })
             .collect();
-        let relation = if marked {
-            Relation::Marked
-        } else {
-            let (dx, dy) = (
-                objects[0].centre[0] - objects[1].centre[0],
-                objects[0].centre[1] - objects[1].centre[1],
-            );
-            match (dx.abs() >= dy.abs(), dx < 0.0, dy < 0.0) {
-                (true, true, _) => Relation::Left,
-                (true, false, _) => Relation::Right,
-                (false, _, true) => Relation::Upper,
-                (false, _, false) => Relation::Lower,
-            }
-        };
-        let instruction = instruction(relation, colour, shape);
         Self {
-            objects,
+            plates,
             target: 0,
-            twin: 1,
-            relation,
-            instruction,
+            instruction: INSTRUCTION.to_owned(),
         }
     }
 
-    pub fn target(&self) -> &Object {
-        &self.objects[self.target]
+    pub fn target(&self) -> &Plate {
+        &self.plates[self.target]
     }
 
-    /// The point to touch (world units): the target's dot.
+    /// The point to press (world units): the red plate's button.
     pub fn detail_point(&self) -> [f64; 2] {
-        // Every generated target has a dot; the centre is the fallback of a hand-built scene.
-        self.target().dot.unwrap_or(self.target().centre)
+        self.target().button
     }
 
-    /// The ground-truth task-relevant box b^gt (app. "Training Data") in main-camera pixels: the
-    /// target's tight bounding box, clipped to the image.
+    /// The ground-truth task-relevant box b^gt (app. "Training Data") in camera pixels: the
+    /// [`TASK_BOX_SIDE_PX`] square centred on the target plate (inside the image by
+    /// [`MARGIN`]).
     pub fn task_box(&self) -> [f32; 4] {
+        square_box(self.target().centre, TASK_BOX_SIDE_PX)
+    }
+
+    /// The same window centred on distractor plate `i` (the misplaced-crop control).
+    pub fn window_on(&self, i: usize) -> [f32; 4] {
+        square_box(self.plates[i].centre, TASK_BOX_SIDE_PX)
+    }
+
+    /// The target plate's tight bounding box in camera pixels (for reporting).
+    pub fn tight_box(&self) -> [f32; 4] {
         let b = self.target().bounds();
         let s = MAIN_SIZE as f64;
-        [
-            (b[0] * s).clamp(0.0, s) as f32,
-            (b[1] * s).clamp(0.0, s) as f32,
-            (b[2] * s).clamp(0.0, s) as f32,
-            (b[3] * s).clamp(0.0, s) as f32,
-        ]
+        b.map(|v| (v * s).clamp(0.0, s) as f32)
     }
 
     /// The scene's colour at world point `p`, without the effector.
@@ -258,12 +156,9 @@ impl Scene {
         if !(0.0..1.0).contains(&p[0]) || !(0.0..1.0).contains(&p[1]) {
             return FLOOR_RGB;
         }
-        for o in &self.objects {
-            if o.on_dot(p) {
-                return DOT_RGB;
-            }
+        for o in &self.plates {
             if o.contains(p) {
-                return o.colour.rgb();
+                return if o.on_button(p) { BUTTON_RGB } else { o.rgb() };
             }
         }
         let cell = 56.0 * PX;
@@ -275,12 +170,21 @@ impl Scene {
     }
 }
 
-/// Centres in `[MARGIN, 1 − MARGIN]²`, pairwise at least `MIN_SPACING_PX` apart (rejection sampling).
+/// The `side`-pixel square centred at world point `c`, clipped to the image, in camera pixels.
+fn square_box(c: [f64; 2], side: f64) -> [f32; 4] {
+    let s = MAIN_SIZE as f64;
+    let h = 0.5 * side;
+    let (x, y) = (c[0] * s, c[1] * s);
+    [x - h, y - h, x + h, y + h].map(|v| v.clamp(0.0, s) as f32)
+}
+
+/// Centres in `[MARGIN, 1 − MARGIN]²`, pairwise at least `MIN_SPACING_PX` apart (rejection
+/// sampling; three plates always fit).
 fn place(rng: &mut StdRng) -> Vec<[f64; 2]> {
     let min = MIN_SPACING_PX * PX;
     'layout: loop {
-        let mut c: Vec<[f64; 2]> = Vec::with_capacity(NUM_OBJECTS);
-        for _ in 0..NUM_OBJECTS {
+        let mut c: Vec<[f64; 2]> = Vec::with_capacity(NUM_PLATES);
+        for _ in 0..NUM_PLATES {
             let mut tries = 0;
             loop {
                 let p = [
@@ -301,41 +205,20 @@ fn place(rng: &mut StdRng) -> Vec<[f64; 2]> {
     }
 }
 
-/// A dot `DOT_OFFSET_PX` from the centre in a random direction, snapped to a main-camera pixel
-/// centre so it renders as exactly 3×3 pixels there, kept when all of it is on the object.
-fn dot_position(o: &Object, rng: &mut StdRng) -> [f64; 2] {
-    let snap = |v: f64| ((v * MAIN_SIZE as f64).floor() + 0.5) * PX;
+/// A button centre uniform in the disc of radius `BUTTON_SPREAD_PX` around `centre`, snapped to
+/// a pixel corner (an even-sided square then covers whole pixels).
+fn button_position(centre: [f64; 2], rng: &mut StdRng) -> [f64; 2] {
+    let snap = |v: f64| (v * MAIN_SIZE as f64).round() * PX;
     loop {
-        let a = rng.random_range(0.0..std::f64::consts::TAU);
         let d = [
-            snap(o.centre[0] + DOT_OFFSET_PX * PX * a.cos()),
-            snap(o.centre[1] + DOT_OFFSET_PX * PX * a.sin()),
+            rng.random_range(-1.0..1.0f64),
+            rng.random_range(-1.0..1.0f64),
         ];
-        let h = (0.5 * DOT_SIZE_PX + 1.0) * PX;
-        let corners = [[-h, -h], [h, -h], [-h, h], [h, h]];
-        if corners
-            .iter()
-            .all(|c| o.contains([d[0] + c[0], d[1] + c[1]]))
-        {
-            return d;
+        if d[0].hypot(d[1]) <= 1.0 {
+            let r = BUTTON_SPREAD_PX * PX;
+            return [snap(centre[0] + r * d[0]), snap(centre[1] + r * d[1])];
         }
     }
-}
-
-/// The instruction naming the target.
-pub fn instruction(relation: Relation, colour: Colour, shape: Shape) -> String {
-    let which = match relation {
-        Relation::Marked => "",
-        Relation::Left => "left ",
-        Relation::Right => "right ",
-        Relation::Upper => "upper ",
-        Relation::Lower => "lower ",
-    };
-    format!(
-        "touch the dot on the {which}{} {}",
-        colour.name(),
-        shape.name()
-    )
 }
 
 #[cfg(test)]
@@ -344,94 +227,62 @@ mod tests {
 
     #[test]
     fn layouts_follow_the_fixed_task() {
-        for seed in 0..300 {
+        let mut far = 0usize;
+        for seed in 0..500 {
             let s = Scene::generate(seed);
-            assert_eq!(s.objects.len(), NUM_OBJECTS);
-            let (t, w) = (s.target(), &s.objects[s.twin]);
-            assert!(t.dot.is_some());
-            assert_eq!((t.shape, t.colour), (w.shape, w.colour));
-            assert_eq!(
-                w.dot.is_some(),
-                s.relation != Relation::Marked,
-                "seed {seed}"
-            );
-            // Only the twins share the target's colour and shape.
-            let same = s
-                .objects
-                .iter()
-                .filter(|o| (o.shape, o.colour) == (t.shape, t.colour))
-                .count();
-            assert_eq!(same, 2, "seed {seed}");
-            for (i, a) in s.objects.iter().enumerate() {
-                for b in &s.objects[i + 1..] {
+            assert_eq!(s.plates.len(), NUM_PLATES);
+            assert_eq!(s.plates.iter().filter(|p| p.red).count(), 1);
+            assert!(s.target().red);
+            for (i, a) in s.plates.iter().enumerate() {
+                let off = (a.button[0] - a.centre[0]).hypot(a.button[1] - a.centre[1]) / PX;
+                // Snapping moves a button by at most half a pixel diagonal.
+                assert!(off <= BUTTON_SPREAD_PX + 0.71, "seed {seed}: {off}");
+                for c in 0..2 {
+                    assert!((MARGIN..=1.0 - MARGIN).contains(&a.centre[c]));
+                    let px = a.button[c] * MAIN_SIZE as f64;
+                    assert!((px - px.round()).abs() < 1e-9, "on a pixel corner");
+                }
+                for b in &s.plates[i + 1..] {
                     let d = (a.centre[0] - b.centre[0]).hypot(a.centre[1] - b.centre[1]);
                     assert!(d >= MIN_SPACING_PX * PX, "seed {seed}");
                 }
             }
-            let dist = |o: &Object| {
-                let d = o.dot.unwrap();
-                (d[0] - o.centre[0]).hypot(d[1] - o.centre[1]) / PX
-            };
-            // Snapping moves a dot by at most half a pixel diagonal.
-            assert!((dist(t) - DOT_OFFSET_PX).abs() <= 0.71, "seed {seed}");
-            assert!(dist(t) > SUCCESS_RADIUS_PX, "touching the centre must miss");
-            let (dx, dy) = (t.centre[0] - w.centre[0], t.centre[1] - w.centre[1]);
-            let ok = match s.relation {
-                Relation::Marked => true,
-                Relation::Left => dx < 0.0 && dx.abs() >= dy.abs(),
-                Relation::Right => dx > 0.0 && dx.abs() >= dy.abs(),
-                Relation::Upper => dy < 0.0 && dy.abs() > dx.abs(),
-                Relation::Lower => dy > 0.0 && dy.abs() > dx.abs(),
-            };
-            assert!(ok, "seed {seed}: {:?}", s.relation);
+            let t = s.target();
+            let off = (t.button[0] - t.centre[0]).hypot(t.button[1] - t.centre[1]) / PX;
+            far += usize::from(off > SUCCESS_RADIUS_PX);
+            // b^gt is the full-size square, inside the image, centred on the plate.
+            let b = s.task_box();
+            assert!((b[2] - b[0] - TASK_BOX_SIDE_PX as f32).abs() < 1e-3);
+            assert!((b[3] - b[1] - TASK_BOX_SIDE_PX as f32).abs() < 1e-3);
+            let pad = 0.1 * TASK_BOX_SIDE_PX as f32;
             assert!(
-                s.instruction.contains(t.colour.name()) && s.instruction.contains(t.shape.name())
+                b[0] - pad >= 0.0 && b[3] + pad <= MAIN_SIZE as f32,
+                "seed {seed}"
             );
+            let tb = s.tight_box();
+            assert!((tb[2] - tb[0] - 48.0).abs() < 1e-3);
+            assert_eq!(s.instruction, INSTRUCTION);
         }
+        // Uniform in a disc of 14 px: P(r > 8) = 1 − (8/14)² ≈ 0.67, so pressing the plate's
+        // centre misses about two thirds of the time.
+        let frac = far as f64 / 500.0;
+        assert!((0.6..0.74).contains(&frac), "{frac}");
     }
 
     #[test]
-    fn shapes_and_bounds_agree() {
-        for shape in SHAPES {
-            let o = Object {
-                shape,
-                colour: Colour::Red,
-                centre: [0.5, 0.5],
-                dot: None,
-            };
-            let b = o.bounds();
-            // Points just inside each extreme of the box are on the shape somewhere along that edge,
-            // and nothing outside the box is.
-            let mut hit = [false; 4];
-            for i in 0..=400 {
-                for j in 0..=400 {
-                    let p = [
-                        b[0] - 0.01 + (b[2] - b[0] + 0.02) * i as f64 / 400.0,
-                        b[1] - 0.01 + (b[3] - b[1] + 0.02) * j as f64 / 400.0,
-                    ];
-                    if o.contains(p) {
-                        assert!(p[0] >= b[0] - 1e-12 && p[0] <= b[2] + 1e-12, "{shape:?}");
-                        assert!(p[1] >= b[1] - 1e-12 && p[1] <= b[3] + 1e-12, "{shape:?}");
-                        hit[0] |= p[0] < b[0] + 0.3 * PX;
-                        hit[1] |= p[1] < b[1] + 0.3 * PX;
-                        hit[2] |= p[0] > b[2] - 0.3 * PX;
-                        hit[3] |= p[1] > b[3] - 0.3 * PX;
+    fn the_button_is_four_by_four_pixels_on_its_plate() {
+        for seed in 0..20 {
+            let s = Scene::generate(seed);
+            for p in &s.plates {
+                let mut n = 0;
+                for v in 0..MAIN_SIZE {
+                    for u in 0..MAIN_SIZE {
+                        let w = [(u as f64 + 0.5) * PX, (v as f64 + 0.5) * PX];
+                        n += usize::from(s.shade(w) == BUTTON_RGB && p.contains(w));
                     }
                 }
+                assert_eq!(n, 16, "seed {seed}");
             }
-            assert_eq!(hit, [true; 4], "{shape:?}: bounds not tight");
         }
-    }
-
-    #[test]
-    fn instructions_read_as_written() {
-        assert_eq!(
-            instruction(Relation::Marked, Colour::Red, Shape::Square),
-            "touch the dot on the red square"
-        );
-        assert_eq!(
-            instruction(Relation::Upper, Colour::Blue, Shape::Triangle),
-            "touch the dot on the upper blue triangle"
-        );
     }
 }

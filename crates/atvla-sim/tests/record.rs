@@ -9,28 +9,43 @@ use atvla_sim::env::{ACTION_DIM, STATE_DIM};
 use atvla_sim::expert::rollout;
 use atvla_sim::record::{
     record_demos, RecordConfig, ACTION_KEY, BOXES_FILE, MAIN_CAMERA, SEEDS_FILE, STATE_KEY,
-    WRIST_CAMERA,
 };
 use atvla_sim::{Env, ExpertConfig, SimError};
 
 #[test]
 fn demonstrations_round_trip_through_lerobot() {
-    let cfg = RecordConfig::default();
+    // A noisier expert than the recorded one, so that some seed fails and is left out.
+    let cfg = RecordConfig {
+        expert: ExpertConfig {
+            noise_std: 0.25,
+            ..ExpertConfig::default()
+        },
+        ..RecordConfig::default()
+    };
+    let ok = |s: &u64| rollout(*s, &cfg.expert).unwrap().0;
     let failing = (0..400)
-        .find(|&s| !rollout(s, &ExpertConfig::default()).unwrap().0)
+        .find(|s| !ok(s))
         .expect("the noisy expert misses some seed");
-    let seeds = [failing, 1000, 1001];
+    let good: Vec<u64> = (1000..1400).filter(ok).take(2).collect();
+    let seeds = [failing, good[0], good[1]];
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("tabletop");
     let sum = record_demos(&root, &seeds, &cfg).unwrap();
     assert_eq!(sum.failed_seeds, vec![failing]);
-    assert_eq!(sum.episode_seeds, vec![1000, 1001]);
+    assert_eq!(sum.episode_seeds, good);
 
     let ds = LeRobotDataset::open(&root).unwrap();
     assert_eq!(ds.len(), sum.frames);
     assert_eq!(ds.episodes.len(), 2);
     assert_eq!(ds.fps(), 10.0);
-    assert_eq!(KeyMap::detect(&ds.info).unwrap(), KeyMap::lerobot_libero());
+    assert_eq!(
+        KeyMap::detect(&ds.info).unwrap(),
+        KeyMap::lerobot_single_camera()
+    );
+    assert!(!ds
+        .info
+        .features
+        .contains_key("observation.images.wrist_image"));
     let boxes = Boxes::read(&root.join(BOXES_FILE), &ds).unwrap();
     assert_eq!(boxes.boxes.len(), sum.frames);
     let seeds_json: Vec<u64> =
@@ -52,10 +67,6 @@ fn demonstrations_round_trip_through_lerobot() {
             assert_eq!(s.frame_index, t as i64);
             assert_eq!(
                 s.images[MAIN_CAMERA][0], obs.image,
-                "episode {ep} frame {t}"
-            );
-            assert_eq!(
-                s.images[WRIST_CAMERA][0], obs.wrist_image,
                 "episode {ep} frame {t}"
             );
             assert_eq!(s.values[STATE_KEY].data, obs.state.to_vec());
@@ -85,16 +96,17 @@ fn bad_requests_are_refused() {
     assert!(e.contains("not empty"), "{e}");
 }
 
-/// The `tabletop` embodiment reads exactly what the `lerobot-libero` key map makes of our features.
+/// The `tabletop` embodiment reads exactly what the `lerobot-single-camera` key map makes of our
+/// features: one camera, no wrist view.
 #[test]
 fn the_tabletop_embodiment_fits_the_recorded_keys() {
     let e = Embodiment::preset("tabletop").unwrap();
     let spec = e.spec();
-    let map = KeyMap::lerobot_libero();
+    let map = KeyMap::lerobot_single_camera();
     let mapped = |k: &str| KeyPath::key(&map.keys[k]);
+    assert_eq!(spec.cameras.len(), 1);
     assert_eq!(spec.cameras[0].key, mapped(MAIN_CAMERA));
-    assert_eq!(spec.cameras[1].key, mapped(WRIST_CAMERA));
-    assert_eq!((spec.cameras[0].slot, spec.cameras[1].slot), (0, 1));
+    assert_eq!(spec.cameras[0].slot, 0);
     assert_eq!(spec.state.keys, vec![mapped(STATE_KEY)]);
     assert_eq!(spec.state.dim, STATE_DIM);
     assert_eq!(spec.action_dim, ACTION_DIM);

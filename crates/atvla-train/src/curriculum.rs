@@ -37,9 +37,9 @@ pub const PRESETS: [&str; 4] = [
 ];
 
 /// `atvla-demo`: demo updates per thousand of the paper's (the published numbers' setting).
-pub const DEMO_STEPS_PER_1K: f64 = 20.0;
+pub const DEMO_STEPS_PER_1K: f64 = 30.0;
 /// `atvla-demo-quick`: the setting `atvla demo train --quick` retrains in minutes.
-pub const DEMO_QUICK_STEPS_PER_1K: f64 = 4.0;
+pub const DEMO_QUICK_STEPS_PER_1K: f64 = 8.0;
 
 /// The variants the paper compares (§Experiments): π0, π0 + registers, π0 with crops from a
 /// box that is not the policy's own attention, and AtVLA.

@@ -37,9 +37,11 @@ pub fn key_map(cfg: &DataConfig, ds: &LeRobotDataset) -> Result<KeyMap> {
         Some(KeyMapConfig::Preset(name)) => match name.as_str() {
             "lerobot-libero" => KeyMap::lerobot_libero(),
             "openpi-libero" => KeyMap::openpi_libero(),
+            "lerobot-single-camera" => KeyMap::lerobot_single_camera(),
             other => {
                 return Err(TrainError::Config(format!(
-                    "data.key_map: unknown preset `{other}` (lerobot-libero, openpi-libero, or a \
+                    "data.key_map: unknown preset `{other}` (lerobot-libero, openpi-libero, \
+                     lerobot-single-camera, or a \
                      map {{\"name\", \"keys\", \"action\"}})"
                 )))
             }

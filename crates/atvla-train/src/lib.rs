@@ -26,6 +26,7 @@ pub mod offline;
 pub mod plot;
 pub mod scatter;
 pub mod state;
+pub mod stats;
 pub mod trainer;
 
 pub use config::TrainConfig;

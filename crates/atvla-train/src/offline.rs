@@ -148,6 +148,11 @@ pub struct CalibrationRecord {
     pub e_base: f64,
     /// The same error of the crop-refined chunk; `= e_base` when the rollout was invalid.
     pub e_crop: f64,
+    /// The error of the first of the K base chunks, drawn with the noise the refined chunk
+    /// reuses (`e_base_one − e_crop` compares one sample with one sample, like for like;
+    /// `e_base − e_crop` is what the gate trades); `= e_base` when the rollout was invalid.
+    #[serde(default)]
+    pub e_base_one: Option<f64>,
     /// Whether refinement ran (false: invalid rollout, the crop path fell back to the base).
     pub refined: bool,
     /// Why the rollout was invalid (Appendix "Invalid Rollout Handling").
@@ -180,6 +185,10 @@ pub fn score_forced(
         _ => (out.actions.as_slice(), None),
     };
     let e_base = scoring.error(base, targets, w)?;
+    let e_base_one = match (&d.base_first_sample, crop) {
+        (Some(first), Some(_)) => Some(scoring.error(first, targets, w)?),
+        _ => Some(e_base),
+    };
     let e_crop = match crop {
         Some(c) => scoring.error(c, targets, w)?,
         None => e_base,
@@ -194,6 +203,7 @@ pub fn score_forced(
         u,
         e_base,
         e_crop,
+        e_base_one,
         refined: crop.is_some(),
         invalid_reason,
     })
@@ -242,6 +252,92 @@ impl CalibrationReport {
             mean_e_crop: mean(&|r| r.e_crop),
             mean_delta_e: mean(&|r| r.delta_e()),
         }
+    }
+}
+
+/// One U_t decile of the calibration samples: how much refinement changed the near-term error.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct UDecile {
+    /// The decile's U_t range `[lo, hi]` and its sample count.
+    pub u_lo: f64,
+    pub u_hi: f64,
+    pub samples: usize,
+    /// Mean `e_base − e_crop` (the K-mean against the refined chunk: what the gate trades) and
+    /// its 95 % bootstrap interval.
+    pub delta_e_gate: f64,
+    pub delta_e_gate_ci95: (f64, f64),
+    /// Mean `e_base_one − e_crop` (one sample against one sample, the same noise: like for
+    /// like) and its interval; `None` for records without the first sample's error.
+    pub delta_e_one: Option<f64>,
+    pub delta_e_one_ci95: Option<(f64, f64)>,
+}
+
+/// What the held-out samples say about the gate, before any closed loop.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GateEvidence {
+    pub deciles: Vec<UDecile>,
+    /// AUROC of U_t for "refinement helped" (`Δe > 0`, the gate's comparison); 0.5 is chance.
+    pub auroc_gate: Option<f64>,
+    /// The same for the like-for-like `Δe`.
+    pub auroc_one: Option<f64>,
+    /// `(trigger rate, E[Δe · 1(U > τ)])` at τ = each U quantile (0, 5, …, 100 % fired), with
+    /// `E[Δe]·rate`, what a random gate at that rate gains.
+    pub benefit_curve: Vec<(f64, f64, f64)>,
+}
+
+/// Δe by U decile (both comparisons, bootstrap intervals seeded by `seed`), the AUROC of U for
+/// Δe > 0, and the expected benefit against the trigger rate beside the random-selection line.
+pub fn gate_evidence(records: &[CalibrationRecord], seed: u64) -> GateEvidence {
+    use crate::stats::{auroc, bootstrap_mean_ci};
+    let mut r: Vec<&CalibrationRecord> = records.iter().filter(|r| r.u.is_finite()).collect();
+    r.sort_by(|a, b| a.u.total_cmp(&b.u));
+    let n = r.len();
+    let one = |x: &CalibrationRecord| x.e_base_one.map(|e| e - x.e_crop);
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let deciles = (0..10)
+        .filter_map(|d| {
+            let part = &r[d * n / 10..(d + 1) * n / 10];
+            let first = part.first()?;
+            let gate: Vec<f64> = part.iter().map(|x| x.delta_e()).collect();
+            let ones: Option<Vec<f64>> = part.iter().map(|x| one(x)).collect();
+            Some(UDecile {
+                u_lo: first.u,
+                u_hi: part.last().map_or(first.u, |x| x.u),
+                samples: part.len(),
+                delta_e_gate: mean(&gate),
+                delta_e_gate_ci95: bootstrap_mean_ci(&gate, 2000, seed ^ d as u64),
+                delta_e_one: ones.as_deref().map(mean),
+                delta_e_one_ci95: ones
+                    .as_deref()
+                    .map(|v| bootstrap_mean_ci(v, 2000, seed ^ (d as u64 + 100))),
+            })
+        })
+        .collect();
+    let us: Vec<f64> = r.iter().map(|x| x.u).collect();
+    let auroc_gate = auroc(
+        &us,
+        &r.iter().map(|x| x.delta_e() > 0.0).collect::<Vec<_>>(),
+    );
+    let auroc_one = r
+        .iter()
+        .map(|x| one(x).map(|d| d > 0.0))
+        .collect::<Option<Vec<bool>>>()
+        .and_then(|l| auroc(&us, &l));
+    let total: f64 = r.iter().map(|x| x.delta_e()).sum();
+    let benefit_curve = (0..=20)
+        .map(|k| {
+            // The top `m` samples by U fire.
+            let m = (k * n) / 20;
+            let gain: f64 = r[n - m..].iter().map(|x| x.delta_e()).sum();
+            let rate = m as f64 / n.max(1) as f64;
+            (rate, gain / n.max(1) as f64, total / n.max(1) as f64 * rate)
+        })
+        .collect();
+    GateEvidence {
+        deciles,
+        auroc_gate,
+        auroc_one,
+        benefit_curve,
     }
 }
 
@@ -502,6 +598,7 @@ mod tests {
                 u,
                 e_base: 1.0,
                 e_crop: 1.0 - de.unwrap_or(0.0),
+                e_base_one: None,
                 refined: de.is_some(),
                 invalid_reason: de.is_none().then(|| "no_finite_candidate".to_string()),
             })
@@ -610,5 +707,27 @@ mod tests {
             ..emb.atvla().clone()
         };
         assert!(calibrated_spec(emb.spec(), bad).is_err());
+    }
+
+    #[test]
+    fn gate_evidence_finds_the_decile_where_refinement_helps() {
+        // Δe = 0 for the lower 80 % of U, +0.5 for the top 20 %: AUROC 1 when only those help.
+        let xs: Vec<(f64, Option<f64>)> = (0..100)
+            .map(|i| (i as f64, Some(if i >= 80 { 0.5 } else { 0.0 })))
+            .collect();
+        let ev = gate_evidence(&records(&xs), 3);
+        assert_eq!(ev.deciles.len(), 10);
+        assert!(ev.deciles[..8].iter().all(|d| d.delta_e_gate == 0.0));
+        assert!(ev.deciles[8..]
+            .iter()
+            .all(|d| (d.delta_e_gate - 0.5).abs() < 1e-12));
+        assert_eq!(ev.deciles[9].delta_e_gate_ci95, (0.5, 0.5));
+        assert_eq!(ev.auroc_gate, Some(1.0));
+        // Records without the first sample's error have no like-for-like column.
+        assert_eq!(ev.auroc_one, None);
+        // Firing the top 20 % gains everything; a random 20 % a fifth of it.
+        let (rate, gain, random) = ev.benefit_curve[4];
+        assert!((rate - 0.2).abs() < 1e-12 && (gain - 0.1).abs() < 1e-12);
+        assert!((random - 0.02).abs() < 1e-12);
     }
 }

@@ -151,6 +151,7 @@ mod tests {
                 u: i as f64 * 0.01,
                 e_base: 1.0,
                 e_crop: 1.0 - (i as f64 - 10.0) * 0.02,
+                e_base_one: None,
                 refined: i != 3,
                 invalid_reason: None,
             })

@@ -404,6 +404,49 @@ fn external_crop_mode_uses_the_given_box() {
     assert!(matches!(pol.infer(&o), Err(atvla::Error::Input(_))));
 }
 
+/// In mode `atvla` a caller's box replaces the rollout's window on the calls the gate fires
+/// (the demo's misplaced-crop control), and is ignored on the calls it does not: the refined
+/// chunk is then the crop-extended sample at that box, the same as mode `external-crop` gives
+/// with the same noise row.
+#[test]
+fn atvla_mode_takes_the_callers_box_only_when_the_gate_fires() {
+    let b = PixelBox::new(30.0, 40.0, 130.0, 140.0);
+    let mut o = obs();
+    o.external_box = Some(b);
+    let fired = policy(PolicyConfig {
+        gate: Gate::Always,
+        ..Default::default()
+    })
+    .infer(&o)
+    .unwrap();
+    let d = &fired.diagnostics;
+    assert!(d.fired && d.refined);
+    assert_eq!(
+        (d.view, d.box_original, d.window_score),
+        (Some(0), Some(b), None)
+    );
+    assert!(d.saliency.is_none(), "no rollout ran");
+    let ext = policy(PolicyConfig {
+        mode: Mode::ExternalCrop,
+        ..Default::default()
+    })
+    .infer(&o)
+    .unwrap();
+    assert!(max_abs(&fired.actions, &ext.actions) < 1e-5);
+    let closed = policy(PolicyConfig::default()).infer(&o).unwrap();
+    let d = &closed.diagnostics;
+    assert!(!d.fired && !d.refined && d.box_original.is_none());
+    // Without the box the same gate crops where the rollout points.
+    o.external_box = None;
+    let own = policy(PolicyConfig {
+        gate: Gate::Always,
+        ..Default::default()
+    })
+    .infer(&o)
+    .unwrap();
+    assert!(own.diagnostics.window_score.is_some() || own.diagnostics.invalid_reason.is_some());
+}
+
 #[test]
 fn base_and_confident_modes_do_not_capture_attention() {
     let pol = policy(PolicyConfig {

@@ -92,7 +92,12 @@ pub(super) fn bin_of_f64(edges: &[f64], x: f64) -> Option<usize> {
 /// frames for images).
 pub fn episode_feature_stats(rows: &[f64], d: usize, count: u64, p: Precision) -> FeatureStats {
     let n = rows.len() / d;
-    let col = |j: usize| rows.iter().skip(j).step_by(d).copied();
+    // Each column gathered once (the same values in the same order as a strided walk, so every
+    // sum below is unchanged; a strided iterator over image pixels was most of `demo record`).
+    let cols: Vec<Vec<f64>> = (0..d)
+        .map(|j| rows.iter().skip(j).step_by(d).copied().collect())
+        .collect();
+    let col = |j: usize| cols[j].iter().copied();
     let min: Vec<f64> = (0..d)
         .map(|j| col(j).fold(f64::INFINITY, f64::min))
         .collect();

@@ -114,6 +114,8 @@ pub struct AtvlaPolicy {
 struct BaseSample {
     /// `[H, A]`: the mean of the K chunks (the chunk itself when K = 1).
     mean: Vec<f32>,
+    /// `[H, A]`: the first of the K chunks (drawn with the noise the refined chunk reuses).
+    first: Vec<f32>,
     /// `U_t` (eq. uncertainty), when K ≥ 2.
     uncertainty: Option<f64>,
     /// Attention of the captured steps `Q` (empty unless the gate can fire).
@@ -283,9 +285,11 @@ impl AtvlaPolicy {
         };
         let out = m.sample(cache, &prep.state, noise, k, &opts)?;
         let chunks = out.actions.flatten_all()?.to_vec1::<f32>()?;
+        let first = chunks[..horizon * action_dim].to_vec();
         if k < 2 {
             return Ok(BaseSample {
                 mean: chunks,
+                first,
                 uncertainty: None,
                 probs: out.probs,
             });
@@ -302,6 +306,7 @@ impl AtvlaPolicy {
             mean_chunk(&chunks, shape).map_err(|e| Error::internal(format!("mean chunk: {e}")))?;
         Ok(BaseSample {
             mean,
+            first,
             uncertainty: Some(u),
             probs: out.probs,
         })
@@ -318,7 +323,8 @@ impl AtvlaPolicy {
     }
 
     /// Stage "locate": the caller's box in mode `external-crop`, else rollout → saliency → window
-    /// when the gate fired; `None` when nothing is to be refined.
+    /// when the gate fired (or the caller's box, when one is given in mode `atvla`); `None` when
+    /// nothing is to be refined.
     fn locate(
         &self,
         obs: &Observation,
@@ -330,6 +336,12 @@ impl AtvlaPolicy {
     ) -> Result<Option<Located>> {
         Ok(match self.cfg.mode {
             Mode::ExternalCrop => Some(Located {
+                crop: Ok(self.external_selection(obs, prep)?),
+                saliency: None,
+            }),
+            // The caller's box replaces the rollout's (the gate still decides when): the
+            // controls of the embedded demo that move the crop elsewhere.
+            Mode::Atvla if fired && obs.external_box.is_some() => Some(Located {
                 crop: Ok(self.external_selection(obs, prep)?),
                 saliency: None,
             }),
@@ -356,9 +368,9 @@ impl AtvlaPolicy {
             None => (None, None),
         };
         // Calibration (eq. threshold-selection) compares both paths on one sample.
-        let (actions, base_actions, crop_image) = match refined {
-            Some(r) => (r.actions, Some(base.mean), r.crop),
-            None => (base.mean, None, None),
+        let (actions, base_actions, base_first, crop_image) = match refined {
+            Some(r) => (r.actions, Some(base.mean), Some(base.first), r.crop),
+            None => (base.mean, None, None, None),
         };
         let diagnostics = Diagnostics {
             mode: Some(self.cfg.mode),
@@ -373,6 +385,7 @@ impl AtvlaPolicy {
             box_normalized: sel.map(|s| s.box_normalized),
             window_score: sel.and_then(|s| s.score),
             base_actions,
+            base_first_sample: base_first,
             saliency,
             crop: crop_image,
             times,

@@ -124,6 +124,11 @@ pub struct Diagnostics {
     /// The base-path chunk when the refined one is returned (for threshold calibration).
     #[serde(skip)]
     pub base_actions: Option<Vec<f32>>,
+    /// The first of the K base chunks when the refined one is returned: it was drawn with the
+    /// noise the refined chunk reuses, so the two compare like for like (calibration reports
+    /// both comparisons).
+    #[serde(skip)]
+    pub base_first_sample: Option<Vec<f32>>,
     /// Per present camera: (camera, 16×16 map), on request (`PolicyConfig::return_saliency`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub saliency: Option<Vec<(usize, SaliencyMap)>>,

@@ -18,7 +18,9 @@ pub struct Observation {
     /// Normalised proprioceptive state, unpadded.
     pub state: Vec<f32>,
     pub prompt: String,
-    /// Crop box in the original pixels of `crop_camera` (mode `ExternalCrop`).
+    /// Crop box in the original pixels of `crop_camera`: the box of every call in mode
+    /// `ExternalCrop`; in mode `Atvla` it replaces the rollout's window on the calls the gate
+    /// fires (the gate decides when, the caller where).
     pub external_box: Option<PixelBox>,
     pub crop_camera: usize,
 }
