@@ -1368,10 +1368,22 @@ fn verdict(r: &Report) -> String {
         .is_some_and(|t| !(t.paired.p_value <= 0.05 && t.paired.difference > 0.0));
     let refuted_u = pair("atvla", "atvla-random")
         .is_some_and(|t| !(t.paired.p_value <= 0.05 && t.paired.difference > 0.0));
+    let reach = get("pi0").map(|p| p.reach_rate);
+    let never_fired = get("atvla").is_some_and(|t| t.trigger_rate == 0.0);
     let _ = writeln!(
         s,
         "\nAgainst the criteria fixed before training: {}\n",
         match (refuted_gate, refuted_u) {
+            _ if reach.is_some_and(|r| r < 0.9) => format!(
+                "π0 ends over the plate in {:.0} % of the episodes, below the 90 % the test needs: \
+                 the base did not learn the coarse part, so the gating claim is neither supported \
+                 nor refuted here (the comparisons above are reported as measured).",
+                100.0 * reach.unwrap_or(0.0)
+            ),
+            _ if never_fired => "the calibrated gate never fired in closed loop, so AtVLA at τ* \
+                                 is its gate-closed policy: the gating claim is not supported \
+                                 at this scale."
+                .to_string(),
             (false, false) => "gated refinement beats the closed gate and the random gate: the \
                                gating claim holds at this scale."
                 .to_string(),
