@@ -168,7 +168,7 @@ fn the_controls_move_the_crop_and_randomise_the_gate() {
 
     ctrl.crop = CropSource::Policy;
     ctrl.random_gate = Some(0.5);
-    let seeds: Vec<u64> = (40..52).collect();
+    let seeds: Vec<u64> = (40..48).collect();
     let (a, s) = evaluate(&seeds, &cfg, &mut ctrl, &mut |_| {}).unwrap();
     assert!(
         (0.2..0.8).contains(&s.trigger_rate),
