@@ -521,12 +521,22 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
     }
     let cal_dst = models.join("calibration");
     std::fs::create_dir_all(&cal_dst)?;
-    for f in ["calibration.json", "u_vs_delta_e.png"] {
-        if calib.join(f).is_file() {
-            std::fs::copy(calib.join(f), cal_dst.join(f))
-                .with_context(|| format!("copying {}", calib.join(f).display()))?;
-        }
+    if calib.join("u_vs_delta_e.png").is_file() {
+        std::fs::copy(
+            calib.join("u_vs_delta_e.png"),
+            cal_dst.join("u_vs_delta_e.png"),
+        )
+        .with_context(|| format!("copying {}", calib.display()))?;
     }
+    // Paths inside the run become relative to OUT, so the published copy names no machine path.
+    let cal_text = std::fs::read_to_string(calib.join("calibration.json"))
+        .with_context(|| format!("reading {}", calib.join("calibration.json").display()))?;
+    let prefix = format!("{}/", out.display());
+    std::fs::write(
+        cal_dst.join("calibration.json"),
+        cal_text.replace(&prefix, ""),
+    )
+    .with_context(|| format!("writing {}", cal_dst.display()))?;
     let manifest = Manifest {
         setting: setting.name.clone(),
         seed: a.seed,

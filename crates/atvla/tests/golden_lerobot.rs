@@ -4,7 +4,7 @@
 //! policies saved with LeRobot's own `save_pretrained`, inputs, and LeRobot's intermediate
 //! outputs. Every fixture directory is loaded through the normal loader (`Pi0Model::from_dir`)
 //! and every intermediate is compared at valid positions (invalid rows hold implementation-defined
-//! garbage: the reference masks them out of every softmax). Tolerances: max-abs error ≤ 1e-5 on final actions (the issue asks ≤ 1e-4; we reach ≈1e-6), and ≤ 1e-5
+//! garbage: the reference masks them out of every softmax). Tolerances: max-abs error ≤ 1e-5 on final actions (the target was ≤ 1e-4; we reach ≈1e-6), and ≤ 1e-5
 //! relative to each tensor's scale on intermediates (f32).
 
 use std::collections::HashMap;
