@@ -114,8 +114,9 @@ pub struct AtvlaPolicy {
 struct BaseSample {
     /// `[H, A]`: the mean of the K chunks (the chunk itself when K = 1).
     mean: Vec<f32>,
-    /// `[H, A]`: the first of the K chunks (drawn with the noise the refined chunk reuses).
-    first: Vec<f32>,
+    /// `[H, A]`: the first of the K chunks (drawn with the noise the refined chunk reuses), kept
+    /// only when this call can refine, so the confident path copies nothing.
+    first: Option<Vec<f32>>,
     /// `U_t` (eq. uncertainty), when K ≥ 2.
     uncertainty: Option<f64>,
     /// Attention of the captured steps `Q` (empty unless the gate can fire).
@@ -285,7 +286,8 @@ impl AtvlaPolicy {
         };
         let out = m.sample(cache, &prep.state, noise, k, &opts)?;
         let chunks = out.actions.flatten_all()?.to_vec1::<f32>()?;
-        let first = chunks[..horizon * action_dim].to_vec();
+        let can_refine = self.gate_can_fire() || self.cfg.mode == Mode::ExternalCrop;
+        let first = can_refine.then(|| chunks[..horizon * action_dim].to_vec());
         if k < 2 {
             return Ok(BaseSample {
                 mean: chunks,
@@ -369,7 +371,7 @@ impl AtvlaPolicy {
         };
         // Calibration (eq. threshold-selection) compares both paths on one sample.
         let (actions, base_actions, base_first, crop_image) = match refined {
-            Some(r) => (r.actions, Some(base.mean), Some(base.first), r.crop),
+            Some(r) => (r.actions, Some(base.mean), base.first, r.crop),
             None => (base.mean, None, None, None),
         };
         let diagnostics = Diagnostics {
