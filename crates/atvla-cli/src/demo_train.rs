@@ -15,8 +15,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use atvla::Pi0Config;
 use atvla_train::config::{
-    BaseDtype, DataConfig, OptimizerConfig, ScheduleConfig, TrainConfig, TrainableConfig,
+    AddModules, AtvlaConfig, BaseDtype, DataConfig, OptimizerConfig, ScheduleConfig, TrainConfig,
+    TrainableConfig,
 };
+use atvla_train::curriculum::CropInput;
 use atvla_train::curriculum::{Variant, DEMO_QUICK_STEPS_PER_1K, DEMO_STEPS_PER_1K};
 use atvla_train::Curriculum;
 use serde::Serialize;
@@ -32,6 +34,9 @@ pub(crate) const TOKENIZER: &[u8] =
 /// [`demo_report::EVAL_SEED_START`], far above.
 const DEMO_SEED_START: u64 = 0;
 
+/// The box sidecar `demo record` writes at the dataset root.
+const BOXES: &str = "boxes.jsonl";
+
 /// How much data and training a setting uses.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Setting {
@@ -40,6 +45,14 @@ pub struct Setting {
     pub demos: u64,
     /// Updates of the from-scratch π0 (every parameter, batch 8).
     pub pretrain_steps: u64,
+    /// Weight of the localisation objective in the from-scratch run: `L_cp` on b^gt through
+    /// a box head, standing in for the detection pretraining a published π0 inherits from
+    /// PaliGemma (0 = π0's objective alone).
+    pub pretrain_lambda_cp: f64,
+    /// Weight of the attention-grounding objective in the from-scratch run: `L_ag` (eq.
+    /// ag-loss) on the base view's b^gt, so the stand-in base attends to the plate as a
+    /// published π0 attends to its target (0 = off).
+    pub pretrain_lambda_ag: f64,
     /// Curriculum updates per thousand of the paper's (`Curriculum::atvla_demo`).
     pub steps_per_1k: f64,
     /// Multiplies every curriculum phase's rate (the paper's constant rates are a 3 B model's
@@ -56,6 +69,8 @@ impl Setting {
             name: "full".into(),
             demos: 2_000,
             pretrain_steps: 5_000,
+            pretrain_lambda_cp: PRETRAIN_LAMBDA_CP,
+            pretrain_lambda_ag: PRETRAIN_LAMBDA_AG,
             steps_per_1k: DEMO_STEPS_PER_1K,
             curriculum_lr_scale: 3.0,
             eval_episodes: 200,
@@ -68,6 +83,8 @@ impl Setting {
             name: "quick".into(),
             demos: 400,
             pretrain_steps: 1_200,
+            pretrain_lambda_cp: PRETRAIN_LAMBDA_CP,
+            pretrain_lambda_ag: PRETRAIN_LAMBDA_AG,
             steps_per_1k: DEMO_QUICK_STEPS_PER_1K,
             curriculum_lr_scale: 3.0,
             eval_episodes: 100,
@@ -78,6 +95,13 @@ impl Setting {
 /// Episodes held out of every training run, for the calibration of τ.
 const CALIBRATION_FRACTION: f64 = 0.15;
 const PRETRAIN_BATCH: usize = 8;
+/// `λ_cp` of the from-scratch run (see [`Setting::pretrain_lambda_cp`]).
+const PRETRAIN_LAMBDA_CP: f64 = 1.0;
+/// `λ_ag` of the from-scratch run (see [`Setting::pretrain_lambda_ag`]); stage 2's value.
+const PRETRAIN_LAMBDA_AG: f64 = 1.0;
+/// The box head's width: the curriculum's (`Curriculum::atvla_demo`), so the AtVLA variant
+/// continues the head the base was trained with.
+const BOX_HEAD_WIDTH: usize = 64;
 
 #[derive(clap::Args, Debug)]
 pub struct DemoTrainArgs {
@@ -85,7 +109,8 @@ pub struct DemoTrainArgs {
     /// commands.sh.
     #[arg(long, default_value = "demo-run")]
     out: PathBuf,
-    /// The quick setting (60 demonstrations, short runs, 20 evaluation episodes).
+    /// The quick setting (400 demonstrations, 1 200 from-scratch updates, 8 curriculum updates
+    /// per thousand of the paper's, 100 evaluation episodes).
     #[arg(long)]
     quick: bool,
     /// Seeds the model initialisation, data order, noise and crop draws of every run.
@@ -97,6 +122,12 @@ pub struct DemoTrainArgs {
     /// Override the from-scratch π0's updates.
     #[arg(long)]
     pretrain_steps: Option<u64>,
+    /// Override the weight of the from-scratch run's localisation objective (`L_cp`; 0 = off).
+    #[arg(long)]
+    pretrain_lambda_cp: Option<f64>,
+    /// Override the weight of the from-scratch run's attention grounding (`L_ag`; 0 = off).
+    #[arg(long)]
+    pretrain_lambda_ag: Option<f64>,
     /// Override the curriculum's updates per thousand of the paper's.
     #[arg(long)]
     steps_per_1k: Option<f64>,
@@ -160,11 +191,16 @@ fn s(p: &Path) -> String {
     p.display().to_string()
 }
 
-/// The from-scratch π0 run: every parameter, AdamW with LeRobot PI0's constants, warm-up then
-/// cosine from 1e-3 (a from-scratch transformer this small trains at 10× the rates of a
-/// fine-tune), π0's objective on the base view.
+/// The from-scratch π0 run: every parameter but the vision tower's (LeRobot PI0's
+/// `freeze_vision_encoder`; trained, this tower's image tokens collapse onto one shared
+/// vector, see docs/demo.md), AdamW with LeRobot PI0's constants, warm-up then cosine from
+/// 1e-3 (a from-scratch transformer this small trains at 10× the rates of a fine-tune), π0's
+/// objective on the base view plus the localisation terms of [`Setting::pretrain_lambda_ag`]
+/// and [`Setting::pretrain_lambda_cp`] on b^gt (no crops).
 pub fn pretrain_config(setting: &Setting, seed: u64) -> TrainConfig {
     let steps = setting.pretrain_steps;
+    let boxes = setting.pretrain_lambda_cp > 0.0;
+    let localise = boxes || setting.pretrain_lambda_ag > 0.0;
     TrainConfig {
         steps,
         batch_size: PRETRAIN_BATCH,
@@ -176,6 +212,7 @@ pub fn pretrain_config(setting: &Setting, seed: u64) -> TrainConfig {
         log_every: 5,
         trainable: TrainableConfig {
             full: true,
+            freeze_vision: true,
             ..TrainableConfig::default()
         },
         optimizer: OptimizerConfig {
@@ -192,8 +229,17 @@ pub fn pretrain_config(setting: &Setting, seed: u64) -> TrainConfig {
             decay_steps: steps,
         },
         data: demo_data(),
-        add: Default::default(),
-        atvla: None,
+        add: AddModules {
+            box_head: if boxes { BOX_HEAD_WIDTH } else { 0 },
+            ..Default::default()
+        },
+        atvla: localise.then(|| AtvlaConfig {
+            boxes: BOXES.into(),
+            camera: None,
+            crops: CropInput::None,
+            lambda_ag: setting.pretrain_lambda_ag,
+            lambda_cp: setting.pretrain_lambda_cp,
+        }),
     }
 }
 
@@ -301,6 +347,8 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
     let custom = [
         a.demos.map(|v| setting.demos = v),
         a.pretrain_steps.map(|v| setting.pretrain_steps = v),
+        a.pretrain_lambda_cp.map(|v| setting.pretrain_lambda_cp = v),
+        a.pretrain_lambda_ag.map(|v| setting.pretrain_lambda_ag = v),
         a.steps_per_1k.map(|v| setting.steps_per_1k = v),
         a.curriculum_lr_scale
             .map(|v| setting.curriculum_lr_scale = v),
@@ -317,6 +365,14 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
             "--curriculum-lr-scale must be a positive number, got {}",
             setting.curriculum_lr_scale
         );
+    }
+    for (flag, v) in [
+        ("--pretrain-lambda-cp", setting.pretrain_lambda_cp),
+        ("--pretrain-lambda-ag", setting.pretrain_lambda_ag),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            bail!("{flag} must be a number ≥ 0, got {v}");
+        }
     }
     if !(setting.steps_per_1k.is_finite() && setting.steps_per_1k > 0.0) {
         bail!(
@@ -378,7 +434,7 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
             ],
         )?;
     }
-    let boxes = data.join("boxes.jsonl");
+    let boxes = data.join(BOXES);
 
     // 2. The untrained π0 of the demo's shape.
     if base.join("model.safetensors").is_file() && base.join("tokenizer.json").is_file() {
@@ -394,6 +450,8 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
                 s(&base),
                 "--seed".into(),
                 a.seed.to_string(),
+                "--init".into(),
+                "train".into(),
             ],
         )?;
         std::fs::write(base.join("tokenizer.json"), TOKENIZER)
@@ -584,6 +642,14 @@ fn reproduce(a: &DemoTrainArgs) -> String {
         "pretrain-steps",
         a.pretrain_steps.map(|x| x.to_string()),
     ));
+    v.extend(opt(
+        "pretrain-lambda-cp",
+        a.pretrain_lambda_cp.map(|x| x.to_string()),
+    ));
+    v.extend(opt(
+        "pretrain-lambda-ag",
+        a.pretrain_lambda_ag.map(|x| x.to_string()),
+    ));
     v.extend(opt("steps-per-1k", a.steps_per_1k.map(|x| x.to_string())));
     v.extend(opt(
         "curriculum-lr-scale",
@@ -625,6 +691,33 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_localisation_objective_adds_the_curriculums_box_head_on_the_base_view() {
+        let mut setting = Setting::quick();
+        let pre = pretrain_config(&setting, 0);
+        let a = pre.atvla.as_ref().expect("λ_cp > 0 by default");
+        assert_eq!(a.crops, CropInput::None);
+        assert_eq!(
+            (a.lambda_ag, a.lambda_cp),
+            (PRETRAIN_LAMBDA_AG, PRETRAIN_LAMBDA_CP)
+        );
+        assert!(pre.trainable.full && pre.trainable.freeze_vision);
+        assert_eq!(a.boxes, BOXES);
+        assert_eq!(pre.add.box_head, BOX_HEAD_WIDTH);
+        assert_eq!(pre.add.registers + pre.add.crop_pos_mlp, 0);
+        // The AtVLA variant adds a box head of the same width (a different one would not load).
+        let atvla = variant_curriculum(&setting, 0, Variant::Atvla);
+        assert_eq!(atvla.add.box_head, BOX_HEAD_WIDTH);
+        setting.pretrain_lambda_cp = 0.0;
+        let ag_only = pretrain_config(&setting, 0);
+        assert_eq!(ag_only.add.box_head, 0);
+        assert_eq!(ag_only.atvla.as_ref().map(|a| a.lambda_cp), Some(0.0));
+        setting.pretrain_lambda_ag = 0.0;
+        let plain = pretrain_config(&setting, 0);
+        assert!(plain.atvla.is_none() && plain.add.is_empty());
+        plain.validate().unwrap();
     }
 
     #[test]

@@ -189,6 +189,16 @@ struct InitRandomArgs {
     dtype: DTypeArg,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// `test`: 1-D tensors drawn too (nothing hides behind zero biases or unit norms);
+    /// `train`: as the published towers are initialised, for a model trained from scratch.
+    #[arg(long, value_enum, default_value_t = InitArg::Test)]
+    init: InitArg,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum InitArg {
+    Test,
+    Train,
 }
 
 fn main() -> Result<()> {
@@ -401,6 +411,7 @@ fn init_random(a: InitRandomArgs) -> Result<()> {
         layout,
         dtype,
         seed,
+        init,
     } = a;
     let dtype = dtype.dtype();
     let mut cfg = match config {
@@ -413,7 +424,11 @@ fn init_random(a: InitRandomArgs) -> Result<()> {
     cfg.validate()?;
     std::fs::create_dir_all(&out)?;
     let t0 = Instant::now();
-    let params = checkpoint::random_params(&cfg, seed, &Device::Cpu)?;
+    let init = match init {
+        InitArg::Test => checkpoint::Init::Test,
+        InitArg::Train => checkpoint::Init::Train,
+    };
+    let params = checkpoint::random_params_with(&cfg, seed, &Device::Cpu, init)?;
     let layout = match layout {
         LayoutArg::Lerobot => CheckpointLayout::LeRobot,
         LayoutArg::Openpi => CheckpointLayout::OpenPi,

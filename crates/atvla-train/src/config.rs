@@ -155,6 +155,10 @@ pub struct TrainableConfig {
     /// scratch, as the embedded demo's base model). Not written when false.
     #[serde(default, skip_serializing_if = "is_false")]
     pub full: bool,
+    /// With `full`: the vision tower stays frozen but for the groups named above (LeRobot
+    /// PI0's `freeze_vision_encoder`). Not written when false.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub freeze_vision: bool,
     #[serde(default)]
     pub lora: Option<LoraConfig>,
 }
@@ -285,6 +289,7 @@ impl TrainConfig {
                 crop_pos_mlp: false,
                 box_head: false,
                 full: false,
+                freeze_vision: false,
                 lora: Some(LoraConfig {
                     rank: 32,
                     alpha: 32.0,
@@ -438,6 +443,12 @@ impl TrainConfig {
         if t.is_empty() {
             return bad("trainable: nothing to train".into());
         }
+        if t.freeze_vision && !t.full {
+            return bad(
+                "trainable.freeze_vision narrows `full` (every other parameter): set `full` too"
+                    .into(),
+            );
+        }
         if !["openpi", "lerobot"].contains(&self.data.prompt_style.as_str()) {
             return bad(format!(
                 "data.prompt_style must be `openpi` or `lerobot`, got `{}`",
@@ -485,6 +496,7 @@ impl TrainConfig {
             crop_pos_mlp: t.crop_pos_mlp,
             box_head: t.box_head,
             full: t.full,
+            freeze_vision: t.freeze_vision,
             lora: t.lora.as_ref().map(|l| LoraSpec {
                 rank: l.rank,
                 alpha: l.alpha,
@@ -577,6 +589,7 @@ mod tests {
             crop_pos_mlp: false,
             box_head: false,
             full: false,
+            freeze_vision: false,
             lora: None,
         };
         assert!(c
@@ -584,6 +597,13 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("nothing to train"));
+        c.trainable.projector = true;
+        c.trainable.freeze_vision = true;
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("freeze_vision narrows `full`"));
         let err = serde_json::from_str::<TrainConfig>(r#"{"steps": 1, "stepz": 2}"#)
             .unwrap_err()
             .to_string();

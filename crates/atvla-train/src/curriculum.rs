@@ -620,6 +620,7 @@ impl Curriculum {
             crop_pos_mlp: false,
             box_head: false,
             full: false,
+            freeze_vision: false,
             lora: None,
         };
         let phase = |name: &str, steps, lr, trainable, objectives, crop| Phase {

@@ -52,6 +52,7 @@ fn spec() -> TrainableSpec {
         crop_pos_mlp: false,
         box_head: false,
         full: false,
+        freeze_vision: false,
         lora: Some(LoraSpec {
             rank: 4,
             alpha: 8.0,

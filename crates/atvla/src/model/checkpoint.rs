@@ -329,12 +329,61 @@ impl TensorSource for BTreeMap<String, Tensor> {
     }
 }
 
-/// Random parameters for `cfg`: matrices `N(0, 0.02²)`, 1-D tensors `N(0, 0.1²)` (so zero biases
-/// and unit norms cannot hide bugs), as the golden fixtures do.
+/// How [`random_params_with`] draws a model's parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Init {
+    /// For tests and benchmarks: matrices `N(0, 0.02²)`, 1-D tensors `N(0, 0.1²)` (so zero
+    /// biases and unit norms cannot hide bugs), as the golden fixtures do.
+    #[default]
+    Test,
+    /// For a model trained from scratch, as the published towers are initialised
+    /// (transformers' `PaliGemmaPreTrainedModel` / `SiglipPreTrainedModel._init_weights`):
+    /// matrices `N(0, 0.02²)`, biases 0, LayerNorm scales 1, Gemma's RMSNorm weights 0 (its
+    /// scale is `1 + w`), SigLIP's position embedding `N(0, 1/d_v)`. [`Init::Test`]'s random
+    /// LayerNorm scales (`±0.1`) shrink every SigLIP block's input tenfold and leave its
+    /// attention logits at the biases' constant, so a tower started there barely learns.
+    Train,
+}
+
+/// What [`Init::Train`] puts in one tensor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Fill {
+    Const(f32),
+    Normal(f32),
+}
+
+/// [`Init::Train`]'s rule for the tensor `name` of `shape` (canonical LeRobot names).
+fn train_fill(name: &str, shape: &[usize]) -> Fill {
+    let vision = name.contains(".vision_tower.");
+    if name.ends_with(".bias") {
+        Fill::Const(0.0)
+    } else if vision && (name.contains("layer_norm") || name.contains("post_layernorm")) {
+        Fill::Const(1.0)
+    } else if !vision && (name.ends_with("layernorm.weight") || name.ends_with(".norm.weight")) {
+        Fill::Const(0.0)
+    } else if name.ends_with("position_embedding.weight") {
+        let d = shape.last().copied().unwrap_or(1).max(1);
+        Fill::Normal((d as f32).powf(-0.5))
+    } else {
+        Fill::Normal(0.02)
+    }
+}
+
+/// Random parameters for `cfg` drawn as [`Init::Test`] (see [`random_params_with`]).
 pub fn random_params(
     cfg: &Pi0Config,
     seed: u64,
     device: &Device,
+) -> Result<BTreeMap<String, Tensor>> {
+    random_params_with(cfg, seed, device, Init::Test)
+}
+
+/// Random parameters for `cfg` under the initialisation `init`.
+pub fn random_params_with(
+    cfg: &Pi0Config,
+    seed: u64,
+    device: &Device,
+    init: Init,
 ) -> Result<BTreeMap<String, Tensor>> {
     use rand::SeedableRng;
     use rand_distr::{Distribution, Normal};
@@ -342,9 +391,17 @@ pub fn random_params(
     let mut out = BTreeMap::new();
     for (name, shape) in pi0::param_shapes(cfg, device)? {
         let n: usize = shape.iter().product();
-        let std = if shape.len() == 1 { 0.1 } else { 0.02 };
-        let dist = Normal::new(0f32, std).map_err(|e| Error::config(e.to_string()))?;
-        let data: Vec<f32> = (0..n).map(|_| dist.sample(&mut rng)).collect();
+        let fill = match init {
+            Init::Test => Fill::Normal(if shape.len() == 1 { 0.1 } else { 0.02 }),
+            Init::Train => train_fill(&name, &shape),
+        };
+        let data: Vec<f32> = match fill {
+            Fill::Const(c) => vec![c; n],
+            Fill::Normal(std) => {
+                let dist = Normal::new(0f32, std).map_err(|e| Error::config(e.to_string()))?;
+                (0..n).map(|_| dist.sample(&mut rng)).collect()
+            }
+        };
         out.insert(name, Tensor::from_vec(data, shape, device)?);
     }
     Ok(out)
@@ -496,6 +553,56 @@ pub fn save(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_training_init_has_unit_norms_zero_biases_and_drawn_matrices() -> Result<()> {
+        let mut cfg = Pi0Config::preset("tiny-atvla")?;
+        cfg.box_head_hidden = 8;
+        let d = Device::Cpu;
+        let p = random_params_with(&cfg, 3, &d, Init::Train)?;
+        let values = |k: &str| -> Result<Vec<f32>> { Ok(p[k].flatten_all()?.to_vec1()?) };
+        // The one canonical key ending in `suffix` (the names are the checkpoint's).
+        let key = |suffix: &str| -> String {
+            let hits: Vec<&String> = p.keys().filter(|k| k.ends_with(suffix)).collect();
+            assert_eq!(hits.len(), 1, "{suffix}: {hits:?}");
+            hits[0].clone()
+        };
+        for (suffix, want) in [
+            ("vision_model.encoder.layers.0.layer_norm1.weight", 1.0),
+            ("vision_model.post_layernorm.weight", 1.0),
+            ("vision_model.post_layernorm.bias", 0.0),
+            ("language_model.layers.0.input_layernorm.weight", 0.0),
+            ("language_model.norm.weight", 0.0),
+            ("gemma_expert.model.norm.weight", 0.0),
+            ("state_proj.bias", 0.0),
+        ] {
+            let k = key(suffix);
+            assert!(values(&k)?.iter().all(|&v| v == want), "{k}");
+        }
+        // Every 1-D tensor is a bias or a norm (none is drawn), every matrix is drawn.
+        for (k, t) in &p {
+            let v = values(k)?;
+            let constant = v.iter().all(|&x| x == v[0]);
+            assert_eq!(constant, t.rank() == 1, "{k} {:?}", t.dims());
+        }
+        let pos = values(&key("embeddings.position_embedding.weight"))?;
+        let rms = (pos.iter().map(|x| x * x).sum::<f32>() / pos.len() as f32).sqrt();
+        let want = (cfg.vision.hidden_size as f32).powf(-0.5);
+        assert!(
+            (rms / want - 1.0).abs() < 0.15,
+            "position rms {rms} vs {want}"
+        );
+        // The test initialisation is unchanged by the new option.
+        let a = random_params(&cfg, 3, &d)?;
+        let b = random_params_with(&cfg, 3, &d, Init::Test)?;
+        for (k, t) in &a {
+            assert_eq!(
+                t.flatten_all()?.to_vec1::<f32>()?,
+                b[k].flatten_all()?.to_vec1::<f32>()?
+            );
+        }
+        Ok(())
+    }
 
     #[test]
     fn add_modules_adds_exactly_the_new_tensors() -> Result<()> {

@@ -73,6 +73,9 @@ pub struct TrainableSpec {
     /// Every other parameter too (LeRobot's default PI0 fine-tune, `freeze_vision_encoder =
     /// false`, `train_expert_only = false`; and training a model from scratch).
     pub full: bool,
+    /// With `full`: the vision tower stays frozen except the groups named above (LeRobot
+    /// PI0's `freeze_vision_encoder = true`).
+    pub freeze_vision: bool,
     pub lora: Option<LoraSpec>,
 }
 
@@ -124,7 +127,7 @@ pub fn group_of(spec: &TrainableSpec, cfg: &Pi0Config, key: &str) -> Option<Grou
         if spec.last_siglip_blocks > 0 && i >= first {
             return Some(Group::SiglipBlock);
         }
-        return spec.full.then_some(Group::Full);
+        return (spec.full && !spec.freeze_vision).then_some(Group::Full);
     }
     if spec.projector && key.starts_with(&format!("{PALIGEMMA}.multi_modal_projector.")) {
         return Some(Group::Projector);
@@ -144,6 +147,9 @@ pub fn group_of(spec: &TrainableSpec, cfg: &Pi0Config, key: &str) -> Option<Grou
     }
     if spec.box_head && key.starts_with(&format!("{BOX_HEAD}.")) {
         return Some(Group::BoxHead);
+    }
+    if spec.freeze_vision && key.starts_with(&format!("{vision}.")) {
+        return None;
     }
     spec.full.then_some(Group::Full)
 }
@@ -316,5 +322,34 @@ mod tests {
         assert_eq!(group_of(&spec, &cfg, last_block), Some(Group::SiglipBlock));
         let embed = all.iter().find(|k| k.contains("embed_tokens")).unwrap();
         assert_eq!(group_of(&spec, &cfg, embed), Some(Group::Full));
+    }
+
+    #[test]
+    fn freezing_the_vision_tower_leaves_it_but_the_named_groups() {
+        let cfg = Pi0Config::tiny().with_registers(2);
+        let spec = TrainableSpec {
+            registers: true,
+            last_siglip_blocks: 1,
+            full: true,
+            freeze_vision: true,
+            ..Default::default()
+        };
+        let vision = format!("{PALIGEMMA}.vision_tower.");
+        let mut frozen = 0;
+        for k in keys(&cfg) {
+            let g = group_of(&spec, &cfg, &k);
+            if !k.starts_with(&vision) {
+                assert!(g.is_some(), "{k} outside the tower trains");
+            } else if k.ends_with("register_tokens") {
+                assert_eq!(g, Some(Group::Registers));
+            } else if siglip_block(&k) == Some(cfg.vision.num_layers - 1) {
+                assert_eq!(g, Some(Group::SiglipBlock));
+            } else {
+                assert_eq!(g, None, "{k} is frozen");
+                frozen += 1;
+            }
+        }
+        // The patch and position embeddings, the first blocks, the final LayerNorm.
+        assert!(frozen > 4 * (cfg.vision.num_layers - 1));
     }
 }
