@@ -78,7 +78,7 @@ def sizes_from_atvla_json(path: Path) -> pi0_sizes.Pi0Sizes:
 
 
 def selected(a) -> list[re.Pattern]:
-    """The parameters whose gradients are saved (the LoRA targets and heads the gradient-parity test compares, plus two final norms)."""
+    """The parameters whose gradients are saved: the action head, one layer of each tower (expert, Gemma, SigLIP), the projector, and two final norms."""
     pats = [
         r"model\.(state_proj|action_in_proj|action_out_proj|action_time_mlp_in|action_time_mlp_out)\.(weight|bias)",
         rf"{PWE}\.gemma_expert\.model\.layers\.{a.expert_layer}\..*",
