@@ -40,13 +40,13 @@ rm -rf "$RUN"
 "$TARGET/debug/atvla" train --curriculum atvla-tiny --stage all --no-progress --boxes "$BOXES" \
     --dataset "$DATA" --checkpoint "$PI0" --tokenizer "$TOK" --out "$RUN"
 CKPT=$RUN/stage2/phase-a/checkpoints/last/pretrained_model
-echo "== atvla calibrate and eval-offline on the export (episode 1, every second frame)"
-"$TARGET/debug/atvla" calibrate --checkpoint "$CKPT" --dataset "$DATA" --embodiment libero \
+echo "== atvla calibrate and eval-offline on the export (episode 1, every second frame): the export describes itself (embodiment.json, policy.json), calibrate records τ* in it"
+"$TARGET/debug/atvla" calibrate --checkpoint "$CKPT" --dataset "$DATA" \
     --episodes 1 --stride 2 --no-progress --out "$TARGET/test-sh/calibrate"
 "$TARGET/debug/atvla" eval-offline --checkpoint "$CKPT" --dataset "$DATA" \
-    --embodiment "$TARGET/test-sh/calibrate/libero.json" --episodes 1 --stride 2 --no-progress \
-    --out "$TARGET/test-sh/eval-offline"
-SERVE="$TARGET/debug/atvla serve --checkpoint $CKPT --tokenizer $TOK --embodiment libero --mode atvla --samples 4 --tau 0 --device cpu --port {port}"
+    --episodes 1 --stride 2 --no-progress --out "$TARGET/test-sh/eval-offline"
+# The directory is the whole command; --tau 0 overrides its τ* so every reply refines.
+SERVE="$TARGET/debug/atvla serve --checkpoint $CKPT --tau 0 --port {port}"
 export ATVLA_TEST_CHECKPOINT=$CKPT
 export ATVLA_SERVER_CMD=$SERVE
 export ATVLA_SLOW_SERVER_CMD="$SERVE --debug-delay-ms {sleep_ms}"

@@ -12,10 +12,7 @@ use atvla_sim::{record_demos, RecordConfig};
 use atvla_train::curriculum::Variant;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::device::DeviceArg;
-use crate::knobs::KnobArgs;
-use crate::policy_load;
-use crate::{DTypeArg, StyleArg};
+use crate::policy_load::{self, PolicyArgs};
 
 /// Without a subcommand: the closed-loop report of the committed demo models (the README's
 /// first command).
@@ -98,9 +95,9 @@ pub(crate) enum CropArg {
 
 #[derive(clap::Args, Debug, Clone)]
 pub(crate) struct EvalArgs {
-    /// Policy directory (an `atvla train` export).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
+    /// The policy (default embodiment: tabletop).
+    #[command(flatten)]
+    pub policy: PolicyArgs,
     #[arg(long)]
     pub out: PathBuf,
     #[arg(long, default_value_t = 20)]
@@ -109,8 +106,8 @@ pub(crate) struct EvalArgs {
     #[arg(long, default_value_t = 100_000)]
     pub seed_start: u64,
     /// pi0 / registers: one chunk. atvla: K chunks, their mean executed unless the gate fires
-    /// (without --tau, --force-refine or --random-gate it never does: "mean of K").
-    /// external-crop: every call refined at the crop of --crop (default the oracle box).
+    /// (at the policy's calibrated τ, or --tau; --force-refine always; --no-refine never: "mean
+    /// of K"). external-crop: every call refined at the crop of --crop (default the oracle box).
     #[arg(long, value_enum, default_value_t = DemoMode::Atvla)]
     pub mode: DemoMode,
     /// Where a fired call's crop comes from; oracle or distractor replace the policy's window
@@ -119,26 +116,8 @@ pub(crate) struct EvalArgs {
     pub crop: CropArg,
     /// Fire with this probability on every call, whatever U_t (the random gate at a given
     /// trigger rate; draws seeded per episode). Mode atvla only.
-    #[arg(long, conflicts_with_all = ["tau", "force_refine"])]
+    #[arg(long, conflicts_with_all = ["tau", "force_refine", "no_refine"])]
     pub random_gate: Option<f64>,
-    /// Embodiment: the tabletop's preset, or a JSON spec (e.g. one `atvla calibrate` wrote with
-    /// its τ).
-    #[arg(long, default_value = "tabletop")]
-    pub embodiment: String,
-    /// τ, h, K, D_tr overrides.
-    #[command(flatten)]
-    pub knobs: KnobArgs,
-    /// openpi norm_stats.json (default: the one beside the checkpoint).
-    #[arg(long)]
-    pub norm_stats: Option<PathBuf>,
-    #[arg(long)]
-    pub tokenizer: Option<PathBuf>,
-    #[arg(long, value_enum, default_value_t = StyleArg::Openpi)]
-    pub prompt_style: StyleArg,
-    #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
-    pub dtype: DTypeArg,
-    #[arg(long, default_value = "cpu")]
-    pub device: DeviceArg,
     /// No filmstrips.
     #[arg(long)]
     pub no_filmstrips: bool,
@@ -148,30 +127,34 @@ pub(crate) struct EvalArgs {
     /// No progress bar.
     #[arg(long)]
     pub no_progress: bool,
+    /// Log where each setting came from (off for the report's rows, which state their own).
+    #[arg(skip = true)]
+    pub log_provenance: bool,
 }
 
 impl EvalArgs {
     /// `mode` on `checkpoint`, every other flag at its default.
     pub(crate) fn new(checkpoint: PathBuf, out: PathBuf, mode: DemoMode) -> Self {
         Self {
-            checkpoint,
+            policy: PolicyArgs::new(checkpoint),
             out,
             episodes: 20,
             seed_start: 100_000,
             mode,
             crop: CropArg::Policy,
             random_gate: None,
-            embodiment: "tabletop".into(),
-            knobs: KnobArgs::default(),
-            norm_stats: None,
-            tokenizer: None,
-            prompt_style: StyleArg::Openpi,
-            dtype: DTypeArg::F32,
-            device: DeviceArg::Cpu,
             no_filmstrips: false,
             max_filmstrips: None,
             no_progress: false,
+            log_provenance: true,
         }
+    }
+}
+
+impl EvalArgs {
+    /// The τ / refine overrides.
+    pub(crate) fn knobs_mut(&mut self) -> &mut crate::knobs::KnobArgs {
+        &mut self.policy.knobs
     }
 }
 
@@ -226,18 +209,16 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<(Vec<Episode>, Summary)> {
     if a.crop != CropArg::Policy && !matches!(a.mode, DemoMode::Atvla | DemoMode::ExternalCrop) {
         bail!("--crop {:?} needs --mode atvla or external-crop", a.crop);
     }
-    let embodiment = atvla_embodiment::Embodiment::load(&a.embodiment)?;
-    let knobs = a.knobs.resolve(&embodiment.spec().atvla)?;
-    let (embodiment, _) =
-        policy_load::with_norm_stats(embodiment, a.norm_stats.as_deref(), &a.checkpoint)?;
-    let dev = a.device.open()?;
-    let (model, tok) = policy_load::model_and_tokenizer(
-        &a.checkpoint,
-        a.tokenizer.as_deref(),
-        a.prompt_style.into(),
-        a.dtype.dtype(),
-        &dev,
-    )?;
+    let opened = policy_load::open(&a.policy, "tabletop")?;
+    if a.log_provenance {
+        opened.log();
+    }
+    let (model, tok, knobs, embodiment) = (
+        opened.model,
+        opened.tokenizer,
+        opened.knobs,
+        opened.embodiment,
+    );
     let policy = AtvlaPolicy::new(model, Some(tok), knobs.policy_config(a.mode.into(), 0))?;
     let crop = match (a.crop, a.mode) {
         (CropArg::Policy, DemoMode::ExternalCrop) | (CropArg::Oracle, _) => CropSource::Oracle,

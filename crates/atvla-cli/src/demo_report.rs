@@ -251,11 +251,15 @@ pub fn run(a: ReportArgs) -> Result<()> {
         args.crop = spec.crop;
         args.max_filmstrips = Some(FILMSTRIPS);
         args.no_progress = a.no_progress;
+        args.log_provenance = false;
+        args.policy.embodiment = fallback_embodiment(&args.policy.checkpoint)?;
         match spec.gate {
-            RowGate::Mode | RowGate::Never => {}
-            RowGate::Always => args.knobs.force_refine = true,
+            RowGate::Mode => {}
+            // A policy directory may carry its calibrated τ: this row must not use it.
+            RowGate::Never => args.knobs_mut().no_refine = true,
+            RowGate::Always => args.knobs_mut().force_refine = true,
             RowGate::Tau => match tau {
-                Some(t) => args.knobs.tau = Some(t),
+                Some(t) => args.knobs_mut().tau = Some(t),
                 None => continue,
             },
             RowGate::RandomAtTauRate => {
@@ -270,7 +274,7 @@ pub fn run(a: ReportArgs) -> Result<()> {
             format!(
                 "evaluating row {} ({})",
                 spec.key,
-                args.checkpoint.display()
+                args.policy.checkpoint.display()
             )
         })?;
         rows.push(Row {
@@ -521,6 +525,15 @@ fn decisive_frame(seed: u64) -> Result<(atvla_sim::env::Observation, String, usi
 fn first_frame(seed: u64) -> Result<(atvla_sim::env::Observation, String)> {
     let env = Env::new(seed);
     Ok((env.observe(), env.instruction().to_string()))
+}
+
+/// The tabletop preset for a model directory that does not describe itself (the models
+/// committed before policy directories carried `embodiment.json`), else `None`: the directory's
+/// own embodiment.
+fn fallback_embodiment(dir: &Path) -> Result<Option<String>> {
+    let described = atvla_embodiment::policy_dir::PolicyDir::open(dir)
+        .with_context(|| format!("reading {}", dir.display()))?;
+    Ok(described.is_none().then(|| "tabletop".to_string()))
 }
 
 fn load(dir: &Path) -> Result<(Pi0Model, PromptTokenizer)> {

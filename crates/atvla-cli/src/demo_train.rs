@@ -541,8 +541,6 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
                 s(atvla_model),
                 "--dataset".into(),
                 s(&data),
-                "--embodiment".into(),
-                "tabletop".into(),
                 "--out".into(),
                 s(&calib),
                 "--seed".into(),

@@ -5,18 +5,7 @@
 use anyhow::Result;
 use atvla::policy::atvla::{Mode, PolicyConfig};
 use atvla::policy::gate::Gate;
-use atvla_embodiment::{AtvlaParams, Embodiment};
-
-/// `--embodiment` plus overrides of the AtVLA parameters it carries.
-#[derive(clap::Args, Debug, Clone)]
-pub struct EmbodimentArgs {
-    /// Embodiment: a built-in preset (libero, aloha, droid, tabletop) or an embodiment JSON file. It maps
-    /// request keys to camera slots and supplies the norm stats location, τ, D_tr, h and K.
-    #[arg(long, default_value = "libero", alias = "adapter")]
-    pub embodiment: String,
-    #[command(flatten)]
-    pub knobs: KnobArgs,
-}
+use atvla_embodiment::AtvlaParams;
 
 /// Overrides of the embodiment's AtVLA parameters.
 #[derive(clap::Args, Debug, Clone, Default)]
@@ -28,6 +17,10 @@ pub struct KnobArgs {
     /// Refine on every step, whatever U_t (calibration and inspection runs).
     #[arg(long, conflicts_with = "tau")]
     pub force_refine: bool,
+    /// Never refine, whatever τ the policy carries: K chunks sampled and their mean executed
+    /// (the "gate never fires" control).
+    #[arg(long, conflicts_with_all = ["tau", "force_refine"])]
+    pub no_refine: bool,
     /// D_tr: the action dims whose disagreement across the K samples forms U_t, comma-separated
     /// (default: the embodiment's).
     #[arg(long, value_delimiter = ',')]
@@ -68,8 +61,13 @@ impl Resolved {
 impl KnobArgs {
     /// Applies the overrides to the embodiment's parameters.
     pub fn resolve(&self, p: &AtvlaParams) -> Result<Resolved> {
+        if self.force_refine && self.no_refine {
+            anyhow::bail!("--force-refine and --no-refine exclude each other");
+        }
         let gate = if self.force_refine {
             Gate::Always
+        } else if self.no_refine {
+            Gate::Never
         } else {
             Gate::from_tau(self.tau.or(p.tau))
         };
@@ -97,20 +95,51 @@ impl KnobArgs {
         }
         Ok(r)
     }
-}
 
-impl EmbodimentArgs {
-    /// Loads the embodiment and resolves the knobs against it.
-    pub fn load(&self) -> Result<(Embodiment, Resolved)> {
-        let emb = Embodiment::load(&self.embodiment)?;
-        let r = self.knobs.resolve(&emb.spec().atvla)?;
-        Ok((emb, r))
+    /// Where each resolved value comes from, for the start-up log: `(name, value, source)` with
+    /// `source` the flag (`override`) or `from`, e.g. the embodiment file.
+    pub fn provenance(&self, r: &Resolved, from: &str) -> Vec<(String, String, String)> {
+        let src = |overridden: bool| {
+            if overridden {
+                "override".to_string()
+            } else {
+                format!("from {from}")
+            }
+        };
+        let gate = match r.gate {
+            Gate::Above(t) => format!("τ {t}"),
+            Gate::Always => "refine every call".into(),
+            Gate::Never => "never refine (no τ)".into(),
+        };
+        vec![
+            (
+                "gate".into(),
+                gate,
+                src(self.tau.is_some() || self.force_refine || self.no_refine),
+            ),
+            (
+                "h".into(),
+                r.executed.to_string(),
+                src(self.executed.is_some()),
+            ),
+            (
+                "D_tr".into(),
+                format!("{:?}", r.translational_dims),
+                src(self.translational_dims.is_some()),
+            ),
+            (
+                "K".into(),
+                r.samples.to_string(),
+                src(self.samples.is_some()),
+            ),
+        ]
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use atvla_embodiment::Embodiment;
 
     #[test]
     fn flags_override_the_embodiment() {
@@ -125,6 +154,7 @@ mod tests {
             executed: Some(3),
             samples: Some(2),
             force_refine: false,
+            no_refine: false,
         };
         let r = k.resolve(&p).unwrap();
         assert_eq!(
@@ -141,6 +171,22 @@ mod tests {
             ..KnobArgs::default()
         };
         assert_eq!(forced.resolve(&p).unwrap().gate, Gate::Always);
+        // --no-refine wins over a calibrated τ, and says it is an override.
+        let calibrated = AtvlaParams {
+            tau: Some(0.5),
+            ..p.clone()
+        };
+        let never = KnobArgs {
+            no_refine: true,
+            ..KnobArgs::default()
+        };
+        let r = never.resolve(&calibrated).unwrap();
+        assert_eq!(r.gate, Gate::Never);
+        assert_eq!(never.provenance(&r, "X")[0].2, "override");
+        let r = KnobArgs::default().resolve(&calibrated).unwrap();
+        let prov = KnobArgs::default().provenance(&r, "DIR/embodiment.json");
+        assert_eq!(prov[0].1, "τ 0.5");
+        assert_eq!(prov[0].2, "from DIR/embodiment.json");
         let zero = KnobArgs {
             samples: Some(0),
             ..KnobArgs::default()

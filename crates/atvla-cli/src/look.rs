@@ -6,21 +6,15 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use atvla::data::image::{crop_and_resize, overlay_saliency, resize_with_pad, to_png, ImageU8};
-use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
-use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
-use candle_core::DType;
 
-use crate::device::DeviceArg;
-use crate::knobs::KnobArgs;
+use crate::policy_load::{self, PolicyArgs};
 
 #[derive(clap::Args)]
 pub struct LookArgs {
-    #[arg(long)]
-    pub checkpoint: PathBuf,
-    /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
-    #[arg(long)]
-    pub tokenizer: Option<PathBuf>,
+    /// The policy (refinement is always forced here; --tau and --no-refine do not apply).
+    #[command(flatten)]
+    pub policy: PolicyArgs,
     /// One PNG/JPEG per camera, in the model's camera order.
     #[arg(long = "image", required = true)]
     pub images: Vec<PathBuf>,
@@ -29,21 +23,6 @@ pub struct LookArgs {
     /// Normalised state, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "0")]
     pub state: Vec<f32>,
-    /// Embodiment (preset or JSON file) supplying h, D_tr and K; refinement is always forced here.
-    #[arg(long, default_value = "libero")]
-    pub embodiment: String,
-    /// h: near-term actions whose attention forms the map (default: the embodiment's).
-    #[arg(long)]
-    pub executed: Option<usize>,
-    /// D_tr for the reported U_t, comma-separated (default: the embodiment's).
-    #[arg(long, value_delimiter = ',')]
-    pub translational_dims: Option<Vec<usize>>,
-    /// K samples for the reported U_t (default: the embodiment's).
-    #[arg(long)]
-    pub samples: Option<usize>,
-    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
-    #[arg(long, default_value = "cpu")]
-    pub device: DeviceArg,
     #[arg(long, default_value = "look-out")]
     pub out: PathBuf,
 }
@@ -60,22 +39,14 @@ pub fn run(a: LookArgs) -> Result<()> {
     if a.images.is_empty() {
         bail!("give at least one --image");
     }
-    let embodiment = atvla_embodiment::Embodiment::load(&a.embodiment)?;
-    let knobs = KnobArgs {
-        force_refine: true,
-        executed: a.executed,
-        translational_dims: a.translational_dims.clone(),
-        samples: a.samples,
-        tau: None,
+    if a.policy.knobs.no_refine || a.policy.knobs.tau.is_some() {
+        bail!("`look` always refines: drop --tau / --no-refine");
     }
-    .resolve(embodiment.atvla())?;
-    let dev = a.device.open()?;
-    let model = Pi0Model::from_dir(&a.checkpoint, DType::F32, &dev)?;
-    let tok_path = a
-        .tokenizer
-        .clone()
-        .unwrap_or_else(|| a.checkpoint.join("tokenizer.json"));
-    let tok = PromptTokenizer::from_file(&tok_path, model.cfg.max_token_len, PromptStyle::OpenPi)?;
+    let mut policy_args = a.policy.clone();
+    policy_args.knobs.force_refine = true;
+    let opened = policy_load::open(&policy_args, "libero")?;
+    opened.log();
+    let (model, tok, knobs) = (opened.model, opened.tokenizer, opened.knobs);
     let images: Vec<ImageU8> = a.images.iter().map(read_image).collect::<Result<_>>()?;
     let size = model.cfg.vision.image_size;
     let grid = model.cfg.vision.grid();

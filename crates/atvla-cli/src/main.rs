@@ -495,26 +495,33 @@ mod tests {
             "cpu",
         ])
         .unwrap();
-        assert_eq!(a.embodiment.embodiment, "libero");
+        assert_eq!(a.policy.embodiment.as_deref(), Some("libero"));
         assert_eq!(a.mode, serve::ServeMode::Atvla);
-        assert_eq!(a.embodiment.knobs.samples, Some(4));
-        assert_eq!(a.embodiment.knobs.tau, Some(0.0));
+        assert_eq!(a.policy.knobs.samples, Some(4));
+        assert_eq!(a.policy.knobs.tau, Some(0.0));
         assert_eq!((a.port, a.debug_delay_ms), (9000, 250));
         assert_eq!(a.api_key.as_deref(), Some("KEY"));
-        assert_eq!(a.device, DeviceArg::Cpu);
+        assert_eq!(a.policy.device, DeviceArg::Cpu);
         // The old flag still works; modes the protocol cannot feed are not offered.
         assert_eq!(
             serve(&["--adapter", "aloha"])
                 .unwrap()
+                .policy
                 .embodiment
-                .embodiment,
-            "aloha"
+                .as_deref(),
+            Some("aloha")
         );
         assert!(serve(&["--mode", "external-crop"]).is_err());
         assert!(serve(&["--tau", "0.1", "--force-refine"]).is_err());
+        assert!(serve(&["--tau", "0.1", "--no-refine"]).is_err());
         assert_eq!(
-            serve(&["--device", "cuda:1"]).unwrap().device,
+            serve(&["--device", "cuda:1"]).unwrap().policy.device,
             DeviceArg::Cuda(1)
         );
+        // Nothing but the directory is needed; every other setting is an override.
+        let bare = serve(&[]).unwrap();
+        assert_eq!(bare.policy.embodiment, None);
+        assert!(bare.policy.prompt_style.is_none());
+        assert!(!bare.policy.allow_stats_mismatch);
     }
 }

@@ -15,13 +15,14 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
+use atvla::data::tokenizer::PromptTokenizer;
 use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, PolicyConfig, PolicyOutput};
 use atvla::policy::gate::Gate;
 use atvla_dataset::loader::episode_split;
 use atvla_dataset::LeRobotDataset;
-use atvla_embodiment::{AtvlaParams, Embodiment, EmbodimentSpec};
+use atvla_embodiment::policy_dir::PolicyDir;
+use atvla_embodiment::{AtvlaParams, EmbodimentSpec};
 use atvla_train::config::DataConfig;
 use atvla_train::data::key_map;
 use atvla_train::heldout::{
@@ -36,32 +37,20 @@ use clap::ValueEnum;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
 
-use crate::device::DeviceArg;
 use crate::knobs::{KnobArgs, Resolved};
-use crate::policy_load;
-use crate::{DTypeArg, StyleArg};
+use crate::policy_load::{self, PolicyArgs};
+use crate::StyleArg;
 
 /// What `calibrate` and `eval-offline` share: the policy, the dataset and the held-out frames.
 #[derive(clap::Args, Debug)]
 pub struct OfflineArgs {
-    /// Policy directory (an `atvla train` export: RUN/checkpoints/NNNNNN/pretrained_model).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
+    /// The policy (an `atvla train` export: RUN/checkpoints/NNNNNN/pretrained_model). Default
+    /// embodiment: the directory's, else the run's `data.embodiment`, else libero.
+    #[command(flatten)]
+    pub policy: PolicyArgs,
     /// LeRobot dataset root (codebase v3.0 or v2.1).
     #[arg(long)]
     pub dataset: PathBuf,
-    /// Embodiment preset or JSON spec (default: the run's `data.embodiment`, else libero).
-    #[arg(long)]
-    pub embodiment: Option<String>,
-    /// K: chunks sampled for U_t (default: the embodiment's).
-    #[arg(long)]
-    pub samples: Option<usize>,
-    /// h: near-term actions scored and covered by U_t (default: the embodiment's).
-    #[arg(long)]
-    pub executed: Option<usize>,
-    /// D_tr, comma-separated (default: the embodiment's).
-    #[arg(long, value_delimiter = ',')]
-    pub translational_dims: Option<Vec<usize>>,
     /// Evaluate these episodes, comma-separated (instead of the run's held-out ones).
     #[arg(long, value_delimiter = ',', conflicts_with = "calibration_fraction")]
     pub episodes: Option<Vec<i64>>,
@@ -80,23 +69,9 @@ pub struct OfflineArgs {
     /// Score at most this many frames (the first ones, after the stride).
     #[arg(long)]
     pub max_samples: Option<usize>,
-    /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
-    #[arg(long)]
-    pub tokenizer: Option<PathBuf>,
-    /// Prompt style (default: the run's `data.prompt_style`, else openpi).
-    #[arg(long, value_enum)]
-    pub prompt_style: Option<StyleArg>,
-    /// openpi norm_stats.json (default: as `atvla serve` finds it).
-    #[arg(long)]
-    pub norm_stats: Option<PathBuf>,
     /// Seed of the sampler noise (advanced on every step, in frame order).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
-    pub dtype: DTypeArg,
-    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
-    #[arg(long, default_value = "cpu")]
-    pub device: DeviceArg,
     /// No progress bar.
     #[arg(long)]
     pub no_progress: bool,
@@ -116,6 +91,10 @@ pub struct CalibrateArgs {
     /// Where to write the embodiment spec with atvla.tau set (default: OUT/<embodiment>.json).
     #[arg(long)]
     pub spec_out: Option<PathBuf>,
+    /// Write τ* into a copy of the policy directory here instead of into the directory itself
+    /// (a directory that describes itself carries its τ in embodiment.json).
+    #[arg(long)]
+    pub out_policy: Option<PathBuf>,
 }
 
 /// The variants `eval-offline` scores. On one checkpoint `pi0` and `registers` run identically
@@ -157,9 +136,6 @@ pub struct EvalArgs {
     /// Variants, comma-separated (default: pi0, registers when the checkpoint has them, atvla).
     #[arg(long, value_enum, value_delimiter = ',')]
     pub modes: Option<Vec<EvalMode>>,
-    /// τ of the atvla gate (default: the embodiment's calibrated τ).
-    #[arg(long)]
-    pub tau: Option<f64>,
     /// Output directory: eval.json, eval_samples.jsonl.
     #[arg(long, default_value = "eval-out")]
     pub out: PathBuf,
@@ -213,7 +189,7 @@ fn held_out_rows(
             "which episodes are held out? {} is not an `atvla train` export (no \
              train_config.json beside it): pass --train-config RUN/train_config.json, \
              --calibration-fraction F [--split-seed S] or --episodes LIST",
-            a.checkpoint.display()
+            a.policy.checkpoint.display()
         );
     };
     if cfg.data.calibration_fraction <= 0.0 {
@@ -235,10 +211,8 @@ fn held_out_rows(
 }
 
 fn setup(a: &OfflineArgs, knob_args: KnobArgs) -> Result<Setup> {
-    let run_path = a
-        .train_config
-        .clone()
-        .or_else(|| run_config_of(&a.checkpoint));
+    let checkpoint = &a.policy.checkpoint;
+    let run_path = a.train_config.clone().or_else(|| run_config_of(checkpoint));
     let run = match &run_path {
         Some(p) => Some(
             TrainConfig::load(&p.display().to_string())
@@ -246,27 +220,27 @@ fn setup(a: &OfflineArgs, knob_args: KnobArgs) -> Result<Setup> {
         ),
         None => None,
     };
-    let emb_name = a
-        .embodiment
-        .clone()
-        .or_else(|| run.as_ref().map(|r| r.data.embodiment.clone()))
-        .unwrap_or_else(|| "libero".into());
-    let embodiment = Embodiment::load(&emb_name)?;
-    let spec = embodiment.spec().clone();
-    let knobs = knob_args.resolve(embodiment.atvla())?;
-    if let Some(&d) = knobs
-        .translational_dims
-        .iter()
-        .find(|&&d| d >= spec.action_dim)
-    {
-        bail!(
-            "D_tr has dim {d}, embodiment `{}` has {} action dims",
-            spec.name,
-            spec.action_dim
-        );
+    let fallback = run
+        .as_ref()
+        .map_or_else(|| "libero".to_string(), |r| r.data.embodiment.clone());
+    let mut policy_args = a.policy.clone();
+    policy_args.knobs = knob_args;
+    if policy_args.prompt_style.is_none() && PolicyDir::open(checkpoint)?.is_none() {
+        // A directory without policy.json: the run's prompt style, as it was trained.
+        policy_args.prompt_style = run
+            .as_ref()
+            .and_then(|r| match r.data.prompt_style.as_str() {
+                "lerobot" => Some(StyleArg::Lerobot),
+                _ => None,
+            });
     }
-    let (embodiment, stats) =
-        policy_load::with_norm_stats(embodiment, a.norm_stats.as_deref(), &a.checkpoint)?;
+    let opened = policy_load::open(&policy_args, &fallback)?;
+    opened.log();
+    let embodiment = opened.embodiment;
+    let emb_name = embodiment.name().to_string();
+    let spec = embodiment.spec().clone();
+    let knobs = opened.knobs;
+    let stats = opened.norm_stats;
     if !embodiment.has_norm_stats() {
         tracing::warn!(
             "no norm stats for embodiment `{}`: errors are measured on unnormalised actions",
@@ -283,19 +257,7 @@ fn setup(a: &OfflineArgs, knob_args: KnobArgs) -> Result<Setup> {
     if let Some(m) = a.max_samples {
         rows.truncate(m);
     }
-    let style = match a.prompt_style {
-        Some(s) => s.into(),
-        None if data_cfg.prompt_style == "lerobot" => PromptStyle::LeRobot,
-        None => PromptStyle::OpenPi,
-    };
-    let dev = a.device.open()?;
-    let (model, tokenizer) = policy_load::model_and_tokenizer(
-        &a.checkpoint,
-        a.tokenizer.as_deref(),
-        style,
-        a.dtype.dtype(),
-        &dev,
-    )?;
+    let (model, tokenizer) = (opened.model, opened.tokenizer);
     let held = HeldOut::new(ds, &map, embodiment, &model.cfg, rows)?;
     tracing::info!(
         frames = held.len(),
@@ -311,7 +273,7 @@ fn setup(a: &OfflineArgs, knob_args: KnobArgs) -> Result<Setup> {
         model.cfg.max_action_dim,
     );
     let info = json!({
-        "checkpoint": a.checkpoint.display().to_string(),
+        "checkpoint": checkpoint.display().to_string(),
         "dataset": a.dataset.display().to_string(),
         "embodiment": spec.name,
         "norm_stats": stats.map(|p| p.display().to_string()),
@@ -397,12 +359,13 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         bail!("--budget must lie in [0, 1], got {}", a.budget);
     }
     let c = &a.common;
+    let k = &c.policy.knobs;
+    if k.tau.is_some() || k.no_refine {
+        bail!("calibrate chooses τ and refines every step: drop --tau / --no-refine");
+    }
     let knob_args = KnobArgs {
-        tau: None,
         force_refine: true,
-        translational_dims: c.translational_dims.clone(),
-        executed: c.executed,
-        samples: c.samples,
+        ..k.clone()
     };
     let st = setup(c, knob_args)?;
     if st.knobs.samples < 2 {
@@ -442,14 +405,16 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         executed_horizon: st.knobs.executed,
         samples: st.knobs.samples,
     };
-    let spec = calibrated_spec(&st.spec, params)?;
+    let spec = calibrated_spec(&st.spec, params.clone())?;
     write_spec(&spec, &spec_out)?;
+    let policy_out = record_tau(c, a.out_policy.as_deref(), &params)?;
     // Δe by U decile, the AUROC of U and the benefit curve: the offline evidence for the gate.
     let evidence = atvla_train::offline::gate_evidence(&records, c.seed);
     let j = merge(
         merge(serde_json::to_value(&report)?, st.info),
         json!({
             "spec": spec_out.display().to_string(),
+            "policy": policy_out.as_ref().map(|p| p.display().to_string()),
             "gate_evidence": evidence,
         }),
     );
@@ -476,16 +441,84 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
     Ok(())
 }
 
+/// Records the calibrated τ (with the h, D_tr, K it was calibrated under) in the policy
+/// directory's embodiment.json, or in a copy of the directory at `out_policy`. Returns the
+/// directory written, `None` when the checkpoint does not describe itself (the spec written
+/// beside calibration.json is then the record).
+fn record_tau(
+    c: &OfflineArgs,
+    out_policy: Option<&Path>,
+    params: &AtvlaParams,
+) -> Result<Option<PathBuf>> {
+    let src = &c.policy.checkpoint;
+    let Some(described) = PolicyDir::open(src)? else {
+        if let Some(dst) = out_policy {
+            bail!(
+                "--out-policy {}: {} does not describe itself (no policy.json), so there is no \
+                 embodiment.json to carry τ; use the spec written beside calibration.json",
+                dst.display(),
+                src.display()
+            );
+        }
+        return Ok(None);
+    };
+    if let Some(e) = &c.policy.embodiment {
+        // τ belongs to the embodiment it was calibrated under, not to the directory's.
+        if let Some(dst) = out_policy {
+            bail!(
+                "--out-policy {}: τ was calibrated under --embodiment {e}, not the directory's \
+                 embodiment.json; drop one of the two",
+                dst.display()
+            );
+        }
+        tracing::warn!(
+            "τ calibrated under --embodiment {e}: {} is left as it is",
+            described.embodiment_path().display()
+        );
+        return Ok(None);
+    }
+    let target = match out_policy {
+        Some(dst) => {
+            copy_dir(src, dst)?;
+            PolicyDir::open(dst)?
+                .with_context(|| format!("{} lost its policy.json in the copy", dst.display()))?
+        }
+        None => described,
+    };
+    target.set_atvla(params.clone())?;
+    tracing::info!(
+        "τ* written to {} (serve it with `atvla serve --checkpoint {}`)",
+        target.embodiment_path().display(),
+        target.dir.display()
+    );
+    Ok(Some(target.dir))
+}
+
+/// Copies the files of `src` (recursively) into `dst`, which must not exist yet.
+fn copy_dir(src: &Path, dst: &Path) -> Result<()> {
+    if dst.exists() {
+        bail!(
+            "{} exists: --out-policy writes a new directory",
+            dst.display()
+        );
+    }
+    std::fs::create_dir_all(dst).with_context(|| format!("creating {}", dst.display()))?;
+    for entry in std::fs::read_dir(src).with_context(|| format!("reading {}", src.display()))? {
+        let entry = entry?;
+        let (from, to) = (entry.path(), dst.join(entry.file_name()));
+        if entry.file_type()?.is_dir() {
+            copy_dir(&from, &to)?;
+        } else {
+            std::fs::copy(&from, &to)
+                .with_context(|| format!("copying {} to {}", from.display(), to.display()))?;
+        }
+    }
+    Ok(())
+}
+
 pub fn eval_offline(a: EvalArgs) -> Result<()> {
     let c = &a.common;
-    let knob_args = KnobArgs {
-        tau: a.tau,
-        force_refine: false,
-        translational_dims: c.translational_dims.clone(),
-        executed: c.executed,
-        samples: c.samples,
-    };
-    let st = setup(c, knob_args)?;
+    let st = setup(c, c.policy.knobs.clone())?;
     let modes = a.modes.clone().unwrap_or_else(|| {
         let mut m = vec![EvalMode::Pi0];
         if st.model.cfg.vision.num_registers > 0 {
@@ -497,8 +530,8 @@ pub fn eval_offline(a: EvalArgs) -> Result<()> {
     let tau = st.knobs.gate.tau();
     if modes.contains(&EvalMode::Atvla) && tau.is_none() {
         bail!(
-            "mode atvla needs τ: embodiment `{}` has none calibrated. Run `atvla calibrate` and \
-             pass the spec it writes as --embodiment, or give --tau",
+            "mode atvla needs τ: embodiment `{}` has none calibrated. Run `atvla calibrate` on \
+             the policy directory (it records τ there), or give --tau",
             st.spec.name
         );
     }

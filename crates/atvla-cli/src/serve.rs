@@ -1,6 +1,5 @@
 //! `atvla serve`: the AtVLA / π0 policy behind the openpi websocket protocol.
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -12,10 +11,7 @@ use atvla_serve::{Adapter, ModelInput, ModelOutput, PolicyError, Server, ServerC
 use clap::ValueEnum;
 use serde_json::{json, Map, Value};
 
-use crate::device::DeviceArg;
-use crate::knobs::EmbodimentArgs;
-use crate::policy_load;
-use crate::{DTypeArg, StyleArg};
+use crate::policy_load::{self, PolicyArgs};
 
 /// The policy variants `serve` offers (the paper's Tables 1–2). External-crop is not offered: the
 /// openpi protocol carries no box.
@@ -42,32 +38,14 @@ impl From<ServeMode> for Mode {
 /// Flags of `atvla serve` (its help text is on `Cmd::Serve`).
 #[derive(clap::Args, Debug)]
 pub struct ServeArgs {
-    /// Policy directory: model.safetensors + atvla.json or LeRobot's config.json (optionally
-    /// tokenizer.json and norm_stats.json).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
-    /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
-    #[arg(long)]
-    pub tokenizer: Option<PathBuf>,
-    #[arg(long, value_enum, default_value_t = StyleArg::Openpi)]
-    pub prompt_style: StyleArg,
     #[command(flatten)]
-    pub embodiment: EmbodimentArgs,
-    /// openpi norm_stats.json (default: the embodiment's, else the first of its
-    /// `norm_stats_in_checkpoint` found under CHECKPOINT).
-    #[arg(long)]
-    pub norm_stats: Option<PathBuf>,
+    pub policy: PolicyArgs,
     /// Policy variant.
     #[arg(long, value_enum, default_value_t = ServeMode::Atvla)]
     pub mode: ServeMode,
     /// Seed of the sampler noise (advanced on every request).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
-    pub dtype: DTypeArg,
-    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
-    #[arg(long, default_value = "cpu")]
-    pub device: DeviceArg,
     #[arg(long, default_value = "127.0.0.1")]
     pub host: String,
     #[arg(long, default_value_t = 8000)]
@@ -162,38 +140,32 @@ impl atvla_serve::Policy for ServedPolicy {
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
-    let (embodiment, knobs) = a.embodiment.load()?;
-    let policy_cfg = knobs.policy_config(a.mode.into(), a.seed);
+    let opened = policy_load::open(&a.policy, "libero")?;
+    opened.log();
+    let policy_cfg = opened.knobs.policy_config(a.mode.into(), a.seed);
+    let embodiment = opened.embodiment;
     if policy_cfg.mode == Mode::Atvla && policy_cfg.gate == Gate::Never {
         tracing::warn!(
             embodiment = embodiment.name(),
-            "no τ (the embodiment has none calibrated and no --tau was given): the gate never fires, yet K = {} chunks are sampled per request (their mean is returned and U is reported); use --mode pi0 for the base policy",
+            "no τ (none calibrated for this policy and no --tau given): the gate never fires, yet K = {} chunks are sampled per request (their mean is returned and U is reported); use --mode pi0 for the base policy",
             policy_cfg.samples
         );
     }
-    let (embodiment, stats) =
-        policy_load::with_norm_stats(embodiment, a.norm_stats.as_deref(), &a.checkpoint)?;
-    let dev = a.device.open()?;
-    let (model, tok) = policy_load::model_and_tokenizer(
-        &a.checkpoint,
-        a.tokenizer.as_deref(),
-        a.prompt_style.into(),
-        a.dtype.dtype(),
-        &dev,
-    )?;
+    let (model, tok) = (opened.model, opened.tokenizer);
     let metadata = json!({
         "policy": "atvla",
         "mode": policy_cfg.mode,
         "embodiment": embodiment.name(),
-        "device": a.device.to_string(),
+        "device": a.policy.device.to_string(),
         "action_horizon": model.cfg.action_horizon,
+        "action_dim": embodiment.spec().action_dim,
         "num_registers": model.cfg.vision.num_registers,
         "samples": policy_cfg.samples,
         "executed_horizon": policy_cfg.horizon_executed,
         "translational_dims": policy_cfg.translational_dims,
         "gate": policy_cfg.gate,
         "tau": policy_cfg.gate.tau(),
-        "norm_stats": stats.map(|p| p.display().to_string()),
+        "norm_stats": opened.norm_stats.map(|p| p.display().to_string()),
     });
     let policy = AtvlaPolicy::new(model, Some(tok), policy_cfg)?;
     let served = Arc::new(ServedPolicy {

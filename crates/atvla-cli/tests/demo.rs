@@ -266,6 +266,13 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
         assert!(dir.join("tokenizer.json").is_file());
         assert!(dir.join("norm_stats.json").is_file());
         assert_eq!(m["tau"].is_number(), m["variant"] == "atvla");
+        // Each model directory describes itself; the AtVLA one carries its calibrated τ*.
+        assert!(dir.join("policy.json").is_file(), "{}", dir.display());
+        let spec =
+            atvla_embodiment::Embodiment::load(&dir.join("embodiment.json").display().to_string())
+                .unwrap();
+        assert_eq!(spec.name(), "tabletop");
+        assert_eq!(spec.atvla().tau, m["tau"].as_f64(), "{}", dir.display());
         let logs = run.join("models/training").join(m["dir"].as_str().unwrap());
         assert!(
             std::fs::read_dir(&logs).unwrap().count() >= 1,

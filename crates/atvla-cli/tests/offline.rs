@@ -266,6 +266,17 @@ fn calibrate_reads_the_split_of_the_training_run() {
         ds.len() - split.calibration.len()
     );
     assert!(cal["trigger_rate"].as_f64().unwrap() <= 0.3);
+    // The export describes itself, and calibration recorded τ* in it.
+    let tau = cal["tau"].as_f64().unwrap();
+    assert_eq!(
+        cal["policy"].as_str().unwrap(),
+        export.display().to_string()
+    );
+    let described = Embodiment::load(&export.join("embodiment.json").display().to_string());
+    assert_eq!(described.unwrap().atvla().tau, Some(tau));
+    let manifest = read_json(&export.join("policy.json"));
+    assert_eq!(manifest["prompt_style"], "openpi");
+    assert_eq!(manifest["normalization"], "zscore");
 
     // A checkpoint that is no run export needs the episodes spelled out.
     let o = atvla(
@@ -298,4 +309,122 @@ fn calibrate_reads_the_split_of_the_training_run() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("needs τ"), "{err}");
+}
+
+/// Runs `atvla serve ARGS --port 0` until it prints `listening on` (then kills it) or exits;
+/// returns (listened, stderr).
+fn serve_start(args: &[&str], dir: &Path) -> (bool, String) {
+    use std::io::{BufRead, BufReader, Read};
+    let mut child = Command::new(BIN)
+        .args(["--threads", "1", "serve", "--port", "0", "--checkpoint"])
+        .arg(dir)
+        .args(args)
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    let listened = BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .is_ok_and(|n| n > 0 && line.starts_with("listening on"));
+    let _ = child.kill();
+    let mut err = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    let _ = child.wait();
+    (listened, err)
+}
+
+#[test]
+fn a_trained_and_calibrated_directory_is_served_with_no_other_flag() {
+    let tmp = tempfile::tempdir().unwrap();
+    let base = tiny_policy(&tmp.path().join("base"));
+    let config = tmp.path().join("train.json");
+    std::fs::write(
+        &config,
+        r#"{"steps": 1, "batch_size": 1, "accumulation": 1, "seed": 2, "base_dtype": "f32",
+            "recompute": false, "save_every": 1, "log_every": 1,
+            "trainable": {"action_head": true},
+            "optimizer": {"betas": [0.9, 0.95], "eps": 1e-8, "weight_decay": 0.0,
+                          "max_grad_norm": 1.0},
+            "schedule": {"kind": "constant", "lr": 1e-3},
+            "data": {"embodiment": "libero", "workers": 1, "queue": 2,
+                     "calibration_fraction": 0.34}}"#,
+    )
+    .unwrap();
+    let run = tmp.path().join("run");
+    ok(&atvla(
+        &["train", "--no-progress"],
+        &[
+            ("--config", &config),
+            ("--checkpoint", &base),
+            ("--dataset", &fixture()),
+            ("--out", &run),
+        ],
+    ));
+    let export = run.join("checkpoints/last/pretrained_model");
+    // Before calibration the gate has no τ, and says where that came from.
+    let (listened, err) = serve_start(&[], &export);
+    assert!(listened, "{err}");
+    assert!(err.contains("never refine (no τ)"), "{err}");
+    assert!(err.contains("embodiment: libero (from"), "{err}");
+    // Calibration into a copy leaves the export as it was.
+    let copy = tmp.path().join("calibrated");
+    ok(&atvla(
+        &["calibrate", "--no-progress", "--stride", "5"],
+        &[
+            ("--checkpoint", &export),
+            ("--dataset", &fixture()),
+            ("--out", &tmp.path().join("cal")),
+            ("--out-policy", &copy),
+        ],
+    ));
+    let tau = read_json(&tmp.path().join("cal/calibration.json"))["tau"]
+        .as_f64()
+        .unwrap();
+    let spec = |d: &Path| Embodiment::load(&d.join("embodiment.json").display().to_string());
+    assert_eq!(spec(&export).unwrap().atvla().tau, None);
+    assert_eq!(spec(&copy).unwrap().atvla().tau, Some(tau));
+    let (listened, err) = serve_start(&[], &copy);
+    assert!(listened, "{err}");
+    let from = format!(
+        "gate: τ {tau} (from {}",
+        copy.join("embodiment.json").display()
+    );
+    assert!(err.contains(&from), "want `{from}` in:\n{err}");
+    let (_, err) = serve_start(&["--tau", "0.5"], &copy);
+    assert!(err.contains("gate: τ 0.5 (override)"), "{err}");
+    // Stats edited after training: refused at start-up, both hashes named.
+    let stats_path = copy.join("norm_stats.json");
+    let text = std::fs::read_to_string(&stats_path).unwrap();
+    let mut v: Value = serde_json::from_str(&text).unwrap();
+    let mean = &mut v["norm_stats"]["state"]["mean"][0];
+    *mean = serde_json::json!(mean.as_f64().unwrap() + 0.5);
+    std::fs::write(&stats_path, serde_json::to_string(&v).unwrap()).unwrap();
+    let recorded = read_json(&copy.join("policy.json"))["norm_stats_sha256"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let (listened, err) = serve_start(&[], &copy);
+    assert!(!listened, "served with edited stats:\n{err}");
+    assert!(err.contains(&recorded), "{err}");
+    assert!(err.contains("normalisation stats differ"), "{err}");
+    let edited = atvla_embodiment::NormStats::from_json_str(&serde_json::to_string(&v).unwrap());
+    let given = atvla_embodiment::policy_dir::stats_sha256(&edited.unwrap());
+    assert!(err.contains(&given), "{err}");
+    // Unless asked for.
+    let (listened, err) = serve_start(&["--allow-stats-mismatch"], &copy);
+    assert!(listened, "{err}");
+    // A normalisation mode other than training's is refused too.
+    let quantile = tmp.path().join("quantile.json");
+    let mut q: Value = read_json(&export.join("embodiment.json"));
+    q["normalization"] = "quantile".into();
+    std::fs::write(&quantile, q.to_string()).unwrap();
+    let (listened, err) = serve_start(&["--embodiment", quantile.to_str().unwrap()], &export);
+    assert!(!listened && err.contains("normalisation mode"), "{err}");
 }

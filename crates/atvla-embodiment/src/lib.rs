@@ -44,6 +44,7 @@ pub mod aloha;
 pub mod image;
 pub mod key;
 pub mod norm;
+pub mod policy_dir;
 pub mod spec;
 
 use std::path::{Path, PathBuf};
@@ -246,6 +247,11 @@ impl Embodiment {
     /// Parses a JSON spec; `base_dir` resolves a relative `norm_stats_path`.
     pub fn from_json_str(json: &str, base_dir: Option<&Path>) -> Result<Self, EmbodimentError> {
         Self::from_spec_in(serde_json::from_str(json)?, base_dir)
+    }
+
+    /// A spec stored in `dir` (a relative `norm_stats_path` is resolved against it).
+    pub fn from_spec_in_dir(spec: EmbodimentSpec, dir: &Path) -> Result<Self, EmbodimentError> {
+        Self::from_spec_in(spec, Some(dir))
     }
 
     /// Reads a JSON spec file.

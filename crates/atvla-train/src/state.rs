@@ -3,7 +3,8 @@
 //!
 //! ```text
 //! OUT/checkpoints/000100/pretrained_model/   model.safetensors (LoRA merged), atvla.json,
-//!                                            config.json, norm_stats.json, tokenizer.json
+//!                                            config.json, norm_stats.json, tokenizer.json,
+//!                                            embodiment.json, policy.json
 //! OUT/checkpoints/000100/training_state/     trainable.safetensors, optimizer.safetensors,
 //!                                            state.json (step, data position, seed, config)
 //! OUT/checkpoints/last -> 000100
@@ -21,7 +22,8 @@ use atvla::model::checkpoint::{self, CheckpointLayout};
 use atvla::train::optim::Moments;
 use atvla::train::{AdamW, TrainableParams};
 use atvla::Pi0Config;
-use atvla_embodiment::NormStats;
+use atvla_embodiment::policy_dir::{self, NORM_STATS_FILE};
+use atvla_embodiment::{EmbodimentSpec, NormStats};
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
@@ -65,6 +67,10 @@ pub struct Export {
     /// dtype of the written weights (the base checkpoint's).
     pub dtype: DType,
     pub norm_stats: NormStats,
+    /// The embodiment of the run (written as `embodiment.json`, τ cleared, stats by reference).
+    pub embodiment: EmbodimentSpec,
+    /// `openpi` or `lerobot` (recorded in `policy.json`).
+    pub prompt_style: String,
     pub tokenizer: Option<PathBuf>,
     /// The base checkpoint's LeRobot `config.json`, copied so LeRobot loads the export.
     pub lerobot_config: Option<PathBuf>,
@@ -105,8 +111,9 @@ fn json<T: Serialize>(v: &T) -> Result<Vec<u8>> {
 }
 
 /// The servable directory: merged weights in the base's layout and dtype, the size description,
-/// normalisation stats and tokenizer, so `atvla serve --checkpoint DIR` (and LeRobot, through
-/// the copied `config.json`) loads it as it is.
+/// normalisation stats and tokenizer, and the description of how it was trained
+/// (`atvla_embodiment::policy_dir`), so `atvla serve --checkpoint DIR` (and LeRobot, through the
+/// copied `config.json`) loads it as it is.
 pub fn write_pretrained(dir: &Path, params: &TrainableParams, export: &Export) -> Result<()> {
     mkdir(dir)?;
     let merged = params.merged()?;
@@ -115,7 +122,17 @@ pub fn write_pretrained(dir: &Path, params: &TrainableParams, export: &Export) -
     sync_file(&weights)?;
     write_synced(&dir.join("atvla.json"), &json(&export.model)?)?;
     let stats = serde_json::json!({ "norm_stats": export.norm_stats });
-    write_synced(&dir.join("norm_stats.json"), &json(&stats)?)?;
+    write_synced(&dir.join(NORM_STATS_FILE), &json(&stats)?)?;
+    let described = policy_dir::files(
+        &export.embodiment,
+        &export.norm_stats,
+        &export.prompt_style,
+        export.tokenizer.is_some(),
+    )
+    .map_err(|e| TrainError::Config(e.to_string()))?;
+    for (name, bytes) in described {
+        write_synced(&dir.join(name), &bytes)?;
+    }
     for (src, name) in [
         (&export.tokenizer, "tokenizer.json"),
         (&export.lerobot_config, "config.json"),

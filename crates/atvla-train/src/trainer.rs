@@ -177,6 +177,7 @@ impl Trainer {
             (s, from)
         };
         let emb = emb.with_norm_stats(stats.clone())?;
+        let export_spec = emb.spec().clone();
         let tok_path = tokenizer_path(&paths.checkpoint, paths.tokenizer.as_deref())?;
         let style = match cfg.data.prompt_style.as_str() {
             "lerobot" => PromptStyle::LeRobot,
@@ -283,6 +284,8 @@ impl Trainer {
             layout: layout_kind,
             dtype,
             norm_stats: stats,
+            embodiment: export_spec,
+            prompt_style: cfg.data.prompt_style.clone(),
             tokenizer: Some(tok_path),
             lerobot_config: lerobot_config.is_file().then_some(lerobot_config),
         };
