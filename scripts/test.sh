@@ -52,6 +52,11 @@ export ATVLA_SERVER_CMD=$SERVE
 export ATVLA_SLOW_SERVER_CMD="$SERVE --debug-delay-ms {sleep_ms}"
 export ATVLA_EXPECT_REFINED=1
 
+echo "== scripts/gpu/check.sh --device cpu: the GPU check's dry run (parity, latency, a training step, its table)"
+cargo build --locked -q -p atvla --example bench_train
+scripts/gpu/check.sh --device cpu --bin "$TARGET/debug/atvla" \
+    --train-bin "$TARGET/debug/examples/bench_train" --out "$TARGET/test-sh/gpu-check"
+
 echo "== real openpi-client against atvla serve (tiny random AtVLA, gate firing every step)"
 tests/python/run.sh
 

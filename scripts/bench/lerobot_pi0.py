@@ -132,7 +132,7 @@ def cmd_run(a) -> dict:
 
     config = PreTrainedConfig.from_pretrained(str(ckpt), local_files_only=True)
     config.dtype = {"f32": "float32", "bf16": "bfloat16"}[a.dtype]
-    config.device = "cpu"
+    config.device = a.device
     rss0 = current_rss_bytes()
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(sys.stderr):  # LeRobot prints banners; keep stdout pure JSON
@@ -152,7 +152,7 @@ def cmd_run(a) -> dict:
     model = policy.model
     rss_loaded = current_rss_bytes()
 
-    inp = load_file(a.inputs)
+    inp = {k: v.to(a.device) for k, v in load_file(a.inputs).items()}
     imgs = inp["inputs.images"]  # [B, C, H, W, 3] uint8
     images = [(imgs[:, c].permute(0, 3, 1, 2).to(torch.float32) / 255.0) * 2.0 - 1.0 for c in range(imgs.shape[1])]
     img_masks = [inp["inputs.image_masks"][:, c].bool() for c in range(imgs.shape[1])]
@@ -162,6 +162,11 @@ def cmd_run(a) -> dict:
     noise = inp["inputs.noise"]
 
     # per-call timers around the PaliGemmaWithExpert forward (call 0 = prefix prefill, then one per step)
+    def sync():
+        # CUDA kernels run asynchronously: time only what has finished.
+        if a.device.startswith("cuda"):
+            torch.cuda.synchronize()
+
     pwe = model.paligemma_with_expert
     fwd_times: list[float] = []
     vis_times: list[float] = []
@@ -186,9 +191,11 @@ def cmd_run(a) -> dict:
     for _ in range(a.repeat):
         fwd_times.clear()
         vis_times.clear()
+        sync()
         t = time.perf_counter()
         with torch.no_grad():
             actions = model.sample_actions(images, img_masks, lang_tokens, lang_masks, state, noise=noise.clone())
+        sync()
         total = time.perf_counter() - t
         calls.append(
             {
@@ -201,11 +208,13 @@ def cmd_run(a) -> dict:
     pwe.forward, pwe.embed_image = orig_fwd, orig_img
 
     if a.out_actions:
-        save_file({"actions": actions.to(torch.float32).contiguous()}, a.out_actions)
+        save_file({"actions": actions.to(torch.float32).cpu().contiguous()}, a.out_actions)
     totals = [c["total_s"] for c in calls]
     return {
         "checkpoint": str(ckpt),
         "dtype": a.dtype,
+        "device": a.device,
+        "peak_device_bytes": torch.cuda.max_memory_allocated() if a.device.startswith("cuda") else None,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "batch": int(state.shape[0]),
@@ -236,6 +245,7 @@ def main():
     ap.add_argument("--dtype", choices=["f32", "bf16"], default="f32")
     ap.add_argument("--tiny", action="store_true", help="tiny sizes (testing) for --make-checkpoint/--make-inputs")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu", help="cpu or cuda (the per-phase timers then include no sync)")
     ap.add_argument("--chunk", type=int, default=50)
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--tokens", type=int, default=48)

@@ -120,6 +120,18 @@ pub fn run(a: BenchArgs) -> Result<()> {
         external_box: None,
         crop_camera: 0,
     };
+    // The prefix length depends on the prompt's valid tokens (π0 pads to max_token_len).
+    let prompt_tokens = PromptTokenizer::from_file(&a.tokenizer, tok_len, PromptStyle::OpenPi)
+        .with_context(|| format!("tokenizer {}", a.tokenizer.display()))?
+        .encode(&obs.prompt)?
+        .mask
+        .iter()
+        .filter(|&&m| m)
+        .count();
+    println!(
+        "prompt: {prompt_tokens} valid tokens of {tok_len}; H = {}, {} Euler steps",
+        model.cfg.action_horizon, model.cfg.num_steps
+    );
     let variants: [(&'static str, PolicyConfig); 3] = [
         (
             "base π0 (1 chunk, no gate)",
@@ -146,6 +158,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             },
         ),
     ];
+    let (model_h, model_steps) = (model.cfg.action_horizon, model.cfg.num_steps);
     let mut results = Vec::new();
     for (name, cfg) in variants {
         let tok = PromptTokenizer::from_file(&a.tokenizer, tok_len, PromptStyle::OpenPi)
@@ -208,6 +221,8 @@ pub fn run(a: BenchArgs) -> Result<()> {
     if let Some(p) = &a.report {
         let j = serde_json::json!({
             "preset": a.preset, "cameras": a.cameras, "samples": a.samples, "runs": a.runs,
+            "device": a.device.to_string(), "prompt_tokens": prompt_tokens,
+            "max_token_len": tok_len, "action_horizon": model_h, "num_steps": model_steps,
             "trigger_rate": r, "dtype": format!("{dtype:?}"),
             "gemm_path": dev.is_cpu().then(|| atvla::nn::gemm::path().description.clone()),
             "variants": results.iter().map(|v| serde_json::json!({

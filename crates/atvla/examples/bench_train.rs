@@ -11,7 +11,8 @@
 //! (a policy directory, as `Pi0Model::from_dir` reads), `--dtype f32|bf16` [bf16] (the frozen
 //! Gemma matrices; the vision path, norms, small projections and every trainable tensor stay
 //! f32), `--lora-rank R` [32] (0: no adapters), `--recompute on|off` [on], `--batch B` [4],
-//! `--cameras C` [1], `--steps N` [3], `--seed S` [0]. The action head trains in full as well.
+//! `--cameras C` [1], `--steps N` [3], `--seed S` [0], `--device cpu|cuda|cuda:N` [cpu] (CUDA
+//! needs `--features cuda`). The action head trains in full as well.
 //! Progress and memory per phase go to stderr.
 
 use std::cell::RefCell;
@@ -44,6 +45,8 @@ struct Args {
     cameras: usize,
     steps: usize,
     seed: u64,
+    /// `cpu`, `cuda` or `cuda:N`.
+    device: String,
 }
 
 fn parse_args() -> anyhow::Result<Args> {
@@ -57,6 +60,7 @@ fn parse_args() -> anyhow::Result<Args> {
         cameras: 1,
         steps: 3,
         seed: 0,
+        device: "cpu".into(),
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -83,6 +87,7 @@ fn parse_args() -> anyhow::Result<Args> {
             "--cameras" => a.cameras = value()?.parse().context("--cameras")?,
             "--steps" => a.steps = value()?.parse().context("--steps")?,
             "--seed" => a.seed = value()?.parse().context("--seed")?,
+            "--device" => a.device = value()?,
             other => bail!("unknown option `{other}` (see the doc comment of bench_train.rs)"),
         }
     }
@@ -223,7 +228,21 @@ fn synthetic_batch(cfg: &Pi0Config, b: usize, cams: usize, dev: &Device) -> anyh
 
 fn main() -> anyhow::Result<()> {
     let args = parse_args()?;
-    let dev = Device::Cpu;
+    let dev = match args.device.as_str() {
+        "cpu" => Device::Cpu,
+        d => {
+            let n = match d.strip_prefix("cuda") {
+                Some("") => 0,
+                Some(rest) => rest
+                    .strip_prefix(':')
+                    .and_then(|n| n.parse().ok())
+                    .with_context(|| format!("--device {d}: expected cpu, cuda or cuda:N"))?,
+                None => bail!("--device {d}: expected cpu, cuda or cuda:N"),
+            };
+            // Errors without candle's `cuda` feature (build with `--features cuda`).
+            Device::new_cuda(n).with_context(|| format!("opening CUDA device {n}"))?
+        }
+    };
     let t_load = Instant::now();
     let weights = match &args.checkpoint {
         Some(dir) => Some(Weights::open(&dir.join("model.safetensors"))?),
@@ -306,6 +325,7 @@ fn main() -> anyhow::Result<()> {
     let mean_s = steady.iter().sum::<f64>() / steady.len() as f64;
     let report = serde_json::json!({
         "impl": "atvla",
+        "device": args.device,
         "preset": args.checkpoint.as_ref().map_or(args.preset.clone(), |d| d.display().to_string()),
         "dtype": format!("{:?}", args.dtype).to_lowercase(),
         "lora_rank": args.lora_rank,
