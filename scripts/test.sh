@@ -41,9 +41,10 @@ rm -rf "$RUN"
     --dataset "$DATA" --checkpoint "$PI0" --tokenizer "$TOK" --out "$RUN"
 CKPT=$RUN/stage2/phase-a/checkpoints/last/pretrained_model
 echo "== atvla calibrate and eval-offline on the export (episode 1, every second frame): the export describes itself (embodiment.json, policy.json), calibrate records τ* in it"
-"$TARGET/debug/atvla" calibrate --checkpoint "$CKPT" --dataset "$DATA" \
+# atvla-tiny trains on every episode of the small fixture, so scoring one needs the explicit flag.
+"$TARGET/debug/atvla" calibrate --checkpoint "$CKPT" --dataset "$DATA" --allow-training-episodes \
     --episodes 1 --stride 2 --no-progress --out "$TARGET/test-sh/calibrate"
-"$TARGET/debug/atvla" eval-offline --checkpoint "$CKPT" --dataset "$DATA" \
+"$TARGET/debug/atvla" eval-offline --checkpoint "$CKPT" --dataset "$DATA" --allow-training-episodes \
     --episodes 1 --stride 2 --no-progress --out "$TARGET/test-sh/eval-offline"
 # The directory is the whole command; --tau 0 overrides its τ* so every reply refines.
 SERVE="$TARGET/debug/atvla serve --checkpoint $CKPT --tau 0 --port {port}"

@@ -63,6 +63,10 @@ pub struct OfflineArgs {
     /// The run's train_config.json (default: RUN/train_config.json beside an export).
     #[arg(long)]
     pub train_config: Option<PathBuf>,
+    /// Score episodes the policy was trained on (--episodes, --calibration-fraction): refused
+    /// without it, since τ calibrated or errors measured on training episodes are optimistic.
+    #[arg(long)]
+    pub allow_training_episodes: bool,
     /// Score every N-th frame of each episode (frame index a multiple of N).
     #[arg(long, default_value_t = 1)]
     pub stride: usize,
@@ -172,6 +176,58 @@ fn held_out_rows(
     ds: &LeRobotDataset,
     run: Option<(&TrainConfig, &Path)>,
 ) -> Result<(Vec<usize>, String)> {
+    let (rows, how) = chosen_rows(a, ds, run)?;
+    if let Some((cfg, path)) = run {
+        let trained = trained_on(ds, cfg, &a.policy.checkpoint)?;
+        let mut seen: Vec<i64> = rows
+            .iter()
+            .filter_map(|&r| ds.episode_index.get(r).copied())
+            .filter(|e| trained.contains(e))
+            .collect();
+        seen.sort_unstable();
+        seen.dedup();
+        if !seen.is_empty() {
+            if !a.allow_training_episodes {
+                bail!(
+                    "episodes {seen:?} were trained on (the run of {}: data.calibration_fraction \
+                     {}, seed {}); a τ calibrated or an error measured on them is optimistic. \
+                     Use the run's held-out episodes (no --episodes / --calibration-fraction), \
+                     or pass --allow-training-episodes",
+                    path.display(),
+                    cfg.data.calibration_fraction,
+                    cfg.seed
+                );
+            }
+            tracing::warn!("scoring episodes the policy was trained on: {seen:?}");
+        }
+    }
+    Ok((rows, how))
+}
+
+/// The episodes run `cfg` trained on, if `ds` is the dataset it read (its fingerprint in the
+/// checkpoint's training state matches; a checkpoint without one is assumed to match).
+fn trained_on(ds: &LeRobotDataset, cfg: &TrainConfig, checkpoint: &Path) -> Result<Vec<i64>> {
+    let state = checkpoint
+        .parent()
+        .map(|c| c.join("training_state/state.json"));
+    if let Some(text) = state.and_then(|p| std::fs::read_to_string(p).ok()) {
+        let v: Value = serde_json::from_str(&text).context("the checkpoint's state.json")?;
+        let d = &v["dataset"];
+        let same = d["total_episodes"].as_u64() == Some(ds.episodes.len() as u64)
+            && d["total_frames"].as_u64() == Some(ds.len() as u64);
+        if !same {
+            return Ok(Vec::new());
+        }
+    }
+    Ok(run_split(ds, cfg)?.train_episodes)
+}
+
+/// The rows `a` asks for, before the training-episode check.
+fn chosen_rows(
+    a: &OfflineArgs,
+    ds: &LeRobotDataset,
+    run: Option<(&TrainConfig, &Path)>,
+) -> Result<(Vec<usize>, String)> {
     if let Some(eps) = &a.episodes {
         return Ok((episode_rows(ds, eps)?, "episodes given (--episodes)".into()));
     }
@@ -195,8 +251,8 @@ fn held_out_rows(
     if cfg.data.calibration_fraction <= 0.0 {
         bail!(
             "the run of {} held out no episodes (data.calibration_fraction = 0): every episode \
-             was trained on. Pass --episodes LIST or --calibration-fraction F to choose the \
-             evaluation episodes",
+             was trained on. Retrain with a held-out fraction, or choose episodes with \
+             --episodes LIST / --calibration-fraction F and --allow-training-episodes",
             path.display()
         );
     }

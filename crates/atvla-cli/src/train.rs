@@ -81,6 +81,10 @@ pub struct TrainArgs {
     /// box head frozen).
     #[arg(long, requires = "curriculum")]
     lambda_cp: Option<f64>,
+    /// With --curriculum: one phase's λ_cp as ID=V, after --lambda-cp (0 drops L_cp there and
+    /// freezes its box head; `stage1=0` is the appendix's stage 1, L_align = L_π0). Repeatable.
+    #[arg(long, requires = "curriculum", value_parser = parse_assignment::<f64>)]
+    phase_lambda_cp: Vec<(String, f64)>,
     /// With --curriculum: λ_ag of the phases that use L_ag.
     #[arg(long, requires = "curriculum")]
     lambda_ag: Option<f64>,
@@ -250,6 +254,7 @@ fn run_curriculum(a: TrainArgs, name: &str) -> Result<()> {
         phase_lr: a.phase_lr.clone(),
         lambda_cp: a.lambda_cp,
         lambda_ag: a.lambda_ag,
+        phase_lambda_cp: a.phase_lambda_cp.clone(),
         seed: a.seed,
         save_every: a.save_every,
     })

@@ -266,6 +266,34 @@ fn calibrate_reads_the_split_of_the_training_run() {
         ds.len() - split.calibration.len()
     );
     assert!(cal["trigger_rate"].as_f64().unwrap() <= 0.3);
+    // An episode the run trained on is refused, named, unless asked for.
+    let trained = split.train_episodes[0].to_string();
+    let on_train = |extra: &[&str], out: &str| {
+        let mut args = vec!["calibrate", "--no-progress", "--stride", "5", "--episodes"];
+        args.push(&trained);
+        args.extend_from_slice(extra);
+        atvla(
+            &args,
+            &[
+                ("--checkpoint", &export),
+                ("--dataset", &fixture()),
+                ("--out", &tmp.path().join(out)),
+                ("--out-policy", &tmp.path().join(format!("{out}-policy"))),
+            ],
+        )
+    };
+    let o = on_train(&[], "on-train");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!("episodes [{trained}] were trained on")),
+        "{err}"
+    );
+    assert!(err.contains("--allow-training-episodes"), "{err}");
+    ok(&on_train(
+        &["--allow-training-episodes"],
+        "on-train-allowed",
+    ));
     // The export describes itself, and calibration recorded τ* in it.
     let tau = cal["tau"].as_f64().unwrap();
     assert_eq!(

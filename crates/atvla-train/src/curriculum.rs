@@ -38,6 +38,9 @@ pub const PRESETS: [&str; 4] = [
 
 /// `atvla-demo`: demo updates per thousand of the paper's (the published numbers' setting).
 pub const DEMO_STEPS_PER_1K: f64 = 30.0;
+
+/// Episodes `atvla-paper` holds out for calibrating τ (episode-disjoint, as in the paper).
+pub const PAPER_CALIBRATION_FRACTION: f64 = 0.1;
 /// `atvla-demo-quick`: the setting `atvla demo train --quick` retrains in minutes.
 pub const DEMO_QUICK_STEPS_PER_1K: f64 = 8.0;
 
@@ -547,6 +550,10 @@ pub struct Overrides {
     pub lambda_cp: Option<f64>,
     /// `λ_ag` in every phase that uses `L_ag` (λ_ag > 0).
     pub lambda_ag: Option<f64>,
+    /// `(phase id, λ_cp)`, after `lambda_cp`: one phase's `λ_cp` (0 drops `L_cp` there and
+    /// freezes its box head). `stage1=0` is the appendix's stage 1, `L_align = L_π0` (eq.
+    /// stage1-loss), against the main text's `λ_cp·L_cp` from stage 1 on.
+    pub phase_lambda_cp: Vec<(String, f64)>,
     pub seed: Option<u64>,
     pub save_every: Option<u64>,
 }
@@ -644,7 +651,12 @@ impl Curriculum {
             save_every: 1_000,
             log_every: 10,
             optimizer: base.optimizer,
-            data: base.data,
+            // The paper holds out an episode-disjoint subset of the demonstrations for τ's
+            // calibration (appendix "Data"); it gives no fraction, we hold out 10 %.
+            data: DataConfig {
+                calibration_fraction: PAPER_CALIBRATION_FRACTION,
+                ..base.data
+            },
             // Table 5: 4 registers, a 256-wide crop-position MLP; the box head as wide.
             add: AddModules {
                 registers: 4,
@@ -1068,6 +1080,13 @@ impl Curriculum {
                 }
             }
         }
+        for (id, v) in &o.phase_lambda_cp {
+            let p = self.phase_mut(id)?;
+            p.objectives.lambda_cp = *v;
+            if *v == 0.0 {
+                p.trainable.box_head = false;
+            }
+        }
         if let Some(s) = o.seed {
             self.seed = s;
         }
@@ -1433,6 +1452,7 @@ mod tests {
             phase_lr: vec![("stage1.a".into(), 3e-4)],
             lambda_cp: Some(0.0),
             lambda_ag: Some(0.5),
+            phase_lambda_cp: Vec::new(),
             seed: Some(9),
             save_every: Some(5),
         })
@@ -1459,6 +1479,19 @@ mod tests {
         assert_eq!(c.stages[2].phases[0].objectives.lambda_ag, 0.5);
         assert_eq!(c.stages[1].phases[0].objectives.lambda_ag, 0.0);
         assert_eq!((c.seed, c.save_every), (9, 5));
+        // The appendix's stage 1 (L_align = L_π0) with the main text's stage 2.
+        let mut c = Curriculum::atvla_paper();
+        assert!(c.stages[1].phases[0].objectives.lambda_cp > 0.0);
+        c.apply_overrides(&Overrides {
+            phase_lambda_cp: vec![("stage1".into(), 0.0)],
+            ..Default::default()
+        })
+        .unwrap();
+        let s1 = &c.stages[1].phases[0];
+        assert_eq!(s1.objectives.lambda_cp, 0.0);
+        assert!(!s1.trainable.box_head);
+        assert_eq!(c.stages[2].phases[0].objectives.lambda_cp, 0.1);
+        assert!(c.stages[2].phases[0].trainable.box_head);
 
         let mut c = Curriculum::atvla_paper();
         let e = c
