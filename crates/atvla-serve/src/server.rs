@@ -487,6 +487,15 @@ async fn send_error(socket: &mut WebSocket, failure: &Failure) {
     .await;
 }
 
+/// True when the websocket layer refused a message for its size (tungstenite's
+/// `Error::Capacity`: a frame or message over `max_message_bytes`).
+fn is_capacity_error(e: axum::Error) -> bool {
+    matches!(
+        e.into_inner().downcast_ref::<tungstenite::Error>(),
+        Some(tungstenite::Error::Capacity(_))
+    )
+}
+
 async fn handle_connection(mut socket: WebSocket, shared: Arc<Shared>) {
     shared.open_conns.fetch_add(1, Ordering::Relaxed);
     let _guard = ConnGuard(shared.open_conns.clone());
@@ -512,8 +521,7 @@ async fn handle_connection(mut socket: WebSocket, shared: Arc<Shared>) {
                     }
                     Some(Err(e)) => {
                         let text = e.to_string();
-                        // tungstenite reports an oversized message as a capacity error.
-                        if text.contains("Space limit") || text.contains("too long") || text.contains("too big") {
+                        if is_capacity_error(e) {
                             let f = Failure::Protocol(format!(
                                 "message larger than the server's limit of {} bytes ({text})",
                                 shared.config.max_message_bytes
