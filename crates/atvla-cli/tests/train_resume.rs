@@ -160,3 +160,62 @@ fn resume_without_a_run_is_refused() {
     let msg = String::from_utf8_lossy(&out.stderr);
     assert!(msg.contains("holds no run"), "{msg}");
 }
+
+/// A kill at any point of a checkpoint's write leaves `last` naming the previous, complete
+/// checkpoint, and `--resume` from there retraces the uninterrupted run.
+#[test]
+fn a_kill_during_a_checkpoint_write_leaves_last_complete() {
+    let tmp = tempfile::tempdir().unwrap();
+    setup(tmp.path());
+    let st = train(tmp.path(), "whole", false).status().unwrap();
+    assert!(st.success());
+    let whole = trajectory(&tmp.path().join("whole"));
+    // Checkpoints at 3, 6, 9, 12 (save_every 3) and 14; crash while writing step 6's.
+    for point in [
+        "trainable",
+        "training_state",
+        "pretrained",
+        "renamed",
+        "linked",
+    ] {
+        let out = format!("crash-{point}");
+        let st = train(tmp.path(), &out, false)
+            .env("ATVLA_FAILPOINT", format!("checkpoint:{point}@6"))
+            .status()
+            .unwrap();
+        assert!(!st.success(), "{point}: the failpoint did not fire");
+        let last = tmp.path().join(&out).join("checkpoints/last");
+        let dir = std::fs::canonicalize(&last).unwrap();
+        let state: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("training_state/state.json")).unwrap(),
+        )
+        .unwrap();
+        // `last` switches only after step 6's directory is complete and in place.
+        assert_eq!(state["step"], 3, "{point}: last names {}", dir.display());
+        for f in [
+            "training_state/trainable.safetensors",
+            "training_state/optimizer.safetensors",
+            "pretrained_model/model.safetensors",
+            "pretrained_model/policy.json",
+        ] {
+            assert!(
+                dir.join(f).is_file(),
+                "{point}: {} lacks {f}",
+                dir.display()
+            );
+        }
+        let st = train(tmp.path(), &out, true).status().unwrap();
+        assert!(st.success(), "{point}: resume failed");
+        assert_eq!(
+            trajectory(&tmp.path().join(&out)),
+            whole,
+            "{point}: the resumed run differs"
+        );
+        let left: Vec<_> = std::fs::read_dir(tmp.path().join(&out).join("checkpoints"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .filter(|n| n.starts_with('.'))
+            .collect();
+        assert!(left.is_empty(), "{point}: temporary entries left: {left:?}");
+    }
+}

@@ -167,6 +167,21 @@ pub fn step_dir_name(step: u64) -> String {
     format!("{step:06}")
 }
 
+/// The environment variable of [`failpoint`].
+pub const FAILPOINT_ENV: &str = "ATVLA_FAILPOINT";
+
+/// A test hook: with `ATVLA_FAILPOINT=checkpoint:POINT@STEP` the process aborts (no unwinding,
+/// no cleanup: what a SIGKILL or a power cut leaves) at `POINT` of checkpoint `STEP`'s write,
+/// so the crash-safety of [`save`] is tested at each of its steps. Unset, it does nothing.
+fn failpoint(point: &str, step: u64) {
+    if let Ok(v) = std::env::var(FAILPOINT_ENV) {
+        if v == format!("checkpoint:{point}@{step}") {
+            eprintln!("{FAILPOINT_ENV}={v}: aborting");
+            std::process::abort();
+        }
+    }
+}
+
 /// Writes checkpoint `state.step` atomically and points `last` at it. Returns its directory.
 pub fn save(
     out: &Path,
@@ -186,9 +201,12 @@ pub fn save(
     mkdir(&ts)?;
     let (p, m) = training_tensors(opt);
     save_tensors(&p, &ts.join("trainable.safetensors"))?;
+    failpoint("trainable", state.step);
     save_tensors(&m, &ts.join("optimizer.safetensors"))?;
     write_synced(&ts.join("state.json"), &json(state)?)?;
+    failpoint("training_state", state.step);
     write_pretrained(&tmp.join(PRETRAINED), params, export)?;
+    failpoint("pretrained", state.step);
     sync_dir(&ts)?;
     sync_dir(&tmp)?;
     let fin = root.join(&name);
@@ -197,9 +215,11 @@ pub fn save(
         std::fs::remove_dir_all(&fin).map_err(|e| TrainError::io(&fin, e))?;
     }
     std::fs::rename(&tmp, &fin).map_err(|e| TrainError::io(&fin, e))?;
+    failpoint("renamed", state.step);
     let link_tmp = root.join(".last.tmp");
     let _ = std::fs::remove_file(&link_tmp);
     std::os::unix::fs::symlink(&name, &link_tmp).map_err(|e| TrainError::io(&link_tmp, e))?;
+    failpoint("linked", state.step);
     std::fs::rename(&link_tmp, root.join(LAST)).map_err(|e| TrainError::io(&root, e))?;
     sync_dir(&root)?;
     Ok(fin)
