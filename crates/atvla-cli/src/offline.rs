@@ -535,7 +535,13 @@ fn record_tau(
     }
     let target = match out_policy {
         Some(dst) => {
-            copy_dir(src, dst)?;
+            if dst.exists() {
+                bail!(
+                    "{} exists: --out-policy writes a new directory",
+                    dst.display()
+                );
+            }
+            crate::demo_train::copy_dir(src, dst)?;
             PolicyDir::open(dst)?
                 .with_context(|| format!("{} lost its policy.json in the copy", dst.display()))?
         }
@@ -548,28 +554,6 @@ fn record_tau(
         target.dir.display()
     );
     Ok(Some(target.dir))
-}
-
-/// Copies the files of `src` (recursively) into `dst`, which must not exist yet.
-fn copy_dir(src: &Path, dst: &Path) -> Result<()> {
-    if dst.exists() {
-        bail!(
-            "{} exists: --out-policy writes a new directory",
-            dst.display()
-        );
-    }
-    std::fs::create_dir_all(dst).with_context(|| format!("creating {}", dst.display()))?;
-    for entry in std::fs::read_dir(src).with_context(|| format!("reading {}", src.display()))? {
-        let entry = entry?;
-        let (from, to) = (entry.path(), dst.join(entry.file_name()));
-        if entry.file_type()?.is_dir() {
-            copy_dir(&from, &to)?;
-        } else {
-            std::fs::copy(&from, &to)
-                .with_context(|| format!("copying {} to {}", from.display(), to.display()))?;
-        }
-    }
-    Ok(())
 }
 
 pub fn eval_offline(a: EvalArgs) -> Result<()> {

@@ -208,24 +208,21 @@ fn calibrate_then_eval_offline_on_held_out_episodes() {
     assert_eq!(eval_lines.lines().count(), 3 * expected_n);
 }
 
-#[test]
-fn calibrate_reads_the_split_of_the_training_run() {
-    let tmp = tempfile::tempdir().unwrap();
-    let base = tiny_policy(&tmp.path().join("base"));
-    let config = tmp.path().join("train.json");
-    std::fs::write(
-        &config,
-        r#"{"steps": 1, "batch_size": 1, "accumulation": 1, "seed": 4, "base_dtype": "f32",
-            "recompute": false, "save_every": 1, "log_every": 1,
-            "trainable": {"action_head": true},
-            "optimizer": {"betas": [0.9, 0.95], "eps": 1e-8, "weight_decay": 0.0,
-                          "max_grad_norm": 1.0},
-            "schedule": {"kind": "constant", "lr": 1e-3},
-            "data": {"embodiment": "libero", "workers": 1, "queue": 2,
-                     "calibration_fraction": 0.34}}"#,
-    )
-    .unwrap();
-    let run = tmp.path().join("run");
+/// A one-update `atvla train` run (seed `seed`, 34 % of the episodes held out) from a random
+/// tiny policy in `tmp`: (the base, the run directory).
+fn one_update_run(tmp: &Path, seed: u64) -> (PathBuf, PathBuf) {
+    let base = tiny_policy(&tmp.join("base"));
+    let config = tmp.join("train.json");
+    let text = r#"{"steps": 1, "batch_size": 1, "accumulation": 1, "seed": SEED,
+        "base_dtype": "f32", "recompute": false, "save_every": 1, "log_every": 1,
+        "trainable": {"action_head": true},
+        "optimizer": {"betas": [0.9, 0.95], "eps": 1e-8, "weight_decay": 0.0,
+                      "max_grad_norm": 1.0},
+        "schedule": {"kind": "constant", "lr": 1e-3},
+        "data": {"embodiment": "libero", "workers": 1, "queue": 2,
+                 "calibration_fraction": 0.34}}"#;
+    std::fs::write(&config, text.replace("SEED", &seed.to_string())).unwrap();
+    let run = tmp.join("run");
     ok(&atvla(
         &["train", "--no-progress"],
         &[
@@ -235,6 +232,13 @@ fn calibrate_reads_the_split_of_the_training_run() {
             ("--out", &run),
         ],
     ));
+    (base, run)
+}
+
+#[test]
+fn calibrate_reads_the_split_of_the_training_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (base, run) = one_update_run(tmp.path(), 4);
     let export = run.join("checkpoints/last/pretrained_model");
     let out = tmp.path().join("cal");
     ok(&atvla(
@@ -371,30 +375,7 @@ fn serve_start(args: &[&str], dir: &Path) -> (bool, String) {
 #[test]
 fn a_trained_and_calibrated_directory_is_served_with_no_other_flag() {
     let tmp = tempfile::tempdir().unwrap();
-    let base = tiny_policy(&tmp.path().join("base"));
-    let config = tmp.path().join("train.json");
-    std::fs::write(
-        &config,
-        r#"{"steps": 1, "batch_size": 1, "accumulation": 1, "seed": 2, "base_dtype": "f32",
-            "recompute": false, "save_every": 1, "log_every": 1,
-            "trainable": {"action_head": true},
-            "optimizer": {"betas": [0.9, 0.95], "eps": 1e-8, "weight_decay": 0.0,
-                          "max_grad_norm": 1.0},
-            "schedule": {"kind": "constant", "lr": 1e-3},
-            "data": {"embodiment": "libero", "workers": 1, "queue": 2,
-                     "calibration_fraction": 0.34}}"#,
-    )
-    .unwrap();
-    let run = tmp.path().join("run");
-    ok(&atvla(
-        &["train", "--no-progress"],
-        &[
-            ("--config", &config),
-            ("--checkpoint", &base),
-            ("--dataset", &fixture()),
-            ("--out", &run),
-        ],
-    ));
+    let (_, run) = one_update_run(tmp.path(), 2);
     let export = run.join("checkpoints/last/pretrained_model");
     // Before calibration the gate has no τ, and says where that came from.
     let (listened, err) = serve_start(&[], &export);
