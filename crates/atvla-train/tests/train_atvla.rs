@@ -300,7 +300,7 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
         Default::default(),
     )
     .unwrap();
-    let policy = atvla::policy::atvla::AtvlaPolicy::new(
+    let mut policy = atvla::policy::atvla::AtvlaPolicy::new(
         model,
         Some(tok),
         atvla::policy::atvla::PolicyConfig {
@@ -309,17 +309,51 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
         },
     )
     .unwrap();
-    let img = atvla::data::image::ImageU8::filled(32, 40, [120, 60, 30]).unwrap();
-    let out = policy
-        .infer(&atvla::policy::atvla::Observation {
-            images: vec![Some(img.clone()), Some(img)],
-            state: vec![0.0; 8],
-            prompt: "pick up the block".into(),
-            external_box: None,
-            crop_camera: 0,
-        })
-        .unwrap();
-    let d = out.diagnostics;
-    assert!(d.fired);
-    assert!(d.refined || d.invalid_reason.is_some(), "{d:?}");
+    // A frame with structure (a gradient and a bright square), so the rollout has a peak.
+    let (h, w) = (32, 40);
+    let mut px = Vec::with_capacity(h * w * 3);
+    for y in 0..h {
+        for x in 0..w {
+            let spot = (10..18).contains(&y) && (22..30).contains(&x);
+            px.extend_from_slice(&if spot {
+                [250, 240, 230]
+            } else {
+                [(4 * x) as u8, (6 * y) as u8, 60]
+            });
+        }
+    }
+    let img = atvla::data::image::ImageU8::new(h, w, px).unwrap();
+    let obs = atvla::policy::atvla::Observation {
+        images: vec![Some(img.clone()), Some(img)],
+        state: vec![0.0; 8],
+        prompt: "pick up the block".into(),
+        external_box: None,
+        crop_camera: 0,
+    };
+    policy.reset_noise(3);
+    let out = policy.infer(&obs).unwrap();
+    let d = &out.diagnostics;
+    // The gate fires, the rollout is valid, a crop inside the frame is chosen and re-encoded.
+    assert!(d.fired && d.refined, "{d:?}");
+    let b = d.box_normalized.expect("a refined call names its box");
+    assert!(
+        b[0] >= 0.0 && b[1] >= 0.0 && b[2] <= 1.0 && b[3] <= 1.0 && b[0] < b[2] && b[1] < b[3],
+        "{b:?}"
+    );
+    // The refined chunk is what the call returns, not the K-mean the closed gate returns with the
+    // same noise (that the crop itself moves the actions is `model_equivalence`'s check).
+    policy.cfg.gate = atvla::policy::gate::Gate::Never;
+    policy.reset_noise(3);
+    let base = policy.infer(&obs).unwrap();
+    assert!(!base.diagnostics.fired);
+    let diff = out
+        .actions
+        .iter()
+        .zip(&base.actions)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        out.actions.iter().all(|a| a.is_finite()) && diff > 1e-6,
+        "the refined call returned the K-mean ({diff})"
+    );
 }
