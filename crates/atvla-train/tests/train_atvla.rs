@@ -261,10 +261,26 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
     );
     assert!(m2.iter().all(|r| r.ag_loss.is_some_and(f64::is_finite)));
     let s2 = tensors(&export(&t.join("s2")));
-    for k in changed(&s1, &s2) {
+    let ch2 = changed(&s1, &s2);
+    for k in &ch2 {
         assert!(
             !k.starts_with("box_head.") && !k.starts_with("state_proj"),
             "stage 2 changed {k}"
+        );
+    }
+    // Every group stage 2 trains moved (LoRA reaches the export merged into its layers).
+    let groups = [
+        ("registers", registers.as_str()),
+        ("projector", "multi_modal_projector."),
+        ("crop-position MLP", "crop_pos_mlp."),
+        ("LoRA in SigLIP", ".vision_model.encoder.layers."),
+        ("LoRA in Gemma", ".language_model.layers."),
+        ("LoRA in the expert", ".gemma_expert.model.layers."),
+    ];
+    for (group, key) in groups {
+        assert!(
+            ch2.iter().any(|k| k.contains(key)),
+            "stage 2 left the {group} ({key}) unchanged"
         );
     }
 
