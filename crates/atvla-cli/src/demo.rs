@@ -47,6 +47,20 @@ enum DemoCmd {
     /// external box, AtVLA) by the curriculum, calibrate τ, evaluate and write the report.
     /// Interrupted runs continue where they stopped.
     Train(crate::demo_train::DemoTrainArgs),
+    /// The report's linear probes alone: what the vision tokens of each model hold of the red
+    /// plate's position and of the button's offset, in the 224 base view and in b^gt's crop
+    /// re-encoded at 224 (with the crop's pixels as the reference). Prints the table.
+    Probe {
+        /// The models' directory (manifest.json + one policy directory per variant).
+        #[arg(long, default_value = "demo/models")]
+        models: PathBuf,
+        /// Frames (the first of each seed); 70 % fit, 30 % scored.
+        #[arg(long, default_value_t = crate::demo_report::PROBE_FRAMES)]
+        episodes: u64,
+        /// First seed (default: the manifest's first held-out seed).
+        #[arg(long)]
+        seed_start: Option<u64>,
+    },
 }
 
 /// The paper's four variants as policy modes; `external-crop` crops every call at the frame's
@@ -184,6 +198,11 @@ pub fn run(a: DemoArgs) -> Result<()> {
             );
             Ok(())
         }
+        Some(DemoCmd::Probe {
+            models,
+            episodes,
+            seed_start,
+        }) => crate::demo_report::print_probes(&models, episodes, seed_start),
         Some(DemoCmd::Eval(e)) => {
             let (_, summary) = eval(&e)?;
             print!("{}", table(&summary, e.mode));

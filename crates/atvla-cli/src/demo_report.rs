@@ -11,8 +11,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use atvla::data::image::{
-    crop_and_resize, overlay_saliency, resize_with_pad, to_png, ImageU8, PixelBox,
+    crop_and_resize, overlay_saliency, resize_with_pad, to_png, ImageF32, ImageU8, PixelBox,
 };
+use atvla_demo::probe::probe_r2;
+use atvla_train::crops::pad_clip;
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
@@ -342,7 +344,8 @@ pub fn run(a: ReportArgs) -> Result<()> {
     if !with_registers.is_empty() {
         register_maps(&with_registers, seeds[0], &a.out.join("registers.png"))?;
     }
-    let probes = probe_rows(&m, &a.models, &seeds)?;
+    let probe_seeds: Vec<u64> = (seed_start..seed_start + PROBE_FRAMES).collect();
+    let probes = probe_rows(&m, &a.models, &probe_seeds)?;
     let calibration = read_calibration(&a.models);
     let cal_png = a.models.join("calibration/u_vs_delta_e.png");
     if cal_png.is_file() {
@@ -893,189 +896,209 @@ fn u_vs_distance(episodes: &[Episode], tau: f64, path: &Path) -> Result<()> {
         .with_context(|| format!("writing {}", path.display()))
 }
 
-/// One linear probe: which tokens, of which model, and its held-out R² per target.
-struct Probe {
-    model: String,
-    features: &'static str,
-    dims: usize,
-    r2_plate: f64,
-    r2_button_offset: f64,
+/// One linear probe: which tokens, of which model, and its held-out R² per target (`None`
+/// where the target is fixed by construction: the crop is centred on the plate).
+pub(crate) struct Probe {
+    pub model: String,
+    pub features: &'static str,
+    pub dims: usize,
+    pub r2_plate: Option<f64>,
+    pub r2_button_offset: f64,
 }
 
-/// Ridge regression `y ≈ X·w + b` fitted on rows `fit` (features standardised on them, λ on the
-/// standardised weights, solved in float64 by Cholesky), scored on rows `score`: the R² of each
-/// target column, averaged.
-fn ridge_r2(x: &[Vec<f64>], y: &[[f64; 2]], fit: &[usize], score: &[usize], lambda: f64) -> f64 {
-    let d = x[0].len();
-    let nf = fit.len() as f64;
-    let mean: Vec<f64> = (0..d)
-        .map(|j| fit.iter().map(|&i| x[i][j]).sum::<f64>() / nf)
-        .collect();
-    let sd: Vec<f64> = (0..d)
-        .map(|j| {
-            let v = fit
-                .iter()
-                .map(|&i| (x[i][j] - mean[j]).powi(2))
-                .sum::<f64>()
-                / nf;
-            v.sqrt().max(1e-9)
-        })
-        .collect();
-    let zs: Vec<Vec<f64>> = x
-        .iter()
-        .map(|r| (0..d).map(|j| (r[j] - mean[j]) / sd[j]).collect())
-        .collect();
-    // A = ZᵀZ + λI (on centred features the intercept is the target's fitting mean).
-    let mut a = vec![0.0; d * d];
-    for &i in fit {
-        for p in 0..d {
-            for q in 0..=p {
-                a[p * d + q] += zs[i][p] * zs[i][q];
-            }
-        }
-    }
-    for p in 0..d {
-        for q in 0..p {
-            a[q * d + p] = a[p * d + q];
-        }
-        a[p * d + p] += lambda;
-    }
-    // Cholesky A = LLᵀ.
-    let mut l = vec![0.0; d * d];
-    for p in 0..d {
-        for q in 0..=p {
-            let s: f64 = (0..q).map(|k| l[p * d + k] * l[q * d + k]).sum();
-            l[p * d + q] = if p == q {
-                (a[p * d + p] - s).max(1e-12).sqrt()
-            } else {
-                (a[p * d + q] - s) / l[q * d + q]
-            };
-        }
-    }
-    let mut r2 = 0.0;
-    for t in [0usize, 1].map(|c| y.iter().map(|r| r[c]).collect::<Vec<f64>>()) {
-        let ym = fit.iter().map(|&i| t[i]).sum::<f64>() / nf;
-        let mut b: Vec<f64> = (0..d)
-            .map(|p| fit.iter().map(|&i| zs[i][p] * (t[i] - ym)).sum())
-            .collect();
-        for p in 0..d {
-            let s: f64 = (0..p).map(|k| l[p * d + k] * b[k]).sum();
-            b[p] = (b[p] - s) / l[p * d + p];
-        }
-        for p in (0..d).rev() {
-            let s: f64 = (p + 1..d).map(|k| l[k * d + p] * b[k]).sum();
-            b[p] = (b[p] - s) / l[p * d + p];
-        }
-        let pred = |i: usize| ym + (0..d).map(|p| zs[i][p] * b[p]).sum::<f64>();
-        let yt = score.iter().map(|&i| t[i]).sum::<f64>() / score.len() as f64;
-        let ss_res: f64 = score.iter().map(|&i| (t[i] - pred(i)).powi(2)).sum();
-        let ss_tot: f64 = score.iter().map(|&i| (t[i] - yt).powi(2)).sum();
-        r2 += 1.0 - ss_res / ss_tot.max(1e-12);
-    }
-    r2 / 2.0
+/// Frames the probes read: the first frame of this many seeds from the report's first seed
+/// (more than a row's episodes: a 256-dimensional probe needs many more frames than 140).
+pub(crate) const PROBE_FRAMES: u64 = 1000;
+
+/// The frames' targets, in 448 px: the red plate's centre and the button's offset from it.
+struct ProbeFrame {
+    frame: ImageU8,
+    plate: [f64; 2],
+    offset: [f64; 2],
+    /// b^gt padded and clipped as the crops of training and of the oracle row.
+    crop_box: PixelBox,
 }
 
-/// The ridge probe's held-out R²: λ chosen from a grid by 5-fold cross-validation on the first
-/// `train` rows, then fitted on all of them and scored on the rest.
-fn probe_r2(x: &[Vec<f64>], y: &[[f64; 2]], train: usize) -> f64 {
-    const LAMBDAS: [f64; 6] = [0.1, 1.0, 10.0, 100.0, 1_000.0, 10_000.0];
-    let folds = 5;
-    let cv = |lambda: f64| -> f64 {
-        (0..folds)
-            .map(|k| {
-                let (val, fit): (Vec<usize>, Vec<usize>) = (0..train).partition(|i| i % folds == k);
-                ridge_r2(x, y, &fit, &val, lambda)
-            })
-            .sum::<f64>()
-            / folds as f64
+/// Token indices of the `2 × 2` patches around the centre of a `g × g` grid (after `nr`
+/// registers): where the button lies in a crop centred on the plate (b^gt's crop holds the
+/// button within ±16 px of its centre, a patch is 28 px).
+fn central_patches(g: usize, nr: usize) -> [usize; 4] {
+    let (a, b) = (g / 2 - 1, g / 2);
+    [(a, a), (a, b), (b, a), (b, b)].map(|(r, c)| nr + r * g + c)
+}
+
+/// Token indices of the `2 × 2` patches of the `s`-px base view whose corner is nearest the plate's
+/// centre `plate` (in `frame_px`-px frame coordinates; the frame is square, resized without pad).
+fn plate_patches(plate: [f64; 2], frame_px: f64, s: usize, patch: usize, nr: usize) -> [usize; 4] {
+    let g = s / patch;
+    let corner = |v: f64| -> usize {
+        let c = (v * s as f64 / frame_px / patch as f64).round() as usize;
+        c.clamp(1, g - 1)
     };
-    let best = LAMBDAS
-        .iter()
-        .copied()
-        .max_by(|a, b| cv(*a).total_cmp(&cv(*b)))
-        .unwrap_or(1.0);
-    let fit: Vec<usize> = (0..train).collect();
-    let score: Vec<usize> = (train..x.len()).collect();
-    ridge_r2(x, y, &fit, &score, best)
+    let (cx, cy) = (corner(plate[0]), corner(plate[1]));
+    [(cy - 1, cx - 1), (cy - 1, cx), (cy, cx - 1), (cy, cx)].map(|(r, c)| nr + r * g + c)
 }
 
-/// The paper's register claim at this scale: linear probes of the red plate's position and of
-/// the button's offset from the plate's centre (px) from the register outputs, the pooled patch
-/// tokens and the first patch token, on the first frames of the held-out seeds (70 % to fit,
-/// 30 % to score), for each model that has registers and for π0.
-fn probe_rows(m: &Manifest, models: &Path, seeds: &[u64]) -> Result<Vec<Probe>> {
+/// The crop's central `2·patch` square of pixels, luminance pooled `2 × 2`: a reference that
+/// holds the button's offset linearly (its dark pixels' first moment), whatever a tower keeps.
+fn central_pixels(img: &ImageF32, patch: usize) -> Vec<f64> {
+    let (w, half) = (img.w, patch);
+    let (lo, hi) = (w / 2 - half, w / 2 + half);
+    let lum = |r: usize, c: usize| -> f64 {
+        (0..3)
+            .map(|ch| f64::from(img.data[(ch * img.h + r) * w + c]))
+            .sum::<f64>()
+            / 3.0
+    };
+    let mut v = Vec::with_capacity((hi - lo) * (hi - lo) / 4);
+    for r in (lo..hi).step_by(2) {
+        for c in (lo..hi).step_by(2) {
+            v.push((lum(r, c) + lum(r + 1, c) + lum(r, c + 1) + lum(r + 1, c + 1)) / 4.0);
+        }
+    }
+    v
+}
+
+/// The paper's register claim at this scale, and whether the crop holds what the base view
+/// does not: linear probes of the red plate's position and of the button's offset from the
+/// plate's centre (px) on the first frames of `seeds` (70 % to fit, 30 % to score). Base view
+/// (224): register outputs, pooled patch tokens, the first patch token, for π0 and each model with
+/// registers. b^gt's crop (re-encoded at 224, as the oracle row and training crop): the central
+/// 2 × 2 patches' embeddings before the encoder and their tokens after it, for π0 and each model
+/// trained with crops, and the crop's central pixels as the reference.
+pub(crate) fn probe_rows(m: &Manifest, models: &Path, seeds: &[u64]) -> Result<Vec<Probe>> {
     let mut out = Vec::new();
     if seeds.len() < 20 {
         return Ok(out);
     }
-    let mut targets = Vec::new();
-    let mut frames = Vec::new();
+    let px = atvla_sim::scene::MAIN_SIZE as f64;
+    let mut frames = Vec::with_capacity(seeds.len());
     for &seed in seeds {
         let env = Env::new(seed);
         let t = env.scene().target();
-        let px = atvla_sim::scene::MAIN_SIZE as f64;
-        targets.push((
-            [t.centre[0] * px, t.centre[1] * px],
-            [
+        let frame = rgb(&env.observe())?;
+        let [x1, y1, x2, y2] = env.scene().task_box().map(f64::from);
+        let crop_box = pad_clip(PixelBox::new(x1, y1, x2, y2), frame.w, frame.h);
+        frames.push(ProbeFrame {
+            frame,
+            plate: [t.centre[0] * px, t.centre[1] * px],
+            offset: [
                 (t.button[0] - t.centre[0]) * px,
                 (t.button[1] - t.centre[1]) * px,
             ],
-        ));
-        frames.push(rgb(&env.observe())?);
+            crop_box,
+        });
     }
     let train = seeds.len() * 7 / 10;
-    for v in [Variant::Pi0, Variant::Registers, Variant::Atvla] {
+    let plate: Vec<[f64; 2]> = frames.iter().map(|f| f.plate).collect();
+    let offset: Vec<[f64; 2]> = frames.iter().map(|f| f.offset).collect();
+    let row = |t: Tensor| -> Result<Vec<f64>> {
+        Ok(t.flatten_all()?
+            .to_vec1::<f32>()?
+            .into_iter()
+            .map(f64::from)
+            .collect())
+    };
+    let mut pixels_done = false;
+    for v in [
+        Variant::Pi0,
+        Variant::Registers,
+        Variant::ExternalCrop,
+        Variant::Atvla,
+    ] {
         let Some(e) = m.models.iter().find(|e| e.variant == v) else {
             continue;
         };
         let (model, _) = load(&models.join(&e.dir))?;
+        let vision = &model.encoder.vision;
         let s = model.cfg.vision.image_size;
         let nr = model.cfg.vision.num_registers;
-        let mut feats: [Vec<Vec<f64>>; 3] = Default::default();
+        let base_view = v != Variant::ExternalCrop;
+        let crop_view = v != Variant::Registers;
+        let centre = central_patches(model.cfg.vision.grid(), nr);
+        let idx = Tensor::new(&centre.map(|i| i as u32), &model.device)?;
+        // Base view: registers, pooled patches, first patch; crop: embeddings, tokens; pixels.
+        let mut feats: [Vec<Vec<f64>>; 7] = Default::default();
         for f in &frames {
-            let (x, _) = resize_with_pad(f, s, s)?;
-            let x = Tensor::from_vec(x.data, (1, 3, s, s), &model.device)?;
-            let tok = model
-                .encoder
-                .vision
-                .forward(&x, model.kernels)?
-                .tokens
-                .squeeze(0)?;
-            let n = tok.dim(0)?;
-            let row = |t: Tensor| -> Result<Vec<f64>> {
-                Ok(t.flatten_all()?
-                    .to_vec1::<f32>()?
-                    .into_iter()
-                    .map(f64::from)
-                    .collect())
-            };
-            if nr > 0 {
-                feats[0].push(row(tok.narrow(0, 0, nr)?)?);
+            if base_view {
+                let (x, _) = resize_with_pad(&f.frame, s, s)?;
+                let x = Tensor::from_vec(x.data, (1, 3, s, s), &model.device)?;
+                let tok = vision.forward(&x, model.kernels)?.tokens.squeeze(0)?;
+                let n = tok.dim(0)?;
+                if nr > 0 {
+                    feats[0].push(row(tok.narrow(0, 0, nr)?)?);
+                }
+                feats[1].push(row(tok.narrow(0, nr, n - nr)?.mean(0)?)?);
+                feats[2].push(row(tok.narrow(0, nr, 1)?)?);
+                let near = plate_patches(f.plate, px, s, model.cfg.vision.patch_size, nr);
+                let near = Tensor::new(&near.map(|i| i as u32), &model.device)?;
+                feats[6].push(row(tok.index_select(&near, 0)?)?);
             }
-            feats[1].push(row(tok.narrow(0, nr, n - nr)?.mean(0)?)?);
-            feats[2].push(row(tok.narrow(0, nr, 1)?)?);
+            if crop_view {
+                let c = crop_and_resize(&f.frame, f.crop_box, s)?;
+                if !pixels_done {
+                    feats[5].push(central_pixels(&c, model.cfg.vision.patch_size));
+                }
+                let x = Tensor::from_vec(c.data, (1, 3, s, s), &model.device)?;
+                let emb = vision.patch_embeddings(&x)?.squeeze(0)?;
+                let first = Tensor::new(&centre.map(|i| (i - nr) as u32), &model.device)?;
+                feats[3].push(row(emb.index_select(&first, 0)?)?);
+                let tok = vision.forward(&x, model.kernels)?.tokens.squeeze(0)?;
+                feats[4].push(row(tok.index_select(&idx, 0)?)?);
+            }
         }
+        pixels_done |= !feats[5].is_empty();
         let names = [
-            "register outputs",
-            "pooled patch tokens",
-            "first patch token",
+            "base view: register outputs",
+            "base view: pooled patch tokens",
+            "base view: first patch token",
+            "b^gt crop: central 2×2 patch embeddings (before the encoder)",
+            "b^gt crop: central 2×2 patch tokens",
+            "b^gt crop: central 56×56 px (luminance, pooled 2×2; no model)",
+            "base view: the 2×2 patch tokens nearest the plate's centre",
         ];
         for (k, f) in feats.iter().enumerate() {
             if f.is_empty() {
                 continue;
             }
-            let plate: Vec<[f64; 2]> = targets.iter().map(|t| t.0).collect();
-            let offset: Vec<[f64; 2]> = targets.iter().map(|t| t.1).collect();
             out.push(Probe {
-                model: v.name().to_string(),
+                model: if k == 5 { "–" } else { v.name() }.to_string(),
                 features: names[k],
                 dims: f[0].len(),
-                r2_plate: probe_r2(f, &plate, train),
+                r2_plate: (k < 3 || k == 6).then(|| probe_r2(f, &plate, train)),
                 r2_button_offset: probe_r2(f, &offset, train),
             });
         }
     }
     Ok(out)
+}
+
+/// `atvla demo probe`: the probe table of the models in `models` on `episodes` frames.
+pub(crate) fn print_probes(models: &Path, episodes: u64, seed_start: Option<u64>) -> Result<()> {
+    if episodes < 20 {
+        bail!("--episodes must be at least 20 (the probes fit on 70 % and score the rest)");
+    }
+    let m = read_manifest(models)?;
+    let start = seed_start.unwrap_or(m.eval_seed_start);
+    let seeds: Vec<u64> = (start..start + episodes).collect();
+    println!("| model | features | dims | R² plate position | R² button offset |");
+    println!("|---|---|---:|---:|---:|");
+    for p in probe_rows(&m, models, &seeds)? {
+        println!("{}", probe_line(&p));
+    }
+    Ok(())
+}
+
+/// One row of the probe table.
+pub(crate) fn probe_line(p: &Probe) -> String {
+    format!(
+        "| {} | {} | {} | {} | {:.3} |",
+        p.model,
+        p.features,
+        p.dims,
+        p.r2_plate.map_or("–".to_string(), |r| format!("{r:.3}")),
+        p.r2_button_offset
+    )
 }
 
 /// `models/calibration/calibration.json`, when `atvla demo train` copied it there.
@@ -1188,17 +1211,15 @@ fn markdown(r: &Report) -> String {
             s,
             "## What the vision tokens hold (linear probes)\n\nRidge probes on standardised \
              features (λ chosen by 5-fold cross-validation) fitted on the first frames of 70 % of \
-             the held-out seeds and scored (R², mean over x and y; 0 is the mean's, 1 perfect) on \
-             the other 30 %: the red plate's position and the button's offset from the plate's \
-             centre.\n\n\
+             {PROBE_FRAMES} held-out seeds and scored (R², mean over x and y; 0 is the mean's, 1 \
+             perfect) on the other 30 %: the red plate's position and the button's offset from \
+             the plate's centre, from the 224 base view and from b^gt's crop re-encoded at 224 \
+             (the oracle row's crop; centred on the plate, so its position is not asked). The \
+             pixel row is what the crop holds before any tower.\n\n\
              | model | features | dims | R² plate position | R² button offset |\n|---|---|---:|---:|---:|"
         );
         for p in r.probes {
-            let _ = writeln!(
-                s,
-                "| {} | {} | {} | {:.3} | {:.3} |",
-                p.model, p.features, p.dims, p.r2_plate, p.r2_button_offset
-            );
+            let _ = writeln!(s, "{}", probe_line(p));
         }
         s.push('\n');
     }
@@ -1420,30 +1441,4 @@ fn verdict(r: &Report) -> String {
         }
     }
     s
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// A noiseless linear target is recovered (R² ≈ 1), and a target independent of the features
-    /// scores about 0 or below.
-    #[test]
-    fn the_probe_finds_a_linear_target_and_not_noise() {
-        let mut rng = 12345u64;
-        let mut next = || {
-            rng = rng
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
-        let x: Vec<Vec<f64>> = (0..200).map(|_| (0..8).map(|_| next()).collect()).collect();
-        let y: Vec<[f64; 2]> = x
-            .iter()
-            .map(|r| [3.0 * r[0] - r[5] + 1.0, 0.5 * r[2]])
-            .collect();
-        assert!(probe_r2(&x, &y, 140) > 0.99);
-        let noise: Vec<[f64; 2]> = (0..200).map(|_| [next(), next()]).collect();
-        assert!(probe_r2(&x, &noise, 140) < 0.1);
-    }
 }

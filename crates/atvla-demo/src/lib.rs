@@ -7,11 +7,13 @@
 //!   and their summary (success with a Wilson interval, trigger rate, policy time per step);
 //! - [`filmstrip`]: one PNG per episode, the frames the policy saw with the crop box drawn
 //!   whenever refinement fired;
+//! - [`probe`]: ridge probes (held-out R²) of what the vision tokens hold;
 //! - [`stats`]: the paired comparisons of the report (exact McNemar test, bootstrap interval of
 //!   the paired difference) and the AUROC of `U_t`.
 
 pub mod closed_loop;
 pub mod filmstrip;
+pub mod probe;
 
 /// The paired statistics of the report (they live beside calibration, which uses them too).
 pub use atvla_train::stats;

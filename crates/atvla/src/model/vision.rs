@@ -194,6 +194,15 @@ impl VisionTower {
         Ok(x)
     }
 
+    /// `p + pos` for the patches, `[B, N_b, d_v]`: the tokens as they enter the encoder (what
+    /// the patch embedding keeps of each patch; the registers left out).
+    pub fn patch_embeddings(&self, images: &Tensor) -> Result<Tensor> {
+        let x = self.embed(images)?;
+        let nr = self.cfg.num_registers;
+        let t = x.dim(1)?;
+        Ok(x.narrow(1, nr, t - nr)?)
+    }
+
     /// What each register attends to in the last encoder block: `[B, N_r, N_b]`, the
     /// head-averaged attention of the register queries over the patch keys (each row sums to
     /// the share the register gives the patches; the rest goes to the registers). Inference
