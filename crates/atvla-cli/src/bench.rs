@@ -144,8 +144,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "AtVLA, gate never fires",
             PolicyConfig {
                 samples: a.samples,
-                // A τ no U_t reaches: attention is captured (the gate can fire) but never used.
-                gate: Gate::Above(f64::MAX),
+                // τ = +∞: the deployed gate's work (K samples, U_t, attention captured for a
+                // rollout) on a step where U_t ≤ τ, so it never fires.
+                gate: Gate::Above(f64::INFINITY),
                 ..PolicyConfig::default()
             },
         ),
