@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The project's test command (README): Rust tests (the wire-decoder fuzz test among them, 10^5
 # cases), then AtVLA's three training stages from a plain tiny random π0 on a lerobot-written
-# dataset with a box sidecar, `atvla calibrate` and `atvla eval-offline` on the result, then the
+# dataset with a box sidecar, `atvla calibrate` and `atvla eval offline` on the result, then the
 # real openpi client and the real LIBERO simulator against `atvla serve` running that export,
 # with the gate firing on every step (--tau 0) so each reply goes through the whole refine path. Installs the Python
 # environments it needs from PyPI and the system packages from Debian (scripts/setup-system.sh)
@@ -16,6 +16,9 @@ scripts/setup-system.sh
 echo "== cargo test (workspace)"
 cargo test --workspace --locked
 
+echo "== the device-generic paths (what CUDA runs) forced on the CPU: golden parity, gradient parity with LeRobot (with and without recomputation), the policy"
+ATVLA_GENERIC_PATHS=1 cargo test --locked -p atvla --test golden_lerobot --test train_grad_parity --test policy
+
 echo "== build atvla and the stub server"
 cargo build --locked -p atvla-cli
 cargo build --locked -p atvla-serve --example stub_server
@@ -25,26 +28,26 @@ BOXES=crates/atvla-train/tests/fixtures/v30_images.boxes.jsonl
 # A plain tiny π0 (no registers, crop MLP or box head; horizon 10, LIBERO executes 5 per query).
 PI0=$TARGET/test-sh/tiny-pi0
 rm -rf "$PI0" "$TARGET/test-sh/tiny-cfg"
-"$TARGET/debug/atvla" init-random --preset tiny-atvla --seed 0 --out "$TARGET/test-sh/tiny-cfg"
+"$TARGET/debug/atvla" dev init-random --preset tiny-atvla --seed 0 --out "$TARGET/test-sh/tiny-cfg"
 python3 - "$TARGET/test-sh/tiny-cfg/atvla.json" "$TARGET/test-sh/tiny-pi0.json" <<'PY'
 import json, sys
 c = json.load(open(sys.argv[1]))
 c["vision"]["num_registers"] = 0
-c["crop_pos_hidden"] = 0
+c.pop("crop_pos_hidden", None)
 json.dump(c, open(sys.argv[2], "w"))
 PY
-"$TARGET/debug/atvla" init-random --config "$TARGET/test-sh/tiny-pi0.json" --seed 0 --out "$PI0"
+"$TARGET/debug/atvla" dev init-random --config "$TARGET/test-sh/tiny-pi0.json" --seed 0 --out "$PI0"
 echo "== atvla train --curriculum atvla-tiny --stage all: the three stages from the plain π0 on a lerobot-written LIBERO-keyed dataset with a box sidecar; the export is what gets served"
 RUN=$TARGET/test-sh/train
 rm -rf "$RUN"
 "$TARGET/debug/atvla" train --curriculum atvla-tiny --stage all --no-progress --boxes "$BOXES" \
     --dataset "$DATA" --checkpoint "$PI0" --tokenizer "$TOK" --out "$RUN"
 CKPT=$RUN/stage2/phase-a/checkpoints/last/pretrained_model
-echo "== atvla calibrate and eval-offline on the export (episode 1, every second frame): the export describes itself (embodiment.json, policy.json), calibrate records τ* in it"
+echo "== atvla calibrate and eval offline on the export (episode 1, every second frame): the export describes itself (embodiment.json, policy.json), calibrate records τ* in it"
 # atvla-tiny trains on every episode of the small fixture, so scoring one needs the explicit flag.
 "$TARGET/debug/atvla" calibrate --checkpoint "$CKPT" --dataset "$DATA" --allow-training-episodes \
     --episodes 1 --stride 2 --no-progress --out "$TARGET/test-sh/calibrate"
-"$TARGET/debug/atvla" eval-offline --checkpoint "$CKPT" --dataset "$DATA" --allow-training-episodes \
+"$TARGET/debug/atvla" eval offline --checkpoint "$CKPT" --dataset "$DATA" --allow-training-episodes \
     --episodes 1 --stride 2 --no-progress --out "$TARGET/test-sh/eval-offline"
 # The directory is the whole command; --tau 0 overrides its τ* so every reply refines.
 SERVE="$TARGET/debug/atvla serve --checkpoint $CKPT --tau 0 --port {port}"

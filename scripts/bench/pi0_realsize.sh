@@ -31,7 +31,7 @@ BIN=${CARGO_TARGET_DIR:-target}/release/atvla
 echo "load: $(uptime)"
 # `.done` marks a complete checkpoint (a shared directory may be half-written by a killed run).
 if [ ! -f "$CKPT/.done" ]; then
-  $BIN init-random --preset pi0 --out "$CKPT" --layout lerobot
+  $BIN dev init-random --preset pi0 --out "$CKPT" --layout lerobot
   touch "$CKPT/.done"
 fi
 [ -f "$INPUTS" ] || $PY scripts/bench/lerobot_pi0.py --make-inputs "$INPUTS" > /dev/null

@@ -9,7 +9,7 @@
 #     (the fixture's own inputs and noise) in f32 and bf16, max |Δ| of the final actions against
 #     LeRobot 0.6.1's (which ran in f32); bounds f32 1e-4 (CPU reaches 7e-7) and bf16 5e-2 (8
 #     mantissa bits through 10 Euler steps of a random model; CPU reaches 6e-3).
-#  2. π0 latency at batch 1 (`atvla bench-policy`): 1 and 2 views, 10 Euler steps, H 50 (the
+#  2. π0 latency at batch 1 (`atvla bench`): 1 and 2 views, 10 Euler steps, H 50 (the
 #     `atvla` preset: π0 + 4 registers + crop MLP at the published size; `tiny-atvla` in a dry
 #     run), bf16 weights; base π0 (one chunk), AtVLA with K = 4 and the gate closed, AtVLA
 #     refining every step. Launches are eager (no CUDA graphs in candle 0.11).
@@ -108,7 +108,7 @@ done
 echo "== 2. latency at batch 1"
 if [ "$DRY" = 1 ]; then PRESET=tiny-atvla; else PRESET=atvla; fi
 for cams in 1 2; do
-    step "latency_cam$cams" "$BIN" bench-policy --preset "$PRESET" --cameras "$cams" --samples 4 \
+    step "latency_cam$cams" "$BIN" bench --preset "$PRESET" --cameras "$cams" --samples 4 \
         --runs "$RUNS" --dtype bf16 --device "$DEVICE" --report "$OUT/latency_cam$cams.json"
 done
 

@@ -13,7 +13,7 @@
 # Smoke run (one libero_spatial episode, 3 policy calls):
 #   scripts/libero/run.sh -- --suite libero_spatial --tasks 0 --episodes 1 --max-replans 3
 # AtVLA with the gate firing on every call, video with the crop box (a tiny random checkpoint):
-#   target/debug/atvla init-random --preset tiny-atvla --out target/tiny-atvla
+#   target/debug/atvla dev init-random --preset tiny-atvla --out target/tiny-atvla
 #   scripts/libero/run.sh --video --server-cmd "target/debug/atvla serve --checkpoint target/tiny-atvla \
 #       --tokenizer crates/atvla/tests/fixtures/tokenizer/tokenizer.json --embodiment libero --samples 4 \
 #       --tau 0 --port {port}" -- --suite libero_spatial --tasks 0 --episodes 1 --max-replans 3 --expect-refined

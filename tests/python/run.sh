@@ -5,7 +5,7 @@
 #
 # Default server under test: `atvla serve --embodiment libero --mode atvla --samples 4 --tau 0` on a
 # random tiny AtVLA checkpoint with register tokens and a crop-position MLP (written here with
-# `atvla init-random --preset tiny-atvla`), so that every reply must report a refinement. The
+# `atvla dev init-random --preset tiny-atvla`), so that every reply must report a refinement. The
 # stub_server example runs beside it for the tests that cover both servers.
 #
 # Overrides: $ATVLA_SERVER_CMD (a command line; "{port}" is replaced by a free port, or "--port N" is
@@ -33,7 +33,7 @@ if [ -z "${ATVLA_SERVER_CMD:-}" ]; then
     ATVLA="$TARGET/debug/atvla"
     CKPT=${ATVLA_TEST_CHECKPOINT:-$TARGET/python-tests/tiny-atvla}
     rm -rf "$CKPT"
-    "$ATVLA" init-random --preset tiny-atvla --seed 0 --out "$CKPT" >/dev/null
+    "$ATVLA" dev init-random --preset tiny-atvla --seed 0 --out "$CKPT" >/dev/null
     TOK=$ROOT/crates/atvla/tests/fixtures/tokenizer/tokenizer.json
     SERVE="$ATVLA serve --checkpoint $CKPT --tokenizer $TOK --embodiment libero --mode atvla --samples 4 --tau 0 --device cpu --port {port}"
     export ATVLA_TEST_CHECKPOINT=$CKPT

@@ -1,4 +1,4 @@
-//! `atvla bench-policy`: the paper's cost question (Q4) measured on one model in one run:
+//! `atvla bench`: the paper's cost question (Q4) measured on one model in one run:
 //! base π0 step, AtVLA with the gate never firing (K samples, attention captured), and AtVLA
 //! refining on every step; then the projected per-step cost at a trigger rate `r` as a ratio to
 //! base π0, both from the measured step times and from the paper's C_AtVLA model.

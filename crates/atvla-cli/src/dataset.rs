@@ -1,4 +1,4 @@
-//! `atvla dataset info|sample|show|boxes` and `atvla stats`: LeRobot datasets on disk, read with
+//! `atvla dataset info|sample|show|boxes|stats`: LeRobot datasets on disk, read with
 //! `atvla-dataset` exactly as lerobot 0.6.1 reads them.
 
 use std::path::PathBuf;
@@ -19,6 +19,8 @@ pub struct DatasetArgs {
 pub enum DatasetCmd {
     /// Features, tasks, episodes and fps of a dataset.
     Info { dir: PathBuf },
+    /// Normalisation statistics (openpi norm_stats.json or LeRobot stats.json).
+    Stats(StatsArgs),
     /// Write sample I as LeRobot's `__getitem__` builds it with an H-step action chunk, as
     /// safetensors (tensor names: `atvla_dataset::export`; the task is in the metadata).
     Sample {
@@ -114,6 +116,7 @@ fn progress(total: usize, what: &str) -> ProgressBar {
 
 pub fn run(a: DatasetArgs) -> Result<()> {
     match a.cmd {
+        DatasetCmd::Stats(s) => return run_stats(s),
         DatasetCmd::Info { dir } => {
             print!("{}", atvla_dataset::summary::summary(&open(&dir)?));
         }

@@ -1,4 +1,4 @@
-//! `atvla demo record` and `atvla demo eval`: the embedded tabletop task (`atvla-sim`) as a
+//! `atvla demo record` and `atvla eval sim`: the embedded tabletop task (`atvla-sim`) as a
 //! LeRobot dataset of expert demonstrations with their box sidecar, and the closed-loop
 //! evaluation of a checkpoint on it (`atvla-demo`) through the path `atvla serve` runs.
 
@@ -27,6 +27,9 @@ pub struct DemoArgs {
 
 #[derive(clap::Subcommand, Debug)]
 enum DemoCmd {
+    /// The report (the same as no subcommand): every row on the same held-out seeds, the
+    /// paired tests, the pictures and the probes.
+    Report(crate::demo_report::ReportArgs),
     /// Record the scripted expert on seeds START..START+EPISODES into a new LeRobot v3.0 dataset
     /// (OUT), with OUT/boxes.jsonl (b_gt of every frame) and OUT/seeds.json. Failed expert
     /// episodes are left out.
@@ -38,9 +41,8 @@ enum DemoCmd {
         #[arg(long, default_value_t = 0)]
         seed_start: u64,
     },
-    /// Closed-loop evaluation of a checkpoint on seeds START..START+EPISODES (keep them apart
-    /// from the recorded ones): success with a 95 % interval, trigger rate, policy time per
-    /// step; OUT/summary.json, OUT/episodes.jsonl and a filmstrip PNG per episode.
+    /// `atvla eval sim` (this spelling is deprecated).
+    #[command(hide = true)]
     Eval(EvalArgs),
     /// Everything the committed demo models came from: record demonstrations, train a small π0
     /// from scratch, post-train the paper's four variants (π0, + registers, π0 + cropping at an
@@ -175,6 +177,7 @@ impl EvalArgs {
 pub fn run(a: DemoArgs) -> Result<()> {
     match a.cmd {
         None => crate::demo_report::run(a.report),
+        Some(DemoCmd::Report(r)) => crate::demo_report::run(r),
         Some(DemoCmd::Train(t)) => crate::demo_train::run(t),
         Some(DemoCmd::Record {
             out,
@@ -204,15 +207,21 @@ pub fn run(a: DemoArgs) -> Result<()> {
             seed_start,
         }) => crate::demo_report::print_probes(&models, episodes, seed_start),
         Some(DemoCmd::Eval(e)) => {
-            let (_, summary) = eval(&e)?;
-            print!("{}", table(&summary, e.mode));
-            println!("wrote {}", e.out.display());
-            Ok(())
+            crate::deprecated("demo eval", "eval sim");
+            run_eval(e)
         }
     }
 }
 
-/// `atvla demo eval`: the episodes and their summary, written to OUT.
+/// `atvla eval sim`: one closed-loop evaluation, its table on stdout.
+pub(crate) fn run_eval(e: EvalArgs) -> Result<()> {
+    let (_, summary) = eval(&e)?;
+    print!("{}", table(&summary, e.mode));
+    println!("wrote {}", e.out.display());
+    Ok(())
+}
+
+/// `atvla eval sim`: the episodes and their summary, written to OUT.
 pub(crate) fn eval(a: &EvalArgs) -> Result<(Vec<Episode>, Summary)> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");

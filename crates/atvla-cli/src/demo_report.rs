@@ -1,6 +1,6 @@
 //! `atvla demo`: the closed-loop report of the demo models (`demo/models`, written by `atvla
 //! demo train`): each of the paper's four variants on the same held-out tabletop seeds through
-//! `atvla demo eval` (the path `atvla serve` runs), the scripted expert as the reference, and
+//! `atvla eval sim` (the path `atvla serve` runs), the scripted expert as the reference, and
 //! OUT/report.md with its pictures — success with 95 % intervals, U against τ, where the AtVLA
 //! policy looks and what it crops, and the vision tower's patch-norm maps without and with
 //! registers.
@@ -13,14 +13,14 @@ use anyhow::{bail, Context, Result};
 use atvla::data::image::{
     crop_and_resize, overlay_saliency, resize_with_pad, to_png, ImageF32, ImageU8, PixelBox,
 };
-use atvla_demo::probe::probe_r2;
-use atvla_train::crops::pad_clip;
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
 use atvla::Pi0Config;
 use atvla_demo::closed_loop::rgb;
+use atvla_demo::probe::probe_r2;
 use atvla_demo::{evaluate, Episode, ExpertController, LoopConfig, Summary};
+use atvla_train::crops::pad_clip;
 
 use crate::demo::{CropArg, DemoMode};
 use crate::knobs::KnobArgs;
@@ -585,13 +585,14 @@ fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
     let (base, geom) = resize_with_pad(&img, size, size)?;
     let mut panels = Vec::new();
     if let Some((_, map)) = d.saliency.iter().flatten().find(|(c, _)| *c == 0) {
-        let mut over = overlay_saliency(&img, &map.values, grid, &geom, d.box_original, 0.55)?;
+        let chosen = d.crop.map(|c| c.box_original);
+        let mut over = overlay_saliency(&img, &map.values, grid, &geom, chosen, 0.55)?;
         let (w, h) = (over.w as f32, over.h as f32);
         let [x1, y1, x2, y2] = obs.task_box;
         atvla_demo::filmstrip::draw_box(&mut over, [x1 / w, y1 / h, x2 / w, y2 / h], GREEN);
         panels.push(over);
     }
-    if let (Some(b), Some(bi)) = (d.box_original, d.box_input) {
+    if let Some((b, bi)) = d.crop.map(|c| (c.box_original, c.box_input)) {
         let crop = crop_and_resize(&img, b, size)?.to_u8();
         let base_u8 = base.to_u8();
         let same = crop_and_resize(&base_u8, bi, size)?.to_u8();
@@ -619,12 +620,12 @@ fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
         seed,
         step,
         u: d.uncertainty,
-        box_original: d.box_original,
+        box_original: d.crop.map(|c| c.box_original),
         invalid: d.invalid_reason.as_ref().map(|r| r.to_string()),
         target: obs.task_box,
         button_in_crop: d
-            .box_normalized
-            .map(|b| atvla_demo::closed_loop::box_contains(b, button)),
+            .crop
+            .map(|c| atvla_demo::closed_loop::box_contains(c.box_normalized, button)),
     })
 }
 
@@ -1238,7 +1239,7 @@ fn markdown(r: &Report) -> String {
         "## Episodes\n\n`eval/<row>/`: summary.json, episodes.jsonl (every call's U_t, gate, \
          crop box, whether it holds the button, distance to the plate, time) and filmstrips of \
          the first {FILMSTRIPS} episodes (the frames each call saw, the crop box drawn when \
-         refinement fired). `atvla demo eval` reproduces any row on other seeds \
+         refinement fired). `atvla eval sim` reproduces any row on other seeds \
          (`--seed-start`, `--episodes`; `--mode`, `--tau`, `--force-refine`, `--random-gate`, \
          `--crop`)."
     );

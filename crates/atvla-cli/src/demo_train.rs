@@ -230,7 +230,7 @@ pub fn pretrain_config(setting: &Setting, seed: u64) -> TrainConfig {
         },
         data: demo_data(),
         add: AddModules {
-            box_head: if boxes { BOX_HEAD_WIDTH } else { 0 },
+            box_head: boxes.then_some(BOX_HEAD_WIDTH),
             ..Default::default()
         },
         atvla: localise.then(|| AtvlaConfig {
@@ -444,6 +444,7 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
         steps.run(
             "initial model",
             vec![
+                "dev".into(),
                 "init-random".into(),
                 "--preset".into(),
                 "demo".into(),
@@ -704,14 +705,14 @@ mod tests {
         );
         assert!(pre.trainable.full && pre.trainable.freeze_vision);
         assert_eq!(a.boxes, BOXES);
-        assert_eq!(pre.add.box_head, BOX_HEAD_WIDTH);
-        assert_eq!(pre.add.registers + pre.add.crop_pos_mlp, 0);
+        assert_eq!(pre.add.box_head, Some(BOX_HEAD_WIDTH));
+        assert_eq!((pre.add.registers, pre.add.crop_pos_mlp), (0, None));
         // The AtVLA variant adds a box head of the same width (a different one would not load).
         let atvla = variant_curriculum(&setting, 0, Variant::Atvla);
-        assert_eq!(atvla.add.box_head, BOX_HEAD_WIDTH);
+        assert_eq!(atvla.add.box_head, Some(BOX_HEAD_WIDTH));
         setting.pretrain_lambda_cp = 0.0;
         let ag_only = pretrain_config(&setting, 0);
-        assert_eq!(ag_only.add.box_head, 0);
+        assert_eq!(ag_only.add.box_head, None);
         assert_eq!(ag_only.atvla.as_ref().map(|a| a.lambda_cp), Some(0.0));
         setting.pretrain_lambda_ag = 0.0;
         let plain = pretrain_config(&setting, 0);

@@ -71,13 +71,13 @@ pub fn run(a: LookArgs) -> Result<()> {
     for (cam, map) in d.saliency.iter().flatten() {
         let img = &images[*cam];
         let (_, geom) = resize_with_pad(img, size, size)?;
-        let boxed = (d.view == Some(*cam)).then_some(d.box_original).flatten();
+        let boxed = d.crop.filter(|c| c.camera == *cam).map(|c| c.box_original);
         let over = overlay_saliency(img, &map.values, grid, &geom, boxed, 0.55)?;
         let p = a.out.join(format!("saliency_cam{cam}.png"));
         to_png(&over, &p)?;
         println!("wrote {}", p.display());
     }
-    if let (Some(cam), Some(b)) = (d.view, d.box_original) {
+    if let Some((cam, b)) = d.crop.map(|c| (c.camera, c.box_original)) {
         let crop = crop_and_resize(&images[cam], b, size)?.to_u8();
         let p = a.out.join("crop.png");
         to_png(&crop, &p)?;

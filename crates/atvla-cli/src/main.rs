@@ -88,6 +88,17 @@ impl From<StyleArg> for PromptStyle {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Fine-tune a π0 checkpoint on a LeRobot dataset (flow matching; LoRA / named groups), or
+    /// run AtVLA's staged post-training (--curriculum).
+    Train(train::TrainArgs),
+    /// Calibrate the gate's τ on held-out episodes (eq. threshold-selection): every step runs
+    /// the base and the forced-crop path; writes calibration.json, samples.jsonl,
+    /// u_vs_delta_e.png, and τ* into the policy directory's embodiment.json (or --out-policy).
+    Calibrate(offline::CalibrateArgs),
+    /// Evaluate a policy: offline on held-out episodes of a dataset, or in closed loop on the
+    /// embedded tabletop simulator.
+    #[command(subcommand)]
+    Eval(EvalCmd),
     /// Sample one action chunk per batch row from an inputs file and write the actions.
     Infer(InferArgs),
     /// Serve a policy to openpi clients over websockets (openpi's protocol; GET /healthz).
@@ -99,27 +110,43 @@ enum Cmd {
     Serve(serve::ServeArgs),
     /// Time base π0, AtVLA with a quiet gate and AtVLA refining every step on one model, and
     /// project the cost at a trigger rate (the paper's Q4).
-    BenchPolicy(bench::BenchArgs),
+    Bench(bench::BenchArgs),
     /// Show where the policy looks: saliency over each camera, the chosen crop, diagnostics.
     Look(look::LookArgs),
-    /// LeRobot datasets: info, sample, show, boxes.
+    /// LeRobot datasets: info, sample, show, boxes, stats.
     Dataset(dataset::DatasetArgs),
-    /// Fine-tune a π0 checkpoint on a LeRobot dataset (flow matching; LoRA / named groups).
-    Train(train::TrainArgs),
-    /// Normalisation statistics of a LeRobot dataset (openpi norm_stats.json or LeRobot stats.json).
+    /// The embedded tabletop task: the report of the committed models (no subcommand, or
+    /// `report`), expert demonstrations (`record`), the whole training (`train`), probes.
+    Demo(demo::DemoArgs),
+    /// Developer tools: random checkpoints for tests and benchmarks.
+    #[command(subcommand)]
+    Dev(DevCmd),
+    // The spellings before `eval`, `bench`, `dataset stats` and `dev`: kept for one release.
+    #[command(hide = true)]
+    BenchPolicy(bench::BenchArgs),
+    #[command(hide = true)]
     Stats(dataset::StatsArgs),
-    /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
+    #[command(hide = true)]
     InitRandom(InitRandomArgs),
-    /// Calibrate the gate's τ on held-out episodes (eq. threshold-selection): every step runs
-    /// the base and the forced-crop path; writes calibration.json, samples.jsonl,
-    /// u_vs_delta_e.png and the embodiment spec with atvla.tau set.
-    Calibrate(offline::CalibrateArgs),
+    #[command(hide = true)]
+    EvalOffline(offline::EvalArgs),
+}
+
+#[derive(Subcommand)]
+enum EvalCmd {
     /// Action error of a checkpoint on held-out episodes per variant (pi0, registers, atvla
     /// with its trigger rate): a table on stdout and eval.json.
-    EvalOffline(offline::EvalArgs),
-    /// The embedded tabletop task: record expert demonstrations (LeRobot v3.0 + box sidecar),
-    /// evaluate a checkpoint in closed loop.
-    Demo(demo::DemoArgs),
+    Offline(offline::EvalArgs),
+    /// Closed loop on the embedded tabletop (seeds START..START+EPISODES, apart from the
+    /// recorded ones): success with a 95 % interval, trigger rate, policy time per step;
+    /// OUT/summary.json, OUT/episodes.jsonl and a filmstrip PNG per episode.
+    Sim(demo::EvalArgs),
+}
+
+#[derive(Subcommand)]
+enum DevCmd {
+    /// Write a randomly initialised checkpoint (published names) for tests and benchmarks.
+    InitRandom(InitRandomArgs),
 }
 
 /// Base π0 sampling on a prepared inputs file (no gate, no crop: τ, D_tr, h and K do not apply).
@@ -227,18 +254,39 @@ pub(crate) fn run_argv(args: &[String]) -> Result<()> {
 
 fn dispatch(cmd: Cmd) -> Result<()> {
     match cmd {
+        Cmd::Train(args) => train::run(args),
+        Cmd::Calibrate(args) => offline::calibrate(args),
+        Cmd::Eval(EvalCmd::Offline(args)) => offline::eval_offline(args),
+        Cmd::Eval(EvalCmd::Sim(args)) => demo::run_eval(args),
         Cmd::Infer(args) => infer(args),
         Cmd::Serve(args) => serve::run(args),
-        Cmd::BenchPolicy(args) => bench::run(args),
+        Cmd::Bench(args) => bench::run(args),
         Cmd::Look(args) => look::run(args),
         Cmd::Dataset(args) => dataset::run(args),
-        Cmd::Stats(args) => dataset::run_stats(args),
-        Cmd::Train(args) => train::run(args),
-        Cmd::InitRandom(args) => init_random(args),
-        Cmd::Calibrate(args) => offline::calibrate(args),
-        Cmd::EvalOffline(args) => offline::eval_offline(args),
         Cmd::Demo(args) => demo::run(args),
+        Cmd::Dev(DevCmd::InitRandom(args)) => init_random(args),
+        Cmd::BenchPolicy(args) => {
+            deprecated("bench-policy", "bench");
+            bench::run(args)
+        }
+        Cmd::Stats(args) => {
+            deprecated("stats", "dataset stats");
+            dataset::run_stats(args)
+        }
+        Cmd::InitRandom(args) => {
+            deprecated("init-random", "dev init-random");
+            init_random(args)
+        }
+        Cmd::EvalOffline(args) => {
+            deprecated("eval-offline", "eval offline");
+            offline::eval_offline(args)
+        }
     }
+}
+
+/// The deprecation line of an old spelling (they work for one release).
+pub(crate) fn deprecated(old: &str, new: &str) {
+    tracing::warn!("`atvla {old}` is deprecated and will be removed: use `atvla {new}`");
 }
 
 fn infer(a: InferArgs) -> Result<()> {
@@ -470,6 +518,80 @@ mod tests {
     #[test]
     fn cli_definition_is_consistent() {
         Cli::command().debug_assert();
+    }
+
+    /// The verbs, and the spellings they replaced (hidden, working for one release).
+    #[test]
+    fn new_verbs_and_old_spellings_parse_to_the_same_commands() {
+        let parse = |argv: &[&str]| Cli::try_parse_from(argv).map(|c| c.cmd);
+        let ok = |argv: &[&str]| parse(argv).unwrap_or_else(|e| panic!("{argv:?}: {e}"));
+        assert!(matches!(
+            ok(&[
+                "atvla",
+                "eval",
+                "offline",
+                "--checkpoint",
+                "D",
+                "--dataset",
+                "S"
+            ]),
+            Cmd::Eval(EvalCmd::Offline(_))
+        ));
+        assert!(matches!(
+            ok(&[
+                "atvla",
+                "eval-offline",
+                "--checkpoint",
+                "D",
+                "--dataset",
+                "S"
+            ]),
+            Cmd::EvalOffline(_)
+        ));
+        assert!(matches!(
+            ok(&["atvla", "eval", "sim", "--checkpoint", "D", "--out", "O"]),
+            Cmd::Eval(EvalCmd::Sim(_))
+        ));
+        assert!(matches!(
+            ok(&["atvla", "bench", "--preset", "tiny"]),
+            Cmd::Bench(_)
+        ));
+        assert!(matches!(
+            ok(&["atvla", "bench-policy", "--preset", "tiny"]),
+            Cmd::BenchPolicy(_)
+        ));
+        assert!(matches!(
+            ok(&["atvla", "dev", "init-random", "--out", "O"]),
+            Cmd::Dev(DevCmd::InitRandom(_))
+        ));
+        assert!(matches!(
+            ok(&["atvla", "init-random", "--out", "O"]),
+            Cmd::InitRandom(_)
+        ));
+        assert!(matches!(
+            ok(&["atvla", "dataset", "stats", "D", "--format", "openpi"]),
+            Cmd::Dataset(_)
+        ));
+        assert!(matches!(
+            ok(&["atvla", "stats", "D", "--format", "openpi"]),
+            Cmd::Stats(_)
+        ));
+        for argv in [
+            &["atvla", "demo"][..],
+            &["atvla", "demo", "report", "--episodes", "3"],
+            &["atvla", "demo", "probe"],
+            &["atvla", "demo", "eval", "--checkpoint", "D", "--out", "O"],
+        ] {
+            assert!(matches!(ok(argv), Cmd::Demo(_)), "{argv:?}");
+        }
+        // The old spellings stay out of the help.
+        let help = Cli::command().render_long_help().to_string();
+        for old in ["bench-policy", "eval-offline", "init-random", "stats"] {
+            let listed = help
+                .lines()
+                .any(|l| l.trim_start().starts_with(&format!("{old} ")));
+            assert!(!listed, "{old} is listed:\n{help}");
+        }
     }
 
     #[test]

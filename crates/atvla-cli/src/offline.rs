@@ -1,11 +1,11 @@
-//! `atvla calibrate` and `atvla eval-offline`: the policy scored against the recorded actions of
+//! `atvla calibrate` and `atvla eval offline`: the policy scored against the recorded actions of
 //! held-out episodes (`atvla_train::offline` defines the error).
 //!
 //! * `calibrate` runs every held-out step with refinement forced, so one call yields `U_t`, the
 //!   base chunk and the crop-refined chunk; `τ*` then follows eq. threshold-selection under the
 //!   trigger budget (Appendix "Threshold Calibration"), and is written into a copy of the
 //!   embodiment's spec (`atvla.tau`), one τ per embodiment.
-//! * `eval-offline` scores the chunk each policy variant returns (pi0, registers, atvla with its
+//! * `eval offline` scores the chunk each policy variant returns (pi0, registers, atvla with its
 //!   gate at τ).
 //!
 //! The held-out episodes are those the training run held out (`data.calibration_fraction`,
@@ -41,7 +41,7 @@ use crate::knobs::{KnobArgs, Resolved};
 use crate::policy_load::{self, PolicyArgs};
 use crate::StyleArg;
 
-/// What `calibrate` and `eval-offline` share: the policy, the dataset and the held-out frames.
+/// What `calibrate` and `eval offline` share: the policy, the dataset and the held-out frames.
 #[derive(clap::Args, Debug)]
 pub struct OfflineArgs {
     /// The policy (an `atvla train` export: RUN/checkpoints/NNNNNN/pretrained_model). Default
@@ -101,7 +101,7 @@ pub struct CalibrateArgs {
     pub out_policy: Option<PathBuf>,
 }
 
-/// The variants `eval-offline` scores. On one checkpoint `pi0` and `registers` run identically
+/// The variants `eval offline` scores. On one checkpoint `pi0` and `registers` run identically
 /// (the checkpoint decides whether register tokens exist; `registers` only insists on them): the
 /// paper's π0 vs π0 + Registers comparison is between two checkpoints, one evaluation each.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

@@ -1,6 +1,6 @@
 //! How a policy directory becomes a policy: one set of flags ([`PolicyArgs`], flattened into
 //! every command that opens one) and one call ([`open`]) shared by `serve`, `look`, `calibrate`,
-//! `eval-offline` and `demo eval`, so the offline commands score the policy exactly as it is
+//! `eval offline` and `eval sim`, so the offline commands score the policy exactly as it is
 //! served.
 //!
 //! A directory that describes itself (`atvla_embodiment::policy_dir`: `policy.json`,

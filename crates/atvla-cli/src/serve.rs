@@ -119,8 +119,8 @@ impl atvla_serve::Policy for ServedPolicy {
         diagnostics.insert("refined".into(), json!(d.refined));
         // The one box on the wire: [x1, y1, x2, y2] as fractions of the ORIGINAL image of camera
         // `box_camera` as the client sent it (LIBERO's overlay draws it when that is camera 0).
-        diagnostics.insert("box".into(), json!(d.box_normalized));
-        diagnostics.insert("box_camera".into(), json!(d.view));
+        diagnostics.insert("box".into(), json!(d.crop.map(|c| c.box_normalized)));
+        diagnostics.insert("box_camera".into(), json!(d.crop.map(|c| c.camera)));
         let mut full =
             serde_json::to_value(d).map_err(|e| PolicyError::inference(e.to_string()))?;
         if let Value::Object(m) = &mut full {
@@ -128,6 +128,8 @@ impl atvla_serve::Policy for ServedPolicy {
             for k in WIRE_OMITTED {
                 m.remove(*k);
             }
+            // Present on every reply, null when no crop was chosen.
+            m.entry("window_score").or_insert(Value::Null);
         }
         diagnostics.insert("atvla".into(), full);
         Ok(ModelOutput {

@@ -1,5 +1,5 @@
 //! `atvla demo record` writes expert demonstrations our reader and box check accept; `atvla train`
-//! runs AtVLA's three stages on them with the tabletop's embodiment and boxes; `atvla demo eval`
+//! runs AtVLA's three stages on them with the tabletop's embodiment and boxes; `atvla eval sim`
 //! runs the result in the tabletop's closed loop and writes its summary, episodes and filmstrips.
 
 use std::path::{Path, PathBuf};

@@ -1,4 +1,4 @@
-//! `atvla calibrate` and `atvla eval-offline` end to end: a tiny random AtVLA (registers + crop
+//! `atvla calibrate` and `atvla eval offline` end to end: a tiny random AtVLA (registers + crop
 //! MLP) on the lerobot-written fixture dataset, a few strided frames of the held-out episodes.
 
 use std::path::{Path, PathBuf};
@@ -166,12 +166,13 @@ fn calibrate_then_eval_offline_on_held_out_episodes() {
     assert_eq!(emb.atvla().tau, Some(tau));
     assert_eq!(emb.atvla().executed_horizon, 5);
 
-    // eval-offline with the calibrated spec: the same frames, seed and τ, so the atvla gate fires
+    // eval offline with the calibrated spec: the same frames, seed and τ, so the atvla gate fires
     // on exactly the calibrated fraction.
     let eval_out = tmp.path().join("eval");
     let o = atvla(
         &[
-            "eval-offline",
+            "eval",
+            "offline",
             "--no-progress",
             "--calibration-fraction",
             "0.34",
@@ -322,10 +323,11 @@ fn calibrate_reads_the_split_of_the_training_run() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("--calibration-fraction"), "{err}");
-    // eval-offline's atvla mode needs a τ.
+    // eval offline's atvla mode needs a τ.
     let o = atvla(
         &[
-            "eval-offline",
+            "eval",
+            "offline",
             "--no-progress",
             "--episodes",
             "0",

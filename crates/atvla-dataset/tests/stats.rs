@@ -1,4 +1,4 @@
-//! `atvla stats` numbers against the references on the lerobot-written fixtures: openpi's own
+//! `atvla dataset stats` numbers against the references on the lerobot-written fixtures: openpi's own
 //! `RunningStats` (run by the fixture generator over the same 50-step samples) and the
 //! `meta/stats.json` lerobot 0.6.1 wrote while recording.
 

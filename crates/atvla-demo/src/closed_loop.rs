@@ -193,7 +193,7 @@ impl Controller for PolicyController {
             .map(|r| [r[0] as f32, r[1] as f32, r[2] as f32, r[3] as f32])
             .collect();
         let d = &out.diagnostics;
-        let crop_box = d.box_normalized.filter(|_| d.view == Some(0));
+        let crop_box = d.crop.filter(|c| c.camera == 0).map(|c| c.box_normalized);
         let button = env.scene().detail_point();
         Ok(Plan {
             actions,

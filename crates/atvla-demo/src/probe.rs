@@ -6,7 +6,13 @@
 /// Ridge regression `y ≈ X·w + b` fitted on rows `fit` (features standardised on them, λ on the
 /// standardised weights, solved in float64 by Cholesky), scored on rows `score`: the R² of each
 /// target column, averaged.
-pub fn ridge_r2(x: &[Vec<f64>], y: &[[f64; 2]], fit: &[usize], score: &[usize], lambda: f64) -> f64 {
+pub fn ridge_r2(
+    x: &[Vec<f64>],
+    y: &[[f64; 2]],
+    fit: &[usize],
+    score: &[usize],
+    lambda: f64,
+) -> f64 {
     let d = x[0].len();
     let nf = fit.len() as f64;
     let mean: Vec<f64> = (0..d)
@@ -99,7 +105,6 @@ pub fn probe_r2(x: &[Vec<f64>], y: &[[f64; 2]], train: usize) -> f64 {
     let score: Vec<usize> = (train..x.len()).collect();
     ridge_r2(x, y, &fit, &score, best)
 }
-
 
 #[cfg(test)]
 mod tests {

@@ -63,12 +63,20 @@ pub struct AddModules {
     /// Register tokens `N_r` (4 in the paper).
     #[serde(default)]
     pub registers: usize,
-    /// Hidden width of the crop-position MLP (256 in the paper).
-    #[serde(default)]
-    pub crop_pos_mlp: usize,
-    /// Hidden width of the box head of `L_cp`.
-    #[serde(default)]
-    pub box_head: usize,
+    /// Hidden width of the crop-position MLP to add (256 in the paper), if any.
+    #[serde(
+        default,
+        with = "atvla::config::optional_width",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub crop_pos_mlp: Option<usize>,
+    /// Hidden width of the box head of `L_cp` to add, if any.
+    #[serde(
+        default,
+        with = "atvla::config::optional_width",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub box_head: Option<usize>,
 }
 
 impl AddModules {
@@ -477,7 +485,7 @@ impl TrainConfig {
                 c.validate()
                     .map_err(|m| TrainError::Config(format!("atvla.crops: {m}")))?;
             }
-            if a.lambda_cp > 0.0 && !t.box_head && self.add.box_head == 0 {
+            if a.lambda_cp > 0.0 && !t.box_head && self.add.box_head.is_none() {
                 tracing::warn!(
                     "atvla.lambda_cp > 0 with a frozen box head: L_cp trains only the towers"
                 );

@@ -660,8 +660,8 @@ impl Curriculum {
             // Table 5: 4 registers, a 256-wide crop-position MLP; the box head as wide.
             add: AddModules {
                 registers: 4,
-                crop_pos_mlp: 256,
-                box_head: 256,
+                crop_pos_mlp: Some(256),
+                box_head: Some(256),
             },
             boxes: None,
             camera: None,
@@ -782,8 +782,8 @@ impl Curriculum {
         self.data.queue = 4;
         self.add = AddModules {
             registers: 4,
-            crop_pos_mlp: width,
-            box_head: width,
+            crop_pos_mlp: Some(width),
+            box_head: Some(width),
         };
         for stage in &mut self.stages {
             for phase in &mut stage.phases {
@@ -820,10 +820,10 @@ impl Curriculum {
             c.add.registers = 0;
         }
         if !crops {
-            c.add.crop_pos_mlp = 0;
+            c.add.crop_pos_mlp = None;
         }
         if v != Variant::Atvla {
-            c.add.box_head = 0;
+            c.add.box_head = None;
         }
         for stage in &mut c.stages {
             for phase in &mut stage.phases {
@@ -1581,8 +1581,8 @@ mod tests {
             let regs = matches!(v, Variant::Registers | Variant::Atvla);
             let crops = matches!(v, Variant::ExternalCrop | Variant::Atvla);
             assert_eq!(c.add.registers > 0, regs, "{v:?}");
-            assert_eq!(c.add.crop_pos_mlp > 0, crops, "{v:?}");
-            assert_eq!(c.add.box_head > 0, v == Variant::Atvla, "{v:?}");
+            assert_eq!(c.add.crop_pos_mlp.is_some(), crops, "{v:?}");
+            assert_eq!(c.add.box_head.is_some(), v == Variant::Atvla, "{v:?}");
             let ps = phases(&c);
             for (id, p) in &ps {
                 assert!(!p.trainable.is_empty(), "{v:?} {id}");

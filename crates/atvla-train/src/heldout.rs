@@ -1,6 +1,6 @@
 //! The held-out episodes a run never trained on, as policy observations with their recorded
 //! action chunks: the episode-disjoint calibration set of Appendix "Threshold Calibration"
-//! (eq. threshold-selection) and the set `atvla eval-offline` scores.
+//! (eq. threshold-selection) and the set `atvla eval offline` scores.
 //!
 //! The split is [`run_split`], the one function the trainer also calls, so `atvla calibrate`
 //! reads exactly the episodes `data.calibration_fraction` held out of that run.

@@ -1,7 +1,7 @@
 //! Offline scoring of a policy against recorded actions: the per-sample error reduction of crop
 //! refinement for threshold calibration (Appendix "Threshold Calibration", `Δe_t = e_base −
 //! e_crop` and eq. threshold-selection), and the action error of each policy variant for
-//! `atvla eval-offline`.
+//! `atvla eval offline`.
 //!
 //! **The error.** `e_t` is the near-term translational action error: the mean over the first `h`
 //! actions (`h` = the embodiment's executed horizon) and the translational dims `D_tr` of
@@ -385,7 +385,7 @@ pub fn score(
     })
 }
 
-/// One row of the `eval-offline` table.
+/// One row of the `eval offline` table.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ModeSummary {
     pub mode: String,

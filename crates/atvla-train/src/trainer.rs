@@ -147,10 +147,10 @@ impl Trainer {
         if cfg.add.registers > 0 {
             model_cfg.vision.num_registers = cfg.add.registers;
         }
-        if cfg.add.crop_pos_mlp > 0 {
+        if cfg.add.crop_pos_mlp.is_some() {
             model_cfg.crop_pos_hidden = cfg.add.crop_pos_mlp;
         }
-        if cfg.add.box_head > 0 {
+        if cfg.add.box_head.is_some() {
             model_cfg.box_head_hidden = cfg.add.box_head;
         }
         let embed = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
@@ -659,7 +659,7 @@ fn region_source(
 
 /// What the AtVLA objectives need of the model.
 fn check_atvla(a: &AtvlaConfig, m: &Pi0Config, near_term: usize) -> Result<()> {
-    if a.lambda_cp > 0.0 && m.box_head_hidden == 0 {
+    if a.lambda_cp > 0.0 && m.box_head_hidden.is_none() {
         return Err(TrainError::Config(
             "atvla.lambda_cp > 0 needs a box head: the checkpoint has none; add one with \
              add.box_head"
@@ -673,7 +673,7 @@ fn check_atvla(a: &AtvlaConfig, m: &Pi0Config, near_term: usize) -> Result<()> {
             m.action_horizon
         )));
     }
-    if a.crops != CropInput::None && m.crop_pos_hidden == 0 {
+    if a.crops != CropInput::None && m.crop_pos_hidden.is_none() {
         tracing::warn!(
             "the model has no crop-position MLP (add.crop_pos_mlp): crop tokens carry no box \
              embedding"

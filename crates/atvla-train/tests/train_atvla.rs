@@ -163,8 +163,8 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
     c0.schedule = ScheduleConfig::Constant { lr: 3e-2 };
     c0.add = AddModules {
         registers: 4,
-        crop_pos_mlp: 16,
-        box_head: 16,
+        crop_pos_mlp: Some(16),
+        box_head: Some(16),
     };
     c0.trainable.registers = true;
     let m0 = run(c0, paths(&t.join("pi0"), &t.join("s0")));

@@ -59,13 +59,39 @@ pub struct Pi0Config {
     pub max_period: f64,
     #[serde(default = "default_rope_theta")]
     pub rope_theta: f64,
-    /// Hidden width of AtVLA's crop-position MLP `4 → h → d_LLM` (256 in the paper; 0 = none).
-    #[serde(default)]
-    pub crop_pos_hidden: usize,
-    /// Hidden width of the box head `d_LLM → h → 4` that `L_cp` trains (`model::box_head`;
-    /// 0 = none). Training only: inference never reads it.
-    #[serde(default)]
-    pub box_head_hidden: usize,
+    /// Hidden width of AtVLA's crop-position MLP `4 → h → d_LLM` (256 in the paper), if the
+    /// model has one.
+    #[serde(
+        default,
+        with = "optional_width",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub crop_pos_hidden: Option<usize>,
+    /// Hidden width of the box head `d_LLM → h → 4` that `L_cp` trains (`model::box_head`), if
+    /// the model has one. Training only: inference never reads it.
+    #[serde(
+        default,
+        with = "optional_width",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub box_head_hidden: Option<usize>,
+}
+
+/// Serde for an optional module width: absent, `null` and `0` (how files written before the
+/// field was an `Option` say "none") read as `None`; `None` is not written.
+pub mod optional_width {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<usize>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(w) => s.serialize_some(w),
+            None => s.serialize_none(),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<usize>, D::Error> {
+        Ok(Option::<usize>::deserialize(d)?.filter(|&w| w > 0))
+    }
 }
 
 fn default_ln_eps() -> f64 {
@@ -165,15 +191,15 @@ impl Pi0Config {
             min_period: 4e-3,
             max_period: 4.0,
             rope_theta: 10_000.0,
-            crop_pos_hidden: 0,
-            box_head_hidden: 0,
+            crop_pos_hidden: None,
+            box_head_hidden: None,
         }
     }
 
     /// AtVLA at the published size: π0 + 4 registers + the crop-position MLP (paper Table 5).
     pub fn atvla() -> Self {
         let mut c = Self::pi0().with_registers(4);
-        c.crop_pos_hidden = 256;
+        c.crop_pos_hidden = Some(256);
         c
     }
 
@@ -218,8 +244,8 @@ impl Pi0Config {
             min_period: 4e-3,
             max_period: 4.0,
             rope_theta: 10_000.0,
-            crop_pos_hidden: 0,
-            box_head_hidden: 0,
+            crop_pos_hidden: None,
+            box_head_hidden: None,
         }
     }
 
@@ -269,7 +295,7 @@ impl Pi0Config {
             "demo" => Ok(Self::demo()),
             "tiny-atvla" => {
                 let mut c = Self::tiny().with_registers(4);
-                c.crop_pos_hidden = 16;
+                c.crop_pos_hidden = Some(16);
                 c.action_horizon = 10;
                 Ok(c)
             }
@@ -281,6 +307,16 @@ impl Pi0Config {
 
     /// Checks the structural constraints of joint two-stream attention.
     pub fn validate(&self) -> Result<()> {
+        for (what, w) in [
+            ("crop_pos_hidden", self.crop_pos_hidden),
+            ("box_head_hidden", self.box_head_hidden),
+        ] {
+            if w == Some(0) {
+                return Err(Error::config(format!(
+                    "{what} is 0: leave it out (or null) for a model without that module"
+                )));
+            }
+        }
         let (a, b) = (&self.llm, &self.expert);
         if a.depth != b.depth || a.num_heads != b.num_heads || a.num_kv_heads != b.num_kv_heads {
             return Err(Error::config(format!(
@@ -418,8 +454,8 @@ impl Pi0Config {
             || self.vision.hidden_size != published.vision.hidden_size
             || self.vision.num_layers != published.vision.num_layers
             || self.vision.num_registers != 0
-            || self.crop_pos_hidden != 0
-            || self.box_head_hidden != 0
+            || self.crop_pos_hidden.is_some()
+            || self.box_head_hidden.is_some()
         {
             return None;
         }
@@ -461,6 +497,28 @@ impl Pi0Config {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Files that wrote `0` for "no module" (every atvla.json before the widths were options)
+    /// read as `None`; `None` is left out of what is written, and a width round-trips.
+    #[test]
+    fn module_widths_read_zero_and_null_as_none() {
+        let mut v = serde_json::to_value(Pi0Config::demo()).unwrap();
+        assert!(v.get("crop_pos_hidden").is_none() && v.get("box_head_hidden").is_none());
+        for none in [serde_json::json!(0), serde_json::Value::Null] {
+            v["crop_pos_hidden"] = none.clone();
+            v["box_head_hidden"] = none;
+            let c: Pi0Config = serde_json::from_value(v.clone()).unwrap();
+            assert_eq!((c.crop_pos_hidden, c.box_head_hidden), (None, None));
+        }
+        v["crop_pos_hidden"] = serde_json::json!(64);
+        let c: Pi0Config = serde_json::from_value(v).unwrap();
+        assert_eq!(c.crop_pos_hidden, Some(64));
+        let back: Pi0Config = serde_json::from_value(serde_json::to_value(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+        let mut zero = Pi0Config::demo();
+        zero.box_head_hidden = Some(0);
+        assert!(zero.validate().is_err());
+    }
 
     #[test]
     fn presets_validate() {

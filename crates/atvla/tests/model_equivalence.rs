@@ -352,7 +352,7 @@ fn a_dropped_crop_segment_is_the_base_only_path() {
 #[test]
 fn batched_crop_embedding_equals_one_crop_at_a_time() {
     let mut cfg = Pi0Config::tiny().with_registers(4);
-    cfg.crop_pos_hidden = 8;
+    cfg.crop_pos_hidden = Some(8);
     let (m, _) = Pi0Model::random(&cfg, 5, DType::F32, &Device::Cpu).unwrap();
     let s = cfg.vision.image_size;
     let crops = det(&[2, 3, s, s], 41, 1.0);

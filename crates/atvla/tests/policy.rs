@@ -279,8 +279,8 @@ fn gate_above_tau_returns_the_chunk_of_the_crop_extended_cache() {
     let d = &out.diagnostics;
     assert!(d.fired, "U = {:?} > τ = -1", d.uncertainty);
     assert!(d.refined, "refinement skipped: {:?}", d.invalid_reason);
-    let cam = d.view.unwrap();
-    let b = d.box_original.unwrap();
+    let sel = d.crop.unwrap();
+    let (cam, b) = (sel.camera, sel.box_original);
     let maps = d.saliency.as_ref().unwrap();
     assert_eq!(maps.len(), 2, "one map per present camera");
     assert_eq!(maps[0].1.values.len(), 256);
@@ -296,13 +296,13 @@ fn gate_above_tau_returns_the_chunk_of_the_crop_extended_cache() {
     let round_trip = b
         .to_input(&resize_with_pad(img, s, s).unwrap().1)
         .to_array();
-    let box_input = d.box_input.unwrap().to_array();
+    let box_input = sel.box_input.to_array();
     assert!(round_trip
         .iter()
         .zip(box_input)
         .all(|(x, y)| (x - y).abs() < 1e-9));
     let crop = Tensor::from_vec(crop.data, (1, 3, s, s), &Device::Cpu).unwrap();
-    let embs = m.embed_crop(&crop, d.box_normalized.unwrap()).unwrap();
+    let embs = m.embed_crop(&crop, sel.box_normalized).unwrap();
     let (inp, state) = base_inputs(&pol, &o);
     let cache = m
         .prefill(&m.embed_prefix(&inp).unwrap(), Default::default())
@@ -354,7 +354,7 @@ fn invalid_rollout_falls_back_to_the_base_prediction() {
         }
         other => panic!("expected a too-small crop, got {other:?}"),
     }
-    assert!(d.view.is_none() && d.box_original.is_none() && d.base_actions.is_none());
+    assert!(d.crop.is_none() && d.base_actions.is_none());
     let wire = serde_json::to_value(d).unwrap();
     assert_eq!(wire["invalid_reason"]["kind"], "too_small");
     // The returned chunk is the base mean, recomputed independently: the same noise (seed + call
@@ -384,9 +384,9 @@ fn external_crop_mode_uses_the_given_box() {
     o.crop_camera = 1;
     let out = pol.infer(&o).unwrap();
     let d = &out.diagnostics;
-    assert!(d.refined && d.view == Some(1) && d.uncertainty.is_none());
+    assert!(d.refined && d.crop.map(|c| c.camera) == Some(1) && d.uncertainty.is_none());
     assert_eq!(
-        d.box_original,
+        d.crop.map(|c| c.box_original),
         Some(PixelBox::new(10.0, 20.0, 150.0, 160.0))
     );
     let wire = serde_json::to_value(d).unwrap();
@@ -422,8 +422,8 @@ fn atvla_mode_takes_the_callers_box_only_when_the_gate_fires() {
     let d = &fired.diagnostics;
     assert!(d.fired && d.refined);
     assert_eq!(
-        (d.view, d.box_original, d.window_score),
-        (Some(0), Some(b), None)
+        d.crop.map(|c| (c.camera, c.box_original, c.score)),
+        Some((0, b, None))
     );
     assert!(d.saliency.is_none(), "no rollout ran");
     let ext = policy(PolicyConfig {
@@ -435,7 +435,7 @@ fn atvla_mode_takes_the_callers_box_only_when_the_gate_fires() {
     assert!(max_abs(&fired.actions, &ext.actions) < 1e-5);
     let closed = policy(PolicyConfig::default()).infer(&o).unwrap();
     let d = &closed.diagnostics;
-    assert!(!d.fired && !d.refined && d.box_original.is_none());
+    assert!(!d.fired && !d.refined && d.crop.is_none());
     // Without the box the same gate crops where the rollout points.
     o.external_box = None;
     let own = policy(PolicyConfig {
@@ -444,7 +444,10 @@ fn atvla_mode_takes_the_callers_box_only_when_the_gate_fires() {
     })
     .infer(&o)
     .unwrap();
-    assert!(own.diagnostics.window_score.is_some() || own.diagnostics.invalid_reason.is_some());
+    assert!(
+        own.diagnostics.crop.is_some_and(|c| c.score.is_some())
+            || own.diagnostics.invalid_reason.is_some()
+    );
 }
 
 #[test]
@@ -587,13 +590,16 @@ fn the_crop_reads_detail_that_only_the_full_resolution_image_has() {
     o.external_box = Some(b);
     let out = pol.infer(&o).unwrap();
     let d = &out.diagnostics;
-    assert!(d.refined && d.view == Some(0));
-    assert_eq!(d.box_input, Some(PixelBox::new(80.0, 80.0, 144.0, 144.0)));
+    assert!(d.refined && d.crop.map(|c| c.camera) == Some(0));
+    assert_eq!(
+        d.crop.map(|c| c.box_input),
+        Some(PixelBox::new(80.0, 80.0, 144.0, 144.0))
+    );
 
     // The base view of the region is flat; the crop that entered the vision tower is not.
     let (base, _) = resize_with_pad(&big, s, s).unwrap();
     let base_var = region_variance(&base, (80, 144), (80, 144));
-    let crop = d.crop.as_ref().expect("return_crop keeps the crop");
+    let crop = d.crop_image.as_ref().expect("return_crop keeps the crop");
     assert_eq!((crop.h, crop.w), (s, s));
     let crop_var = region_variance(crop, (0, s), (0, s));
     assert!(base_var < 1e-12, "base view variance {base_var}");
@@ -605,7 +611,9 @@ fn the_crop_reads_detail_that_only_the_full_resolution_image_has() {
     let (h, a) = (m.cfg.action_horizon, m.cfg.max_action_dim);
     let noise = gaussian_noise(&[1, h, a], 4, &Device::Cpu).unwrap();
     let pixels = Tensor::from_vec(crop.data.clone(), (1, 3, s, s), &Device::Cpu).unwrap();
-    let embs = m.embed_crop(&pixels, d.box_normalized.unwrap()).unwrap();
+    let embs = m
+        .embed_crop(&pixels, d.crop.unwrap().box_normalized)
+        .unwrap();
     let (inp, state) = base_inputs(&pol, &o);
     let cache = m
         .prefill(&m.embed_prefix(&inp).unwrap(), Default::default())

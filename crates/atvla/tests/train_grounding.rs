@@ -247,7 +247,7 @@ fn a_batch_with_every_crop_dropped_is_the_base_only_loss() {
 #[test]
 fn box_head_reads_the_base_prefix_and_l_cp_trains_it() {
     let mut cfg = tiny();
-    cfg.box_head_hidden = 16;
+    cfg.box_head_hidden = Some(16);
     let params = atvla::model::checkpoint::random_params(&cfg, 10, &Device::Cpu).unwrap();
     let spec = TrainableSpec {
         box_head: true,

@@ -445,10 +445,14 @@ pub fn add_modules(
         ),
         (
             "crop-position MLP width",
-            have.crop_pos_hidden,
-            want.crop_pos_hidden,
+            have.crop_pos_hidden.unwrap_or(0),
+            want.crop_pos_hidden.unwrap_or(0),
         ),
-        ("box head width", have.box_head_hidden, want.box_head_hidden),
+        (
+            "box head width",
+            have.box_head_hidden.unwrap_or(0),
+            want.box_head_hidden.unwrap_or(0),
+        ),
     ] {
         if h != 0 && h != w {
             return Err(Error::config(format!(
@@ -557,7 +561,7 @@ mod tests {
     #[test]
     fn the_training_init_has_unit_norms_zero_biases_and_drawn_matrices() -> Result<()> {
         let mut cfg = Pi0Config::preset("tiny-atvla")?;
-        cfg.box_head_hidden = 8;
+        cfg.box_head_hidden = Some(8);
         let d = Device::Cpu;
         let p = random_params_with(&cfg, 3, &d, Init::Train)?;
         let values = |k: &str| -> Result<Vec<f32>> { Ok(p[k].flatten_all()?.to_vec1()?) };
@@ -610,7 +614,7 @@ mod tests {
         let have = Pi0Config::tiny();
         let mut want = Pi0Config::preset("tiny-atvla")?;
         want.action_horizon = have.action_horizon;
-        want.box_head_hidden = 8;
+        want.box_head_hidden = Some(8);
         let mut params = random_params(&have, 1, &d)?;
         let before = params.clone();
         let added = add_modules(&mut params, &have, &want, 5, &d)?;

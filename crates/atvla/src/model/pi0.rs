@@ -104,18 +104,14 @@ impl Pi0Model {
                 dtype,
             )?,
             action_head: ActionHead::load(root, cfg)?,
-            crop_pos: match cfg.crop_pos_hidden {
-                0 => None,
-                h => Some(CropPositionMlp::load(
-                    &root.pp(CROP_POS_MLP),
-                    h,
-                    cfg.llm.width,
-                )?),
-            },
-            box_head: match cfg.box_head_hidden {
-                0 => None,
-                h => Some(BoxHead::load(&root.pp(BOX_HEAD), h, cfg.llm.width)?),
-            },
+            crop_pos: cfg
+                .crop_pos_hidden
+                .map(|h| CropPositionMlp::load(&root.pp(CROP_POS_MLP), h, cfg.llm.width))
+                .transpose()?,
+            box_head: cfg
+                .box_head_hidden
+                .map(|h| BoxHead::load(&root.pp(BOX_HEAD), h, cfg.llm.width))
+                .transpose()?,
             recompute: None,
         })
     }
@@ -619,7 +615,9 @@ impl Pi0Model {
     /// excluded), the MLP. `[B, 4]`, normalised `(x1, y1, x2, y2)`.
     pub fn predict_box(&self, prefix: &Prefix, prefix_hidden: &Tensor) -> Result<Tensor> {
         let head = self.box_head.as_ref().ok_or_else(|| {
-            Error::config("L_cp needs a box head (box_head_hidden > 0; `atvla train` adds one)")
+            Error::config(
+                "L_cp needs a box head (box_head_hidden; `atvla train` adds one with add.box_head)",
+            )
         })?;
         let normed = self
             .backbone
@@ -693,10 +691,10 @@ pub fn open_checkpoint(
         .shape(&format!("{CROP_POS_MLP}.fc1.weight"))
         .as_deref()
     {
-        cfg.crop_pos_hidden = *h;
+        cfg.crop_pos_hidden = Some(*h);
     }
     if let Some([h, _]) = weights.shape(&format!("{BOX_HEAD}.fc1.weight")).as_deref() {
-        cfg.box_head_hidden = *h;
+        cfg.box_head_hidden = Some(*h);
     }
     cfg.validate()?;
     let known = param_shapes(&cfg, device)?;

@@ -108,8 +108,8 @@ impl CustomOp1 for GeluTanh {
 
 /// `gelu_pytorch_tanh` (SigLIP MLP, Gemma FFN).
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    if !x.device().is_cpu() {
-        // GPU builds use candle's kernel.
+    if !super::paths::fast_cpu(x.device()) {
+        // Other devices (and forced generic paths) use candle's kernel.
         return x.gelu();
     }
     let x = if x.is_contiguous() {
@@ -202,7 +202,7 @@ pub fn gelu_tanh_gated(y: &Tensor) -> Result<Tensor> {
             "gelu-gated: last dimension {two_f} is odd"
         )));
     }
-    if !y.device().is_cpu() || y.dtype() != DType::F32 {
+    if !super::paths::fast_cpu(y.device()) || y.dtype() != DType::F32 {
         let f = two_f / 2;
         return gelu_tanh(&y.narrow(last, 0, f)?)? * y.narrow(last, f, f)?;
     }

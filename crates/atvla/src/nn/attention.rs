@@ -173,7 +173,7 @@ fn fused_applies(
     ts.extend(mask);
     let f32_cpu = ts
         .iter()
-        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && t.rank() == 4);
+        .all(|t| super::paths::fast_cpu(t.device()) && t.dtype() == DType::F32 && t.rank() == 4);
     if !f32_cpu {
         return false;
     }

@@ -177,7 +177,11 @@ fn from_f32_to_bf16(v: &[f32]) -> Vec<half::bf16> {
 /// CPU, MKL's native bf16 GEMM available ([`GemmPath::bf16_native`]), and `w` not a `Var` (an
 /// optimiser would update it in place, leaving the pack stale). Otherwise `None`.
 pub fn pack(w: &Tensor) -> Result<Option<Arc<PackedBf16>>> {
-    if !w.device().is_cpu() || w.dtype() != DType::BF16 || w.rank() != 2 || w.track_op() {
+    if !super::paths::fast_cpu(w.device())
+        || w.dtype() != DType::BF16
+        || w.rank() != 2
+        || w.track_op()
+    {
         return Ok(None);
     }
     if !path().bf16_native {
@@ -415,7 +419,7 @@ pub fn needs_grad(t: &Tensor) -> bool {
 
 fn cpu_2d_operands(x: &Tensor, w: &Tensor) -> bool {
     let mixed_ok = x.dtype() == w.dtype() || (x.dtype() == DType::F32 && w.dtype() == DType::BF16);
-    x.device().is_cpu()
+    super::paths::fast_cpu(x.device())
         && w.device().is_cpu()
         && mixed_ok
         && x.rank() == 2
@@ -615,7 +619,7 @@ fn portable_sgemm_into(
 /// matmul. Differentiable either way.
 pub fn bmm(a: &Tensor, b: &Tensor, layout: BLayout) -> Result<Tensor> {
     let mkl_ok = path().mkl_f32
-        && a.device().is_cpu()
+        && super::paths::fast_cpu(a.device())
         && b.device().is_cpu()
         && a.dtype() == DType::F32
         && b.dtype() == DType::F32

@@ -13,6 +13,7 @@ pub mod kernels;
 pub mod linear;
 pub mod mkl;
 pub mod norm;
+pub mod paths;
 pub mod rope;
 
 pub use attention::{attention, AttentionOptions, AttentionOutput, KvBlock};

@@ -381,15 +381,11 @@ impl AtvlaPolicy {
             fired,
             refined: base_actions.is_some(),
             invalid_reason,
-            view: sel.map(|s| s.camera),
-            box_original: sel.map(|s| s.box_original),
-            box_input: sel.map(|s| s.box_input),
-            box_normalized: sel.map(|s| s.box_normalized),
-            window_score: sel.and_then(|s| s.score),
+            crop: sel,
             base_actions,
             base_first_sample: base_first,
             saliency,
-            crop: crop_image,
+            crop_image,
             times,
         };
         PolicyOutput {

@@ -6,9 +6,10 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::data::image::{ImageF32, PixelBox};
+use crate::data::image::ImageF32;
 use crate::policy::atvla::Mode;
 use crate::policy::invalid::InvalidRollout;
+use crate::policy::locate::Selection;
 use crate::policy::rollout::SaliencyMap;
 
 /// Seconds per phase of one call.
@@ -112,15 +113,11 @@ pub struct Diagnostics {
     pub refined: bool,
     /// Why refinement was skipped after the gate fired (invalid rollout), if it was.
     pub invalid_reason: Option<InvalidRollout>,
-    /// Camera of the crop.
-    pub view: Option<usize>,
-    /// Crop box in the original observation's pixels.
-    pub box_original: Option<PixelBox>,
-    /// Crop box in the 224 model-input frame of that camera.
-    pub box_input: Option<PixelBox>,
-    /// Normalised box `b` fed to the crop-position MLP (eq. `eq:aug-prefix`).
-    pub box_normalized: Option<[f32; 4]>,
-    pub window_score: Option<f64>,
+    /// The crop that was chosen (camera, box in the original and in the 224 input, `b` of the
+    /// crop-position MLP, window score), when the gate fired and a crop was found; its fields
+    /// sit at the top level of the serialised diagnostics.
+    #[serde(flatten)]
+    pub crop: Option<Selection>,
     /// The base-path chunk when the refined one is returned (for threshold calibration).
     #[serde(skip)]
     pub base_actions: Option<Vec<f32>>,
@@ -135,7 +132,7 @@ pub struct Diagnostics {
     /// The crop exactly as it entered the vision tower, `[3, 224, 224]` in `[-1, 1]`, on request
     /// (`PolicyConfig::return_crop`).
     #[serde(skip)]
-    pub crop: Option<ImageF32>,
+    pub crop_image: Option<ImageF32>,
     pub times: PhaseTimes,
 }
 
@@ -171,15 +168,48 @@ mod tests {
 
     #[test]
     fn boxes_and_reasons_keep_their_wire_shape() {
+        use crate::data::image::PixelBox;
         let d = Diagnostics {
-            box_original: Some(PixelBox::new(1.0, 2.0, 3.5, 4.0)),
-            invalid_reason: Some(InvalidRollout::NoFiniteCandidate),
+            crop: Some(Selection {
+                camera: 1,
+                box_original: PixelBox::new(1.0, 2.0, 3.5, 4.0),
+                box_input: PixelBox::new(0.5, 1.0, 1.75, 2.0),
+                box_normalized: [0.25, 0.5, 0.875, 1.0],
+                score: Some(0.5),
+            }),
+            crop_image: Some(ImageF32 {
+                h: 1,
+                w: 1,
+                data: vec![0.0; 3],
+            }),
             ..Default::default()
         };
         let v = serde_json::to_value(&d).unwrap();
+        assert_eq!(v["view"], 1);
         assert_eq!(v["box_original"], serde_json::json!([1.0, 2.0, 3.5, 4.0]));
-        assert_eq!(v["box_input"], serde_json::Value::Null);
+        assert_eq!(v["box_input"], serde_json::json!([0.5, 1.0, 1.75, 2.0]));
+        assert_eq!(
+            v["box_normalized"],
+            serde_json::json!([0.25, 0.5, 0.875, 1.0])
+        );
+        assert_eq!(v["window_score"], 0.5);
+        assert!(v.get("crop").is_none() && v.get("crop_image").is_none());
+        assert!(v.get("base_actions").is_none());
+
+        let none = Diagnostics {
+            invalid_reason: Some(InvalidRollout::NoFiniteCandidate),
+            ..Default::default()
+        };
+        let v = serde_json::to_value(&none).unwrap();
         assert_eq!(v["invalid_reason"]["kind"], "no_finite_candidate");
-        assert!(v.get("crop").is_none() && v.get("base_actions").is_none());
+        for k in [
+            "view",
+            "box_original",
+            "box_input",
+            "box_normalized",
+            "window_score",
+        ] {
+            assert!(v.get(k).is_none(), "{k} without a crop");
+        }
     }
 }

@@ -25,9 +25,11 @@ use crate::policy::window::{select_crop, CropError};
 /// Tokens before the actions in pi0's suffix `[state, a_1 … a_H]` (openpi `embed_suffix`).
 pub const STATE_TOKENS: usize = 1;
 
-/// The crop chosen for refinement.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The crop chosen for refinement (on the wire as `view`, `box_original`, `box_input`,
+/// `box_normalized`, `window_score`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Selection {
+    #[serde(rename = "view")]
     pub camera: usize,
     /// In the original observation's pixels: what is cropped.
     pub box_original: PixelBox,
@@ -36,6 +38,7 @@ pub struct Selection {
     /// `b` of the crop-position MLP (eq. `eq:aug-prefix`).
     pub box_normalized: [f32; 4],
     /// Window score (eq. `eq:crop-window-app`); `None` for an external box.
+    #[serde(rename = "window_score")]
     pub score: Option<f64>,
 }
 

@@ -116,6 +116,27 @@ impl CustomOp3 for Recompute {
         Ok((out, yl.shape().clone()))
     }
 
+    /// The same identity on the GPU: [`checkpoint`] hands over a fresh contiguous output (from
+    /// offset 0, the whole buffer), which candle's CUDA clone copies as a whole. Without the
+    /// `cuda` feature these are candle's placeholder types, never reached.
+    fn cuda_fwd(
+        &self,
+        _xs: &candle_core::CudaStorage,
+        _xl: &Layout,
+        ys: &candle_core::CudaStorage,
+        yl: &Layout,
+        _anchor: &candle_core::CudaStorage,
+        _al: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        use candle_core::backend::BackendStorage;
+        if !yl.is_contiguous() || yl.start_offset() != 0 {
+            return Err(candle_core::Error::Msg(
+                "remat: the block's output must be a fresh contiguous tensor".into(),
+            ));
+        }
+        Ok((ys.try_clone(yl)?, yl.shape().clone()))
+    }
+
     fn bwd(
         &self,
         x: &Tensor,
@@ -146,13 +167,28 @@ impl CustomOp3 for Recompute {
 
 /// `block(x)` with recomputation: the forward keeps only `x` and the output; the backward
 /// reruns `block`, passes `dL/dx` on to the graph before it, and puts the gradients of
-/// `params` (every `Var` the block reads) into `sink`. CPU only.
+/// `params` (every `Var` the block reads) into `sink`. On the CPU and CUDA (the op's forward is
+/// a copy; its backward is candle ops); on other devices the block runs with its graph kept
+/// (no recomputation, logged once), which gives the same gradients with more memory.
 pub fn checkpoint(block: Block, params: Vec<Var>, sink: &GradSink, x: &Tensor) -> Result<Tensor> {
-    if !x.device().is_cpu() {
-        return Err(Error::input("remat: recomputation runs on the CPU only"));
+    let dev = x.device();
+    if !(dev.is_cpu() || dev.is_cuda()) {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            tracing::warn!(
+                "remat: no recomputation on {dev:?} (CPU and CUDA only): blocks keep their graphs"
+            );
+        });
+        return Ok(block(x)?);
     }
-    // Detached: the block's graph (all its intermediates) is dropped here.
-    let y = block(&x.detach())?.detach().contiguous()?;
+    // Detached: the block's graph (all its intermediates) is dropped here. Off the CPU the op
+    // copies the output's whole buffer: make it a fresh one.
+    let y = block(&x.detach())?.detach();
+    let y = if dev.is_cpu() {
+        y.contiguous()?
+    } else {
+        y.affine(1.0, 0.0)?
+    };
     let anchor = match params.first() {
         Some(p) => p.as_tensor().clone(),
         None if x.track_op() => x.clone(),
