@@ -62,6 +62,9 @@ enum DemoCmd {
         /// First seed (default: the manifest's first held-out seed).
         #[arg(long)]
         seed_start: Option<u64>,
+        /// Which frame of each seed.
+        #[arg(long, value_enum, default_value_t = crate::demo_report::ProbeFrame::Decisive)]
+        frame: crate::demo_report::ProbeFrame,
     },
 }
 
@@ -205,7 +208,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
             models,
             episodes,
             seed_start,
-        }) => crate::demo_report::print_probes(&models, episodes, seed_start),
+            frame,
+        }) => crate::demo_report::print_probes(&models, episodes, seed_start, frame),
         Some(DemoCmd::Eval(e)) => {
             crate::deprecated("demo eval", "eval sim");
             run_eval(e)

@@ -345,7 +345,7 @@ pub fn run(a: ReportArgs) -> Result<()> {
         register_maps(&with_registers, seeds[0], &a.out.join("registers.png"))?;
     }
     let probe_seeds: Vec<u64> = (seed_start..seed_start + PROBE_FRAMES).collect();
-    let probes = probe_rows(&m, &a.models, &probe_seeds)?;
+    let probes = probe_rows(&m, &a.models, &probe_seeds, ProbeFrame::Decisive)?;
     let calibration = read_calibration(&a.models);
     let cal_png = a.models.join("calibration/u_vs_delta_e.png");
     if cal_png.is_file() {
@@ -907,12 +907,22 @@ pub(crate) struct Probe {
     pub r2_button_offset: f64,
 }
 
-/// Frames the probes read: the first frame of this many seeds from the report's first seed
+/// Which frame of each seed the probes read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum ProbeFrame {
+    /// Where the scripted expert hovers over the plate's centre before its final move (the
+    /// effector's crosshair and shadow over the plate): the frame on which looking closer decides.
+    Decisive,
+    /// The episode's first frame (the effector at its start, away from the plate as a rule).
+    First,
+}
+
+/// Frames the probes read: one frame of this many seeds from the report's first seed
 /// (more than a row's episodes: a 256-dimensional probe needs many more frames than 140).
 pub(crate) const PROBE_FRAMES: u64 = 1000;
 
 /// The frames' targets, in 448 px: the red plate's centre and the button's offset from it.
-struct ProbeFrame {
+struct Probed {
     frame: ImageU8,
     plate: [f64; 2],
     offset: [f64; 2],
@@ -962,12 +972,17 @@ fn central_pixels(img: &ImageF32, patch: usize) -> Vec<f64> {
 
 /// The paper's register claim at this scale, and whether the crop holds what the base view
 /// does not: linear probes of the red plate's position and of the button's offset from the
-/// plate's centre (px) on the first frames of `seeds` (70 % to fit, 30 % to score). Base view
+/// plate's centre (px) on one frame of each of `seeds` (`which`) (70 % to fit, 30 % to score). Base view
 /// (224): register outputs, pooled patch tokens, the first patch token, for π0 and each model with
 /// registers. b^gt's crop (re-encoded at 224, as the oracle row and training crop): the central
 /// 2 × 2 patches' embeddings before the encoder and their tokens after it, for π0 and each model
 /// trained with crops, and the crop's central pixels as the reference.
-pub(crate) fn probe_rows(m: &Manifest, models: &Path, seeds: &[u64]) -> Result<Vec<Probe>> {
+pub(crate) fn probe_rows(
+    m: &Manifest,
+    models: &Path,
+    seeds: &[u64],
+    which: ProbeFrame,
+) -> Result<Vec<Probe>> {
     let mut out = Vec::new();
     if seeds.len() < 20 {
         return Ok(out);
@@ -977,10 +992,14 @@ pub(crate) fn probe_rows(m: &Manifest, models: &Path, seeds: &[u64]) -> Result<V
     for &seed in seeds {
         let env = Env::new(seed);
         let t = env.scene().target();
-        let frame = rgb(&env.observe())?;
+        let obs = match which {
+            ProbeFrame::First => env.observe(),
+            ProbeFrame::Decisive => decisive_frame(seed)?.0,
+        };
+        let frame = rgb(&obs)?;
         let [x1, y1, x2, y2] = env.scene().task_box().map(f64::from);
         let crop_box = pad_clip(PixelBox::new(x1, y1, x2, y2), frame.w, frame.h);
-        frames.push(ProbeFrame {
+        frames.push(Probed {
             frame,
             plate: [t.centre[0] * px, t.centre[1] * px],
             offset: [
@@ -1075,7 +1094,12 @@ pub(crate) fn probe_rows(m: &Manifest, models: &Path, seeds: &[u64]) -> Result<V
 }
 
 /// `atvla demo probe`: the probe table of the models in `models` on `episodes` frames.
-pub(crate) fn print_probes(models: &Path, episodes: u64, seed_start: Option<u64>) -> Result<()> {
+pub(crate) fn print_probes(
+    models: &Path,
+    episodes: u64,
+    seed_start: Option<u64>,
+    which: ProbeFrame,
+) -> Result<()> {
     if episodes < 20 {
         bail!("--episodes must be at least 20 (the probes fit on 70 % and score the rest)");
     }
@@ -1084,7 +1108,7 @@ pub(crate) fn print_probes(models: &Path, episodes: u64, seed_start: Option<u64>
     let seeds: Vec<u64> = (start..start + episodes).collect();
     println!("| model | features | dims | R² plate position | R² button offset |");
     println!("|---|---|---:|---:|---:|");
-    for p in probe_rows(&m, models, &seeds)? {
+    for p in probe_rows(&m, models, &seeds, which)? {
         println!("{}", probe_line(&p));
     }
     Ok(())
@@ -1211,7 +1235,7 @@ fn markdown(r: &Report) -> String {
         let _ = writeln!(
             s,
             "## What the vision tokens hold (linear probes)\n\nRidge probes on standardised \
-             features (λ chosen by 5-fold cross-validation) fitted on the first frames of 70 % of \
+             features (λ chosen by 5-fold cross-validation) fitted on the decisive frame (the expert hovering over the plate's centre) of 70 % of \
              {PROBE_FRAMES} held-out seeds and scored (R², mean over x and y; 0 is the mean's, 1 \
              perfect) on the other 30 %: the red plate's position and the button's offset from \
              the plate's centre, from the 224 base view and from b^gt's crop re-encoded at 224 \
