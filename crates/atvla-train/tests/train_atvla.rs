@@ -351,7 +351,10 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
     let d = &out.diagnostics;
     // The gate fires, the rollout is valid, a crop inside the frame is chosen and re-encoded.
     assert!(d.fired && d.refined, "{d:?}");
-    let b = d.crop.expect("a refined call names its crop").box_normalized;
+    let b = d
+        .crop
+        .expect("a refined call names its crop")
+        .box_normalized;
     assert!(
         b[0] >= 0.0 && b[1] >= 0.0 && b[2] <= 1.0 && b[3] <= 1.0 && b[0] < b[2] && b[1] < b[3],
         "{b:?}"
