@@ -18,6 +18,7 @@ cargo test --workspace --locked
 
 echo "== the device-generic paths (what CUDA runs) forced on the CPU: golden parity, gradient parity with LeRobot (with and without recomputation), the policy"
 ATVLA_GENERIC_PATHS=1 cargo test --locked -p atvla --test golden_lerobot --test train_grad_parity --test policy
+ATVLA_GENERIC_PATHS=1 cargo test --locked -p atvla --lib nn::paths
 
 echo "== build atvla and the stub server"
 cargo build --locked -p atvla-cli

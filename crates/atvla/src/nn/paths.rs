@@ -42,6 +42,15 @@ pub fn fast_cpu(device: &Device) -> bool {
 mod tests {
     use super::*;
 
+    /// Under `ATVLA_GENERIC_PATHS=1` (scripts/test.sh's second run) the CPU takes no fast path;
+    /// otherwise it does.
+    #[test]
+    fn the_environment_decides_the_cpu_path() {
+        let forced = std::env::var(GENERIC_PATHS_ENV).is_ok_and(|v| parse_flag(&v));
+        assert_eq!(generic_forced(), forced);
+        assert_eq!(fast_cpu(&Device::Cpu), !forced);
+    }
+
     #[test]
     fn the_flag_reads_the_usual_spellings() {
         for on in ["1", "true", " yes", "on"] {
