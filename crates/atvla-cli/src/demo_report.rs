@@ -80,6 +80,10 @@ pub struct ReportArgs {
     /// First held-out seed (default: the manifest's); every row runs the same seeds.
     #[arg(long)]
     seed_start: Option<u64>,
+    /// Frames the linear probes read (one decisive frame per seed from the first held-out seed);
+    /// fewer than 20 leaves the probes out of the report.
+    #[arg(long, default_value_t = PROBE_FRAMES)]
+    pub(crate) probe_frames: u64,
     /// No progress bars.
     #[arg(long)]
     no_progress: bool,
@@ -344,7 +348,7 @@ pub fn run(a: ReportArgs) -> Result<()> {
     if !with_registers.is_empty() {
         register_maps(&with_registers, seeds[0], &a.out.join("registers.png"))?;
     }
-    let probe_seeds: Vec<u64> = (seed_start..seed_start + PROBE_FRAMES).collect();
+    let probe_seeds: Vec<u64> = (seed_start..seed_start + a.probe_frames).collect();
     let probes = probe_rows(&m, &a.models, &probe_seeds, ProbeFrame::Decisive)?;
     let calibration = read_calibration(&a.models);
     let cal_png = a.models.join("calibration/u_vs_delta_e.png");
@@ -359,6 +363,7 @@ pub fn run(a: ReportArgs) -> Result<()> {
         us: &us,
         looks: &looks,
         probes: &probes,
+        probe_frames: a.probe_frames,
         calibration: calibration.as_ref(),
         models: &a.models,
         seed_start,
@@ -1139,6 +1144,7 @@ struct Report<'a> {
     us: &'a [f64],
     looks: &'a [Looked],
     probes: &'a [Probe],
+    probe_frames: u64,
     calibration: Option<&'a serde_json::Value>,
     models: &'a Path,
     seed_start: u64,
@@ -1236,17 +1242,25 @@ fn markdown(r: &Report) -> String {
             s,
             "## What the vision tokens hold (linear probes)\n\nRidge probes on standardised \
              features (λ chosen by 5-fold cross-validation) fitted on the decisive frame (the expert hovering over the plate's centre) of 70 % of \
-             {PROBE_FRAMES} held-out seeds and scored (R², mean over x and y; 0 is the mean's, 1 \
+             {} held-out seeds and scored (R², mean over x and y; 0 is the mean's, 1 \
              perfect) on the other 30 %: the red plate's position and the button's offset from \
              the plate's centre, from the 224 base view and from b^gt's crop re-encoded at 224 \
              (the oracle row's crop; centred on the plate, so its position is not asked). The \
              pixel row is what the crop holds before any tower.\n\n\
-             | model | features | dims | R² plate position | R² button offset |\n|---|---|---:|---:|---:|"
+             | model | features | dims | R² plate position | R² button offset |\n|---|---|---:|---:|---:|",
+            r.probe_frames
         );
         for p in r.probes {
             let _ = writeln!(s, "{}", probe_line(p));
         }
         s.push('\n');
+    } else {
+        let _ = writeln!(
+            s,
+            "## What the vision tokens hold (linear probes)\n\nNot run: {} probe frames \
+             (`--probe-frames`), fewer than the 20 a 70 / 30 split needs.\n",
+            r.probe_frames
+        );
     }
     let _ = writeln!(
         s,

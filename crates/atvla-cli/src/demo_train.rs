@@ -137,6 +137,9 @@ pub struct DemoTrainArgs {
     /// Override the evaluation episodes per variant.
     #[arg(long)]
     eval_episodes: Option<u64>,
+    /// Frames the report's linear probes read (default: the report's).
+    #[arg(long)]
+    probe_frames: Option<u64>,
     /// Also copy OUT/models into this directory (e.g. demo/models, what `atvla demo` reads).
     #[arg(long)]
     publish: Option<PathBuf>,
@@ -607,16 +610,17 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
         models: entries,
     };
     write_json(&models.join("manifest.json"), &manifest)?;
-    steps.run(
-        "report",
-        progress(vec![
-            "demo".into(),
-            "--models".into(),
-            s(&models),
-            "--out".into(),
-            s(&out.join("report")),
-        ]),
-    )?;
+    let mut report = vec![
+        "demo".into(),
+        "--models".into(),
+        s(&models),
+        "--out".into(),
+        s(&out.join("report")),
+    ];
+    if let Some(n) = a.probe_frames {
+        report.extend(["--probe-frames".into(), n.to_string()]);
+    }
+    steps.run("report", progress(report))?;
     if let Some(dst) = &a.publish {
         copy_dir(&models, dst)?;
         eprintln!("published the models to {}", dst.display());

@@ -220,6 +220,8 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
         "0.25",
         "--eval-episodes",
         "2",
+        "--probe-frames",
+        "20",
         "--no-progress",
     ];
     let mut args = vec!["demo", "train", "--out", r.as_str()];
@@ -243,6 +245,8 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
     let md = std::fs::read_to_string(report.join("report.md")).unwrap();
     assert!(md.contains("--demos 6 --pretrain-steps 2"), "{md}");
     assert!(md.contains("exact McNemar p"), "{md}");
+    assert!(md.contains("of 70 % of 20 held-out seeds"), "{md}");
+    assert!(md.contains("| R² button offset |"), "{md}");
     for png in [
         "success",
         "uncertainty",
@@ -310,8 +314,12 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
         &run.join("models").display().to_string(),
         "--out",
         &re.display().to_string(),
+        "--probe-frames",
+        "0",
         "--no-progress",
     ]);
+    let md = std::fs::read_to_string(re.join("report.md")).unwrap();
+    assert!(md.contains("Not run: 0 probe frames"), "{md}");
     assert_eq!(
         outcomes(&re.join("summary.json")),
         outcomes(&report.join("summary.json"))
@@ -336,6 +344,8 @@ fn the_committed_demo_models_report() {
         &out.display().to_string(),
         "--episodes",
         "1",
+        "--probe-frames",
+        "20",
         "--no-progress",
     ]);
     assert!(table.contains("| **AtVLA at τ\\*** |"), "{table}");
