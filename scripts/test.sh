@@ -17,12 +17,13 @@ echo "== cargo test (workspace)"
 cargo test --workspace --locked
 
 echo "== the device-generic paths (what CUDA runs) forced on the CPU: golden parity, gradient parity with LeRobot (with and without recomputation), the policy"
-ATVLA_GENERIC_PATHS=1 cargo test --locked -p atvla --test golden_lerobot --test train_grad_parity --test policy
-ATVLA_GENERIC_PATHS=1 cargo test --locked -p atvla --lib nn::paths
+# --workspace, not -p atvla: the same feature set as the run above, so nothing is rebuilt (-p
+# resolves the dependencies' features alone and rebuilt them, ~3 min on 2 cores).
+ATVLA_GENERIC_PATHS=1 cargo test --workspace --locked --test golden_lerobot --test train_grad_parity --test policy
+ATVLA_GENERIC_PATHS=1 cargo test --workspace --locked --lib nn::paths
 
 echo "== build atvla and the stub server"
-cargo build --locked -p atvla-cli
-cargo build --locked -p atvla-serve --example stub_server
+cargo build --workspace --locked --bins --example stub_server
 TOK=crates/atvla/tests/fixtures/tokenizer/tokenizer.json
 DATA=crates/atvla-dataset/tests/fixtures/v30_images
 BOXES=crates/atvla-train/tests/fixtures/v30_images.boxes.jsonl
@@ -58,7 +59,7 @@ export ATVLA_SLOW_SERVER_CMD="$SERVE --debug-delay-ms {sleep_ms}"
 export ATVLA_EXPECT_REFINED=1
 
 echo "== scripts/gpu/check.sh --device cpu: the GPU check's dry run (parity, latency, a training step, its table)"
-cargo build --locked -q -p atvla --example bench_train
+cargo build --workspace --locked -q --example bench_train
 scripts/gpu/check.sh --device cpu --bin "$TARGET/debug/atvla" \
     --train-bin "$TARGET/debug/examples/bench_train" --out "$TARGET/test-sh/gpu-check"
 

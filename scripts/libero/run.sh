@@ -50,7 +50,7 @@ fi
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check "${REQ[@]}" -c "$HERE/constraints.txt"
 
 if [ -z "$SERVER_CMD" ]; then
-    (cd "$ROOT" && cargo build -q -p atvla-serve --example stub_server)
+    (cd "$ROOT" && cargo build -q --workspace --example stub_server)
     SERVER_CMD="${CARGO_TARGET_DIR:-$ROOT/target}/debug/examples/stub_server --port {port}"
 fi
 case "$SERVER_CMD" in

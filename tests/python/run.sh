@@ -27,9 +27,10 @@ fi
 
 cd "$ROOT"
 # The stub always: some tests run against it beside the server under test.
-cargo build -q -p atvla-serve --example stub_server
+# --workspace: the feature set scripts/test.sh and cargo test build with, so nothing rebuilds.
+cargo build -q --workspace --example stub_server
 if [ -z "${ATVLA_SERVER_CMD:-}" ]; then
-    cargo build -q -p atvla-cli
+    cargo build -q --workspace --bins
     ATVLA="$TARGET/debug/atvla"
     CKPT=${ATVLA_TEST_CHECKPOINT:-$TARGET/python-tests/tiny-atvla}
     rm -rf "$CKPT"
