@@ -56,9 +56,10 @@ enum DemoCmd {
         /// The models' directory (manifest.json + one policy directory per variant).
         #[arg(long, default_value = "demo/models")]
         models: PathBuf,
-        /// Frames (the first of each seed); 70 % fit, 30 % scored.
-        #[arg(long, default_value_t = crate::demo_report::PROBE_FRAMES)]
-        episodes: u64,
+        /// Frames, one per seed from the first (which one: `--frame`); 70 % fit, 30 % scored.
+        /// The report's `--probe-frames`; `--episodes` is the old spelling.
+        #[arg(long, alias = "episodes", default_value_t = crate::demo_report::PROBE_FRAMES)]
+        frames: u64,
         /// First seed (default: the manifest's first held-out seed).
         #[arg(long)]
         seed_start: Option<u64>,
@@ -206,10 +207,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
         }
         Some(DemoCmd::Probe {
             models,
-            episodes,
+            frames,
             seed_start,
             frame,
-        }) => crate::demo_report::print_probes(&models, episodes, seed_start, frame),
+        }) => crate::demo_report::print_probes(&models, frames, seed_start, frame),
         Some(DemoCmd::Eval(e)) => {
             crate::deprecated("demo eval", "eval sim");
             run_eval(e)

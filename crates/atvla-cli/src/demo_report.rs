@@ -1098,19 +1098,19 @@ pub(crate) fn probe_rows(
     Ok(out)
 }
 
-/// `atvla demo probe`: the probe table of the models in `models` on `episodes` frames.
+/// `atvla demo probe`: the probe table of the models in `models` on `frames` frames.
 pub(crate) fn print_probes(
     models: &Path,
-    episodes: u64,
+    frames: u64,
     seed_start: Option<u64>,
     which: ProbeFrame,
 ) -> Result<()> {
-    if episodes < 20 {
-        bail!("--episodes must be at least 20 (the probes fit on 70 % and score the rest)");
+    if frames < 20 {
+        bail!("--frames must be at least 20 (the probes fit on 70 % and score the rest)");
     }
     let m = read_manifest(models)?;
     let start = seed_start.unwrap_or(m.eval_seed_start);
-    let seeds: Vec<u64> = (start..start + episodes).collect();
+    let seeds: Vec<u64> = (start..start + frames).collect();
     println!("| model | features | dims | R² plate position | R² button offset |");
     println!("|---|---|---:|---:|---:|");
     for p in probe_rows(&m, models, &seeds, which)? {

@@ -580,6 +580,9 @@ mod tests {
             &["atvla", "demo"][..],
             &["atvla", "demo", "report", "--episodes", "3"],
             &["atvla", "demo", "probe"],
+            &["atvla", "demo", "probe", "--frames", "40"],
+            &["atvla", "demo", "probe", "--episodes", "40"],
+            &["atvla", "demo", "--probe-frames", "0"],
             &["atvla", "demo", "eval", "--checkpoint", "D", "--out", "O"],
         ] {
             assert!(matches!(ok(argv), Cmd::Demo(_)), "{argv:?}");
