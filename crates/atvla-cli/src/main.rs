@@ -387,7 +387,7 @@ fn infer(a: InferArgs) -> Result<()> {
             println!("  a[{j:2}] = [{} …]", shown.join(", "));
         }
     }
-    let peak = peak_rss_bytes();
+    let peak = atvla_train::metrics::peak_rss_bytes();
     println!(
         "load {load_s:.3} s | peak RSS {}",
         peak.map(|b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64))
@@ -440,14 +440,6 @@ fn infer(a: InferArgs) -> Result<()> {
         println!("wrote {}", out.display());
     }
     Ok(())
-}
-
-/// Peak resident set size of this process (`VmHWM`), Linux only.
-fn peak_rss_bytes() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
 }
 
 fn init_random(a: InitRandomArgs) -> Result<()> {

@@ -34,6 +34,31 @@ pub struct Record {
     /// Where this update's crops came from (eq. crop-curriculum), when the run has crops.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub crops: Option<crate::crops::CropCounts>,
+    /// The process's resident set after the update (`VmRSS`; Linux), so growth across steps
+    /// shows in the file.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rss_bytes: Option<u64>,
+    /// The process's peak resident set so far (`VmHWM`; Linux): the step's peak memory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub peak_rss_bytes: Option<u64>,
+}
+
+/// The resident set of this process now (`VmRSS` of `/proc/self/status`); `None` off Linux.
+pub fn rss_bytes() -> Option<u64> {
+    proc_status_bytes("VmRSS:")
+}
+
+/// The peak resident set of this process so far (`VmHWM`); `None` off Linux.
+pub fn peak_rss_bytes() -> Option<u64> {
+    proc_status_bytes("VmHWM:")
+}
+
+/// A `kB` field of `/proc/self/status`, in bytes.
+fn proc_status_bytes(key: &str) -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with(key))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 /// Reads every complete record of `path` (none if the file does not exist). A last line cut by
@@ -133,7 +158,29 @@ mod tests {
             ag_loss: None,
             cp_loss: None,
             crops: None,
+            rss_bytes: Some(1 << 20),
+            peak_rss_bytes: Some(2 << 20),
         }
+    }
+
+    #[test]
+    fn resident_set_is_read_and_old_records_parse_without_it() {
+        if cfg!(target_os = "linux") {
+            let (now, peak) = (rss_bytes().unwrap(), peak_rss_bytes().unwrap());
+            assert!(now > 0 && peak >= now, "VmRSS {now}, VmHWM {peak}");
+            // 64 MiB touched page by page must show in the resident set.
+            let big = std::hint::black_box(vec![1u8; 64 << 20]);
+            let after = rss_bytes().unwrap();
+            assert!(after >= now + (48 << 20), "{now} -> {after}");
+            assert!(peak_rss_bytes().unwrap() >= after);
+            drop(big);
+        }
+        let old = r#"{"step":3,"loss":0.5,"grad_norm":0.1,"lr":0.001,"epoch":0.2,"samples":12,"step_s":0.3,"samples_per_s":13.3}"#;
+        let r: Record = serde_json::from_str(old).unwrap();
+        assert_eq!((r.rss_bytes, r.peak_rss_bytes), (None, None));
+        let line = serde_json::to_string(&rec(2)).unwrap();
+        assert!(line.contains("\"rss_bytes\":1048576"), "{line}");
+        assert!(line.contains("\"peak_rss_bytes\":2097152"), "{line}");
     }
 
     #[test]

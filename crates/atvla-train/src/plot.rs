@@ -240,6 +240,8 @@ mod tests {
                 ag_loss: None,
                 cp_loss: None,
                 crops: None,
+                rss_bytes: None,
+                peak_rss_bytes: None,
             })
             .collect();
         let dir = tempfile::tempdir().unwrap();

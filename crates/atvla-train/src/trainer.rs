@@ -561,6 +561,8 @@ impl Trainer {
                 ag_loss: report.ag_loss,
                 cp_loss: report.cp_loss,
                 crops: crop_counts,
+                rss_bytes: crate::metrics::rss_bytes(),
+                peak_rss_bytes: crate::metrics::peak_rss_bytes(),
             };
             if step.is_multiple_of(self.cfg.log_every) || step == total {
                 self.metrics.append(&record)?;
