@@ -34,29 +34,43 @@ pub struct Record {
     /// Where this update's crops came from (eq. crop-curriculum), when the run has crops.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub crops: Option<crate::crops::CropCounts>,
-    /// The process's resident set after the update (`VmRSS`; Linux), so growth across steps
-    /// shows in the file.
+    /// The process's resident set after the update ([`Resident`]; Linux), so growth across
+    /// steps shows in the file.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rss_bytes: Option<u64>,
-    /// The process's peak resident set so far (`VmHWM`; Linux): the step's peak memory.
+    /// The process's peak resident set so far as the kernel reports it (`VmHWM`; Linux).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub peak_rss_bytes: Option<u64>,
 }
 
-/// The resident set of this process now (`VmRSS` of `/proc/self/status`); `None` off Linux.
-pub fn rss_bytes() -> Option<u64> {
-    proc_status_bytes("VmRSS:")
+/// This process's resident set as the kernel reports it, from one read of `/proc/self/status`
+/// (so `peak_rss_bytes ≥ rss_bytes`); `None` off Linux.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Resident {
+    /// `VmRSS`.
+    pub rss_bytes: u64,
+    /// `VmHWM`: the kernel's high-water mark. It is `max(recorded mark, VmRSS)` and the mark is
+    /// updated lazily, so two reads are not guaranteed to be ordered.
+    pub peak_rss_bytes: u64,
+}
+
+/// See [`Resident`].
+pub fn resident() -> Option<Resident> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    Some(Resident {
+        rss_bytes: status_bytes(&s, "VmRSS:")?,
+        peak_rss_bytes: status_bytes(&s, "VmHWM:")?,
+    })
 }
 
 /// The peak resident set of this process so far (`VmHWM`); `None` off Linux.
 pub fn peak_rss_bytes() -> Option<u64> {
-    proc_status_bytes("VmHWM:")
+    resident().map(|r| r.peak_rss_bytes)
 }
 
 /// A `kB` field of `/proc/self/status`, in bytes.
-fn proc_status_bytes(key: &str) -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with(key))?;
+fn status_bytes(status: &str, key: &str) -> Option<u64> {
+    let line = status.lines().find(|l| l.starts_with(key))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb * 1024)
 }
@@ -166,13 +180,14 @@ mod tests {
     #[test]
     fn resident_set_is_read_and_old_records_parse_without_it() {
         if cfg!(target_os = "linux") {
-            let (now, peak) = (rss_bytes().unwrap(), peak_rss_bytes().unwrap());
-            assert!(now > 0 && peak >= now, "VmRSS {now}, VmHWM {peak}");
-            // 64 MiB touched page by page must show in the resident set.
+            let r = resident().unwrap();
+            assert!(r.rss_bytes > 0 && r.peak_rss_bytes >= r.rss_bytes, "{r:?}");
+            // 64 MiB touched page by page is resident while alive, whatever other tests free
+            // meanwhile (a unit slip, kB read as bytes, would fail this).
             let big = std::hint::black_box(vec![1u8; 64 << 20]);
-            let after = rss_bytes().unwrap();
-            assert!(after >= now + (48 << 20), "{now} -> {after}");
-            assert!(peak_rss_bytes().unwrap() >= after);
+            let after = resident().unwrap();
+            assert!(after.rss_bytes >= 64 << 20, "{r:?} -> {after:?}");
+            assert!(after.peak_rss_bytes >= after.rss_bytes, "{after:?}");
             drop(big);
         }
         let old = r#"{"step":3,"loss":0.5,"grad_norm":0.1,"lr":0.001,"epoch":0.2,"samples":12,"step_s":0.3,"samples_per_s":13.3}"#;

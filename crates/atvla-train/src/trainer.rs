@@ -549,6 +549,7 @@ impl Trainer {
             self.last_loss = report.loss;
             let samples = self.source.position();
             let per_step = (self.cfg.batch_size * self.cfg.accumulation) as f64;
+            let resident = crate::metrics::resident();
             let record = Record {
                 step,
                 loss: report.loss,
@@ -561,8 +562,8 @@ impl Trainer {
                 ag_loss: report.ag_loss,
                 cp_loss: report.cp_loss,
                 crops: crop_counts,
-                rss_bytes: crate::metrics::rss_bytes(),
-                peak_rss_bytes: crate::metrics::peak_rss_bytes(),
+                rss_bytes: resident.map(|r| r.rss_bytes),
+                peak_rss_bytes: resident.map(|r| r.peak_rss_bytes),
             };
             if step.is_multiple_of(self.cfg.log_every) || step == total {
                 self.metrics.append(&record)?;

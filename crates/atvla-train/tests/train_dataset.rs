@@ -122,14 +122,11 @@ fn loss_falls_and_the_export_is_the_trained_model() {
     assert_eq!(metrics.len(), 40);
     assert_eq!(metrics[39].loss, losses[39]);
     if cfg!(target_os = "linux") {
-        // Every line carries the resident set after its update and the peak so far.
+        // Every line carries the resident set after its update and the peak (one read each).
         for r in &metrics {
             let (now, peak) = (r.rss_bytes.unwrap(), r.peak_rss_bytes.unwrap());
             assert!(now > 0 && peak >= now, "step {}: {now} > {peak}", r.step);
         }
-        assert!(metrics
-            .windows(2)
-            .all(|w| w[1].peak_rss_bytes >= w[0].peak_rss_bytes));
     }
     assert!(tmp.path().join("run/loss.png").is_file());
 }
