@@ -7,7 +7,7 @@
 # from /usr/bin/time -v (max RSS) and each process's own report. Not a test: each side needs
 # ~10-20 GB of RAM and minutes per step on 2 cores.
 #
-#   scripts/bench/train_realsize.sh                       # batch 4, 1 camera, bf16 base, 3 steps
+#   scripts/bench/train_realsize.sh                       # batch 4, 1 camera, bf16 base, 5 steps
 #   BATCH=4 STEPS=2 DTYPE=bf16 LOCK=target/bench.lock scripts/bench/train_realsize.sh
 #   SIDES="atvla" scripts/bench/train_realsize.sh         # one side only
 #
@@ -18,7 +18,8 @@ cd "$(dirname "$0")/../.."
 THREADS=${THREADS:-2}
 BATCH=${BATCH:-4}
 CAMERAS=${CAMERAS:-1}
-STEPS=${STEPS:-3}
+# 5: RSS after each step is in atvla.json, and its growth after step 2 must be ~0.
+STEPS=${STEPS:-5}
 DTYPE=${DTYPE:-bf16}
 RANK=${RANK:-32}
 RECOMPUTE=${RECOMPUTE:-on}

@@ -1,17 +1,18 @@
 //! Training-step benchmark (not a test): π0's flow-matching step over a frozen base with LoRA
 //! in all three towers, on a synthetic batch, printing one JSON object (samples/s, s/step,
-//! peak RSS from `/proc/self/status` `VmHWM`, trainable/total parameters).
+//! peak RSS from `/proc/self/status` `VmHWM`, RSS after each step and its growth from step 2 to
+//! the last, trainable/total parameters).
 //!
 //! ```sh
 //! RAYON_NUM_THREADS=2 cargo run --release -p atvla --example bench_train -- \
-//!     --preset pi0 --dtype bf16 --lora-rank 32 --recompute on --batch 4 --cameras 1 --steps 3
+//!     --preset pi0 --dtype bf16 --lora-rank 32 --recompute on --batch 4 --cameras 1 --steps 5
 //! ```
 //!
 //! Options (defaults in brackets): `--preset tiny|pi0|atvla` [tiny] or `--checkpoint DIR`
 //! (a policy directory, as `Pi0Model::from_dir` reads), `--dtype f32|bf16` [bf16] (the frozen
 //! Gemma matrices; the vision path, norms, small projections and every trainable tensor stay
 //! f32), `--lora-rank R` [32] (0: no adapters), `--recompute on|off` [on], `--batch B` [4],
-//! `--cameras C` [1], `--steps N` [3], `--seed S` [0], `--device cpu|cuda|cuda:N` [cpu] (CUDA
+//! `--cameras C` [1], `--steps N` [5: flat memory is seen after step 2], `--seed S` [0], `--device cpu|cuda|cuda:N` [cpu] (CUDA
 //! needs `--features cuda`). The action head trains in full as well.
 //! Progress and memory per phase go to stderr.
 
@@ -58,7 +59,7 @@ fn parse_args() -> anyhow::Result<Args> {
         recompute: true,
         batch: 4,
         cameras: 1,
-        steps: 3,
+        steps: 5,
         seed: 0,
         device: "cpu".into(),
     };
@@ -295,6 +296,7 @@ fn main() -> anyhow::Result<()> {
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(args.seed);
     let mut step_s = Vec::with_capacity(args.steps);
     let mut losses = Vec::with_capacity(args.steps);
+    let mut rss = Vec::with_capacity(args.steps);
     for i in 0..args.steps {
         let t = Instant::now();
         let r = train_step(
@@ -309,6 +311,7 @@ fn main() -> anyhow::Result<()> {
         )?;
         step_s.push(t.elapsed().as_secs_f64());
         losses.push(r.loss);
+        rss.push(proc_status_bytes("VmRSS"));
         phase(&format!(
             "step {} ({:.2} s, loss {:.4})",
             i + 1,
@@ -323,6 +326,12 @@ fn main() -> anyhow::Result<()> {
         &step_s[..]
     };
     let mean_s = steady.iter().sum::<f64>() / steady.len() as f64;
+    // Memory must be flat once the moments and adapters exist: RSS after the last step minus
+    // after step 2 (needs 3 steps or more).
+    let growth = match (rss.get(1).copied().flatten(), rss.last().copied().flatten()) {
+        (Some(a), Some(b)) if rss.len() >= 3 => Some(b as i64 - a as i64),
+        _ => None,
+    };
     let report = serde_json::json!({
         "impl": "atvla",
         "device": args.device,
@@ -342,6 +351,8 @@ fn main() -> anyhow::Result<()> {
         "samples_per_s": args.batch as f64 / mean_s,
         "losses": losses,
         "peak_rss_bytes": proc_status_bytes("VmHWM"),
+        "rss_after_step_bytes": rss,
+        "rss_growth_after_step2_bytes": growth,
         "params_trainable": trainable,
         "params_total": total,
     });
