@@ -926,6 +926,9 @@ pub(crate) enum ProbeFrame {
 /// (more than a row's episodes: a 256-dimensional probe needs many more frames than 140).
 pub(crate) const PROBE_FRAMES: u64 = 1000;
 
+/// The fewest frames a 70 / 30 split with 5-fold λ selection is run on.
+pub(crate) const MIN_PROBE_FRAMES: u64 = 20;
+
 /// The frames' targets, in 448 px: the red plate's centre and the button's offset from it.
 struct Probed {
     frame: ImageU8,
@@ -989,7 +992,7 @@ pub(crate) fn probe_rows(
     which: ProbeFrame,
 ) -> Result<Vec<Probe>> {
     let mut out = Vec::new();
-    if seeds.len() < 20 {
+    if (seeds.len() as u64) < MIN_PROBE_FRAMES {
         return Ok(out);
     }
     let px = atvla_sim::scene::MAIN_SIZE as f64;
@@ -1105,8 +1108,10 @@ pub(crate) fn print_probes(
     seed_start: Option<u64>,
     which: ProbeFrame,
 ) -> Result<()> {
-    if frames < 20 {
-        bail!("--frames must be at least 20 (the probes fit on 70 % and score the rest)");
+    if frames < MIN_PROBE_FRAMES {
+        bail!(
+            "--frames must be at least {MIN_PROBE_FRAMES} (the probes fit on 70 % and score the rest)"
+        );
     }
     let m = read_manifest(models)?;
     let start = seed_start.unwrap_or(m.eval_seed_start);
@@ -1254,11 +1259,11 @@ fn markdown(r: &Report) -> String {
             let _ = writeln!(s, "{}", probe_line(p));
         }
         s.push('\n');
-    } else {
+    } else if r.probe_frames < MIN_PROBE_FRAMES {
         let _ = writeln!(
             s,
             "## What the vision tokens hold (linear probes)\n\nNot run: {} probe frames \
-             (`--probe-frames`), fewer than the 20 a 70 / 30 split needs.\n",
+             (`--probe-frames`), fewer than the {MIN_PROBE_FRAMES} a 70 / 30 split needs.\n",
             r.probe_frames
         );
     }

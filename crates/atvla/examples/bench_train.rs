@@ -12,8 +12,9 @@
 //! (a policy directory, as `Pi0Model::from_dir` reads), `--dtype f32|bf16` [bf16] (the frozen
 //! Gemma matrices; the vision path, norms, small projections and every trainable tensor stay
 //! f32), `--lora-rank R` [32] (0: no adapters), `--recompute on|off` [on], `--batch B` [4],
-//! `--cameras C` [1], `--steps N` [5: flat memory is seen after step 2], `--seed S` [0], `--device cpu|cuda|cuda:N` [cpu] (CUDA
-//! needs `--features cuda`). The action head trains in full as well.
+//! `--cameras C` [1], `--steps N` [5: flat memory is seen after step 2], `--seed S` [0],
+//! `--device cpu|cuda|cuda:N` [cpu] (CUDA needs `--features cuda`). The action head trains in
+//! full as well.
 //! Progress and memory per phase go to stderr.
 
 use std::cell::RefCell;
