@@ -120,10 +120,12 @@ pub struct LoaderState {
     pub position: usize,
 }
 
-/// An endless stream of samples over `indices`, epoch after epoch.
-pub struct Loader {
-    rx: Option<Receiver<(u64, Result<Sample>)>>,
-    pending: BTreeMap<u64, Result<Sample>>,
+/// An endless stream of samples over `indices`, epoch after epoch: `T` is what each sample
+/// becomes in the worker that loaded it (the sample itself for [`Loader::new`]; a training
+/// row for [`Loader::mapped`], so decoding, resizing and tokenising overlap the consumer).
+pub struct Loader<T = Result<Sample>> {
+    rx: Option<Receiver<(u64, T)>>,
+    pending: BTreeMap<u64, T>,
     next: u64,
     /// `next`, shared with the workers so none runs more than `window` samples ahead.
     consumed: Arc<AtomicU64>,
@@ -140,6 +142,24 @@ impl Loader {
         cfg: LoaderConfig,
         start: LoaderState,
     ) -> Result<Self> {
+        Self::mapped(ds, indices, cfg, start, |s| s)
+    }
+}
+
+impl<T: Send + 'static> Loader<T> {
+    /// [`Loader::new`] with `map` applied to each sample (or its load error) in the worker
+    /// that loaded it. The order handed out is the same: `map` sees sample `k` exactly once.
+    pub fn mapped<F>(
+        ds: Arc<LeRobotDataset>,
+        indices: Vec<usize>,
+        cfg: LoaderConfig,
+        start: LoaderState,
+        map: F,
+    ) -> Result<Self>
+    where
+        F: Fn(Result<Sample>) -> T + Send + Sync + 'static,
+    {
+        let map = Arc::new(map);
         let len = indices.len();
         if len == 0 {
             return Err(DatasetError::Invalid(
@@ -177,7 +197,7 @@ impl Loader {
                     tx.clone(),
                     cfg.clone(),
                 );
-                let consumed = consumed.clone();
+                let (consumed, map) = (consumed.clone(), map.clone());
                 std::thread::spawn(move || {
                     // Each worker caches the order of the epoch it is in.
                     let mut cached: Option<(u64, Vec<usize>)> = None;
@@ -195,7 +215,7 @@ impl Loader {
                                 Some((epoch, epoch_order(&indices, cfg.seed, epoch, cfg.shuffle)));
                         }
                         let idx = cached.as_ref().map(|(_, o)| o[pos]).unwrap_or(0);
-                        if tx.send((k, ds.get(idx, &cfg.spec))).is_err() {
+                        if tx.send((k, map(ds.get(idx, &cfg.spec)))).is_err() {
                             break;
                         }
                     }
@@ -222,8 +242,8 @@ impl Loader {
     }
 }
 
-impl Iterator for Loader {
-    type Item = Result<Sample>;
+impl<T> Iterator for Loader<T> {
+    type Item = T;
 
     fn next(&mut self) -> Option<Self::Item> {
         loop {
@@ -238,7 +258,7 @@ impl Iterator for Loader {
     }
 }
 
-impl Drop for Loader {
+impl<T> Drop for Loader<T> {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
         // Dropping the receiver wakes workers blocked on a full queue.

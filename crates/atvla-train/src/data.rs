@@ -524,10 +524,11 @@ impl RowBuilder {
 /// samples the uninterrupted run would have.
 pub struct DatasetSource {
     ds: Arc<LeRobotDataset>,
-    pub rows: RowBuilder,
+    /// Shared with the loader's workers, which build each row where its sample was loaded.
+    pub rows: Arc<RowBuilder>,
     indices: Vec<usize>,
     loader_cfg: LoaderConfig,
-    loader: Option<Loader>,
+    loader: Option<Loader<Result<Row>>>,
     consumed: u64,
     batch_size: usize,
     device: Device,
@@ -555,7 +556,7 @@ impl DatasetSource {
         };
         Ok(Self {
             ds,
-            rows,
+            rows: Arc::new(rows),
             indices,
             loader_cfg,
             loader: None,
@@ -592,13 +593,15 @@ impl DatasetSource {
         }
     }
 
-    fn loader(&mut self) -> Result<&mut Loader> {
+    fn loader(&mut self) -> Result<&mut Loader<Result<Row>>> {
         if self.loader.is_none() {
-            self.loader = Some(Loader::new(
+            let rows = self.rows.clone();
+            self.loader = Some(Loader::mapped(
                 self.ds.clone(),
                 self.indices.clone(),
                 self.loader_cfg.clone(),
                 self.loader_state(),
+                move |s| rows.row(&s?),
             )?);
         }
         self.loader
@@ -612,11 +615,11 @@ impl DatasetSource {
     pub fn next_rows(&mut self) -> Result<Vec<Row>> {
         let mut rows = Vec::with_capacity(self.batch_size);
         for _ in 0..self.batch_size {
-            let s = self
+            let row = self
                 .loader()?
                 .next()
                 .ok_or_else(|| TrainError::Config("the sample loader stopped".into()))??;
-            rows.push(self.rows.row(&s)?);
+            rows.push(row);
             self.consumed += 1;
         }
         Ok(rows)
