@@ -52,6 +52,143 @@ fn gelu_f64(x: f64) -> f64 {
     0.5 * x * (1.0 + (SQRT_2_OVER_PI * (x + KAPPA * x * x * x)).tanh())
 }
 
+/// `d gelu / dx = s + 2x·s(1 − s)·u'`, `s = σ(2u)`, `u' = √(2/π)(1 + 3κx²)`: the derivative of
+/// the form [`gelu_f32`] evaluates (with `σ(2u) = (1 + tanh u)/2` it is the tanh form's).
+#[inline(always)]
+fn gelu_grad_f32(x: f32) -> f32 {
+    let x2 = x * x;
+    let u = SQRT_2_OVER_PI as f32 * (x + KAPPA as f32 * x2 * x);
+    let du = SQRT_2_OVER_PI as f32 * (1.0 + 3.0 * KAPPA as f32 * x2);
+    let s = 1.0 / (1.0 + exp_f32(-2.0 * u));
+    s + 2.0 * x * s * (1.0 - s) * du
+}
+
+/// `0.5(1 + t) + 0.5·x·(1 − t²)·u'`, `t = tanh u`, in f64 (the gradient checks' precision).
+fn gelu_grad_f64(x: f64) -> f64 {
+    let t = (SQRT_2_OVER_PI * (x + KAPPA * x * x * x)).tanh();
+    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * KAPPA * x * x)
+}
+
+/// The contiguous slice of an f32 / f64 operand, or `None` for other dtypes.
+fn float_slices<'a>(
+    a: (&'a CpuStorage, &Layout),
+    b: (&'a CpuStorage, &Layout),
+    op: &str,
+) -> Result<Option<FloatPair<'a>>> {
+    let off = |l: &Layout| {
+        l.contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg(format!("{op}: operands must be contiguous")))
+    };
+    let ((s0, e0), (s1, e1)) = (off(a.1)?, off(b.1)?);
+    Ok(match (a.0, b.0) {
+        (CpuStorage::F32(x), CpuStorage::F32(g)) => Some(FloatPair::F32(&x[s0..e0], &g[s1..e1])),
+        (CpuStorage::F64(x), CpuStorage::F64(g)) => Some(FloatPair::F64(&x[s0..e0], &g[s1..e1])),
+        _ => None,
+    })
+}
+
+enum FloatPair<'a> {
+    F32(&'a [f32], &'a [f32]),
+    F64(&'a [f64], &'a [f64]),
+}
+
+/// `grad ⊙ gelu'(x)` in one pass (the backward of [`GeluTanh`]): the primitive form launches
+/// ten element-wise ops, each allocating its result.
+struct GeluTanhBwd;
+
+impl candle_core::CustomOp2 for GeluTanhBwd {
+    fn name(&self) -> &'static str {
+        "gelu-tanh-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() {
+            return Err(candle_core::Error::Msg(
+                "gelu-tanh-bwd: the gradient's shape differs from the input's".into(),
+            ));
+        }
+        let out = match float_slices((s1, l1), (s2, l2), self.name())? {
+            Some(FloatPair::F32(x, g)) => {
+                let mut dst = vec![0f32; x.len()];
+                dst.par_chunks_mut(8192)
+                    .zip(x.par_chunks(8192).zip(g.par_chunks(8192)))
+                    .for_each(|(d, (x, g))| {
+                        for ((o, &x), &g) in d.iter_mut().zip(x).zip(g) {
+                            *o = g * gelu_grad_f32(x);
+                        }
+                    });
+                CpuStorage::F32(dst)
+            }
+            Some(FloatPair::F64(x, g)) => CpuStorage::F64(
+                x.iter()
+                    .zip(g)
+                    .map(|(&x, &g)| g * gelu_grad_f64(x))
+                    .collect(),
+            ),
+            None => {
+                return Err(candle_core::Error::Msg(
+                    "gelu-tanh-bwd: f32 or f64 operands expected".into(),
+                ))
+            }
+        };
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+/// `[grad ⊙ u ⊙ gelu'(g), grad ⊙ gelu(g)]` for `y = [g, u]` in one pass (the backward of
+/// [`GeluGated`]), instead of narrowing, ten element-wise ops and a concatenation.
+struct GeluGatedBwd;
+
+impl candle_core::CustomOp2 for GeluGatedBwd {
+    fn name(&self) -> &'static str {
+        "gelu-gated-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let two_f = *l1.shape().dims().last().unwrap_or(&0);
+        let f = two_f / 2;
+        if f == 0 || l2.shape().elem_count() * 2 != l1.shape().elem_count() {
+            return Err(candle_core::Error::Msg(
+                "gelu-gated-bwd: the gradient must have half the input's last dimension".into(),
+            ));
+        }
+        let out = match float_slices((s1, l1), (s2, l2), self.name())? {
+            Some(FloatPair::F32(y, g)) => {
+                let mut dst = vec![0f32; y.len()];
+                dst.par_chunks_mut(two_f)
+                    .zip(y.par_chunks(two_f).zip(g.par_chunks(f)))
+                    .for_each(|(d, (y, g))| {
+                        let (dg, du) = d.split_at_mut(f);
+                        let (yg, yu) = y.split_at(f);
+                        for i in 0..f {
+                            dg[i] = g[i] * yu[i] * gelu_grad_f32(yg[i]);
+                            du[i] = g[i] * gelu_f32(yg[i]);
+                        }
+                    });
+                CpuStorage::F32(dst)
+            }
+            _ => {
+                return Err(candle_core::Error::Msg(
+                    "gelu-gated-bwd: f32 operands expected".into(),
+                ))
+            }
+        };
+        Ok((out, l1.shape().clone()))
+    }
+}
+
 struct GeluTanh;
 
 impl CustomOp1 for GeluTanh {
@@ -102,7 +239,11 @@ impl CustomOp1 for GeluTanh {
 
     /// `d/dx = 0.5(1 + t) + 0.5·x·(1 − t²)·√(2/π)·(1 + 3κx²)`, `t = tanh(√(2/π)(x + κx³))`.
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.mul(&gelu_tanh_grad(&arg.detach())?)?))
+        let x = arg.detach();
+        if matches!(x.dtype(), DType::F32 | DType::F64) && grad.dtype() == x.dtype() {
+            return Ok(Some(x.apply_op2_no_bwd(&grad.contiguous()?, &GeluTanhBwd)?));
+        }
+        Ok(Some(grad.mul(&gelu_tanh_grad(&x)?)?))
     }
 }
 
@@ -183,6 +324,12 @@ impl CustomOp1 for GeluGated {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        if grad.dtype() == DType::F32 {
+            return Ok(Some(
+                arg.detach()
+                    .apply_op2_no_bwd(&grad.contiguous()?, &GeluGatedBwd)?,
+            ));
+        }
         let last = arg.rank() - 1;
         let f = arg.dim(last)? / 2;
         let x = arg.detach();
@@ -270,6 +417,56 @@ mod tests {
         let diff = (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
         assert!(diff < 1e-5, "{diff}");
         assert!(gelu_tanh_gated(&Tensor::zeros((2, 3), DType::F32, &d)?).is_err());
+        Ok(())
+    }
+
+    /// The one-pass backward kernels equal the primitive derivative: exactly the same formula
+    /// in f64, and the `σ(2u)` form in f32 within a few ulps; and the f64 one matches central
+    /// differences of the forward.
+    #[test]
+    fn fused_backward_equals_primitive_derivative() -> Result<()> {
+        let d = Device::Cpu;
+        let xs: Vec<f64> = (-1200..1200).map(|i| i as f64 * 0.01).collect();
+        let x = Tensor::from_vec(xs.clone(), xs.len(), &d)?;
+        let g = Tensor::randn(0f64, 1.0, xs.len(), &d)?;
+        let want = (&g * gelu_tanh_grad(&x)?)?.to_vec1::<f64>()?;
+        let got = x.apply_op2_no_bwd(&g, &GeluTanhBwd)?.to_vec1::<f64>()?;
+        for (a, b) in got.iter().zip(&want) {
+            assert!((a - b).abs() <= 1e-14 * b.abs().max(1.0), "{a} vs {b}");
+        }
+        for &x0 in &xs {
+            let h = 1e-5;
+            let fd = (gelu_f64(x0 + h) - gelu_f64(x0 - h)) / (2.0 * h);
+            assert!((gelu_grad_f64(x0) - fd).abs() < 1e-8, "{x0}");
+        }
+        let (x32, g32) = (x.to_dtype(DType::F32)?, g.to_dtype(DType::F32)?);
+        let got = x32.apply_op2_no_bwd(&g32, &GeluTanhBwd)?.to_vec1::<f32>()?;
+        for ((a, b), gv) in got.iter().zip(&want).zip(g.to_vec1::<f64>()?) {
+            assert!(
+                (*a as f64 - b).abs() <= 2e-6 * gv.abs().max(1e-3),
+                "{a} vs {b}"
+            );
+        }
+        // The gated kernel: [g·u·gelu'(a), g·gelu(a)] for y = [a, u].
+        let y = (Tensor::randn(0f32, 1.0, (3, 10), &d)? * 2.0)?;
+        let gr = Tensor::randn(0f32, 1.0, (3, 5), &d)?;
+        let got = y.apply_op2_no_bwd(&gr, &GeluGatedBwd)?;
+        let (a, u) = (y.narrow(1, 0, 5)?, y.narrow(1, 5, 5)?);
+        let want = Tensor::cat(
+            &[
+                &(&gr * &u)?.mul(&gelu_tanh_grad(&a)?)?,
+                &(&gr * gelu_tanh(&a)?)?,
+            ],
+            1,
+        )?;
+        let diff = (got - want)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()?;
+        assert!(diff < 1e-5, "{diff}");
+        assert!(y.apply_op2_no_bwd(&y, &GeluGatedBwd).is_err());
+        assert!(y.apply_op2_no_bwd(&gr, &GeluTanhBwd).is_err());
         Ok(())
     }
 

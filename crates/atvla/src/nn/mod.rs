@@ -13,6 +13,7 @@ pub mod kernels;
 pub mod linear;
 pub mod mkl;
 pub mod norm;
+pub mod onepass;
 pub mod paths;
 pub mod rope;
 

@@ -1,6 +1,10 @@
-//! Normalisation layers from differentiable primitives.
+//! Normalisation layers and the softmax, with backward passes (one-pass kernels on this CPU,
+//! differentiable primitives elsewhere).
 
-use candle_core::{DType, Result, Tensor, D};
+use candle_core::{DType, Result, Tensor};
+
+use super::onepass;
+use super::paths::fast_cpu;
 
 /// Norms and softmax run in f32 for half-precision inputs, and in f64 for f64 inputs
 /// (gradient checks against finite differences need the full precision).
@@ -13,39 +17,72 @@ pub fn compute_dtype(d: DType) -> DType {
 }
 
 /// Gemma RMSNorm: `y = x · rsqrt(mean(x²) + ε) · (1 + scale)`, computed in f32
-/// (`GemmaRMSNorm` in Hugging Face `transformers/models/gemma/modeling_gemma.py`).
+/// (`GemmaRMSNorm` in Hugging Face `transformers/models/gemma/modeling_gemma.py`). On this CPU
+/// one pass each way ([`super::onepass`]); elsewhere from primitives.
 pub fn gemma_rms_norm(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
+    if !fast_cpu(x.device()) {
+        return primitive::gemma_rms_norm(x, scale, eps);
+    }
     let dtype = x.dtype();
     let cd = compute_dtype(dtype);
-    let xf = x.to_dtype(cd)?;
-    let var = xf.sqr()?.mean_keepdim(D::Minus1)?;
-    let inv = (var + eps)?.sqrt()?.recip()?;
-    let normed = xf.broadcast_mul(&inv)?;
-    let gain = (scale.to_dtype(cd)? + 1.0)?;
-    normed.broadcast_mul(&gain)?.to_dtype(dtype)
+    onepass::gemma_rms_norm(&x.to_dtype(cd)?, &scale.to_dtype(cd)?, eps)?.to_dtype(dtype)
 }
 
 /// LayerNorm over the last axis: `(x − μ) / √(σ² + ε) · w + b` with the biased variance (SigLIP).
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
-    let dtype = x.dtype();
-    let cd = compute_dtype(dtype);
-    let xf = x.to_dtype(cd)?;
-    let mean = xf.mean_keepdim(D::Minus1)?;
-    let xc = xf.broadcast_sub(&mean)?;
-    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-    let inv = (var + eps)?.sqrt()?.recip()?;
-    xc.broadcast_mul(&inv)?
-        .broadcast_mul(&weight.to_dtype(cd)?)?
-        .broadcast_add(&bias.to_dtype(cd)?)?
-        .to_dtype(dtype)
+    primitive::layer_norm(x, weight, bias, eps)
 }
 
-/// Softmax over the last axis from primitives (`candle_nn::ops::softmax_last_dim` has no backward).
+/// Softmax over the last axis with a backward pass (`candle_nn::ops::softmax_last_dim` has
+/// none): one pass each way on this CPU for f32 / f64, from primitives elsewhere.
 pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
-    let max = x.max_keepdim(D::Minus1)?.detach();
-    let e = x.broadcast_sub(&max)?.exp()?;
-    let s = e.sum_keepdim(D::Minus1)?;
-    e.broadcast_div(&s)
+    if fast_cpu(x.device()) && matches!(x.dtype(), DType::F32 | DType::F64) {
+        return onepass::softmax_last(x);
+    }
+    primitive::softmax_last(x)
+}
+
+/// The same layers from differentiable candle primitives: what other devices (and
+/// `ATVLA_GENERIC_PATHS=1`) run, and the reference the one-pass kernels are tested against.
+pub mod primitive {
+    use super::compute_dtype;
+    use candle_core::{Result, Tensor, D};
+
+    /// Gemma RMSNorm: `y = x · rsqrt(mean(x²) + ε) · (1 + scale)`, computed in f32
+    /// (`GemmaRMSNorm` in Hugging Face `transformers/models/gemma/modeling_gemma.py`).
+    pub fn gemma_rms_norm(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
+        let dtype = x.dtype();
+        let cd = compute_dtype(dtype);
+        let xf = x.to_dtype(cd)?;
+        let var = xf.sqr()?.mean_keepdim(D::Minus1)?;
+        let inv = (var + eps)?.sqrt()?.recip()?;
+        let normed = xf.broadcast_mul(&inv)?;
+        let gain = (scale.to_dtype(cd)? + 1.0)?;
+        normed.broadcast_mul(&gain)?.to_dtype(dtype)
+    }
+
+    /// LayerNorm over the last axis: `(x − μ) / √(σ² + ε) · w + b` with the biased variance (SigLIP).
+    pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+        let dtype = x.dtype();
+        let cd = compute_dtype(dtype);
+        let xf = x.to_dtype(cd)?;
+        let mean = xf.mean_keepdim(D::Minus1)?;
+        let xc = xf.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        let inv = (var + eps)?.sqrt()?.recip()?;
+        xc.broadcast_mul(&inv)?
+            .broadcast_mul(&weight.to_dtype(cd)?)?
+            .broadcast_add(&bias.to_dtype(cd)?)?
+            .to_dtype(dtype)
+    }
+
+    /// Softmax over the last axis from primitives (`candle_nn::ops::softmax_last_dim` has no backward).
+    pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+        let max = x.max_keepdim(D::Minus1)?.detach();
+        let e = x.broadcast_sub(&max)?.exp()?;
+        let s = e.sum_keepdim(D::Minus1)?;
+        e.broadcast_div(&s)
+    }
 }
 
 #[cfg(test)]

@@ -1,0 +1,543 @@
+//! One-pass CPU kernels, with their exact backward passes, for the differentiable path's
+//! softmax and Gemma RMSNorm.
+//!
+//! Built from candle primitives, a softmax is five ops forward (max, subtract, exp, sum,
+//! divide) and about ten backward, each allocating a full-size result and each, at the demo's
+//! sizes, costing more in dispatch than in arithmetic; RMSNorm is nine forward. These run one
+//! pass over each row forward and one backward (f32 and f64 contiguous inputs on the CPU; the
+//! callers in [`super::norm`] fall back to the primitives elsewhere). f64 keeps the
+//! finite-difference gradient checks meaningful; the equality tests below hold them to the
+//! primitive forms.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::act::exp_f32;
+
+/// Rows handed to one thread at a time (enough work to amortise the split).
+const ROW_CHUNK_ELEMS: usize = 8192;
+
+fn err(op: &str, m: &str) -> candle_core::Error {
+    candle_core::Error::Msg(format!("{op}: {m}"))
+}
+
+fn contiguous<'a, T>(v: &'a [T], l: &Layout, op: &str) -> Result<&'a [T]> {
+    let (s, e) = l
+        .contiguous_offsets()
+        .ok_or_else(|| err(op, "operands must be contiguous"))?;
+    Ok(&v[s..e])
+}
+
+fn last_dim(l: &Layout) -> usize {
+    *l.shape().dims().last().unwrap_or(&1)
+}
+
+/// Rows per parallel chunk for rows of `n` elements.
+fn rows_per_chunk(n: usize) -> usize {
+    (ROW_CHUNK_ELEMS / n.max(1)).max(1)
+}
+
+/// The float arithmetic the kernels need, for f32 and f64.
+trait Float:
+    Copy
+    + Send
+    + Sync
+    + PartialOrd
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::iter::Sum
+{
+    const ZERO: Self;
+    const ONE: Self;
+    fn exp(self) -> Self;
+    fn sqrt(self) -> Self;
+    fn from_f64(v: f64) -> Self;
+    fn from_usize(v: usize) -> Self;
+}
+
+impl Float for f32 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    fn exp(self) -> Self {
+        exp_f32(self)
+    }
+    fn sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+    fn from_f64(v: f64) -> Self {
+        v as f32
+    }
+    fn from_usize(v: usize) -> Self {
+        v as f32
+    }
+}
+
+impl Float for f64 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    fn exp(self) -> Self {
+        f64::exp(self)
+    }
+    fn sqrt(self) -> Self {
+        f64::sqrt(self)
+    }
+    fn from_f64(v: f64) -> Self {
+        v
+    }
+    fn from_usize(v: usize) -> Self {
+        v as f64
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Softmax over the last axis.
+
+/// `y = exp(x − max x) / Σ exp(x − max x)` per row. The max is a constant of the backward (as
+/// in the primitive form, which detaches it): the result is shift-invariant, so the gradient is
+/// the softmax Jacobian's, `dx = y ⊙ (g − Σ g ⊙ y)`.
+struct Softmax;
+
+fn softmax_rows<T: Float>(x: &[T], n: usize) -> Vec<T> {
+    let mut y = vec![T::ZERO; x.len()];
+    if n == 0 || x.is_empty() {
+        return y;
+    }
+    let rows = rows_per_chunk(n);
+    y.par_chunks_mut(rows * n)
+        .zip(x.par_chunks(rows * n))
+        .for_each(|(yc, xc)| {
+            for (yr, xr) in yc.chunks_exact_mut(n).zip(xc.chunks_exact(n)) {
+                let m = xr
+                    .iter()
+                    .copied()
+                    .fold(xr[0], |a, b| if b > a { b } else { a });
+                for (o, &v) in yr.iter_mut().zip(xr) {
+                    *o = (v - m).exp();
+                }
+                let s: T = yr.iter().copied().sum();
+                for o in yr.iter_mut() {
+                    *o = *o / s;
+                }
+            }
+        });
+    y
+}
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "softmax-last-onepass"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let n = last_dim(l);
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(softmax_rows(contiguous(v, l, self.name())?, n)),
+            CpuStorage::F64(v) => CpuStorage::F64(softmax_rows(contiguous(v, l, self.name())?, n)),
+            _ => return Err(err(self.name(), "f32 or f64 input expected")),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(
+            res.detach()
+                .apply_op2_no_bwd(&grad.contiguous()?, &SoftmaxBwd)?,
+        ))
+    }
+}
+
+/// `dx = y ⊙ (g − Σ g ⊙ y)` per row.
+struct SoftmaxBwd;
+
+fn softmax_bwd_rows<T: Float>(y: &[T], g: &[T], n: usize) -> Vec<T> {
+    let mut dx = vec![T::ZERO; y.len()];
+    if n == 0 || y.is_empty() {
+        return dx;
+    }
+    let rows = rows_per_chunk(n);
+    dx.par_chunks_mut(rows * n)
+        .zip(y.par_chunks(rows * n).zip(g.par_chunks(rows * n)))
+        .for_each(|(dc, (yc, gc))| {
+            for ((dr, yr), gr) in dc
+                .chunks_exact_mut(n)
+                .zip(yc.chunks_exact(n))
+                .zip(gc.chunks_exact(n))
+            {
+                let dot: T = yr.iter().zip(gr).map(|(&a, &b)| a * b).sum();
+                for ((o, &yv), &gv) in dr.iter_mut().zip(yr).zip(gr) {
+                    *o = yv * (gv - dot);
+                }
+            }
+        });
+    dx
+}
+
+impl CustomOp2 for SoftmaxBwd {
+    fn name(&self) -> &'static str {
+        "softmax-last-onepass-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() {
+            return Err(err(
+                self.name(),
+                "the gradient's shape differs from the output's",
+            ));
+        }
+        let n = last_dim(l1);
+        let op = self.name();
+        let out = match (s1, s2) {
+            (CpuStorage::F32(y), CpuStorage::F32(g)) => CpuStorage::F32(softmax_bwd_rows(
+                contiguous(y, l1, op)?,
+                contiguous(g, l2, op)?,
+                n,
+            )),
+            (CpuStorage::F64(y), CpuStorage::F64(g)) => CpuStorage::F64(softmax_bwd_rows(
+                contiguous(y, l1, op)?,
+                contiguous(g, l2, op)?,
+                n,
+            )),
+            _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+/// Softmax over the last axis of a contiguous f32 / f64 CPU tensor, with its backward pass.
+pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Softmax)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Gemma RMSNorm.
+
+/// `y = x · r · (1 + s)`, `r = 1 / √(mean(x²) + ε)` per row, `s` the learned scale.
+struct RmsNorm {
+    eps: f64,
+}
+
+fn inv_rms<T: Float>(xr: &[T], eps: T) -> T {
+    let ms: T = xr.iter().map(|&v| v * v).sum::<T>() / T::from_usize(xr.len());
+    T::ONE / (ms + eps).sqrt()
+}
+
+fn rms_rows<T: Float>(x: &[T], s: &[T], eps: f64) -> Vec<T> {
+    let n = s.len();
+    let eps = T::from_f64(eps);
+    let w: Vec<T> = s.iter().map(|&v| v + T::ONE).collect();
+    let mut y = vec![T::ZERO; x.len()];
+    if n == 0 || x.is_empty() {
+        return y;
+    }
+    let rows = rows_per_chunk(n);
+    y.par_chunks_mut(rows * n)
+        .zip(x.par_chunks(rows * n))
+        .for_each(|(yc, xc)| {
+            for (yr, xr) in yc.chunks_exact_mut(n).zip(xc.chunks_exact(n)) {
+                let r = inv_rms(xr, eps);
+                for ((o, &v), &wv) in yr.iter_mut().zip(xr).zip(&w) {
+                    *o = v * r * wv;
+                }
+            }
+        });
+    y
+}
+
+impl CustomOp2 for RmsNorm {
+    fn name(&self) -> &'static str {
+        "gemma-rms-norm-onepass"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        if l2.shape().dims() != [last_dim(l1)] {
+            return Err(err(op, "the scale must be one value per feature"));
+        }
+        let out = match (s1, s2) {
+            (CpuStorage::F32(x), CpuStorage::F32(s)) => CpuStorage::F32(rms_rows(
+                contiguous(x, l1, op)?,
+                contiguous(s, l2, op)?,
+                self.eps,
+            )),
+            (CpuStorage::F64(x), CpuStorage::F64(s)) => CpuStorage::F64(rms_rows(
+                contiguous(x, l1, op)?,
+                contiguous(s, l2, op)?,
+                self.eps,
+            )),
+            _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        scale: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        // A frozen operand gets no gradient (candle would store one for it, and a frozen
+        // scale with a gradient is what the trainable-set tests forbid).
+        if !x.track_op() && !scale.track_op() {
+            return Ok((None, None));
+        }
+        let n = scale.elem_count();
+        let rows = x.elem_count() / n.max(1);
+        // One output holds both gradients: rows `0..rows` are dx, row `rows` is ds.
+        let both = x.detach().apply_op3_no_bwd(
+            &scale.detach(),
+            &grad.contiguous()?,
+            &RmsNormBwd { eps: self.eps },
+        )?;
+        let dx = x
+            .track_op()
+            .then(|| both.narrow(0, 0, rows)?.reshape(x.shape()))
+            .transpose()?;
+        let ds = scale
+            .track_op()
+            .then(|| both.narrow(0, rows, 1)?.reshape(scale.shape()))
+            .transpose()?;
+        Ok((dx, ds))
+    }
+}
+
+/// `dx = r·w⊙g − x·r³·mean(g⊙w⊙x)` per row and `ds = Σ_rows g⊙x·r`, `w = 1 + s`, as one
+/// `[rows + 1, n]` tensor (dx's rows, then ds).
+struct RmsNormBwd {
+    eps: f64,
+}
+
+fn rms_bwd_rows<T: Float>(x: &[T], s: &[T], g: &[T], eps: f64) -> Vec<T> {
+    let n = s.len();
+    let eps = T::from_f64(eps);
+    let inv_n = T::ONE / T::from_usize(n);
+    let w: Vec<T> = s.iter().map(|&v| v + T::ONE).collect();
+    let mut out = vec![T::ZERO; x.len() + n];
+    if n == 0 || x.is_empty() {
+        return out;
+    }
+    let (dx, _) = out.split_at_mut(x.len());
+    let rows = rows_per_chunk(n);
+    // Each chunk returns its part of ds; summed after.
+    let partial: Vec<Vec<T>> = dx
+        .par_chunks_mut(rows * n)
+        .zip(x.par_chunks(rows * n).zip(g.par_chunks(rows * n)))
+        .map(|(dc, (xc, gc))| {
+            let mut ds = vec![T::ZERO; n];
+            for ((dr, xr), gr) in dc
+                .chunks_exact_mut(n)
+                .zip(xc.chunks_exact(n))
+                .zip(gc.chunks_exact(n))
+            {
+                let r = inv_rms(xr, eps);
+                let dot: T = xr
+                    .iter()
+                    .zip(gr)
+                    .zip(&w)
+                    .map(|((&xv, &gv), &wv)| gv * wv * xv)
+                    .sum();
+                let c = r * r * r * dot * inv_n;
+                for (((o, &xv), &gv), (&wv, d)) in
+                    dr.iter_mut().zip(xr).zip(gr).zip(w.iter().zip(&mut ds))
+                {
+                    *o = r * wv * gv - xv * c;
+                    *d = *d + gv * xv * r;
+                }
+            }
+            ds
+        })
+        .collect();
+    let ds = &mut out[x.len()..];
+    for p in partial {
+        for (d, v) in ds.iter_mut().zip(p) {
+            *d = *d + v;
+        }
+    }
+    out
+}
+
+impl CustomOp3 for RmsNormBwd {
+    fn name(&self) -> &'static str {
+        "gemma-rms-norm-onepass-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        if l1.shape() != l3.shape() {
+            return Err(err(op, "the gradient's shape differs from the input's"));
+        }
+        let n = l2.shape().elem_count();
+        let rows = l1.shape().elem_count() / n.max(1);
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(s), CpuStorage::F32(g)) => {
+                CpuStorage::F32(rms_bwd_rows(
+                    contiguous(x, l1, op)?,
+                    contiguous(s, l2, op)?,
+                    contiguous(g, l3, op)?,
+                    self.eps,
+                ))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(s), CpuStorage::F64(g)) => {
+                CpuStorage::F64(rms_bwd_rows(
+                    contiguous(x, l1, op)?,
+                    contiguous(s, l2, op)?,
+                    contiguous(g, l3, op)?,
+                    self.eps,
+                ))
+            }
+            _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
+        };
+        Ok((out, Shape::from((rows + 1, n))))
+    }
+}
+
+/// Gemma RMSNorm of a contiguous f32 / f64 CPU tensor (`scale` of the same dtype, one value
+/// per feature), with its backward pass to both.
+pub fn gemma_rms_norm(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op2(&scale.contiguous()?, RmsNorm { eps })
+}
+
+#[cfg(test)]
+mod tests {
+    //! Each kernel against the primitive form it replaces, forward and backward: f64 to
+    //! 1e-12 relative, f32 to 2e-6 of the output's scale (`exp_f32` and summation order).
+    use super::*;
+    use crate::nn::gradcheck::det_tensor;
+    use crate::nn::norm::primitive;
+    use candle_core::{DType, Device, Var};
+
+    fn rel(a: &Tensor, b: &Tensor) -> Result<f64> {
+        let (a, b) = (a.to_dtype(DType::F64)?, b.to_dtype(DType::F64)?);
+        let d = (&a - &b)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f64>()?;
+        let s = b.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()?;
+        Ok(d / s.max(1e-30))
+    }
+
+    /// Forward values and the gradients of a weighted sum w.r.t. every input.
+    fn value_and_grads(
+        inputs: &[Tensor],
+        f: &dyn Fn(&[Tensor]) -> Result<Tensor>,
+    ) -> Result<(Tensor, Vec<Tensor>)> {
+        let vars = inputs
+            .iter()
+            .map(Var::from_tensor)
+            .collect::<Result<Vec<_>>>()?;
+        let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let y = f(&ts)?;
+        let w = det_tensor(y.dims(), 99)?.to_dtype(y.dtype())?;
+        let grads = (&y * w)?.sum_all()?.backward()?;
+        let g = ts
+            .iter()
+            .map(|t| {
+                grads
+                    .get(t)
+                    .cloned()
+                    .ok_or_else(|| candle_core::Error::Msg("no gradient".into()))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok((y, g))
+    }
+
+    fn compare(
+        inputs: &[Tensor],
+        fused: &dyn Fn(&[Tensor]) -> Result<Tensor>,
+        reference: &dyn Fn(&[Tensor]) -> Result<Tensor>,
+        tol: f64,
+    ) -> Result<()> {
+        let (ya, ga) = value_and_grads(inputs, fused)?;
+        let (yb, gb) = value_and_grads(inputs, reference)?;
+        let e = rel(&ya, &yb)?;
+        assert!(e <= tol, "forward {e}");
+        for (i, (a, b)) in ga.iter().zip(&gb).enumerate() {
+            assert_eq!(a.dims(), b.dims());
+            let e = rel(a, b)?;
+            assert!(e <= tol, "gradient {i}: {e}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn softmax_equals_primitive_form() -> Result<()> {
+        let big_neg = -2.381_976_3e38f64;
+        let mut x = (det_tensor(&[3, 5, 17], 1)? * 6.0)?.to_vec3::<f64>()?;
+        // A masked column and a fully masked row, as attention produces them.
+        x[0][1][3] = big_neg;
+        x[1][2].iter_mut().for_each(|v| *v = big_neg);
+        let x = Tensor::new(x, &Device::Cpu)?;
+        for (dt, tol) in [(DType::F64, 1e-12), (DType::F32, 2e-6)] {
+            compare(
+                &[x.to_dtype(dt)?],
+                &|t| softmax_last(&t[0]),
+                &|t| primitive::softmax_last(&t[0]),
+                tol,
+            )?;
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn rms_norm_equals_primitive_form() -> Result<()> {
+        let x = (det_tensor(&[2, 7, 33], 2)? * 3.0)?;
+        let s = det_tensor(&[33], 3)?;
+        for (dt, tol) in [(DType::F64, 1e-12), (DType::F32, 2e-6)] {
+            compare(
+                &[x.to_dtype(dt)?, s.to_dtype(dt)?],
+                &|t| gemma_rms_norm(&t[0], &t[1], 1e-6),
+                &|t| primitive::gemma_rms_norm(&t[0], &t[1], 1e-6),
+                tol,
+            )?;
+        }
+        Ok(())
+    }
+
+    /// A frozen scale (a constant, not a variable) gets no gradient; the input still does.
+    #[test]
+    fn frozen_scale_gets_no_gradient() -> Result<()> {
+        let x = Var::from_tensor(&det_tensor(&[3, 8], 4)?)?;
+        let s = det_tensor(&[8], 5)?;
+        let grads = gemma_rms_norm(x.as_tensor(), &s, 1e-6)?
+            .sum_all()?
+            .backward()?;
+        assert!(grads.get(x.as_tensor()).is_some());
+        assert!(grads.get(&s).is_none());
+        Ok(())
+    }
+
+    #[test]
+    fn bad_operands_are_named() -> Result<()> {
+        let d = Device::Cpu;
+        let x = Tensor::zeros((2, 4), DType::F32, &d)?;
+        let e = gemma_rms_norm(&x, &Tensor::zeros(3, DType::F32, &d)?, 1e-6).unwrap_err();
+        assert!(e.to_string().contains("one value per feature"), "{e}");
+        let e = softmax_last(&x.to_dtype(DType::BF16)?).unwrap_err();
+        assert!(e.to_string().contains("f32 or f64"), "{e}");
+        Ok(())
+    }
+}
