@@ -229,6 +229,7 @@ enum InitArg {
 }
 
 fn main() -> Result<()> {
+    atvla::alloc::keep_freed_pages();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

@@ -1,6 +1,7 @@
 //! AtVLA: a π0 vision-language-action policy with register tokens and
 //! uncertainty-gated, attention-guided visual refinement, on candle.
 
+pub mod alloc;
 pub mod config;
 pub mod data;
 pub mod error;
