@@ -136,3 +136,42 @@ fn calibration_split_is_episode_disjoint() {
         assert!(!calib.contains(&l.next().unwrap().unwrap().episode_index));
     }
 }
+
+/// `Loader::mapped` hands out `map(sample)` in the order `Loader::new` hands out the samples,
+/// from a resumed position too, with the map run once per sample on the workers.
+#[test]
+fn mapped_keeps_the_order_and_maps_each_sample_once() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let ds = dataset();
+    let all: Vec<usize> = (0..ds.len()).collect();
+    let start = LoaderState {
+        epoch: 1,
+        position: 5,
+    };
+    let plain = take(
+        &mut Loader::new(ds.clone(), all.clone(), cfg(&ds, 1, 9), start).unwrap(),
+        60,
+    );
+    let calls = Arc::new(AtomicUsize::new(0));
+    let seen = calls.clone();
+    let main = std::thread::current().id();
+    let mut mapped = Loader::mapped(ds.clone(), all, cfg(&ds, 3, 9), start, move |s| {
+        seen.fetch_add(1, Ordering::Relaxed);
+        let s = s.unwrap();
+        (s.index * 10, std::thread::current().id() != main)
+    })
+    .unwrap();
+    let got: Vec<(i64, bool)> = (0..60).map(|_| mapped.next().unwrap()).collect();
+    assert_eq!(
+        got.iter().map(|g| g.0).collect::<Vec<_>>(),
+        plain.iter().map(|i| i * 10).collect::<Vec<_>>()
+    );
+    assert!(
+        got.iter().all(|g| g.1),
+        "the map ran on the consumer's thread"
+    );
+    drop(mapped);
+    // Each handed-out sample was mapped once; the workers may have mapped a bounded few ahead.
+    let n = calls.load(Ordering::Relaxed);
+    assert!((60..=60 + 4 + 3).contains(&n), "{n} calls");
+}

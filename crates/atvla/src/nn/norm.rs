@@ -29,8 +29,15 @@ pub fn gemma_rms_norm(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
 }
 
 /// LayerNorm over the last axis: `(x − μ) / √(σ² + ε) · w + b` with the biased variance (SigLIP).
+/// On this CPU one pass each way ([`super::onepass`]); elsewhere from primitives.
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
-    primitive::layer_norm(x, weight, bias, eps)
+    if !fast_cpu(x.device()) {
+        return primitive::layer_norm(x, weight, bias, eps);
+    }
+    let dtype = x.dtype();
+    let cd = compute_dtype(dtype);
+    let (w, b) = (weight.to_dtype(cd)?, bias.to_dtype(cd)?);
+    onepass::layer_norm(&x.to_dtype(cd)?, &w, &b, eps)?.to_dtype(dtype)
 }
 
 /// Softmax over the last axis with a backward pass (`candle_nn::ops::softmax_last_dim` has

@@ -1,9 +1,9 @@
 //! One-pass CPU kernels, with their exact backward passes, for the differentiable path's
-//! softmax and Gemma RMSNorm.
+//! softmax, Gemma RMSNorm and LayerNorm.
 //!
 //! Built from candle primitives, a softmax is five ops forward (max, subtract, exp, sum,
 //! divide) and about ten backward, each allocating a full-size result and each, at the demo's
-//! sizes, costing more in dispatch than in arithmetic; RMSNorm is nine forward. These run one
+//! sizes, costing more in dispatch than in arithmetic; RMSNorm is nine forward, LayerNorm ten. These run one
 //! pass over each row forward and one backward (f32 and f64 contiguous inputs on the CPU; the
 //! callers in [`super::norm`] fall back to the primitives elsewhere). f64 keeps the
 //! finite-difference gradient checks meaningful; the equality tests below hold them to the
@@ -420,6 +420,220 @@ pub fn gemma_rms_norm(x: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
         .apply_op2(&scale.contiguous()?, RmsNorm { eps })
 }
 
+// ---------------------------------------------------------------------------------------------
+// LayerNorm.
+
+/// `y = (x − μ)·r·w + b`, `r = 1 / √(mean((x − μ)²) + ε)` per row (the biased variance, as
+/// SigLIP's `nn.LayerNorm`).
+struct LayerNorm {
+    eps: f64,
+}
+
+/// `(μ, r)` of one row.
+fn moments<T: Float>(xr: &[T], eps: T) -> (T, T) {
+    let n = T::from_usize(xr.len());
+    let mu = xr.iter().copied().sum::<T>() / n;
+    let var = xr.iter().map(|&v| (v - mu) * (v - mu)).sum::<T>() / n;
+    (mu, T::ONE / (var + eps).sqrt())
+}
+
+fn ln_rows<T: Float>(x: &[T], w: &[T], b: &[T], eps: f64) -> Vec<T> {
+    let n = w.len();
+    let eps = T::from_f64(eps);
+    let mut y = vec![T::ZERO; x.len()];
+    if n == 0 || x.is_empty() {
+        return y;
+    }
+    let rows = rows_per_chunk(n);
+    y.par_chunks_mut(rows * n)
+        .zip(x.par_chunks(rows * n))
+        .for_each(|(yc, xc)| {
+            for (yr, xr) in yc.chunks_exact_mut(n).zip(xc.chunks_exact(n)) {
+                let (mu, r) = moments(xr, eps);
+                for (((o, &v), &wv), &bv) in yr.iter_mut().zip(xr).zip(w).zip(b) {
+                    *o = (v - mu) * r * wv + bv;
+                }
+            }
+        });
+    y
+}
+
+impl CustomOp3 for LayerNorm {
+    fn name(&self) -> &'static str {
+        "layer-norm-onepass"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let n = last_dim(l1);
+        if l2.shape().dims() != [n] || l3.shape().dims() != [n] {
+            return Err(err(op, "the weight and bias must be one value per feature"));
+        }
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
+                CpuStorage::F32(ln_rows(
+                    contiguous(x, l1, op)?,
+                    contiguous(w, l2, op)?,
+                    contiguous(b, l3, op)?,
+                    self.eps,
+                ))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
+                CpuStorage::F64(ln_rows(
+                    contiguous(x, l1, op)?,
+                    contiguous(w, l2, op)?,
+                    contiguous(b, l3, op)?,
+                    self.eps,
+                ))
+            }
+            _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        if !x.track_op() && !w.track_op() && !b.track_op() {
+            return Ok((None, None, None));
+        }
+        let rows = x.elem_count() / w.elem_count().max(1);
+        // One output: rows `0..rows` are dx, then dw, then db.
+        let all = x.detach().apply_op3_no_bwd(
+            &w.detach(),
+            &grad.contiguous()?,
+            &LayerNormBwd { eps: self.eps },
+        )?;
+        let part = |t: &Tensor, at: usize, len: usize| -> Result<Option<Tensor>> {
+            t.track_op()
+                .then(|| all.narrow(0, at, len)?.reshape(t.shape()))
+                .transpose()
+        };
+        Ok((part(x, 0, rows)?, part(w, rows, 1)?, part(b, rows + 1, 1)?))
+    }
+}
+
+/// With `x̂ = (x − μ)·r`, `gy = g ⊙ w`: `dx = r·(gy − mean(gy) − x̂·mean(gy ⊙ x̂))` per row,
+/// `dw = Σ_rows g ⊙ x̂`, `db = Σ_rows g`, as one `[rows + 2, n]` tensor.
+struct LayerNormBwd {
+    eps: f64,
+}
+
+fn ln_bwd_rows<T: Float>(x: &[T], w: &[T], g: &[T], eps: f64) -> Vec<T> {
+    let n = w.len();
+    let eps = T::from_f64(eps);
+    let inv_n = T::ONE / T::from_usize(n);
+    let mut out = vec![T::ZERO; x.len() + 2 * n];
+    if n == 0 || x.is_empty() {
+        return out;
+    }
+    let (dx, _) = out.split_at_mut(x.len());
+    let rows = rows_per_chunk(n);
+    let partial: Vec<Vec<T>> = dx
+        .par_chunks_mut(rows * n)
+        .zip(x.par_chunks(rows * n).zip(g.par_chunks(rows * n)))
+        .map(|(dc, (xc, gc))| {
+            // dw then db of this chunk's rows.
+            let mut acc = vec![T::ZERO; 2 * n];
+            for ((dr, xr), gr) in dc
+                .chunks_exact_mut(n)
+                .zip(xc.chunks_exact(n))
+                .zip(gc.chunks_exact(n))
+            {
+                let (mu, r) = moments(xr, eps);
+                let (mut s1, mut s2) = (T::ZERO, T::ZERO);
+                for ((&xv, &gv), &wv) in xr.iter().zip(gr).zip(w) {
+                    let gy = gv * wv;
+                    s1 = s1 + gy;
+                    s2 = s2 + gy * (xv - mu) * r;
+                }
+                let (m1, m2) = (s1 * inv_n, s2 * inv_n);
+                let (dw, db) = acc.split_at_mut(n);
+                for (i, ((o, &xv), &gv)) in dr.iter_mut().zip(xr).zip(gr).enumerate() {
+                    let xh = (xv - mu) * r;
+                    *o = r * (gv * w[i] - m1 - xh * m2);
+                    dw[i] = dw[i] + gv * xh;
+                    db[i] = db[i] + gv;
+                }
+            }
+            acc
+        })
+        .collect();
+    let tail = &mut out[x.len()..];
+    for p in partial {
+        for (d, v) in tail.iter_mut().zip(p) {
+            *d = *d + v;
+        }
+    }
+    out
+}
+
+impl CustomOp3 for LayerNormBwd {
+    fn name(&self) -> &'static str {
+        "layer-norm-onepass-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        if l1.shape() != l3.shape() {
+            return Err(err(op, "the gradient's shape differs from the input's"));
+        }
+        let n = l2.shape().elem_count();
+        let rows = l1.shape().elem_count() / n.max(1);
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(g)) => {
+                CpuStorage::F32(ln_bwd_rows(
+                    contiguous(x, l1, op)?,
+                    contiguous(w, l2, op)?,
+                    contiguous(g, l3, op)?,
+                    self.eps,
+                ))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(g)) => {
+                CpuStorage::F64(ln_bwd_rows(
+                    contiguous(x, l1, op)?,
+                    contiguous(w, l2, op)?,
+                    contiguous(g, l3, op)?,
+                    self.eps,
+                ))
+            }
+            _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
+        };
+        Ok((out, Shape::from((rows + 2, n))))
+    }
+}
+
+/// LayerNorm of a contiguous f32 / f64 CPU tensor over its last axis (`weight`, `bias` of the
+/// same dtype, one value per feature), with its backward pass to all three.
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(
+        &weight.contiguous()?,
+        &bias.contiguous()?,
+        LayerNorm { eps },
+    )
+}
+
 #[cfg(test)]
 mod tests {
     //! Each kernel against the primitive form it replaces, forward and backward: f64 to
@@ -519,6 +733,23 @@ mod tests {
 
     /// A frozen scale (a constant, not a variable) gets no gradient; the input still does.
     #[test]
+    fn layer_norm_equals_primitive_form() -> Result<()> {
+        // An offset mean, as activations have, so the centring matters.
+        let x = det_tensor(&[2, 5, 19], 6)?.affine(3.0, 0.7)?;
+        let w = det_tensor(&[19], 7)?.affine(1.0, 1.0)?;
+        let b = det_tensor(&[19], 8)?;
+        for (dt, tol) in [(DType::F64, 1e-12), (DType::F32, 2e-6)] {
+            compare(
+                &[x.to_dtype(dt)?, w.to_dtype(dt)?, b.to_dtype(dt)?],
+                &|t| layer_norm(&t[0], &t[1], &t[2], 1e-6),
+                &|t| primitive::layer_norm(&t[0], &t[1], &t[2], 1e-6),
+                tol,
+            )?;
+        }
+        Ok(())
+    }
+
+    #[test]
     fn frozen_scale_gets_no_gradient() -> Result<()> {
         let x = Var::from_tensor(&det_tensor(&[3, 8], 4)?)?;
         let s = det_tensor(&[8], 5)?;
@@ -527,6 +758,13 @@ mod tests {
             .backward()?;
         assert!(grads.get(x.as_tensor()).is_some());
         assert!(grads.get(&s).is_none());
+        // LayerNorm: frozen weight and bias, a trained input.
+        let (w, b) = (det_tensor(&[8], 6)?, det_tensor(&[8], 7)?);
+        let grads = layer_norm(x.as_tensor(), &w, &b, 1e-6)?
+            .sum_all()?
+            .backward()?;
+        assert!(grads.get(x.as_tensor()).is_some());
+        assert!(grads.get(&w).is_none() && grads.get(&b).is_none());
         Ok(())
     }
 
