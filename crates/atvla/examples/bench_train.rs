@@ -1,15 +1,21 @@
 //! Training-step benchmark (not a test): π0's flow-matching step over a frozen base with LoRA
 //! in all three towers, on a synthetic batch, printing one JSON object (samples/s, s/step,
 //! peak RSS from `/proc/self/status` `VmHWM`, RSS after each step and its growth from step 2 to
-//! the last, trainable/total parameters).
+//! the last, trainable/total parameters, the step's model FLOPs and the GFLOP/s achieved beside
+//! this machine's sgemm measured in the same run).
 //!
 //! ```sh
 //! RAYON_NUM_THREADS=2 cargo run --release -p atvla --example bench_train -- \
 //!     --preset pi0 --dtype bf16 --lora-rank 32 --recompute on --batch 4 --cameras 1 --steps 5
+//! # the embedded demo's from-scratch π0 (what `atvla demo train` runs, without the data)
+//! RAYON_NUM_THREADS=2 cargo run --release -p atvla --example bench_train -- \
+//!     --preset demo --full --dtype f32 --recompute off --batch 8 --steps 40
 //! ```
 //!
-//! Options (defaults in brackets): `--preset tiny|pi0|atvla` [tiny] or `--checkpoint DIR`
-//! (a policy directory, as `Pi0Model::from_dir` reads), `--dtype f32|bf16` [bf16] (the frozen
+//! Options (defaults in brackets): `--preset tiny|pi0|atvla|demo` [tiny] or `--checkpoint DIR`
+//! (a policy directory, as `Pi0Model::from_dir` reads; `demo` is the embedded demo's size),
+//! `--full` (train every parameter but the vision tower, as `atvla demo train` trains π0 from
+//! scratch, instead of LoRA), `--dtype f32|bf16` [bf16] (the frozen
 //! Gemma matrices; the vision path, norms, small projections and every trainable tensor stay
 //! f32), `--lora-rank R` [32] (0: no adapters), `--recompute on|off` [on], `--batch B` [4],
 //! `--cameras C` [1], `--steps N` [5: flat memory is seen after step 2], `--seed S` [0],
@@ -47,6 +53,9 @@ struct Args {
     cameras: usize,
     steps: usize,
     seed: u64,
+    /// Train every parameter but the vision tower (how `atvla demo train` trains π0 from
+    /// scratch) instead of LoRA.
+    full: bool,
     /// `cpu`, `cuda` or `cuda:N`.
     device: String,
 }
@@ -62,6 +71,7 @@ fn parse_args() -> anyhow::Result<Args> {
         cameras: 1,
         steps: 5,
         seed: 0,
+        full: false,
         device: "cpu".into(),
     };
     let mut it = std::env::args().skip(1);
@@ -90,6 +100,7 @@ fn parse_args() -> anyhow::Result<Args> {
             "--steps" => a.steps = value()?.parse().context("--steps")?,
             "--seed" => a.seed = value()?.parse().context("--seed")?,
             "--device" => a.device = value()?,
+            "--full" => a.full = true,
             other => bail!("unknown option `{other}` (see the doc comment of bench_train.rs)"),
         }
     }
@@ -193,6 +204,58 @@ impl BatchSource for Synthetic {
     }
 }
 
+/// Multiply-add FLOPs of one sample's forward pass (the products of every linear layer and of
+/// attention; norms, activations and the loss are not counted): `(vision tower and projector,
+/// the rest)`. The prompt counts in full (padding is computed too).
+fn forward_flops(cfg: &Pi0Config, cams: usize) -> (f64, f64) {
+    let v = &cfg.vision;
+    let nv = (v.image_size / v.patch_size).pow(2) + v.num_registers;
+    let (dv, iv) = (v.hidden_size as f64, v.intermediate_size as f64);
+    let per_cam = 2.0 * nv as f64 * (3 * v.patch_size * v.patch_size) as f64 * dv
+        + v.num_layers as f64
+            * (2.0 * nv as f64 * (4.0 * dv * dv + 2.0 * dv * iv) + 4.0 * (nv * nv) as f64 * dv)
+        + 2.0 * nv as f64 * dv * cfg.llm.width as f64;
+    let vision = cams as f64 * per_cam;
+    // Prefix: image tokens and the prompt; suffix: the state token and the H actions.
+    let t = (cams * nv + cfg.max_token_len) as f64;
+    let sfx = (cfg.action_horizon + 1) as f64;
+    let stream = |g: &atvla::config::GemmaConfig, n: f64| {
+        let (d, qd, kvd) = (
+            g.width as f64,
+            (g.num_heads * g.head_dim) as f64,
+            (g.num_kv_heads * g.head_dim) as f64,
+        );
+        g.depth as f64 * 2.0 * n * (2.0 * d * qd + 2.0 * d * kvd + 3.0 * d * g.mlp_dim as f64)
+    };
+    let qd = (cfg.llm.num_heads * cfg.llm.head_dim) as f64;
+    let attention = cfg.llm.depth as f64 * 4.0 * qd * (t * t + sfx * (t + sfx));
+    let ew = cfg.expert.width as f64;
+    let head = 2.0
+        * (cfg.max_state_dim as f64 * ew
+            + cfg.action_horizon as f64 * (2.0 * cfg.max_action_dim as f64 * ew + 3.0 * ew * ew));
+    (
+        vision,
+        stream(&cfg.llm, t) + stream(&cfg.expert, sfx) + attention + head,
+    )
+}
+
+/// f32 GEMM throughput of this machine's `x·Wᵀ` (the library's path: MKL sgemm when linked),
+/// GFLOP/s, median of repeats, for `x[m, k]`, `W[n, k]`.
+fn sgemm_gflops(m: usize, k: usize, n: usize, dev: &Device) -> anyhow::Result<f64> {
+    let x = Tensor::randn(0f32, 1.0, (m, k), dev)?;
+    let w = Tensor::randn(0f32, 1.0, (n, k), dev)?;
+    atvla::nn::gemm::x_wt(&x, &w)?;
+    let mut t = Vec::new();
+    let start = Instant::now();
+    while t.len() < 5 || (start.elapsed().as_secs_f64() < 1.0 && t.len() < 500) {
+        let t0 = Instant::now();
+        atvla::nn::gemm::x_wt(&x, &w)?;
+        t.push(t0.elapsed().as_secs_f64());
+    }
+    t.sort_by(f64::total_cmp);
+    Ok(2.0 * (m * n * k) as f64 / t[t.len() / 2] / 1e9)
+}
+
 fn synthetic_batch(cfg: &Pi0Config, b: usize, cams: usize, dev: &Device) -> anyhow::Result<Batch> {
     let s = cfg.vision.image_size;
     let l = cfg.max_token_len;
@@ -229,6 +292,7 @@ fn synthetic_batch(cfg: &Pi0Config, b: usize, cams: usize, dev: &Device) -> anyh
 }
 
 fn main() -> anyhow::Result<()> {
+    atvla::alloc::keep_freed_pages();
     let args = parse_args()?;
     let dev = match args.device.as_str() {
         "cpu" => Device::Cpu,
@@ -266,7 +330,9 @@ fn main() -> anyhow::Result<()> {
 
     let spec = TrainableSpec {
         action_head: true,
-        lora: (args.lora_rank > 0).then(|| LoraSpec {
+        full: args.full,
+        freeze_vision: args.full,
+        lora: (!args.full && args.lora_rank > 0).then(|| LoraSpec {
             rank: args.lora_rank,
             alpha: args.lora_rank as f64,
             ..Default::default()
@@ -333,14 +399,28 @@ fn main() -> anyhow::Result<()> {
         (Some(a), Some(b)) if rss.len() >= 3 => Some(b as i64 - a as i64),
         _ => None,
     };
+    // A matrix trained in full costs its forward product, dX and dW (3×); a frozen one that
+    // the gradient passes through, forward and dX (2×: LoRA's bases, adapters not counted); a
+    // frozen tower no gradient reaches (the vision tower under `--full`), the forward alone.
+    let (vision_f, rest_f) = forward_flops(&cfg, args.cameras);
+    let (vision_factor, rest_factor) = if args.full { (1.0, 3.0) } else { (2.0, 2.0) };
+    let step_gflop = args.batch as f64 * (vision_factor * vision_f + rest_factor * rest_f) / 1e9;
+    // The machine's sgemm on this model's widest product (the prefix rows of a batch through
+    // Gemma's gate/up projection) and on a large square, in the same run.
+    let rows = args.batch
+        * (args.cameras
+            * ((cfg.vision.image_size / cfg.vision.patch_size).pow(2) + cfg.vision.num_registers)
+            + cfg.max_token_len);
+    let sgemm_model = sgemm_gflops(rows, cfg.llm.width, 2 * cfg.llm.mlp_dim, &dev)?;
+    let sgemm_square = sgemm_gflops(1024, 1024, 1024, &dev)?;
     let report = serde_json::json!({
         "impl": "atvla",
         "device": args.device,
         "preset": args.checkpoint.as_ref().map_or(args.preset.clone(), |d| d.display().to_string()),
         "dtype": format!("{:?}", args.dtype).to_lowercase(),
-        "lora_rank": args.lora_rank,
-        "lora_towers": ["siglip", "gemma", "expert"],
-        "full_train": ["action_head"],
+        "lora_rank": if args.full { 0 } else { args.lora_rank },
+        "lora_towers": if args.full { vec![] } else { vec!["siglip", "gemma", "expert"] },
+        "full_train": if args.full { vec!["all but the vision tower"] } else { vec!["action_head"] },
         "recompute": args.recompute,
         "batch": args.batch,
         "cameras": args.cameras,
@@ -354,6 +434,11 @@ fn main() -> anyhow::Result<()> {
         "peak_rss_bytes": proc_status_bytes("VmHWM"),
         "rss_after_step_bytes": rss,
         "rss_growth_after_step2_bytes": growth,
+        "step_gflop": step_gflop,
+        "achieved_gflop_s": step_gflop / mean_s,
+        "sgemm_gflop_s_model_shape": sgemm_model,
+        "sgemm_model_shape_mkn": [rows, cfg.llm.width, 2 * cfg.llm.mlp_dim],
+        "sgemm_gflop_s_1024": sgemm_square,
         "params_trainable": trainable,
         "params_total": total,
     });

@@ -1,0 +1,88 @@
+#!/usr/bin/env bash
+# Demo-size training speed on this CPU (not a test): the embedded demo's from-scratch π0
+# (`Pi0Config::demo`, ≈1.1 M parameters) as `atvla demo train` trains it.
+#
+#   1. `bench_train --preset demo --full`: the training step alone on a synthetic batch, with the
+#      step's model FLOPs, the GFLOP/s achieved and this machine's sgemm in the same run;
+#   2. `atvla train` on recorded demonstrations with the demo's from-scratch config
+#      (`demo_train::pretrain_config`: batch 8, f32, everything but the vision tower trained,
+#      `L_cp` and `L_ag` on; steps and warm-up shortened): what a user's run gets, data loading
+#      included. Median `samples_per_s` of `metrics.jsonl` after step 30.
+#
+#   scripts/bench/train_demo.sh                      # this checkout's release build
+#   BIN=/path/to/old/atvla BENCH=/path/to/old/bench_train scripts/bench/train_demo.sh
+#   THREADS=1 DEMOS=64 STEPS=150 OUT=bench-out/train_demo scripts/bench/train_demo.sh
+#
+# BIN / BENCH name other builds (e.g. an older commit's `target/release/atvla` and
+# `examples/bench_train`), so two versions can run side by side on one machine.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+THREADS=${THREADS:-2}
+DEMOS=${DEMOS:-64}
+STEPS=${STEPS:-150}
+OUT=${OUT:-bench-out/train_demo}
+TARGET=${CARGO_TARGET_DIR:-target}
+if [ -z "${BIN:-}" ] || [ -z "${BENCH:-}" ]; then
+  cargo build --release -q -p atvla-cli
+  cargo build --release -q -p atvla --example bench_train
+fi
+BIN=${BIN:-$TARGET/release/atvla}
+BENCH=${BENCH:-$TARGET/release/examples/bench_train}
+mkdir -p "$OUT"
+uptime | tee "$OUT/uptime"
+
+echo "== bench_train --preset demo --full (synthetic batch of 8)"
+RAYON_NUM_THREADS=$THREADS "$BENCH" --preset demo --full --dtype f32 --recompute off \
+  --batch 8 --steps 40 > "$OUT/bench_train.json" 2> "$OUT/bench_train.stderr"
+python3 - "$OUT/bench_train.json" <<'PY'
+import json, statistics, sys
+d = json.load(open(sys.argv[1]))
+s = statistics.median(d["step_s"][2:])
+print(f"s/step (median of steps 3-40) {s:.4f}, samples/s {8 / s:.1f}")
+for k in ("step_gflop", "achieved_gflop_s", "sgemm_gflop_s_model_shape", "sgemm_gflop_s_1024"):
+    if k in d:
+        print(f"{k} {d[k]:.2f}")
+PY
+
+DATA=$OUT/data
+if [ ! -f "$DATA/seeds.json" ]; then
+  rm -rf "$DATA"
+  "$BIN" demo record --out "$DATA" --episodes "$DEMOS" --seed-start 0 > "$OUT/record.log" 2>&1
+fi
+rm -rf "$OUT/base"
+"$BIN" dev init-random --preset demo --out "$OUT/base" --seed 0 --init train > "$OUT/init.log" 2>&1
+# The demo's prompts are in the repository's small tokenizer, as `atvla demo train` uses it.
+cp crates/atvla/tests/fixtures/tokenizer/tokenizer.json "$OUT/base/tokenizer.json"
+python3 - "$OUT/train.json" "$STEPS" <<'PY'
+import json, sys
+steps = int(sys.argv[2])
+cfg = {
+    "steps": steps, "batch_size": 8, "accumulation": 1, "seed": 0, "base_dtype": "f32",
+    "recompute": False, "save_every": 1000000, "log_every": 5,
+    "trainable": {"registers": False, "last_siglip_blocks": 0, "projector": False,
+                  "action_head": False, "crop_pos_mlp": False, "full": True,
+                  "freeze_vision": True, "lora": None},
+    "optimizer": {"betas": [0.9, 0.95], "eps": 1e-8, "weight_decay": 0.01,
+                  "max_grad_norm": 1.0, "lr_scale": {}},
+    "schedule": {"kind": "warmup_cosine", "peak_lr": 0.001, "decay_lr": 0.0001,
+                 "warmup_steps": 20, "decay_steps": steps},
+    "data": {"embodiment": "tabletop", "key_map": None, "prompt_style": "openpi",
+             "workers": 2, "queue": 8, "shuffle": True, "calibration_fraction": 0.15},
+    "add": {"registers": 0, "box_head": 64},
+    "atvla": {"boxes": "boxes.jsonl", "camera": None, "crops": {"kind": "none"},
+              "lambda_ag": 1.0, "lambda_cp": 1.0},
+}
+json.dump(cfg, open(sys.argv[1], "w"), indent=1)
+PY
+echo "== atvla train, the demo's from-scratch config, $DEMOS demonstrations, $STEPS steps"
+rm -rf "$OUT/train"
+ATVLA_THREADS=$THREADS "$BIN" train --config "$OUT/train.json" --dataset "$DATA" \
+  --checkpoint "$OUT/base" --out "$OUT/train" --no-progress > "$OUT/train.log" 2>&1
+python3 - "$OUT/train/metrics.jsonl" <<'PY'
+import json, statistics, sys
+rows = [json.loads(l) for l in open(sys.argv[1])]
+late = [r for r in rows if r["step"] > 30]
+print(f"s/step (median after step 30) {statistics.median(r['step_s'] for r in late):.4f}, "
+      f"samples/s {statistics.median(r['samples_per_s'] for r in late):.1f}, "
+      f"peak RSS {max(r.get('peak_rss_bytes', 0) for r in rows) / 2**20:.0f} MiB")
+PY
