@@ -9,6 +9,8 @@
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::onepass::contiguous;
+
 const SQRT_2_OVER_PI: f64 = 0.797_884_560_802_865_4;
 const KAPPA: f64 = 0.044_715;
 
@@ -69,29 +71,6 @@ fn gelu_grad_f64(x: f64) -> f64 {
     0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * KAPPA * x * x)
 }
 
-/// The contiguous slice of an f32 / f64 operand, or `None` for other dtypes.
-fn float_slices<'a>(
-    a: (&'a CpuStorage, &Layout),
-    b: (&'a CpuStorage, &Layout),
-    op: &str,
-) -> Result<Option<FloatPair<'a>>> {
-    let off = |l: &Layout| {
-        l.contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg(format!("{op}: operands must be contiguous")))
-    };
-    let ((s0, e0), (s1, e1)) = (off(a.1)?, off(b.1)?);
-    Ok(match (a.0, b.0) {
-        (CpuStorage::F32(x), CpuStorage::F32(g)) => Some(FloatPair::F32(&x[s0..e0], &g[s1..e1])),
-        (CpuStorage::F64(x), CpuStorage::F64(g)) => Some(FloatPair::F64(&x[s0..e0], &g[s1..e1])),
-        _ => None,
-    })
-}
-
-enum FloatPair<'a> {
-    F32(&'a [f32], &'a [f32]),
-    F64(&'a [f64], &'a [f64]),
-}
-
 /// `grad ⊙ gelu'(x)` in one pass (the backward of [`GeluTanh`]): the primitive form launches
 /// ten element-wise ops, each allocating its result.
 struct GeluTanhBwd;
@@ -113,8 +92,11 @@ impl candle_core::CustomOp2 for GeluTanhBwd {
                 "gelu-tanh-bwd: the gradient's shape differs from the input's".into(),
             ));
         }
-        let out = match float_slices((s1, l1), (s2, l2), self.name())? {
-            Some(FloatPair::F32(x, g)) => {
+        let out = super::onepass::map2(
+            self.name(),
+            (s1, l1),
+            (s2, l2),
+            |x, g| {
                 let mut dst = vec![0f32; x.len()];
                 dst.par_chunks_mut(8192)
                     .zip(x.par_chunks(8192).zip(g.par_chunks(8192)))
@@ -123,20 +105,15 @@ impl candle_core::CustomOp2 for GeluTanhBwd {
                             *o = g * gelu_grad_f32(x);
                         }
                     });
-                CpuStorage::F32(dst)
-            }
-            Some(FloatPair::F64(x, g)) => CpuStorage::F64(
+                dst
+            },
+            |x, g| {
                 x.iter()
                     .zip(g)
                     .map(|(&x, &g)| g * gelu_grad_f64(x))
-                    .collect(),
-            ),
-            None => {
-                return Err(candle_core::Error::Msg(
-                    "gelu-tanh-bwd: f32 or f64 operands expected".into(),
-                ))
-            }
-        };
+                    .collect()
+            },
+        )?;
         Ok((out, l1.shape().clone()))
     }
 }
@@ -164,8 +141,10 @@ impl candle_core::CustomOp2 for GeluGatedBwd {
                 "gelu-gated-bwd: the gradient must have half the input's last dimension".into(),
             ));
         }
-        let out = match float_slices((s1, l1), (s2, l2), self.name())? {
-            Some(FloatPair::F32(y, g)) => {
+        let op = self.name();
+        let out = match (s1, s2) {
+            (CpuStorage::F32(y), CpuStorage::F32(g)) => {
+                let (y, g) = (contiguous(y, l1, op)?, contiguous(g, l2, op)?);
                 let mut dst = vec![0f32; y.len()];
                 dst.par_chunks_mut(two_f)
                     .zip(y.par_chunks(two_f).zip(g.par_chunks(f)))

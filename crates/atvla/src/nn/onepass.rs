@@ -21,11 +21,54 @@ fn err(op: &str, m: &str) -> candle_core::Error {
     candle_core::Error::Msg(format!("{op}: {m}"))
 }
 
-fn contiguous<'a, T>(v: &'a [T], l: &Layout, op: &str) -> Result<&'a [T]> {
+pub(crate) fn contiguous<'a, T>(v: &'a [T], l: &Layout, op: &str) -> Result<&'a [T]> {
     let (s, e) = l
         .contiguous_offsets()
         .ok_or_else(|| err(op, "operands must be contiguous"))?;
     Ok(&v[s..e])
+}
+
+/// Runs `f32s` or `f64s` on the contiguous slices of operands of one dtype (f32 or f64).
+pub(crate) fn map2(
+    op: &str,
+    (a, la): (&CpuStorage, &Layout),
+    (b, lb): (&CpuStorage, &Layout),
+    f32s: impl FnOnce(&[f32], &[f32]) -> Vec<f32>,
+    f64s: impl FnOnce(&[f64], &[f64]) -> Vec<f64>,
+) -> Result<CpuStorage> {
+    Ok(match (a, b) {
+        (CpuStorage::F32(a), CpuStorage::F32(b)) => {
+            CpuStorage::F32(f32s(contiguous(a, la, op)?, contiguous(b, lb, op)?))
+        }
+        (CpuStorage::F64(a), CpuStorage::F64(b)) => {
+            CpuStorage::F64(f64s(contiguous(a, la, op)?, contiguous(b, lb, op)?))
+        }
+        _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
+    })
+}
+
+/// [`map2`] for three operands.
+fn map3(
+    op: &str,
+    (a, la): (&CpuStorage, &Layout),
+    (b, lb): (&CpuStorage, &Layout),
+    (c, lc): (&CpuStorage, &Layout),
+    f32s: impl FnOnce(&[f32], &[f32], &[f32]) -> Vec<f32>,
+    f64s: impl FnOnce(&[f64], &[f64], &[f64]) -> Vec<f64>,
+) -> Result<CpuStorage> {
+    Ok(match (a, b, c) {
+        (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) => CpuStorage::F32(f32s(
+            contiguous(a, la, op)?,
+            contiguous(b, lb, op)?,
+            contiguous(c, lc, op)?,
+        )),
+        (CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)) => CpuStorage::F64(f64s(
+            contiguous(a, la, op)?,
+            contiguous(b, lb, op)?,
+            contiguous(c, lc, op)?,
+        )),
+        _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
+    })
 }
 
 fn last_dim(l: &Layout) -> usize {
@@ -194,19 +237,13 @@ impl CustomOp2 for SoftmaxBwd {
         }
         let n = last_dim(l1);
         let op = self.name();
-        let out = match (s1, s2) {
-            (CpuStorage::F32(y), CpuStorage::F32(g)) => CpuStorage::F32(softmax_bwd_rows(
-                contiguous(y, l1, op)?,
-                contiguous(g, l2, op)?,
-                n,
-            )),
-            (CpuStorage::F64(y), CpuStorage::F64(g)) => CpuStorage::F64(softmax_bwd_rows(
-                contiguous(y, l1, op)?,
-                contiguous(g, l2, op)?,
-                n,
-            )),
-            _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
-        };
+        let out = map2(
+            op,
+            (s1, l1),
+            (s2, l2),
+            |y, g| softmax_bwd_rows(y, g, n),
+            |y, g| softmax_bwd_rows(y, g, n),
+        )?;
         Ok((out, l1.shape().clone()))
     }
 }
@@ -214,6 +251,63 @@ impl CustomOp2 for SoftmaxBwd {
 /// Softmax over the last axis of a contiguous f32 / f64 CPU tensor, with its backward pass.
 pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Softmax)
+}
+
+/// Sums the row chunks' parameter gradients into `dst`.
+fn add_partials<T: Float>(dst: &mut [T], partial: Vec<Vec<T>>) {
+    for p in partial {
+        for (d, v) in dst.iter_mut().zip(p) {
+            *d = *d + v;
+        }
+    }
+}
+
+/// A norm's backward over rows: `(x, the per-feature parameter, grad, ε)` → the output below.
+type RowsBwd<T> = fn(&[T], &[T], &[T], f64) -> Vec<T>;
+
+/// The backward kernel of a norm over `(x, a per-feature parameter, grad)`: one output of
+/// `[rows + extra, n]`, dx's rows and then the parameter gradients' `extra` rows.
+struct NormBwd {
+    name: &'static str,
+    eps: f64,
+    extra: usize,
+    f32s: RowsBwd<f32>,
+    f64s: RowsBwd<f64>,
+}
+
+impl CustomOp3 for NormBwd {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.shape() != l3.shape() {
+            return Err(err(
+                self.name,
+                "the gradient's shape differs from the input's",
+            ));
+        }
+        let n = l2.shape().elem_count();
+        let rows = l1.shape().elem_count() / n.max(1);
+        let eps = self.eps;
+        let out = map3(
+            self.name,
+            (s1, l1),
+            (s2, l2),
+            (s3, l3),
+            |x, p, g| (self.f32s)(x, p, g, eps),
+            |x, p, g| (self.f64s)(x, p, g, eps),
+        )?;
+        Ok((out, Shape::from((rows + self.extra, n))))
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -267,19 +361,14 @@ impl CustomOp2 for RmsNorm {
         if l2.shape().dims() != [last_dim(l1)] {
             return Err(err(op, "the scale must be one value per feature"));
         }
-        let out = match (s1, s2) {
-            (CpuStorage::F32(x), CpuStorage::F32(s)) => CpuStorage::F32(rms_rows(
-                contiguous(x, l1, op)?,
-                contiguous(s, l2, op)?,
-                self.eps,
-            )),
-            (CpuStorage::F64(x), CpuStorage::F64(s)) => CpuStorage::F64(rms_rows(
-                contiguous(x, l1, op)?,
-                contiguous(s, l2, op)?,
-                self.eps,
-            )),
-            _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
-        };
+        let eps = self.eps;
+        let out = map2(
+            op,
+            (s1, l1),
+            (s2, l2),
+            |x, s| rms_rows(x, s, eps),
+            |x, s| rms_rows(x, s, eps),
+        )?;
         Ok((out, l1.shape().clone()))
     }
 
@@ -301,7 +390,13 @@ impl CustomOp2 for RmsNorm {
         let both = x.detach().apply_op3_no_bwd(
             &scale.detach(),
             &grad.contiguous()?,
-            &RmsNormBwd { eps: self.eps },
+            &NormBwd {
+                name: "gemma-rms-norm-onepass-bwd",
+                eps: self.eps,
+                extra: 1,
+                f32s: rms_bwd_rows::<f32>,
+                f64s: rms_bwd_rows::<f64>,
+            },
         )?;
         let dx = x
             .track_op()
@@ -315,12 +410,8 @@ impl CustomOp2 for RmsNorm {
     }
 }
 
-/// `dx = r·w⊙g − x·r³·mean(g⊙w⊙x)` per row and `ds = Σ_rows g⊙x·r`, `w = 1 + s`, as one
-/// `[rows + 1, n]` tensor (dx's rows, then ds).
-struct RmsNormBwd {
-    eps: f64,
-}
-
+/// RMSNorm's backward: `dx = r·w⊙g − x·r³·mean(g⊙w⊙x)` per row and `ds = Σ_rows g⊙x·r`,
+/// `w = 1 + s`, as dx's rows then ds.
 fn rms_bwd_rows<T: Float>(x: &[T], s: &[T], g: &[T], eps: f64) -> Vec<T> {
     let n = s.len();
     let eps = T::from_f64(eps);
@@ -361,56 +452,8 @@ fn rms_bwd_rows<T: Float>(x: &[T], s: &[T], g: &[T], eps: f64) -> Vec<T> {
             ds
         })
         .collect();
-    let ds = &mut out[x.len()..];
-    for p in partial {
-        for (d, v) in ds.iter_mut().zip(p) {
-            *d = *d + v;
-        }
-    }
+    add_partials(&mut out[x.len()..], partial);
     out
-}
-
-impl CustomOp3 for RmsNormBwd {
-    fn name(&self) -> &'static str {
-        "gemma-rms-norm-onepass-bwd"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let op = self.name();
-        if l1.shape() != l3.shape() {
-            return Err(err(op, "the gradient's shape differs from the input's"));
-        }
-        let n = l2.shape().elem_count();
-        let rows = l1.shape().elem_count() / n.max(1);
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(s), CpuStorage::F32(g)) => {
-                CpuStorage::F32(rms_bwd_rows(
-                    contiguous(x, l1, op)?,
-                    contiguous(s, l2, op)?,
-                    contiguous(g, l3, op)?,
-                    self.eps,
-                ))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(s), CpuStorage::F64(g)) => {
-                CpuStorage::F64(rms_bwd_rows(
-                    contiguous(x, l1, op)?,
-                    contiguous(s, l2, op)?,
-                    contiguous(g, l3, op)?,
-                    self.eps,
-                ))
-            }
-            _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
-        };
-        Ok((out, Shape::from((rows + 1, n))))
-    }
 }
 
 /// Gemma RMSNorm of a contiguous f32 / f64 CPU tensor (`scale` of the same dtype, one value
@@ -477,25 +520,15 @@ impl CustomOp3 for LayerNorm {
         if l2.shape().dims() != [n] || l3.shape().dims() != [n] {
             return Err(err(op, "the weight and bias must be one value per feature"));
         }
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
-                CpuStorage::F32(ln_rows(
-                    contiguous(x, l1, op)?,
-                    contiguous(w, l2, op)?,
-                    contiguous(b, l3, op)?,
-                    self.eps,
-                ))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
-                CpuStorage::F64(ln_rows(
-                    contiguous(x, l1, op)?,
-                    contiguous(w, l2, op)?,
-                    contiguous(b, l3, op)?,
-                    self.eps,
-                ))
-            }
-            _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
-        };
+        let eps = self.eps;
+        let out = map3(
+            op,
+            (s1, l1),
+            (s2, l2),
+            (s3, l3),
+            |x, w, b| ln_rows(x, w, b, eps),
+            |x, w, b| ln_rows(x, w, b, eps),
+        )?;
         Ok((out, l1.shape().clone()))
     }
 
@@ -515,7 +548,13 @@ impl CustomOp3 for LayerNorm {
         let all = x.detach().apply_op3_no_bwd(
             &w.detach(),
             &grad.contiguous()?,
-            &LayerNormBwd { eps: self.eps },
+            &NormBwd {
+                name: "layer-norm-onepass-bwd",
+                eps: self.eps,
+                extra: 2,
+                f32s: ln_bwd_rows::<f32>,
+                f64s: ln_bwd_rows::<f64>,
+            },
         )?;
         let part = |t: &Tensor, at: usize, len: usize| -> Result<Option<Tensor>> {
             t.track_op()
@@ -526,12 +565,8 @@ impl CustomOp3 for LayerNorm {
     }
 }
 
-/// With `x̂ = (x − μ)·r`, `gy = g ⊙ w`: `dx = r·(gy − mean(gy) − x̂·mean(gy ⊙ x̂))` per row,
-/// `dw = Σ_rows g ⊙ x̂`, `db = Σ_rows g`, as one `[rows + 2, n]` tensor.
-struct LayerNormBwd {
-    eps: f64,
-}
-
+/// LayerNorm's backward, with `x̂ = (x − μ)·r`, `gy = g ⊙ w`: `dx = r·(gy − mean(gy) −
+/// x̂·mean(gy ⊙ x̂))` per row, `dw = Σ_rows g ⊙ x̂`, `db = Σ_rows g`, as dx's rows then dw, db.
 fn ln_bwd_rows<T: Float>(x: &[T], w: &[T], g: &[T], eps: f64) -> Vec<T> {
     let n = w.len();
     let eps = T::from_f64(eps);
@@ -572,56 +607,8 @@ fn ln_bwd_rows<T: Float>(x: &[T], w: &[T], g: &[T], eps: f64) -> Vec<T> {
             acc
         })
         .collect();
-    let tail = &mut out[x.len()..];
-    for p in partial {
-        for (d, v) in tail.iter_mut().zip(p) {
-            *d = *d + v;
-        }
-    }
+    add_partials(&mut out[x.len()..], partial);
     out
-}
-
-impl CustomOp3 for LayerNormBwd {
-    fn name(&self) -> &'static str {
-        "layer-norm-onepass-bwd"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let op = self.name();
-        if l1.shape() != l3.shape() {
-            return Err(err(op, "the gradient's shape differs from the input's"));
-        }
-        let n = l2.shape().elem_count();
-        let rows = l1.shape().elem_count() / n.max(1);
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(g)) => {
-                CpuStorage::F32(ln_bwd_rows(
-                    contiguous(x, l1, op)?,
-                    contiguous(w, l2, op)?,
-                    contiguous(g, l3, op)?,
-                    self.eps,
-                ))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(g)) => {
-                CpuStorage::F64(ln_bwd_rows(
-                    contiguous(x, l1, op)?,
-                    contiguous(w, l2, op)?,
-                    contiguous(g, l3, op)?,
-                    self.eps,
-                ))
-            }
-            _ => return Err(err(op, "f32 or f64 operands of one dtype expected")),
-        };
-        Ok((out, Shape::from((rows + 2, n))))
-    }
 }
 
 /// LayerNorm of a contiguous f32 / f64 CPU tensor over its last axis (`weight`, `bias` of the
