@@ -12,6 +12,7 @@
 #   scripts/bench/train_demo.sh                      # this checkout's release build
 #   BIN=/path/to/old/atvla BENCH=/path/to/old/bench_train scripts/bench/train_demo.sh
 #   THREADS=1 DEMOS=64 STEPS=150 OUT=bench-out/train_demo scripts/bench/train_demo.sh
+#   PROFILE=1 scripts/bench/train_demo.sh            # also: where the training thread's time goes
 #
 # BIN / BENCH name other builds (e.g. an older commit's `target/release/atvla` and
 # `examples/bench_train`), so two versions can run side by side on one machine.
@@ -86,3 +87,42 @@ print(f"s/step (median after step 30) {statistics.median(r['step_s'] for r in la
       f"samples/s {statistics.median(r['samples_per_s'] for r in late):.1f}, "
       f"peak RSS {max(r.get('peak_rss_bytes', 0) for r in rows) / 2**20:.0f} MiB")
 PY
+
+if [ "${PROFILE:-0}" = 1 ]; then
+  # The same run on one compute thread under `perf record` (Debian's linux-perf), self time of
+  # the training thread (the busiest) grouped by what the function is.
+  echo "== profile: the training thread's self time (perf record -F 999, ATVLA_THREADS=1)"
+  rm -rf "$OUT/train-profile"
+  ATVLA_THREADS=1 perf record -q -F 999 -o "$OUT/perf.data" "$BIN" train --config "$OUT/train.json" \
+    --dataset "$DATA" --checkpoint "$OUT/base" --out "$OUT/train-profile" --no-progress \
+    > "$OUT/train-profile.log" 2>&1
+  perf script -i "$OUT/perf.data" -F tid,ip,sym 2>/dev/null > "$OUT/perf.txt"
+  python3 - "$OUT/perf.txt" <<'PY'
+import collections, sys
+rows = []
+for line in open(sys.argv[1]):
+    p = line.split(None, 2)
+    if len(p) >= 2:
+        rows.append((p[0], p[2].strip() if len(p) > 2 else "?"))
+main = collections.Counter(t for t, _ in rows).most_common(1)[0][0]
+groups = [
+    ("MKL sgemm: linear layers and their dX, dW", ("sgemm", "mkl_blas")),
+    ("candle's own gemm (batched products it runs itself)", ("gemm_f32", "gemm_common", "gemm::")),
+    ("page faults", ("clear_page", "page_fault", "folio")),
+    ("memset: zero tensors", ("memset",)),
+    ("strided copies", ("copy_strided", "memmove", "memcpy")),
+    ("candle's element-wise binary ops", ("binary_map",)),
+    ("candle's unary ops and reductions", ("unary_map", "Map1", "affine", "expf", "tanh", "expm1", "fmaf", "vec_sum")),
+    ("allocator", ("mi_", "malloc", "free")),
+    ("our kernels (rayon closures)", ("call_mut", "onepass", "act::")),
+    ("scheduling and waits", ("sched", "futex", "yield", "spin", "Barrier")),
+]
+def group(sym):
+    return next((name for name, keys in groups if any(k in sym for k in keys)), "other")
+c = collections.Counter(group(s) for t, s in rows if t == main)
+n = sum(c.values())
+print(f"{n} samples of the training thread")
+for name, v in c.most_common():
+    print(f"{100 * v / n:5.1f} %  {name}")
+PY
+fi

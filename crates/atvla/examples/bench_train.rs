@@ -209,7 +209,7 @@ impl BatchSource for Synthetic {
 /// the rest)`. The prompt counts in full (padding is computed too).
 fn forward_flops(cfg: &Pi0Config, cams: usize) -> (f64, f64) {
     let v = &cfg.vision;
-    let nv = (v.image_size / v.patch_size).pow(2) + v.num_registers;
+    let nv = v.tokens_per_view();
     let (dv, iv) = (v.hidden_size as f64, v.intermediate_size as f64);
     let per_cam = 2.0 * nv as f64 * (3 * v.patch_size * v.patch_size) as f64 * dv
         + v.num_layers as f64
@@ -407,10 +407,7 @@ fn main() -> anyhow::Result<()> {
     let step_gflop = args.batch as f64 * (vision_factor * vision_f + rest_factor * rest_f) / 1e9;
     // The machine's sgemm on this model's widest product (the prefix rows of a batch through
     // Gemma's gate/up projection) and on a large square, in the same run.
-    let rows = args.batch
-        * (args.cameras
-            * ((cfg.vision.image_size / cfg.vision.patch_size).pow(2) + cfg.vision.num_registers)
-            + cfg.max_token_len);
+    let rows = args.batch * (args.cameras * cfg.vision.tokens_per_view() + cfg.max_token_len);
     let sgemm_model = sgemm_gflops(rows, cfg.llm.width, 2 * cfg.llm.mlp_dim, &dev)?;
     let sgemm_square = sgemm_gflops(1024, 1024, 1024, &dev)?;
     let report = serde_json::json!({

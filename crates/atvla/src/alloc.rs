@@ -3,9 +3,13 @@
 //! mimalloc returns freed pages to the OS after `purge_delay` milliseconds (1 000 by default).
 //! A training step frees and re-allocates the same activation and gradient buffers hundreds of
 //! times a second, so with the default most of them came back as fresh pages the kernel had to
-//! fault in and zero: 18 000 page faults and ≈20 % of a demo-size step's time in `perf`
-//! (`clear_page_erms`, `do_huge_pmd_anonymous_page`), none with a 10 s delay, at the same peak
-//! RSS (memory freed and not reused for 10 s still goes back).
+//! fault in and zero: 18 000–23 000 page faults per run of 25 demo-size steps and ≈10 % of the
+//! step's samples in `perf` (`clear_page_erms`, `do_huge_pmd_anonymous_page`); 460–870 with a
+//! 10 s delay (the higher count with the sgemm measurement the benchmark now ends with),
+//! at the same peak RSS (memory freed and not reused for 10 s still goes back). Measured with
+//! `RAYON_NUM_THREADS=1 perf stat -e page-faults target/release/examples/bench_train --preset
+//! demo --full --dtype f32 --recompute off --batch 8 --steps 25`, with `MIMALLOC_PURGE_DELAY=1000`
+//! (the default back) and without it.
 
 use std::os::raw::c_long;
 

@@ -3,9 +3,9 @@
 //!
 //! Built from candle primitives, a softmax is five ops forward (max, subtract, exp, sum,
 //! divide) and about ten backward, each allocating a full-size result and each, at the demo's
-//! sizes, costing more in dispatch than in arithmetic; RMSNorm is nine forward, LayerNorm ten. These run one
-//! pass over each row forward and one backward (f32 and f64 contiguous inputs on the CPU; the
-//! callers in [`super::norm`] fall back to the primitives elsewhere). f64 keeps the
+//! sizes, costing more in dispatch than in arithmetic; RMSNorm is nine forward, LayerNorm ten.
+//! These run one pass over each row forward and one backward (f32 and f64 contiguous inputs on
+//! the CPU; the callers in [`super::norm`] fall back to the primitives elsewhere). f64 keeps the
 //! finite-difference gradient checks meaningful; the equality tests below hold them to the
 //! primitive forms.
 
@@ -97,7 +97,6 @@ trait Float:
     fn exp(self) -> Self;
     fn sqrt(self) -> Self;
     fn from_f64(v: f64) -> Self;
-    fn from_usize(v: usize) -> Self;
 }
 
 impl Float for f32 {
@@ -110,9 +109,6 @@ impl Float for f32 {
         f32::sqrt(self)
     }
     fn from_f64(v: f64) -> Self {
-        v as f32
-    }
-    fn from_usize(v: usize) -> Self {
         v as f32
     }
 }
@@ -128,9 +124,6 @@ impl Float for f64 {
     }
     fn from_f64(v: f64) -> Self {
         v
-    }
-    fn from_usize(v: usize) -> Self {
-        v as f64
     }
 }
 
@@ -319,7 +312,7 @@ struct RmsNorm {
 }
 
 fn inv_rms<T: Float>(xr: &[T], eps: T) -> T {
-    let ms: T = xr.iter().map(|&v| v * v).sum::<T>() / T::from_usize(xr.len());
+    let ms: T = xr.iter().map(|&v| v * v).sum::<T>() / T::from_f64(xr.len() as f64);
     T::ONE / (ms + eps).sqrt()
 }
 
@@ -415,7 +408,7 @@ impl CustomOp2 for RmsNorm {
 fn rms_bwd_rows<T: Float>(x: &[T], s: &[T], g: &[T], eps: f64) -> Vec<T> {
     let n = s.len();
     let eps = T::from_f64(eps);
-    let inv_n = T::ONE / T::from_usize(n);
+    let inv_n = T::ONE / T::from_f64(n as f64);
     let w: Vec<T> = s.iter().map(|&v| v + T::ONE).collect();
     let mut out = vec![T::ZERO; x.len() + n];
     if n == 0 || x.is_empty() {
@@ -474,7 +467,7 @@ struct LayerNorm {
 
 /// `(μ, r)` of one row.
 fn moments<T: Float>(xr: &[T], eps: T) -> (T, T) {
-    let n = T::from_usize(xr.len());
+    let n = T::from_f64(xr.len() as f64);
     let mu = xr.iter().copied().sum::<T>() / n;
     let var = xr.iter().map(|&v| (v - mu) * (v - mu)).sum::<T>() / n;
     (mu, T::ONE / (var + eps).sqrt())
@@ -570,7 +563,7 @@ impl CustomOp3 for LayerNorm {
 fn ln_bwd_rows<T: Float>(x: &[T], w: &[T], g: &[T], eps: f64) -> Vec<T> {
     let n = w.len();
     let eps = T::from_f64(eps);
-    let inv_n = T::ONE / T::from_usize(n);
+    let inv_n = T::ONE / T::from_f64(n as f64);
     let mut out = vec![T::ZERO; x.len() + 2 * n];
     if n == 0 || x.is_empty() {
         return out;
