@@ -56,13 +56,16 @@ fn gelu_f64(x: f64) -> f64 {
 
 /// `d gelu / dx = s + 2x·s(1 − s)·u'`, `s = σ(2u)`, `u' = √(2/π)(1 + 3κx²)`: the derivative of
 /// the form [`gelu_f32`] evaluates (with `σ(2u) = (1 + tanh u)/2` it is the tanh form's).
+/// `s(1 − s)` is taken as `e·s²`, `e = exp(−2u)`: `1 − s` cancels for large `x`, where
+/// `2x·u'` reaches 30 and the cancelled ulp of `s` became a 2e-6 error in the derivative.
 #[inline(always)]
 fn gelu_grad_f32(x: f32) -> f32 {
     let x2 = x * x;
     let u = SQRT_2_OVER_PI as f32 * (x + KAPPA as f32 * x2 * x);
     let du = SQRT_2_OVER_PI as f32 * (1.0 + 3.0 * KAPPA as f32 * x2);
-    let s = 1.0 / (1.0 + exp_f32(-2.0 * u));
-    s + 2.0 * x * s * (1.0 - s) * du
+    let e = exp_f32(-2.0 * u);
+    let s = 1.0 / (1.0 + e);
+    s + 2.0 * x * (e * s * s) * du
 }
 
 /// `0.5(1 + t) + 0.5·x·(1 − t²)·u'`, `t = tanh u`, in f64 (the gradient checks' precision).
@@ -407,7 +410,9 @@ mod tests {
         let d = Device::Cpu;
         let xs: Vec<f64> = (-1200..1200).map(|i| i as f64 * 0.01).collect();
         let x = Tensor::from_vec(xs.clone(), xs.len(), &d)?;
-        let g = Tensor::randn(0f64, 1.0, xs.len(), &d)?;
+        // A fixed upstream gradient (random ones made the f32 bound below a draw).
+        let gs: Vec<f64> = (0..xs.len()).map(|i| (i as f64 * 0.37).sin()).collect();
+        let g = Tensor::from_vec(gs, xs.len(), &d)?;
         let want = (&g * gelu_tanh_grad(&x)?)?.to_vec1::<f64>()?;
         let got = x.apply_op2_no_bwd(&g, &GeluTanhBwd)?.to_vec1::<f64>()?;
         for (a, b) in got.iter().zip(&want) {
@@ -418,14 +423,18 @@ mod tests {
             let fd = (gelu_f64(x0 + h) - gelu_f64(x0 - h)) / (2.0 * h);
             assert!((gelu_grad_f64(x0) - fd).abs() < 1e-8, "{x0}");
         }
+        // f32 against the f64 derivative at the same (f32-rounded) inputs: within 4e-7·|g| (a
+        // few ulps of the O(1) terms that cancel into gelu').
         let (x32, g32) = (x.to_dtype(DType::F32)?, g.to_dtype(DType::F32)?);
         let got = x32.apply_op2_no_bwd(&g32, &GeluTanhBwd)?.to_vec1::<f32>()?;
-        for ((a, b), gv) in got.iter().zip(&want).zip(g.to_vec1::<f64>()?) {
-            assert!(
-                (*a as f64 - b).abs() <= 2e-6 * gv.abs().max(1e-3),
-                "{a} vs {b}"
-            );
+        let (xr, gr) = (x32.to_vec1::<f32>()?, g32.to_vec1::<f32>()?);
+        let mut worst = 0f64;
+        for ((a, x0), gv) in got.iter().zip(&xr).zip(&gr) {
+            let b = *gv as f64 * gelu_grad_f64(*x0 as f64);
+            let err = (*a as f64 - b).abs() / (*gv as f64).abs().max(1e-30);
+            worst = worst.max(err);
         }
+        assert!(worst <= 4e-7, "f32 gelu' error {worst:e}·|g|");
         // The gated kernel: [g·u·gelu'(a), g·gelu(a)] for y = [a, u].
         let y = (Tensor::randn(0f32, 1.0, (3, 10), &d)? * 2.0)?;
         let gr = Tensor::randn(0f32, 1.0, (3, 5), &d)?;
