@@ -210,6 +210,7 @@ pub fn pretrain_config(setting: &Setting, seed: u64) -> TrainConfig {
         accumulation: 1,
         seed,
         base_dtype: BaseDtype::F32,
+        round_export: false,
         recompute: false,
         save_every: (steps / 4).max(1),
         log_every: 5,

@@ -33,6 +33,11 @@ pub struct TrainConfig {
     /// dtype of the frozen base; trainable tensors are always f32.
     #[serde(default)]
     pub base_dtype: BaseDtype,
+    /// Write the export in the base's dtype, rounding what the run trained. By default the
+    /// trained tensors (and adapted weights, merged) are written in f32 and the frozen ones as
+    /// stored, so a phase hands the next exactly what it trained.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub round_export: bool,
     /// Recompute each joint layer in the backward (`atvla::train::remat`): activation memory
     /// of one layer instead of all of them, for one extra forward.
     #[serde(default = "yes")]
@@ -286,6 +291,7 @@ impl TrainConfig {
             accumulation: 1,
             seed: 0,
             base_dtype: BaseDtype::Checkpoint,
+            round_export: false,
             recompute: true,
             save_every: 1_000,
             log_every: 10,

@@ -945,6 +945,7 @@ impl Curriculum {
             accumulation: p.accumulation,
             seed: self.seed,
             base_dtype: self.base_dtype,
+            round_export: false,
             recompute: self.recompute,
             save_every: self.save_every,
             log_every: self.log_every,

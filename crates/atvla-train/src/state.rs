@@ -64,8 +64,13 @@ pub struct RunState {
 pub struct Export {
     pub model: Pi0Config,
     pub layout: CheckpointLayout,
-    /// dtype of the written weights (the base checkpoint's).
-    pub dtype: DType,
+    /// The run's starting `model.safetensors`: the export writes each frozen tensor (and each
+    /// adapter's `W`) exactly as stored there (`TrainableParams::export_plan`).
+    pub stored: PathBuf,
+    /// Write every tensor in this dtype (`TrainConfig::round_export`: the base's); `None`
+    /// writes the trained tensors in f32 and the frozen ones as stored, so a hand-off from
+    /// one phase to the next rounds nothing.
+    pub round_to: Option<DType>,
     pub norm_stats: NormStats,
     /// The embodiment of the run (written as `embodiment.json`, τ cleared, stats by reference).
     pub embodiment: EmbodimentSpec,
@@ -110,15 +115,20 @@ fn json<T: Serialize>(v: &T) -> Result<Vec<u8>> {
     serde_json::to_vec_pretty(v).map_err(|e| TrainError::Config(e.to_string()))
 }
 
-/// The servable directory: merged weights in the base's layout and dtype, the size description,
+/// The servable directory: merged weights in the base's layout (dtypes as [`Export::round_to`]
+/// says), the size description,
 /// normalisation stats and tokenizer, and the description of how it was trained
 /// (`atvla_embodiment::policy_dir`), so `atvla serve --checkpoint DIR` (and LeRobot, through the
 /// copied `config.json`) loads it as it is.
 pub fn write_pretrained(dir: &Path, params: &TrainableParams, export: &Export) -> Result<()> {
     mkdir(dir)?;
-    let merged = params.merged()?;
+    let stored = checkpoint::Weights::open(&export.stored)?;
     let weights = dir.join("model.safetensors");
-    checkpoint::save(&merged, export.layout, export.dtype, &weights)?;
+    checkpoint::save_plan(
+        params.export_plan(Some(&stored), export.round_to),
+        export.layout,
+        &weights,
+    )?;
     sync_file(&weights)?;
     write_synced(&dir.join("atvla.json"), &json(&export.model)?)?;
     let stats = serde_json::json!({ "norm_stats": export.norm_stats });

@@ -7,11 +7,12 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
-use atvla::model::checkpoint::{add_modules, load_params};
+use atvla::model::checkpoint::{add_modules, load_params_with};
 use atvla::model::pi0::open_checkpoint;
 use atvla::model::LoadOptions;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, PolicyConfig};
 use atvla::policy::gate::Gate;
+use atvla::train::select::group_of;
 use atvla::train::{
     flow_matching_loss, train_step, training_loss, AdamW, Batch, BatchSource, Objectives, Schedule,
     SingleProcess, StepOptions, StepReport, TrainableParams,
@@ -67,6 +68,8 @@ pub struct Trainer {
     pub model_cfg: Pi0Config,
     /// Where the normalisation statistics came from (for the log).
     pub norm_stats_from: String,
+    /// The dtype the frozen base runs in (trained tensors are f32 `Var`s, cast to it).
+    pub base_dtype: DType,
     params: TrainableParams,
     opt: AdamW,
     schedule: Schedule,
@@ -153,10 +156,11 @@ impl Trainer {
         if cfg.add.box_head.is_some() {
             model_cfg.box_head_hidden = cfg.add.box_head;
         }
-        let embed = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+        // The base's dtype, not the first key's: an earlier phase's export keeps what it
+        // trained in f32 beside a bf16 base.
         let dtype = cfg
             .base_dtype
-            .resolve(weights.dtype(embed).unwrap_or(DType::F32));
+            .resolve(weights.base_dtype().unwrap_or(DType::F32));
         let map = key_map(&cfg.data, &ds)?;
         let emb = Embodiment::load(&cfg.data.embodiment)?;
         let layout = Layout::new(&ds, &map, &emb, &model_cfg)?;
@@ -233,7 +237,17 @@ impl Trainer {
             regions,
         };
 
-        let mut base = load_params(&weights, &base_cfg, Some(dtype), &device)?;
+        // What this run trains in full is read in f32 (exact where an earlier phase wrote it
+        // so), the frozen rest in the base's dtype.
+        let spec = cfg.trainable_spec();
+        let f32_if_trained = |key: &str| {
+            Some(if group_of(&spec, &model_cfg, key).is_some() {
+                DType::F32
+            } else {
+                dtype
+            })
+        };
+        let mut base = load_params_with(&weights, &base_cfg, &f32_if_trained, &device)?;
         if model_cfg != base_cfg {
             let added = add_modules(
                 &mut base,
@@ -248,13 +262,14 @@ impl Trainer {
             );
         }
         let layout_kind = weights.layout();
+        let stored = weights.path().to_path_buf();
         drop(weights);
         // The optimiser gets clones of the same `Var`s (shared storage): restoring or updating
         // one updates the tensors the model is built from.
         let mut params = TrainableParams::new(
             base,
             &model_cfg,
-            &cfg.trainable_spec(),
+            &spec,
             cfg.optimizer.weight_decay,
             cfg.seed,
         )?;
@@ -282,7 +297,8 @@ impl Trainer {
         let export = Export {
             model: model_cfg.clone(),
             layout: layout_kind,
-            dtype,
+            stored,
+            round_to: cfg.round_export.then_some(dtype),
             norm_stats: stats,
             embodiment: export_spec,
             prompt_style: cfg.data.prompt_style.clone(),
@@ -340,6 +356,7 @@ impl Trainer {
             paths,
             model_cfg,
             norm_stats_from,
+            base_dtype: dtype,
             params,
             opt,
             source,

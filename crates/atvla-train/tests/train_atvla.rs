@@ -27,6 +27,10 @@ fn tokenizer() -> PathBuf {
 
 /// A plain tiny π0 (no registers, no crop MLP, no box head) at 224² with horizon 10.
 fn plain_checkpoint(dir: &Path) {
+    plain_checkpoint_in(dir, DType::F32)
+}
+
+fn plain_checkpoint_in(dir: &Path, dtype: DType) {
     let mut cfg = Pi0Config::tiny();
     cfg.action_horizon = 10;
     let params = checkpoint::random_params(&cfg, 0, &Device::Cpu).unwrap();
@@ -34,7 +38,7 @@ fn plain_checkpoint(dir: &Path) {
     checkpoint::save(
         &params,
         CheckpointLayout::LeRobot,
-        DType::F32,
+        dtype,
         &dir.join("model.safetensors"),
     )
     .unwrap();
@@ -374,5 +378,145 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
     assert!(
         out.actions.iter().all(|a| a.is_finite()) && diff > 1e-6,
         "the refined call returned the K-mean ({diff})"
+    );
+}
+
+/// Every tensor of an export as stored: dtype and exact values (widened to f32, losslessly).
+fn stored(dir: &Path) -> BTreeMap<String, (DType, Vec<f32>)> {
+    use atvla::model::checkpoint::TensorSource;
+    let (cfg, w) =
+        atvla::model::pi0::open_checkpoint(dir, atvla::model::LoadOptions::default(), &Device::Cpu)
+            .unwrap();
+    let mut out = BTreeMap::new();
+    for (name, shape) in atvla::model::pi0::param_shapes(&cfg, &Device::Cpu).unwrap() {
+        let dt = w.dtype(&name).unwrap();
+        let v = w.tensor(&name, &shape, DType::F32, &Device::Cpu).unwrap();
+        out.insert(
+            name,
+            (dt, v.flatten_all().unwrap().to_vec1::<f32>().unwrap()),
+        );
+    }
+    out
+}
+
+/// A bf16 base (every published π0 checkpoint is bf16) through three phases. Phase A trains
+/// the action head in full and LoRA in the expert: its export holds those in f32 (the adapted
+/// weights as `W + (α/r)·B·A` from the run's own factors, with digits bf16 cannot hold) and
+/// every frozen tensor bit for bit as the base stored it. Phase B, from A's export, trains the
+/// projector, with the action head and the expert's LoRA at rate 0: it runs over a bf16 base
+/// (the export's f32 tensors do not make it an f32 model), reads A's f32 tensors unrounded
+/// and writes them back so. Phase C
+/// asks for the rounded export (`round_export`): every tensor in bf16.
+#[test]
+fn a_bf16_base_hands_each_phase_what_it_trained_unrounded() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    plain_checkpoint_in(&t.join("pi0"), DType::BF16);
+    let train = |cfg: TrainConfig, p: TrainerPaths| {
+        let mut tr = Trainer::new(cfg, p, false, Device::Cpu).unwrap();
+        assert_eq!(tr.base_dtype, DType::BF16, "the base runs in bf16");
+        tr.run(&mut |_| {}).unwrap();
+    };
+    let mut a = base_config(3);
+    a.trainable.action_head = true;
+    a.trainable.lora = lora(false, true, false);
+    let scale = a
+        .trainable
+        .lora
+        .as_ref()
+        .map(|l| l.alpha / l.rank as f64)
+        .unwrap();
+    train(a, paths(&t.join("pi0"), &t.join("a")));
+
+    let base = stored(&t.join("pi0"));
+    let ea = stored(&export(&t.join("a")));
+    let state = candle_core::safetensors::load(
+        t.join("a/checkpoints/last/training_state/trainable.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let (mut full, mut adapted, mut finer) = (0, 0, 0usize);
+    for (name, (dt, v)) in &ea {
+        let (bdt, bv) = &base[name];
+        assert_eq!(*bdt, DType::BF16, "{name}: the base is bf16");
+        if let Some(var) = state.get(name) {
+            full += 1;
+            assert_eq!(*dt, DType::F32, "{name} trained in full");
+            let want = var.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert!(
+                v == &want,
+                "{name}: the export is not the trained f32 value"
+            );
+        } else if let Some(la) = state.get(&format!("{name}.lora_A")) {
+            adapted += 1;
+            assert_eq!(*dt, DType::F32, "{name} adapted");
+            let lb = &state[&format!("{name}.lora_B")];
+            let w = Tensor::from_vec(
+                bv.clone(),
+                la.dim(1).unwrap() * lb.dim(0).unwrap(),
+                &Device::Cpu,
+            )
+            .unwrap()
+            .reshape((lb.dim(0).unwrap(), la.dim(1).unwrap()))
+            .unwrap();
+            let want = (w + (lb.matmul(la).unwrap() * scale).unwrap())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            for (x, y) in v.iter().zip(&want) {
+                assert!(
+                    (x - y).abs() <= 1e-6 * y.abs().max(1e-3),
+                    "{name}: {x} vs {y}"
+                );
+            }
+            finer += v
+                .iter()
+                .filter(|x| half::bf16::from_f32(**x).to_f32() != **x)
+                .count();
+        } else {
+            assert_eq!(*dt, DType::BF16, "{name} is frozen");
+            assert!(v == bv, "{name}: frozen but not the base's bits");
+        }
+    }
+    assert!(full > 0 && adapted > 0, "{full} full, {adapted} adapted");
+    assert!(
+        finer > 0,
+        "the merged adapters hold digits below bf16's resolution"
+    );
+
+    let mut b = base_config(2);
+    b.trainable.projector = true;
+    b.trainable.lora = lora(false, true, false);
+    b.trainable.action_head = true;
+    b.optimizer.lr_scale.insert("lora".into(), 0.0);
+    b.optimizer.lr_scale.insert("action_head".into(), 0.0);
+    let c = {
+        let mut c = b.clone();
+        c.steps = 1;
+        c.save_every = 1;
+        c.round_export = true;
+        c
+    };
+    train(b, paths(&export(&t.join("a")), &t.join("b")));
+    let eb = stored(&export(&t.join("b")));
+    let projector = |n: &str| n.contains("multi_modal_projector.");
+    for (name, (dt, v)) in &eb {
+        let (adt, av) = &ea[name];
+        if projector(name) {
+            assert_eq!(*dt, DType::F32, "{name} trained in B");
+            assert!(v != av, "{name}: B trained the projector");
+        } else {
+            assert_eq!(dt, adt, "{name}: B keeps A's dtype");
+            assert!(v == av, "{name}: B changed what it did not train");
+        }
+    }
+
+    train(c, paths(&export(&t.join("a")), &t.join("c")));
+    let ec = stored(&export(&t.join("c")));
+    assert!(
+        ec.values().all(|(dt, _)| *dt == DType::BF16),
+        "rounded on request"
     );
 }

@@ -226,6 +226,15 @@ impl Weights {
         }
     }
 
+    /// The frozen base's dtype: the narrowest float dtype stored. A fine-tune's export keeps
+    /// the tensors it trained in f32 beside a bf16 base, so the first key's dtype would not do.
+    pub fn base_dtype(&self) -> Option<DType> {
+        self.keys
+            .keys()
+            .filter_map(|k| self.dtype(k))
+            .min_by_key(|d| d.size_in_bytes())
+    }
+
     fn resolve(&self, canonical: &str) -> Option<&String> {
         self.keys.get(canonical).or_else(|| {
             // Tied embeddings: released files keep only `lm_head.weight`.
@@ -507,13 +516,48 @@ pub fn load_params(
     dtype: Option<DType>,
     device: &Device,
 ) -> Result<BTreeMap<String, Tensor>> {
+    load_params_with(weights, cfg, &|_| dtype, device)
+}
+
+/// [`load_params`] with a dtype per canonical name (`None`: as stored): a trainer reads the
+/// tensors it trains in f32 and the frozen rest in the base's dtype.
+pub fn load_params_with(
+    weights: &Weights,
+    cfg: &Pi0Config,
+    dtype_of: &dyn Fn(&str) -> Option<DType>,
+    device: &Device,
+) -> Result<BTreeMap<String, Tensor>> {
     let mut out = BTreeMap::new();
     for (name, shape) in pi0::param_shapes(cfg, device)? {
-        let dt = dtype.or_else(|| weights.dtype(&name)).unwrap_or(DType::F32);
+        let dt = dtype_of(&name)
+            .or_else(|| weights.dtype(&name))
+            .unwrap_or(DType::F32);
         let t = weights.tensor(&name, &shape, dt, device)?;
         out.insert(name, t);
     }
     Ok(out)
+}
+
+/// One tensor of a checkpoint to write: its canonical name, the dtype and shape it is written
+/// in, and how to make it. `make` runs when the tensor's bytes are written, so an export that
+/// merges adapters holds one merged tensor at a time rather than a second model.
+pub struct ToWrite<'a> {
+    pub name: String,
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+    pub make: Box<dyn Fn() -> Result<Tensor> + 'a>,
+}
+
+impl<'a> ToWrite<'a> {
+    /// A tensor already in memory, written in `dtype`.
+    pub fn held(name: &str, t: &'a Tensor, dtype: DType) -> Self {
+        Self {
+            name: name.to_string(),
+            dtype,
+            shape: t.dims().to_vec(),
+            make: Box::new(move || Ok(t.clone())),
+        }
+    }
 }
 
 /// Writes `params` (canonical names) as `model.safetensors` in `layout`.
@@ -527,36 +571,219 @@ pub fn save(
     dtype: DType,
     path: &Path,
 ) -> Result<()> {
+    let plan = params
+        .iter()
+        .map(|(name, t)| ToWrite::held(name, t, dtype))
+        .collect();
+    save_plan(plan, layout, path)
+}
+
+/// [`save`] for tensors made as they are written, each in its own dtype.
+pub fn save_plan(plan: Vec<ToWrite<'_>>, layout: CheckpointLayout, path: &Path) -> Result<()> {
     let embed = embed_key();
-    let mut named: Vec<(String, Tensor)> = Vec::with_capacity(params.len() + 2);
-    for (name, t) in params {
-        let t = t.to_dtype(dtype)?;
-        if *name == embed {
-            named.push((layout.disk_name(LM_HEAD), t.clone()));
+    let find = |name: &str| plan.iter().find(|t| t.name == name);
+    let mut entries: Vec<(String, &ToWrite<'_>)> = Vec::with_capacity(plan.len() + 2);
+    for t in &plan {
+        if t.name == embed {
+            entries.push((layout.disk_name(LM_HEAD), t));
         }
-        named.push((layout.disk_name(name), t));
+        entries.push((layout.disk_name(&t.name), t));
     }
-    if let Some(embed) = params.get(&embed) {
-        let de = params
-            .get(&format!("{}.norm.weight", pi0::EXPERT))
-            .map(|t| t.dims()[0])
+    let expert_head = find(&embed).map(|e| {
+        let de = find(&format!("{}.norm.weight", pi0::EXPERT))
+            .map(|n| n.shape[0])
             .unwrap_or(0);
-        let vocab = embed.dims()[0];
-        named.push((
-            layout.disk_name(EXPERT_LM_HEAD),
-            Tensor::zeros((vocab, de), dtype, embed.device())?,
-        ));
+        let (vocab, dtype) = (e.shape[0], e.dtype);
+        ToWrite {
+            name: EXPERT_LM_HEAD.to_string(),
+            dtype,
+            shape: vec![vocab, de],
+            make: Box::new(move || Ok(Tensor::zeros((vocab, de), dtype, &Device::Cpu)?)),
+        }
+    });
+    if let Some(h) = &expert_head {
+        entries.push((layout.disk_name(EXPERT_LM_HEAD), h));
     }
-    let map: HashMap<String, Tensor> = named.into_iter().collect();
-    candle_core::safetensors::save(&map, path).map_err(|e| Error::Checkpoint {
-        path: path.display().to_string(),
-        msg: format!("cannot write: {e}"),
+    entries.sort_by(|a, b| a.0.cmp(&b.0));
+    write_safetensors(&entries, path)
+}
+
+fn st_dtype(dtype: DType) -> Result<(&'static str, usize)> {
+    Ok(match dtype {
+        DType::F32 => ("F32", 4),
+        DType::BF16 => ("BF16", 2),
+        DType::F16 => ("F16", 2),
+        DType::F64 => ("F64", 8),
+        other => {
+            return Err(Error::config(format!(
+                "checkpoints hold float tensors, not {other:?}"
+            )))
+        }
     })
+}
+
+/// The safetensors format (an 8-byte little-endian header length, the JSON header padded with
+/// spaces to 8 bytes, then each tensor's little-endian bytes in the header's order), written
+/// one tensor at a time into `path.partial`, renamed to `path` once complete: a failure leaves
+/// no file that looks whole.
+fn write_safetensors(entries: &[(String, &ToWrite<'_>)], path: &Path) -> Result<()> {
+    let mut partial = path.as_os_str().to_owned();
+    partial.push(".partial");
+    let partial = PathBuf::from(partial);
+    let written = write_safetensors_to(entries, &partial).and_then(|()| {
+        std::fs::rename(&partial, path).map_err(|e| Error::Checkpoint {
+            path: path.display().to_string(),
+            msg: format!("cannot rename {} into place: {e}", partial.display()),
+        })
+    });
+    if written.is_err() {
+        let _ = std::fs::remove_file(&partial);
+    }
+    written
+}
+
+fn write_safetensors_to(entries: &[(String, &ToWrite<'_>)], path: &Path) -> Result<()> {
+    use std::io::Write;
+    let pstr = path.display().to_string();
+    let io = |e: std::io::Error| Error::Checkpoint {
+        path: pstr.clone(),
+        msg: format!("cannot write: {e}"),
+    };
+    let mut header = serde_json::Map::new();
+    let mut offset = 0usize;
+    for (name, t) in entries {
+        let (dt, size) = st_dtype(t.dtype)?;
+        let len = t.shape.iter().product::<usize>() * size;
+        header.insert(
+            name.clone(),
+            serde_json::json!({"dtype": dt, "shape": t.shape, "data_offsets": [offset, offset + len]}),
+        );
+        offset += len;
+    }
+    let mut head = serde_json::to_vec(&header).map_err(|e| Error::Checkpoint {
+        path: pstr.clone(),
+        msg: format!("cannot write the header: {e}"),
+    })?;
+    head.resize(head.len().div_ceil(8) * 8, b' ');
+    let file = std::fs::File::create(path).map_err(io)?;
+    let mut w = std::io::BufWriter::with_capacity(1 << 22, file);
+    w.write_all(&(head.len() as u64).to_le_bytes())
+        .map_err(io)?;
+    w.write_all(&head).map_err(io)?;
+    for (name, t) in entries {
+        let x = (t.make)()?.to_dtype(t.dtype)?;
+        if x.dims() != t.shape.as_slice() {
+            return Err(Error::Checkpoint {
+                path: pstr.clone(),
+                msg: format!("`{name}` is {:?}, planned as {:?}", x.dims(), t.shape),
+            });
+        }
+        let x = x.flatten_all()?;
+        // Values go out in 64 Ki chunks: a 1 GB embedding needs no second copy as bytes.
+        let mut buf = Vec::with_capacity(1 << 19);
+        macro_rules! put {
+            ($ty:ty) => {
+                for chunk in x.to_vec1::<$ty>()?.chunks(1 << 16) {
+                    buf.clear();
+                    buf.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
+                    w.write_all(&buf).map_err(io)?;
+                }
+            };
+        }
+        match t.dtype {
+            DType::F32 => put!(f32),
+            DType::F64 => put!(f64),
+            DType::BF16 => put!(half::bf16),
+            _ => put!(half::f16),
+        }
+    }
+    w.flush().map_err(io)?;
+    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The streamed writer against the `safetensors` crate's reader: mixed dtypes keep their
+    /// exact values, the tied `lm_head` and the zero expert head are there, the header is
+    /// 8-byte aligned, the base's dtype is the narrowest, and a tensor made at another shape
+    /// than planned is refused by name.
+    #[test]
+    fn save_plan_writes_mixed_dtypes_exactly() -> Result<()> {
+        let d = Device::Cpu;
+        let cfg = Pi0Config::tiny();
+        let params = random_params(&cfg, 7, &d)?;
+        let state = format!("{}.weight", "state_proj");
+        let plan: Vec<ToWrite<'_>> = params
+            .iter()
+            .map(|(k, t)| {
+                let dt = if *k == state { DType::F32 } else { DType::BF16 };
+                ToWrite::held(k, t, dt)
+            })
+            .collect();
+        let dir = tempfile::tempdir().map_err(|e| Error::config(e.to_string()))?;
+        let path = dir.path().join("model.safetensors");
+        save_plan(plan, CheckpointLayout::LeRobot, &path)?;
+
+        let bytes = std::fs::read(&path).map_err(|e| Error::config(e.to_string()))?;
+        let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+        assert_eq!(n % 8, 0, "header length {n}");
+        let st = safetensors::SafeTensors::deserialize(&bytes).expect("a valid file");
+        assert_eq!(
+            st.len(),
+            params.len() + 2,
+            "tied lm_head and the expert head"
+        );
+        for (k, t) in &params {
+            let view = st.tensor(&format!("model.{k}")).expect("written");
+            assert_eq!(view.shape(), t.dims(), "{k}");
+            let want_dt = if *k == state {
+                safetensors::Dtype::F32
+            } else {
+                safetensors::Dtype::BF16
+            };
+            assert_eq!(view.dtype(), want_dt, "{k}");
+        }
+        let w = Weights::open(&path)?;
+        assert_eq!(w.base_dtype(), Some(DType::BF16));
+        for (k, t) in &params {
+            let got = w.tensor(k, t.dims(), DType::F32, &d)?.flatten_all()?;
+            let want = if *k == state {
+                t.clone()
+            } else {
+                t.to_dtype(DType::BF16)?.to_dtype(DType::F32)?
+            };
+            assert_eq!(
+                got.to_vec1::<f32>()?,
+                want.flatten_all()?.to_vec1::<f32>()?,
+                "{k}"
+            );
+        }
+        let head = st
+            .tensor(&format!("model.{EXPERT_LM_HEAD}"))
+            .expect("expert head");
+        assert!(head.data().iter().all(|&b| b == 0));
+
+        save(&params, CheckpointLayout::OpenPi, DType::F32, &path)?;
+        assert_eq!(Weights::open(&path)?.base_dtype(), Some(DType::F32));
+        let bad = vec![ToWrite {
+            name: state.clone(),
+            dtype: DType::F32,
+            shape: vec![3, 3],
+            make: Box::new(|| Ok(Tensor::zeros((2, 3), DType::F32, &Device::Cpu)?)),
+        }];
+        let err = save_plan(bad, CheckpointLayout::OpenPi, &path).expect_err("shape");
+        assert!(err.to_string().contains("state_proj.weight"), "{err}");
+        // The failed write left the previous file whole and no partial one.
+        assert_eq!(Weights::open(&path)?.base_dtype(), Some(DType::F32));
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .map_err(|e| Error::config(e.to_string()))?
+            .filter_map(|e| e.ok().map(|e| e.file_name()))
+            .collect();
+        assert_eq!(names, ["model.safetensors"]);
+        Ok(())
+    }
 
     #[test]
     fn the_training_init_has_unit_norms_zero_biases_and_drawn_matrices() -> Result<()> {

@@ -9,7 +9,7 @@ use rand::{Rng, SeedableRng};
 
 use crate::config::Pi0Config;
 use crate::error::{Error, Result};
-use crate::model::checkpoint::TensorSource;
+use crate::model::checkpoint::{TensorSource, ToWrite, Weights};
 use crate::model::pi0::Pi0Model;
 use crate::nn::Lora;
 use crate::train::optim::ParamGroup;
@@ -129,9 +129,71 @@ impl TrainableParams {
         Pi0Model::load_unstacked(self, cfg, dtype, device)
     }
 
-    /// A plain checkpoint: every adapter folded into its weight (`W + (α/r)·B·A`, in the
-    /// weight's dtype), fully trained keys at their trained values. Save it with
-    /// `checkpoint::save`.
+    /// The keys trained in full (f32 `Var`s).
+    fn fully_trained(&self) -> std::collections::BTreeSet<&str> {
+        self.groups
+            .iter()
+            .filter(|g| g.name != "lora")
+            .flat_map(|g| g.params.iter().map(|(k, _)| k.as_str()))
+            .collect()
+    }
+
+    /// The export, as `checkpoint::save_plan` writes it one tensor at a time: every adapter
+    /// folded into its weight (`W + (α/r)·B·A` in f32), fully trained keys at their f32
+    /// values, frozen tensors as `stored` (the run's starting checkpoint) holds them: a tensor
+    /// an earlier phase trained and wrote in f32 goes back unrounded although this phase ran
+    /// it in a bf16 base, and `W` of an adapter is the stored one, not its bf16 copy. So
+    /// nothing is rounded at a hand-off; `round_to` writes every tensor in that dtype instead
+    /// (the old single-dtype export). Keys `stored` lacks (modules this run added) are
+    /// written as held.
+    pub fn export_plan<'a>(
+        &'a self,
+        stored: Option<&'a Weights>,
+        round_to: Option<DType>,
+    ) -> Vec<ToWrite<'a>> {
+        let full = self.fully_trained();
+        let device = |t: &Tensor| t.device().clone();
+        self.tensors
+            .iter()
+            .map(|(k, t)| {
+                let held_dtype = stored.and_then(|w| w.dtype(k));
+                let (dtype, make): (DType, Box<dyn Fn() -> Result<Tensor> + 'a>) = if full
+                    .contains(k.as_str())
+                {
+                    (DType::F32, Box::new(move || Ok(t.detach())))
+                } else if let Some(l) = self.adapters.get(k) {
+                    let w = move || -> Result<Tensor> {
+                        match (stored, held_dtype) {
+                            (Some(src), Some(_)) => src.tensor(k, t.dims(), DType::F32, &device(t)),
+                            _ => Ok(t.to_dtype(DType::F32)?),
+                        }
+                    };
+                    (
+                        DType::F32,
+                        Box::new(move || Ok((w()? + l.lora().delta()?)?.detach())),
+                    )
+                } else {
+                    match (stored, held_dtype) {
+                        (Some(src), Some(dt)) => (
+                            dt,
+                            Box::new(move || src.tensor(k, t.dims(), dt, &device(t))),
+                        ),
+                        _ => (t.dtype(), Box::new(move || Ok(t.detach()))),
+                    }
+                };
+                ToWrite {
+                    name: k.clone(),
+                    dtype: round_to.unwrap_or(dtype),
+                    shape: t.dims().to_vec(),
+                    make,
+                }
+            })
+            .collect()
+    }
+
+    /// A plain checkpoint in memory: every adapter folded into its weight (`W + (α/r)·B·A`, in
+    /// the weight's dtype), fully trained keys at their trained values. (An export writes
+    /// [`Self::export_plan`], which rounds nothing.)
     pub fn merged(&self) -> Result<BTreeMap<String, Tensor>> {
         let mut out = BTreeMap::new();
         for (k, t) in &self.tensors {
