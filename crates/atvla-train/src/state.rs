@@ -17,6 +17,7 @@
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use atvla::model::checkpoint::{self, CheckpointLayout};
 use atvla::train::optim::Moments;
@@ -64,9 +65,13 @@ pub struct RunState {
 pub struct Export {
     pub model: Pi0Config,
     pub layout: CheckpointLayout,
-    /// The run's starting `model.safetensors`: the export writes each frozen tensor (and each
-    /// adapter's `W`) exactly as stored there (`TrainableParams::export_plan`).
-    pub stored: PathBuf,
+    /// The run's starting `model.safetensors`, held open for the whole run: the export writes
+    /// each frozen tensor (and the `W` under each adapter over a frozen weight) exactly as
+    /// stored there (`TrainableParams::export_plan`), and a file replaced or removed meanwhile
+    /// cannot change what it writes. Its pages are released after each read.
+    pub stored: Arc<checkpoint::Weights>,
+    /// The dtype the frozen base ran in, recorded in the file (`Weights::base_dtype`).
+    pub base_dtype: DType,
     /// Write every tensor in this dtype (`TrainConfig::round_export`: the base's); `None`
     /// writes the trained tensors in f32 and the frozen ones as stored, so a hand-off from
     /// one phase to the next rounds nothing.
@@ -122,11 +127,11 @@ fn json<T: Serialize>(v: &T) -> Result<Vec<u8>> {
 /// copied `config.json`) loads it as it is.
 pub fn write_pretrained(dir: &Path, params: &TrainableParams, export: &Export) -> Result<()> {
     mkdir(dir)?;
-    let stored = checkpoint::Weights::open(&export.stored)?;
     let weights = dir.join("model.safetensors");
     checkpoint::save_plan(
-        params.export_plan(Some(&stored), export.round_to),
+        params.export_plan(Some(&export.stored), export.round_to),
         export.layout,
+        export.round_to.unwrap_or(export.base_dtype),
         &weights,
     )?;
     sync_file(&weights)?;

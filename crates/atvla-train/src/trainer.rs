@@ -262,8 +262,7 @@ impl Trainer {
             );
         }
         let layout_kind = weights.layout();
-        let stored = weights.path().to_path_buf();
-        drop(weights);
+        let stored = Arc::new(weights);
         // The optimiser gets clones of the same `Var`s (shared storage): restoring or updating
         // one updates the tensors the model is built from.
         let mut params = TrainableParams::new(
@@ -298,6 +297,7 @@ impl Trainer {
             model: model_cfg.clone(),
             layout: layout_kind,
             stored,
+            base_dtype: dtype,
             round_to: cfg.round_export.then_some(dtype),
             norm_stats: stats,
             embodiment: export_spec,

@@ -135,6 +135,15 @@ fn loss_falls_and_only_the_trainable_set_changes() {
             full.contains(k) || (p.adapters.contains_key(k) && reaches_loss(&cfg, k));
         assert_eq!(same, !should_change, "{k}");
     }
+    // The streamed export writes the same values (an f32 base: nothing to round), an adapter
+    // over a block trained in full included (the last SigLIP block here has both).
+    let overlap = p.adapters.keys().filter(|k| full.contains(*k)).count();
+    assert!(overlap > 0, "the spec trains some adapted weights in full");
+    for t in p.export_plan(None, None) {
+        let made = (t.make.expect("a tensor"))().unwrap();
+        assert_eq!(t.dtype, DType::F32, "{}", t.name);
+        assert_eq!(values(&made), values(&merged[&t.name]), "{}", t.name);
+    }
 }
 
 #[test]

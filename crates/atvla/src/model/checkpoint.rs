@@ -117,6 +117,36 @@ pub struct Weights {
     keys: HashMap<String, String>,
     /// key on disk → (dtype, shape, byte range in the file)
     infos: HashMap<String, (safetensors::Dtype, Vec<usize>, std::ops::Range<usize>)>,
+    /// The base dtype an export recorded (`__metadata__`, [`BASE_DTYPE_KEY`]).
+    recorded_base: Option<DType>,
+}
+
+/// The `__metadata__` key under which an export records the dtype its frozen base ran in.
+pub const BASE_DTYPE_KEY: &str = "atvla.base_dtype";
+
+fn dtype_name(dtype: DType) -> Option<&'static str> {
+    Some(match dtype {
+        DType::F32 => "F32",
+        DType::BF16 => "BF16",
+        DType::F16 => "F16",
+        DType::F64 => "F64",
+        _ => return None,
+    })
+}
+
+fn dtype_named(name: &str) -> Option<DType> {
+    [DType::F32, DType::BF16, DType::F16, DType::F64]
+        .into_iter()
+        .find(|d| dtype_name(*d) == Some(name))
+}
+
+impl std::fmt::Debug for Weights {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Weights")
+            .field("path", &self.path)
+            .field("tensors", &self.infos.len())
+            .finish()
+    }
 }
 
 impl Weights {
@@ -140,6 +170,10 @@ impl Weights {
             path: pstr.clone(),
             msg: format!("not a valid safetensors file: {e}"),
         })?;
+        let recorded_base = safetensors::SafeTensors::read_metadata(&mmap)
+            .ok()
+            .and_then(|(_, m)| m.metadata().as_ref()?.get(BASE_DTYPE_KEY).cloned())
+            .and_then(|n| dtype_named(&n));
         let base = mmap.as_ptr() as usize;
         let mut infos = HashMap::new();
         for (name, view) in st.tensors() {
@@ -179,6 +213,7 @@ impl Weights {
             layout,
             keys,
             infos,
+            recorded_base,
         })
     }
 
@@ -226,13 +261,17 @@ impl Weights {
         }
     }
 
-    /// The frozen base's dtype: the narrowest float dtype stored. A fine-tune's export keeps
-    /// the tensors it trained in f32 beside a bf16 base, so the first key's dtype would not do.
+    /// The frozen base's dtype: the one an export recorded, else the narrowest float dtype
+    /// stored (bf16 before f16 on a tie). A fine-tune's export keeps the tensors it trained in
+    /// f32 beside a bf16 base, so the first key's dtype would not do, and after a phase that
+    /// trained every tensor only the record says the base was bf16.
     pub fn base_dtype(&self) -> Option<DType> {
-        self.keys
-            .keys()
-            .filter_map(|k| self.dtype(k))
-            .min_by_key(|d| d.size_in_bytes())
+        self.recorded_base.or_else(|| {
+            self.keys
+                .keys()
+                .filter_map(|k| self.dtype(k))
+                .min_by_key(|d| (d.size_in_bytes(), *d != DType::BF16))
+        })
     }
 
     fn resolve(&self, canonical: &str) -> Option<&String> {
@@ -538,6 +577,9 @@ pub fn load_params_with(
     Ok(out)
 }
 
+/// How a [`ToWrite`] tensor is made when its bytes are written (`None`: zeros).
+pub type Make<'a> = Option<Box<dyn Fn() -> Result<Tensor> + 'a>>;
+
 /// One tensor of a checkpoint to write: its canonical name, the dtype and shape it is written
 /// in, and how to make it. `make` runs when the tensor's bytes are written, so an export that
 /// merges adapters holds one merged tensor at a time rather than a second model.
@@ -545,7 +587,7 @@ pub struct ToWrite<'a> {
     pub name: String,
     pub dtype: DType,
     pub shape: Vec<usize>,
-    pub make: Box<dyn Fn() -> Result<Tensor> + 'a>,
+    pub make: Make<'a>,
 }
 
 impl<'a> ToWrite<'a> {
@@ -555,7 +597,7 @@ impl<'a> ToWrite<'a> {
             name: name.to_string(),
             dtype,
             shape: t.dims().to_vec(),
-            make: Box::new(move || Ok(t.clone())),
+            make: Some(Box::new(move || Ok(t.clone()))),
         }
     }
 }
@@ -575,11 +617,17 @@ pub fn save(
         .iter()
         .map(|(name, t)| ToWrite::held(name, t, dtype))
         .collect();
-    save_plan(plan, layout, path)
+    save_plan(plan, layout, dtype, path)
 }
 
-/// [`save`] for tensors made as they are written, each in its own dtype.
-pub fn save_plan(plan: Vec<ToWrite<'_>>, layout: CheckpointLayout, path: &Path) -> Result<()> {
+/// [`save`] for tensors made as they are written, each in its own dtype; `base` is recorded
+/// as the frozen base's dtype ([`Weights::base_dtype`]).
+pub fn save_plan(
+    plan: Vec<ToWrite<'_>>,
+    layout: CheckpointLayout,
+    base: DType,
+    path: &Path,
+) -> Result<()> {
     let embed = embed_key();
     let find = |name: &str| plan.iter().find(|t| t.name == name);
     let mut entries: Vec<(String, &ToWrite<'_>)> = Vec::with_capacity(plan.len() + 2);
@@ -593,44 +641,37 @@ pub fn save_plan(plan: Vec<ToWrite<'_>>, layout: CheckpointLayout, path: &Path) 
         let de = find(&format!("{}.norm.weight", pi0::EXPERT))
             .map(|n| n.shape[0])
             .unwrap_or(0);
-        let (vocab, dtype) = (e.shape[0], e.dtype);
+        // Unused by π0: in the base's dtype whatever the embedding's, written as zero bytes.
         ToWrite {
             name: EXPERT_LM_HEAD.to_string(),
-            dtype,
-            shape: vec![vocab, de],
-            make: Box::new(move || Ok(Tensor::zeros((vocab, de), dtype, &Device::Cpu)?)),
+            dtype: base,
+            shape: vec![e.shape[0], de],
+            make: None,
         }
     });
     if let Some(h) = &expert_head {
         entries.push((layout.disk_name(EXPERT_LM_HEAD), h));
     }
-    entries.sort_by(|a, b| a.0.cmp(&b.0));
-    write_safetensors(&entries, path)
-}
-
-fn st_dtype(dtype: DType) -> Result<(&'static str, usize)> {
-    Ok(match dtype {
-        DType::F32 => ("F32", 4),
-        DType::BF16 => ("BF16", 2),
-        DType::F16 => ("F16", 2),
-        DType::F64 => ("F64", 8),
-        other => {
-            return Err(Error::config(format!(
-                "checkpoints hold float tensors, not {other:?}"
-            )))
-        }
-    })
+    // Widest dtype first, as the safetensors crate orders them: every tensor's data starts at
+    // a multiple of its element size, whatever mix of dtypes precedes it.
+    entries.sort_by(|a, b| {
+        (std::cmp::Reverse(a.1.dtype.size_in_bytes()), &a.0)
+            .cmp(&(std::cmp::Reverse(b.1.dtype.size_in_bytes()), &b.0))
+    });
+    let name = dtype_name(base)
+        .ok_or_else(|| Error::config(format!("a base dtype of {base:?} is not a float")))?;
+    write_safetensors(&entries, name, path)
 }
 
 /// The safetensors format (an 8-byte little-endian header length, the JSON header padded with
 /// spaces to 8 bytes, then each tensor's little-endian bytes in the header's order), written
 /// one tensor at a time into `path.partial`, renamed to `path` once complete: a failure leaves
 /// no file that looks whole.
-fn write_safetensors(entries: &[(String, &ToWrite<'_>)], path: &Path) -> Result<()> {
+fn write_safetensors(entries: &[(String, &ToWrite<'_>)], base: &str, path: &Path) -> Result<()> {
     let mut partial = path.as_os_str().to_owned();
     partial.push(".partial");
     let partial = PathBuf::from(partial);
-    let written = write_safetensors_to(entries, &partial).and_then(|()| {
+    let written = write_safetensors_to(entries, base, &partial).and_then(|()| {
         std::fs::rename(&partial, path).map_err(|e| Error::Checkpoint {
             path: path.display().to_string(),
             msg: format!("cannot rename {} into place: {e}", partial.display()),
@@ -642,7 +683,7 @@ fn write_safetensors(entries: &[(String, &ToWrite<'_>)], path: &Path) -> Result<
     written
 }
 
-fn write_safetensors_to(entries: &[(String, &ToWrite<'_>)], path: &Path) -> Result<()> {
+fn write_safetensors_to(entries: &[(String, &ToWrite<'_>)], base: &str, path: &Path) -> Result<()> {
     use std::io::Write;
     let pstr = path.display().to_string();
     let io = |e: std::io::Error| Error::Checkpoint {
@@ -650,14 +691,28 @@ fn write_safetensors_to(entries: &[(String, &ToWrite<'_>)], path: &Path) -> Resu
         msg: format!("cannot write: {e}"),
     };
     let mut header = serde_json::Map::new();
+    header.insert(
+        "__metadata__".into(),
+        serde_json::json!({ BASE_DTYPE_KEY: base }),
+    );
     let mut offset = 0usize;
     for (name, t) in entries {
-        let (dt, size) = st_dtype(t.dtype)?;
-        let len = t.shape.iter().product::<usize>() * size;
-        header.insert(
-            name.clone(),
-            serde_json::json!({"dtype": dt, "shape": t.shape, "data_offsets": [offset, offset + len]}),
-        );
+        let dt = dtype_name(t.dtype).ok_or_else(|| {
+            Error::config(format!(
+                "`{name}`: checkpoints hold float tensors, not {:?}",
+                t.dtype
+            ))
+        })?;
+        let len = t.shape.iter().product::<usize>() * t.dtype.size_in_bytes();
+        let entry = serde_json::json!({
+            "dtype": dt, "shape": t.shape, "data_offsets": [offset, offset + len]
+        });
+        if header.insert(name.clone(), entry).is_some() {
+            return Err(Error::Checkpoint {
+                path: pstr.clone(),
+                msg: format!("`{name}` planned twice"),
+            });
+        }
         offset += len;
     }
     let mut head = serde_json::to_vec(&header).map_err(|e| Error::Checkpoint {
@@ -670,31 +725,52 @@ fn write_safetensors_to(entries: &[(String, &ToWrite<'_>)], path: &Path) -> Resu
     w.write_all(&(head.len() as u64).to_le_bytes())
         .map_err(io)?;
     w.write_all(&head).map_err(io)?;
+    let mut buf = Vec::with_capacity(1 << 19);
     for (name, t) in entries {
-        let x = (t.make)()?.to_dtype(t.dtype)?;
+        let Some(make) = &t.make else {
+            let mut left = t.shape.iter().product::<usize>() * t.dtype.size_in_bytes();
+            buf.clear();
+            buf.resize(left.min(1 << 19), 0);
+            while left > 0 {
+                let n = left.min(buf.len());
+                w.write_all(&buf[..n]).map_err(io)?;
+                left -= n;
+            }
+            continue;
+        };
+        let x = make()?
+            .to_dtype(t.dtype)?
+            .to_device(&Device::Cpu)?
+            .contiguous()?;
         if x.dims() != t.shape.as_slice() {
             return Err(Error::Checkpoint {
                 path: pstr.clone(),
                 msg: format!("`{name}` is {:?}, planned as {:?}", x.dims(), t.shape),
             });
         }
-        let x = x.flatten_all()?;
-        // Values go out in 64 Ki chunks: a 1 GB embedding needs no second copy as bytes.
-        let mut buf = Vec::with_capacity(1 << 19);
+        // Straight from the tensor's storage in 64 Ki-value chunks: no second copy of it.
+        let (storage, layout) = x.storage_and_layout();
+        let (start, n) = (layout.start_offset(), x.elem_count());
         macro_rules! put {
-            ($ty:ty) => {
-                for chunk in x.to_vec1::<$ty>()?.chunks(1 << 16) {
+            ($v:expr) => {
+                for chunk in $v[start..start + n].chunks(1 << 16) {
                     buf.clear();
                     buf.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
                     w.write_all(&buf).map_err(io)?;
                 }
             };
         }
-        match t.dtype {
-            DType::F32 => put!(f32),
-            DType::F64 => put!(f64),
-            DType::BF16 => put!(half::bf16),
-            _ => put!(half::f16),
+        match &*storage {
+            candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) => put!(v),
+            candle_core::Storage::Cpu(candle_core::CpuStorage::F64(v)) => put!(v),
+            candle_core::Storage::Cpu(candle_core::CpuStorage::BF16(v)) => put!(v),
+            candle_core::Storage::Cpu(candle_core::CpuStorage::F16(v)) => put!(v),
+            _ => {
+                return Err(Error::Checkpoint {
+                    path: pstr.clone(),
+                    msg: format!("`{name}`: not a float tensor in host memory"),
+                })
+            }
         }
     }
     w.flush().map_err(io)?;
@@ -724,7 +800,7 @@ mod tests {
             .collect();
         let dir = tempfile::tempdir().map_err(|e| Error::config(e.to_string()))?;
         let path = dir.path().join("model.safetensors");
-        save_plan(plan, CheckpointLayout::LeRobot, &path)?;
+        save_plan(plan, CheckpointLayout::LeRobot, DType::BF16, &path)?;
 
         let bytes = std::fs::read(&path).map_err(|e| Error::config(e.to_string()))?;
         let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
@@ -771,9 +847,11 @@ mod tests {
             name: state.clone(),
             dtype: DType::F32,
             shape: vec![3, 3],
-            make: Box::new(|| Ok(Tensor::zeros((2, 3), DType::F32, &Device::Cpu)?)),
+            make: Some(Box::new(|| {
+                Ok(Tensor::zeros((2, 3), DType::F32, &Device::Cpu)?)
+            })),
         }];
-        let err = save_plan(bad, CheckpointLayout::OpenPi, &path).expect_err("shape");
+        let err = save_plan(bad, CheckpointLayout::OpenPi, DType::F32, &path).expect_err("shape");
         assert!(err.to_string().contains("state_proj.weight"), "{err}");
         // The failed write left the previous file whole and no partial one.
         assert_eq!(Weights::open(&path)?.base_dtype(), Some(DType::F32));
@@ -782,6 +860,39 @@ mod tests {
             .filter_map(|e| e.ok().map(|e| e.file_name()))
             .collect();
         assert_eq!(names, ["model.safetensors"]);
+
+        // Every tensor trained in f32: the recorded base dtype still says bf16.
+        let plan = params
+            .iter()
+            .map(|(k, t)| ToWrite::held(k, t, DType::F32))
+            .collect();
+        save_plan(plan, CheckpointLayout::OpenPi, DType::BF16, &path)?;
+        let w = Weights::open(&path)?;
+        assert_eq!(w.base_dtype(), Some(DType::BF16));
+        assert_eq!(w.dtype(EXPERT_LM_HEAD), None, "not a model key");
+
+        // Mixed element sizes: each tensor's data starts at a multiple of its size.
+        let odd = Tensor::ones(3, DType::F32, &d)?;
+        let even = Tensor::ones(2, DType::F32, &d)?;
+        let plan = vec![
+            ToWrite::held("a", &odd, DType::BF16),
+            ToWrite::held("b", &even, DType::F32),
+            ToWrite::held("c", &odd, DType::F64),
+        ];
+        save_plan(plan, CheckpointLayout::OpenPi, DType::BF16, &path)?;
+        let bytes = std::fs::read(&path).map_err(|e| Error::config(e.to_string()))?;
+        let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+        let st = safetensors::SafeTensors::deserialize(&bytes).expect("a valid file");
+        for (name, view) in st.tensors() {
+            let at = view.data().as_ptr() as usize - bytes[8 + n..].as_ptr() as usize;
+            assert_eq!(at % (view.dtype().bitsize() / 8), 0, "{name} at {at}");
+        }
+        let twice = vec![
+            ToWrite::held("a", &odd, DType::F32),
+            ToWrite::held("a", &even, DType::F32),
+        ];
+        let err = save_plan(twice, CheckpointLayout::OpenPi, DType::F32, &path).expect_err("dup");
+        assert!(err.to_string().contains("planned twice"), "{err}");
         Ok(())
     }
 

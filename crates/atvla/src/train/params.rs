@@ -142,50 +142,50 @@ impl TrainableParams {
     /// folded into its weight (`W + (α/r)·B·A` in f32), fully trained keys at their f32
     /// values, frozen tensors as `stored` (the run's starting checkpoint) holds them: a tensor
     /// an earlier phase trained and wrote in f32 goes back unrounded although this phase ran
-    /// it in a bf16 base, and `W` of an adapter is the stored one, not its bf16 copy. So
-    /// nothing is rounded at a hand-off; `round_to` writes every tensor in that dtype instead
-    /// (the old single-dtype export). Keys `stored` lacks (modules this run added) are
-    /// written as held.
+    /// it in a bf16 base, and the `W` of an adapter over a frozen weight is the stored one,
+    /// not its bf16 copy (over a fully trained weight, the trained `W`). So nothing is rounded
+    /// at a hand-off; `round_to` writes every tensor in that dtype instead (the old
+    /// single-dtype export). Keys `stored` lacks (modules this run added) are written as held.
+    /// Reads and merges run on the CPU: the writer needs host memory anyway.
     pub fn export_plan<'a>(
         &'a self,
         stored: Option<&'a Weights>,
         round_to: Option<DType>,
     ) -> Vec<ToWrite<'a>> {
         let full = self.fully_trained();
-        let device = |t: &Tensor| t.device().clone();
+        let cpu = &Device::Cpu;
         self.tensors
             .iter()
             .map(|(k, t)| {
-                let held_dtype = stored.and_then(|w| w.dtype(k));
-                let (dtype, make): (DType, Box<dyn Fn() -> Result<Tensor> + 'a>) = if full
-                    .contains(k.as_str())
-                {
-                    (DType::F32, Box::new(move || Ok(t.detach())))
-                } else if let Some(l) = self.adapters.get(k) {
-                    let w = move || -> Result<Tensor> {
-                        match (stored, held_dtype) {
-                            (Some(src), Some(_)) => src.tensor(k, t.dims(), DType::F32, &device(t)),
-                            _ => Ok(t.to_dtype(DType::F32)?),
-                        }
-                    };
-                    (
-                        DType::F32,
-                        Box::new(move || Ok((w()? + l.lora().delta()?)?.detach())),
-                    )
-                } else {
-                    match (stored, held_dtype) {
-                        (Some(src), Some(dt)) => (
-                            dt,
-                            Box::new(move || src.tensor(k, t.dims(), dt, &device(t))),
-                        ),
-                        _ => (t.dtype(), Box::new(move || Ok(t.detach()))),
+                let trained = full.contains(k.as_str());
+                // The stored tensor, if this run did not train it in full.
+                let src = stored
+                    .filter(|_| !trained)
+                    .and_then(|w| Some((w, w.dtype(k)?)));
+                let value = move |dt: DType| -> Result<Tensor> {
+                    match src {
+                        Some((w, _)) => w.tensor(k, t.dims(), dt, cpu),
+                        None => Ok(t.detach().to_device(cpu)?.to_dtype(dt)?),
                     }
                 };
+                let (dtype, make): (DType, Box<dyn Fn() -> Result<Tensor> + 'a>) =
+                    match (self.adapters.get(k), src) {
+                        (Some(l), _) => (
+                            DType::F32,
+                            Box::new(move || {
+                                let delta = l.lora().delta()?.to_device(cpu)?;
+                                Ok((value(DType::F32)? + delta)?)
+                            }),
+                        ),
+                        (None, _) if trained => (DType::F32, Box::new(move || value(DType::F32))),
+                        (None, Some((_, dt))) => (dt, Box::new(move || value(dt))),
+                        (None, None) => (t.dtype(), Box::new(move || value(t.dtype()))),
+                    };
                 ToWrite {
                     name: k.clone(),
                     dtype: round_to.unwrap_or(dtype),
                     shape: t.dims().to_vec(),
-                    make,
+                    make: Some(make),
                 }
             })
             .collect()
