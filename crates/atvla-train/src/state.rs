@@ -72,10 +72,10 @@ pub struct Export {
     pub stored: Arc<checkpoint::Weights>,
     /// The dtype the frozen base ran in, recorded in the file (`Weights::base_dtype`).
     pub base_dtype: DType,
-    /// Write every tensor in this dtype (`TrainConfig::round_export`: the base's); `None`
-    /// writes the trained tensors in f32 and the frozen ones as stored, so a hand-off from
-    /// one phase to the next rounds nothing.
-    pub round_to: Option<DType>,
+    /// Write every tensor in `base_dtype` (`TrainConfig::round_export`); otherwise the trained
+    /// tensors go in f32 and the frozen ones as stored, so a hand-off from one phase to the
+    /// next rounds nothing.
+    pub round: bool,
     pub norm_stats: NormStats,
     /// The embodiment of the run (written as `embodiment.json`, τ cleared, stats by reference).
     pub embodiment: EmbodimentSpec,
@@ -120,7 +120,7 @@ fn json<T: Serialize>(v: &T) -> Result<Vec<u8>> {
     serde_json::to_vec_pretty(v).map_err(|e| TrainError::Config(e.to_string()))
 }
 
-/// The servable directory: merged weights in the base's layout (dtypes as [`Export::round_to`]
+/// The servable directory: merged weights in the base's layout (dtypes as [`Export::round`]
 /// says), the size description,
 /// normalisation stats and tokenizer, and the description of how it was trained
 /// (`atvla_embodiment::policy_dir`), so `atvla serve --checkpoint DIR` (and LeRobot, through the
@@ -128,10 +128,11 @@ fn json<T: Serialize>(v: &T) -> Result<Vec<u8>> {
 pub fn write_pretrained(dir: &Path, params: &TrainableParams, export: &Export) -> Result<()> {
     mkdir(dir)?;
     let weights = dir.join("model.safetensors");
+    let round_to = export.round.then_some(export.base_dtype);
     checkpoint::save_plan(
-        params.export_plan(Some(&export.stored), export.round_to),
+        params.export_plan(Some(&export.stored), round_to),
         export.layout,
-        export.round_to.unwrap_or(export.base_dtype),
+        export.base_dtype,
         &weights,
     )?;
     sync_file(&weights)?;

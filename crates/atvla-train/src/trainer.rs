@@ -68,8 +68,6 @@ pub struct Trainer {
     pub model_cfg: Pi0Config,
     /// Where the normalisation statistics came from (for the log).
     pub norm_stats_from: String,
-    /// The dtype the frozen base runs in (trained tensors are f32 `Var`s, cast to it).
-    pub base_dtype: DType,
     params: TrainableParams,
     opt: AdamW,
     schedule: Schedule,
@@ -298,7 +296,7 @@ impl Trainer {
             layout: layout_kind,
             stored,
             base_dtype: dtype,
-            round_to: cfg.round_export.then_some(dtype),
+            round: cfg.round_export,
             norm_stats: stats,
             embodiment: export_spec,
             prompt_style: cfg.data.prompt_style.clone(),
@@ -356,7 +354,6 @@ impl Trainer {
             paths,
             model_cfg,
             norm_stats_from,
-            base_dtype: dtype,
             params,
             opt,
             source,
@@ -367,6 +364,11 @@ impl Trainer {
             last_loss,
             crops,
         })
+    }
+
+    /// The dtype the frozen base runs in (trained tensors are f32 `Var`s, cast to it).
+    pub fn base_dtype(&self) -> DType {
+        self.step_opts.dtype
     }
 
     /// Updates taken so far.

@@ -414,7 +414,7 @@ fn a_bf16_base_hands_each_phase_what_it_trained_unrounded() {
     plain_checkpoint_in(&t.join("pi0"), DType::BF16);
     let train = |cfg: TrainConfig, p: TrainerPaths| {
         let mut tr = Trainer::new(cfg, p, false, Device::Cpu).unwrap();
-        assert_eq!(tr.base_dtype, DType::BF16, "the base runs in bf16");
+        assert_eq!(tr.base_dtype(), DType::BF16, "the base runs in bf16");
         tr.run(&mut |_| {}).unwrap();
     };
     let mut a = base_config(3);

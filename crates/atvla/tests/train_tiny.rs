@@ -140,7 +140,10 @@ fn loss_falls_and_only_the_trainable_set_changes() {
     let overlap = p.adapters.keys().filter(|k| full.contains(*k)).count();
     assert!(overlap > 0, "the spec trains some adapted weights in full");
     for t in p.export_plan(None, None) {
-        let made = (t.make.expect("a tensor"))().unwrap();
+        let atvla::model::checkpoint::Make::Tensor(make) = t.make else {
+            panic!("{}: every model tensor is made", t.name)
+        };
+        let made = make().unwrap();
         assert_eq!(t.dtype, DType::F32, "{}", t.name);
         assert_eq!(values(&made), values(&merged[&t.name]), "{}", t.name);
     }

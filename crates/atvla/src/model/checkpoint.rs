@@ -577,8 +577,12 @@ pub fn load_params_with(
     Ok(out)
 }
 
-/// How a [`ToWrite`] tensor is made when its bytes are written (`None`: zeros).
-pub type Make<'a> = Option<Box<dyn Fn() -> Result<Tensor> + 'a>>;
+/// How a [`ToWrite`] tensor is made when its bytes are written.
+pub enum Make<'a> {
+    Tensor(Box<dyn Fn() -> Result<Tensor> + 'a>),
+    /// Zero bytes, never materialised as a tensor.
+    Zeros,
+}
 
 /// One tensor of a checkpoint to write: its canonical name, the dtype and shape it is written
 /// in, and how to make it. `make` runs when the tensor's bytes are written, so an export that
@@ -597,7 +601,7 @@ impl<'a> ToWrite<'a> {
             name: name.to_string(),
             dtype,
             shape: t.dims().to_vec(),
-            make: Some(Box::new(move || Ok(t.clone()))),
+            make: Make::Tensor(Box::new(move || Ok(t.clone()))),
         }
     }
 }
@@ -646,7 +650,7 @@ pub fn save_plan(
             name: EXPERT_LM_HEAD.to_string(),
             dtype: base,
             shape: vec![e.shape[0], de],
-            make: None,
+            make: Make::Zeros,
         }
     });
     if let Some(h) = &expert_head {
@@ -666,7 +670,8 @@ pub fn save_plan(
 /// The safetensors format (an 8-byte little-endian header length, the JSON header padded with
 /// spaces to 8 bytes, then each tensor's little-endian bytes in the header's order), written
 /// one tensor at a time into `path.partial`, renamed to `path` once complete: a failure leaves
-/// no file that looks whole.
+/// no file that looks whole. Not `safetensors::serialize_to_file`: its `View::data` cannot
+/// fail, and making a tensor here can (a read of the base, a merge).
 fn write_safetensors(entries: &[(String, &ToWrite<'_>)], base: &str, path: &Path) -> Result<()> {
     let mut partial = path.as_os_str().to_owned();
     partial.push(".partial");
@@ -727,7 +732,7 @@ fn write_safetensors_to(entries: &[(String, &ToWrite<'_>)], base: &str, path: &P
     w.write_all(&head).map_err(io)?;
     let mut buf = Vec::with_capacity(1 << 19);
     for (name, t) in entries {
-        let Some(make) = &t.make else {
+        let Make::Tensor(make) = &t.make else {
             let mut left = t.shape.iter().product::<usize>() * t.dtype.size_in_bytes();
             buf.clear();
             buf.resize(left.min(1 << 19), 0);
@@ -783,8 +788,9 @@ mod tests {
 
     /// The streamed writer against the `safetensors` crate's reader: mixed dtypes keep their
     /// exact values, the tied `lm_head` and the zero expert head are there, the header is
-    /// 8-byte aligned, the base's dtype is the narrowest, and a tensor made at another shape
-    /// than planned is refused by name.
+    /// 8-byte aligned, the base's dtype is the recorded one (else the narrowest stored), every
+    /// tensor is aligned to its element size, and a tensor made at another shape than planned
+    /// or a name planned twice is refused by name.
     #[test]
     fn save_plan_writes_mixed_dtypes_exactly() -> Result<()> {
         let d = Device::Cpu;
@@ -847,7 +853,7 @@ mod tests {
             name: state.clone(),
             dtype: DType::F32,
             shape: vec![3, 3],
-            make: Some(Box::new(|| {
+            make: Make::Tensor(Box::new(|| {
                 Ok(Tensor::zeros((2, 3), DType::F32, &Device::Cpu)?)
             })),
         }];
@@ -867,9 +873,26 @@ mod tests {
             .map(|(k, t)| ToWrite::held(k, t, DType::F32))
             .collect();
         save_plan(plan, CheckpointLayout::OpenPi, DType::BF16, &path)?;
-        let w = Weights::open(&path)?;
-        assert_eq!(w.base_dtype(), Some(DType::BF16));
-        assert_eq!(w.dtype(EXPERT_LM_HEAD), None, "not a model key");
+        assert_eq!(Weights::open(&path)?.base_dtype(), Some(DType::BF16));
+        let bytes = std::fs::read(&path).map_err(|e| Error::config(e.to_string()))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes).expect("a valid file");
+        let head = st.tensor(EXPERT_LM_HEAD).expect("expert head");
+        assert_eq!(
+            head.dtype(),
+            safetensors::Dtype::BF16,
+            "in the base's dtype"
+        );
+
+        // A file without the record (another writer's): the narrowest dtype stored.
+        let mixed: HashMap<String, Tensor> = params
+            .iter()
+            .map(|(k, t)| {
+                let dt = if *k == state { DType::BF16 } else { DType::F32 };
+                Ok((k.clone(), t.to_dtype(dt)?))
+            })
+            .collect::<Result<_>>()?;
+        candle_core::safetensors::save(&mixed, &path)?;
+        assert_eq!(Weights::open(&path)?.base_dtype(), Some(DType::BF16));
 
         // Mixed element sizes: each tensor's data starts at a multiple of its size.
         let odd = Tensor::ones(3, DType::F32, &d)?;

@@ -434,6 +434,7 @@ mod tests {
             let err = (*a as f64 - b).abs() / (*gv as f64).abs().max(1e-30);
             worst = worst.max(err);
         }
+        println!("f32 gelu' worst error {worst:e}·|g|");
         assert!(worst <= 4e-7, "f32 gelu' error {worst:e}·|g|");
         // The gated kernel: [g·u·gelu'(a), g·gelu(a)] for y = [a, u].
         let y = (Tensor::randn(0f32, 1.0, (3, 10), &d)? * 2.0)?;

@@ -9,7 +9,7 @@ use rand::{Rng, SeedableRng};
 
 use crate::config::Pi0Config;
 use crate::error::{Error, Result};
-use crate::model::checkpoint::{TensorSource, ToWrite, Weights};
+use crate::model::checkpoint::{Make, TensorSource, ToWrite, Weights};
 use crate::model::pi0::Pi0Model;
 use crate::nn::Lora;
 use crate::train::optim::ParamGroup;
@@ -169,23 +169,28 @@ impl TrainableParams {
                     }
                 };
                 let (dtype, make): (DType, Box<dyn Fn() -> Result<Tensor> + 'a>) =
-                    match (self.adapters.get(k), src) {
-                        (Some(l), _) => (
+                    match self.adapters.get(k) {
+                        Some(l) => (
                             DType::F32,
                             Box::new(move || {
                                 let delta = l.lora().delta()?.to_device(cpu)?;
                                 Ok((value(DType::F32)? + delta)?)
                             }),
                         ),
-                        (None, _) if trained => (DType::F32, Box::new(move || value(DType::F32))),
-                        (None, Some((_, dt))) => (dt, Box::new(move || value(dt))),
-                        (None, None) => (t.dtype(), Box::new(move || value(t.dtype()))),
+                        None => {
+                            let dt = match src {
+                                Some((_, stored_dt)) => stored_dt,
+                                None if trained => DType::F32,
+                                None => t.dtype(),
+                            };
+                            (dt, Box::new(move || value(dt)))
+                        }
                     };
                 ToWrite {
                     name: k.clone(),
                     dtype: round_to.unwrap_or(dtype),
                     shape: t.dims().to_vec(),
-                    make: Some(make),
+                    make: Make::Tensor(make),
                 }
             })
             .collect()
