@@ -9,7 +9,7 @@ use std::time::Instant;
 use crate::device::DeviceArg;
 use crate::DTypeArg;
 use anyhow::{Context, Result};
-use atvla::data::image::ImageU8;
+use atvla::data::image::RgbImage;
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PhaseTimes, PolicyConfig};
@@ -54,7 +54,7 @@ pub struct BenchArgs {
 }
 
 /// A smooth synthetic RGB frame (gradients + a bright square) so the vision path sees structure.
-fn frame(h: usize, w: usize, seed: usize) -> ImageU8 {
+fn frame(h: usize, w: usize, seed: usize) -> RgbImage {
     let mut data = Vec::with_capacity(h * w * 3);
     for r in 0..h {
         for c in 0..w {
@@ -68,7 +68,11 @@ fn frame(h: usize, w: usize, seed: usize) -> ImageU8 {
             });
         }
     }
-    ImageU8 { h, w, data }
+    RgbImage {
+        height: h,
+        width: w,
+        data,
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -117,8 +121,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         prompt:
             "pick up the black bowl between the plate and the ramekin and place it on the plate"
                 .into(),
-        external_box: None,
-        crop_camera: 0,
+        crop: None,
     };
     // The prefix length depends on the prompt's valid tokens (π0 pads to max_token_len).
     let prompt_tokens = PromptTokenizer::from_file(&a.tokenizer, tok_len, PromptStyle::OpenPi)

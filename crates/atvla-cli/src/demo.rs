@@ -6,10 +6,10 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use atvla::policy::atvla::{AtvlaPolicy, Mode};
+use atvla::policy::atvla::AtvlaPolicy;
 use atvla_demo::{evaluate, CropSource, Episode, LoopConfig, PolicyController, Summary};
 use atvla_sim::{record_demos, RecordConfig};
-use atvla_train::curriculum::Variant;
+use atvla_types::Mode;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::policy_load::{self, PolicyArgs};
@@ -69,38 +69,6 @@ enum DemoCmd {
     },
 }
 
-/// The paper's four variants as policy modes; `external-crop` crops every call at the frame's
-/// ground-truth task box (an oracle detector: a box that is not the policy's attention).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub(crate) enum DemoMode {
-    Pi0,
-    Registers,
-    ExternalCrop,
-    Atvla,
-}
-
-impl From<DemoMode> for Mode {
-    fn from(m: DemoMode) -> Self {
-        match m {
-            DemoMode::Pi0 => Mode::Pi0,
-            DemoMode::Registers => Mode::Registers,
-            DemoMode::ExternalCrop => Mode::ExternalCrop,
-            DemoMode::Atvla => Mode::Atvla,
-        }
-    }
-}
-
-impl From<Variant> for DemoMode {
-    fn from(v: Variant) -> Self {
-        match v {
-            Variant::Pi0 => DemoMode::Pi0,
-            Variant::Registers => DemoMode::Registers,
-            Variant::ExternalCrop => DemoMode::ExternalCrop,
-            Variant::Atvla => DemoMode::Atvla,
-        }
-    }
-}
-
 /// Where a fired call's crop comes from (`atvla_demo::CropSource`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub(crate) enum CropArg {
@@ -127,9 +95,10 @@ pub(crate) struct EvalArgs {
     pub seed_start: u64,
     /// pi0 / registers: one chunk. atvla: K chunks, their mean executed unless the gate fires
     /// (at the policy's calibrated τ, or --tau; --force-refine always; --no-refine never: "mean
-    /// of K"). external-crop: every call refined at the crop of --crop (default the oracle box).
-    #[arg(long, value_enum, default_value_t = DemoMode::Atvla)]
-    pub mode: DemoMode,
+    /// of K"). external-crop: every call refined at the crop of --crop (default the oracle box,
+    /// a box that is not the policy's attention).
+    #[arg(long, value_parser = crate::mode_arg::ALL_MODES, default_value_t = Mode::Atvla)]
+    pub mode: Mode,
     /// Where a fired call's crop comes from; oracle or distractor replace the policy's window
     /// (the gate still decides when, in mode atvla).
     #[arg(long, value_enum, default_value_t = CropArg::Policy)]
@@ -154,7 +123,7 @@ pub(crate) struct EvalArgs {
 
 impl EvalArgs {
     /// `mode` on `checkpoint`, every other flag at its default.
-    pub(crate) fn new(checkpoint: PathBuf, out: PathBuf, mode: DemoMode) -> Self {
+    pub(crate) fn new(checkpoint: PathBuf, out: PathBuf, mode: Mode) -> Self {
         Self {
             policy: PolicyArgs::new(checkpoint),
             out,
@@ -235,11 +204,11 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<(Vec<Episode>, Summary)> {
         if !(0.0..=1.0).contains(&p) {
             bail!("--random-gate is a probability in [0, 1], got {p}");
         }
-        if a.mode != DemoMode::Atvla {
+        if a.mode != Mode::Atvla {
             bail!("--random-gate needs --mode atvla (the other modes have no gate)");
         }
     }
-    if a.crop != CropArg::Policy && !matches!(a.mode, DemoMode::Atvla | DemoMode::ExternalCrop) {
+    if a.crop != CropArg::Policy && !matches!(a.mode, Mode::Atvla | Mode::ExternalCrop) {
         bail!("--crop {:?} needs --mode atvla or external-crop", a.crop);
     }
     let opened = policy_load::open(&a.policy, "tabletop")?;
@@ -252,9 +221,9 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<(Vec<Episode>, Summary)> {
         opened.knobs,
         opened.embodiment,
     );
-    let policy = AtvlaPolicy::new(model, Some(tok), knobs.policy_config(a.mode.into(), 0))?;
+    let policy = AtvlaPolicy::new(model, Some(tok), knobs.policy_config(a.mode, 0))?;
     let crop = match (a.crop, a.mode) {
-        (CropArg::Policy, DemoMode::ExternalCrop) | (CropArg::Oracle, _) => CropSource::Oracle,
+        (CropArg::Policy, Mode::ExternalCrop) | (CropArg::Oracle, _) => CropSource::Oracle,
         (CropArg::Distractor, _) => CropSource::Distractor,
         (CropArg::Policy, _) => CropSource::Policy,
     };
@@ -311,7 +280,7 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<(Vec<Episode>, Summary)> {
 }
 
 /// The summary as a Markdown table.
-fn table(s: &Summary, mode: DemoMode) -> String {
+fn table(s: &Summary, mode: Mode) -> String {
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.3}", x));
     format!(
         "| mode | episodes | success | 95 % CI | reach | trigger rate | refined | crop hit | invalid rollouts | s/step | s/base call | s/refined call |\n\

@@ -10,26 +10,22 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use atvla::data::image::{
-    crop_and_resize, overlay_saliency, resize_with_pad, to_png, ImageF32, ImageU8, PixelBox,
-};
+use atvla::data::image::{crop_and_resize, overlay_saliency, resize_with_pad, to_png, ImageF32};
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
-use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
+use atvla::policy::atvla::{AtvlaPolicy, PolicyConfig};
 use atvla::Pi0Config;
-use atvla_demo::closed_loop::rgb;
 use atvla_demo::probe::probe_r2;
 use atvla_demo::{evaluate, Episode, ExpertController, LoopConfig, Summary};
-use atvla_train::crops::pad_clip;
 
-use crate::demo::{CropArg, DemoMode};
+use crate::demo::CropArg;
 use crate::knobs::KnobArgs;
 use atvla_sim::env::Env;
 use atvla_sim::expert::ExpertConfig;
-use atvla_train::curriculum::Variant;
 use atvla_train::plot::{label, line, put, text, AXIS, BG, GRID};
+use atvla_types::{Mode, Observation, PixelBox, RgbImage};
 use candle_core::{DType, Device, Tensor};
-use image::{Rgb, RgbImage};
+use image::Rgb;
 use serde::{Deserialize, Serialize};
 
 /// First held-out seed of the closed-loop evaluation (demonstrations use seeds from 0).
@@ -57,7 +53,7 @@ pub struct Manifest {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelEntry {
-    pub variant: Variant,
+    pub variant: Mode,
     /// Policy directory, relative to the manifest.
     pub dir: String,
     /// Post-training updates after the from-scratch π0 (the variant's curriculum).
@@ -127,8 +123,8 @@ enum RowGate {
 struct RowSpec {
     key: &'static str,
     label: &'static str,
-    variant: Variant,
-    mode: DemoMode,
+    variant: Mode,
+    mode: Mode,
     gate: RowGate,
     crop: CropArg,
 }
@@ -144,15 +140,14 @@ fn row_specs() -> Vec<RowSpec> {
         crop,
     };
     use CropArg::{Distractor, Policy};
-    use DemoMode as M;
+    use Mode as M;
     use RowGate as G;
-    use Variant as V;
     vec![
-        r("pi0", "π0 (1 sample)", V::Pi0, M::Pi0, G::Mode, Policy),
+        r("pi0", "π0 (1 sample)", M::Pi0, M::Pi0, G::Mode, Policy),
         r(
             "pi0-mean4",
             "π0, mean of K = 4",
-            V::Pi0,
+            M::Pi0,
             M::Atvla,
             G::Never,
             Policy,
@@ -160,7 +155,7 @@ fn row_specs() -> Vec<RowSpec> {
         r(
             "registers",
             "+ registers",
-            V::Registers,
+            M::Registers,
             M::Registers,
             G::Mode,
             Policy,
@@ -168,7 +163,7 @@ fn row_specs() -> Vec<RowSpec> {
         r(
             "atvla-never",
             "AtVLA, gate never fires (mean of K = 4)",
-            V::Atvla,
+            M::Atvla,
             M::Atvla,
             G::Never,
             Policy,
@@ -176,7 +171,7 @@ fn row_specs() -> Vec<RowSpec> {
         r(
             "oracle",
             "π0 + cropping at the oracle box (every call)",
-            V::ExternalCrop,
+            M::ExternalCrop,
             M::ExternalCrop,
             G::Mode,
             Policy,
@@ -184,7 +179,7 @@ fn row_specs() -> Vec<RowSpec> {
         r(
             "atvla-forced",
             "AtVLA forced (refine every call)",
-            V::Atvla,
+            M::Atvla,
             M::Atvla,
             G::Always,
             Policy,
@@ -192,7 +187,7 @@ fn row_specs() -> Vec<RowSpec> {
         r(
             "atvla",
             "**AtVLA at τ\\***",
-            V::Atvla,
+            M::Atvla,
             M::Atvla,
             G::Tau,
             Policy,
@@ -200,7 +195,7 @@ fn row_specs() -> Vec<RowSpec> {
         r(
             "atvla-random",
             "AtVLA, random gate at τ\\*'s trigger rate",
-            V::Atvla,
+            M::Atvla,
             M::Atvla,
             G::RandomAtTauRate,
             Policy,
@@ -208,7 +203,7 @@ fn row_specs() -> Vec<RowSpec> {
         r(
             "atvla-distractor",
             "AtVLA at τ\\*, crop moved onto a grey plate",
-            V::Atvla,
+            M::Atvla,
             M::Atvla,
             G::Tau,
             Distractor,
@@ -240,8 +235,8 @@ pub fn run(a: ReportArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let seeds: Vec<u64> = (seed_start..seed_start + episodes).collect();
-    let entry = |v: Variant| m.models.iter().find(|e| e.variant == v);
-    let tau = entry(Variant::Atvla).and_then(|e| e.tau);
+    let entry = |v: Mode| m.models.iter().find(|e| e.variant == v);
+    let tau = entry(Mode::Atvla).and_then(|e| e.tau);
     let mut rows: Vec<Row> = Vec::new();
     for spec in row_specs() {
         let Some(e) = entry(spec.variant) else {
@@ -327,12 +322,12 @@ pub fn run(a: ReportArgs) -> Result<()> {
         u_vs_distance(&r.episodes, t, &a.out.join("u_vs_distance.png"))?;
     }
     let mut looks = Vec::new();
-    if let Some(e) = entry(Variant::Atvla) {
+    if let Some(e) = entry(Mode::Atvla) {
         for &seed in seeds.iter().take(3) {
             looks.push(look_once(&a.models.join(&e.dir), seed, &a.out)?);
         }
     }
-    if let (Some(p), Some(r)) = (entry(Variant::Pi0), entry(Variant::Registers)) {
+    if let (Some(p), Some(r)) = (entry(Mode::Pi0), entry(Mode::Registers)) {
         artifact_maps(
             &a.models.join(&p.dir),
             &a.models.join(&r.dir),
@@ -340,7 +335,7 @@ pub fn run(a: ReportArgs) -> Result<()> {
             &a.out.join("artifacts.png"),
         )?;
     }
-    let with_registers: Vec<PathBuf> = [Variant::Registers, Variant::Atvla]
+    let with_registers: Vec<PathBuf> = [Mode::Registers, Mode::Atvla]
         .iter()
         .filter_map(|&v| entry(v))
         .map(|e| a.models.join(&e.dir))
@@ -503,14 +498,14 @@ struct Looked {
     u: Option<f64>,
     box_original: Option<PixelBox>,
     invalid: Option<String>,
-    target: [f32; 4],
+    target: PixelBox,
     button_in_crop: Option<bool>,
 }
 
 /// The frame of episode `seed` where the scripted expert hovers over the plate's centre, about
 /// to make its final move: the frame on which looking closer decides (the first frame if the
 /// expert never pauses).
-fn decisive_frame(seed: u64) -> Result<(atvla_sim::env::Observation, String, usize)> {
+fn decisive_frame(seed: u64) -> Result<(atvla_sim::SimFrame, String, usize)> {
     let mut env = Env::new(seed);
     let mut expert = atvla_sim::expert::Expert::new(seed, ExpertConfig::default());
     let mut obs = env.observe();
@@ -530,7 +525,7 @@ fn decisive_frame(seed: u64) -> Result<(atvla_sim::env::Observation, String, usi
 }
 
 /// The first frame of episode `seed`.
-fn first_frame(seed: u64) -> Result<(atvla_sim::env::Observation, String)> {
+fn first_frame(seed: u64) -> Result<(atvla_sim::SimFrame, String)> {
     let env = Env::new(seed);
     Ok((env.observe(), env.instruction().to_string()))
 }
@@ -578,13 +573,12 @@ fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
     let (obs, prompt, step) = decisive_frame(seed)?;
     let raw: Vec<f64> = obs.state.iter().map(|&v| v as f64).collect();
     let state = emb.state(raw)?;
-    let img = rgb(&obs)?;
+    let img = obs.image.clone();
     let o = policy.infer(&Observation {
         images: vec![Some(img.clone())],
         state: state.model.clone(),
         prompt,
-        external_box: None,
-        crop_camera: 0,
+        crop: None,
     })?;
     let d = &o.diagnostics;
     let (base, geom) = resize_with_pad(&img, size, size)?;
@@ -592,9 +586,8 @@ fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
     if let Some((_, map)) = d.saliency.iter().flatten().find(|(c, _)| *c == 0) {
         let chosen = d.crop.map(|c| c.box_original);
         let mut over = overlay_saliency(&img, &map.values, grid, &geom, chosen, 0.55)?;
-        let (w, h) = (over.w as f32, over.h as f32);
-        let [x1, y1, x2, y2] = obs.task_box;
-        atvla_demo::filmstrip::draw_box(&mut over, [x1 / w, y1 / h, x2 / w, y2 / h], GREEN);
+        let target = obs.task_box.normalized(over.width, over.height);
+        atvla_demo::filmstrip::draw_box(&mut over, target, GREEN);
         panels.push(over);
     }
     if let Some((b, bi)) = d.crop.map(|c| (c.box_original, c.box_input)) {
@@ -602,12 +595,12 @@ fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
         let base_u8 = base.to_u8();
         let same = crop_and_resize(&base_u8, bi, size)?.to_u8();
         // Side by side at the 448 frame's height.
-        let pad = |p: ImageU8| -> Result<ImageU8> {
-            let mut c = ImageU8::filled(img.h, img.w, [255, 255, 255])?;
-            for r in 0..p.h.min(c.h) {
-                let n = p.w.min(c.w) * 3;
-                c.data[r * c.w * 3..r * c.w * 3 + n]
-                    .copy_from_slice(&p.data[r * p.w * 3..r * p.w * 3 + n]);
+        let pad = |p: RgbImage| -> Result<RgbImage> {
+            let mut c = RgbImage::filled(img.height, img.width, [255, 255, 255])?;
+            for r in 0..p.height.min(c.height) {
+                let n = p.width.min(c.width) * 3;
+                c.data[r * c.width * 3..r * c.width * 3 + n]
+                    .copy_from_slice(&p.data[r * p.width * 3..r * p.width * 3 + n]);
             }
             Ok(c)
         };
@@ -636,7 +629,7 @@ fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
 
 /// The norm of each patch token of the vision tower's residual stream before its final
 /// LayerNorm (where high-norm artefacts appear, paper §"Register tokens"), scaled to [0, 1].
-fn patch_norms(model: &Pi0Model, img: &ImageU8) -> Result<Vec<f32>> {
+fn patch_norms(model: &Pi0Model, img: &RgbImage) -> Result<Vec<f32>> {
     let s = model.cfg.vision.image_size;
     let (f, _) = resize_with_pad(img, s, s)?;
     let x = Tensor::from_vec(f.data, (1, 3, s, s), &model.device)?;
@@ -658,7 +651,7 @@ fn patch_norms(model: &Pi0Model, img: &ImageU8) -> Result<Vec<f32>> {
 /// the same frame.
 fn artifact_maps(pi0: &Path, regs: &Path, seed: u64, path: &Path) -> Result<()> {
     let (obs, _) = first_frame(seed)?;
-    let img = rgb(&obs)?;
+    let img = obs.image;
     let mut panels = Vec::new();
     for dir in [pi0, regs] {
         let (model, _) = load(dir)?;
@@ -679,25 +672,25 @@ fn artifact_maps(pi0: &Path, regs: &Path, seed: u64, path: &Path) -> Result<()> 
 }
 
 /// Rows of equally sized panels on a white background, 8 px apart.
-fn grid_of(rows: &[Vec<ImageU8>]) -> Result<ImageU8> {
+fn grid_of(rows: &[Vec<RgbImage>]) -> Result<RgbImage> {
     let first = rows
         .first()
         .and_then(|r| r.first())
         .context("no panels to lay out")?;
-    let (w, h, gap) = (first.w, first.h, 8);
+    let (w, h, gap) = (first.width, first.height, 8);
     let cols = rows.iter().map(Vec::len).max().unwrap_or(0);
-    let mut out = ImageU8::filled(
+    let mut out = RgbImage::filled(
         rows.len() * (h + gap) - gap,
         cols * (w + gap) - gap,
         [255, 255, 255],
     )?;
     for (i, row) in rows.iter().enumerate() {
         for (k, p) in row.iter().enumerate() {
-            if (p.w, p.h) != (w, h) {
+            if (p.width, p.height) != (w, h) {
                 bail!("panels of different sizes");
             }
             for r in 0..h {
-                let dst = ((i * (h + gap) + r) * out.w + k * (w + gap)) * 3;
+                let dst = ((i * (h + gap) + r) * out.width + k * (w + gap)) * 3;
                 out.data[dst..dst + w * 3].copy_from_slice(&p.data[r * w * 3..(r + 1) * w * 3]);
             }
         }
@@ -710,7 +703,7 @@ fn grid_of(rows: &[Vec<ImageU8>]) -> Result<ImageU8> {
 /// the other pictures, at half resolution.
 fn register_maps(models: &[PathBuf], seed: u64, path: &Path) -> Result<()> {
     let (obs, _) = first_frame(seed)?;
-    let img = rgb(&obs)?;
+    let img = obs.image;
     let mut rows = Vec::new();
     for dir in models {
         let (model, _) = load(dir)?;
@@ -746,7 +739,7 @@ fn success_chart(rows: &[Row], path: &Path) -> Result<()> {
     const W: u32 = 900;
     const H: u32 = 360;
     let (left, right, top, bottom) = (64i64, 24i64, 36i64, 64i64);
-    let mut img = RgbImage::from_pixel(W, H, BG);
+    let mut img = image::RgbImage::from_pixel(W, H, BG);
     let (y_top, y_bot) = (top, H as i64 - bottom);
     let py = |v: f64| y_bot - (v.clamp(0.0, 1.0) * (y_bot - y_top) as f64).round() as i64;
     for k in 0..=4 {
@@ -795,7 +788,7 @@ fn histogram(us: &[f64], tau: f64, path: &Path) -> Result<()> {
     const H: u32 = 320;
     const BINS: usize = 30;
     let (left, right, top, bottom) = (64i64, 24i64, 36i64, 40i64);
-    let mut img = RgbImage::from_pixel(W, H, BG);
+    let mut img = image::RgbImage::from_pixel(W, H, BG);
     let hi = us.iter().copied().fold(tau, f64::max).max(1e-12) * 1.05;
     let mut counts = [0usize; BINS];
     for &u in us {
@@ -856,7 +849,7 @@ fn u_vs_distance(episodes: &[Episode], tau: f64, path: &Path) -> Result<()> {
         .flat_map(|e| &e.calls)
         .filter_map(|c| c.uncertainty.map(|u| (c.plate_distance_px, u, c.fired)))
         .collect();
-    let mut img = RgbImage::from_pixel(W, H, BG);
+    let mut img = image::RgbImage::from_pixel(W, H, BG);
     let x_hi = pts.iter().map(|p| p.0).fold(50.0, f64::max) * 1.02;
     let u_hi = pts.iter().map(|p| p.1).fold(tau, f64::max).max(1e-12) * 1.05;
     let (x0, x1, y0, y1) = (left, W as i64 - right, top, H as i64 - bottom);
@@ -931,7 +924,7 @@ pub(crate) const MIN_PROBE_FRAMES: u64 = 20;
 
 /// The frames' targets, in 448 px: the red plate's centre and the button's offset from it.
 struct Probed {
-    frame: ImageU8,
+    frame: RgbImage,
     plate: [f64; 2],
     offset: [f64; 2],
     /// b^gt padded and clipped as the crops of training and of the oracle row.
@@ -1004,9 +997,8 @@ pub(crate) fn probe_rows(
             ProbeFrame::First => env.observe(),
             ProbeFrame::Decisive => decisive_frame(seed)?.0,
         };
-        let frame = rgb(&obs)?;
-        let [x1, y1, x2, y2] = env.scene().task_box().map(f64::from);
-        let crop_box = pad_clip(PixelBox::new(x1, y1, x2, y2), frame.w, frame.h);
+        let frame = obs.image;
+        let crop_box = env.scene().task_box().pad_clip(frame.width, frame.height);
         frames.push(Probed {
             frame,
             plate: [t.centre[0] * px, t.centre[1] * px],
@@ -1028,12 +1020,7 @@ pub(crate) fn probe_rows(
             .collect())
     };
     let mut pixels_done = false;
-    for v in [
-        Variant::Pi0,
-        Variant::Registers,
-        Variant::ExternalCrop,
-        Variant::Atvla,
-    ] {
+    for v in [Mode::Pi0, Mode::Registers, Mode::ExternalCrop, Mode::Atvla] {
         let Some(e) = m.models.iter().find(|e| e.variant == v) else {
             continue;
         };
@@ -1041,8 +1028,8 @@ pub(crate) fn probe_rows(
         let vision = &model.encoder.vision;
         let s = model.cfg.vision.image_size;
         let nr = model.cfg.vision.num_registers;
-        let base_view = v != Variant::ExternalCrop;
-        let crop_view = v != Variant::Registers;
+        let base_view = v != Mode::ExternalCrop;
+        let crop_view = v != Mode::Registers;
         let centre = central_patches(model.cfg.vision.grid(), nr);
         let idx = Tensor::new(&centre.map(|i| i as u32), &model.device)?;
         // Base view: registers, pooled patches, first patch; crop: embeddings, tokens; pixels.
@@ -1230,10 +1217,10 @@ fn markdown(r: &Report) -> String {
                     "[{:.0}, {:.0}, {:.0}, {:.0}]",
                     b.x1, b.y1, b.x2, b.y2
                 )),
-                l.target[0],
-                l.target[1],
-                l.target[2],
-                l.target[3],
+                l.target.x1,
+                l.target.y1,
+                l.target.x2,
+                l.target.y2,
                 l.button_in_crop.map_or("-".into(), |h| h.to_string()),
                 l.invalid
                     .as_ref()

@@ -19,8 +19,9 @@ use atvla_train::config::{
     TrainableConfig,
 };
 use atvla_train::curriculum::CropInput;
-use atvla_train::curriculum::{Variant, DEMO_QUICK_STEPS_PER_1K, DEMO_STEPS_PER_1K};
+use atvla_train::curriculum::{DEMO_QUICK_STEPS_PER_1K, DEMO_STEPS_PER_1K};
 use atvla_train::Curriculum;
+use atvla_types::Mode;
 use serde::Serialize;
 
 use crate::demo_report::{self, Manifest, ModelEntry};
@@ -259,9 +260,9 @@ fn demo_data() -> DataConfig {
     }
 }
 
-/// Variant `v`'s curriculum: `atvla-demo` at the setting's length, the run's seed and held-out
+/// Mode `v`'s curriculum: `atvla-demo` at the setting's length, the run's seed and held-out
 /// fraction (the same episodes as the from-scratch run), ablated to the variant.
-pub fn variant_curriculum(setting: &Setting, seed: u64, v: Variant) -> Curriculum {
+pub fn variant_curriculum(setting: &Setting, seed: u64, v: Mode) -> Curriculum {
     let mut c = Curriculum::atvla_demo(setting.steps_per_1k);
     c.seed = seed;
     c.data = demo_data();
@@ -413,7 +414,7 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
     let mut steps = Steps {
         script: out.join("commands.sh"),
         done: 0,
-        total: 4 + Variant::ALL.len() + 1,
+        total: 4 + Mode::ALL.len() + 1,
     };
     let (data, base, pretrain) = (out.join("data"), out.join("base"), out.join("pretrain"));
 
@@ -491,7 +492,7 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
 
     // 4. The four variants, each post-trained from the same π0.
     let mut trained = Vec::new();
-    for v in Variant::ALL {
+    for v in Mode::ALL {
         let cur = variant_curriculum(&setting, a.seed, v);
         let file = out.join(format!("configs/{}.json", v.name()));
         write_json(&file, &cur)?;
@@ -534,7 +535,7 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
     let calib = out.join("calibration");
     let (_, atvla_model, _) = trained
         .iter()
-        .find(|(v, ..)| *v == Variant::Atvla)
+        .find(|(v, ..)| *v == Mode::Atvla)
         .context("the AtVLA variant did not train")?;
     if calib.join("calibration.json").is_file() {
         steps.skip("calibration", "already calibrated");
@@ -565,7 +566,7 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
             variant: *v,
             dir: v.name().to_string(),
             curriculum_steps: *steps_total,
-            tau: (*v == Variant::Atvla).then_some(tau),
+            tau: (*v == Mode::Atvla).then_some(tau),
         });
     }
     // What a reader needs beside the weights: each run's curves and the calibration's evidence.
@@ -684,7 +685,7 @@ mod tests {
         for setting in [Setting::quick(), Setting::full()] {
             let pre = pretrain_config(&setting, 3);
             pre.validate().unwrap();
-            for v in Variant::ALL {
+            for v in Mode::ALL {
                 let c = variant_curriculum(&setting, 3, v);
                 c.validate().unwrap();
                 assert_eq!(c.seed, pre.seed);
@@ -713,7 +714,7 @@ mod tests {
         assert_eq!(pre.add.box_head, Some(BOX_HEAD_WIDTH));
         assert_eq!((pre.add.registers, pre.add.crop_pos_mlp), (0, None));
         // The AtVLA variant adds a box head of the same width (a different one would not load).
-        let atvla = variant_curriculum(&setting, 0, Variant::Atvla);
+        let atvla = variant_curriculum(&setting, 0, Mode::Atvla);
         assert_eq!(atvla.add.box_head, Some(BOX_HEAD_WIDTH));
         setting.pretrain_lambda_cp = 0.0;
         let ag_only = pretrain_config(&setting, 0);

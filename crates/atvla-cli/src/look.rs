@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use atvla::data::image::{crop_and_resize, overlay_saliency, resize_with_pad, to_png, ImageU8};
+use atvla::data::image::{crop_and_resize, overlay_saliency, resize_with_pad, to_png, RgbImage};
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
 
 use crate::policy_load::{self, PolicyArgs};
@@ -27,12 +27,12 @@ pub struct LookArgs {
     pub out: PathBuf,
 }
 
-fn read_image(p: &PathBuf) -> Result<ImageU8> {
+fn read_image(p: &PathBuf) -> Result<RgbImage> {
     let img = image::open(p)
         .with_context(|| format!("reading {}", p.display()))?
         .to_rgb8();
     let (w, h) = img.dimensions();
-    Ok(ImageU8::new(h as usize, w as usize, img.into_raw())?)
+    Ok(RgbImage::new(h as usize, w as usize, img.into_raw())?)
 }
 
 pub fn run(a: LookArgs) -> Result<()> {
@@ -47,7 +47,7 @@ pub fn run(a: LookArgs) -> Result<()> {
     let opened = policy_load::open(&policy_args, "libero")?;
     opened.log();
     let (model, tok, knobs) = (opened.model, opened.tokenizer, opened.knobs);
-    let images: Vec<ImageU8> = a.images.iter().map(read_image).collect::<Result<_>>()?;
+    let images: Vec<RgbImage> = a.images.iter().map(read_image).collect::<Result<_>>()?;
     let size = model.cfg.vision.image_size;
     let grid = model.cfg.vision.grid();
     let policy = AtvlaPolicy::new(
@@ -62,8 +62,7 @@ pub fn run(a: LookArgs) -> Result<()> {
         images: images.iter().cloned().map(Some).collect(),
         state: a.state.clone(),
         prompt: a.prompt.clone(),
-        external_box: None,
-        crop_camera: 0,
+        crop: None,
     };
     let out = policy.infer(&obs)?;
     let d = &out.diagnostics;

@@ -25,6 +25,7 @@ mod demo_train;
 mod device;
 mod knobs;
 mod look;
+mod mode_arg;
 mod offline;
 mod policy_load;
 mod serve;
@@ -614,7 +615,7 @@ mod tests {
         ])
         .unwrap();
         assert_eq!(a.policy.embodiment.as_deref(), Some("libero"));
-        assert_eq!(a.mode, serve::ServeMode::Atvla);
+        assert_eq!(a.mode, atvla_types::Mode::Atvla);
         assert_eq!(a.policy.knobs.samples, Some(4));
         assert_eq!(a.policy.knobs.tau, Some(0.0));
         assert_eq!((a.port, a.debug_delay_ms), (9000, 250));

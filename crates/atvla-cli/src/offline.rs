@@ -33,7 +33,6 @@ use atvla_train::offline::{
     SampleId, Scoring,
 };
 use atvla_train::TrainConfig;
-use clap::ValueEnum;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
 
@@ -101,45 +100,17 @@ pub struct CalibrateArgs {
     pub out_policy: Option<PathBuf>,
 }
 
-/// The variants `eval offline` scores. On one checkpoint `pi0` and `registers` run identically
-/// (the checkpoint decides whether register tokens exist; `registers` only insists on them): the
-/// paper's π0 vs π0 + Registers comparison is between two checkpoints, one evaluation each.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum EvalMode {
-    /// One chunk, no gate.
-    Pi0,
-    /// As pi0; the checkpoint must carry register tokens.
-    Registers,
-    /// K samples, refine when U_t > τ.
-    Atvla,
-}
-
-impl EvalMode {
-    fn mode(self) -> Mode {
-        match self {
-            EvalMode::Pi0 => Mode::Pi0,
-            EvalMode::Registers => Mode::Registers,
-            EvalMode::Atvla => Mode::Atvla,
-        }
-    }
-
-    fn name(self) -> &'static str {
-        match self {
-            EvalMode::Pi0 => "pi0",
-            EvalMode::Registers => "registers",
-            EvalMode::Atvla => "atvla",
-        }
-    }
-}
-
 /// Action error of a checkpoint on held-out episodes, per policy variant.
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
     #[command(flatten)]
     pub common: OfflineArgs,
     /// Variants, comma-separated (default: pi0, registers when the checkpoint has them, atvla).
-    #[arg(long, value_enum, value_delimiter = ',')]
-    pub modes: Option<Vec<EvalMode>>,
+    /// On one checkpoint pi0 and registers run identically (the checkpoint decides whether
+    /// register tokens exist; registers only insists on them): the paper's π0 vs π0 + Registers
+    /// comparison is between two checkpoints, one evaluation each.
+    #[arg(long, value_parser = crate::mode_arg::OWN_CROP_MODES, value_delimiter = ',')]
+    pub modes: Option<Vec<Mode>>,
     /// Output directory: eval.json, eval_samples.jsonl.
     #[arg(long, default_value = "eval-out")]
     pub out: PathBuf,
@@ -560,15 +531,15 @@ pub fn eval_offline(a: EvalArgs) -> Result<()> {
     let c = &a.common;
     let st = setup(c, c.policy.knobs.clone())?;
     let modes = a.modes.clone().unwrap_or_else(|| {
-        let mut m = vec![EvalMode::Pi0];
+        let mut m = vec![Mode::Pi0];
         if st.model.cfg.vision.num_registers > 0 {
-            m.push(EvalMode::Registers);
+            m.push(Mode::Registers);
         }
-        m.push(EvalMode::Atvla);
+        m.push(Mode::Atvla);
         m
     });
     let tau = st.knobs.gate.tau();
-    if modes.contains(&EvalMode::Atvla) && tau.is_none() {
+    if modes.contains(&Mode::Atvla) && tau.is_none() {
         bail!(
             "mode atvla needs τ: embodiment `{}` has none calibrated. Run `atvla calibrate` on \
              the policy directory (it records τ there), or give --tau",
@@ -588,15 +559,16 @@ pub fn eval_offline(a: EvalArgs) -> Result<()> {
             bail!("the model was not handed back by the previous mode");
         };
         let gate = match m {
-            EvalMode::Atvla => st.knobs.gate,
-            EvalMode::Pi0 | EvalMode::Registers => Gate::Never,
+            Mode::Atvla => st.knobs.gate,
+            // external-crop never arrives here: `--modes` parses `OWN_CROP_MODES`.
+            Mode::Pi0 | Mode::Registers | Mode::ExternalCrop => Gate::Never,
         };
         let mut policy = AtvlaPolicy::new(
             mo,
             tok,
             PolicyConfig {
                 gate,
-                ..st.knobs.policy_config(m.mode(), c.seed)
+                ..st.knobs.policy_config(m, c.seed)
             },
         )
         .with_context(|| format!("mode {} (drop it from --modes)", m.name()))?;
@@ -607,7 +579,7 @@ pub fn eval_offline(a: EvalArgs) -> Result<()> {
             writeln!(lines, "{}", serde_json::to_string(&line)?)?;
             Ok(r)
         })?;
-        let gate_tau = (m == EvalMode::Atvla).then_some(tau).flatten();
+        let gate_tau = (m == Mode::Atvla).then_some(tau).flatten();
         summaries.push(summarize(m.name(), gate_tau, &records)?);
         tokenizer = policy.tokenizer.take();
         model = Some(policy.into_model());

@@ -4,45 +4,22 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Result;
-use atvla::data::image::ImageU8;
-use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation};
+use atvla::policy::atvla::AtvlaPolicy;
 use atvla::policy::gate::Gate;
-use atvla_serve::{Adapter, ModelInput, ModelOutput, PolicyError, Server, ServerConfig};
-use clap::ValueEnum;
+use atvla_serve::{Adapter, ModelOutput, PolicyError, Server, ServerConfig};
+use atvla_types::{Mode, Observation};
 use serde_json::{json, Map, Value};
 
 use crate::policy_load::{self, PolicyArgs};
-
-/// The policy variants `serve` offers (the paper's Tables 1–2). External-crop is not offered: the
-/// openpi protocol carries no box.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum ServeMode {
-    /// Base π0: one chunk, no gate.
-    Pi0,
-    /// π0 + registers: as pi0, the checkpoint must carry register tokens.
-    Registers,
-    /// Full AtVLA: K samples, gate on U_t > τ, attention-guided crop refinement.
-    Atvla,
-}
-
-impl From<ServeMode> for Mode {
-    fn from(m: ServeMode) -> Self {
-        match m {
-            ServeMode::Pi0 => Mode::Pi0,
-            ServeMode::Registers => Mode::Registers,
-            ServeMode::Atvla => Mode::Atvla,
-        }
-    }
-}
 
 /// Flags of `atvla serve` (its help text is on `Cmd::Serve`).
 #[derive(clap::Args, Debug)]
 pub struct ServeArgs {
     #[command(flatten)]
     pub policy: PolicyArgs,
-    /// Policy variant.
-    #[arg(long, value_enum, default_value_t = ServeMode::Atvla)]
-    pub mode: ServeMode,
+    /// Policy variant (external-crop is not offered: the openpi protocol carries no box).
+    #[arg(long, value_parser = crate::mode_arg::OWN_CROP_MODES, default_value_t = Mode::Atvla)]
+    pub mode: Mode,
     /// Seed of the sampler noise (advanced on every request).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -85,26 +62,12 @@ impl atvla_serve::Policy for ServedPolicy {
         self.metadata.clone()
     }
 
-    fn infer(&self, input: ModelInput) -> Result<ModelOutput, PolicyError> {
+    fn infer(&self, obs: Observation) -> Result<ModelOutput, PolicyError> {
         if !self.delay.is_zero() {
             std::thread::sleep(self.delay);
         }
-        let images = input
-            .images
-            .into_iter()
-            .map(|i| {
-                i.map(|c| ImageU8::new(c.height, c.width, c.data))
-                    .transpose()
-                    .map_err(|e| PolicyError::InvalidInput(e.to_string()))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let obs = Observation {
-            images,
-            state: input.state,
-            prompt: input.prompt,
-            external_box: None,
-            crop_camera: 0,
-        };
+        // The images were checked against their headers by the adapter; `infer` checks them
+        // again (an image error is the client's fault, below).
         let out = self.inner.infer(&obs).map_err(|e| match e {
             // The observation itself was wrong: the client's fault.
             atvla::Error::Input(m) => PolicyError::InvalidInput(m),
@@ -144,7 +107,7 @@ impl atvla_serve::Policy for ServedPolicy {
 pub fn run(a: ServeArgs) -> Result<()> {
     let opened = policy_load::open(&a.policy, "libero")?;
     opened.log();
-    let policy_cfg = opened.knobs.policy_config(a.mode.into(), a.seed);
+    let policy_cfg = opened.knobs.policy_config(a.mode, a.seed);
     let embodiment = opened.embodiment;
     if policy_cfg.mode == Mode::Atvla && policy_cfg.gate == Gate::Never {
         tracing::warn!(

@@ -143,7 +143,7 @@ fn record_then_evaluate_in_closed_loop() {
     // by 10 % a side, as ground-truth crops are): it holds the button only if that plate is near.
     let scene = atvla_sim::scene::Scene::generate(7);
     let grey = atvla_demo::closed_loop::farthest_distractor(&scene).unwrap();
-    let b = scene.window_on(grey);
+    let b = scene.window_on(grey).to_f32();
     let pad = 0.1 * (b[2] - b[0]);
     let padded = [b[0] - pad, b[1] - pad, b[2] + pad, b[3] + pad].map(|v| v / 448.0);
     let hit = atvla_demo::closed_loop::box_contains(padded, scene.detail_point());

@@ -388,14 +388,13 @@ fn all_stages_run_from_a_plain_pi0_and_the_result_refines() {
         },
     )
     .unwrap();
-    let img = atvla::data::image::ImageU8::filled(32, 40, [120, 60, 30]).unwrap();
+    let img = atvla::data::image::RgbImage::filled(32, 40, [120, 60, 30]).unwrap();
     let res = policy
         .infer(&atvla::policy::atvla::Observation {
             images: vec![Some(img.clone()), Some(img)],
             state: vec![0.0; 8],
             prompt: "pick up the red block".into(),
-            external_box: None,
-            crop_camera: 0,
+            crop: None,
         })
         .unwrap();
     let d = res.diagnostics;

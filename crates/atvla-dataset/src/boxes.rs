@@ -25,8 +25,11 @@ use serde::Deserialize;
 use crate::dataset::LeRobotDataset;
 use crate::error::{io_err, DatasetError, Result};
 
-/// `[x0, y0, x1, y1]` in original-image pixels.
-pub type PixelBox = [f32; 4];
+pub use atvla_types::PixelBox;
+
+/// A box as the sidecar stores it, `[x0, y0, x1, y1]` at f32 precision (read into a
+/// [`PixelBox`] exactly).
+type StoredBox = [f32; 4];
 
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
 pub struct BoxKey {
@@ -48,12 +51,12 @@ struct Line {
     frame_index: i64,
     camera: String,
     #[serde(rename = "box")]
-    bbox: PixelBox,
+    bbox: StoredBox,
     /// An optional second box of the same frame kept for reporting (e.g. the object's tight box
     /// when `box` is a window around it); training reads `box` only.
     #[serde(default)]
     #[allow(dead_code)]
-    tight_box: Option<PixelBox>,
+    tight_box: Option<StoredBox>,
 }
 
 impl Boxes {
@@ -114,7 +117,7 @@ impl Boxes {
                 frame_index: l.frame_index,
                 camera: l.camera,
             };
-            if boxes.insert(key, l.bbox).is_some() {
+            if boxes.insert(key, PixelBox::from_f32(l.bbox)).is_some() {
                 return Err(bad(format!(
                     "{at}: a second box for the same frame and camera"
                 )));
@@ -155,7 +158,7 @@ mod tests {
         let b = Boxes::parse(text, Path::new("b.jsonl"), &ds()).unwrap();
         assert_eq!(
             b.get(1, 6, "observation.images.image"),
-            Some([0.0, 0.0, 40.0, 32.0])
+            Some(PixelBox::new(0.0, 0.0, 40.0, 32.0))
         );
         assert_eq!(b.get(0, 0, "observation.images.image"), None);
     }

@@ -14,11 +14,11 @@ use std::sync::{Arc, Mutex};
 
 use crate::chunk::{delta_indices, query_indices, DEFAULT_TOLERANCE_S};
 use crate::error::{DatasetError, Result};
-use crate::image::ImageU8;
 use crate::info::{DatasetInfo, Feature, FeatureKind};
 use crate::meta::{read_episodes, read_tasks, Episode};
 use crate::table::{self, ParquetFile};
 use crate::video;
+use atvla_types::RgbImage;
 
 /// Which keys are read as chunks, in seconds relative to the frame (LeRobot's
 /// `delta_timestamps`). PI0: `{"action": chunk_delta_timestamps(50, fps)}`.
@@ -60,7 +60,7 @@ pub struct Sample {
     pub task_index: i64,
     pub task: String,
     /// Camera key → frames (one, or one per delta for chunked cameras).
-    pub images: BTreeMap<String, Vec<ImageU8>>,
+    pub images: BTreeMap<String, Vec<RgbImage>>,
     /// Numeric features (`observation.state`, `action`, ...).
     pub values: BTreeMap<String, Values>,
     /// `{key}_is_pad` of every chunked key.
@@ -370,7 +370,7 @@ impl LeRobotDataset {
         ep: &Episode,
         rows: &[i64],
         tolerance_s: f64,
-    ) -> Result<Vec<ImageU8>> {
+    ) -> Result<Vec<RgbImage>> {
         let f: &Feature = self.info.feature(key)?;
         let out = match f.kind {
             FeatureKind::Image => rows
@@ -461,7 +461,7 @@ impl LeRobotDataset {
         Ok(v)
     }
 
-    fn png_frame(&self, key: &str, row: usize) -> Result<ImageU8> {
+    fn png_frame(&self, key: &str, row: usize) -> Result<RgbImage> {
         let loc = self.rows[row];
         let group = self.group_images(loc.file, loc.group, key)?;
         let path = &self.files[loc.file as usize].path;
@@ -473,7 +473,7 @@ impl LeRobotDataset {
                 key: key.into(),
                 msg: "row missing from its row group".into(),
             })?;
-        ImageU8::decode(bytes, |msg| DatasetError::Image {
+        crate::image::decode(bytes, |msg| DatasetError::Image {
             path: path.clone(),
             index: row as i64,
             key: key.into(),

@@ -25,7 +25,7 @@ pub fn sample_to_safetensors(s: &Sample, source: &str) -> Result<Vec<u8>> {
     for (k, frames) in &s.images {
         let (h, w, c) = frames
             .first()
-            .map(|f| (f.height, f.width, f.channels))
+            .map(|f| (f.height, f.width, atvla_types::CHANNELS))
             .unwrap_or((0, 0, 3));
         let data: Vec<u8> = frames.iter().flat_map(|f| f.data.iter().copied()).collect();
         let shape = if s.query_rows.contains_key(k) {

@@ -19,6 +19,6 @@ pub mod table;
 pub mod video;
 pub mod writer;
 
+pub use atvla_types::{PixelBox, RgbImage};
 pub use dataset::{LeRobotDataset, Sample, SampleSpec, Values};
 pub use error::{DatasetError, Result};
-pub use image::ImageU8;

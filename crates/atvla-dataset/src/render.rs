@@ -3,8 +3,7 @@
 //! first steps (one row per step, one bar per action dimension, scaled by the largest |value|
 //! shown; green ≥ 0, red < 0; padded steps drawn grey).
 
-use crate::boxes::PixelBox;
-use crate::image::ImageU8;
+use atvla_types::{PixelBox, RgbImage};
 
 const BOX: [u8; 3] = [255, 40, 40];
 const POS: [u8; 3] = [40, 200, 80];
@@ -14,13 +13,13 @@ const BG: [u8; 3] = [24, 24, 24];
 
 /// `actions` is row-major `[steps, dim]`, `pad[s]` marks repeated (padded) steps.
 pub fn render_sample(
-    frame: &ImageU8,
+    frame: &RgbImage,
     bbox: Option<PixelBox>,
     actions: &[f32],
     dim: usize,
     pad: &[bool],
     scale: usize,
-) -> ImageU8 {
+) -> RgbImage {
     let scale = scale.max(1);
     let (w, h) = (frame.width * scale, frame.height * scale);
     let steps = actions.len().checked_div(dim).unwrap_or(0);
@@ -28,10 +27,9 @@ pub fn render_sample(
     let chart_h = steps * row_h + if steps > 0 { 4 } else { 0 };
     let width = w.max(dim * 6);
     let height = h + chart_h;
-    let mut out = ImageU8 {
+    let mut out = RgbImage {
         height,
         width,
-        channels: 3,
         data: BG.repeat(width * height),
     };
     let mut put = |x: usize, y: usize, c: [u8; 3]| {
@@ -42,22 +40,13 @@ pub fn render_sample(
     };
     for y in 0..h {
         for x in 0..w {
-            let o = ((y / scale) * frame.width + x / scale) * frame.channels;
-            let c = &frame.data[o..o + 3.min(frame.channels)];
-            put(
-                x,
-                y,
-                if c.len() == 3 {
-                    [c[0], c[1], c[2]]
-                } else {
-                    [c[0]; 3]
-                },
-            );
+            put(x, y, frame.pixel(y / scale, x / scale));
         }
     }
-    if let Some([x0, y0, x1, y1]) = bbox {
+    if let Some(b) = bbox {
+        let [x0, y0, x1, y1] = b.to_array();
         // The outline sits on the box's boundary pixels (box coordinates are pixel corners).
-        let px = |v: f32| (v * scale as f32).round() as usize;
+        let px = |v: f64| (v * scale as f64).round() as usize;
         let (x0, y0, x1, y1) = (
             px(x0),
             px(y0),
@@ -109,15 +98,14 @@ mod tests {
 
     #[test]
     fn box_outline_and_bars_land_where_expected() {
-        let frame = ImageU8 {
+        let frame = RgbImage {
             height: 4,
             width: 5,
-            channels: 3,
             data: vec![0; 60],
         };
         let img = render_sample(
             &frame,
-            Some([1.0, 1.0, 3.0, 3.0]),
+            Some(PixelBox::new(1.0, 1.0, 3.0, 3.0)),
             &[1.0, -0.5],
             2,
             &[false],

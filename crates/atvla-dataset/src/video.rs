@@ -11,11 +11,11 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 
 use crate::error::{DatasetError, Result};
-use crate::image::ImageU8;
+use atvla_types::RgbImage;
 
 /// The decoded frames of one stretch of a video file, with their timestamps (seconds).
 pub struct DecodedSpan {
-    pub frames: Vec<ImageU8>,
+    pub frames: Vec<RgbImage>,
     pub pts: Vec<f64>,
 }
 
@@ -58,7 +58,7 @@ pub fn pick_frames(
     episode: i64,
     times: &[f64],
     tolerance_s: f64,
-) -> Result<Vec<ImageU8>> {
+) -> Result<Vec<RgbImage>> {
     times
         .iter()
         .map(|&t| {
@@ -88,7 +88,7 @@ fn run_ffmpeg(
     start: f64,
     count: usize,
     (height, width): (usize, usize),
-) -> Result<(Vec<ImageU8>, Vec<f64>)> {
+) -> Result<(Vec<RgbImage>, Vec<f64>)> {
     let verr = |msg: String| DatasetError::Video {
         path: path.to_owned(),
         msg,
@@ -158,10 +158,9 @@ fn run_ffmpeg(
     }
     let frames = raw
         .chunks_exact(frame_bytes)
-        .map(|c| ImageU8 {
+        .map(|c| RgbImage {
             height,
             width,
-            channels: 3,
             data: c.to_vec(),
         })
         .collect();

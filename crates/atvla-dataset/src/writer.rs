@@ -26,10 +26,10 @@ use parquet::file::properties::WriterProperties;
 use serde_json::{json, Value};
 
 use crate::error::{io_err, DatasetError, Result};
-use crate::image::ImageU8;
 use crate::stats::{
     aggregate_incremental, episode_feature_stats, lerobot_sample_indices, FeatureStats, Precision,
 };
+use atvla_types::RgbImage;
 
 /// `DEFAULT_CHUNK_SIZE`, `DEFAULT_DATA_FILE_SIZE_IN_MB`, `DEFAULT_VIDEO_FILE_SIZE_IN_MB`.
 const CHUNKS_SIZE: usize = 1000;
@@ -60,7 +60,7 @@ pub struct WriterConfig {
 /// One recorded frame: every configured feature and the task string.
 #[derive(Debug, Clone, Default)]
 pub struct Frame {
-    pub images: BTreeMap<String, ImageU8>,
+    pub images: BTreeMap<String, RgbImage>,
     pub vectors: BTreeMap<String, Vec<f32>>,
     pub task: String,
 }
@@ -148,12 +148,14 @@ impl DatasetWriter {
                         .images
                         .get(k)
                         .ok_or_else(|| bad(format!("missing image `{k}`")))?;
-                    if (img.height, img.width, img.channels) != (*height, *width, 3)
+                    if (img.height, img.width) != (*height, *width)
                         || img.data.len() != height * width * 3
                     {
                         return Err(bad(format!(
-                            "image `{k}` is {}x{}x{}, expected {height}x{width}x3",
-                            img.height, img.width, img.channels
+                            "image `{k}` is {}x{}x3 ({} bytes), expected {height}x{width}x3",
+                            img.height,
+                            img.width,
+                            img.data.len()
                         )));
                     }
                 }
@@ -300,7 +302,7 @@ impl DatasetWriter {
                 FeatureSpec::Image { .. } => {
                     let mut bytes = BinaryBuilder::new();
                     let mut names = StringBuilder::new();
-                    let imgs: Vec<&ImageU8> = frames.iter().map(|f| &f.images[k]).collect();
+                    let imgs: Vec<&RgbImage> = frames.iter().map(|f| &f.images[k]).collect();
                     for (t, png) in encode_pngs(&imgs, &self.root)?.into_iter().enumerate() {
                         bytes.append_value(png);
                         names.append_value(format!("frame-{t:06}.png"));
@@ -545,7 +547,7 @@ fn data_schema(cfg: &WriterConfig) -> Schema {
 
 /// One lossless PNG per image, encoded on every core (order kept). Fast deflate: the frames
 /// are written once and read many times, and decoding does not depend on the level.
-fn encode_pngs(imgs: &[&ImageU8], root: &Path) -> Result<Vec<Vec<u8>>> {
+fn encode_pngs(imgs: &[&RgbImage], root: &Path) -> Result<Vec<Vec<u8>>> {
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let per = imgs.len().div_ceil(threads).max(1);
     std::thread::scope(|s| {
@@ -568,7 +570,7 @@ fn encode_pngs(imgs: &[&ImageU8], root: &Path) -> Result<Vec<Vec<u8>>> {
     })
 }
 
-fn encode_png(img: &ImageU8, root: &Path) -> Result<Vec<u8>> {
+fn encode_png(img: &RgbImage, root: &Path) -> Result<Vec<u8>> {
     use image::codecs::png::{CompressionType, FilterType, PngEncoder};
     use image::ImageEncoder;
     if img.data.len() != img.width * img.height * 3 {

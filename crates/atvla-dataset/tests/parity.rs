@@ -93,11 +93,7 @@ fn check(name: &str, max_pixel_diff: u8) {
             let (d, shape, want) = exp.tensor(&p(key));
             assert_eq!(d, Dtype::U8);
             let f = &frames[0];
-            assert_eq!(
-                vec![f.height, f.width, f.channels],
-                shape,
-                "{name} {i} {key}"
-            );
+            assert_eq!(vec![f.height, f.width, 3], shape, "{name} {i} {key}");
             let diff = f
                 .data
                 .iter()

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use atvla_dataset::writer::{rewrite, DatasetWriter, FeatureSpec, Frame, WriterConfig};
-use atvla_dataset::{ImageU8, LeRobotDataset, SampleSpec};
+use atvla_dataset::{LeRobotDataset, RgbImage, SampleSpec};
 use serde_json::Value;
 
 fn fixture(name: &str) -> PathBuf {
@@ -102,10 +102,9 @@ fn frame(h: usize, w: usize, dim: usize) -> Frame {
     Frame {
         images: [(
             "cam".to_owned(),
-            ImageU8 {
+            RgbImage {
                 height: h,
                 width: w,
-                channels: 3,
                 data: vec![7; h * w * 3],
             },
         )]

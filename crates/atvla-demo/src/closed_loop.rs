@@ -3,15 +3,15 @@
 
 use std::time::Instant;
 
-use atvla::data::image::{ImageU8, PixelBox};
-use atvla::policy::atvla::{AtvlaPolicy, Observation as PolicyObservation};
+use atvla::data::image::RgbImage;
+use atvla::policy::atvla::AtvlaPolicy;
 use atvla::policy::gate::Gate;
 use atvla_embodiment::Embodiment;
 use atvla_sim::env::{
-    detail_distance_px, over_plate, plate_distance_px, Env, Observation, ACTION_DIM,
+    detail_distance_px, over_plate, plate_distance_px, Env, SimFrame, ACTION_DIM,
 };
 use atvla_sim::expert::{Expert, ExpertConfig};
-use atvla_train::crops::pad_clip;
+use atvla_types::{ExternalCrop, Observation};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -54,7 +54,7 @@ pub struct Plan {
 pub trait Controller {
     /// Called before episode `seed` starts.
     fn reset(&mut self, seed: u64);
-    fn plan(&mut self, env: &Env, obs: &Observation) -> Result<Plan>;
+    fn plan(&mut self, env: &Env, obs: &SimFrame) -> Result<Plan>;
 }
 
 /// Where the refinement crop of a fired call comes from.
@@ -64,7 +64,7 @@ pub enum CropSource {
     /// The policy's own: attention rollout → contrastive window search (mode `atvla`), or none.
     Policy,
     /// The frame's ground-truth box b^gt, padded as the ground-truth crops of training are
-    /// (`atvla_train::crops::pad_clip`): an oracle detector, the paper's cropping baseline with a
+    /// (`PixelBox::pad_clip`): an oracle detector, the paper's cropping baseline with a
     /// box that does not come from the policy's attention (the upper bound of looking closer).
     Oracle,
     /// The same window moved onto the grey plate farthest from the red one (is it the crop's
@@ -102,24 +102,6 @@ impl PolicyController {
     }
 }
 
-/// A simulator frame (RGB, HWC) as the policy's image type.
-pub fn rgb(src: &atvla_sim::env::Observation) -> Result<ImageU8> {
-    let f = &src.image;
-    if f.channels != 3 {
-        return Err(DemoError::Config(format!(
-            "the simulator rendered {} channels, the policy takes RGB",
-            f.channels
-        )));
-    }
-    Ok(ImageU8::new(f.height, f.width, f.data.clone())?)
-}
-
-/// `b` (camera pixels) padded and clipped as a ground-truth crop.
-fn padded(b: [f32; 4], w: usize, h: usize) -> PixelBox {
-    let [x1, y1, x2, y2] = b.map(f64::from);
-    pad_clip(PixelBox::new(x1, y1, x2, y2), w, h)
-}
-
 /// The grey plate farthest from the red one (its window is the least likely to still hold the
 /// red plate's button; the report's crop-hit column says how often it does).
 pub fn farthest_distractor(scene: &atvla_sim::Scene) -> Option<usize> {
@@ -149,7 +131,7 @@ impl Controller for PolicyController {
         self.rng = StdRng::seed_from_u64(seed ^ 0x7a4d_0c9a_7e11_9a7e);
     }
 
-    fn plan(&mut self, env: &Env, obs: &Observation) -> Result<Plan> {
+    fn plan(&mut self, env: &Env, obs: &SimFrame) -> Result<Plan> {
         let t0 = Instant::now();
         if let Some(p) = self.random_gate {
             let fire = self.rng.random::<f64>() < p;
@@ -163,19 +145,18 @@ impl Controller for PolicyController {
         let (w, h) = (obs.image.width, obs.image.height);
         let external_box = match self.crop {
             CropSource::Policy => None,
-            CropSource::Oracle => Some(padded(obs.task_box, w, h)),
+            CropSource::Oracle => Some(obs.task_box.pad_clip(w, h)),
             CropSource::Distractor => {
                 let i = farthest_distractor(env.scene())
                     .ok_or_else(|| DemoError::Config("the scene has no distractor".into()))?;
-                Some(padded(env.scene().window_on(i), w, h))
+                Some(env.scene().window_on(i).pad_clip(w, h))
             }
         };
-        let out = self.policy.infer(&PolicyObservation {
-            images: vec![Some(rgb(obs)?)],
+        let out = self.policy.infer(&Observation {
+            images: vec![Some(obs.image.clone())],
             state: state.model.clone(),
             prompt: env.instruction().to_string(),
-            external_box,
-            crop_camera: 0,
+            crop: external_box.map(|bbox| ExternalCrop { camera: 0, bbox }),
         })?;
         let acts = self
             .embodiment
@@ -233,7 +214,7 @@ impl Controller for ExpertController {
         self.expert = Expert::new(seed, self.cfg.clone());
     }
 
-    fn plan(&mut self, env: &Env, _obs: &Observation) -> Result<Plan> {
+    fn plan(&mut self, env: &Env, _obs: &SimFrame) -> Result<Plan> {
         Ok(Plan {
             actions: vec![self.expert.act(env.scene(), env.effector())],
             call: Call {
@@ -269,7 +250,7 @@ pub struct Episode {
     pub calls: Vec<Call>,
     /// The main-camera frame each call saw (when kept).
     #[serde(skip)]
-    pub frames: Vec<ImageU8>,
+    pub frames: Vec<RgbImage>,
 }
 
 /// Runs episode `seed` to its end (a touch or the step limit).
@@ -290,7 +271,7 @@ pub fn run_episode(ctrl: &mut dyn Controller, seed: u64, cfg: &LoopConfig) -> Re
             ));
         }
         if cfg.keep_frames {
-            frames.push(rgb(&obs)?);
+            frames.push(obs.image.clone());
         }
         calls.push(plan.call);
         for a in plan.actions.iter().take(cfg.replan) {

@@ -3,7 +3,7 @@
 //! whose refinement cropped the main camera and a coloured bar under each frame: grey for the
 //! confident path, magenta for a refined call, orange for a fired call with an invalid rollout.
 
-use atvla::data::image::{to_png, ImageU8};
+use atvla::data::image::{to_png, RgbImage};
 
 use crate::closed_loop::{Call, Episode};
 use crate::{DemoError, Result};
@@ -15,8 +15,8 @@ const BAR: usize = 4;
 const GAP: usize = 2;
 
 /// `img` shrunk by `f` (box filter over `f × f` blocks).
-pub fn shrink(img: &ImageU8, f: usize) -> ImageU8 {
-    let (h, w) = (img.h / f, img.w / f);
+pub fn shrink(img: &RgbImage, f: usize) -> RgbImage {
+    let (h, w) = (img.height / f, img.width / f);
     let mut data = vec![0u8; h * w * 3];
     for r in 0..h {
         for c in 0..w {
@@ -24,31 +24,35 @@ pub fn shrink(img: &ImageU8, f: usize) -> ImageU8 {
                 let mut s = 0u32;
                 for dr in 0..f {
                     for dc in 0..f {
-                        s += img.data[((r * f + dr) * img.w + c * f + dc) * 3 + ch] as u32;
+                        s += img.data[((r * f + dr) * img.width + c * f + dc) * 3 + ch] as u32;
                     }
                 }
                 data[(r * w + c) * 3 + ch] = (s / (f * f) as u32) as u8;
             }
         }
     }
-    ImageU8 { h, w, data }
+    RgbImage {
+        height: h,
+        width: w,
+        data,
+    }
 }
 
-fn put(img: &mut ImageU8, r: usize, c: usize, rgb: [u8; 3]) {
-    if r < img.h && c < img.w {
-        let i = (r * img.w + c) * 3;
+fn put(img: &mut RgbImage, r: usize, c: usize, rgb: [u8; 3]) {
+    if r < img.height && c < img.width {
+        let i = (r * img.width + c) * 3;
         img.data[i..i + 3].copy_from_slice(&rgb);
     }
 }
 
 /// The outline of `b` (fractions of the frame), 1 px wide.
-pub fn draw_box(img: &mut ImageU8, b: [f32; 4], rgb: [u8; 3]) {
+pub fn draw_box(img: &mut RgbImage, b: [f32; 4], rgb: [u8; 3]) {
     let px = |v: f32, n: usize| ((v.clamp(0.0, 1.0) * n as f32) as usize).min(n.saturating_sub(1));
     let (x1, y1, x2, y2) = (
-        px(b[0], img.w),
-        px(b[1], img.h),
-        px(b[2], img.w),
-        px(b[3], img.h),
+        px(b[0], img.width),
+        px(b[1], img.height),
+        px(b[2], img.width),
+        px(b[3], img.height),
     );
     for x in x1..=x2 {
         put(img, y1, x, rgb);
@@ -72,7 +76,7 @@ fn bar_colour(c: &Call) -> [u8; 3] {
 
 /// The filmstrip of `ep` (its frames must have been kept), `per_row` frames a row, each frame
 /// shrunk by `shrink_by`.
-pub fn render(ep: &Episode, per_row: usize, shrink_by: usize) -> Result<ImageU8> {
+pub fn render(ep: &Episode, per_row: usize, shrink_by: usize) -> Result<RgbImage> {
     if ep.frames.is_empty() || ep.frames.len() != ep.calls.len() {
         return Err(DemoError::Config(format!(
             "episode {}: {} frames for {} calls (run with keep_frames)",
@@ -86,7 +90,7 @@ pub fn render(ep: &Episode, per_row: usize, shrink_by: usize) -> Result<ImageU8>
             "per_row and shrink_by must be ≥ 1".into(),
         ));
     }
-    let tiles: Vec<ImageU8> = ep
+    let tiles: Vec<RgbImage> = ep
         .frames
         .iter()
         .zip(&ep.calls)
@@ -98,17 +102,17 @@ pub fn render(ep: &Episode, per_row: usize, shrink_by: usize) -> Result<ImageU8>
             t
         })
         .collect();
-    let (th, tw) = (tiles[0].h, tiles[0].w);
+    let (th, tw) = (tiles[0].height, tiles[0].width);
     let cols = per_row.min(tiles.len());
     let rows = tiles.len().div_ceil(cols);
     let cell_h = th + BAR + GAP;
     let cell_w = tw + GAP;
-    let mut out = ImageU8::filled(rows * cell_h, cols * cell_w, [255, 255, 255])?;
+    let mut out = RgbImage::filled(rows * cell_h, cols * cell_w, [255, 255, 255])?;
     for (i, (t, c)) in tiles.iter().zip(&ep.calls).enumerate() {
         let (r0, c0) = ((i / cols) * cell_h, (i % cols) * cell_w);
-        for r in 0..t.h {
-            for x in 0..t.w {
-                let s = (r * t.w + x) * 3;
+        for r in 0..t.height {
+            for x in 0..t.width {
+                let s = (r * t.width + x) * 3;
                 put(
                     &mut out,
                     r0 + r,
@@ -118,7 +122,7 @@ pub fn render(ep: &Episode, per_row: usize, shrink_by: usize) -> Result<ImageU8>
             }
         }
         for r in 0..BAR {
-            for x in 0..t.w {
+            for x in 0..t.width {
                 put(&mut out, r0 + th + r, c0 + x, bar_colour(c));
             }
         }
@@ -137,7 +141,7 @@ mod tests {
 
     #[test]
     fn boxes_and_bars_land_where_they_should() -> Result<()> {
-        let frame = ImageU8::filled(8, 8, [10, 10, 10])?;
+        let frame = RgbImage::filled(8, 8, [10, 10, 10])?;
         let ep = Episode {
             seed: 1,
             success: false,
@@ -158,7 +162,7 @@ mod tests {
         };
         let img = render(&ep, 2, 2)?;
         // Two 4×4 tiles side by side, each with a 4-row bar and a 2-px gap.
-        assert_eq!((img.h, img.w), (4 + BAR + GAP, 2 * (4 + GAP)));
+        assert_eq!((img.height, img.width), (4 + BAR + GAP, 2 * (4 + GAP)));
         assert_eq!(img.pixel(0, 0), [10, 10, 10]);
         assert_eq!(img.pixel(4, 0), GREY);
         let x0 = 4 + GAP;

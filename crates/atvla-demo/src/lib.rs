@@ -38,4 +38,10 @@ pub enum DemoError {
     Config(String),
 }
 
+impl From<atvla_types::ShapeError> for DemoError {
+    fn from(e: atvla_types::ShapeError) -> Self {
+        DemoError::Image(e.into())
+    }
+}
+
 pub type Result<T> = std::result::Result<T, DemoError>;

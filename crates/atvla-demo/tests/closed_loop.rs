@@ -106,16 +106,10 @@ fn the_oracle_box_is_the_crop_of_every_call() {
     let seed = 21;
     let (eps, s) = evaluate(&[seed], &cfg, &mut ctrl, &mut |_| {}).unwrap();
     assert_eq!(s.refine_rate, 1.0);
-    let [x1, y1, x2, y2] = atvla_sim::scene::Scene::generate(seed)
-        .task_box()
-        .map(f64::from);
+    let task_box = atvla_sim::scene::Scene::generate(seed).task_box();
     let main = atvla_sim::scene::MAIN_SIZE;
-    let padded = atvla_train::crops::pad_clip(
-        atvla::data::image::PixelBox::new(x1, y1, x2, y2),
-        main,
-        main,
-    );
-    assert!(padded.width() > x2 - x1, "the box is padded");
+    let padded = task_box.pad_clip(main, main);
+    assert!(padded.width() > task_box.width(), "the box is padded");
     let want = padded.normalized(main, main);
     let got = eps[0].calls[0]
         .crop_box

@@ -120,16 +120,7 @@ pub struct ImageGeometry {
     pub chw: bool,
 }
 
-/// An RGB image, HWC `u8`, at the resolution it was sent.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct RgbImage {
-    /// Rows.
-    pub height: usize,
-    /// Columns.
-    pub width: usize,
-    /// `height × width × 3` bytes, row-major, RGB interleaved.
-    pub data: Vec<u8>,
-}
+pub use atvla_types::RgbImage;
 
 /// Why an image was refused. Every variant names the request key.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -3,7 +3,7 @@
 //! checks, state transform and normalisation, delta actions; see that crate's docs and presets).
 //!
 //! ```text
-//! frame ─ peek image headers (size limit) ─ decode ─ look up keys ─ Embodiment::{to_rgb, state} ─▶ ModelInput
+//! frame ─ peek image headers (size limit) ─ decode ─ look up keys ─ Embodiment::{to_rgb, state} ─▶ Observation
 //! ModelOutput ─ Embodiment::actions ─▶ reply
 //! ```
 
@@ -15,7 +15,7 @@ use serde_json::{Map, Value};
 
 use crate::frame_peek;
 use crate::msgpack_numpy::{ArrayData, CodecError, DType, Dict, Item, NdArray};
-use crate::policy::{CameraImage, ModelInput, ModelOutput, PolicyError};
+use crate::policy::{ModelOutput, Observation, PolicyError, RgbImage};
 
 /// A request the server refuses (reported to the client; the server carries on).
 #[derive(Debug, thiserror::Error)]
@@ -73,7 +73,7 @@ impl RequestError {
 #[derive(Debug, Clone)]
 pub struct Prepared {
     /// What the policy receives.
-    pub input: ModelInput,
+    pub input: Observation,
     /// The unnormalised state after the embodiment transform (delta actions are added to it).
     pub state: Vec<f64>,
 }
@@ -138,7 +138,7 @@ impl Adapter {
     /// Turns a decoded request into model input.
     pub fn prepare(&self, obs: &Dict) -> Result<Prepared, RequestError> {
         let spec = self.embodiment.spec();
-        let mut images: Vec<Option<CameraImage>> = vec![None; spec.num_slots];
+        let mut images: Vec<Option<RgbImage>> = vec![None; spec.num_slots];
         for cam in &spec.cameras {
             match lookup(&cam.key, obs)? {
                 Some(item) => images[cam.slot] = Some(self.image(&cam.key, item)?),
@@ -172,10 +172,12 @@ impl Adapter {
         };
 
         Ok(Prepared {
-            input: ModelInput {
+            input: Observation {
                 images,
                 state: state.model,
                 prompt,
+                // The openpi protocol carries no box.
+                crop: None,
             },
             state: state.raw,
         })
@@ -188,7 +190,7 @@ impl Adapter {
             .map_err(PolicyError::inference)
     }
 
-    fn image(&self, key: &KeyPath, item: &Item) -> Result<CameraImage, RequestError> {
+    fn image(&self, key: &KeyPath, item: &Item) -> Result<RgbImage, RequestError> {
         let arr = match item {
             Item::Array(a) => a,
             Item::Map(d) if d.looks_like_str_keyed_ndarray() => {
@@ -215,12 +217,7 @@ impl Adapter {
                 return Err(RequestError::invalid(key, "unsupported image dtype"));
             }
         };
-        let img = spec.to_rgb(key, arr.shape(), data)?;
-        Ok(CameraImage {
-            height: img.height,
-            width: img.width,
-            data: img.data,
-        })
+        Ok(spec.to_rgb(key, arr.shape(), data)?)
     }
 }
 

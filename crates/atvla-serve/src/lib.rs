@@ -29,6 +29,6 @@ pub use atvla_embodiment::{
     AtvlaParams, Embodiment, EmbodimentError, EmbodimentSpec, ImageError, NormMode, NormStats,
 };
 pub use policy::{
-    CameraImage, ModelInput, ModelOutput, Policy, PolicyError, StubFailure, StubPolicy,
+    ActionReply, ModelOutput, Observation, Policy, PolicyError, RgbImage, StubFailure, StubPolicy,
 };
 pub use server::{serve, ServeError, Server, ServerConfig};

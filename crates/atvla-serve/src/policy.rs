@@ -10,63 +10,14 @@ use std::time::Duration;
 
 use serde_json::{Map, Value};
 
-/// One camera image, HWC RGB `u8` at the resolution the client sent (the policy resizes for the
-/// encoder and crops from these pixels).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct CameraImage {
-    /// Rows.
-    pub height: usize,
-    /// Columns.
-    pub width: usize,
-    /// `height × width × 3` bytes, row-major, RGB interleaved.
-    pub data: Vec<u8>,
-}
+pub use atvla_types::{ActionReply, Observation, RgbImage};
 
-impl CameraImage {
-    /// Wraps HWC RGB bytes, checking the length.
-    pub fn new(height: usize, width: usize, data: Vec<u8>) -> Result<Self, PolicyError> {
-        if height.checked_mul(width).and_then(|n| n.checked_mul(3)) != Some(data.len()) {
-            return Err(PolicyError::InvalidInput(format!(
-                "camera image of {height}x{width}x3 needs {} bytes, got {}",
-                height.saturating_mul(width).saturating_mul(3),
-                data.len()
-            )));
-        }
-        Ok(CameraImage {
-            height,
-            width,
-            data,
-        })
-    }
-}
-
-/// What the model receives for one request.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ModelInput {
-    /// One entry per model camera slot, in the model's order (pi0: base, left wrist, right wrist).
-    /// `None` means the camera is missing: the model feeds zeros with the image mask off.
-    pub images: Vec<Option<CameraImage>>,
-    /// The normalised state, *not* padded to the model's state width (the model pads).
-    pub state: Vec<f32>,
-    /// The task prompt (after the adapter's default was applied).
-    pub prompt: String,
-}
-
-/// What the model returns for one request.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct ModelOutput {
-    /// Normalised model-space actions, row-major `[horizon, action_dim]`. `action_dim` may be the padded
-    /// model width (32 for pi0); the adapter keeps the embodiment's leading dimensions.
-    pub actions: Vec<f32>,
-    /// Rows of `actions`.
-    pub horizon: usize,
-    /// Columns of `actions`.
-    pub action_dim: usize,
-    /// Extra per-request information (uncertainty, whether refinement fired, crop box, per-phase timing,
-    /// …). Each entry becomes a top-level key of the reply; keys that collide with the protocol's own
-    /// (`actions`, `server_timing`, `policy_timing`) are dropped with a warning.
-    pub diagnostics: Map<String, Value>,
-}
+/// What the model returns for one request: the normalised model-space chunk (`action_dim` may be
+/// the padded model width, 32 for π0; the adapter keeps the embodiment's leading dimensions) and
+/// extra per-request information (uncertainty, whether refinement fired, crop box, per-phase
+/// timing, …). Each diagnostics entry becomes a top-level key of the reply; keys that collide with
+/// the protocol's own (`actions`, `server_timing`, `policy_timing`) are dropped with a warning.
+pub type ModelOutput = ActionReply<Map<String, Value>>;
 
 /// Why a policy could not answer.
 #[derive(Debug, thiserror::Error)]
@@ -97,7 +48,7 @@ pub trait Policy: Send + Sync + 'static {
     }
 
     /// Runs the model on one observation.
-    fn infer(&self, input: ModelInput) -> Result<ModelOutput, PolicyError>;
+    fn infer(&self, input: Observation) -> Result<ModelOutput, PolicyError>;
 }
 
 /// How a [`StubPolicy`] misbehaves, for failure tests.
@@ -188,7 +139,7 @@ impl Policy for StubPolicy {
         Value::Object(m)
     }
 
-    fn infer(&self, input: ModelInput) -> Result<ModelOutput, PolicyError> {
+    fn infer(&self, input: Observation) -> Result<ModelOutput, PolicyError> {
         self.calls.fetch_add(1, Ordering::Relaxed);
         if !self.sleep.is_zero() {
             std::thread::sleep(self.sleep);

@@ -6,11 +6,11 @@
 
 use std::path::PathBuf;
 
-use atvla_dataset::ImageU8;
 use atvla_sim::record::expert_episode;
 use atvla_sim::ExpertConfig;
+use atvla_types::RgbImage;
 
-fn save(img: &ImageU8, path: &std::path::Path) -> Result<(), Box<dyn std::error::Error>> {
+fn save(img: &RgbImage, path: &std::path::Path) -> Result<(), Box<dyn std::error::Error>> {
     image::save_buffer(
         path,
         &img.data,
@@ -23,7 +23,7 @@ fn save(img: &ImageU8, path: &std::path::Path) -> Result<(), Box<dyn std::error:
 }
 
 /// Halves an image by averaging 2×2 blocks.
-fn half(img: &ImageU8) -> ImageU8 {
+fn half(img: &RgbImage) -> RgbImage {
     let (h, w) = (img.height / 2, img.width / 2);
     let mut data = Vec::with_capacity(h * w * 3);
     for y in 0..h {
@@ -36,10 +36,9 @@ fn half(img: &ImageU8) -> ImageU8 {
             }
         }
     }
-    ImageU8 {
+    RgbImage {
         height: h,
         width: w,
-        channels: 3,
         data,
     }
 }

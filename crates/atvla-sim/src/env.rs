@@ -1,11 +1,11 @@
-//! The tabletop task as a closed loop: `reset(seed)` → [`Observation`], `step(action)` →
+//! The tabletop task as a closed loop: `reset(seed)` → [`SimFrame`], `step(action)` →
 //! [`StepResult`]. An action is `[Δx, Δy, Δz, gripper]` in normalised units: each translation is
 //! clipped to [−1, 1] and scaled by [`XY_STEP`] / [`Z_STEP`] (world units per step); the gripper is
 //! closed while `gripper > 0`. The episode ends at the first step that leaves the effector at or
 //! below [`Z_CONTACT`] with the gripper closed (a press: success iff it is within
 //! [`SUCCESS_RADIUS_PX`] camera pixels of the red plate's button), or after [`MAX_STEPS`] steps.
 
-use atvla_dataset::ImageU8;
+use atvla_types::{PixelBox, RgbImage};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -31,21 +31,21 @@ pub const ACTION_DIM: usize = 4;
 
 /// What the policy sees, and what the recorder and evaluator read.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Observation {
+pub struct SimFrame {
     /// The camera, 448×448 RGB u8 HWC.
-    pub image: ImageU8,
+    pub image: RgbImage,
     /// `[x, y, z, gripper]`: position in world units, gripper 1 closed / 0 open.
     pub state: [f32; STATE_DIM],
     /// b^gt of this frame in camera pixels `[x0, y0, x1, y1]` (the smallest window's square
     /// around the red plate, `Scene::task_box`).
-    pub task_box: [f32; 4],
+    pub task_box: PixelBox,
     /// The red plate's tight bounding box (for reporting).
-    pub tight_box: [f32; 4],
+    pub tight_box: PixelBox,
 }
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepResult {
-    pub obs: Observation,
+    pub obs: SimFrame,
     pub done: bool,
     pub success: bool,
 }
@@ -91,7 +91,7 @@ impl Env {
     }
 
     /// Starts episode `seed` and returns its first observation.
-    pub fn reset(&mut self, seed: u64) -> Observation {
+    pub fn reset(&mut self, seed: u64) -> SimFrame {
         *self = Self::new(seed);
         self.observe()
     }
@@ -113,9 +113,9 @@ impl Env {
     }
 
     /// Renders the camera for the current state.
-    pub fn observe(&self) -> Observation {
+    pub fn observe(&self) -> SimFrame {
         let [x, y, z] = self.effector.pos;
-        Observation {
+        SimFrame {
             image: render_main(&self.scene, &self.effector),
             state: [
                 x as f32,

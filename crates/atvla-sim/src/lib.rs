@@ -6,7 +6,7 @@
 //!
 //! - [`scene`]: the fixed task definition (plates, button, instruction) and the colour of a world point.
 //! - [`render`]: the camera as a view of the scene.
-//! - [`env`]: `Env::reset(seed)` → [`env::Observation`], `Env::step(action)` → [`env::StepResult`].
+//! - [`env`]: `Env::reset(seed)` → [`env::SimFrame`], `Env::step(action)` → [`env::StepResult`].
 //! - [`expert`]: the scripted expert.
 //! - [`record`]: `record_demos` → a LeRobot dataset plus `boxes.jsonl` in the `atvla_dataset::boxes` format.
 
@@ -16,7 +16,7 @@ pub mod record;
 pub mod render;
 pub mod scene;
 
-pub use env::{Env, Observation, Progress, StepResult};
+pub use env::{Env, Progress, SimFrame, StepResult};
 pub use expert::{Expert, ExpertConfig};
 pub use record::{record_demos, RecordConfig, RecordSummary};
 pub use scene::Scene;

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use atvla_dataset::writer::{DatasetWriter, FeatureSpec, Frame, WriterConfig};
 use serde_json::json;
 
-use crate::env::{Env, Observation, ACTION_DIM, MAX_STEPS, STATE_DIM};
+use crate::env::{Env, SimFrame, ACTION_DIM, MAX_STEPS, STATE_DIM};
 use crate::expert::{Expert, ExpertConfig};
 use crate::scene::MAIN_SIZE;
 use crate::SimError;
@@ -95,7 +95,7 @@ pub fn writer_config(fps: u32) -> WriterConfig {
 pub struct ExpertEpisode {
     pub seed: u64,
     pub instruction: String,
-    pub steps: Vec<(Observation, [f32; ACTION_DIM])>,
+    pub steps: Vec<(SimFrame, [f32; ACTION_DIM])>,
     pub success: bool,
 }
 
@@ -168,8 +168,8 @@ pub fn record_demos(
                     "episode_index": ep,
                     "frame_index": t,
                     "camera": MAIN_CAMERA,
-                    "box": obs.task_box,
-                    "tight_box": obs.tight_box,
+                    "box": obs.task_box.to_f32(),
+                    "tight_box": obs.tight_box.to_f32(),
                 });
                 boxes.push_str(&line.to_string());
                 boxes.push('\n');

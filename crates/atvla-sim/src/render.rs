@@ -4,7 +4,7 @@
 //! real-world setting of the paper; there is no wrist view, so looking closer can only come from
 //! a crop.
 
-use atvla_dataset::ImageU8;
+use atvla_types::RgbImage;
 
 use crate::scene::{Scene, MAIN_SIZE, PX};
 
@@ -50,7 +50,7 @@ impl View {
         ]
     }
 
-    fn render(&self, scene: &Scene, overlay: impl Fn([f64; 2], [u8; 3]) -> [u8; 3]) -> ImageU8 {
+    fn render(&self, scene: &Scene, overlay: impl Fn([f64; 2], [u8; 3]) -> [u8; 3]) -> RgbImage {
         let n = self.size;
         let mut data = Vec::with_capacity(n * n * 3);
         for v in 0..n {
@@ -60,10 +60,9 @@ impl View {
                 data.extend_from_slice(&c);
             }
         }
-        ImageU8 {
+        RgbImage {
             height: n,
             width: n,
-            channels: 3,
             data,
         }
     }
@@ -75,7 +74,7 @@ pub const CROSSHAIR_CLOSED_RGB: [u8; 3] = [230, 30, 200];
 
 /// The overhead frame: the scene, the effector's shadow (radius grows with height: the only depth
 /// cue of this camera) and a crosshair whose centre is left open so it never hides what is under it.
-pub fn render_main(scene: &Scene, e: &Effector) -> ImageU8 {
+pub fn render_main(scene: &Scene, e: &Effector) -> RgbImage {
     let view = View::main();
     let centre = view.project([e.pos[0], e.pos[1]]);
     let shadow = 3.0 + 12.0 * e.pos[2].max(0.0);
@@ -104,7 +103,7 @@ mod tests {
     use crate::scene::BUTTON_RGB;
 
     /// Centroid (continuous pixel coordinates) of the pixels of colour `rgb` within `r` px of `near`.
-    fn centroid(img: &ImageU8, rgb: [u8; 3], near: [f64; 2], r: f64) -> ([f64; 2], usize) {
+    fn centroid(img: &RgbImage, rgb: [u8; 3], near: [f64; 2], r: f64) -> ([f64; 2], usize) {
         let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
         for v in 0..img.height {
             for u in 0..img.width {

@@ -15,6 +15,7 @@
 //! and a press succeeds only within [`SUCCESS_RADIUS_PX`] of it. A policy that reaches the
 //! plate's centre without seeing the button succeeds about a third of the time by geometry.
 
+use atvla_types::PixelBox;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -135,20 +136,20 @@ impl Scene {
     /// The ground-truth task-relevant box b^gt (app. "Training Data") in camera pixels: the
     /// [`TASK_BOX_SIDE_PX`] square centred on the target plate (inside the image by
     /// [`MARGIN`]).
-    pub fn task_box(&self) -> [f32; 4] {
+    pub fn task_box(&self) -> PixelBox {
         square_box(self.target().centre, TASK_BOX_SIDE_PX)
     }
 
     /// The same window centred on distractor plate `i` (the misplaced-crop control).
-    pub fn window_on(&self, i: usize) -> [f32; 4] {
+    pub fn window_on(&self, i: usize) -> PixelBox {
         square_box(self.plates[i].centre, TASK_BOX_SIDE_PX)
     }
 
     /// The target plate's tight bounding box in camera pixels (for reporting).
-    pub fn tight_box(&self) -> [f32; 4] {
+    pub fn tight_box(&self) -> PixelBox {
         let b = self.target().bounds();
         let s = MAIN_SIZE as f64;
-        b.map(|v| (v * s).clamp(0.0, s) as f32)
+        PixelBox::from_f32(b.map(|v| (v * s).clamp(0.0, s) as f32))
     }
 
     /// The scene's colour at world point `p`, without the effector.
@@ -171,11 +172,13 @@ impl Scene {
 }
 
 /// The `side`-pixel square centred at world point `c`, clipped to the image, in camera pixels.
-fn square_box(c: [f64; 2], side: f64) -> [f32; 4] {
+/// Rounded to f32, the precision of the box sidecar, so the box the evaluation crops at is the
+/// one training read back from the recorded dataset.
+fn square_box(c: [f64; 2], side: f64) -> PixelBox {
     let s = MAIN_SIZE as f64;
     let h = 0.5 * side;
     let (x, y) = (c[0] * s, c[1] * s);
-    [x - h, y - h, x + h, y + h].map(|v| v.clamp(0.0, s) as f32)
+    PixelBox::from_f32([x - h, y - h, x + h, y + h].map(|v| v.clamp(0.0, s) as f32))
 }
 
 /// Centres in `[MARGIN, 1 − MARGIN]²`, pairwise at least `MIN_SPACING_PX` apart (rejection
@@ -251,7 +254,7 @@ mod tests {
             let off = (t.button[0] - t.centre[0]).hypot(t.button[1] - t.centre[1]) / PX;
             far += usize::from(off > SUCCESS_RADIUS_PX);
             // b^gt is the full-size square, inside the image, centred on the plate.
-            let b = s.task_box();
+            let b = s.task_box().to_f32();
             assert!((b[2] - b[0] - TASK_BOX_SIDE_PX as f32).abs() < 1e-3);
             assert!((b[3] - b[1] - TASK_BOX_SIDE_PX as f32).abs() < 1e-3);
             let pad = 0.1 * TASK_BOX_SIDE_PX as f32;
@@ -259,7 +262,7 @@ mod tests {
                 b[0] - pad >= 0.0 && b[3] + pad <= MAIN_SIZE as f32,
                 "seed {seed}"
             );
-            let tb = s.tight_box();
+            let tb = s.tight_box().to_f32();
             assert!((tb[2] - tb[0] - 48.0).abs() < 1e-3);
             assert_eq!(s.instruction, INSTRUCTION);
         }

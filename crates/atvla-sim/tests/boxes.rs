@@ -31,7 +31,7 @@ fn the_boxes_are_the_rendered_plate() {
         }
         for (t, (obs, eff)) in frames.iter().enumerate() {
             let other = render_main(&without, eff);
-            let [x0, y0, x1, y1] = obs.tight_box.map(|v| v as f64);
+            let [x0, y0, x1, y1] = obs.tight_box.to_array();
             let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
             let (mut plate_px, mut button_px) = (0, 0);
             for v in 0..MAIN_SIZE {
@@ -73,9 +73,9 @@ fn the_boxes_are_the_rendered_plate() {
             );
             // b^gt: the smallest window's square on the same centre.
             let g = obs.task_box;
-            let side = TASK_BOX_SIDE_PX as f32;
-            assert!((g[2] - g[0] - side).abs() < 1e-3 && (g[3] - g[1] - side).abs() < 1e-3);
-            let c = |b: [f32; 4]| [(b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0];
+            let side = TASK_BOX_SIDE_PX;
+            assert!((g.width() - side).abs() < 1e-3 && (g.height() - side).abs() < 1e-3);
+            let c = |b: atvla_types::PixelBox| [(b.x1 + b.x2) / 2.0, (b.y1 + b.y2) / 2.0];
             let (cg, ct) = (c(g), c(obs.tight_box));
             assert!((cg[0] - ct[0]).abs() < 1e-3 && (cg[1] - ct[1]).abs() < 1e-3);
         }

@@ -12,7 +12,7 @@
 //! resumed run makes the same choices; rollout crops depend on the weights, which a resume
 //! restores bit for bit.
 
-use atvla::data::image::{crop_and_resize, ImageU8, PixelBox, ResizePad};
+use atvla::data::image::{crop_and_resize, PixelBox, ResizePad, RgbImage};
 use atvla::policy::atvla::Observation;
 use atvla::policy::{InvalidRollout, Selection};
 use atvla::train::grounding::{patch_mask, RegionTarget};
@@ -24,10 +24,6 @@ use crate::curriculum::{CropInput, CropSampler, CropSource};
 use crate::error::{Result, TrainError};
 use crate::trainer::step_seed;
 
-/// Fraction of the side added on each side of a ground-truth box before cropping: the window
-/// search's padding (Appendix "Contrastive Window Search").
-pub const GT_PADDING: f64 = 0.1;
-
 /// Separates the crop draws' stream from the noise/time stream of [`step_seed`].
 const CROP_STREAM: u64 = 0xA7C0_0C5E_EDC0_FFEE;
 
@@ -35,7 +31,7 @@ const CROP_STREAM: u64 = 0xA7C0_0C5E_EDC0_FFEE;
 #[derive(Debug, Clone)]
 pub struct RowRegion {
     /// Per model camera slot, the original frame (`None`: masked).
-    pub frames: Vec<Option<ImageU8>>,
+    pub frames: Vec<Option<RgbImage>>,
     /// The resize-with-pad geometry of the crop camera's frame.
     pub geom: ResizePad,
     /// `b_gt` in the crop camera's original pixels, when the frame is annotated.
@@ -159,8 +155,7 @@ impl CropAssembler {
                     images: r.frames.clone(),
                     state: r.state.clone(),
                     prompt: r.prompt.clone(),
-                    external_box: None,
-                    crop_camera: self.slot,
+                    crop: None,
                 };
                 // Any view the window search picks, as at deployment (one crop per step).
                 Ok(match locate(&obs)? {
@@ -177,8 +172,8 @@ impl CropAssembler {
             counts.add(source, r.gt.is_some());
             let crop = match source {
                 CropSource::GroundTruth => r.gt.map(|b| {
-                    let padded = pad_clip(b, frame.w, frame.h);
-                    (frame, padded, padded.normalized(frame.w, frame.h))
+                    let padded = b.pad_clip(frame.width, frame.height);
+                    (frame, padded, padded.normalized(frame.width, frame.height))
                 }),
                 CropSource::Rollout => match chosen {
                     Some((view, b, norm)) => {
@@ -221,20 +216,14 @@ impl CropAssembler {
     }
 
     /// `b_gt`'s region target: `Ω` in the model-input frame, the box normalised by the frame.
-    fn target(&self, frame: &ImageU8, geom: &ResizePad, b: PixelBox) -> Result<RegionTarget> {
+    fn target(&self, frame: &RgbImage, geom: &ResizePad, b: PixelBox) -> Result<RegionTarget> {
         let inside = patch_mask(&b.to_input(geom), self.grid, self.patch)?;
         Ok(RegionTarget {
             camera: self.slot,
             inside,
-            box_normalized: b.normalized(frame.w, frame.h),
+            box_normalized: b.normalized(frame.width, frame.height),
         })
     }
-}
-
-/// `b` grown by [`GT_PADDING`] of its side on each side, clipped to the `w × h` image.
-pub fn pad_clip(b: PixelBox, w: usize, h: usize) -> PixelBox {
-    let (mx, my) = (b.width() * GT_PADDING, b.height() * GT_PADDING);
-    PixelBox::new(b.x1 - mx, b.y1 - my, b.x2 + mx, b.y2 + my).intersect(&PixelBox::image(w, h))
 }
 
 /// An update's micro-batches, prepared before the step (their crops need the model), handed
@@ -332,11 +321,5 @@ mod tests {
         c.add(CropSource::BaseOnlyInvalidRollout, true);
         assert_eq!((c.no_box, c.ground_truth, c.invalid_rollout), (1, 1, 1));
         Ok(())
-    }
-
-    #[test]
-    fn padding_clips_to_the_image() {
-        let b = pad_clip(PixelBox::new(0.0, 10.0, 20.0, 30.0), 40, 32);
-        assert_eq!(b.to_array(), [0.0, 8.0, 22.0, 32.0]);
     }
 }

@@ -18,6 +18,7 @@
 use std::collections::BTreeSet;
 use std::path::Path;
 
+use atvla_types::Mode;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -43,36 +44,6 @@ pub const DEMO_STEPS_PER_1K: f64 = 30.0;
 pub const PAPER_CALIBRATION_FRACTION: f64 = 0.1;
 /// `atvla-demo-quick`: the setting `atvla demo train --quick` retrains in minutes.
 pub const DEMO_QUICK_STEPS_PER_1K: f64 = 8.0;
-
-/// The variants the paper compares (§Experiments): π0, π0 + registers, π0 with crops from a
-/// box that is not the policy's own attention, and AtVLA.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Variant {
-    Pi0,
-    Registers,
-    ExternalCrop,
-    Atvla,
-}
-
-impl Variant {
-    pub const ALL: [Variant; 4] = [
-        Variant::Pi0,
-        Variant::Registers,
-        Variant::ExternalCrop,
-        Variant::Atvla,
-    ];
-
-    /// The name in run directories, tables and `--mode`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Variant::Pi0 => "pi0",
-            Variant::Registers => "registers",
-            Variant::ExternalCrop => "external-crop",
-            Variant::Atvla => "atvla",
-        }
-    }
-}
 
 /// The whole post-training procedure: the settings every phase shares, and the stages in order.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -801,28 +772,28 @@ impl Curriculum {
 
     /// `self` (an AtVLA curriculum) with what variant `v` lacks taken out, phase by phase, so
     /// that the paper's four variants differ only in what their names say:
-    /// - π0 ([`Variant::Pi0`]): no registers, no crop branch (no crops, `λ_ag = λ_cp = 0`, no
+    /// - π0 ([`Mode::Pi0`]): no registers, no crop branch (no crops, `λ_ag = λ_cp = 0`, no
     ///   crop-position MLP or box head added or trained);
-    /// - registers ([`Variant::Registers`]): the registers kept, the crop branch removed as for
+    /// - registers ([`Mode::Registers`]): the registers kept, the crop branch removed as for
     ///   π0;
-    /// - external crop ([`Variant::ExternalCrop`]): no registers; every phase with crops sees the
+    /// - external crop ([`Mode::ExternalCrop`]): no registers; every phase with crops sees the
     ///   ground-truth crop (the box comes from outside the policy, as at inference), no `L_ag`
     ///   (there is no attention to ground) and no box head (`λ_cp = 0`);
-    /// - AtVLA ([`Variant::Atvla`]): the curriculum as it is.
+    /// - AtVLA ([`Mode::Atvla`]): the curriculum as it is.
     ///
     /// A phase left with nothing to train is dropped (π0's stage 0 registers-only phase), and a
     /// stage left with no phase; the steps of each variant are in its plan.
-    pub fn variant(&self, v: Variant) -> Self {
+    pub fn variant(&self, v: Mode) -> Self {
         let mut c = self.clone();
-        let registers = matches!(v, Variant::Registers | Variant::Atvla);
-        let crops = matches!(v, Variant::ExternalCrop | Variant::Atvla);
+        let registers = matches!(v, Mode::Registers | Mode::Atvla);
+        let crops = matches!(v, Mode::ExternalCrop | Mode::Atvla);
         if !registers {
             c.add.registers = 0;
         }
         if !crops {
             c.add.crop_pos_mlp = None;
         }
-        if v != Variant::Atvla {
+        if v != Mode::Atvla {
             c.add.box_head = None;
         }
         for stage in &mut c.stages {
@@ -831,8 +802,8 @@ impl Curriculum {
                 t.registers &= registers;
                 t.crop_pos_mlp &= crops;
                 match v {
-                    Variant::Atvla => {}
-                    Variant::Pi0 | Variant::Registers => {
+                    Mode::Atvla => {}
+                    Mode::Pi0 | Mode::Registers => {
                         t.box_head = false;
                         phase.crop = CropInput::None;
                         phase.objectives = Objectives {
@@ -840,7 +811,7 @@ impl Curriculum {
                             lambda_ag: 0.0,
                         };
                     }
-                    Variant::ExternalCrop => {
+                    Mode::ExternalCrop => {
                         t.box_head = false;
                         if phase.crop.uses_crops() {
                             phase.crop = CropInput::GroundTruth;
@@ -1565,7 +1536,7 @@ mod tests {
     fn variants_differ_only_in_what_their_names_say() {
         let atvla = Curriculum::atvla_demo(DEMO_QUICK_STEPS_PER_1K);
         atvla.validate().unwrap();
-        assert_eq!(atvla.variant(Variant::Atvla), atvla);
+        assert_eq!(atvla.variant(Mode::Atvla), atvla);
         let phases = |c: &Curriculum| -> Vec<(String, Phase)> {
             c.stages
                 .iter()
@@ -1576,24 +1547,24 @@ mod tests {
                 })
                 .collect()
         };
-        for v in Variant::ALL {
+        for v in Mode::ALL {
             let c = atvla.variant(v);
             c.validate().unwrap();
-            let regs = matches!(v, Variant::Registers | Variant::Atvla);
-            let crops = matches!(v, Variant::ExternalCrop | Variant::Atvla);
+            let regs = matches!(v, Mode::Registers | Mode::Atvla);
+            let crops = matches!(v, Mode::ExternalCrop | Mode::Atvla);
             assert_eq!(c.add.registers > 0, regs, "{v:?}");
             assert_eq!(c.add.crop_pos_mlp.is_some(), crops, "{v:?}");
-            assert_eq!(c.add.box_head.is_some(), v == Variant::Atvla, "{v:?}");
+            assert_eq!(c.add.box_head.is_some(), v == Mode::Atvla, "{v:?}");
             let ps = phases(&c);
             for (id, p) in &ps {
                 assert!(!p.trainable.is_empty(), "{v:?} {id}");
                 assert!(!p.trainable.registers || regs, "{v:?} {id}");
                 assert!(!p.trainable.crop_pos_mlp || crops, "{v:?} {id}");
                 assert!(!p.crop.uses_crops() || crops, "{v:?} {id}");
-                if v == Variant::ExternalCrop && p.crop.uses_crops() {
+                if v == Mode::ExternalCrop && p.crop.uses_crops() {
                     assert_eq!(p.crop, CropInput::GroundTruth, "{id}");
                 }
-                if v != Variant::Atvla {
+                if v != Mode::Atvla {
                     assert_eq!((p.objectives.lambda_ag, p.objectives.lambda_cp), (0.0, 0.0));
                 }
                 // Everything else about the phase is AtVLA's.

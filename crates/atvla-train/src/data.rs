@@ -11,7 +11,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use atvla::data::image::{resize_with_pad, ImageU8, PixelBox};
+use atvla::data::image::{resize_with_pad, RgbImage};
 use atvla::data::tokenizer::PromptTokenizer;
 use atvla::train::{Batch, BatchSource};
 use atvla::Pi0Config;
@@ -325,7 +325,7 @@ pub struct Targets {
 
 impl Layout {
     /// Per model camera slot: the sample's frame at its original size (`None`: masked).
-    pub fn frames(&self, s: &Sample) -> Result<Vec<Option<ImageU8>>> {
+    pub fn frames(&self, s: &Sample) -> Result<Vec<Option<RgbImage>>> {
         self.slots
             .iter()
             .map(|slot| {
@@ -335,18 +335,7 @@ impl Layout {
                     .get(k)
                     .and_then(|f| f.first())
                     .ok_or_else(|| sample_error(s, format!("camera `{k}` has no frame")))?;
-                if frame.channels != 3 {
-                    return Err(sample_error(
-                        s,
-                        format!(
-                            "camera `{k}` has {} channels, the model takes RGB",
-                            frame.channels
-                        ),
-                    ));
-                }
-                ImageU8::new(frame.height, frame.width, frame.data.clone())
-                    .map(Some)
-                    .map_err(|e| sample_error(s, format!("camera `{k}`: {e}")))
+                Ok(Some(frame.clone()))
             })
             .collect()
     }
@@ -451,12 +440,7 @@ impl RowBuilder {
                 let geom = geoms.get(src.slot).copied().flatten().ok_or_else(|| {
                     what(format!("the crop camera `{}` has no frame", src.camera))
                 })?;
-                let gt = src
-                    .boxes
-                    .get(s.episode_index, s.frame_index, &src.camera)
-                    .map(|[x1, y1, x2, y2]| {
-                        PixelBox::new(x1 as f64, y1 as f64, x2 as f64, y2 as f64)
-                    });
+                let gt = src.boxes.get(s.episode_index, s.frame_index, &src.camera);
                 Some(RowRegion {
                     frames: originals,
                     geom,

@@ -142,8 +142,7 @@ impl HeldOut {
                 images,
                 state: targets.state.model.clone(),
                 prompt: s.task.clone(),
-                external_box: None,
-                crop_camera: 0,
+                crop: None,
             },
             targets,
         })

@@ -342,13 +342,12 @@ fn three_stages_train_their_parameters_and_the_export_refines() {
             });
         }
     }
-    let img = atvla::data::image::ImageU8::new(h, w, px).unwrap();
+    let img = atvla::data::image::RgbImage::new(h, w, px).unwrap();
     let obs = atvla::policy::atvla::Observation {
         images: vec![Some(img.clone()), Some(img)],
         state: vec![0.0; 8],
         prompt: "pick up the block".into(),
-        external_box: None,
-        crop_camera: 0,
+        crop: None,
     };
     policy.reset_noise(3);
     let out = policy.infer(&obs).unwrap();

@@ -55,3 +55,9 @@ impl Error {
         Error::Internal(msg.into())
     }
 }
+
+impl From<atvla_types::ShapeError> for Error {
+    fn from(e: atvla_types::ShapeError) -> Self {
+        Error::Image(e.into())
+    }
+}

@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use atvla::data::image::{crop_and_resize, resize_with_pad, ImageF32, ImageU8, PixelBox};
+use atvla::data::image::{crop_and_resize, resize_with_pad, ImageF32};
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
 use atvla::model::{gaussian_noise, PrefillOptions, PrefixInputs, SampleOptions};
@@ -14,6 +14,7 @@ use atvla::policy::gate::Gate;
 use atvla::policy::rollout::{layer_matrix, rollout_rows, TokenLayout};
 use atvla::policy::InvalidRollout;
 use atvla::Pi0Config;
+use atvla_types::{ExternalCrop, PixelBox, RgbImage};
 use candle_core::{DType, Device, Tensor};
 
 fn tokenizer(max_len: usize) -> PromptTokenizer {
@@ -28,11 +29,11 @@ fn model() -> Pi0Model {
         .0
 }
 
-fn image(h: usize, w: usize, seed: u32) -> ImageU8 {
+fn image(h: usize, w: usize, seed: u32) -> RgbImage {
     let data = (0..h * w * 3)
         .map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 24) as u8)
         .collect();
-    ImageU8::new(h, w, data).unwrap()
+    RgbImage::new(h, w, data).unwrap()
 }
 
 fn obs() -> Observation {
@@ -40,8 +41,7 @@ fn obs() -> Observation {
         images: vec![Some(image(256, 256, 1)), Some(image(240, 320, 2)), None],
         state: vec![0.1, -0.2, 0.3, 0.0, 0.5, -0.5, 1.0, 0.25],
         prompt: "pick up the red block".into(),
-        external_box: None,
-        crop_camera: 0,
+        crop: None,
     }
 }
 
@@ -380,8 +380,10 @@ fn external_crop_mode_uses_the_given_box() {
         "no attention capture without the gate"
     );
     let mut o = obs();
-    o.external_box = Some(PixelBox::new(10.0, 20.0, 150.0, 160.0));
-    o.crop_camera = 1;
+    o.crop = Some(ExternalCrop {
+        camera: 1,
+        bbox: PixelBox::new(10.0, 20.0, 150.0, 160.0),
+    });
     let out = pol.infer(&o).unwrap();
     let d = &out.diagnostics;
     assert!(d.refined && d.crop.map(|c| c.camera) == Some(1) && d.uncertainty.is_none());
@@ -394,13 +396,16 @@ fn external_crop_mode_uses_the_given_box() {
         wire["box_original"],
         serde_json::json!([10.0, 20.0, 150.0, 160.0])
     );
-    o.external_box = Some(PixelBox::new(10.0, 20.0, 400.0, 160.0));
+    o.crop = Some(ExternalCrop {
+        camera: 1,
+        bbox: PixelBox::new(10.0, 20.0, 400.0, 160.0),
+    });
     let e = pol.infer(&o).err().unwrap();
     assert!(
         matches!(&e, atvla::Error::Input(m) if m.contains("320x240")),
         "box outside the 320-wide image: {e}"
     );
-    o.external_box = None;
+    o.crop = None;
     assert!(matches!(pol.infer(&o), Err(atvla::Error::Input(_))));
 }
 
@@ -412,7 +417,7 @@ fn external_crop_mode_uses_the_given_box() {
 fn atvla_mode_takes_the_callers_box_only_when_the_gate_fires() {
     let b = PixelBox::new(30.0, 40.0, 130.0, 140.0);
     let mut o = obs();
-    o.external_box = Some(b);
+    o.crop = Some(ExternalCrop { camera: 0, bbox: b });
     let fired = policy(PolicyConfig {
         gate: Gate::Always,
         ..Default::default()
@@ -437,7 +442,7 @@ fn atvla_mode_takes_the_callers_box_only_when_the_gate_fires() {
     let d = &closed.diagnostics;
     assert!(!d.fired && !d.refined && d.crop.is_none());
     // Without the box the same gate crops where the rollout points.
-    o.external_box = None;
+    o.crop = None;
     let own = policy(PolicyConfig {
         gate: Gate::Always,
         ..Default::default()
@@ -536,9 +541,9 @@ fn bad_observations_are_input_errors() {
     assert!(m.contains("camera 0") && m.contains("1x5000"), "{m}");
     // A zero-sized image built without the checking constructor.
     let mut o = obs();
-    o.images[1] = Some(ImageU8 {
-        h: 0,
-        w: 5,
+    o.images[1] = Some(RgbImage {
+        height: 0,
+        width: 5,
         data: Vec::new(),
     });
     let m = input_error(&o);
@@ -575,7 +580,7 @@ fn the_crop_reads_detail_that_only_the_full_resolution_image_has() {
             data.extend([v, v, v]);
         }
     }
-    let big = ImageU8::new(n, n, data).unwrap();
+    let big = RgbImage::new(n, n, data).unwrap();
     let pol = policy(PolicyConfig {
         mode: Mode::ExternalCrop,
         return_crop: true,
@@ -585,9 +590,8 @@ fn the_crop_reads_detail_that_only_the_full_resolution_image_has() {
     let s = pol.model.cfg.vision.image_size;
     let mut o = obs();
     o.images[0] = Some(big.clone());
-    o.crop_camera = 0;
     let b = PixelBox::new(lo as f64, lo as f64, hi as f64, hi as f64);
-    o.external_box = Some(b);
+    o.crop = Some(ExternalCrop { camera: 0, bbox: b });
     let out = pol.infer(&o).unwrap();
     let d = &out.diagnostics;
     assert!(d.refined && d.crop.map(|c| c.camera) == Some(0));

@@ -341,10 +341,9 @@ pub fn lerobot_stats(
                         .collect();
                     let frames = ds.camera_frames(key, ep, &picks, DEFAULT_TOLERANCE_S)?;
                     let mut px = Vec::new();
-                    let mut c = 3;
+                    let c = atvla_types::CHANNELS;
                     for img in &frames {
                         let stride = lerobot_downsample_stride(img.height, img.width);
-                        c = img.channels;
                         for y in (0..img.height).step_by(stride) {
                             for x in (0..img.width).step_by(stride) {
                                 let o = (y * img.width + x) * c;

@@ -16,7 +16,7 @@ use candle_core::safetensors::MmapedSafetensors;
 use candle_core::{DType, Device, Tensor};
 
 use crate::config::Pi0Config;
-use crate::data::image::{resize_with_pad, ImageU8};
+use crate::data::image::{resize_with_pad, RgbImage};
 use crate::data::tokenizer::PromptTokenizer;
 use crate::error::{Error, Result};
 use crate::model::PrefixInputs;
@@ -42,7 +42,7 @@ fn to_u8_mask(t: &Tensor, name: &str, shape: &[usize]) -> Result<Vec<Vec<bool>>>
 }
 
 /// Converts a u8 HWC image to f32 CHW in `[-1, 1]` at `size × size` (resize with pad when needed).
-pub fn image_to_model(img: &ImageU8, size: usize, device: &Device) -> Result<Tensor> {
+pub fn image_to_model(img: &RgbImage, size: usize, device: &Device) -> Result<Tensor> {
     let (chw, _geometry) = resize_with_pad(img, size, size)?;
     Ok(Tensor::from_vec(chw.data, (3, size, size), device)?)
 }
@@ -137,7 +137,7 @@ pub fn load_inputs(
     for bi in 0..b {
         for (ci, cam) in per_cam.iter_mut().enumerate() {
             let off = (bi * c + ci) * per;
-            let img = ImageU8::new(h, w, flat[off..off + per].to_vec())?;
+            let img = RgbImage::new(h, w, flat[off..off + per].to_vec())?;
             cam.push(image_to_model(&img, size, device)?);
         }
     }

@@ -1,14 +1,9 @@
 //! Image operations on 8-bit RGB observations: pi0's `resize_with_pad` preprocessing, the crop of
 //! the refinement path (§"Attention-Guided Local Refinement": "the selected region is cropped from
-//! `I_t`, resized to 224×224"), the shared resize/pad geometry ([`ResizePad`], also used by
-//! [`crate::policy::window`] to map a window back to the original observation), and PNG debugging
-//! overlays.
-//!
-//! # Coordinates
-//!
-//! Boxes ([`PixelBox`]) are `[x1, y1, x2, y2]` in continuous pixel-edge coordinates: pixel
-//! `(r, c)` covers `[c, c+1) × [r, r+1)`, so a box over the whole `W × H` image is `[0, 0, W, H]`
-//! and its side is `x2 − x1`. Pixel centres sit at `c + 0.5`.
+//! `I_t`, resized to 224×224"), and PNG debugging overlays. The image ([`RgbImage`]), the box
+//! ([`PixelBox`], pixel-edge coordinates) and the resize/pad geometry ([`ResizePad`], also used by
+//! [`crate::policy::window`] to map a window back to the original observation) are the
+//! workspace's vocabulary, defined in `atvla-types` and re-exported here.
 //!
 //! # `resize_with_pad` pipeline (LeRobot pi0, `_preprocess_images` + `resize_with_pad_torch`)
 //!
@@ -34,30 +29,22 @@ use std::path::Path;
 
 use thiserror::Error;
 
-/// Number of colour channels of every image here (RGB).
-pub const CHANNELS: usize = 3;
+pub use atvla_types::{PixelBox, ResizePad, RgbImage, ShapeError, CHANNELS};
 
 /// Errors of the image operations.
 #[derive(Debug, Error)]
 pub enum ImageOpsError {
-    /// The buffer does not hold `h · w · 3` bytes (or `3 · h · w` floats).
-    #[error("image buffer holds {got} values, {h}x{w}x3 needs {expected}")]
-    ShapeMismatch {
-        h: usize,
-        w: usize,
-        expected: usize,
-        got: usize,
-    },
-    /// A zero-sized image or target.
-    #[error("empty image or target size ({h}x{w})")]
-    Empty { h: usize, w: usize },
-    /// The aspect ratio is so extreme that one resized side truncates to zero.
-    #[error("resizing {in_h}x{in_w} into {out_h}x{out_w} truncates a side to zero")]
-    DegenerateResize {
-        in_h: usize,
-        in_w: usize,
-        out_h: usize,
-        out_w: usize,
+    /// An empty image or a buffer of the wrong length ([`RgbImage::check`]), or a resize that
+    /// truncates a side to zero ([`ResizePad::new`]).
+    #[error(transparent)]
+    Shape(#[from] ShapeError),
+    /// An image whose size is not the one its geometry was computed for.
+    #[error("image is {height}x{width}, its geometry is for {expected_h}x{expected_w}")]
+    WrongSize {
+        height: usize,
+        width: usize,
+        expected_h: usize,
+        expected_w: usize,
     },
     /// A crop box that is non-finite, empty, or does not overlap the image.
     #[error("bad crop box {0}")]
@@ -68,62 +55,6 @@ pub enum ImageOpsError {
     /// PNG encoding or file I/O failed.
     #[error("png: {0}")]
     Png(#[from] image::ImageError),
-}
-
-/// An 8-bit RGB image, row-major HWC (`data[(r * w + c) * 3 + ch]`).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ImageU8 {
-    /// Height in pixels.
-    pub h: usize,
-    /// Width in pixels.
-    pub w: usize,
-    /// `h · w · 3` bytes.
-    pub data: Vec<u8>,
-}
-
-impl ImageU8 {
-    /// Wraps an HWC RGB buffer, checking its length.
-    pub fn new(h: usize, w: usize, data: Vec<u8>) -> Result<Self, ImageOpsError> {
-        let img = Self { h, w, data };
-        img.check()?;
-        Ok(img)
-    }
-
-    /// Checks that the buffer length matches `h · w · 3` and the image is not empty.
-    pub fn check(&self) -> Result<(), ImageOpsError> {
-        if self.h == 0 || self.w == 0 {
-            return Err(ImageOpsError::Empty {
-                h: self.h,
-                w: self.w,
-            });
-        }
-        if self.data.len() != self.h * self.w * CHANNELS {
-            return Err(ImageOpsError::ShapeMismatch {
-                h: self.h,
-                w: self.w,
-                expected: self.h * self.w * CHANNELS,
-                got: self.data.len(),
-            });
-        }
-        Ok(())
-    }
-
-    /// A constant-colour image.
-    pub fn filled(h: usize, w: usize, rgb: [u8; 3]) -> Result<Self, ImageOpsError> {
-        let data = rgb.iter().copied().cycle().take(h * w * CHANNELS).collect();
-        Self::new(h, w, data)
-    }
-
-    /// Pixel `(r, c)`.
-    pub fn pixel(&self, r: usize, c: usize) -> [u8; 3] {
-        let i = (r * self.w + c) * CHANNELS;
-        [self.data[i], self.data[i + 1], self.data[i + 2]]
-    }
-
-    fn set_pixel(&mut self, r: usize, c: usize, rgb: [u8; 3]) {
-        let i = (r * self.w + c) * CHANNELS;
-        self.data[i..i + 3].copy_from_slice(&rgb);
-    }
 }
 
 /// A float image, channel-first `[3, h, w]` (`data[(ch * h + r) * w + c]`), values in `[-1, 1]`
@@ -145,7 +76,7 @@ impl ImageF32 {
     }
 
     /// Back to 8-bit HWC for debugging: `round((x + 1) / 2 · 255)`, clamped.
-    pub fn to_u8(&self) -> ImageU8 {
+    pub fn to_u8(&self) -> RgbImage {
         let mut data = vec![0u8; self.h * self.w * CHANNELS];
         for ch in 0..CHANNELS {
             for r in 0..self.h {
@@ -155,231 +86,11 @@ impl ImageF32 {
                 }
             }
         }
-        ImageU8 {
-            h: self.h,
-            w: self.w,
+        RgbImage {
+            height: self.h,
+            width: self.w,
             data,
         }
-    }
-}
-
-/// Geometry of `resize_with_pad` (LeRobot/openpi `resize_with_pad_torch`): the single source of truth for the forward map
-/// (original → model input) and its inverse (model input → original), shared with the crop-window
-/// search.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ResizePad {
-    /// Original height `H_I`.
-    pub in_h: usize,
-    /// Original width `W`.
-    pub in_w: usize,
-    /// Model input height (224).
-    pub out_h: usize,
-    /// Model input width (224).
-    pub out_w: usize,
-    /// Resized content height `int(H / ratio)`.
-    pub new_h: usize,
-    /// Resized content width `int(W / ratio)`.
-    pub new_w: usize,
-    /// Rows of padding above the content, `floor((out_h − new_h) / 2)`.
-    pub pad_top: usize,
-    /// Columns of padding left of the content, `floor((out_w − new_w) / 2)`.
-    pub pad_left: usize,
-}
-
-impl ResizePad {
-    /// Mirrors LeRobot/openpi `resize_with_pad_torch`'s size arithmetic exactly (Python floats and
-    /// `int()` truncation), including the skip when the image already has the target size.
-    pub fn new(
-        in_h: usize,
-        in_w: usize,
-        out_h: usize,
-        out_w: usize,
-    ) -> Result<Self, ImageOpsError> {
-        if in_h == 0 || in_w == 0 || out_h == 0 || out_w == 0 {
-            return Err(ImageOpsError::Empty {
-                h: in_h.min(out_h),
-                w: in_w.min(out_w),
-            });
-        }
-        let (new_h, new_w) = if in_h == out_h && in_w == out_w {
-            (in_h, in_w)
-        } else {
-            let ratio = (in_w as f64 / out_w as f64).max(in_h as f64 / out_h as f64);
-            // `as usize` truncates toward zero like Python's int() for positive values.
-            (
-                (in_h as f64 / ratio) as usize,
-                (in_w as f64 / ratio) as usize,
-            )
-        };
-        if new_h == 0 || new_w == 0 || new_h > out_h || new_w > out_w {
-            return Err(ImageOpsError::DegenerateResize {
-                in_h,
-                in_w,
-                out_h,
-                out_w,
-            });
-        }
-        Ok(Self {
-            in_h,
-            in_w,
-            out_h,
-            out_w,
-            new_h,
-            new_w,
-            pad_top: (out_h - new_h) / 2,
-            pad_left: (out_w - new_w) / 2,
-        })
-    }
-
-    /// Original pixels per resized pixel along x (`W / new_w`; F.interpolate's per-axis scale).
-    pub fn scale_x(&self) -> f64 {
-        self.in_w as f64 / self.new_w as f64
-    }
-
-    /// Original pixels per resized pixel along y (`H / new_h`).
-    pub fn scale_y(&self) -> f64 {
-        self.in_h as f64 / self.new_h as f64
-    }
-
-    /// Maps a point (pixel-edge coordinates) of the original image into the model input frame.
-    /// With align_corners=False, edge coordinates scale exactly: `u = x / scale_x + pad_left`.
-    pub fn to_input(&self, x: f64, y: f64) -> (f64, f64) {
-        (
-            x / self.scale_x() + self.pad_left as f64,
-            y / self.scale_y() + self.pad_top as f64,
-        )
-    }
-
-    /// Inverse of [`Self::to_input`]: model-input point → original image point.
-    pub fn to_original(&self, u: f64, v: f64) -> (f64, f64) {
-        (
-            (u - self.pad_left as f64) * self.scale_x(),
-            (v - self.pad_top as f64) * self.scale_y(),
-        )
-    }
-
-    /// The non-padding region of the model input.
-    pub fn content_box(&self) -> PixelBox {
-        PixelBox::new(
-            self.pad_left as f64,
-            self.pad_top as f64,
-            (self.pad_left + self.new_w) as f64,
-            (self.pad_top + self.new_h) as f64,
-        )
-    }
-}
-
-/// An axis-aligned box `[x1, y1, x2, y2]` in pixel-edge coordinates (see the module docs). The
-/// frame (original observation or 224 model input) is a property of where a box comes from; the
-/// conversions between frames are named ([`Self::to_input`], [`Self::to_original`],
-/// [`Self::normalized`]). Serialised as the array `[x1, y1, x2, y2]`.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(from = "[f64; 4]", into = "[f64; 4]")]
-pub struct PixelBox {
-    pub x1: f64,
-    pub y1: f64,
-    pub x2: f64,
-    pub y2: f64,
-}
-
-impl PixelBox {
-    pub const fn new(x1: f64, y1: f64, x2: f64, y2: f64) -> Self {
-        Self { x1, y1, x2, y2 }
-    }
-
-    /// The whole `w × h` image, `[0, 0, w, h]`.
-    pub fn image(w: usize, h: usize) -> Self {
-        Self::new(0.0, 0.0, w as f64, h as f64)
-    }
-
-    pub fn width(&self) -> f64 {
-        self.x2 - self.x1
-    }
-
-    pub fn height(&self) -> f64 {
-        self.y2 - self.y1
-    }
-
-    /// `min(width, height)`, the side the minimum-size rule reads.
-    pub fn min_side(&self) -> f64 {
-        self.width().min(self.height())
-    }
-
-    pub fn is_finite(&self) -> bool {
-        self.to_array().iter().all(|v| v.is_finite())
-    }
-
-    /// Positive width and height (false for NaN coordinates).
-    pub fn is_proper(&self) -> bool {
-        self.x2 > self.x1 && self.y2 > self.y1
-    }
-
-    /// Whether `other` lies inside `self` (edges included).
-    pub fn contains(&self, other: &PixelBox) -> bool {
-        other.x1 >= self.x1 && other.y1 >= self.y1 && other.x2 <= self.x2 && other.y2 <= self.y2
-    }
-
-    /// Intersection with `other`; not [`Self::is_proper`] when they do not overlap.
-    pub fn intersect(&self, other: &PixelBox) -> Self {
-        Self::new(
-            self.x1.max(other.x1),
-            self.y1.max(other.y1),
-            self.x2.min(other.x2),
-            self.y2.min(other.y2),
-        )
-    }
-
-    /// The box grown by `m` pixels on every side.
-    pub fn grow(&self, m: f64) -> Self {
-        Self::new(self.x1 - m, self.y1 - m, self.x2 + m, self.y2 + m)
-    }
-
-    /// Original-image box → model-input frame of `g` (no clipping).
-    pub fn to_input(&self, g: &ResizePad) -> Self {
-        let (x1, y1) = g.to_input(self.x1, self.y1);
-        let (x2, y2) = g.to_input(self.x2, self.y2);
-        Self::new(x1, y1, x2, y2)
-    }
-
-    /// Model-input box of `g` → original image (no clipping), the inverse of `resize_with_pad`.
-    pub fn to_original(&self, g: &ResizePad) -> Self {
-        let (x1, y1) = g.to_original(self.x1, self.y1);
-        let (x2, y2) = g.to_original(self.x2, self.y2);
-        Self::new(x1, y1, x2, y2)
-    }
-
-    /// `(x1/W, y1/H, x2/W, y2/H)` of a box in a `w × h` image: the crop-position MLP's input `b`
-    /// (eq. `eq:aug-prefix`).
-    pub fn normalized(&self, w: usize, h: usize) -> [f32; 4] {
-        let (w, h) = (w as f64, h as f64);
-        [
-            (self.x1 / w) as f32,
-            (self.y1 / h) as f32,
-            (self.x2 / w) as f32,
-            (self.y2 / h) as f32,
-        ]
-    }
-
-    pub fn to_array(&self) -> [f64; 4] {
-        [self.x1, self.y1, self.x2, self.y2]
-    }
-}
-
-impl From<[f64; 4]> for PixelBox {
-    fn from([x1, y1, x2, y2]: [f64; 4]) -> Self {
-        Self::new(x1, y1, x2, y2)
-    }
-}
-
-impl From<PixelBox> for [f64; 4] {
-    fn from(b: PixelBox) -> Self {
-        b.to_array()
-    }
-}
-
-impl std::fmt::Display for PixelBox {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "[{}, {}, {}, {}]", self.x1, self.y1, self.x2, self.y2)
     }
 }
 
@@ -403,30 +114,30 @@ fn linear_taps(in_len: usize, out_len: usize) -> Vec<(usize, usize, f32, f32)> {
 /// `resize_with_pad(img, out_h, out_w)` as LeRobot's pi0 preprocessing (see the module docs for
 /// the exact pipeline), returning `[3, out_h, out_w]` f32 in `[-1, 1]` and the geometry.
 pub fn resize_with_pad(
-    img: &ImageU8,
+    img: &RgbImage,
     out_h: usize,
     out_w: usize,
 ) -> Result<(ImageF32, ResizePad), ImageOpsError> {
     img.check()?;
-    let g = ResizePad::new(img.h, img.w, out_h, out_w)?;
+    let g = ResizePad::new(img.height, img.width, out_h, out_w)?;
     // Padding value 0.0 in [0, 1] space becomes -1 after x*2-1.
     let mut data = vec![-1.0f32; CHANNELS * out_h * out_w];
     let unit = |v: u8| f32::from(v) / 255.0;
-    if g.new_h == img.h && g.new_w == img.w {
+    if g.new_h == img.height && g.new_w == img.width {
         // Identity resize (F.interpolate to the same size is exact; LeRobot skips it at 224²).
         for ch in 0..CHANNELS {
-            for r in 0..img.h {
-                for c in 0..img.w {
-                    let v = unit(img.data[(r * img.w + c) * CHANNELS + ch]);
+            for r in 0..img.height {
+                for c in 0..img.width {
+                    let v = unit(img.data[(r * img.width + c) * CHANNELS + ch]);
                     data[(ch * out_h + r + g.pad_top) * out_w + c + g.pad_left] = v * 2.0 - 1.0;
                 }
             }
         }
     } else {
-        let ty = linear_taps(img.h, g.new_h);
-        let tx = linear_taps(img.w, g.new_w);
+        let ty = linear_taps(img.height, g.new_h);
+        let tx = linear_taps(img.width, g.new_w);
         for ch in 0..CHANNELS {
-            let px = |r: usize, c: usize| unit(img.data[(r * img.w + c) * CHANNELS + ch]);
+            let px = |r: usize, c: usize| unit(img.data[(r * img.width + c) * CHANNELS + ch]);
             for (r, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
                 for (c, &(x0, x1, wx0, wx1)) in tx.iter().enumerate() {
                     // torch evaluates `t0 * w0 + t1 * w1` per axis (width inner, height
@@ -460,12 +171,18 @@ pub fn resize_with_pad(
 /// box this equals `F.interpolate(img[y1:y2, x1:x2], bilinear, align_corners=False)` except at the
 /// crop border, where we read the true neighbours outside the crop instead of replicating the
 /// border. No antialias, as the base path. The box must be finite, non-empty and overlap the image.
-pub fn crop_and_resize(img: &ImageU8, b: PixelBox, out: usize) -> Result<ImageF32, ImageOpsError> {
+pub fn crop_and_resize(img: &RgbImage, b: PixelBox, out: usize) -> Result<ImageF32, ImageOpsError> {
     img.check()?;
     if out == 0 {
-        return Err(ImageOpsError::Empty { h: out, w: out });
+        return Err(ShapeError::Empty {
+            height: out,
+            width: out,
+        }
+        .into());
     }
-    let overlaps = b.intersect(&PixelBox::image(img.w, img.h)).is_proper();
+    let overlaps = b
+        .intersect(&PixelBox::image(img.width, img.height))
+        .is_proper();
     if !b.is_finite() || !b.is_proper() || !overlaps {
         return Err(ImageOpsError::BadBox(b));
     }
@@ -481,11 +198,12 @@ pub fn crop_and_resize(img: &ImageU8, b: PixelBox, out: usize) -> Result<ImageF3
             })
             .collect()
     };
-    let ty = taps(b.y1, b.y2, img.h);
-    let tx = taps(b.x1, b.x2, img.w);
+    let ty = taps(b.y1, b.y2, img.height);
+    let tx = taps(b.x1, b.x2, img.width);
     let mut data = vec![0.0f32; CHANNELS * out * out];
     for ch in 0..CHANNELS {
-        let px = |r: usize, c: usize| f64::from(img.data[(r * img.w + c) * CHANNELS + ch]) / 255.0;
+        let px =
+            |r: usize, c: usize| f64::from(img.data[(r * img.width + c) * CHANNELS + ch]) / 255.0;
         for (r, &(r0, r1, wy0, wy1)) in ty.iter().enumerate() {
             for (c, &(c0, c1, wx0, wx1)) in tx.iter().enumerate() {
                 let v = wy0 * (wx0 * px(r0, c0) + wx1 * px(r0, c1))
@@ -502,14 +220,14 @@ pub fn crop_and_resize(img: &ImageU8, b: PixelBox, out: usize) -> Result<ImageF3
 }
 
 /// Encodes an image as PNG bytes.
-pub fn encode_png(img: &ImageU8) -> Result<Vec<u8>, ImageOpsError> {
+pub fn encode_png(img: &RgbImage) -> Result<Vec<u8>, ImageOpsError> {
     img.check()?;
     let mut out = std::io::Cursor::new(Vec::new());
     image::write_buffer_with_format(
         &mut out,
         &img.data,
-        img.w as u32,
-        img.h as u32,
+        img.width as u32,
+        img.height as u32,
         image::ExtendedColorType::Rgb8,
         image::ImageFormat::Png,
     )?;
@@ -517,7 +235,7 @@ pub fn encode_png(img: &ImageU8) -> Result<Vec<u8>, ImageOpsError> {
 }
 
 /// Writes an image as a PNG file (debugging, saliency overlays).
-pub fn to_png(img: &ImageU8, path: impl AsRef<Path>) -> Result<(), ImageOpsError> {
+pub fn to_png(img: &RgbImage, path: impl AsRef<Path>) -> Result<(), ImageOpsError> {
     let bytes = encode_png(img)?;
     std::fs::write(path, bytes).map_err(|e| ImageOpsError::Png(image::ImageError::IoError(e)))
 }
@@ -537,13 +255,13 @@ fn heat_colour(t: f64) -> [f64; 3] {
 /// box outline (original-image coordinates, 2 px, white). Use `ResizePad::new(224, 224, 224, 224)`
 /// to overlay on a 224² input image.
 pub fn overlay_saliency(
-    img: &ImageU8,
+    img: &RgbImage,
     saliency: &[f32],
     grid: usize,
     geom: &ResizePad,
     box_original: Option<PixelBox>,
     alpha: f64,
-) -> Result<ImageU8, ImageOpsError> {
+) -> Result<RgbImage, ImageOpsError> {
     img.check()?;
     let mut out = img.clone();
     if grid == 0 || saliency.len() != grid * grid {
@@ -552,12 +270,12 @@ pub fn overlay_saliency(
             got: saliency.len(),
         });
     }
-    if img.h != geom.in_h || img.w != geom.in_w {
-        return Err(ImageOpsError::ShapeMismatch {
-            h: geom.in_h,
-            w: geom.in_w,
-            expected: geom.in_h * geom.in_w * CHANNELS,
-            got: img.data.len(),
+    if img.height != geom.in_h || img.width != geom.in_w {
+        return Err(ImageOpsError::WrongSize {
+            height: img.height,
+            width: img.width,
+            expected_h: geom.in_h,
+            expected_w: geom.in_w,
         });
     }
     let max = saliency
@@ -574,8 +292,8 @@ pub fn overlay_saliency(
         }
     };
     let alpha = alpha.clamp(0.0, 1.0);
-    for r in 0..img.h {
-        for c in 0..img.w {
+    for r in 0..img.height {
+        for c in 0..img.width {
             // Pixel centre → model-input frame → grid cell coordinates (align_corners=False).
             let (u, v) = geom.to_input(c as f64 + 0.5, r as f64 + 0.5);
             let gx = (u * grid as f64 / geom.out_w as f64 - 0.5).clamp(0.0, (grid - 1) as f64);
@@ -598,16 +316,16 @@ pub fn overlay_saliency(
     }
     if let Some(b) = box_original.filter(PixelBox::is_finite) {
         let clampi = |v: f64, hi: usize| v.floor().clamp(0.0, (hi - 1) as f64) as usize;
-        let (c1, c2) = (clampi(b.x1, img.w), clampi(b.x2 - 1.0, img.w));
-        let (r1, r2) = (clampi(b.y1, img.h), clampi(b.y2 - 1.0, img.h));
+        let (c1, c2) = (clampi(b.x1, img.width), clampi(b.x2 - 1.0, img.width));
+        let (r1, r2) = (clampi(b.y1, img.height), clampi(b.y2 - 1.0, img.height));
         let white = [255u8; 3];
         for t in 0..2usize {
             for c in c1..=c2.max(c1) {
-                out.set_pixel((r1 + t).min(img.h - 1), c, white);
+                out.set_pixel((r1 + t).min(img.height - 1), c, white);
                 out.set_pixel(r2.saturating_sub(t), c, white);
             }
             for r in r1..=r2.max(r1) {
-                out.set_pixel(r, (c1 + t).min(img.w - 1), white);
+                out.set_pixel(r, (c1 + t).min(img.width - 1), white);
                 out.set_pixel(r, c2.saturating_sub(t), white);
             }
         }
@@ -620,91 +338,8 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    fn random_image(rng: &mut impl Rng, h: usize, w: usize) -> ImageU8 {
-        ImageU8::new(h, w, (0..h * w * 3).map(|_| rng.random()).collect()).unwrap()
-    }
-
-    #[test]
-    fn geometry_matches_python_arithmetic() {
-        // (H, W) -> (new_h, new_w, pad_top, pad_left), values from Python's
-        // `ratio = max(W/224, H/224); int(H/ratio), int(W/ratio)`.
-        for (h, w, nh, nw) in [
-            (224usize, 224usize, 224usize, 224usize),
-            (256, 256, 224, 224),
-            (480, 640, 168, 224),
-            (640, 480, 224, 168),
-            (100, 1000, 22, 224),
-            (257, 999, 57, 224),
-            (720, 1280, 126, 224),
-            (225, 225, 223, 223), // 225/(225/224) = 223.99999999999997 -> 223
-            (300, 224, 224, 167),
-        ] {
-            let g = ResizePad::new(h, w, 224, 224).unwrap();
-            assert_eq!((g.new_h, g.new_w), (nh, nw), "{h}x{w}");
-            assert_eq!(g.pad_top, (224 - nh) / 2);
-            assert_eq!(g.pad_left, (224 - nw) / 2);
-        }
-        let g = ResizePad::new(480, 640, 224, 224).unwrap();
-        assert_eq!((g.pad_top, g.pad_left), (28, 0));
-        assert!(matches!(
-            ResizePad::new(1, 1000, 224, 224),
-            Err(ImageOpsError::DegenerateResize { .. })
-        ));
-        assert!(ResizePad::new(0, 10, 224, 224).is_err());
-    }
-
-    #[test]
-    fn forward_inverse_round_trip() {
-        for (h, w) in [(256usize, 256usize), (480, 640), (640, 480), (224, 224)] {
-            let g = ResizePad::new(h, w, 224, 224).unwrap();
-            // Content box maps to the whole original image.
-            let full = g.content_box().to_original(&g);
-            for (a, b) in full.to_array().iter().zip([0.0, 0.0, w as f64, h as f64]) {
-                assert!((a - b).abs() < 1e-9, "{h}x{w}: {full}");
-            }
-            for b in [[10.0, 20.0, 100.5, 130.25], [0.0, 0.0, 1.0, 1.0]] {
-                let rt = PixelBox::from(b).to_original(&g).to_input(&g);
-                for (x, y) in rt.to_array().iter().zip(b) {
-                    assert!((x - y).abs() < 1e-9);
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn pixel_box_is_an_array_on_the_wire_and_names_its_conversions() {
-        let b = PixelBox::new(10.0, 20.0, 110.5, 70.0);
-        let j = serde_json::to_string(&b).unwrap();
-        assert_eq!(j, "[10.0,20.0,110.5,70.0]");
-        assert_eq!(serde_json::from_str::<PixelBox>(&j).unwrap(), b);
-        assert_eq!((b.width(), b.height(), b.min_side()), (100.5, 50.0, 50.0));
-        assert_eq!(b.to_string(), "[10, 20, 110.5, 70]");
-        // 480x640 (HxW) → 224: scale 640/224 on both axes, 28 rows of padding on top.
-        let g = ResizePad::new(480, 640, 224, 224).unwrap();
-        let s = 640.0 / 224.0;
-        let i = b.to_input(&g);
-        let e = [10.0 / s, 20.0 / s + 28.0, 110.5 / s, 70.0 / s + 28.0];
-        assert!(i
-            .to_array()
-            .iter()
-            .zip(e)
-            .all(|(x, y)| (x - y).abs() < 1e-12));
-        assert_eq!(
-            b.normalized(640, 480),
-            [10.0 / 640.0, 20.0 / 480.0, 110.5 / 640.0, 70.0 / 480.0]
-        );
-        let whole = PixelBox::image(640, 480);
-        assert!(whole.contains(&b) && !b.contains(&whole));
-        assert_eq!(
-            b.intersect(&PixelBox::new(0.0, 0.0, 50.0, 30.0)),
-            PixelBox::new(10.0, 20.0, 50.0, 30.0)
-        );
-        assert!(!b
-            .intersect(&PixelBox::new(200.0, 0.0, 300.0, 10.0))
-            .is_proper());
-        assert!(!PixelBox::new(f64::NAN, 0.0, 1.0, 1.0).is_proper());
-        assert!(!PixelBox::new(f64::INFINITY, 0.0, 1.0, 1.0).is_finite());
-        assert_eq!(b.grow(1.5), PixelBox::new(8.5, 18.5, 112.0, 71.5));
+    fn random_image(rng: &mut impl Rng, h: usize, w: usize) -> RgbImage {
+        RgbImage::new(h, w, (0..h * w * 3).map(|_| rng.random()).collect()).unwrap()
     }
 
     #[test]
@@ -755,7 +390,7 @@ mod tests {
                 data.extend([v, v, v]);
             }
         }
-        let img = ImageU8::new(2, 4, data).unwrap();
+        let img = RgbImage::new(2, 4, data).unwrap();
         let (out, g) = resize_with_pad(&img, 8, 8).unwrap();
         assert_eq!((g.new_h, g.new_w, g.pad_top, g.pad_left), (4, 8, 2, 0));
         // Padding rows are exactly -1.
@@ -787,7 +422,7 @@ mod tests {
                 data.extend(if c < 320 { [255u8, 0, 0] } else { [0, 0, 255] });
             }
         }
-        let img = ImageU8::new(480, 640, data).unwrap();
+        let img = RgbImage::new(480, 640, data).unwrap();
         let (out, g) = resize_with_pad(&img, 224, 224).unwrap();
         assert_eq!((g.pad_top, g.new_h), (28, 168));
         assert_eq!(out.at(0, 27, 5), -1.0);
@@ -828,7 +463,7 @@ mod tests {
     fn crop_upsamples_a_constant_region() {
         // A white square at rows/cols 100..150 of a black 300x300 image; cropping its interior
         // gives an all-white output.
-        let mut img = ImageU8::filled(300, 300, [0, 0, 0]).unwrap();
+        let mut img = RgbImage::filled(300, 300, [0, 0, 0]).unwrap();
         for r in 100..150 {
             for c in 100..150 {
                 img.set_pixel(r, c, [255, 255, 255]);
@@ -854,7 +489,7 @@ mod tests {
             0.5,
         )
         .unwrap();
-        assert_eq!((ov.h, ov.w), (48, 64));
+        assert_eq!((ov.height, ov.width), (48, 64));
         assert_eq!(ov.pixel(8, 20), [255, 255, 255]); // top edge of the outline
         let bytes = encode_png(&ov).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
@@ -897,7 +532,7 @@ mod tests {
                 let out = st.tensor(&format!("out.{i}")).unwrap();
                 let (h, w) = (raw.shape()[0], raw.shape()[1]);
                 let (oh, ow) = (out.shape()[1], out.shape()[2]);
-                let img = ImageU8::new(h, w, raw.data().to_vec()).unwrap();
+                let img = RgbImage::new(h, w, raw.data().to_vec()).unwrap();
                 let expect: Vec<f32> = out
                     .data()
                     .chunks_exact(4)
@@ -926,11 +561,11 @@ mod tests {
 
     #[test]
     fn constructor_checks() {
-        assert!(ImageU8::new(2, 2, vec![0; 11]).is_err());
-        assert!(ImageU8::new(0, 2, vec![]).is_err());
-        let bad = ImageU8 {
-            h: 2,
-            w: 2,
+        assert!(RgbImage::new(2, 2, vec![0; 11]).is_err());
+        assert!(RgbImage::new(0, 2, vec![]).is_err());
+        let bad = RgbImage {
+            height: 2,
+            width: 2,
             data: vec![0; 5],
         };
         assert!(resize_with_pad(&bad, 224, 224).is_err());

@@ -22,7 +22,6 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use candle_core::Tensor;
-use serde::Serialize;
 
 use crate::data::tokenizer::PromptTokenizer;
 use crate::error::{Error, Result};
@@ -40,19 +39,7 @@ use crate::policy::window::WindowConfig;
 pub use crate::policy::diagnostics::{Diagnostics, PhaseTimes};
 pub use crate::policy::observation::Observation;
 
-/// The paper's variants (Tables 1–2) plus calibration.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Mode {
-    /// Base π0: one chunk, no gate (the checkpoint decides whether registers exist).
-    Pi0,
-    /// π0 + Registers: as `Pi0`, but the model must carry register tokens.
-    Registers,
-    /// π0 + Cropping: refine with a box supplied by the caller (e.g. an external VLM).
-    ExternalCrop,
-    /// Full AtVLA: K samples, gate, rollout, window search, crop refinement.
-    Atvla,
-}
+pub use atvla_types::Mode;
 
 #[derive(Debug, Clone)]
 pub struct PolicyConfig {
@@ -95,13 +82,8 @@ impl Default for PolicyConfig {
     }
 }
 
-pub struct PolicyOutput {
-    /// `[H, A]` in the model's (normalised, padded) action space.
-    pub actions: Vec<f32>,
-    pub horizon: usize,
-    pub action_dim: usize,
-    pub diagnostics: Diagnostics,
-}
+/// The chunk in the model's (normalised, padded) action space, `[H, A]`, and what the call decided.
+pub type PolicyOutput = atvla_types::ActionReply<Diagnostics>;
 
 pub struct AtvlaPolicy {
     pub model: Pi0Model,
@@ -343,7 +325,7 @@ impl AtvlaPolicy {
             }),
             // The caller's box replaces the rollout's (the gate still decides when): the
             // controls of the embedded demo that move the crop elsewhere.
-            Mode::Atvla if fired && obs.external_box.is_some() => Some(Located {
+            Mode::Atvla if fired && obs.crop.is_some() => Some(Located {
                 crop: Ok(self.external_selection(obs, prep)?),
                 saliency: None,
             }),

@@ -15,7 +15,7 @@ use crate::model::PrefixCache;
 use crate::policy::atvla::AtvlaPolicy;
 use crate::policy::diagnostics::{Phase, PhaseTimer};
 use crate::policy::invalid::InvalidRollout;
-use crate::policy::observation::{Observation, Prepared};
+use crate::policy::observation::{camera, ExternalCrop, Observation, Prepared};
 use crate::policy::rollout::{
     action_rows, layer_matrix, rollout_rows, saliency, LayerMatrix, RolloutError, SaliencyMap,
     TokenLayout,
@@ -217,15 +217,18 @@ impl AtvlaPolicy {
         obs: &Observation,
         prep: &Prepared,
     ) -> Result<Selection> {
-        let b = obs
-            .external_box
-            .ok_or_else(|| Error::input("mode external-crop needs a box (external_box)"))?;
-        let cam = obs.crop_camera;
-        let img = obs.camera(cam)?;
-        if !(b.is_finite() && b.is_proper() && PixelBox::image(img.w, img.h).contains(&b)) {
+        let ExternalCrop {
+            camera: cam,
+            bbox: b,
+        } = obs
+            .crop
+            .ok_or_else(|| Error::input("mode external-crop needs a box (Observation::crop)"))?;
+        let img = camera(obs, cam)?;
+        if !(b.is_finite() && b.is_proper() && PixelBox::image(img.width, img.height).contains(&b))
+        {
             return Err(Error::input(format!(
                 "external box {b} is not a non-empty box inside the {}x{} (WxH) image of camera {cam}",
-                img.w, img.h
+                img.width, img.height
             )));
         }
         let geom = prep.geoms[cam]
@@ -235,7 +238,7 @@ impl AtvlaPolicy {
             camera: cam,
             box_original: b,
             box_input: b.to_input(geom),
-            box_normalized: b.normalized(img.w, img.h),
+            box_normalized: b.normalized(img.width, img.height),
             score: None,
         })
     }
@@ -244,7 +247,7 @@ impl AtvlaPolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::image::ImageU8;
+    use crate::data::image::RgbImage;
     use crate::data::tokenizer::{PromptStyle, PromptTokenizer};
     use crate::model::{gaussian_noise, Pi0Model, PrefillOptions, SampleOptions};
     use crate::policy::atvla::PolicyConfig;
@@ -299,11 +302,10 @@ mod tests {
         .unwrap();
         let pixels = (0..240 * 320 * 3).map(|i| (i * 37 % 251) as u8).collect();
         let obs = Observation {
-            images: vec![Some(ImageU8::new(240, 320, pixels).unwrap()), None, None],
+            images: vec![Some(RgbImage::new(240, 320, pixels).unwrap()), None, None],
             state: vec![0.1; 8],
             prompt: "open the drawer".into(),
-            external_box: None,
-            crop_camera: 0,
+            crop: None,
         };
         let m = &pol.model;
         let prep = prepare(m, pol.tokenizer.as_ref(), &obs).unwrap();

@@ -5,39 +5,21 @@
 
 use candle_core::Tensor;
 
-use crate::data::image::{resize_with_pad, ImageU8, PixelBox, ResizePad};
+use crate::data::image::{resize_with_pad, ResizePad, RgbImage};
 use crate::data::tokenizer::PromptTokenizer;
 use crate::error::{Error, Result};
 use crate::model::{Pi0Model, PrefixInputs};
 
-/// One observation at native resolution.
-#[derive(Debug, Clone)]
-pub struct Observation {
-    /// One slot per model camera; `None` = missing camera (masked).
-    pub images: Vec<Option<ImageU8>>,
-    /// Normalised proprioceptive state, unpadded.
-    pub state: Vec<f32>,
-    pub prompt: String,
-    /// Crop box in the original pixels of `crop_camera`: the box of every call in mode
-    /// `ExternalCrop`; in mode `Atvla` it replaces the rollout's window on the calls the gate
-    /// fires (the gate decides when, the caller where).
-    pub external_box: Option<PixelBox>,
-    pub crop_camera: usize,
-}
+pub use atvla_types::{ExternalCrop, Observation};
 
-impl Observation {
-    /// The original image of camera `cam`.
-    pub fn camera(&self, cam: usize) -> Result<&ImageU8> {
-        self.images
-            .get(cam)
-            .and_then(Option::as_ref)
-            .ok_or_else(|| {
-                Error::input(format!(
-                    "camera {cam} is missing (the observation has {} camera slots)",
-                    self.images.len()
-                ))
-            })
-    }
+/// The original image of camera `cam`, or an input error naming the camera.
+pub(crate) fn camera(obs: &Observation, cam: usize) -> Result<&RgbImage> {
+    obs.camera(cam).ok_or_else(|| {
+        Error::input(format!(
+            "camera {cam} is missing (the observation has {} camera slots)",
+            obs.images.len()
+        ))
+    })
 }
 
 /// The preprocessed base observation.

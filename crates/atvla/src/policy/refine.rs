@@ -11,7 +11,7 @@ use crate::model::{PrefixCache, SampleOptions};
 use crate::policy::atvla::AtvlaPolicy;
 use crate::policy::diagnostics::{Phase, PhaseTimer};
 use crate::policy::locate::Selection;
-use crate::policy::observation::{Observation, Prepared};
+use crate::policy::observation::{camera, Observation, Prepared};
 
 /// The refined prediction.
 pub(crate) struct Refined {
@@ -33,7 +33,7 @@ impl AtvlaPolicy {
     ) -> Result<Refined> {
         let m = &self.model;
         let s = m.cfg.vision.image_size;
-        let img = obs.camera(sel.camera)?;
+        let img = camera(obs, sel.camera)?;
         let (embs, crop) = timer.time(Phase::CropEncode, || -> Result<_> {
             let crop = crop_and_resize(img, sel.box_original, s)?;
             let kept = self.cfg.return_crop.then(|| crop.clone());
