@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """CPU benchmark of LeRobot 0.6.1's PyTorch pi0 training step (the reference side of
-crates/atvla/examples/bench_train.rs).
+crates/atvla-train/examples/bench_train.rs).
 
 One step is what `lerobot-train`'s `update_policy` does (lerobot 0.6.1 `scripts/lerobot_train.py`)
 without the accelerator: `loss, _ = policy.forward(batch)`, `loss.backward()`,

@@ -25,7 +25,7 @@ OUT=${OUT:-bench-out/train_demo}
 TARGET=${CARGO_TARGET_DIR:-target}
 if [ -z "${BIN:-}" ] || [ -z "${BENCH:-}" ]; then
   cargo build --release -q -p atvla-cli
-  cargo build --release -q -p atvla --example bench_train
+  cargo build --release -q -p atvla-train --example bench_train
 fi
 BIN=${BIN:-$TARGET/release/atvla}
 BENCH=${BENCH:-$TARGET/release/examples/bench_train}

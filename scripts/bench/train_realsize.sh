@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Real-size π0 training step on this CPU (≈3.3 B parameters, random weights), side by side, one
-# process at a time: ours (crates/atvla/examples/bench_train.rs: frozen base, LoRA rank 32 in
+# process at a time: ours (crates/atvla-train/examples/bench_train.rs: frozen base, LoRA rank 32 in
 # SigLIP, Gemma and the expert, the action head in full, per-layer recomputation) and LeRobot
 # 0.6.1's PyTorch step (scripts/bench/lerobot_train_step.py: the same trainable set through PEFT,
 # gradient checkpointing). Same batch size, cameras, thread count and frozen dtype. Peak memory
@@ -36,7 +36,7 @@ for side in $SIDES; do
   uptime | tee "$OUT/$side.uptime"
   case $side in
     atvla)
-      cargo build --release -q -p atvla --example bench_train
+      cargo build --release -q -p atvla-train --example bench_train
       BIN=${CARGO_TARGET_DIR:-target}/release/examples/bench_train
       echo "== atvla: batch $BATCH, $CAMERAS camera(s), $DTYPE base, LoRA r=$RANK, recompute $RECOMPUTE"
       locked /usr/bin/time -v env RAYON_NUM_THREADS="$THREADS" "$BIN" --preset pi0 --dtype "$DTYPE" \

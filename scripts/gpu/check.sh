@@ -54,13 +54,13 @@ t_start=$(date +%s)
 
 if [ -z "$BIN" ] || [ -z "$TRAIN_BIN" ]; then
     if [ "$DRY" = 1 ]; then
-        cargo build --release -q -p atvla-cli && cargo build --release -q -p atvla --example bench_train || exit 1
+        cargo build --release -q -p atvla-cli && cargo build --release -q -p atvla-train --example bench_train || exit 1
         BIN=${BIN:-${CARGO_TARGET_DIR:-target}/release/atvla}
         TRAIN_BIN=${TRAIN_BIN:-${CARGO_TARGET_DIR:-target}/release/examples/bench_train}
     else
         scripts/build-cuda.sh || exit 1
         (source scripts/cuda-env.sh && CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$ROOT/target-cuda} \
-            cargo build --release --locked -q -p atvla --example bench_train --features cuda) || exit 1
+            cargo build --release --locked -q -p atvla-train --example bench_train --features cuda) || exit 1
         BIN=${BIN:-target-cuda/release/atvla}
         TRAIN_BIN=${TRAIN_BIN:-target-cuda/release/examples/bench_train}
     fi

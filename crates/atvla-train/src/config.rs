@@ -1,12 +1,12 @@
 //! The run's configuration: one JSON file (or a preset), fully resolved into the trainer's typed
-//! pieces (`atvla::train::{TrainableSpec, AdamWConfig, Schedule}`) and saved beside the run, so a
+//! pieces (`crate::{TrainableSpec, AdamWConfig, Schedule}`) and saved beside the run, so a
 //! resume can check it continues the same run.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use atvla::train::select::Group;
-use atvla::train::{AdamWConfig, LoraSpec, Schedule, TrainableSpec};
+use crate::select::Group;
+use crate::{AdamWConfig, LoraSpec, Schedule, TrainableSpec};
 use candle_core::DType;
 use serde::{Deserialize, Serialize};
 
@@ -38,7 +38,7 @@ pub struct TrainConfig {
     /// stored, so a phase hands the next exactly what it trained.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub round_export: bool,
-    /// Recompute each joint layer in the backward (`atvla::train::remat`): activation memory
+    /// Recompute each joint layer in the backward (`atvla::nn::remat`): activation memory
     /// of one layer instead of all of them, for one extra forward.
     #[serde(default = "yes")]
     pub recompute: bool,
@@ -146,7 +146,7 @@ impl BaseDtype {
     }
 }
 
-/// Which parameters train (see `atvla::train::select`); the default trains nothing.
+/// Which parameters train (see `crate::select`); the default trains nothing.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainableConfig {

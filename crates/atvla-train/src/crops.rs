@@ -13,10 +13,10 @@
 //! restores bit for bit.
 
 use atvla::data::image::{crop_and_resize, PixelBox, ResizePad, RgbImage};
+use atvla::objective::grounding::{patch_mask, RegionTarget};
+use atvla::objective::{Batch, BatchSource, CropBatch};
 use atvla::policy::atvla::Observation;
 use atvla::policy::{InvalidRollout, Selection};
-use atvla::train::grounding::{patch_mask, RegionTarget};
-use atvla::train::{Batch, BatchSource, CropBatch};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 

@@ -335,7 +335,7 @@ pub struct PlanRow {
     pub milestones: Vec<Milestone>,
 }
 
-/// The trainable groups of `t`, by the names of `atvla::train::select` (plus `box_head`).
+/// The trainable groups of `t`, by the names of `crate::select` (plus `box_head`).
 pub fn trainable_groups(t: &TrainableConfig) -> Vec<String> {
     let mut g = Vec::new();
     if let Some(l) = &t.lora {

@@ -13,7 +13,7 @@ use std::sync::Arc;
 
 use atvla::data::image::{resize_with_pad, RgbImage};
 use atvla::data::tokenizer::PromptTokenizer;
-use atvla::train::{Batch, BatchSource};
+use atvla::objective::{Batch, BatchSource};
 use atvla::Pi0Config;
 use atvla_dataset::boxes::Boxes;
 use atvla_dataset::chunk::DEFAULT_TOLERANCE_S;

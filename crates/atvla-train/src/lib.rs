@@ -1,9 +1,12 @@
-//! `atvla train`: π0's own flow-matching objective fine-tuned on a LeRobot dataset, over a frozen
-//! base checkpoint, with any set of trainable parameters (`atvla::train`).
+//! `atvla train`: every weight update. π0's own flow-matching objective (or AtVLA's,
+//! `atvla::objective`) fine-tuned on a LeRobot dataset over a frozen base checkpoint: trainable
+//! sets by name ([`select`]), f32 parameters and LoRA adapters over the base ([`params`]), AdamW
+//! with groups, clipping and accumulation ([`optim`]), learning-rate schedules ([`schedule`]),
+//! the step ([`step`]), and the run around them.
 //!
 //! ```text
 //! LeRobot dataset ─ Loader (seeded order) ─ embodiment (state, delta actions, norm stats) ─▶ Batch
-//! Batch ─ atvla::train::train_step (loss, backward, reduce, AdamW) ─▶ metrics.jsonl, loss.png
+//! Batch ─ step::train_step (loss, backward, reduce, AdamW) ─▶ metrics.jsonl, loss.png
 //! every save_every steps ─▶ checkpoints/NNNNNN/{pretrained_model, training_state}, last → NNNNNN
 //! ```
 //!
@@ -23,13 +26,23 @@ pub mod error;
 pub mod heldout;
 pub mod metrics;
 pub mod offline;
+pub mod optim;
+pub mod params;
 pub mod plot;
 pub mod scatter;
+pub mod schedule;
+pub mod select;
 pub mod state;
 pub mod stats;
+pub mod step;
 pub mod trainer;
 
 pub use config::TrainConfig;
 pub use curriculum::Curriculum;
 pub use error::{Result, TrainError};
+pub use optim::{AdamW, AdamWConfig, GradReducer, Grads, ParamGroup, SingleProcess};
+pub use params::TrainableParams;
+pub use schedule::Schedule;
+pub use select::{LoraSpec, TrainableSpec};
+pub use step::{train_step, StepOptions, StepReport};
 pub use trainer::{Trainer, TrainerPaths};

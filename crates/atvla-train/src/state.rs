@@ -19,9 +19,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use crate::optim::Moments;
+use crate::{AdamW, TrainableParams};
 use atvla::model::checkpoint::{self, CheckpointLayout};
-use atvla::train::optim::Moments;
-use atvla::train::{AdamW, TrainableParams};
 use atvla::Pi0Config;
 use atvla_embodiment::policy_dir::{self, NORM_STATS_FILE};
 use atvla_embodiment::{EmbodimentSpec, NormStats};

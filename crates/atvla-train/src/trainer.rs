@@ -6,17 +6,15 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+use crate::select::group_of;
+use crate::{train_step, AdamW, Schedule, SingleProcess, StepOptions, StepReport, TrainableParams};
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::checkpoint::{add_modules, load_params_with};
 use atvla::model::pi0::open_checkpoint;
 use atvla::model::LoadOptions;
+use atvla::objective::{flow_matching_loss, training_loss, Batch, BatchSource, Objectives};
 use atvla::policy::atvla::{AtvlaPolicy, Mode, PolicyConfig};
 use atvla::policy::gate::Gate;
-use atvla::train::select::group_of;
-use atvla::train::{
-    flow_matching_loss, train_step, training_loss, AdamW, Batch, BatchSource, Objectives, Schedule,
-    SingleProcess, StepOptions, StepReport, TrainableParams,
-};
 use atvla::Pi0Config;
 use atvla_dataset::boxes::Boxes;
 use atvla_dataset::LeRobotDataset;

@@ -108,7 +108,7 @@ fn loss_falls_and_the_export_is_the_trained_model() {
     let merged = Pi0Model::from_dir(&export, DType::F32, &Device::Cpu).unwrap();
     let batch = t.batch_of(&eval).unwrap();
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(11);
-    let exported = atvla::train::flow_matching_loss(&merged, &batch, &mut rng)
+    let exported = atvla::objective::flow_matching_loss(&merged, &batch, &mut rng)
         .unwrap()
         .to_scalar::<f32>()
         .unwrap() as f64;

@@ -44,14 +44,15 @@ pub enum Error {
 
 pub type Result<T> = std::result::Result<T, Error>;
 
+// Public: the training crate's optimiser, parameters and step report model errors in these terms.
 impl Error {
-    pub(crate) fn input(msg: impl Into<String>) -> Self {
+    pub fn input(msg: impl Into<String>) -> Self {
         Error::Input(msg.into())
     }
-    pub(crate) fn config(msg: impl Into<String>) -> Self {
+    pub fn config(msg: impl Into<String>) -> Self {
         Error::Config(msg.into())
     }
-    pub(crate) fn internal(msg: impl Into<String>) -> Self {
+    pub fn internal(msg: impl Into<String>) -> Self {
         Error::Internal(msg.into())
     }
 }

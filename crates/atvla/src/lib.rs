@@ -7,8 +7,8 @@ pub mod data;
 pub mod error;
 pub mod model;
 pub mod nn;
+pub mod objective;
 pub mod policy;
-pub mod train;
 
 pub use config::{GemmaConfig, Pi0Config, VisionConfig};
 pub use error::{Error, Result};

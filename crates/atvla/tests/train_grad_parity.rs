@@ -15,8 +15,8 @@ use std::path::{Path, PathBuf};
 
 use atvla::model::checkpoint::{canonical_name, TensorSource};
 use atvla::model::{load_config, param_shapes, Pi0Model, Weights};
-use atvla::train::remat::Recomputation;
-use atvla::train::{flow_matching_loss, Batch};
+use atvla::nn::remat::Recomputation;
+use atvla::objective::{flow_matching_loss, Batch};
 use candle_core::{DType, Device, IndexOp, Tensor, Var};
 
 /// Gradients agree to this fraction of each reference tensor's max-abs (f32 on both sides).

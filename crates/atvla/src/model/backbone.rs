@@ -13,9 +13,9 @@ use crate::error::{Error, Result};
 use crate::model::gemma::{joint_layer, GemmaStream, LayerContext, StreamIn};
 use crate::model::masks::additive;
 use crate::model::params::Params;
+use crate::nn::remat::{Block, Recomputation};
 use crate::nn::rope::rope_tables;
 use crate::nn::{Kernels, KvBlock};
-use crate::train::remat::{Block, Recomputation};
 
 /// The two Gemma stacks of π0 (same depth and head geometry, checked by `Pi0Config::validate`).
 pub struct JointBackbone {
@@ -109,7 +109,7 @@ impl JointBackbone {
     }
 
     /// The training pass `[prefix, suffix]` (no cache, differentiable kernels) with each joint
-    /// layer recomputed in the backward ([`crate::train::remat`], as openpi's `nn.remat` per
+    /// layer recomputed in the backward ([`crate::nn::remat`], as openpi's `nn.remat` per
     /// layer): only each layer's input and output stay alive between forward and backward.
     /// Returns both streams' last hidden states, and with `probs` each layer's head-mean
     /// attention `[B, S, S]` (differentiable: it leaves each recomputed block beside the hidden

@@ -7,8 +7,8 @@ use candle_core::{DType, Tensor};
 use crate::error::{Error, Result};
 use crate::model::params::Params;
 use crate::model::prefix::PrefixEncoder;
+use crate::nn::remat::Recomputation;
 use crate::nn::{act, Kernels, Linear};
-use crate::train::remat::Recomputation;
 
 /// Where AtVLA's crop-position MLP sits in the checkpoint (top level, like π0's projections);
 /// `Pi0Model::from_dir` reads its hidden width from `fc1.weight`.

@@ -43,8 +43,8 @@ pub struct Pi0Model {
     /// The box head `L_cp` trains, when the checkpoint has one.
     pub box_head: Option<BoxHead>,
     /// Training only: recompute each joint layer in the backward of [`Self::loss`]
-    /// (`train::remat`); `None` keeps the plain graph.
-    pub recompute: Option<crate::train::remat::Recomputation>,
+    /// (`nn::remat`); `None` keeps the plain graph.
+    pub recompute: Option<crate::nn::remat::Recomputation>,
 }
 
 /// PaliGemma's `model` node and the expert's, under openpi's `paligemma_with_expert` module.
@@ -569,7 +569,7 @@ impl Pi0Model {
 
     /// The training forward of [`Self::loss`], with what AtVLA's objectives read besides the
     /// element-wise loss: with `probs`, every layer's head-mean attention `[B, N, N]` over the
-    /// joint sequence, differentiable (`L_ag`, [`crate::train::grounding`]; with recomputation
+    /// joint sequence, differentiable (`L_ag`, [`crate::objective::grounding`]; with recomputation
     /// they leave each recomputed layer beside its outputs), and Gemma's last prefix hidden
     /// state (`L_cp`, [`crate::model::box_head`]).
     pub fn training_pass(

@@ -163,7 +163,7 @@ impl PrefixEncoder {
         &self,
         inp: &PrefixInputs,
         kernels: Kernels,
-        remat: Option<&crate::train::remat::Recomputation>,
+        remat: Option<&crate::nn::remat::Recomputation>,
     ) -> Result<Prefix> {
         let b = self.validate(inp)?;
         let d = self.width;

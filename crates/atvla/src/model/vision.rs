@@ -11,8 +11,8 @@ use candle_core::{DType, Result as CResult, Tensor};
 use crate::config::VisionConfig;
 use crate::error::Result;
 use crate::model::params::Params;
+use crate::nn::remat::{Block, Recomputation};
 use crate::nn::{act, attention, AttentionOptions, Kernels, KvBlock, Linear};
-use crate::train::remat::{Block, Recomputation};
 use std::sync::Arc;
 
 /// Where the register tokens `r_1..r_Nr` sit under the tower (next to the other embeddings);

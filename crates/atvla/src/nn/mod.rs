@@ -15,6 +15,7 @@ pub mod mkl;
 pub mod norm;
 pub mod onepass;
 pub mod paths;
+pub mod remat;
 pub mod rope;
 
 pub use attention::{attention, AttentionOptions, AttentionOutput, KvBlock};

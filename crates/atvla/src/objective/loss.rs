@@ -9,9 +9,9 @@ use crate::error::{Error, Result};
 use crate::model::box_head::box_loss;
 use crate::model::pi0::Pi0Model;
 use crate::nn::Kernels;
+use crate::objective::batch::Batch;
+use crate::objective::grounding::{grounding_loss, RegionTarget, AG_EPS};
 use crate::policy::rollout::action_rows;
-use crate::train::batch::Batch;
-use crate::train::grounding::{grounding_loss, RegionTarget, AG_EPS};
 
 /// Beta(α, 1)'s first parameter in π0's time sampling.
 pub const TIME_BETA_ALPHA: f64 = 1.5;

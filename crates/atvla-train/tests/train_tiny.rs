@@ -1,19 +1,22 @@
 //! Training on the tiny π0: the loss falls, exactly the trainable set moves, frozen tensors get
 //! no gradient, and a merged LoRA checkpoint gives the unmerged model's outputs.
 
+// The model crate's test helpers (deterministic tensors), shared rather than copied.
+#[path = "../../atvla/tests/common/mod.rs"]
 mod common;
 
 use std::collections::BTreeMap;
 
 use atvla::model::checkpoint::random_params;
 use atvla::model::pi0::Pi0Model;
-use atvla::train::optim::Grads;
-use atvla::train::remat::Recomputation;
-use atvla::train::{
-    flow_matching_loss, train_step, AdamW, AdamWConfig, Batch, BatchSource, LoraSpec, Schedule,
-    SingleProcess, StepOptions, TrainableParams, TrainableSpec,
-};
+use atvla::nn::remat::Recomputation;
+use atvla::objective::{flow_matching_loss, Batch, BatchSource};
 use atvla::Pi0Config;
+use atvla_train::optim::Grads;
+use atvla_train::{
+    train_step, AdamW, AdamWConfig, LoraSpec, Schedule, SingleProcess, StepOptions,
+    TrainableParams, TrainableSpec,
+};
 use candle_core::{DType, Device, Tensor};
 use common::{det, max_abs};
 

@@ -7,7 +7,7 @@
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 
-use crate::error::{Error, Result};
+use atvla::error::{Error, Result};
 
 /// Trainable tensors that share a learning-rate multiplier and a weight decay.
 #[derive(Debug, Clone)]

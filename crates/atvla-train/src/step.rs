@@ -4,14 +4,14 @@
 use candle_core::DType;
 use rand::Rng;
 
-use crate::config::Pi0Config;
-use crate::error::{Error, Result};
-use crate::train::batch::BatchSource;
-use crate::train::loss::{training_loss, Objectives};
-use crate::train::optim::{AdamW, GradReducer, Grads};
-use crate::train::params::TrainableParams;
-use crate::train::remat::Recomputation;
-use crate::train::schedule::Schedule;
+use crate::optim::{AdamW, GradReducer, Grads};
+use crate::params::TrainableParams;
+use crate::schedule::Schedule;
+use atvla::error::{Error, Result};
+use atvla::nn::remat::Recomputation;
+use atvla::objective::batch::BatchSource;
+use atvla::objective::loss::{training_loss, Objectives};
+use atvla::Pi0Config;
 
 /// How a step runs.
 #[derive(Debug, Clone)]
@@ -20,7 +20,7 @@ pub struct StepOptions {
     pub accumulation: usize,
     /// dtype of the frozen Gemma matrices (the checkpoint's); trainable tensors stay f32.
     pub dtype: DType,
-    /// Recompute each joint layer in the backward ([`crate::train::remat`]).
+    /// Recompute each joint layer in the backward ([`atvla::nn::remat`]).
     pub recompute: bool,
     /// The objectives besides `L_π0` (eq. training-objective).
     pub objectives: Objectives,

@@ -5,10 +5,10 @@
 //! this machine's sgemm measured in the same run).
 //!
 //! ```sh
-//! RAYON_NUM_THREADS=2 cargo run --release -p atvla --example bench_train -- \
+//! RAYON_NUM_THREADS=2 cargo run --release -p atvla-train --example bench_train -- \
 //!     --preset pi0 --dtype bf16 --lora-rank 32 --recompute on --batch 4 --cameras 1 --steps 5
 //! # the embedded demo's from-scratch π0 (what `atvla demo train` runs, without the data)
-//! RAYON_NUM_THREADS=2 cargo run --release -p atvla --example bench_train -- \
+//! RAYON_NUM_THREADS=2 cargo run --release -p atvla-train --example bench_train -- \
 //!     --preset demo --full --dtype f32 --recompute off --batch 8 --steps 40
 //! ```
 //!
@@ -31,11 +31,12 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use atvla::model::checkpoint::TensorSource;
 use atvla::model::{load_config, Pi0Model, Weights};
-use atvla::train::{
-    train_step, AdamW, AdamWConfig, Batch, BatchSource, LoraSpec, Schedule, SingleProcess,
-    StepOptions, TrainableParams, TrainableSpec,
-};
+use atvla::objective::{Batch, BatchSource};
 use atvla::Pi0Config;
+use atvla_train::{
+    train_step, AdamW, AdamWConfig, LoraSpec, Schedule, SingleProcess, StepOptions,
+    TrainableParams, TrainableSpec,
+};
 use candle_core::{DType, Device, Tensor};
 
 /// The allocator the `atvla` binary uses: with glibc's, freed tensors below its mmap threshold

@@ -6,7 +6,7 @@ use candle_core::Tensor;
 use crate::config::Pi0Config;
 use crate::error::{Error, Result};
 use crate::model::prefix::PrefixInputs;
-use crate::train::grounding::RegionTarget;
+use crate::objective::grounding::RegionTarget;
 
 /// The crop inputs of a batch (eq. aug-prefix in training): one crop per row, cut from the row's
 /// original frame and resized to the model's input size, appended after the base prefix.
@@ -50,7 +50,7 @@ pub struct Batch {
     /// The crop segment, if the stage trains with crops.
     pub crop: Option<CropBatch>,
     /// Per row, the task-relevant region `b_gt` (`L_ag`'s `Ω`, `L_cp`'s box;
-    /// [`crate::train::grounding`]); empty when the batch carries none.
+    /// [`crate::objective::grounding`]); empty when the batch carries none.
     pub grounding: Vec<Option<RegionTarget>>,
 }
 

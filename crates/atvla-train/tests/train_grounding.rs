@@ -2,16 +2,17 @@
 //! saliency (same layers, heads, rows and patches), the crop segment and `L_ag` reach the
 //! parameters they should, and a batch whose crops are all dropped is the base-only loss.
 
+// The model crate's test helpers (deterministic tensors), shared rather than copied.
+#[path = "../../atvla/tests/common/mod.rs"]
 mod common;
 
 use atvla::model::pi0::Pi0Model;
 use atvla::model::{Kernels, PrefillOptions, PrefixInputs, VelocityOptions};
+use atvla::objective::grounding::{rollout_mean_rows, RegionTarget};
+use atvla::objective::{training_loss, Batch, CropBatch, Objectives};
 use atvla::policy::rollout::{action_rows, layer_matrix, rollout_rows, saliency, TokenLayout};
-use atvla::train::grounding::{rollout_mean_rows, RegionTarget};
-use atvla::train::{
-    training_loss, Batch, CropBatch, LoraSpec, Objectives, TrainableParams, TrainableSpec,
-};
 use atvla::Pi0Config;
+use atvla_train::{LoraSpec, TrainableParams, TrainableSpec};
 use candle_core::{DType, Device, Tensor};
 use common::det;
 
@@ -357,7 +358,7 @@ fn grounding_under_recomputation_gives_the_plain_graphs_gradients() {
     let plain_g = plain.ag.clone().unwrap().backward().unwrap();
 
     let mut re_m = tp.model(&cfg, DType::F32, &Device::Cpu).unwrap();
-    let remat = atvla::train::remat::Recomputation {
+    let remat = atvla::nn::remat::Recomputation {
         vars: vars.clone(),
         ..Default::default()
     };

@@ -2,9 +2,9 @@
 //! `model.paligemma_with_expert…` key names (the canonical names of `model::params`, without
 //! LeRobot's leading `model.`).
 
-use crate::config::Pi0Config;
-use crate::model::box_head::BOX_HEAD;
-use crate::model::crop_embedding::CROP_POS_MLP;
+use atvla::model::box_head::BOX_HEAD;
+use atvla::model::crop_embedding::CROP_POS_MLP;
+use atvla::Pi0Config;
 
 const PALIGEMMA: &str = "paligemma_with_expert.paligemma.model";
 const EXPERT: &str = "paligemma_with_expert.gemma_expert.model";
@@ -201,7 +201,7 @@ mod tests {
     use candle_core::Device;
 
     fn keys(cfg: &Pi0Config) -> Vec<String> {
-        crate::model::pi0::param_shapes(cfg, &Device::Cpu)
+        atvla::model::pi0::param_shapes(cfg, &Device::Cpu)
             .expect("tiny shapes")
             .into_iter()
             .map(|(k, _)| k)

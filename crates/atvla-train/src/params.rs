@@ -7,13 +7,13 @@ use std::collections::BTreeMap;
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 
-use crate::config::Pi0Config;
-use crate::error::{Error, Result};
-use crate::model::checkpoint::{Make, TensorSource, ToWrite, Weights};
-use crate::model::pi0::Pi0Model;
-use crate::nn::Lora;
-use crate::train::optim::ParamGroup;
-use crate::train::select::{group_of, lora_keys, Group, TrainableSpec};
+use crate::optim::ParamGroup;
+use crate::select::{group_of, lora_keys, Group, TrainableSpec};
+use atvla::error::{Error, Result};
+use atvla::model::checkpoint::{Make, TensorSource, ToWrite, Weights};
+use atvla::model::pi0::Pi0Model;
+use atvla::nn::Lora;
+use atvla::Pi0Config;
 
 /// One adapter's trainable factors: `A: [r, in]`, `B: [out, r]`.
 #[derive(Debug, Clone)]
