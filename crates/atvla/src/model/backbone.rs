@@ -10,8 +10,9 @@ use candle_core::{DType, Device, Tensor};
 
 use crate::config::Pi0Config;
 use crate::error::{Error, Result};
+use crate::model::cache::PrefixCache;
 use crate::model::gemma::{joint_layer, GemmaStream, LayerContext, StreamIn};
-use crate::model::masks::additive;
+use crate::model::masks::{additive, block_after_cache, make_att_2d, positions};
 use crate::model::params::Params;
 use crate::nn::remat::{Block, Recomputation};
 use crate::nn::rope::rope_tables;
@@ -61,8 +62,48 @@ pub struct AttentionLayout {
 }
 
 impl AttentionLayout {
-    /// From boolean mask rows `[Bq][S][S_past + S]` and positions `[Bq][S]` (`model::masks`).
-    pub fn new(
+    /// A call without a cache (the prefill, the uncached training forward): row `b` holds the
+    /// tokens `valid[b]` whose blocks open where `ar` is 1 (π0's `make_att_2d_masks`), at
+    /// positions counted over its valid tokens from 0.
+    pub fn fresh(valid: &[Vec<bool>], ar: &[u8], cfg: &Pi0Config, device: &Device) -> Result<Self> {
+        let pos: Vec<Vec<i64>> = valid.iter().map(|v| positions(v, 0)).collect();
+        let masks: Vec<Vec<Vec<bool>>> = valid.iter().map(|v| make_att_2d(v, ar)).collect();
+        Self::new(&masks, &pos, cfg, device)
+    }
+
+    /// A call after the cached prefix (a crop segment, a denoising step): query row `q` reads
+    /// cache row `row_of(q)` (the K samples of one observation share its row); this call's
+    /// tokens `valid[q]` see every valid cached token and each other by the blocks of `ar`,
+    /// and the cache cannot see them; positions continue after the row's valid cached tokens.
+    pub fn after_cache(
+        cache: &PrefixCache,
+        row_of: impl Fn(usize) -> usize,
+        valid: &[Vec<bool>],
+        ar: &[u8],
+        cfg: &Pi0Config,
+        device: &Device,
+    ) -> Result<Self> {
+        let (mut pos, mut masks) = (
+            Vec::with_capacity(valid.len()),
+            Vec::with_capacity(valid.len()),
+        );
+        for (q, v) in valid.iter().enumerate() {
+            let b = row_of(q);
+            let past = cache.valid.get(b).ok_or_else(|| {
+                Error::internal(format!(
+                    "query row {q} reads cache row {b} of {}",
+                    cache.batch()
+                ))
+            })?;
+            pos.push(positions(v, cache.n_valid(b)));
+            masks.push(block_after_cache(past, v, ar));
+        }
+        Self::new(&masks, &pos, cfg, device)
+    }
+
+    /// From boolean mask rows `[Bq][S][S_past + S]` and positions `[Bq][S]` (`model::masks`);
+    /// every call builds them through [`Self::fresh`] or [`Self::after_cache`].
+    fn new(
         masks: &[Vec<Vec<bool>>],
         positions: &[Vec<i64>],
         cfg: &Pi0Config,

@@ -18,7 +18,6 @@ use crate::model::box_head::{self, BoxHead, BOX_HEAD};
 use crate::model::cache::{PrefillOptions, PrefixCache};
 use crate::model::checkpoint::{self, TensorSource, Weights};
 use crate::model::crop_embedding::{self, CropPositionMlp, CROP_POS_MLP};
-use crate::model::masks::{block_after_cache, make_att_2d, positions};
 use crate::model::params::{Params, ShapeWalk};
 use crate::model::prefix::{Prefix, PrefixEncoder, PrefixInputs, VISION_TOWER};
 use crate::model::sampler::{self, SampleOptions, SampleOutput};
@@ -242,13 +241,7 @@ impl Pi0Model {
 
     /// Runs the backbone over the prefix once (`[prefix, None]`) and returns its KV cache.
     pub fn prefill(&self, prefix: &Prefix, opts: PrefillOptions) -> Result<PrefixCache> {
-        let pos: Vec<Vec<i64>> = prefix.valid.iter().map(|v| positions(v, 0)).collect();
-        let masks: Vec<Vec<Vec<bool>>> = prefix
-            .valid
-            .iter()
-            .map(|v| make_att_2d(v, &prefix.ar))
-            .collect();
-        let layout = AttentionLayout::new(&masks, &pos, &self.cfg, &self.device)?;
+        let layout = AttentionLayout::fresh(&prefix.valid, &prefix.ar, &self.cfg, &self.device)?;
         let streams = Streams {
             prefix: Some(&prefix.embs),
             suffix: None,
@@ -296,13 +289,8 @@ impl Pi0Model {
         if let Some(a) = ar.first_mut() {
             *a = 1;
         }
-        let pos: Vec<Vec<i64>> = (0..b)
-            .map(|i| positions(&valid[i], cache.n_valid(i)))
-            .collect();
-        let masks: Vec<Vec<Vec<bool>>> = (0..b)
-            .map(|i| block_after_cache(&cache.valid[i], &valid[i], &ar))
-            .collect();
-        let layout = AttentionLayout::new(&masks, &pos, &self.cfg, &self.device)?;
+        let layout =
+            AttentionLayout::after_cache(cache, |i| i, valid, &ar, &self.cfg, &self.device)?;
         let x = embs.to_dtype(self.activation_dtype())?;
         let streams = Streams {
             prefix: Some(&x),
@@ -366,13 +354,14 @@ impl Pi0Model {
         let suffix = self.embed_suffix(state_q, x_t, &vec![t; bq])?;
         let svalid = vec![true; 1 + h];
         let sar = self.action_head.suffix_ar();
-        let (mut pos, mut masks) = (Vec::with_capacity(bq), Vec::with_capacity(bq));
-        for q in 0..bq {
-            let b = q / groups;
-            pos.push(positions(&svalid, cache.n_valid(b)));
-            masks.push(block_after_cache(&cache.valid[b], &svalid, &sar));
-        }
-        let layout = AttentionLayout::new(&masks, &pos, &self.cfg, &self.device)?;
+        let layout = AttentionLayout::after_cache(
+            cache,
+            |q| q / groups,
+            &vec![svalid; bq],
+            &sar,
+            &self.cfg,
+            &self.device,
+        )?;
         let streams = Streams {
             prefix: None,
             suffix: Some(&suffix),
@@ -518,17 +507,17 @@ impl Pi0Model {
             .chain(self.action_head.suffix_ar().iter())
             .copied()
             .collect();
-        let (mut pos, mut masks) = (Vec::with_capacity(b), Vec::with_capacity(b));
-        for v in &prefix.valid {
-            let joint: Vec<bool> = v
-                .iter()
-                .copied()
-                .chain(std::iter::repeat_n(true, 1 + h))
-                .collect();
-            pos.push(positions(&joint, 0));
-            masks.push(make_att_2d(&joint, &ar));
-        }
-        let layout = AttentionLayout::new(&masks, &pos, &self.cfg, &self.device)?;
+        let joint: Vec<Vec<bool>> = prefix
+            .valid
+            .iter()
+            .map(|v| {
+                v.iter()
+                    .copied()
+                    .chain(std::iter::repeat_n(true, 1 + h))
+                    .collect()
+            })
+            .collect();
+        let layout = AttentionLayout::fresh(&joint, &ar, &self.cfg, &self.device)?;
         let streams = Streams {
             prefix: Some(&prefix.embs),
             suffix: Some(&suffix),
