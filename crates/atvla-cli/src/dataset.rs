@@ -259,7 +259,7 @@ pub fn run_stats(a: StatsArgs) -> Result<()> {
             let emb = atvla_embodiment::Embodiment::load(name)?;
             let data = atvla_train::config::DataConfig {
                 embodiment: name.to_owned(),
-                ..atvla_train::TrainConfig::paper_lora().data
+                ..atvla_train::TrainConfig::preset("paper-lora")?.data
             };
             let map = atvla_train::data::key_map(&data, &ds)?;
             let mut model = atvla::Pi0Config::pi0();

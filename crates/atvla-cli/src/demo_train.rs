@@ -54,7 +54,7 @@ pub struct Setting {
     /// ag-loss) on the base view's b^gt, so the stand-in base attends to the plate as a
     /// published π0 attends to its target (0 = off).
     pub pretrain_lambda_ag: f64,
-    /// Curriculum updates per thousand of the paper's (`Curriculum::atvla_demo`).
+    /// Curriculum updates per thousand of the paper's (`Curriculum::at_steps_per_1k`).
     pub steps_per_1k: f64,
     /// Multiplies every curriculum phase's rate (the paper's constant rates are a 3 B model's
     /// fine-tuning rates; the demo's new modules start from zero on a model 3 000× smaller).
@@ -100,7 +100,7 @@ const PRETRAIN_BATCH: usize = 8;
 const PRETRAIN_LAMBDA_CP: f64 = 1.0;
 /// `λ_ag` of the from-scratch run (see [`Setting::pretrain_lambda_ag`]); stage 2's value.
 const PRETRAIN_LAMBDA_AG: f64 = 1.0;
-/// The box head's width: the curriculum's (`Curriculum::atvla_demo`), so the AtVLA variant
+/// The box head's width: the curriculum's (the `atvla-demo` preset), so the AtVLA variant
 /// continues the head the base was trained with.
 const BOX_HEAD_WIDTH: usize = 64;
 
@@ -262,8 +262,8 @@ fn demo_data() -> DataConfig {
 
 /// Mode `v`'s curriculum: `atvla-demo` at the setting's length, the run's seed and held-out
 /// fraction (the same episodes as the from-scratch run), ablated to the variant.
-pub fn variant_curriculum(setting: &Setting, seed: u64, v: Mode) -> Curriculum {
-    let mut c = Curriculum::atvla_demo(setting.steps_per_1k);
+pub fn variant_curriculum(setting: &Setting, seed: u64, v: Mode) -> Result<Curriculum> {
+    let mut c = Curriculum::preset("atvla-demo")?.at_steps_per_1k(setting.steps_per_1k)?;
     c.seed = seed;
     c.data = demo_data();
     for stage in &mut c.stages {
@@ -273,7 +273,7 @@ pub fn variant_curriculum(setting: &Setting, seed: u64, v: Mode) -> Curriculum {
             }
         }
     }
-    c.variant(v)
+    Ok(c.variant(v))
 }
 
 /// The exported model of a curriculum run: its last phase's last checkpoint.
@@ -493,7 +493,7 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
     // 4. The four variants, each post-trained from the same π0.
     let mut trained = Vec::new();
     for v in Mode::ALL {
-        let cur = variant_curriculum(&setting, a.seed, v);
+        let cur = variant_curriculum(&setting, a.seed, v)?;
         let file = out.join(format!("configs/{}.json", v.name()));
         write_json(&file, &cur)?;
         let run = out.join("variants").join(v.name());
@@ -573,7 +573,7 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
     copy_training_logs(&pretrain, &models.join("training/pretrain"))?;
     for (v, _, _) in &trained {
         let run = out.join("variants").join(v.name());
-        let cur = variant_curriculum(&setting, a.seed, *v);
+        let cur = variant_curriculum(&setting, a.seed, *v)?;
         for st in &cur.stages {
             for p in &st.phases {
                 let phase = format!("{}-phase-{}", st.name, p.name);
@@ -686,7 +686,7 @@ mod tests {
             let pre = pretrain_config(&setting, 3);
             pre.validate().unwrap();
             for v in Mode::ALL {
-                let c = variant_curriculum(&setting, 3, v);
+                let c = variant_curriculum(&setting, 3, v).unwrap();
                 c.validate().unwrap();
                 assert_eq!(c.seed, pre.seed);
                 assert_eq!(c.data, pre.data);
@@ -714,7 +714,7 @@ mod tests {
         assert_eq!(pre.add.box_head, Some(BOX_HEAD_WIDTH));
         assert_eq!((pre.add.registers, pre.add.crop_pos_mlp), (0, None));
         // The AtVLA variant adds a box head of the same width (a different one would not load).
-        let atvla = variant_curriculum(&setting, 0, Mode::Atvla);
+        let atvla = variant_curriculum(&setting, 0, Mode::Atvla).unwrap();
         assert_eq!(atvla.add.box_head, Some(BOX_HEAD_WIDTH));
         setting.pretrain_lambda_cp = 0.0;
         let ag_only = pretrain_config(&setting, 0);

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::curriculum::CropInput;
 use crate::error::{Result, TrainError};
+use crate::presets;
 
 /// The preset names `--config` accepts besides a file.
 pub const PRESETS: [&str; 2] = ["lerobot-pi0-lora", "paper-lora"];
@@ -280,90 +281,34 @@ pub enum KeyMapConfig {
 }
 
 impl TrainConfig {
-    /// LeRobot PI0's optimiser and scheduler presets (`PI0Config.get_optimizer_preset`,
+    /// A built-in preset (`presets/train/NAME.json`): `lerobot-pi0-lora`, LeRobot PI0's
+    /// optimiser and scheduler presets (`PI0Config.get_optimizer_preset`,
     /// `get_scheduler_preset`: AdamW (0.9, 0.95), eps 1e-8, decay 0.01, clip 1.0; 1 000 warm-up
     /// steps, cosine from 2.5e-5 to 2.5e-6 over 30 000) over LoRA rank 32 in all three towers
-    /// plus the action head, on LIBERO.
-    pub fn lerobot_pi0_lora() -> Self {
-        Self {
-            steps: 30_000,
-            batch_size: 4,
-            accumulation: 1,
-            seed: 0,
-            base_dtype: BaseDtype::Checkpoint,
-            round_export: false,
-            recompute: true,
-            save_every: 1_000,
-            log_every: 10,
-            trainable: TrainableConfig {
-                registers: false,
-                last_siglip_blocks: 0,
-                projector: false,
-                action_head: true,
-                crop_pos_mlp: false,
-                box_head: false,
-                full: false,
-                freeze_vision: false,
-                lora: Some(LoraConfig {
-                    rank: 32,
-                    alpha: 32.0,
-                    siglip: true,
-                    gemma: true,
-                    expert: true,
-                }),
-            },
-            optimizer: OptimizerConfig {
-                betas: [0.9, 0.95],
-                eps: 1e-8,
-                weight_decay: 0.01,
-                max_grad_norm: Some(1.0),
-                lr_scale: BTreeMap::new(),
-            },
-            schedule: ScheduleConfig::WarmupCosine {
-                peak_lr: 2.5e-5,
-                decay_lr: 2.5e-6,
-                warmup_steps: 1_000,
-                decay_steps: 30_000,
-            },
-            data: DataConfig {
-                embodiment: "libero".into(),
-                key_map: None,
-                prompt_style: openpi(),
-                workers: 2,
-                queue: 8,
-                shuffle: true,
-                calibration_fraction: 0.0,
-            },
-            add: AddModules::default(),
-            atvla: None,
-        }
-    }
-
-    /// The paper's fine-tuning optimiser: AdamW at a constant 1e-4 (batch 4), same LoRA set.
-    pub fn paper_lora() -> Self {
-        Self {
-            schedule: ScheduleConfig::Constant { lr: 1e-4 },
-            ..Self::lerobot_pi0_lora()
-        }
+    /// plus the action head, on LIBERO; `paper-lora`, the same at the paper's constant 1e-4
+    /// (batch 4).
+    pub fn preset(name: &str) -> Result<Self> {
+        let json = presets::TRAIN
+            .json(name)
+            .ok_or_else(|| TrainError::Config(presets::TRAIN.not_found(name)))?;
+        let cfg: Self = serde_json::from_str(json)
+            .map_err(|e| TrainError::Config(format!("preset `{name}`: {e}")))?;
+        cfg.validate()?;
+        Ok(cfg)
     }
 
     /// A preset name or a JSON file.
     pub fn load(name_or_path: &str) -> Result<Self> {
-        let cfg = match name_or_path {
-            "lerobot-pi0-lora" => Self::lerobot_pi0_lora(),
-            "paper-lora" => Self::paper_lora(),
-            path => {
-                let p = Path::new(path);
-                if !p.is_file() {
-                    return Err(TrainError::Config(format!(
-                        "`{path}` is neither a preset ({}) nor a file",
-                        PRESETS.join(", ")
-                    )));
-                }
-                let text = std::fs::read_to_string(p).map_err(|e| TrainError::io(p, e))?;
-                serde_json::from_str(&text).map_err(|e| TrainError::file(p, e.to_string()))?
-            }
-        };
+        if presets::TRAIN.json(name_or_path).is_some() {
+            return Self::preset(name_or_path);
+        }
+        let p = Path::new(name_or_path);
+        if !p.is_file() {
+            return Err(TrainError::Config(presets::TRAIN.not_found(name_or_path)));
+        }
+        let text = std::fs::read_to_string(p).map_err(|e| TrainError::io(p, e))?;
+        let cfg: Self =
+            serde_json::from_str(&text).map_err(|e| TrainError::file(p, e.to_string()))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -572,29 +517,44 @@ mod tests {
             assert_eq!(back, c);
         }
         assert_eq!(
-            TrainConfig::lerobot_pi0_lora().schedule(),
+            TrainConfig::preset("lerobot-pi0-lora").unwrap().schedule(),
             Schedule::lerobot_pi0()
         );
         assert_eq!(
-            TrainConfig::lerobot_pi0_lora().adamw(),
+            TrainConfig::preset("lerobot-pi0-lora").unwrap().adamw(),
             AdamWConfig::lerobot_pi0()
         );
         assert_eq!(
-            TrainConfig::paper_lora().schedule(),
+            TrainConfig::preset("paper-lora").unwrap().schedule(),
             Schedule::Constant { lr: 1e-4 }
         );
+        // paper-lora is lerobot-pi0-lora at the paper's constant rate, nothing else.
+        let (l, p) = (
+            TrainConfig::preset("lerobot-pi0-lora").unwrap(),
+            TrainConfig::preset("paper-lora").unwrap(),
+        );
+        assert_eq!(
+            TrainConfig {
+                schedule: l.schedule.clone(),
+                ..p
+            },
+            l
+        );
+        assert_eq!(crate::presets::TRAIN.names(), PRESETS);
+        let e = TrainConfig::load("paper-lor").unwrap_err().to_string();
+        assert!(e.contains("did you mean `paper-lora`?"), "{e}");
     }
 
     #[test]
     fn bad_values_are_named() {
-        let mut c = TrainConfig::paper_lora();
+        let mut c = TrainConfig::preset("paper-lora").unwrap();
         c.optimizer.lr_scale.insert("gemma".into(), 2.0);
         assert!(c
             .validate()
             .unwrap_err()
             .to_string()
             .contains("unknown group `gemma`"));
-        let mut c = TrainConfig::paper_lora();
+        let mut c = TrainConfig::preset("paper-lora").unwrap();
         c.trainable = TrainableConfig {
             registers: false,
             last_siglip_blocks: 0,
@@ -631,9 +591,9 @@ mod tests {
     #[test]
     fn an_untrained_box_head_is_not_written() {
         // Off, it is not written: a run saved before the field existed keeps its identity.
-        let v = serde_json::to_value(TrainConfig::paper_lora()).unwrap();
+        let v = serde_json::to_value(TrainConfig::preset("paper-lora").unwrap()).unwrap();
         assert!(v["trainable"].get("box_head").is_none(), "{v}");
-        let mut c = TrainConfig::paper_lora();
+        let mut c = TrainConfig::preset("paper-lora").unwrap();
         c.trainable.box_head = true;
         c.validate().unwrap();
         assert_eq!(
@@ -644,7 +604,7 @@ mod tests {
 
     #[test]
     fn resume_identity_ignores_only_the_run_length() {
-        let a = TrainConfig::paper_lora();
+        let a = TrainConfig::preset("paper-lora").unwrap();
         let mut b = a.clone();
         b.steps += 10;
         assert_eq!(a.identity(), b.identity());

@@ -162,7 +162,7 @@ mod tests {
     #[test]
     fn run_split_is_the_trainers_episode_split() {
         let ds = fixture();
-        let mut cfg = TrainConfig::lerobot_pi0_lora();
+        let mut cfg = TrainConfig::preset("lerobot-pi0-lora").unwrap();
         cfg.data.calibration_fraction = 0.34;
         for seed in [0, 1, 7] {
             cfg.seed = seed;

@@ -29,6 +29,7 @@ pub mod offline;
 pub mod optim;
 pub mod params;
 pub mod plot;
+pub mod presets;
 pub mod scatter;
 pub mod schedule;
 pub mod select;

@@ -56,7 +56,7 @@ fn boxes() -> PathBuf {
 }
 
 fn base_config(steps: u64) -> TrainConfig {
-    let mut c = TrainConfig::paper_lora();
+    let mut c = TrainConfig::preset("paper-lora").unwrap();
     c.steps = steps;
     c.batch_size = 2;
     c.save_every = steps;

@@ -45,7 +45,7 @@ fn small_checkpoint(dir: &Path) {
 }
 
 fn config(steps: u64) -> TrainConfig {
-    let mut c = TrainConfig::paper_lora();
+    let mut c = TrainConfig::preset("paper-lora").unwrap();
     c.steps = steps;
     c.batch_size = 4;
     c.save_every = steps;

@@ -1,7 +1,8 @@
 //! AtVLA's staged post-training as data (paper, Appendix "Training Paradigm"): stages made of
 //! phases, each a run of the trainer with its own steps, rate, batch, trainable set, objective
 //! weights and crop input; the crop curriculum of stage 2 (eq. crop-curriculum) as pure
-//! functions; and the whole plan as a table (`atvla train --print-schedule`).
+//! functions ([`crop_schedule`]); and the whole plan as a table ([`plan`], `atvla train
+//! --print-schedule`).
 //!
 //! ```text
 //! stage0  a  4K  1e-4  registers                       L_π0                    base view only
@@ -19,15 +20,20 @@ use std::collections::BTreeSet;
 use std::path::Path;
 
 use atvla_types::Mode;
-use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{
-    AddModules, AtvlaConfig, BaseDtype, DataConfig, LoraConfig, OptimizerConfig, ScheduleConfig,
-    TrainConfig, TrainableConfig,
+    AddModules, AtvlaConfig, BaseDtype, DataConfig, OptimizerConfig, ScheduleConfig, TrainConfig,
+    TrainableConfig,
 };
 use crate::error::{Result, TrainError};
+use crate::presets;
+
+pub mod crop_schedule;
+pub mod plan;
+
+pub use crop_schedule::{crop_source, ramp, CropCurriculum, CropInput, CropSampler, CropSource};
+pub use plan::{plan_of_run, render_plan, trainable_groups, Milestone, PlanRow};
 
 /// The preset names `--curriculum` accepts besides a file.
 pub const PRESETS: [&str; 4] = [
@@ -118,30 +124,6 @@ pub struct Objectives {
     pub lambda_ag: f64,
 }
 
-/// What the crop branch sees during a phase.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum CropInput {
-    /// Base view only, crop branch off (stage 0).
-    None,
-    /// Every sample with the crop of its annotated region, no dropout (stage 1).
-    GroundTruth,
-    /// eq. crop-curriculum: ground truth → attention rollout with probability α, crop dropout
-    /// with probability `p_drop` (stage 2).
-    Curriculum(CropCurriculum),
-}
-
-/// The schedule of α and `p_drop` over a phase's progress: both 0 until `ramp_start`, linear
-/// to `alpha_max` / `p_drop_max` at `ramp_end`, then constant (paper: 40 %, 90 %, 1, 0.3).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CropCurriculum {
-    pub ramp_start: f64,
-    pub ramp_end: f64,
-    pub alpha_max: f64,
-    pub p_drop_max: f64,
-}
-
 fn one() -> usize {
     1
 }
@@ -150,354 +132,6 @@ fn one_u64() -> u64 {
 }
 fn yes() -> bool {
     true
-}
-
-/// The ramp shared by α and `p_drop`: 0 before `start`, 1 from `end`, linear between.
-pub fn ramp(progress: f64, start: f64, end: f64) -> f64 {
-    ((progress - start) / (end - start)).clamp(0.0, 1.0)
-}
-
-impl CropCurriculum {
-    /// The paper's stage-2 curriculum (Appendix, "Stable alignment", "Mixed transition",
-    /// "Inference-alignment" phases).
-    pub fn paper() -> Self {
-        Self {
-            ramp_start: 0.4,
-            ramp_end: 0.9,
-            alpha_max: 1.0,
-            p_drop_max: 0.3,
-        }
-    }
-
-    /// α at `progress` ∈ [0, 1] of the phase: the probability that a non-dropped sample's crop
-    /// comes from attention rollout rather than the annotation.
-    pub fn alpha(&self, progress: f64) -> f64 {
-        self.alpha_max * ramp(progress, self.ramp_start, self.ramp_end)
-    }
-
-    /// `p_drop` at `progress`: the probability that a sample loses its whole crop segment.
-    pub fn p_drop(&self, progress: f64) -> f64 {
-        self.p_drop_max * ramp(progress, self.ramp_start, self.ramp_end)
-    }
-
-    /// Every value in [0, 1] and `ramp_start < ramp_end`; the message names the field.
-    pub fn validate(&self) -> std::result::Result<(), String> {
-        for (name, v) in [
-            ("ramp_start", self.ramp_start),
-            ("ramp_end", self.ramp_end),
-            ("alpha_max", self.alpha_max),
-            ("p_drop_max", self.p_drop_max),
-        ] {
-            if !(0.0..=1.0).contains(&v) {
-                return Err(format!("{name} must lie in [0, 1], got {v}"));
-            }
-        }
-        if self.ramp_start >= self.ramp_end {
-            return Err(format!(
-                "ramp_start ({}) must be < ramp_end ({})",
-                self.ramp_start, self.ramp_end
-            ));
-        }
-        Ok(())
-    }
-
-    /// The progress points worth showing: start, ramp start, ramp middle, ramp end, end
-    /// (the paper's 0, 40, 65, 90, 100 %).
-    pub fn milestones(&self) -> [f64; 5] {
-        [
-            0.0,
-            self.ramp_start,
-            0.5 * (self.ramp_start + self.ramp_end),
-            self.ramp_end,
-            1.0,
-        ]
-    }
-}
-
-impl CropInput {
-    /// `(α, p_drop)` at `progress`, or `None` when the crop branch is off.
-    pub fn probabilities(&self, progress: f64) -> Option<(f64, f64)> {
-        match self {
-            CropInput::None => None,
-            CropInput::GroundTruth => Some((0.0, 0.0)),
-            CropInput::Curriculum(c) => Some((c.alpha(progress), c.p_drop(progress))),
-        }
-    }
-
-    /// Whether any sample of the phase carries a crop.
-    pub fn uses_crops(&self) -> bool {
-        !matches!(self, CropInput::None)
-    }
-
-    fn describe(&self) -> String {
-        match self {
-            CropInput::None => "none (base view only)".into(),
-            CropInput::GroundTruth => "ground truth, no dropout".into(),
-            CropInput::Curriculum(c) => format!(
-                "curriculum: α 0→{} and p_drop 0→{} over {}–{} %",
-                c.alpha_max,
-                c.p_drop_max,
-                percent(c.ramp_start),
-                percent(c.ramp_end)
-            ),
-        }
-    }
-}
-
-/// Where one sample's crop comes from (eq. crop-curriculum).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum CropSource {
-    /// Crop dropout: the whole crop-view segment is removed (base-only input).
-    Dropped,
-    /// `b^gt`: the annotated region.
-    GroundTruth,
-    /// `b^roll`: the model's own attention rollout, which was valid.
-    Rollout,
-    /// `∅`: rollout was chosen but invalid, so the sample is base-only; never a ground-truth
-    /// fallback, as at deployment.
-    BaseOnlyInvalidRollout,
-}
-
-/// eq. crop-curriculum for one sample: dropped when `u_drop < p_drop`; otherwise rollout when
-/// `u < α` and the rollout is valid, base-only when `u < α` and it is not, ground truth when
-/// `u ≥ α`. `u_drop`, `u` ~ U(0, 1).
-pub fn crop_source(
-    u_drop: f64,
-    u: f64,
-    alpha: f64,
-    p_drop: f64,
-    rollout_valid: bool,
-) -> CropSource {
-    if u_drop < p_drop {
-        CropSource::Dropped
-    } else if u >= alpha {
-        CropSource::GroundTruth
-    } else if rollout_valid {
-        CropSource::Rollout
-    } else {
-        CropSource::BaseOnlyInvalidRollout
-    }
-}
-
-/// Draws [`crop_source`] from a seeded generator: two uniforms per sample whatever the
-/// outcome, so the stream of later samples does not depend on earlier rollouts' validity.
-pub struct CropSampler {
-    rng: StdRng,
-}
-
-impl CropSampler {
-    pub fn new(seed: u64) -> Self {
-        Self {
-            rng: StdRng::seed_from_u64(seed),
-        }
-    }
-
-    /// One sample's source. `rollout_valid` is asked only when the rollout would be used
-    /// (not dropped and `u < α`), so a caller computes the rollout only then.
-    pub fn draw(
-        &mut self,
-        alpha: f64,
-        p_drop: f64,
-        rollout_valid: impl FnOnce() -> bool,
-    ) -> CropSource {
-        let u_drop: f64 = self.rng.random();
-        let u: f64 = self.rng.random();
-        let needs_rollout = u_drop >= p_drop && u < alpha;
-        crop_source(u_drop, u, alpha, p_drop, needs_rollout && rollout_valid())
-    }
-}
-
-/// α and `p_drop` at one progress point of a curriculum phase.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Milestone {
-    pub progress: f64,
-    /// The global step (over the whole curriculum) at this progress.
-    pub step: u64,
-    pub alpha: f64,
-    pub p_drop: f64,
-}
-
-/// One phase of the plan, placed on the global step axis.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct PlanRow {
-    pub stage: String,
-    pub phase: String,
-    /// Global steps `[start, end)`.
-    pub start: u64,
-    pub end: u64,
-    pub batch_size: usize,
-    pub accumulation: usize,
-    pub schedule: ScheduleConfig,
-    pub trainable: Vec<String>,
-    pub objectives: Objectives,
-    pub crop: CropInput,
-    /// For a crop curriculum: α and `p_drop` at [`CropCurriculum::milestones`].
-    pub milestones: Vec<Milestone>,
-}
-
-/// The trainable groups of `t`, by the names of `crate::select` (plus `box_head`).
-pub fn trainable_groups(t: &TrainableConfig) -> Vec<String> {
-    let mut g = Vec::new();
-    if let Some(l) = &t.lora {
-        let towers: Vec<&str> = [
-            (l.siglip, "siglip"),
-            (l.gemma, "gemma"),
-            (l.expert, "expert"),
-        ]
-        .into_iter()
-        .filter_map(|(on, n)| on.then_some(n))
-        .collect();
-        g.push(format!(
-            "lora(r{}, α{}: {})",
-            l.rank,
-            l.alpha,
-            towers.join("+")
-        ));
-    }
-    if t.registers {
-        g.push("registers".into());
-    }
-    if t.last_siglip_blocks > 0 {
-        g.push(format!("siglip_blocks(last {})", t.last_siglip_blocks));
-    }
-    for (on, name) in [
-        (t.projector, "projector"),
-        (t.action_head, "action_head"),
-        (t.crop_pos_mlp, "crop_pos_mlp"),
-        (t.box_head, "box_head"),
-        (t.full, "full"),
-    ] {
-        if on {
-            g.push(name.into());
-        }
-    }
-    g
-}
-
-/// `p` as a percentage without the float noise of `0.4 × 100 = 40.00000000000001`.
-fn percent(p: f64) -> f64 {
-    (p * 100.0 * 1e9).round() / 1e9
-}
-
-fn describe_schedule(s: &ScheduleConfig) -> String {
-    match *s {
-        ScheduleConfig::Constant { lr } => format!("constant {lr:e}"),
-        ScheduleConfig::WarmupCosine {
-            peak_lr,
-            decay_lr,
-            warmup_steps,
-            decay_steps,
-        } => format!(
-            "warmup_cosine {peak_lr:e}→{decay_lr:e} (warm-up {warmup_steps}, decay {decay_steps})"
-        ),
-    }
-}
-
-fn describe_objectives(o: &Objectives) -> String {
-    let mut s = "L_π0".to_string();
-    if o.lambda_cp > 0.0 {
-        s += &format!(" + {}·L_cp", o.lambda_cp);
-    }
-    if o.lambda_ag > 0.0 {
-        s += &format!(" + {}·L_ag", o.lambda_ag);
-    }
-    s
-}
-
-/// The plan of a single `--config` run, as one row.
-pub fn plan_of_run(cfg: &TrainConfig) -> Vec<PlanRow> {
-    vec![PlanRow {
-        stage: "run".into(),
-        phase: "-".into(),
-        start: 0,
-        end: cfg.steps,
-        batch_size: cfg.batch_size,
-        accumulation: cfg.accumulation,
-        schedule: cfg.schedule.clone(),
-        trainable: trainable_groups(&cfg.trainable),
-        objectives: Objectives {
-            lambda_cp: 0.0,
-            lambda_ag: 0.0,
-        },
-        crop: CropInput::None,
-        milestones: Vec::new(),
-    }]
-}
-
-/// The plan as a text table, then each curriculum phase's α / `p_drop` milestones, then the
-/// total.
-pub fn render_plan(rows: &[PlanRow]) -> String {
-    let header = [
-        "stage",
-        "phase",
-        "global steps",
-        "steps",
-        "batch",
-        "lr",
-        "trainable",
-        "objective",
-        "crop input",
-    ];
-    let cells: Vec<[String; 9]> = rows
-        .iter()
-        .map(|r| {
-            let batch = if r.accumulation > 1 {
-                format!("{}×{}", r.batch_size, r.accumulation)
-            } else {
-                r.batch_size.to_string()
-            };
-            [
-                r.stage.clone(),
-                r.phase.clone(),
-                format!("{}–{}", r.start, r.end),
-                (r.end - r.start).to_string(),
-                batch,
-                describe_schedule(&r.schedule),
-                r.trainable.join(" + "),
-                describe_objectives(&r.objectives),
-                r.crop.describe(),
-            ]
-        })
-        .collect();
-    let mut width = header.map(|h| h.chars().count());
-    for row in &cells {
-        for (w, c) in width.iter_mut().zip(row) {
-            *w = (*w).max(c.chars().count());
-        }
-    }
-    let line = |row: &[String]| -> String {
-        let mut s = String::new();
-        for (i, (c, w)) in row.iter().zip(width).enumerate() {
-            s += c;
-            if i + 1 < row.len() {
-                s += &" ".repeat(w - c.chars().count() + 2);
-            }
-        }
-        s.trim_end().to_string() + "\n"
-    };
-    let mut out = line(&header.map(String::from));
-    for row in &cells {
-        out += &line(row);
-    }
-    for r in rows.iter().filter(|r| !r.milestones.is_empty()) {
-        out += &format!(
-            "\n{}.{} crop curriculum (eq. crop-curriculum):\n",
-            r.stage, r.phase
-        );
-        out += "  progress  global step  α     p_drop\n";
-        for m in &r.milestones {
-            out += &format!(
-                "  {:<8}  {:<11}  {:<4}  {}\n",
-                format!("{} %", percent(m.progress)),
-                m.step,
-                m.alpha,
-                m.p_drop
-            );
-        }
-    }
-    let total: u64 = rows.iter().map(|r| r.end - r.start).sum();
-    out += &format!("\ntotal: {total} steps in {} phase(s)\n", rows.len());
-    out
 }
 
 /// Command-line changes to a curriculum, applied in this order: scale, explicit steps, batch,
@@ -575,199 +209,53 @@ fn valid_name(what: &str, name: &str) -> Result<()> {
 }
 
 impl Curriculum {
-    /// The paper's procedure (Appendix "Training Paradigm", "Optimization Details"): 70K
-    /// updates at batch 4, constant rates, AdamW and LoRA rank 32 as the `paper-lora` preset.
-    pub fn atvla_paper() -> Self {
-        let base = TrainConfig::paper_lora();
-        let lora_lang_action = LoraConfig {
-            rank: 32,
-            alpha: 32.0,
-            siglip: false,
-            gemma: true,
-            expert: true,
-        };
-        let lora_all = LoraConfig {
-            siglip: true,
-            ..lora_lang_action.clone()
-        };
-        let none = TrainableConfig {
-            registers: false,
-            last_siglip_blocks: 0,
-            projector: false,
-            action_head: false,
-            crop_pos_mlp: false,
-            box_head: false,
-            full: false,
-            freeze_vision: false,
-            lora: None,
-        };
-        let phase = |name: &str, steps, lr, trainable, objectives, crop| Phase {
-            name: name.into(),
-            steps,
-            batch_size: 4,
-            accumulation: 1,
-            schedule: ScheduleConfig::Constant { lr },
-            trainable,
-            objectives,
-            crop,
-        };
-        let pi0_only = Objectives {
-            lambda_cp: 0.0,
-            lambda_ag: 0.0,
-        };
-        Self {
-            seed: 0,
-            base_dtype: BaseDtype::Checkpoint,
-            recompute: true,
-            save_every: 1_000,
-            log_every: 10,
-            optimizer: base.optimizer,
-            // The paper holds out an episode-disjoint subset of the demonstrations for τ's
-            // calibration (appendix "Data"); it gives no fraction, we hold out 10 %.
-            data: DataConfig {
-                calibration_fraction: PAPER_CALIBRATION_FRACTION,
-                ..base.data
-            },
-            // Table 5: 4 registers, a 256-wide crop-position MLP; the box head as wide.
-            add: AddModules {
-                registers: 4,
-                crop_pos_mlp: Some(256),
-                box_head: Some(256),
-            },
-            boxes: None,
-            camera: None,
-            stages: vec![
-                Stage {
-                    name: "stage0".into(),
-                    phases: vec![
-                        // Registers alone first, so they learn to hold global information
-                        // before the image features may move.
-                        phase(
-                            "a",
-                            4_000,
-                            1e-4,
-                            TrainableConfig {
-                                registers: true,
-                                ..none.clone()
-                            },
-                            pi0_only,
-                            CropInput::None,
-                        ),
-                        phase(
-                            "b",
-                            16_000,
-                            2e-5,
-                            TrainableConfig {
-                                registers: true,
-                                last_siglip_blocks: 4,
-                                ..none.clone()
-                            },
-                            pi0_only,
-                            CropInput::None,
-                        ),
-                    ],
-                },
-                Stage {
-                    name: "stage1".into(),
-                    phases: vec![phase(
-                        "a",
-                        10_000,
-                        1e-4,
-                        TrainableConfig {
-                            crop_pos_mlp: true,
-                            box_head: true,
-                            lora: Some(lora_lang_action),
-                            ..none.clone()
-                        },
-                        Objectives {
-                            lambda_cp: 0.1,
-                            lambda_ag: 0.0,
-                        },
-                        CropInput::GroundTruth,
-                    )],
-                },
-                Stage {
-                    name: "stage2".into(),
-                    phases: vec![phase(
-                        "a",
-                        40_000,
-                        1e-4,
-                        TrainableConfig {
-                            registers: true,
-                            projector: true,
-                            crop_pos_mlp: true,
-                            box_head: true,
-                            lora: Some(lora_all),
-                            ..none
-                        },
-                        Objectives {
-                            lambda_cp: 0.1,
-                            lambda_ag: 1.0,
-                        },
-                        CropInput::Curriculum(CropCurriculum::paper()),
-                    )],
-                },
-            ],
-        }
+    /// A built-in preset (`presets/curriculum/NAME.json`):
+    /// - `atvla-paper`, the paper's procedure (Appendix "Training Paradigm", "Optimization
+    ///   Details"): 70K updates at batch 4, constant rates, AdamW and LoRA rank 32 as the
+    ///   `paper-lora` train preset;
+    /// - `atvla-tiny`, its structure at toy size for the tiny model (CI): a few steps per phase,
+    ///   LoRA rank 4, the last SigLIP block (the tiny tower has two), an f32 base;
+    /// - `atvla-demo`, its structure for the embedded demo's model (`Pi0Config::demo`, trained
+    ///   from scratch by `atvla demo train` before these stages): every phase at
+    ///   [`DEMO_STEPS_PER_1K`] updates per thousand of the paper's ([`Self::at_steps_per_1k`]),
+    ///   batch 4, LoRA rank 16 (α = r, scale 1 as the paper's), the last SigLIP block (of 4),
+    ///   an f32 base, the crop-position MLP and box head 64 wide; `atvla-demo-quick`, the same
+    ///   at [`DEMO_QUICK_STEPS_PER_1K`].
+    ///
+    /// The tests check the paper's numbers, that the small presets keep its structure, and that
+    /// the two demo presets are one curriculum at two lengths.
+    pub fn preset(name: &str) -> Result<Self> {
+        let json = presets::CURRICULUM
+            .json(name)
+            .ok_or_else(|| TrainError::Config(presets::CURRICULUM.not_found(name)))?;
+        let c: Self = serde_json::from_str(json)
+            .map_err(|e| TrainError::Config(format!("curriculum preset `{name}`: {e}")))?;
+        c.validate()?;
+        Ok(c)
     }
 
-    /// The paper's structure at toy size for the tiny model (CI): a few steps per phase,
-    /// LoRA rank 4, the last SigLIP block (the tiny tower has two), f32 base.
-    pub fn atvla_tiny() -> Self {
-        let mut c = Self::atvla_paper().for_small_model(16, 4, 8.0);
-        c.save_every = 1_000;
-        c.log_every = 1;
-        let steps = [[3, 3], [3, 0], [10, 0]];
-        for (stage, n) in c.stages.iter_mut().zip(steps) {
-            for (phase, s) in stage.phases.iter_mut().zip(n) {
-                phase.steps = s;
-                phase.batch_size = 2;
-            }
+    /// `self` with every phase at `k` updates per thousand of the same phase of `atvla-paper`
+    /// (rounded, at least 1): `atvla demo train --steps-per-1k`.
+    pub fn at_steps_per_1k(mut self, k: f64) -> Result<Self> {
+        if !(k.is_finite() && k > 0.0) {
+            return bad(format!("steps per 1k must be a positive number, not {k}"));
         }
-        c
-    }
-
-    /// The paper's structure for the embedded demo's model (`Pi0Config::demo`, trained from
-    /// scratch by `atvla demo train` before these stages): every phase at `steps_per_1k` updates
-    /// per thousand of the paper's (at least 1), batch 4, LoRA rank 16 (α = r, scale 1 as the
-    /// paper's), the last SigLIP block (of 4), an f32 base; the crop-position MLP and box head
-    /// 64 wide.
-    pub fn atvla_demo(steps_per_1k: f64) -> Self {
-        let mut c = Self::atvla_paper().for_small_model(64, 16, 16.0);
-        c.save_every = 1_000_000;
-        c.log_every = 5;
-        for stage in &mut c.stages {
-            for phase in &mut stage.phases {
-                phase.steps = ((phase.steps as f64 * steps_per_1k / 1000.0).round() as u64).max(1);
-            }
-        }
-        c
-    }
-
-    /// The paper's curriculum for a small model: f32 base, two data workers, 4 registers and
-    /// the crop-position MLP and box head `width` wide, LoRA rank `rank` with `alpha`, the
-    /// last SigLIP block where the paper trains the last four.
-    fn for_small_model(mut self, width: usize, rank: usize, alpha: f64) -> Self {
-        self.base_dtype = BaseDtype::F32;
-        self.data.workers = 2;
-        self.data.queue = 4;
-        self.add = AddModules {
-            registers: 4,
-            crop_pos_mlp: Some(width),
-            box_head: Some(width),
-        };
+        let paper = Self::preset("atvla-paper")?;
         for stage in &mut self.stages {
+            let paper_stage = paper.stages.iter().find(|s| s.name == stage.name);
             for phase in &mut stage.phases {
-                if phase.trainable.last_siglip_blocks > 0 {
-                    phase.trainable.last_siglip_blocks = 1;
-                }
-                if let Some(l) = &mut phase.trainable.lora {
-                    l.rank = rank;
-                    l.alpha = alpha;
-                }
+                let p = paper_stage
+                    .and_then(|s| s.phases.iter().find(|p| p.name == phase.name))
+                    .ok_or_else(|| {
+                        TrainError::Config(format!(
+                            "phase {}.{} is not a phase of atvla-paper, so it has no paper length",
+                            stage.name, phase.name
+                        ))
+                    })?;
+                phase.steps = ((p.steps as f64 * k / 1000.0).round() as u64).max(1);
             }
         }
-        self
+        Ok(self)
     }
 
     /// `self` (an AtVLA curriculum) with what variant `v` lacks taken out, phase by phase, so
@@ -831,23 +319,16 @@ impl Curriculum {
 
     /// A preset name or a JSON file, validated.
     pub fn load(name_or_path: &str) -> Result<Self> {
-        let c = match name_or_path {
-            "atvla-paper" => Self::atvla_paper(),
-            "atvla-tiny" => Self::atvla_tiny(),
-            "atvla-demo" => Self::atvla_demo(DEMO_STEPS_PER_1K),
-            "atvla-demo-quick" => Self::atvla_demo(DEMO_QUICK_STEPS_PER_1K),
-            path => {
-                let p = Path::new(path);
-                if !p.is_file() {
-                    return bad(format!(
-                        "`{path}` is neither a curriculum preset ({}) nor a file",
-                        PRESETS.join(", ")
-                    ));
-                }
-                let text = std::fs::read_to_string(p).map_err(|e| TrainError::io(p, e))?;
-                serde_json::from_str(&text).map_err(|e| TrainError::file(p, e.to_string()))?
-            }
-        };
+        if presets::CURRICULUM.json(name_or_path).is_some() {
+            return Self::preset(name_or_path);
+        }
+        let p = Path::new(name_or_path);
+        if !p.is_file() {
+            return bad(presets::CURRICULUM.not_found(name_or_path));
+        }
+        let text = std::fs::read_to_string(p).map_err(|e| TrainError::io(p, e))?;
+        let c: Self =
+            serde_json::from_str(&text).map_err(|e| TrainError::file(p, e.to_string()))?;
         c.validate()?;
         Ok(c)
     }
@@ -1082,137 +563,6 @@ fn bare(e: TrainError) -> String {
 mod tests {
     use super::*;
 
-    const P: [f64; 5] = [0.0, 0.4, 0.65, 0.9, 1.0];
-
-    #[test]
-    fn alpha_and_p_drop_at_the_papers_milestones() {
-        let c = CropCurriculum::paper();
-        let alpha: Vec<f64> = P.iter().map(|&p| c.alpha(p)).collect();
-        let p_drop: Vec<f64> = P.iter().map(|&p| c.p_drop(p)).collect();
-        assert_eq!(alpha, [0.0, 0.0, 0.5, 1.0, 1.0]);
-        assert_eq!(p_drop, [0.0, 0.0, 0.15, 0.3, 0.3]);
-        assert_eq!(c.milestones(), P);
-        // Flat before the ramp and after it, linear inside it.
-        assert_eq!(c.alpha(0.2), 0.0);
-        assert_eq!(c.alpha(0.95), 1.0);
-        assert!((c.alpha(0.5) - 0.2).abs() < 1e-15);
-        assert!((c.p_drop(0.8) - 0.24).abs() < 1e-15);
-        for i in 1..=1000 {
-            let (a, b) = ((i - 1) as f64 / 1000.0, i as f64 / 1000.0);
-            assert!(c.alpha(b) >= c.alpha(a) && c.p_drop(b) >= c.p_drop(a));
-        }
-    }
-
-    #[test]
-    fn crop_input_probabilities() {
-        assert_eq!(CropInput::None.probabilities(0.5), None);
-        assert_eq!(CropInput::GroundTruth.probabilities(0.99), Some((0.0, 0.0)));
-        let c = CropInput::Curriculum(CropCurriculum::paper());
-        assert_eq!(c.probabilities(0.65), Some((0.5, 0.15)));
-        assert!(!CropInput::None.uses_crops() && c.uses_crops());
-    }
-
-    #[test]
-    fn crop_source_follows_eq_crop_curriculum() {
-        use CropSource::*;
-        // Dropout comes first, whatever u and validity.
-        assert_eq!(crop_source(0.1, 0.0, 1.0, 0.3, true), Dropped);
-        assert_eq!(crop_source(0.29, 0.9, 0.0, 0.3, false), Dropped);
-        // Not dropped: u < α → rollout if valid, else base-only; u ≥ α → ground truth.
-        assert_eq!(crop_source(0.3, 0.2, 0.5, 0.3, true), Rollout);
-        assert_eq!(
-            crop_source(0.3, 0.2, 0.5, 0.3, false),
-            BaseOnlyInvalidRollout
-        );
-        assert_eq!(crop_source(0.3, 0.5, 0.5, 0.3, true), GroundTruth);
-        assert_eq!(crop_source(0.3, 0.5, 0.5, 0.3, false), GroundTruth);
-        // Stable-alignment phase (α = p_drop = 0): always ground truth.
-        assert_eq!(crop_source(0.0, 0.0, 0.0, 0.0, false), GroundTruth);
-        // Inference-alignment phase (α = 1): never ground truth for a non-dropped sample.
-        for v in [true, false] {
-            assert_ne!(crop_source(0.99, 0.999_999, 1.0, 0.3, v), GroundTruth);
-        }
-    }
-
-    /// Over N = 200 000 draws each source's count is Binomial(N, q) with q from the analytic
-    /// probabilities P(Dropped) = p, P(Rollout) = (1−p)·α·v, P(∅) = (1−p)·α·(1−v),
-    /// P(GT) = (1−p)·(1−α) (v: the rollout validity rate). Each count must lie within
-    /// 5 standard deviations, 5·√(N·q·(1−q)) ≤ 5·√(200 000 / 4) ≈ 1 118 draws (0.56 % of N); a
-    /// correct sampler fails one such check with probability ≈ 6e-7.
-    #[test]
-    fn sampled_sources_match_the_analytic_probabilities() {
-        use CropSource::*;
-        const N: u64 = 200_000;
-        let settings = [
-            (0.0, 0.0, 0.7),
-            (0.5, 0.15, 0.7),
-            (1.0, 0.3, 0.7),
-            (0.3, 0.1, 0.0),
-            (0.8, 0.25, 1.0),
-            (1.0, 0.3, 0.5),
-        ];
-        for (i, &(alpha, p_drop, valid_rate)) in settings.iter().enumerate() {
-            let mut sampler = CropSampler::new(100 + i as u64);
-            let mut validity = StdRng::seed_from_u64(900 + i as u64);
-            let mut counts = std::collections::BTreeMap::<CropSource, u64>::new();
-            let mut asked = 0u64;
-            for _ in 0..N {
-                let mut invalid_drawn = false;
-                let s = sampler.draw(alpha, p_drop, || {
-                    asked += 1;
-                    let v = validity.random::<f64>() < valid_rate;
-                    invalid_drawn = !v;
-                    v
-                });
-                // An invalid rollout never falls back to ground truth.
-                if invalid_drawn {
-                    assert_eq!(s, BaseOnlyInvalidRollout);
-                }
-                assert!(s != GroundTruth || !invalid_drawn);
-                *counts.entry(s).or_default() += 1;
-            }
-            let expected = [
-                (Dropped, p_drop),
-                (Rollout, (1.0 - p_drop) * alpha * valid_rate),
-                (
-                    BaseOnlyInvalidRollout,
-                    (1.0 - p_drop) * alpha * (1.0 - valid_rate),
-                ),
-                (GroundTruth, (1.0 - p_drop) * (1.0 - alpha)),
-            ];
-            let total: f64 = expected.iter().map(|(_, q)| q).sum();
-            assert!((total - 1.0).abs() < 1e-12);
-            for (src, q) in expected {
-                let n = counts.get(&src).copied().unwrap_or(0) as f64;
-                let mean = N as f64 * q;
-                let bound = 5.0 * (N as f64 * q * (1.0 - q)).sqrt();
-                assert!(
-                    (n - mean).abs() <= bound,
-                    "α {alpha}, p_drop {p_drop}, v {valid_rate}: {src:?} {n} vs {mean} ± {bound}"
-                );
-                if q == 0.0 {
-                    assert_eq!(n, 0.0, "{src:?} impossible at α {alpha}, p_drop {p_drop}");
-                }
-            }
-            // Validity is asked exactly for the samples that would use the rollout.
-            let used = counts.get(&Rollout).copied().unwrap_or(0)
-                + counts.get(&BaseOnlyInvalidRollout).copied().unwrap_or(0);
-            assert_eq!(asked, used);
-        }
-    }
-
-    #[test]
-    fn sampler_is_reproducible_from_its_seed() {
-        let draws = |seed| {
-            let mut s = CropSampler::new(seed);
-            (0..64)
-                .map(|i| s.draw(0.5, 0.2, || i % 3 != 0))
-                .collect::<Vec<_>>()
-        };
-        assert_eq!(draws(7), draws(7));
-        assert_ne!(draws(7), draws(8));
-    }
-
     #[test]
     fn paper_plan_has_the_papers_numbers() {
         let c = Curriculum::load("atvla-paper").unwrap();
@@ -1284,7 +634,10 @@ mod tests {
         let text = render_plan(&plan);
         assert!(text.contains("total: 70000 steps in 4 phase(s)"), "{text}");
         // The paper's AdamW.
-        assert_eq!(c.optimizer, TrainConfig::paper_lora().optimizer);
+        assert_eq!(
+            c.optimizer,
+            TrainConfig::preset("paper-lora").unwrap().optimizer
+        );
     }
 
     #[test]
@@ -1295,7 +648,10 @@ mod tests {
             let back: Curriculum = serde_json::from_str(&json).unwrap();
             assert_eq!(back, c, "{name}");
         }
-        let (paper, tiny) = (Curriculum::atvla_paper(), Curriculum::atvla_tiny());
+        let (paper, tiny) = (
+            Curriculum::preset("atvla-paper").unwrap(),
+            Curriculum::preset("atvla-tiny").unwrap(),
+        );
         let shape = |c: &Curriculum| -> Vec<(String, String, CropInput, Vec<String>)> {
             c.stages
                 .iter()
@@ -1310,6 +666,36 @@ mod tests {
         };
         assert_eq!(shape(&paper), shape(&tiny));
         assert!(tiny.total_steps() < 50);
+        // The demo keeps the paper's structure, rates and objectives (only sizes and lengths
+        // differ), and its two presets are one curriculum at two lengths.
+        let demo = Curriculum::preset("atvla-demo").unwrap();
+        assert_eq!(shape(&paper), shape(&demo));
+        let rates = |c: &Curriculum| -> Vec<(ScheduleConfig, Objectives)> {
+            c.stages
+                .iter()
+                .flat_map(|s| s.phases.iter().map(|p| (p.schedule.clone(), p.objectives)))
+                .collect()
+        };
+        assert_eq!(rates(&paper), rates(&demo));
+        assert_eq!(
+            demo.clone().at_steps_per_1k(DEMO_STEPS_PER_1K).unwrap(),
+            demo
+        );
+        assert_eq!(
+            demo.clone()
+                .at_steps_per_1k(DEMO_QUICK_STEPS_PER_1K)
+                .unwrap(),
+            Curriculum::preset("atvla-demo-quick").unwrap()
+        );
+        assert_eq!(
+            paper.clone().at_steps_per_1k(1000.0).unwrap(),
+            paper,
+            "the paper at its own length"
+        );
+        assert!(demo.at_steps_per_1k(0.0).is_err());
+        assert_eq!(presets::CURRICULUM.names(), PRESETS);
+        let e = Curriculum::load("atvla-dem").unwrap_err().to_string();
+        assert!(e.contains("did you mean `atvla-demo`?"), "{e}");
     }
 
     #[test]
@@ -1339,7 +725,7 @@ mod tests {
 
     #[test]
     fn bad_values_name_the_phase_and_field() {
-        let paper = Curriculum::atvla_paper();
+        let paper = Curriculum::preset("atvla-paper").unwrap();
         let mut c = paper.clone();
         c.stages[2].phases[0].crop = CropInput::Curriculum(CropCurriculum {
             ramp_start: 0.9,
@@ -1407,7 +793,7 @@ mod tests {
     fn a_curriculum_file_loads() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.json");
-        let mut c = Curriculum::atvla_paper();
+        let mut c = Curriculum::preset("atvla-paper").unwrap();
         c.stages.truncate(1);
         std::fs::write(&path, serde_json::to_string(&c).unwrap()).unwrap();
         assert_eq!(Curriculum::load(path.to_str().unwrap()).unwrap(), c);
@@ -1415,7 +801,7 @@ mod tests {
 
     #[test]
     fn overrides_scale_set_and_revalidate() {
-        let mut c = Curriculum::atvla_paper();
+        let mut c = Curriculum::preset("atvla-paper").unwrap();
         c.apply_overrides(&Overrides {
             step_scale: Some(0.01),
             phase_steps: vec![("stage0.b".into(), 7), ("stage2".into(), 50)],
@@ -1452,7 +838,7 @@ mod tests {
         assert_eq!(c.stages[1].phases[0].objectives.lambda_ag, 0.0);
         assert_eq!((c.seed, c.save_every), (9, 5));
         // The appendix's stage 1 (L_align = L_π0) with the main text's stage 2.
-        let mut c = Curriculum::atvla_paper();
+        let mut c = Curriculum::preset("atvla-paper").unwrap();
         assert!(c.stages[1].phases[0].objectives.lambda_cp > 0.0);
         c.apply_overrides(&Overrides {
             phase_lambda_cp: vec![("stage1".into(), 0.0)],
@@ -1465,7 +851,7 @@ mod tests {
         assert_eq!(c.stages[2].phases[0].objectives.lambda_cp, 0.1);
         assert!(c.stages[2].phases[0].trainable.box_head);
 
-        let mut c = Curriculum::atvla_paper();
+        let mut c = Curriculum::preset("atvla-paper").unwrap();
         let e = c
             .apply_overrides(&Overrides {
                 phase_steps: vec![("stage0".into(), 3)],
@@ -1504,7 +890,7 @@ mod tests {
 
     #[test]
     fn phase_configs_are_trainer_runs() {
-        let c = Curriculum::atvla_paper();
+        let c = Curriculum::preset("atvla-paper").unwrap();
         let a = c.phase_config(&c.stages[0].phases[0]);
         assert_eq!(a.steps, 4_000);
         assert_eq!(a.schedule, ScheduleConfig::Constant { lr: 1e-4 });
@@ -1522,19 +908,8 @@ mod tests {
     }
 
     #[test]
-    fn run_plan_is_one_row() {
-        let cfg = TrainConfig::paper_lora();
-        let rows = plan_of_run(&cfg);
-        assert_eq!(rows.len(), 1);
-        assert_eq!((rows[0].start, rows[0].end), (0, 30_000));
-        let text = render_plan(&rows);
-        assert!(text.contains("constant 1e-4"), "{text}");
-        assert!(text.contains("total: 30000 steps in 1 phase(s)"), "{text}");
-    }
-
-    #[test]
     fn variants_differ_only_in_what_their_names_say() {
-        let atvla = Curriculum::atvla_demo(DEMO_QUICK_STEPS_PER_1K);
+        let atvla = Curriculum::preset("atvla-demo-quick").unwrap();
         atvla.validate().unwrap();
         assert_eq!(atvla.variant(Mode::Atvla), atvla);
         let phases = |c: &Curriculum| -> Vec<(String, Phase)> {
