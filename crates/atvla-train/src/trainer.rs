@@ -9,7 +9,7 @@ use std::time::Instant;
 use crate::select::group_of;
 use crate::{train_step, AdamW, Schedule, SingleProcess, StepOptions, StepReport, TrainableParams};
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
-use atvla::model::checkpoint::{add_modules, load_params_with};
+use atvla::model::checkpoint::{add_modules, load_params_with, Weights};
 use atvla::model::pi0::open_checkpoint;
 use atvla::model::LoadOptions;
 use atvla::objective::{flow_matching_loss, training_loss, Batch, BatchSource, Objectives};
@@ -17,12 +17,13 @@ use atvla::policy::atvla::{AtvlaPolicy, Mode, PolicyConfig};
 use atvla::policy::gate::Gate;
 use atvla::Pi0Config;
 use atvla_dataset::boxes::Boxes;
+use atvla_dataset::loader::Split;
 use atvla_dataset::LeRobotDataset;
 use atvla_embodiment::{Embodiment, NormStats};
 use candle_core::{DType, Device};
 use rand::SeedableRng;
 
-use crate::config::{AtvlaConfig, TrainConfig};
+use crate::config::{AddModules, AtvlaConfig, TrainConfig};
 use crate::crops::{CropAssembler, CropCounts, ReadyBatches, RowRegion};
 use crate::curriculum::CropInput;
 use crate::data::{
@@ -121,37 +122,12 @@ impl Trainer {
         cfg.validate()?;
         let out = &paths.out;
         let cfg_path = out.join("train_config.json");
-        let last = if resume {
-            if !cfg_path.is_file() {
-                return Err(TrainError::Resume(format!(
-                    "{} holds no run (no train_config.json)",
-                    out.display()
-                )));
-            }
-            state::load_last(out)?
-        } else {
-            if cfg_path.exists() {
-                return Err(TrainError::Config(format!(
-                    "{} already holds a run: pass --resume to continue it, or choose another --out",
-                    out.display()
-                )));
-            }
-            None
-        };
+        let last = previous_run(out, &cfg_path, resume)?;
 
         let ds = Arc::new(LeRobotDataset::open(&paths.dataset)?);
         let (base_cfg, weights) =
             open_checkpoint(&paths.checkpoint, LoadOptions::default(), &device)?;
-        let mut model_cfg = base_cfg.clone();
-        if cfg.add.registers > 0 {
-            model_cfg.vision.num_registers = cfg.add.registers;
-        }
-        if cfg.add.crop_pos_mlp.is_some() {
-            model_cfg.crop_pos_hidden = cfg.add.crop_pos_mlp;
-        }
-        if cfg.add.box_head.is_some() {
-            model_cfg.box_head_hidden = cfg.add.box_head;
-        }
+        let model_cfg = with_added_modules(&base_cfg, &cfg.add);
         // The base's dtype, not the first key's: an earlier phase's export keeps what it
         // trained in f32 beside a bf16 base.
         let dtype = cfg
@@ -161,118 +137,16 @@ impl Trainer {
         let emb = Embodiment::load(&cfg.data.embodiment)?;
         let layout = Layout::new(&ds, &map, &emb, &model_cfg)?;
         let split = run_split(&ds, &cfg)?;
-        let (stats, norm_stats_from) = if let Some(p) = &paths.norm_stats {
-            (read_norm_stats(p)?, p.display().to_string())
-        } else if emb.has_norm_stats() {
-            let s = emb.spec().norm_stats.clone().unwrap_or_default();
-            (s, format!("embodiment `{}`", emb.name()))
-        } else if let Some(p) = emb.norm_stats_in(&paths.checkpoint) {
-            (read_norm_stats(&p)?, p.display().to_string())
-        } else {
-            let s = norm_stats(&ds, &layout, &emb, &split.train)?;
-            let from = format!(
-                "computed over the {} training episodes",
-                split.train_episodes.len()
-            );
-            (s, from)
-        };
+        let (stats, norm_stats_from) = resolve_norm_stats(&paths, &emb, &ds, &layout, &split)?;
         let emb = emb.with_norm_stats(stats.clone())?;
         let export_spec = emb.spec().clone();
         let tok_path = tokenizer_path(&paths.checkpoint, paths.tokenizer.as_deref())?;
-        let style = match cfg.data.prompt_style.as_str() {
-            "lerobot" => PromptStyle::LeRobot,
-            _ => PromptStyle::OpenPi,
-        };
-        let tokenizer = PromptTokenizer::from_file(&tok_path, model_cfg.max_token_len, style)?;
-        let regions = match &cfg.atvla {
-            Some(a) => Some(region_source(a, &ds, &paths.dataset, &layout)?),
-            None => None,
-        };
-        let mut step_objectives = Objectives::pi0();
-        let mut crops = None;
-        if let (Some(a), Some(src)) = (&cfg.atvla, &regions) {
-            let p = emb.atvla();
-            step_objectives = Objectives {
-                lambda_ag: a.lambda_ag,
-                lambda_cp: a.lambda_cp,
-                near_term: p.executed_horizon,
-            };
-            check_atvla(a, &model_cfg, p.executed_horizon)?;
-            {
-                crops = Some(CropBranch {
-                    assembler: CropAssembler {
-                        crops: a.crops,
-                        slot: src.slot,
-                        image_size: model_cfg.vision.image_size,
-                        grid: model_cfg.vision.grid(),
-                        patch: model_cfg.vision.patch_size,
-                        seed: cfg.seed,
-                    },
-                    policy: PolicyConfig {
-                        mode: Mode::Atvla,
-                        samples: p.samples,
-                        horizon_executed: p.executed_horizon,
-                        gate: Gate::Always,
-                        translational_dims: p.translational_dims.clone(),
-                        ..PolicyConfig::default()
-                    },
-                    tokenizer: tok_path.clone(),
-                    max_token_len: model_cfg.max_token_len,
-                    style,
-                    loaded: None,
-                });
-            }
-        }
-        let rows = RowBuilder {
-            layout,
-            embodiment: emb,
-            tokenizer,
-            image_size: model_cfg.vision.image_size,
-            max_state_dim: model_cfg.max_state_dim,
-            max_action_dim: model_cfg.max_action_dim,
-            regions,
-        };
+        let (rows, step_objectives, crops) =
+            row_builder(&cfg, &paths, &ds, layout, emb, &model_cfg, &tok_path)?;
 
-        // What this run trains in full is read in f32 (exact where an earlier phase wrote it
-        // so), the frozen rest in the base's dtype.
-        let spec = cfg.trainable_spec();
-        let f32_if_trained = |key: &str| {
-            Some(if group_of(&spec, &model_cfg, key).is_some() {
-                DType::F32
-            } else {
-                dtype
-            })
-        };
-        let mut base = load_params_with(&weights, &base_cfg, &f32_if_trained, &device)?;
-        if model_cfg != base_cfg {
-            let added = add_modules(
-                &mut base,
-                &base_cfg,
-                &model_cfg,
-                cfg.seed ^ ADD_STREAM,
-                &device,
-            )?;
-            tracing::info!(
-                added = added.len(),
-                "added AtVLA modules to the checkpoint: {added:?}"
-            );
-        }
         let layout_kind = weights.layout();
         let stored = Arc::new(weights);
-        // The optimiser gets clones of the same `Var`s (shared storage): restoring or updating
-        // one updates the tensors the model is built from.
-        let mut params = TrainableParams::new(
-            base,
-            &model_cfg,
-            &spec,
-            cfg.optimizer.weight_decay,
-            cfg.seed,
-        )?;
-        for g in params.groups.iter_mut() {
-            if let Some(s) = cfg.optimizer.lr_scale.get(&g.name) {
-                g.lr_scale = *s;
-            }
-        }
+        let params = trainable_params(&cfg, &stored, &base_cfg, &model_cfg, dtype, &device)?;
         let mut opt = AdamW::new(cfg.adamw(), params.groups.clone())?;
         let fingerprint = DatasetFingerprint {
             total_episodes: ds.episodes.len(),
@@ -303,40 +177,15 @@ impl Trainer {
         };
 
         std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
-        let mut last_loss = f64::NAN;
-        let metrics_path = out.join("metrics.jsonl");
-        let metrics = match &last {
-            Some((dir, st)) => {
-                if st.config != cfg.identity() {
-                    return Err(TrainError::Resume(format!(
-                        "the configuration differs from the one {} was trained with (only \
-                         `steps` may change on resume); saved: {}",
-                        dir.display(),
-                        st.config
-                    )));
-                }
-                if st.dataset != fingerprint {
-                    return Err(TrainError::Resume(format!(
-                        "the dataset differs from the run's: saved {:?}, now {:?}",
-                        st.dataset, fingerprint
-                    )));
-                }
-                state::restore(dir, &mut opt, st, &device)?;
-                source.seek(st.data_position)?;
-                last_loss = st.loss;
-                tracing::info!(step = st.step, checkpoint = %dir.display(), "resuming");
-                MetricsLog::open(&metrics_path, Some(st.step))?
-            }
-            None => {
-                if resume {
-                    tracing::warn!(
-                        "{} has no checkpoint yet: starting the run from step 0",
-                        out.display()
-                    );
-                }
-                MetricsLog::open(&metrics_path, None)?
-            }
-        };
+        let (metrics, last_loss) = continue_or_start(
+            last,
+            &cfg,
+            &fingerprint,
+            (&mut opt, &mut source),
+            out,
+            resume,
+            &device,
+        )?;
         let cfg_json =
             serde_json::to_vec_pretty(&cfg).map_err(|e| TrainError::Config(e.to_string()))?;
         state::write_synced(&cfg_path, &cfg_json)?;
@@ -612,6 +461,235 @@ fn regions_of(rows: &[Row]) -> Result<Vec<&RowRegion>> {
                 .ok_or_else(|| TrainError::Config("a row of a crop run carries no region".into()))
         })
         .collect()
+}
+
+/// The run `out` already holds: refused when starting fresh, required (its last checkpoint,
+/// if any) when resuming.
+fn previous_run(out: &Path, cfg_path: &Path, resume: bool) -> Result<Option<(PathBuf, RunState)>> {
+    if resume {
+        if !cfg_path.is_file() {
+            return Err(TrainError::Resume(format!(
+                "{} holds no run (no train_config.json)",
+                out.display()
+            )));
+        }
+        state::load_last(out)
+    } else {
+        if cfg_path.exists() {
+            return Err(TrainError::Config(format!(
+                "{} already holds a run: pass --resume to continue it, or choose another --out",
+                out.display()
+            )));
+        }
+        Ok(None)
+    }
+}
+
+/// The model the run trains: the base's configuration with the AtVLA modules `add` asks for.
+fn with_added_modules(base: &Pi0Config, add: &AddModules) -> Pi0Config {
+    let mut m = base.clone();
+    if add.registers > 0 {
+        m.vision.num_registers = add.registers;
+    }
+    if add.crop_pos_mlp.is_some() {
+        m.crop_pos_hidden = add.crop_pos_mlp;
+    }
+    if add.box_head.is_some() {
+        m.box_head_hidden = add.box_head;
+    }
+    m
+}
+
+/// The normalisation statistics and where they came from: `--norm-stats`, else the
+/// embodiment's, else the checkpoint's, else computed over the training episodes.
+fn resolve_norm_stats(
+    paths: &TrainerPaths,
+    emb: &Embodiment,
+    ds: &LeRobotDataset,
+    layout: &Layout,
+    split: &Split,
+) -> Result<(NormStats, String)> {
+    Ok(if let Some(p) = &paths.norm_stats {
+        (read_norm_stats(p)?, p.display().to_string())
+    } else if emb.has_norm_stats() {
+        let s = emb.spec().norm_stats.clone().unwrap_or_default();
+        (s, format!("embodiment `{}`", emb.name()))
+    } else if let Some(p) = emb.norm_stats_in(&paths.checkpoint) {
+        (read_norm_stats(&p)?, p.display().to_string())
+    } else {
+        let s = norm_stats(ds, layout, emb, &split.train)?;
+        let from = format!(
+            "computed over the {} training episodes",
+            split.train_episodes.len()
+        );
+        (s, from)
+    })
+}
+
+/// How dataset samples become training rows (the embodiment with the run's statistics, the
+/// tokenizer, the box sidecar's regions), the step's objective weights and the crop branch.
+fn row_builder(
+    cfg: &TrainConfig,
+    paths: &TrainerPaths,
+    ds: &LeRobotDataset,
+    layout: Layout,
+    emb: Embodiment,
+    model_cfg: &Pi0Config,
+    tok_path: &Path,
+) -> Result<(RowBuilder, Objectives, Option<CropBranch>)> {
+    let style = match cfg.data.prompt_style.as_str() {
+        "lerobot" => PromptStyle::LeRobot,
+        _ => PromptStyle::OpenPi,
+    };
+    let tokenizer = PromptTokenizer::from_file(tok_path, model_cfg.max_token_len, style)?;
+    let regions = match &cfg.atvla {
+        Some(a) => Some(region_source(a, ds, &paths.dataset, &layout)?),
+        None => None,
+    };
+    let (objectives, crops) = crop_branch(cfg, regions.as_ref(), &emb, model_cfg, tok_path, style)?;
+    let rows = RowBuilder {
+        layout,
+        embodiment: emb,
+        tokenizer,
+        image_size: model_cfg.vision.image_size,
+        max_state_dim: model_cfg.max_state_dim,
+        max_action_dim: model_cfg.max_action_dim,
+        regions,
+    };
+    Ok((rows, objectives, crops))
+}
+
+/// The step's objective weights and, for a run with AtVLA's `atvla` section, the crop branch
+/// with the deployed locate stage's settings (K, h, D_tr of the embodiment, the gate always
+/// open).
+fn crop_branch(
+    cfg: &TrainConfig,
+    regions: Option<&RegionSource>,
+    emb: &Embodiment,
+    model_cfg: &Pi0Config,
+    tok_path: &Path,
+    style: PromptStyle,
+) -> Result<(Objectives, Option<CropBranch>)> {
+    let (Some(a), Some(src)) = (&cfg.atvla, regions) else {
+        return Ok((Objectives::pi0(), None));
+    };
+    let p = emb.atvla();
+    check_atvla(a, model_cfg, p.executed_horizon)?;
+    let objectives = Objectives {
+        lambda_ag: a.lambda_ag,
+        lambda_cp: a.lambda_cp,
+        near_term: p.executed_horizon,
+    };
+    let branch = CropBranch {
+        assembler: CropAssembler {
+            crops: a.crops,
+            slot: src.slot,
+            image_size: model_cfg.vision.image_size,
+            grid: model_cfg.vision.grid(),
+            patch: model_cfg.vision.patch_size,
+            seed: cfg.seed,
+        },
+        policy: PolicyConfig {
+            mode: Mode::Atvla,
+            samples: p.samples,
+            horizon_executed: p.executed_horizon,
+            gate: Gate::Always,
+            translational_dims: p.translational_dims.clone(),
+            ..PolicyConfig::default()
+        },
+        tokenizer: tok_path.to_owned(),
+        max_token_len: model_cfg.max_token_len,
+        style,
+        loaded: None,
+    };
+    Ok((objectives, Some(branch)))
+}
+
+/// The run's parameters: what it trains in full read in f32 (exact where an earlier phase
+/// wrote it so), the frozen rest in the base's dtype, the AtVLA modules the base lacks added,
+/// the per-group rate multipliers applied.
+fn trainable_params(
+    cfg: &TrainConfig,
+    weights: &Weights,
+    base_cfg: &Pi0Config,
+    model_cfg: &Pi0Config,
+    dtype: DType,
+    device: &Device,
+) -> Result<TrainableParams> {
+    let spec = cfg.trainable_spec();
+    let f32_if_trained = |key: &str| {
+        Some(if group_of(&spec, model_cfg, key).is_some() {
+            DType::F32
+        } else {
+            dtype
+        })
+    };
+    let mut base = load_params_with(weights, base_cfg, &f32_if_trained, device)?;
+    if model_cfg != base_cfg {
+        let added = add_modules(
+            &mut base,
+            base_cfg,
+            model_cfg,
+            cfg.seed ^ ADD_STREAM,
+            device,
+        )?;
+        tracing::info!(
+            added = added.len(),
+            "added AtVLA modules to the checkpoint: {added:?}"
+        );
+    }
+    // The optimiser gets clones of the same `Var`s (shared storage): restoring or updating
+    // one updates the tensors the model is built from.
+    let mut params =
+        TrainableParams::new(base, model_cfg, &spec, cfg.optimizer.weight_decay, cfg.seed)?;
+    for g in params.groups.iter_mut() {
+        if let Some(s) = cfg.optimizer.lr_scale.get(&g.name) {
+            g.lr_scale = *s;
+        }
+    }
+    Ok(params)
+}
+
+/// Resumes from the last checkpoint (after checking it is this run on this dataset: the
+/// optimiser state, the data position and the last loss restored) or starts at step 0; the
+/// metrics log either way, and the last loss.
+fn continue_or_start(
+    last: Option<(PathBuf, RunState)>,
+    cfg: &TrainConfig,
+    fingerprint: &DatasetFingerprint,
+    (opt, source): (&mut AdamW, &mut DatasetSource),
+    out: &Path,
+    resume: bool,
+    device: &Device,
+) -> Result<(MetricsLog, f64)> {
+    let metrics_path = out.join("metrics.jsonl");
+    let Some((dir, st)) = last else {
+        if resume {
+            tracing::warn!(
+                "{} has no checkpoint yet: starting the run from step 0",
+                out.display()
+            );
+        }
+        return Ok((MetricsLog::open(&metrics_path, None)?, f64::NAN));
+    };
+    if st.config != cfg.identity() {
+        return Err(TrainError::Resume(format!(
+            "the configuration differs from the one {} was trained with (only `steps` may \
+             change on resume); saved: {}",
+            dir.display(),
+            st.config
+        )));
+    }
+    if st.dataset != *fingerprint {
+        return Err(TrainError::Resume(format!(
+            "the dataset differs from the run's: saved {:?}, now {:?}",
+            st.dataset, fingerprint
+        )));
+    }
+    state::restore(&dir, opt, &st, device)?;
+    source.seek(st.data_position)?;
+    tracing::info!(step = st.step, checkpoint = %dir.display(), "resuming");
+    Ok((MetricsLog::open(&metrics_path, Some(st.step))?, st.loss))
 }
 
 /// The box sidecar of `a` and the camera it annotates, checked against the dataset and the
