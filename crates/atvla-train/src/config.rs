@@ -3,7 +3,6 @@
 //! resume can check it continues the same run.
 
 use std::collections::BTreeMap;
-use std::path::Path;
 
 use crate::select::Group;
 use crate::{AdamWConfig, LoraSpec, Schedule, TrainableSpec};
@@ -288,27 +287,14 @@ impl TrainConfig {
     /// plus the action head, on LIBERO; `paper-lora`, the same at the paper's constant 1e-4
     /// (batch 4).
     pub fn preset(name: &str) -> Result<Self> {
-        let json = presets::TRAIN
-            .json(name)
-            .ok_or_else(|| TrainError::Config(presets::TRAIN.not_found(name)))?;
-        let cfg: Self = serde_json::from_str(json)
-            .map_err(|e| TrainError::Config(format!("preset `{name}`: {e}")))?;
+        let cfg: Self = presets::TRAIN.preset(name)?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     /// A preset name or a JSON file.
     pub fn load(name_or_path: &str) -> Result<Self> {
-        if presets::TRAIN.json(name_or_path).is_some() {
-            return Self::preset(name_or_path);
-        }
-        let p = Path::new(name_or_path);
-        if !p.is_file() {
-            return Err(TrainError::Config(presets::TRAIN.not_found(name_or_path)));
-        }
-        let text = std::fs::read_to_string(p).map_err(|e| TrainError::io(p, e))?;
-        let cfg: Self =
-            serde_json::from_str(&text).map_err(|e| TrainError::file(p, e.to_string()))?;
+        let cfg: Self = presets::TRAIN.load(name_or_path)?;
         cfg.validate()?;
         Ok(cfg)
     }

@@ -2,6 +2,12 @@
 //! read by the same deserialiser as a user's file and loaded by name; a name that is neither a
 //! preset nor a file is refused with the closest preset suggested.
 
+use std::path::Path;
+
+use serde::de::DeserializeOwned;
+
+use crate::error::{Result, TrainError};
+
 /// One kind of preset: its JSON texts by name.
 pub struct Presets {
     /// What a name of this table is called in messages.
@@ -55,6 +61,28 @@ impl Presets {
     /// The JSON text of preset `name`.
     pub fn json(&self, name: &str) -> Option<&'static str> {
         self.table.iter().find(|(n, _)| *n == name).map(|(_, j)| *j)
+    }
+
+    /// Preset `name`, parsed (the caller validates).
+    pub fn preset<T: DeserializeOwned>(&self, name: &str) -> Result<T> {
+        let json = self
+            .json(name)
+            .ok_or_else(|| TrainError::Config(self.not_found(name)))?;
+        serde_json::from_str(json)
+            .map_err(|e| TrainError::Config(format!("{} `{name}`: {e}", self.kind)))
+    }
+
+    /// A preset name or a JSON file of the same fields, parsed (the caller validates).
+    pub fn load<T: DeserializeOwned>(&self, name_or_path: &str) -> Result<T> {
+        if self.json(name_or_path).is_some() {
+            return self.preset(name_or_path);
+        }
+        let p = Path::new(name_or_path);
+        if !p.is_file() {
+            return Err(TrainError::Config(self.not_found(name_or_path)));
+        }
+        let text = std::fs::read_to_string(p).map_err(|e| TrainError::io(p, e))?;
+        serde_json::from_str(&text).map_err(|e| TrainError::file(p, e.to_string()))
     }
 
     /// Why `name` was refused: neither a preset nor a file, the presets listed, the closest one

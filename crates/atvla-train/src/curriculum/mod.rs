@@ -17,7 +17,6 @@
 //! `λ_cp = 0` selects.
 
 use std::collections::BTreeSet;
-use std::path::Path;
 
 use atvla_types::Mode;
 use serde::{Deserialize, Serialize};
@@ -225,11 +224,7 @@ impl Curriculum {
     /// The tests check the paper's numbers, that the small presets keep its structure, and that
     /// the two demo presets are one curriculum at two lengths.
     pub fn preset(name: &str) -> Result<Self> {
-        let json = presets::CURRICULUM
-            .json(name)
-            .ok_or_else(|| TrainError::Config(presets::CURRICULUM.not_found(name)))?;
-        let c: Self = serde_json::from_str(json)
-            .map_err(|e| TrainError::Config(format!("curriculum preset `{name}`: {e}")))?;
+        let c: Self = presets::CURRICULUM.preset(name)?;
         c.validate()?;
         Ok(c)
     }
@@ -319,16 +314,7 @@ impl Curriculum {
 
     /// A preset name or a JSON file, validated.
     pub fn load(name_or_path: &str) -> Result<Self> {
-        if presets::CURRICULUM.json(name_or_path).is_some() {
-            return Self::preset(name_or_path);
-        }
-        let p = Path::new(name_or_path);
-        if !p.is_file() {
-            return bad(presets::CURRICULUM.not_found(name_or_path));
-        }
-        let text = std::fs::read_to_string(p).map_err(|e| TrainError::io(p, e))?;
-        let c: Self =
-            serde_json::from_str(&text).map_err(|e| TrainError::file(p, e.to_string()))?;
+        let c: Self = presets::CURRICULUM.load(name_or_path)?;
         c.validate()?;
         Ok(c)
     }
