@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use atvla::policy::atvla::AtvlaPolicy;
-use atvla_demo::{evaluate, CropSource, Episode, LoopConfig, PolicyController, Summary};
+use atvla_eval::{evaluate, CropSource, Episode, LoopConfig, PolicyController, Summary};
 use atvla_sim::{record_demos, RecordConfig};
 use atvla_types::Mode;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -69,7 +69,7 @@ enum DemoCmd {
     },
 }
 
-/// Where a fired call's crop comes from (`atvla_demo::CropSource`).
+/// Where a fired call's crop comes from (`atvla_eval::CropSource`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub(crate) enum CropArg {
     /// The policy's own (rollout → window search in mode atvla); the oracle box in mode
@@ -260,7 +260,7 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<(Vec<Episode>, Summary)> {
             if !ep.frames.is_empty() && strips_left > 0 {
                 strips_left -= 1;
                 let p = strips.join(format!("seed{}.png", ep.seed));
-                atvla_demo::filmstrip::write(ep, &p, 8, 4)?;
+                atvla_eval::filmstrip::write(ep, &p, 8, 4)?;
             }
             Ok(())
         };

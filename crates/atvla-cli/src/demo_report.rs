@@ -15,8 +15,8 @@ use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, PolicyConfig};
 use atvla::Pi0Config;
-use atvla_demo::probe::probe_r2;
-use atvla_demo::{evaluate, Episode, ExpertController, LoopConfig, Summary};
+use atvla_eval::probe::probe_r2;
+use atvla_eval::{evaluate, Episode, ExpertController, LoopConfig, Summary};
 
 use crate::demo::CropArg;
 use crate::knobs::KnobArgs;
@@ -381,7 +381,7 @@ struct Test {
     a: String,
     b: String,
     question: &'static str,
-    paired: atvla_demo::stats::Paired,
+    paired: atvla_eval::stats::Paired,
 }
 
 /// The comparisons the refutation criteria name (docs/demo.md), and the controls'.
@@ -419,7 +419,7 @@ fn paired_tests(rows: &[Row]) -> Vec<Test> {
         .filter_map(|&(x, y, q)| {
             let ra = rows.iter().find(|r| r.key == x)?;
             let rb = rows.iter().find(|r| r.key == y)?;
-            let paired = atvla_demo::stats::paired(&ra.successes(), &rb.successes(), 10_000, 17)?;
+            let paired = atvla_eval::stats::paired(&ra.successes(), &rb.successes(), 10_000, 17)?;
             Some(Test {
                 a: ra.label.clone(),
                 b: rb.label.clone(),
@@ -587,7 +587,7 @@ fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
         let chosen = d.crop.map(|c| c.box_original);
         let mut over = overlay_saliency(&img, &map.values, grid, &geom, chosen, 0.55)?;
         let target = obs.task_box.normalized(over.width, over.height);
-        atvla_demo::filmstrip::draw_box(&mut over, target, GREEN);
+        atvla_eval::filmstrip::draw_box(&mut over, target, GREEN);
         panels.push(over);
     }
     if let Some((b, bi)) = d.crop.map(|c| (c.box_original, c.box_input)) {
@@ -623,7 +623,7 @@ fn look_once(dir: &Path, seed: u64, out: &Path) -> Result<Looked> {
         target: obs.task_box,
         button_in_crop: d
             .crop
-            .map(|c| atvla_demo::closed_loop::box_contains(c.box_normalized, button)),
+            .map(|c| atvla_eval::closed_loop::box_contains(c.box_normalized, button)),
     })
 }
 
@@ -726,7 +726,7 @@ fn register_maps(models: &[PathBuf], seed: u64, path: &Path) -> Result<()> {
             let span = (hi - lo).max(1e-12);
             let map: Vec<f32> = a.iter().map(|v| (v - lo) / span).collect();
             let over = overlay_saliency(&img, &map, model.cfg.vision.grid(), &geom, None, 0.7)?;
-            row.push(atvla_demo::filmstrip::shrink(&over, 2));
+            row.push(atvla_eval::filmstrip::shrink(&over, 2));
         }
         rows.push(row);
     }
@@ -818,12 +818,12 @@ fn histogram(us: &[f64], tau: f64, path: &Path) -> Result<()> {
     }
     line(&mut img, (x_lo, y_top), (x_lo, y_bot), AXIS);
     line(&mut img, (x_lo, y_bot), (x_hi, y_bot), AXIS);
-    atvla_train::scatter::dashed_vertical(
+    atvla_eval::scatter::dashed_vertical(
         &mut img,
         px(tau),
         y_top,
         y_bot,
-        atvla_train::scatter::TAU,
+        atvla_eval::scatter::TAU,
         1_000,
     );
     let above = us.iter().filter(|&&u| u > tau).count();
@@ -881,7 +881,7 @@ fn u_vs_distance(episodes: &[Episode], tau: f64, path: &Path) -> Result<()> {
             &mut img,
             (x, yt),
             ((x + 6).min(x1), yt),
-            atvla_train::scatter::TAU,
+            atvla_eval::scatter::TAU,
         );
         x += 12;
     }

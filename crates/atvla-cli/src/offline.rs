@@ -1,5 +1,5 @@
 //! `atvla calibrate` and `atvla eval offline`: the policy scored against the recorded actions of
-//! held-out episodes (`atvla_train::offline` defines the error).
+//! held-out episodes (`atvla_eval::offline` defines the error).
 //!
 //! * `calibrate` runs every held-out step with refinement forced, so one call yields `U_t`, the
 //!   base chunk and the crop-refined chunk; `τ*` then follows eq. threshold-selection under the
@@ -23,15 +23,15 @@ use atvla_dataset::loader::episode_split;
 use atvla_dataset::LeRobotDataset;
 use atvla_embodiment::policy_dir::PolicyDir;
 use atvla_embodiment::{AtvlaParams, EmbodimentSpec};
-use atvla_train::config::DataConfig;
-use atvla_train::data::key_map;
-use atvla_train::heldout::{
+use atvla_eval::heldout::{
     episode_rows, run_config_of, run_split, strided, HeldOut, HeldOutSample,
 };
-use atvla_train::offline::{
+use atvla_eval::offline::{
     calibrate_records, calibrated_spec, score, score_forced, summarize, table, write_spec,
     SampleId, Scoring,
 };
+use atvla_train::config::DataConfig;
+use atvla_train::data::key_map;
 use atvla_train::TrainConfig;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
@@ -425,7 +425,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
     lines.flush()?;
     let report = calibrate_records(&records, a.budget)?;
     let png = a.out.join("u_vs_delta_e.png");
-    atvla_train::scatter::render(&records, &report, &png)?;
+    atvla_eval::scatter::render(&records, &report, &png)?;
     let params = AtvlaParams {
         tau: Some(report.tau),
         translational_dims: st.knobs.translational_dims.clone(),
@@ -436,7 +436,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
     write_spec(&spec, &spec_out)?;
     let policy_out = record_tau(c, a.out_policy.as_deref(), &params)?;
     // Δe by U decile, the AUROC of U and the benefit curve: the offline evidence for the gate.
-    let evidence = atvla_train::offline::gate_evidence(&records, c.seed);
+    let evidence = atvla_eval::offline::gate_evidence(&records, c.seed);
     let j = merge(
         merge(serde_json::to_value(&report)?, st.info),
         json!({

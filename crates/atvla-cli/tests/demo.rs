@@ -142,11 +142,11 @@ fn record_then_evaluate_in_closed_loop() {
     // The crop is the b^gt window moved onto the grey plate farthest from the red one (padded
     // by 10 % a side, as ground-truth crops are): it holds the button only if that plate is near.
     let scene = atvla_sim::scene::Scene::generate(7);
-    let grey = atvla_demo::closed_loop::farthest_distractor(&scene).unwrap();
+    let grey = atvla_eval::closed_loop::farthest_distractor(&scene).unwrap();
     let b = scene.window_on(grey).to_f32();
     let pad = 0.1 * (b[2] - b[0]);
     let padded = [b[0] - pad, b[1] - pad, b[2] + pad, b[3] + pad].map(|v| v / 448.0);
-    let hit = atvla_demo::closed_loop::box_contains(padded, scene.detail_point());
+    let hit = atvla_eval::closed_loop::box_contains(padded, scene.detail_point());
     assert_eq!(s["refine_rate"], 1.0);
     assert_eq!(s["crop_hit_rate"], if hit { 1.0 } else { 0.0 });
     let s: serde_json::Value =

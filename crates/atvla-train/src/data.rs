@@ -19,15 +19,21 @@ use atvla_dataset::boxes::Boxes;
 use atvla_dataset::chunk::DEFAULT_TOLERANCE_S;
 use atvla_dataset::chunk::{chunk_delta_timestamps, delta_indices, query_indices};
 use atvla_dataset::keymap::KeyMap;
-use atvla_dataset::loader::{Loader, LoaderConfig, LoaderState};
+use atvla_dataset::loader::{episode_split, Loader, LoaderConfig, LoaderState, Split};
 use atvla_dataset::stats::OpenpiRunningStats;
 use atvla_dataset::{LeRobotDataset, Sample, SampleSpec};
 use atvla_embodiment::{Embodiment, KeyPath, NormStats, Stats};
 use candle_core::{Device, Tensor};
 
-use crate::config::{DataConfig, KeyMapConfig};
+use crate::config::{DataConfig, KeyMapConfig, TrainConfig};
 use crate::crops::RowRegion;
 use crate::error::{Result, TrainError};
+
+/// The episode-disjoint train / calibration split of a run: `data.calibration_fraction` of the
+/// episodes, chosen by a shuffle seeded with the run's `seed`.
+pub fn run_split(ds: &LeRobotDataset, cfg: &TrainConfig) -> Result<Split> {
+    Ok(episode_split(ds, cfg.data.calibration_fraction, cfg.seed)?)
+}
 
 /// The key map of `cfg` for `ds`: a preset, an inline map, or the preset whose keys `ds` has.
 pub fn key_map(cfg: &DataConfig, ds: &LeRobotDataset) -> Result<KeyMap> {

@@ -34,14 +34,14 @@ pub enum TrainError {
 pub type Result<T> = std::result::Result<T, TrainError>;
 
 impl TrainError {
-    pub(crate) fn io(path: &std::path::Path, source: std::io::Error) -> Self {
+    pub fn io(path: &std::path::Path, source: std::io::Error) -> Self {
         TrainError::Io {
             path: path.display().to_string(),
             source,
         }
     }
 
-    pub(crate) fn file(path: &std::path::Path, msg: impl Into<String>) -> Self {
+    pub fn file(path: &std::path::Path, msg: impl Into<String>) -> Self {
         TrainError::File {
             path: path.display().to_string(),
             msg: msg.into(),

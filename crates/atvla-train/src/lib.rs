@@ -23,18 +23,14 @@ pub mod crops;
 pub mod curriculum;
 pub mod data;
 pub mod error;
-pub mod heldout;
 pub mod metrics;
-pub mod offline;
 pub mod optim;
 pub mod params;
 pub mod plot;
 pub mod presets;
-pub mod scatter;
 pub mod schedule;
 pub mod select;
 pub mod state;
-pub mod stats;
 pub mod step;
 pub mod trainer;
 

@@ -27,10 +27,10 @@ use crate::config::{AddModules, AtvlaConfig, TrainConfig};
 use crate::crops::{CropAssembler, CropCounts, ReadyBatches, RowRegion};
 use crate::curriculum::CropInput;
 use crate::data::{
-    key_map, norm_stats, tokenizer_path, DatasetSource, Layout, RegionSource, Row, RowBuilder,
+    key_map, norm_stats, run_split, tokenizer_path, DatasetSource, Layout, RegionSource, Row,
+    RowBuilder,
 };
 use crate::error::{Result, TrainError};
-use crate::heldout::run_split;
 use crate::metrics::{MetricsLog, Record};
 use crate::state::{self, DatasetFingerprint, Export, RunState};
 

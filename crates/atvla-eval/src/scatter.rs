@@ -6,9 +6,9 @@ use std::path::Path;
 
 use image::{Rgb, RgbImage};
 
-use crate::error::{Result, TrainError};
 use crate::offline::{CalibrationRecord, CalibrationReport};
-use crate::plot::{label, line, put, text, Axis, AXIS, BG, GRID};
+use atvla_train::error::{Result, TrainError};
+use atvla_train::plot::{label, line, put, text, Axis, AXIS, BG, GRID};
 
 const W: u32 = 800;
 const H: u32 = 600;

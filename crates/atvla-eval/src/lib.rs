@@ -1,7 +1,16 @@
-//! The embedded demo's closed loop: an AtVLA policy drives the tabletop task of
-//! `atvla-sim` through the same path `atvla serve` takes — the embodiment maps the robot state
-//! into model space, [`atvla::policy::atvla::AtvlaPolicy::infer`] answers, the embodiment maps
-//! the chunk back to robot actions — replanning every `h` steps, on held-out seeds.
+//! Evaluation of a trained policy, offline and in closed loop.
+//!
+//! Offline, on the held-out episodes of a LeRobot dataset (`atvla eval offline`, `atvla
+//! calibrate`):
+//! - [`heldout`]: a run's held-out episodes as observations with their target chunks;
+//! - [`offline`]: the action error, the refinement gain Δe, the τ\* records of eq.
+//!   threshold-selection, Δe by U decile, the AUROC of U, the spec with τ written back;
+//! - [`scatter`]: the U-vs-Δe picture (`u_vs_delta_e.png`).
+//!
+//! In closed loop, the embedded demo: an AtVLA policy drives the tabletop task of `atvla-sim`
+//! through the same path `atvla serve` takes — the embodiment maps the robot state into model
+//! space, [`atvla::policy::atvla::AtvlaPolicy::infer`] answers, the embodiment maps the chunk
+//! back to robot actions — replanning every `h` steps, on held-out seeds.
 //!
 //! - [`closed_loop`]: controllers (the policy, or the scripted expert as a reference), episodes
 //!   and their summary (success with a Wilson interval, trigger rate, policy time per step);
@@ -13,17 +22,19 @@
 
 pub mod closed_loop;
 pub mod filmstrip;
+pub mod heldout;
+pub mod offline;
 pub mod probe;
-
-/// The paired statistics of the report (they live beside calibration, which uses them too).
-pub use atvla_train::stats;
+pub mod scatter;
+pub mod stats;
 
 pub use closed_loop::{
     evaluate, run_episode, wilson_interval, Call, Controller, CropSource, Episode,
     ExpertController, LoopConfig, Plan, PolicyController, Summary,
 };
 
-/// What stops a closed-loop evaluation.
+/// What stops a closed-loop evaluation (the offline modules report `atvla_train::TrainError`,
+/// as the data pipeline they read through does).
 #[derive(Debug, thiserror::Error)]
 pub enum DemoError {
     #[error(transparent)]

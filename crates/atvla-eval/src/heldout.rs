@@ -2,27 +2,21 @@
 //! action chunks: the episode-disjoint calibration set of Appendix "Threshold Calibration"
 //! (eq. threshold-selection) and the set `atvla eval offline` scores.
 //!
-//! The split is [`run_split`], the one function the trainer also calls, so `atvla calibrate`
-//! reads exactly the episodes `data.calibration_fraction` held out of that run.
+//! The split is [`run_split`] (`atvla_train::data`), the one function the trainer also calls,
+//! so `atvla calibrate` reads exactly the episodes `data.calibration_fraction` held out of that
+//! run.
 
 use std::path::{Path, PathBuf};
 
 use atvla::policy::atvla::Observation;
 use atvla::Pi0Config;
 use atvla_dataset::keymap::KeyMap;
-use atvla_dataset::loader::{episode_split, Split};
 use atvla_dataset::{LeRobotDataset, SampleSpec};
 use atvla_embodiment::Embodiment;
 
-use crate::config::TrainConfig;
-use crate::data::{Layout, Targets};
-use crate::error::{Result, TrainError};
-
-/// The episode-disjoint train / calibration split of a run: `data.calibration_fraction` of the
-/// episodes, chosen by a shuffle seeded with the run's `seed`.
-pub fn run_split(ds: &LeRobotDataset, cfg: &TrainConfig) -> Result<Split> {
-    Ok(episode_split(ds, cfg.data.calibration_fraction, cfg.seed)?)
-}
+pub use atvla_train::data::run_split;
+use atvla_train::data::{Layout, Targets};
+use atvla_train::error::{Result, TrainError};
 
 /// The run directory's `train_config.json` for a checkpoint exported by `atvla train`
 /// (`RUN/checkpoints/NNNNNN/pretrained_model`), if `checkpoint` is one.
@@ -152,6 +146,8 @@ impl HeldOut {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use atvla_dataset::loader::episode_split;
+    use atvla_train::config::TrainConfig;
 
     fn fixture() -> LeRobotDataset {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -8,8 +8,8 @@ use atvla::model::Pi0Model;
 use atvla::policy::atvla::{AtvlaPolicy, PolicyConfig};
 use atvla::policy::gate::Gate;
 use atvla::Pi0Config;
-use atvla_demo::{evaluate, CropSource, Episode, LoopConfig, PolicyController};
 use atvla_embodiment::{Embodiment, NormStats, Stats};
+use atvla_eval::{evaluate, CropSource, Episode, LoopConfig, PolicyController};
 use candle_core::{DType, Device};
 
 fn controller() -> PolicyController {
@@ -87,7 +87,7 @@ fn the_policy_drives_the_tabletop_through_the_serving_path() {
 
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("seed11.png");
-    atvla_demo::filmstrip::write(&eps[0], &p, 6, 4).unwrap();
+    atvla_eval::filmstrip::write(&eps[0], &p, 6, 4).unwrap();
     let bytes = std::fs::read(&p).unwrap();
     assert_eq!(&bytes[1..4], b"PNG");
 }
@@ -127,7 +127,7 @@ fn the_oracle_box_is_the_crop_of_every_call() {
 /// reproducibly per episode.
 #[test]
 fn the_controls_move_the_crop_and_randomise_the_gate() {
-    use atvla_demo::closed_loop::{box_contains, farthest_distractor};
+    use atvla_eval::closed_loop::{box_contains, farthest_distractor};
     let mut ctrl = controller();
     ctrl.crop = CropSource::Distractor;
     let cfg = LoopConfig {

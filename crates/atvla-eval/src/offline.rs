@@ -21,8 +21,8 @@ use atvla::policy::calibrate::{calibrate, Calibration, CalibrationSample};
 use atvla_embodiment::{AtvlaParams, Embodiment, EmbodimentSpec, PRESETS};
 use serde::{Deserialize, Serialize};
 
-use crate::data::Targets;
-use crate::error::{Result, TrainError};
+use atvla_train::data::Targets;
+use atvla_train::error::{Result, TrainError};
 
 /// Which part of a chunk an error covers.
 #[derive(Debug, Clone, PartialEq)]
