@@ -72,49 +72,98 @@ pub fn load_inputs(
     tokenizer: Option<(&PromptTokenizer, &str)>,
     device: &Device,
 ) -> Result<BatchInputs> {
-    let pstr = path.display().to_string();
-    // SAFETY: read-only map; safetensors validates the header and byte ranges.
-    let st = unsafe { MmapedSafetensors::new(path) }.map_err(|e| Error::Checkpoint {
-        path: pstr.clone(),
-        msg: format!("not a valid safetensors file: {e}"),
-    })?;
-    let names: std::collections::HashSet<String> =
-        st.tensors().into_iter().map(|(n, _)| n).collect();
-    // Other tensors may ride along (golden files carry references), but a misspelt input must not
-    // be silently ignored.
-    const KNOWN: [&str; 6] = [
-        "inputs.images",
-        "inputs.image_masks",
-        "inputs.lang_tokens",
-        "inputs.lang_masks",
-        "inputs.state",
-        "inputs.noise",
-    ];
-    let mut unknown: Vec<&String> = names
-        .iter()
-        .filter(|n| n.starts_with("inputs.") && !KNOWN.contains(&n.as_str()))
-        .collect();
-    unknown.sort();
-    if let Some(u) = unknown.first() {
-        return Err(Error::input(format!(
-            "{pstr}: unknown input tensor `{u}` (known: {})",
-            KNOWN.join(", ")
-        )));
+    let file = InputsFile::open(path)?;
+    let (images, b, c) = images_of(&file, cfg.vision.image_size, device)?;
+    let image_masks = match file.get("inputs.image_masks")? {
+        Some(t) => to_u8_mask(&t, "inputs.image_masks", &[b, c])?,
+        None => vec![vec![true; c]; b],
+    };
+    let (lang_tokens, lang_masks) = prompt_of(&file, tokenizer, b)?;
+    Ok(BatchInputs {
+        prefix: PrefixInputs {
+            images,
+            image_masks,
+            lang_tokens,
+            lang_masks,
+        },
+        state: state_of(&file, cfg, b, device)?,
+        noise: noise_of(&file, cfg, b, device)?,
+    })
+}
+
+/// Input tensor names; other tensors may ride along (golden files carry references), but a
+/// misspelt input must not be silently ignored.
+const KNOWN_INPUTS: [&str; 6] = [
+    "inputs.images",
+    "inputs.image_masks",
+    "inputs.lang_tokens",
+    "inputs.lang_masks",
+    "inputs.state",
+    "inputs.noise",
+];
+
+/// An opened inputs file whose `inputs.*` names are all known.
+struct InputsFile {
+    st: MmapedSafetensors,
+    names: std::collections::HashSet<String>,
+    path: String,
+}
+
+impl InputsFile {
+    fn open(path: &Path) -> Result<Self> {
+        let pstr = path.display().to_string();
+        // SAFETY: read-only map; safetensors validates the header and byte ranges.
+        let st = unsafe { MmapedSafetensors::new(path) }.map_err(|e| Error::Checkpoint {
+            path: pstr.clone(),
+            msg: format!("not a valid safetensors file: {e}"),
+        })?;
+        let names: std::collections::HashSet<String> =
+            st.tensors().into_iter().map(|(n, _)| n).collect();
+        let mut unknown: Vec<&String> = names
+            .iter()
+            .filter(|n| n.starts_with("inputs.") && !KNOWN_INPUTS.contains(&n.as_str()))
+            .collect();
+        unknown.sort();
+        if let Some(u) = unknown.first() {
+            return Err(Error::input(format!(
+                "{pstr}: unknown input tensor `{u}` (known: {})",
+                KNOWN_INPUTS.join(", ")
+            )));
+        }
+        Ok(Self {
+            st,
+            names,
+            path: pstr,
+        })
     }
-    let get = |n: &str| -> Result<Option<Tensor>> {
-        if !names.contains(n) {
+
+    /// Tensor `n` on the CPU, if the file has it.
+    fn get(&self, n: &str) -> Result<Option<Tensor>> {
+        if !self.names.contains(n) {
             return Ok(None);
         }
-        Ok(Some(st.load(n, &Device::Cpu).map_err(|e| {
-            Error::Checkpoint {
-                path: pstr.clone(),
+        let t = self
+            .st
+            .load(n, &Device::Cpu)
+            .map_err(|e| Error::Checkpoint {
+                path: self.path.clone(),
                 msg: format!("cannot read `{n}`: {e}"),
-            }
-        })?))
-    };
-    let images = get("inputs.images")?.ok_or_else(|| {
+            })?;
+        Ok(Some(t))
+    }
+}
+
+/// `inputs.images` `[B, C, H, W, 3]` u8 → per camera `[B, 3, size, size]` in `[-1, 1]`, with `B`
+/// and `C`.
+fn images_of(
+    file: &InputsFile,
+    size: usize,
+    device: &Device,
+) -> Result<(Vec<Tensor>, usize, usize)> {
+    let images = file.get("inputs.images")?.ok_or_else(|| {
         Error::input(format!(
-            "{pstr}: missing tensor `inputs.images` [B, C, H, W, 3] u8"
+            "{}: missing tensor `inputs.images` [B, C, H, W, 3] u8",
+            file.path
         ))
     })?;
     if images.dtype() != DType::U8 || images.rank() != 5 || images.dims()[4] != 3 {
@@ -130,7 +179,6 @@ pub fn load_inputs(
         images.dims()[2],
         images.dims()[3],
     );
-    let size = cfg.vision.image_size;
     let flat = images.flatten_all()?.to_vec1::<u8>()?;
     let per = h * w * 3;
     let mut per_cam: Vec<Vec<Tensor>> = vec![Vec::with_capacity(b); c];
@@ -141,53 +189,64 @@ pub fn load_inputs(
             cam.push(image_to_model(&img, size, device)?);
         }
     }
-    let images: Vec<Tensor> = per_cam
+    let images = per_cam
         .iter()
         .map(|v| Tensor::stack(v, 0))
         .collect::<candle_core::Result<_>>()?;
-    let image_masks = match get("inputs.image_masks")? {
-        Some(t) => to_u8_mask(&t, "inputs.image_masks", &[b, c])?,
-        None => vec![vec![true; c]; b],
-    };
-    let (lang_tokens, lang_masks) = match (tokenizer, get("inputs.lang_tokens")?) {
-        (Some((tok, prompt)), _) => {
-            let p = tok.encode(prompt)?;
-            (vec![p.ids; b], vec![p.mask; b])
-        }
-        (None, Some(t)) => {
-            if t.rank() != 2 || t.dims()[0] != b {
-                return Err(Error::input(format!(
-                    "`inputs.lang_tokens` must be [{b}, L], got {:?}",
-                    t.dims()
-                )));
-            }
-            let l = t.dims()[1];
-            let ids = t.to_dtype(DType::I64)?.to_vec2::<i64>()?;
-            let ids: Vec<Vec<u32>> = ids
-                .into_iter()
-                .map(|r| {
-                    r.into_iter()
-                        .map(|x| {
-                            u32::try_from(x)
-                                .map_err(|_| Error::input(format!("negative or huge token id {x}")))
-                        })
-                        .collect::<Result<Vec<u32>>>()
+    Ok((images, b, c))
+}
+
+/// Token ids and their validity masks, one row per batch row.
+type Prompt = (Vec<Vec<u32>>, Vec<Vec<bool>>);
+
+/// The prompt's tokens and masks for `b` rows: the command line's prompt through the tokenizer,
+/// else `inputs.lang_tokens` (and `inputs.lang_masks`, default all valid).
+fn prompt_of(
+    file: &InputsFile,
+    tokenizer: Option<(&PromptTokenizer, &str)>,
+    b: usize,
+) -> Result<Prompt> {
+    if let Some((tok, prompt)) = tokenizer {
+        let p = tok.encode(prompt)?;
+        return Ok((vec![p.ids; b], vec![p.mask; b]));
+    }
+    let t = file.get("inputs.lang_tokens")?.ok_or_else(|| {
+        Error::input("no prompt: give `inputs.lang_tokens` in the file or a prompt and a tokenizer")
+    })?;
+    if t.rank() != 2 || t.dims()[0] != b {
+        return Err(Error::input(format!(
+            "`inputs.lang_tokens` must be [{b}, L], got {:?}",
+            t.dims()
+        )));
+    }
+    let l = t.dims()[1];
+    let ids = t.to_dtype(DType::I64)?.to_vec2::<i64>()?;
+    let ids: Vec<Vec<u32>> = ids
+        .into_iter()
+        .map(|r| {
+            r.into_iter()
+                .map(|x| {
+                    u32::try_from(x)
+                        .map_err(|_| Error::input(format!("negative or huge token id {x}")))
                 })
-                .collect::<Result<_>>()?;
-            let masks = match get("inputs.lang_masks")? {
-                Some(m) => to_u8_mask(&m, "inputs.lang_masks", &[b, l])?,
-                None => vec![vec![true; l]; b],
-            };
-            (ids, masks)
-        }
-        (None, None) => {
-            return Err(Error::input(
-                "no prompt: give `inputs.lang_tokens` in the file or a prompt and a tokenizer",
-            ))
-        }
+                .collect::<Result<Vec<u32>>>()
+        })
+        .collect::<Result<_>>()?;
+    let masks = match file.get("inputs.lang_masks")? {
+        Some(m) => to_u8_mask(&m, "inputs.lang_masks", &[b, l])?,
+        None => vec![vec![true; l]; b],
     };
-    let state = get("inputs.state")?
-        .ok_or_else(|| Error::input(format!("{pstr}: missing tensor `inputs.state` [B, d]")))?;
+    Ok((ids, masks))
+}
+
+/// `inputs.state` `[B, d]`, each row zero-padded to `max_state_dim`.
+fn state_of(file: &InputsFile, cfg: &Pi0Config, b: usize, device: &Device) -> Result<Tensor> {
+    let state = file.get("inputs.state")?.ok_or_else(|| {
+        Error::input(format!(
+            "{}: missing tensor `inputs.state` [B, d]",
+            file.path
+        ))
+    })?;
     if state.rank() != 2 || state.dims()[0] != b {
         return Err(Error::input(format!(
             "`inputs.state` must be [{b}, d], got {:?}",
@@ -202,28 +261,25 @@ pub fn load_inputs(
                 .map_err(|e| Error::input(format!("inputs.state row {i}: {e}")))?,
         );
     }
-    let state = Tensor::from_vec(padded, (b, cfg.max_state_dim), device)?;
-    let noise = match get("inputs.noise")? {
-        Some(n) => {
-            let want = [b, cfg.action_horizon, cfg.max_action_dim];
-            if n.dims() != want {
-                return Err(Error::input(format!(
-                    "`inputs.noise` has shape {:?}, expected {want:?}",
-                    n.dims()
-                )));
-            }
-            Some(n.to_dtype(DType::F32)?.to_device(device)?)
-        }
-        None => None,
+    Ok(Tensor::from_vec(padded, (b, cfg.max_state_dim), device)?)
+}
+
+/// `inputs.noise` `[B, H, A]`, the sampler's fixed noise, when the file has it.
+fn noise_of(
+    file: &InputsFile,
+    cfg: &Pi0Config,
+    b: usize,
+    device: &Device,
+) -> Result<Option<Tensor>> {
+    let Some(n) = file.get("inputs.noise")? else {
+        return Ok(None);
     };
-    Ok(BatchInputs {
-        prefix: PrefixInputs {
-            images,
-            image_masks,
-            lang_tokens,
-            lang_masks,
-        },
-        state,
-        noise,
-    })
+    let want = [b, cfg.action_horizon, cfg.max_action_dim];
+    if n.dims() != want {
+        return Err(Error::input(format!(
+            "`inputs.noise` has shape {:?}, expected {want:?}",
+            n.dims()
+        )));
+    }
+    Ok(Some(n.to_dtype(DType::F32)?.to_device(device)?))
 }
