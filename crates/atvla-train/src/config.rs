@@ -13,9 +13,6 @@ use crate::curriculum::CropInput;
 use crate::error::{Result, TrainError};
 use crate::presets;
 
-/// The preset names `--config` accepts besides a file.
-pub const PRESETS: [&str; 2] = ["lerobot-pi0-lora", "paper-lora"];
-
 /// Everything a run depends on besides the dataset and the base checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -496,7 +493,7 @@ mod tests {
 
     #[test]
     fn presets_validate_and_roundtrip_through_json() {
-        for name in PRESETS {
+        for name in crate::presets::TRAIN.names() {
             let c = TrainConfig::load(name).unwrap();
             let back: TrainConfig =
                 serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
@@ -526,7 +523,6 @@ mod tests {
             },
             l
         );
-        assert_eq!(crate::presets::TRAIN.names(), PRESETS);
         let e = TrainConfig::load("paper-lor").unwrap_err().to_string();
         assert!(e.contains("did you mean `paper-lora`?"), "{e}");
     }

@@ -229,11 +229,6 @@ impl PixelBox {
     pub fn to_f32(&self) -> [f32; 4] {
         self.to_array().map(|v| v as f32)
     }
-
-    /// Whether the point `(x, y)` lies inside (edges included).
-    pub fn contains_point(&self, [x, y]: [f64; 2]) -> bool {
-        self.x1 <= x && x <= self.x2 && self.y1 <= y && y <= self.y2
-    }
 }
 
 impl From<[f64; 4]> for PixelBox {
@@ -359,6 +354,5 @@ mod tests {
         assert_eq!(small.to_array(), [0.0, 8.0, 22.0, 32.0]);
         let f = [10.1f32, 20.2, 30.3, 40.4];
         assert_eq!(PixelBox::from_f32(f).to_f32(), f);
-        assert!(b.contains_point([100.0, 260.0]) && !b.contains_point([99.9, 230.0]));
     }
 }

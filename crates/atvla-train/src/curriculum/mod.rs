@@ -34,14 +34,6 @@ pub mod plan;
 pub use crop_schedule::{crop_source, ramp, CropCurriculum, CropInput, CropSampler, CropSource};
 pub use plan::{plan_of_run, render_plan, trainable_groups, Milestone, PlanRow};
 
-/// The preset names `--curriculum` accepts besides a file.
-pub const PRESETS: [&str; 4] = [
-    "atvla-paper",
-    "atvla-tiny",
-    "atvla-demo",
-    "atvla-demo-quick",
-];
-
 /// `atvla-demo`: demo updates per thousand of the paper's (the published numbers' setting).
 pub const DEMO_STEPS_PER_1K: f64 = 30.0;
 
@@ -628,7 +620,7 @@ mod tests {
 
     #[test]
     fn presets_roundtrip_through_json_and_tiny_keeps_the_structure() {
-        for name in PRESETS {
+        for name in presets::CURRICULUM.names() {
             let c = Curriculum::load(name).unwrap();
             let json = serde_json::to_string_pretty(&c).unwrap();
             let back: Curriculum = serde_json::from_str(&json).unwrap();
@@ -679,7 +671,6 @@ mod tests {
             "the paper at its own length"
         );
         assert!(demo.at_steps_per_1k(0.0).is_err());
-        assert_eq!(presets::CURRICULUM.names(), PRESETS);
         let e = Curriculum::load("atvla-dem").unwrap_err().to_string();
         assert!(e.contains("did you mean `atvla-demo`?"), "{e}");
     }
