@@ -25,12 +25,11 @@ pub struct BenchArgs {
     /// Or load this policy directory.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// tokenizer.json (the prompt's token ids only need to be in the vocabulary).
-    #[arg(
-        long,
-        default_value = "crates/atvla/tests/fixtures/tokenizer/tokenizer.json"
-    )]
-    pub tokenizer: PathBuf,
+    /// tokenizer.json (default: CHECKPOINT/tokenizer.json, else the demo's 512-piece tokenizer:
+    /// on random weights the prompt's token ids only need to be in the vocabulary, and its
+    /// count — printed — sets the prefix length).
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
     /// Camera views per observation (LIBERO: 2).
     #[arg(long, default_value_t = 2)]
     pub cameras: usize,
@@ -51,6 +50,23 @@ pub struct BenchArgs {
     /// dtype of the Gemma matrices (bf16: π0's checkpoints; on the CPU the activations stay f32).
     #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
     pub dtype: DTypeArg,
+}
+
+/// `--tokenizer`, else the checkpoint's, else the demo's (`atvla_sim::TOKENIZER_JSON`).
+fn tokenizer(a: &BenchArgs, max_len: usize) -> Result<PromptTokenizer> {
+    let path = a.tokenizer.clone().or_else(|| {
+        let p = a.checkpoint.as_ref()?.join("tokenizer.json");
+        p.is_file().then_some(p)
+    });
+    match path {
+        Some(p) => PromptTokenizer::from_file(&p, max_len, PromptStyle::OpenPi)
+            .with_context(|| format!("tokenizer {}", p.display())),
+        None => Ok(PromptTokenizer::from_bytes(
+            atvla_sim::TOKENIZER_JSON,
+            max_len,
+            PromptStyle::OpenPi,
+        )?),
+    }
 }
 
 /// A smooth synthetic RGB frame (gradients + a bright square) so the vision path sees structure.
@@ -124,8 +140,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         crop: None,
     };
     // The prefix length depends on the prompt's valid tokens (π0 pads to max_token_len).
-    let prompt_tokens = PromptTokenizer::from_file(&a.tokenizer, tok_len, PromptStyle::OpenPi)
-        .with_context(|| format!("tokenizer {}", a.tokenizer.display()))?
+    let prompt_tokens = tokenizer(&a, tok_len)?
         .encode(&obs.prompt)?
         .mask
         .iter()
@@ -165,8 +180,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let (model_h, model_steps) = (model.cfg.action_horizon, model.cfg.num_steps);
     let mut results = Vec::new();
     for (name, cfg) in variants {
-        let tok = PromptTokenizer::from_file(&a.tokenizer, tok_len, PromptStyle::OpenPi)
-            .with_context(|| format!("tokenizer {}", a.tokenizer.display()))?;
+        let tok = tokenizer(&a, tok_len)?;
         let policy = AtvlaPolicy::new(model, Some(tok), cfg)?;
         // One warm-up call, then the measured runs.
         policy.infer(&obs)?;

@@ -5,8 +5,9 @@
 //! out (`Curriculum::variant`); τ calibrated on held-out episodes; the models written to
 //! `OUT/models` with a manifest, and the closed-loop report of `atvla demo` on them.
 //!
-//! Every step is an `atvla` command, run in this process and written to `OUT/commands.sh`,
-//! so the run can be reproduced (or any step redone) by hand. A step whose output is complete
+//! Every step is an `atvla` command (`demo_steps`), called in this process with typed arguments
+//! (the report through the `atvla_eval::report` library) and written to `OUT/commands.sh`, so
+//! the run can be reproduced (or any step redone) by hand. A step whose output is complete
 //! is skipped and a training step resumes, so an interrupted `demo train` continues where it
 //! stopped.
 
@@ -24,15 +25,13 @@ use atvla_train::Curriculum;
 use atvla_types::Mode;
 use serde::Serialize;
 
-use crate::demo_report::{self, Manifest, ModelEntry};
+use atvla_eval::report::{Manifest, ModelEntry};
+use atvla_eval::sim::EVAL_SEED_START;
 
-/// The tokenizer of the demo models: the 512-piece BPE of the test fixtures, which covers the
-/// tabletop's instructions in ≤ 20 tokens (`atvla-cli/tests/demo.rs` checks).
-pub(crate) const TOKENIZER: &[u8] =
-    include_bytes!("../../atvla/tests/fixtures/tokenizer/tokenizer.json");
+use crate::demo_steps::{self, Steps};
 
 /// Seeds the demonstrations start at; held-out evaluation seeds start at
-/// [`demo_report::EVAL_SEED_START`], far above.
+/// [`atvla_eval::sim::EVAL_SEED_START`], far above.
 const DEMO_SEED_START: u64 = 0;
 
 /// The box sidecar `demo record` writes at the dataset root.
@@ -147,52 +146,6 @@ pub struct DemoTrainArgs {
     /// No progress bars (log lines only).
     #[arg(long)]
     no_progress: bool,
-}
-
-/// The commands of a run, executed in order and appended to OUT/commands.sh.
-struct Steps {
-    script: PathBuf,
-    done: usize,
-    total: usize,
-}
-
-impl Steps {
-    fn run(&mut self, what: &str, args: Vec<String>) -> Result<()> {
-        self.done += 1;
-        let line = shell_line(&args);
-        eprintln!("== [{}/{}] {what}: atvla {line}", self.done, self.total);
-        use std::io::Write;
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&self.script)
-            .with_context(|| format!("opening {}", self.script.display()))?;
-        writeln!(f, "# {what}\natvla {line}")?;
-        crate::run_argv(&args).with_context(|| format!("demo step `{what}`"))
-    }
-
-    fn skip(&mut self, what: &str, why: &str) {
-        self.done += 1;
-        eprintln!("== [{}/{}] {what}: {why}", self.done, self.total);
-    }
-}
-
-/// `args` as one shell line (arguments with spaces quoted).
-fn shell_line(args: &[String]) -> String {
-    args.iter()
-        .map(|a| {
-            if a.is_empty() || a.contains(|c: char| c.is_whitespace() || c == '\'') {
-                format!("'{}'", a.replace('\'', r"'\''"))
-            } else {
-                a.clone()
-            }
-        })
-        .collect::<Vec<_>>()
-        .join(" ")
-}
-
-fn s(p: &Path) -> String {
-    p.display().to_string()
 }
 
 /// The from-scratch π0 run: every parameter but the vision tower's (LeRobot PI0's
@@ -345,6 +298,83 @@ pub(crate) fn copy_dir(from: &Path, to: &Path) -> Result<()> {
 }
 
 pub fn run(a: DemoTrainArgs) -> Result<()> {
+    let setting = setting_of(&a)?;
+    let out = std::path::absolute(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
+    claim_run_dir(&out, &setting, a.seed)?;
+    let mut steps = Steps {
+        script: out.join("commands.sh"),
+        done: 0,
+        total: 4 + Mode::ALL.len() + 1,
+    };
+    let quiet = a.no_progress;
+    let (data, base, pretrain) = (out.join("data"), out.join("base"), out.join("pretrain"));
+
+    // 1. Demonstrations.
+    if data.join("seeds.json").is_file() {
+        steps.skip("demonstrations", "already recorded");
+    } else {
+        if data.exists() {
+            std::fs::remove_dir_all(&data)
+                .with_context(|| format!("removing the partial {}", data.display()))?;
+        }
+        steps.run(demo_steps::record(&data, setting.demos, DEMO_SEED_START))?;
+    }
+
+    // 2. The untrained π0 of the demo's shape.
+    if base.join("model.safetensors").is_file() && base.join("tokenizer.json").is_file() {
+        steps.skip("initial model", "already written");
+    } else {
+        steps.run(demo_steps::init(&base, a.seed))?;
+        std::fs::write(base.join("tokenizer.json"), atvla_sim::TOKENIZER_JSON)
+            .with_context(|| format!("writing {}", base.join("tokenizer.json").display()))?;
+    }
+
+    // 3. π0 from scratch: the demo's stand-in for the published checkpoint.
+    let pre_cfg = pretrain_config(&setting, a.seed);
+    let pre_file = out.join("configs/pretrain.json");
+    write_json(&pre_file, &pre_cfg)?;
+    if finished(&pretrain, pre_cfg.steps) {
+        steps.skip("π0 from scratch", "finished");
+    } else {
+        let resume = pretrain.join("train_config.json").is_file();
+        steps.run(demo_steps::train(&pre_file, &data, &base, &pretrain, resume).quiet(quiet))?;
+    }
+    let pre_model = last_model(&pretrain)?;
+
+    // 4. The four variants, each post-trained from the same π0.
+    let trained = train_variants(&mut steps, &setting, a.seed, &out, &pre_model, quiet)?;
+
+    // 5. τ for the AtVLA model on the held-out episodes (eq. threshold-selection).
+    let calib = out.join("calibration");
+    let (_, atvla_model, _) = trained
+        .iter()
+        .find(|(v, ..)| *v == Mode::Atvla)
+        .context("the AtVLA variant did not train")?;
+    if calib.join("calibration.json").is_file() {
+        steps.skip("calibration", "already calibrated");
+    } else {
+        steps.run(demo_steps::calibrate(atvla_model, &data, &calib, a.seed).quiet(quiet))?;
+    }
+    let tau = read_tau(&calib.join("calibration.json"))?;
+
+    // 6. The models and their manifest, then the report `atvla demo` writes (a library call).
+    let models = out.join("models");
+    publish_models(&out, &models, &trained, tau, &setting, &a)?;
+    steps.run(demo_steps::report(&models, &out.join("report"), a.probe_frames).quiet(quiet))?;
+    if let Some(dst) = &a.publish {
+        copy_dir(&models, dst)?;
+        eprintln!("published the models to {}", dst.display());
+    }
+    eprintln!(
+        "demo train done ({} setting): report {}",
+        setting.name,
+        out.join("report/report.md").display()
+    );
+    Ok(())
+}
+
+/// The setting of `a`: `--quick` or the full one, with the overrides (named `custom` then).
+fn setting_of(a: &DemoTrainArgs) -> Result<Setting> {
     let mut setting = if a.quick {
         Setting::quick()
     } else {
@@ -386,114 +416,46 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
             setting.steps_per_1k
         );
     }
-    let out = std::path::absolute(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    Ok(setting)
+}
+
+/// Creates the run directory `out`, or checks that the run there is of this setting and seed.
+fn claim_run_dir(out: &Path, setting: &Setting, seed: u64) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let setting_file = out.join("setting.json");
-    let this = serde_json::json!({"setting": setting, "seed": a.seed});
-    if setting_file.is_file() {
-        let saved: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(&setting_file)
-                .with_context(|| format!("reading {}", setting_file.display()))?,
-        )
-        .with_context(|| format!("{} is not JSON", setting_file.display()))?;
-        if saved != this {
-            bail!(
-                "{} holds a demo run of another setting or seed ({saved}): choose another --out",
-                out.display()
-            );
-        }
-    } else {
-        write_json(&setting_file, &this)?;
+    let this = serde_json::json!({"setting": setting, "seed": seed});
+    if !setting_file.is_file() {
+        return write_json(&setting_file, &this);
     }
-    let progress = |mut v: Vec<String>| {
-        if a.no_progress {
-            v.push("--no-progress".into());
-        }
-        v
-    };
-    let mut steps = Steps {
-        script: out.join("commands.sh"),
-        done: 0,
-        total: 4 + Mode::ALL.len() + 1,
-    };
-    let (data, base, pretrain) = (out.join("data"), out.join("base"), out.join("pretrain"));
+    let saved: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&setting_file)
+            .with_context(|| format!("reading {}", setting_file.display()))?,
+    )
+    .with_context(|| format!("{} is not JSON", setting_file.display()))?;
+    if saved != this {
+        bail!(
+            "{} holds a demo run of another setting or seed ({saved}): choose another --out",
+            out.display()
+        );
+    }
+    Ok(())
+}
 
-    // 1. Demonstrations.
-    if data.join("seeds.json").is_file() {
-        steps.skip("demonstrations", "already recorded");
-    } else {
-        if data.exists() {
-            std::fs::remove_dir_all(&data)
-                .with_context(|| format!("removing the partial {}", data.display()))?;
-        }
-        steps.run(
-            "demonstrations",
-            vec![
-                "demo".into(),
-                "record".into(),
-                "--out".into(),
-                s(&data),
-                "--episodes".into(),
-                setting.demos.to_string(),
-                "--seed-start".into(),
-                DEMO_SEED_START.to_string(),
-            ],
-        )?;
-    }
+/// Post-trains each variant from `pre_model` (skipping those finished); returns each variant
+/// with its exported model and its curriculum's updates.
+fn train_variants(
+    steps: &mut Steps,
+    setting: &Setting,
+    seed: u64,
+    out: &Path,
+    pre_model: &Path,
+    quiet: bool,
+) -> Result<Vec<(Mode, PathBuf, u64)>> {
+    let data = out.join("data");
     let boxes = data.join(BOXES);
-
-    // 2. The untrained π0 of the demo's shape.
-    if base.join("model.safetensors").is_file() && base.join("tokenizer.json").is_file() {
-        steps.skip("initial model", "already written");
-    } else {
-        steps.run(
-            "initial model",
-            vec![
-                "dev".into(),
-                "init-random".into(),
-                "--preset".into(),
-                "demo".into(),
-                "--out".into(),
-                s(&base),
-                "--seed".into(),
-                a.seed.to_string(),
-                "--init".into(),
-                "train".into(),
-            ],
-        )?;
-        std::fs::write(base.join("tokenizer.json"), TOKENIZER)
-            .with_context(|| format!("writing {}", base.join("tokenizer.json").display()))?;
-    }
-
-    // 3. π0 from scratch: the demo's stand-in for the published checkpoint.
-    let pre_cfg = pretrain_config(&setting, a.seed);
-    let pre_file = out.join("configs/pretrain.json");
-    write_json(&pre_file, &pre_cfg)?;
-    if finished(&pretrain, pre_cfg.steps) {
-        steps.skip("π0 from scratch", "finished");
-    } else {
-        let mut args = vec![
-            "train".into(),
-            "--config".into(),
-            s(&pre_file),
-            "--dataset".into(),
-            s(&data),
-            "--checkpoint".into(),
-            s(&base),
-            "--out".into(),
-            s(&pretrain),
-        ];
-        if pretrain.join("train_config.json").is_file() {
-            args.push("--resume".into());
-        }
-        steps.run("π0 from scratch", progress(args))?;
-    }
-    let pre_model = last_model(&pretrain)?;
-
-    // 4. The four variants, each post-trained from the same π0.
     let mut trained = Vec::new();
     for v in Mode::ALL {
-        let cur = variant_curriculum(&setting, a.seed, v)?;
+        let cur = variant_curriculum(setting, seed, v)?;
         let file = out.join(format!("configs/{}.json", v.name()));
         write_json(&file, &cur)?;
         let run = out.join("variants").join(v.name());
@@ -506,61 +468,34 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
         if done == Some(true) {
             steps.skip(&what, "finished");
         } else {
-            let mut args = vec![
-                "train".into(),
-                "--curriculum".into(),
-                s(&file),
-                "--stage".into(),
-                "all".into(),
-                "--dataset".into(),
-                s(&data),
-                "--boxes".into(),
-                s(&boxes),
-                "--checkpoint".into(),
-                s(&pre_model),
-                "--out".into(),
-                s(&run),
-            ];
-            if run.join("curriculum.json").is_file() {
-                args.push("--resume".into());
-            }
-            steps.run(&what, progress(args))?;
+            let c = demo_steps::CurriculumRun {
+                file: &file,
+                data: &data,
+                boxes: &boxes,
+                checkpoint: pre_model,
+                run: &run,
+            };
+            let resume = run.join("curriculum.json").is_file();
+            steps.run(demo_steps::curriculum(what, &c, resume).quiet(quiet))?;
         }
-        let model = curriculum_model(&run, &cur)?;
-        let steps_total = cur.total_steps();
-        trained.push((v, model, steps_total));
+        trained.push((v, curriculum_model(&run, &cur)?, cur.total_steps()));
     }
+    Ok(trained)
+}
 
-    // 5. τ for the AtVLA model on the held-out episodes (eq. threshold-selection).
-    let calib = out.join("calibration");
-    let (_, atvla_model, _) = trained
-        .iter()
-        .find(|(v, ..)| *v == Mode::Atvla)
-        .context("the AtVLA variant did not train")?;
-    if calib.join("calibration.json").is_file() {
-        steps.skip("calibration", "already calibrated");
-    } else {
-        steps.run(
-            "calibration",
-            progress(vec![
-                "calibrate".into(),
-                "--checkpoint".into(),
-                s(atvla_model),
-                "--dataset".into(),
-                s(&data),
-                "--out".into(),
-                s(&calib),
-                "--seed".into(),
-                a.seed.to_string(),
-            ]),
-        )?;
-    }
-    let tau = read_tau(&calib.join("calibration.json"))?;
-
-    // 6. The models and their manifest, then the report `atvla demo` writes.
-    let models = out.join("models");
+/// `OUT/models`: each variant's policy directory, the manifest, every run's curves and the
+/// calibration's evidence, with paths relative to `out` (the published copy names no machine
+/// path).
+fn publish_models(
+    out: &Path,
+    models: &Path,
+    trained: &[(Mode, PathBuf, u64)],
+    tau: f64,
+    setting: &Setting,
+    a: &DemoTrainArgs,
+) -> Result<()> {
     let mut entries = Vec::new();
-    for (v, model, steps_total) in &trained {
+    for (v, model, steps_total) in trained {
         copy_policy(model, &models.join(v.name()))?;
         entries.push(ModelEntry {
             variant: *v,
@@ -569,11 +504,10 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
             tau: (*v == Mode::Atvla).then_some(tau),
         });
     }
-    // What a reader needs beside the weights: each run's curves and the calibration's evidence.
-    copy_training_logs(&pretrain, &models.join("training/pretrain"))?;
-    for (v, _, _) in &trained {
+    copy_training_logs(&out.join("pretrain"), &models.join("training/pretrain"))?;
+    for (v, _, _) in trained {
         let run = out.join("variants").join(v.name());
-        let cur = variant_curriculum(&setting, a.seed, *v)?;
+        let cur = variant_curriculum(setting, a.seed, *v)?;
         for st in &cur.stages {
             for p in &st.phases {
                 let phase = format!("{}-phase-{}", st.name, p.name);
@@ -582,6 +516,7 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
             }
         }
     }
+    let calib = out.join("calibration");
     let cal_dst = models.join("calibration");
     std::fs::create_dir_all(&cal_dst)?;
     if calib.join("u_vs_delta_e.png").is_file() {
@@ -591,7 +526,6 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
         )
         .with_context(|| format!("copying {}", calib.display()))?;
     }
-    // Paths inside the run become relative to OUT, so the published copy names no machine path.
     let cal_text = std::fs::read_to_string(calib.join("calibration.json"))
         .with_context(|| format!("reading {}", calib.join("calibration.json").display()))?;
     let prefix = format!("{}/", out.display());
@@ -606,33 +540,12 @@ pub fn run(a: DemoTrainArgs) -> Result<()> {
         demos: setting.demos,
         pretrain_steps: setting.pretrain_steps,
         eval_episodes: setting.eval_episodes,
-        eval_seed_start: demo_report::EVAL_SEED_START,
+        eval_seed_start: EVAL_SEED_START,
         model: Pi0Config::demo(),
-        command: reproduce(&a),
+        command: reproduce(a),
         models: entries,
     };
-    write_json(&models.join("manifest.json"), &manifest)?;
-    let mut report = vec![
-        "demo".into(),
-        "--models".into(),
-        s(&models),
-        "--out".into(),
-        s(&out.join("report")),
-    ];
-    if let Some(n) = a.probe_frames {
-        report.extend(["--probe-frames".into(), n.to_string()]);
-    }
-    steps.run("report", progress(report))?;
-    if let Some(dst) = &a.publish {
-        copy_dir(&models, dst)?;
-        eprintln!("published the models to {}", dst.display());
-    }
-    eprintln!(
-        "demo train done ({} setting): report {}",
-        setting.name,
-        out.join("report/report.md").display()
-    );
-    Ok(())
+    write_json(&models.join("manifest.json"), &manifest)
 }
 
 /// The `atvla demo train` line that reproduces the models of `a`.
@@ -724,11 +637,5 @@ mod tests {
         let plain = pretrain_config(&setting, 0);
         assert!(plain.atvla.is_none() && plain.add.is_empty());
         plain.validate().unwrap();
-    }
-
-    #[test]
-    fn shell_lines_quote_what_needs_it() {
-        let a = ["train", "--out", "a b", "it's"].map(String::from);
-        assert_eq!(shell_line(&a), r"train --out 'a b' 'it'\''s'");
     }
 }

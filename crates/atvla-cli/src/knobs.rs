@@ -3,9 +3,8 @@
 //! h and D_tr follow the robot's replanning and action space), each overridable on the command line.
 
 use anyhow::Result;
-use atvla::policy::atvla::{Mode, PolicyConfig};
 use atvla::policy::gate::Gate;
-use atvla_embodiment::AtvlaParams;
+use atvla::policy::open::Overrides;
 
 /// Overrides of the embodiment's AtVLA parameters.
 #[derive(clap::Args, Debug, Clone, Default)]
@@ -34,120 +33,45 @@ pub struct KnobArgs {
     pub samples: Option<usize>,
 }
 
-/// τ, D_tr, h and K after the command-line overrides.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Resolved {
-    pub gate: Gate,
-    pub translational_dims: Vec<usize>,
-    pub executed: usize,
-    pub samples: usize,
-}
-
-impl Resolved {
-    /// The policy configuration of `mode` under these knobs (the gate, K, h, D_tr) and `seed`.
-    pub fn policy_config(&self, mode: Mode, seed: u64) -> PolicyConfig {
-        PolicyConfig {
-            mode,
-            samples: self.samples,
-            horizon_executed: self.executed,
-            gate: self.gate,
-            translational_dims: self.translational_dims.clone(),
-            seed,
-            ..PolicyConfig::default()
-        }
-    }
-}
-
 impl KnobArgs {
-    /// Applies the overrides to the embodiment's parameters.
-    pub fn resolve(&self, p: &AtvlaParams) -> Result<Resolved> {
+    /// The gate these flags ask for, if any (`None` keeps the policy's calibrated τ).
+    pub fn gate(&self) -> Result<Option<Gate>> {
         if self.force_refine && self.no_refine {
             anyhow::bail!("--force-refine and --no-refine exclude each other");
-        }
-        let gate = if self.force_refine {
-            Gate::Always
-        } else if self.no_refine {
-            Gate::Never
-        } else {
-            Gate::from_tau(self.tau.or(p.tau))
-        };
-        let r = Resolved {
-            gate,
-            translational_dims: self
-                .translational_dims
-                .clone()
-                .unwrap_or_else(|| p.translational_dims.clone()),
-            executed: self.executed.unwrap_or(p.executed_horizon),
-            samples: self.samples.unwrap_or(p.samples),
-        };
-        if r.samples == 0 || r.executed == 0 || r.translational_dims.is_empty() {
-            anyhow::bail!(
-                "K (--samples), h (--executed) and D_tr (--translational-dims) must be non-empty / positive, got K = {}, h = {}, D_tr = {:?}",
-                r.samples,
-                r.executed,
-                r.translational_dims
-            );
         }
         if let Some(t) = self.tau {
             if !t.is_finite() {
                 anyhow::bail!("--tau must be finite, got {t}");
             }
         }
-        Ok(r)
+        Ok(if self.force_refine {
+            Some(Gate::Always)
+        } else if self.no_refine {
+            Some(Gate::Never)
+        } else {
+            self.tau.map(Gate::Above)
+        })
     }
 
-    /// Where each resolved value comes from, for the start-up log: `(name, value, source)` with
-    /// `source` the flag (`override`) or `from`, e.g. the embodiment file.
-    pub fn provenance(&self, r: &Resolved, from: &str) -> Vec<(String, String, String)> {
-        let src = |overridden: bool| {
-            if overridden {
-                "override".to_string()
-            } else {
-                format!("from {from}")
-            }
-        };
-        let gate = match r.gate {
-            Gate::Above(t) => format!("τ {t}"),
-            Gate::Always => "refine every call".into(),
-            Gate::Never => "never refine (no τ)".into(),
-        };
-        vec![
-            (
-                "gate".into(),
-                gate,
-                src(self.tau.is_some() || self.force_refine || self.no_refine),
-            ),
-            (
-                "h".into(),
-                r.executed.to_string(),
-                src(self.executed.is_some()),
-            ),
-            (
-                "D_tr".into(),
-                format!("{:?}", r.translational_dims),
-                src(self.translational_dims.is_some()),
-            ),
-            (
-                "K".into(),
-                r.samples.to_string(),
-                src(self.samples.is_some()),
-            ),
-        ]
+    /// Writes these flags into the library's overrides.
+    pub fn apply(&self, o: &mut Overrides) -> Result<()> {
+        o.gate = self.gate()?;
+        o.translational_dims.clone_from(&self.translational_dims);
+        o.executed = self.executed;
+        o.samples = self.samples;
+        Ok(())
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use atvla_embodiment::Embodiment;
 
     #[test]
-    fn flags_override_the_embodiment() {
-        let p = Embodiment::load("libero").unwrap().spec().atvla.clone();
-        let none = KnobArgs::default().resolve(&p).unwrap();
-        assert_eq!(none.executed, p.executed_horizon);
-        assert_eq!(none.samples, p.samples);
-        assert_eq!(none.gate, Gate::from_tau(p.tau));
+    fn flags_become_the_librarys_overrides() {
+        let mut o = Overrides::default();
+        KnobArgs::default().apply(&mut o).unwrap();
+        assert_eq!((o.gate, o.executed, o.samples), (None, None, None));
         let k = KnobArgs {
             tau: Some(0.0),
             translational_dims: Some(vec![1]),
@@ -156,41 +80,31 @@ mod tests {
             force_refine: false,
             no_refine: false,
         };
-        let r = k.resolve(&p).unwrap();
-        assert_eq!(
-            r,
-            Resolved {
-                gate: Gate::Above(0.0),
-                translational_dims: vec![1],
-                executed: 3,
-                samples: 2
-            }
-        );
+        k.apply(&mut o).unwrap();
+        assert_eq!(o.gate, Some(Gate::Above(0.0)));
+        assert_eq!(o.translational_dims, Some(vec![1]));
+        assert_eq!((o.executed, o.samples), (Some(3), Some(2)));
+        let gate = |k: KnobArgs| k.gate().unwrap();
         let forced = KnobArgs {
             force_refine: true,
             ..KnobArgs::default()
         };
-        assert_eq!(forced.resolve(&p).unwrap().gate, Gate::Always);
-        // --no-refine wins over a calibrated τ, and says it is an override.
-        let calibrated = AtvlaParams {
-            tau: Some(0.5),
-            ..p.clone()
-        };
+        assert_eq!(gate(forced), Some(Gate::Always));
         let never = KnobArgs {
             no_refine: true,
             ..KnobArgs::default()
         };
-        let r = never.resolve(&calibrated).unwrap();
-        assert_eq!(r.gate, Gate::Never);
-        assert_eq!(never.provenance(&r, "X")[0].2, "override");
-        let r = KnobArgs::default().resolve(&calibrated).unwrap();
-        let prov = KnobArgs::default().provenance(&r, "DIR/embodiment.json");
-        assert_eq!(prov[0].1, "τ 0.5");
-        assert_eq!(prov[0].2, "from DIR/embodiment.json");
-        let zero = KnobArgs {
-            samples: Some(0),
+        assert_eq!(gate(never), Some(Gate::Never));
+        let both = KnobArgs {
+            no_refine: true,
+            force_refine: true,
             ..KnobArgs::default()
         };
-        assert!(zero.resolve(&p).is_err());
+        assert!(both.gate().is_err());
+        let nan = KnobArgs {
+            tau: Some(f64::NAN),
+            ..KnobArgs::default()
+        };
+        assert!(nan.gate().is_err());
     }
 }

@@ -3,26 +3,23 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use candle_core::{DType, Device};
 use clap::{Parser, Subcommand, ValueEnum};
 
-use atvla::data::batch::load_inputs;
-use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
+use atvla::data::tokenizer::PromptStyle;
 use atvla::model::checkpoint::{self, CheckpointLayout};
-use atvla::model::Pi0Model;
-use atvla::model::{load_config, PrefillOptions, SampleOptions};
+use atvla::model::load_config;
 use atvla::Pi0Config;
-use atvla_embodiment::{Embodiment, NormStats};
-
-use crate::device::DeviceArg;
 
 mod bench;
 mod dataset;
 mod demo;
 mod demo_report;
+mod demo_steps;
 mod demo_train;
 mod device;
+mod infer;
 mod knobs;
 mod look;
 mod mode_arg;
@@ -101,7 +98,7 @@ enum Cmd {
     #[command(subcommand)]
     Eval(EvalCmd),
     /// Sample one action chunk per batch row from an inputs file and write the actions.
-    Infer(InferArgs),
+    Infer(infer::InferArgs),
     /// Serve a policy to openpi clients over websockets (openpi's protocol; GET /healthz).
     ///
     /// Images of any size are accepted (HWC or CHW, u8 or float in [0, 1], up to the embodiment's
@@ -150,56 +147,8 @@ enum DevCmd {
     InitRandom(InitRandomArgs),
 }
 
-/// Base π0 sampling on a prepared inputs file (no gate, no crop: τ, D_tr, h and K do not apply).
 #[derive(clap::Args, Debug)]
-struct InferArgs {
-    /// Policy directory: model.safetensors + atvla.json or LeRobot's config.json.
-    #[arg(long)]
-    checkpoint: PathBuf,
-    /// Inputs safetensors (tensor names: see `atvla::data::batch`).
-    #[arg(long)]
-    inputs: PathBuf,
-    /// Where to write `actions` [B, H, A] (f32 safetensors; with --embodiment also
-    /// `robot_actions` [B, H, action_dim]).
-    #[arg(long)]
-    out: Option<PathBuf>,
-    /// Fixed noise [B, H, A] (overrides `inputs.noise`).
-    #[arg(long)]
-    noise: Option<PathBuf>,
-    /// Seed for the sampler noise when none is given.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    #[arg(long, value_enum, default_value_t = DTypeArg::F32)]
-    dtype: DTypeArg,
-    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
-    #[arg(long, default_value = "cpu")]
-    device: DeviceArg,
-    /// Prompt text (needs --tokenizer); otherwise `inputs.lang_tokens` is used.
-    #[arg(long)]
-    prompt: Option<String>,
-    #[arg(long)]
-    tokenizer: Option<PathBuf>,
-    #[arg(long, value_enum, default_value_t = StyleArg::Openpi)]
-    prompt_style: StyleArg,
-    /// Also map the actions to robot space with this embodiment (preset or JSON file). Only its
-    /// action dims, norm stats (its own, --norm-stats, or found in CHECKPOINT), delta mask and
-    /// transform are used, on the inputs file's state unnormalised; its τ, D_tr, h and K do not
-    /// apply to base sampling.
-    #[arg(long)]
-    embodiment: Option<String>,
-    /// openpi norm_stats.json for --embodiment.
-    #[arg(long, requires = "embodiment")]
-    norm_stats: Option<PathBuf>,
-    /// Run the whole inference this many times (benchmarks report every run).
-    #[arg(long, default_value_t = 1)]
-    repeat: usize,
-    /// Write per-run phase times and peak memory as JSON.
-    #[arg(long)]
-    report: Option<PathBuf>,
-}
-
-#[derive(clap::Args, Debug)]
-struct InitRandomArgs {
+pub(crate) struct InitRandomArgs {
     /// Size preset (e.g. pi0, tiny, tiny-atvla, atvla) unless --config is given.
     #[arg(long, default_value = "tiny")]
     preset: String,
@@ -221,6 +170,23 @@ struct InitRandomArgs {
     /// `train`: as the published towers are initialised, for a model trained from scratch.
     #[arg(long, value_enum, default_value_t = InitArg::Test)]
     init: InitArg,
+}
+
+impl InitRandomArgs {
+    /// Size `preset` into `out`, initialised for training from scratch (`--init train`), every
+    /// other flag at its default.
+    pub(crate) fn train_init(preset: &str, out: PathBuf, seed: u64) -> Self {
+        Self {
+            preset: preset.into(),
+            config: None,
+            registers: None,
+            out,
+            layout: LayoutArg::Lerobot,
+            dtype: DTypeArg::F32,
+            seed,
+            init: InitArg::Train,
+        }
+    }
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -246,21 +212,13 @@ fn main() -> Result<()> {
     dispatch(cli.cmd)
 }
 
-/// Runs `atvla ARGS…` in this process (the thread count stays this process's): the steps of
-/// `atvla demo train` are the commands a user would type, parsed and checked the same way.
-pub(crate) fn run_argv(args: &[String]) -> Result<()> {
-    let cli = Cli::try_parse_from(std::iter::once("atvla".to_string()).chain(args.iter().cloned()))
-        .map_err(|e| anyhow::anyhow!("atvla {}: {e}", args.join(" ")))?;
-    dispatch(cli.cmd)
-}
-
 fn dispatch(cmd: Cmd) -> Result<()> {
     match cmd {
         Cmd::Train(args) => train::run(args),
         Cmd::Calibrate(args) => offline::calibrate(args),
         Cmd::Eval(EvalCmd::Offline(args)) => offline::eval_offline(args),
         Cmd::Eval(EvalCmd::Sim(args)) => demo::run_eval(args),
-        Cmd::Infer(args) => infer(args),
+        Cmd::Infer(args) => infer::run(args),
         Cmd::Serve(args) => serve::run(args),
         Cmd::Bench(args) => bench::run(args),
         Cmd::Look(args) => look::run(args),
@@ -291,160 +249,7 @@ pub(crate) fn deprecated(old: &str, new: &str) {
     tracing::warn!("`atvla {old}` is deprecated and will be removed: use `atvla {new}`");
 }
 
-fn infer(a: InferArgs) -> Result<()> {
-    let embodiment = match &a.embodiment {
-        Some(name) => {
-            let mut e = Embodiment::load(name)?;
-            if let Some(p) = a
-                .norm_stats
-                .clone()
-                .or_else(|| e.norm_stats_in(&a.checkpoint))
-            {
-                e = e
-                    .with_norm_stats(NormStats::from_json_file(&p)?)
-                    .with_context(|| format!("norm stats {}", p.display()))?;
-            }
-            Some(e)
-        }
-        None => None,
-    };
-    let repeat = a.repeat.max(1);
-    let dtype = a.dtype.dtype();
-    let style: PromptStyle = a.prompt_style.into();
-    let dev = a.device.open()?;
-    let t0 = Instant::now();
-    let model = Pi0Model::from_dir(&a.checkpoint, dtype, &dev)
-        .with_context(|| format!("loading {}", a.checkpoint.display()))?;
-    let load_s = t0.elapsed().as_secs_f64();
-    let cfg = model.cfg.clone();
-    let tok = match (&a.tokenizer, &a.prompt) {
-        (Some(p), Some(_)) => Some(PromptTokenizer::from_file(p, cfg.max_token_len, style)?),
-        (None, Some(_)) => bail!("--prompt needs --tokenizer tokenizer.json"),
-        _ => None,
-    };
-    let tok_ref = match (&tok, &a.prompt) {
-        (Some(t), Some(p)) => Some((t, p.as_str())),
-        _ => None,
-    };
-    let batch = load_inputs(&a.inputs, &cfg, tok_ref, &dev)
-        .with_context(|| format!("reading {}", a.inputs.display()))?;
-    let b = batch.state.dim(0)?;
-    let shape = (b, cfg.action_horizon, cfg.max_action_dim);
-    let noise = if let Some(p) = &a.noise {
-        let map = candle_core::safetensors::load(p, &dev)?;
-        let n = map
-            .get("noise")
-            .or_else(|| map.get("inputs.noise"))
-            .context("noise file needs a tensor `noise` or `inputs.noise`")?;
-        if n.dims() != [shape.0, shape.1, shape.2] {
-            bail!("noise has shape {:?}, expected {:?}", n.dims(), shape);
-        }
-        n.to_dtype(DType::F32)?
-    } else if let Some(n) = batch.noise.clone() {
-        n
-    } else {
-        atvla::model::gaussian_noise(&[shape.0, shape.1, shape.2], a.seed, &dev)?
-    };
-    let mut runs = Vec::new();
-    let mut actions = None;
-    for run in 0..repeat {
-        let t1 = Instant::now();
-        let prefix = model.embed_prefix(&batch.prefix)?;
-        let embed_s = t1.elapsed().as_secs_f64();
-        let t2 = Instant::now();
-        let cache = model.prefill(&prefix, PrefillOptions::default())?;
-        let prefill_s = t2.elapsed().as_secs_f64();
-        let t3 = Instant::now();
-        let out = model.sample(&cache, &batch.state, &noise, 1, &SampleOptions::default())?;
-        let sample_s = t3.elapsed().as_secs_f64();
-        let total = embed_s + prefill_s + sample_s;
-        println!(
-            "run {run}: vision {:.4} s | text+embed {:.4} s | prefill {:.4} s | sampling ({} steps) {:.4} s | total {:.4} s",
-            prefix.vision_secs,
-            embed_s - prefix.vision_secs,
-            prefill_s,
-            cfg.num_steps,
-            sample_s,
-            total
-        );
-        runs.push(serde_json::json!({
-            "vision_s": prefix.vision_secs,
-            "embed_s": embed_s - prefix.vision_secs,
-            "prefill_s": prefill_s,
-            "sampling_s": sample_s,
-            "total_s": total,
-        }));
-        actions = Some(out.actions);
-    }
-    let actions = actions.context("no run")?;
-    let rows = actions.to_vec3::<f32>()?;
-    for (bi, chunk) in rows.iter().enumerate() {
-        println!(
-            "batch {bi}: actions [{} x {}]",
-            chunk.len(),
-            cfg.max_action_dim
-        );
-        for (j, act) in chunk.iter().enumerate() {
-            let shown: Vec<String> = act.iter().take(8).map(|v| format!("{v:+.5}")).collect();
-            println!("  a[{j:2}] = [{} …]", shown.join(", "));
-        }
-    }
-    let peak = atvla_train::metrics::peak_rss_bytes();
-    println!(
-        "load {load_s:.3} s | peak RSS {}",
-        peak.map(|b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64))
-            .unwrap_or_else(|| "n/a".into())
-    );
-    if let Some(path) = &a.report {
-        let j = serde_json::json!({
-            "checkpoint": a.checkpoint.display().to_string(),
-            "dtype": format!("{dtype:?}"),
-            "device": a.device.to_string(),
-            "threads": std::env::var("RAYON_NUM_THREADS").ok(),
-            "load_s": load_s,
-            "runs": runs,
-            "peak_rss_bytes": peak,
-        });
-        std::fs::write(path, serde_json::to_string_pretty(&j)?)?;
-    }
-    let mut tensors = std::collections::HashMap::new();
-    if let Some(e) = &embodiment {
-        let states = batch.state.to_dtype(DType::F32)?.to_vec2::<f32>()?;
-        let mut robot = Vec::new();
-        for (bi, (chunk, state)) in rows.iter().zip(&states).enumerate() {
-            let flat: Vec<f32> = chunk.iter().flatten().copied().collect();
-            let raw = e.unnormalize_state(state);
-            let acts = e
-                .actions(&flat, chunk.len(), cfg.max_action_dim, &raw)
-                .with_context(|| format!("mapping batch row {bi} to {} actions", e.name()))?;
-            let first: Vec<String> = acts.data[..acts.dim]
-                .iter()
-                .map(|v| format!("{v:+.5}"))
-                .collect();
-            println!(
-                "batch {bi}: {} actions [{} x {}], a[0] = [{}]",
-                e.name(),
-                acts.horizon,
-                acts.dim,
-                first.join(", ")
-            );
-            robot.extend(acts.data.iter().map(|&x| x as f32));
-        }
-        let shape = (rows.len(), cfg.action_horizon, e.spec().action_dim);
-        tensors.insert(
-            "robot_actions".to_string(),
-            candle_core::Tensor::from_vec(robot, shape, &Device::Cpu)?,
-        );
-    }
-    if let Some(out) = a.out {
-        tensors.insert("actions".to_string(), actions.to_device(&Device::Cpu)?);
-        candle_core::safetensors::save(&tensors, &out)?;
-        println!("wrote {}", out.display());
-    }
-    Ok(())
-}
-
-fn init_random(a: InitRandomArgs) -> Result<()> {
+pub(crate) fn init_random(a: InitRandomArgs) -> Result<()> {
     let InitRandomArgs {
         preset,
         config,
@@ -498,6 +303,7 @@ fn init_random(a: InitRandomArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::device::DeviceArg;
     use clap::CommandFactory;
 
     fn serve(extra: &[&str]) -> Result<serve::ServeArgs, clap::Error> {

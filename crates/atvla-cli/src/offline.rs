@@ -36,9 +36,10 @@ use atvla_train::TrainConfig;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
 
-use crate::knobs::{KnobArgs, Resolved};
+use crate::knobs::KnobArgs;
 use crate::policy_load::{self, PolicyArgs};
 use crate::StyleArg;
+use atvla::policy::open::Knobs;
 
 /// What `calibrate` and `eval offline` share: the policy, the dataset and the held-out frames.
 #[derive(clap::Args, Debug)]
@@ -100,6 +101,38 @@ pub struct CalibrateArgs {
     pub out_policy: Option<PathBuf>,
 }
 
+impl OfflineArgs {
+    /// `policy` on `dataset` with every other flag at its default.
+    pub fn new(policy: PolicyArgs, dataset: PathBuf) -> Self {
+        Self {
+            policy,
+            dataset,
+            episodes: None,
+            calibration_fraction: None,
+            split_seed: None,
+            train_config: None,
+            allow_training_episodes: false,
+            stride: 1,
+            max_samples: None,
+            seed: 0,
+            no_progress: false,
+        }
+    }
+}
+
+impl CalibrateArgs {
+    /// Calibration of `common` with every other flag at its default.
+    pub fn new(common: OfflineArgs) -> Self {
+        Self {
+            common,
+            budget: atvla::policy::calibrate::DEFAULT_TRIGGER_BUDGET,
+            out: PathBuf::from("calibrate-out"),
+            spec_out: None,
+            out_policy: None,
+        }
+    }
+}
+
 /// Action error of a checkpoint on held-out episodes, per policy variant.
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
@@ -121,7 +154,7 @@ struct Setup {
     held: HeldOut,
     model: Pi0Model,
     tokenizer: PromptTokenizer,
-    knobs: Resolved,
+    knobs: Knobs,
     /// The spec as given (before the checkpoint's norm stats were attached).
     spec: EmbodimentSpec,
     scoring: Scoring,

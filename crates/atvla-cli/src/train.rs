@@ -20,95 +20,97 @@ use crate::device::DeviceArg;
 /// the newest). `pretrained_model` is servable as is: `atvla serve --checkpoint …/pretrained_model`.
 /// With --curriculum, each phase is such a run in OUT/<stage>/phase-<phase>/, started from the
 /// previous phase's exported model; --print-schedule shows the whole plan.
-#[derive(clap::Args, Debug)]
+/// `Default` is what clap gives a line without flags (a test in `demo_steps` checks the
+/// fields the demo sets; every other field is `None`, `false` or empty, and the device CPU).
+#[derive(clap::Args, Debug, Default)]
 pub struct TrainArgs {
     /// A preset (lerobot-pi0-lora, paper-lora) or a JSON file (schema: `atvla_train::config`).
     /// With --resume it defaults to the run's own OUT/train_config.json.
     #[arg(long, required_unless_present_any = ["resume", "curriculum"], conflicts_with = "curriculum")]
-    config: Option<String>,
+    pub(crate) config: Option<String>,
     /// AtVLA's staged post-training: a preset (atvla-paper, atvla-tiny, atvla-demo,
     /// atvla-demo-quick) or a JSON file (schema: `atvla_train::curriculum`).
     #[arg(long)]
-    curriculum: Option<String>,
+    pub(crate) curriculum: Option<String>,
     /// Print the plan (each phase's global steps, batch, rate, trainable groups, objective and
     /// crop input; α and p_drop along a crop curriculum) and exit. Needs no --dataset,
     /// --checkpoint or --out.
     #[arg(long)]
-    print_schedule: bool,
+    pub(crate) print_schedule: bool,
     /// With --curriculum: the stage to run or print, by position (0, 1, 2) or name, or `all`
     /// (the default).
     #[arg(long, requires = "curriculum")]
-    stage: Option<StageArg>,
+    pub(crate) stage: Option<StageArg>,
     /// LeRobot dataset root (codebase v3.0 or v2.1).
     #[arg(long, required_unless_present = "print_schedule")]
-    dataset: Option<PathBuf>,
+    pub(crate) dataset: Option<PathBuf>,
     /// Base policy directory: model.safetensors + config.json (LeRobot) or atvla.json.
     #[arg(long, required_unless_present = "print_schedule")]
-    checkpoint: Option<PathBuf>,
+    pub(crate) checkpoint: Option<PathBuf>,
     /// Run directory.
     #[arg(long, required_unless_present = "print_schedule")]
-    out: Option<PathBuf>,
+    pub(crate) out: Option<PathBuf>,
     /// Continue the run in OUT from its last checkpoint (bit for bit as if never stopped); with
     /// --curriculum, finished phases are kept and the first unfinished one continues.
     #[arg(long)]
-    resume: bool,
+    pub(crate) resume: bool,
     /// Override the config's total steps.
     #[arg(long, conflicts_with = "curriculum")]
-    steps: Option<u64>,
+    pub(crate) steps: Option<u64>,
     /// Override the batch size (of every phase, with --curriculum).
     #[arg(long)]
-    batch_size: Option<usize>,
+    pub(crate) batch_size: Option<usize>,
     /// Override the checkpoint interval.
     #[arg(long)]
-    save_every: Option<u64>,
+    pub(crate) save_every: Option<u64>,
     /// Override the seed.
     #[arg(long)]
-    seed: Option<u64>,
+    pub(crate) seed: Option<u64>,
     /// With --curriculum: multiply every phase's steps (rounded, at least 1).
     #[arg(long, requires = "curriculum")]
-    step_scale: Option<f64>,
+    pub(crate) step_scale: Option<f64>,
     /// With --curriculum: one phase's steps as ID=N, ID being `stage.phase` (e.g. stage0.b) or
     /// a one-phase stage's name. Repeatable.
     #[arg(long, requires = "curriculum", value_parser = parse_assignment::<u64>)]
-    phase_steps: Vec<(String, u64)>,
+    pub(crate) phase_steps: Vec<(String, u64)>,
     /// With --curriculum: multiply every phase's learning rate.
     #[arg(long, requires = "curriculum")]
-    lr_scale: Option<f64>,
+    pub(crate) lr_scale: Option<f64>,
     /// With --curriculum: one phase's learning rate as ID=LR (e.g. stage2=5e-5). Repeatable.
     #[arg(long, requires = "curriculum", value_parser = parse_assignment::<f64>)]
-    phase_lr: Vec<(String, f64)>,
+    pub(crate) phase_lr: Vec<(String, f64)>,
     /// With --curriculum: λ_cp of the phases that use L_cp (0: the appendix's eq. joint-loss,
     /// box head frozen).
     #[arg(long, requires = "curriculum")]
-    lambda_cp: Option<f64>,
+    pub(crate) lambda_cp: Option<f64>,
     /// With --curriculum: one phase's λ_cp as ID=V, after --lambda-cp (0 drops L_cp there and
     /// freezes its box head; `stage1=0` is the appendix's stage 1, L_align = L_π0). Repeatable.
     #[arg(long, requires = "curriculum", value_parser = parse_assignment::<f64>)]
-    phase_lambda_cp: Vec<(String, f64)>,
+    pub(crate) phase_lambda_cp: Vec<(String, f64)>,
     /// With --curriculum: λ_ag of the phases that use L_ag.
     #[arg(long, requires = "curriculum")]
-    lambda_ag: Option<f64>,
+    pub(crate) lambda_ag: Option<f64>,
     /// With --curriculum: the dataset's box sidecar (JSON Lines, `atvla_dataset::boxes`), read
     /// by the phases with crops, L_ag or L_cp.
     #[arg(long, requires = "curriculum")]
-    boxes: Option<PathBuf>,
+    pub(crate) boxes: Option<PathBuf>,
     /// Override the data's embodiment (a preset such as libero or tabletop, or a JSON spec):
     /// how the dataset's state and actions map into model space.
     #[arg(long)]
-    embodiment: Option<String>,
+    pub(crate) embodiment: Option<String>,
     /// tokenizer.json (default: CHECKPOINT/tokenizer.json).
     #[arg(long)]
-    tokenizer: Option<PathBuf>,
+    pub(crate) tokenizer: Option<PathBuf>,
     /// openpi norm_stats.json (default: the embodiment's, CHECKPOINT's, else computed over the
     /// training episodes; the one used is written beside every exported model).
     #[arg(long)]
-    norm_stats: Option<PathBuf>,
+    pub(crate) norm_stats: Option<PathBuf>,
     /// Where training runs (CUDA needs a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
-    device: DeviceArg,
+    pub(crate) device: DeviceArg,
     /// No progress bar (log lines only).
     #[arg(long)]
-    no_progress: bool,
+    pub(crate) no_progress: bool,
 }
 
 /// `--stage`: a stage by position or name, or all of them.

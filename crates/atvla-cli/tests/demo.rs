@@ -167,12 +167,8 @@ fn record_then_evaluate_in_closed_loop() {
 fn the_demo_tokenizer_holds_the_instruction() {
     use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
     let max = Pi0Config::demo().max_token_len;
-    let tok = PromptTokenizer::from_file(
-        &common::root().join("crates/atvla/tests/fixtures/tokenizer/tokenizer.json"),
-        max,
-        PromptStyle::OpenPi,
-    )
-    .unwrap();
+    let tok =
+        PromptTokenizer::from_bytes(atvla_sim::TOKENIZER_JSON, max, PromptStyle::OpenPi).unwrap();
     let text = atvla_sim::scene::INSTRUCTION;
     let p = tok.encode(text).unwrap();
     assert!(!p.truncated, "`{text}` needs more than {max} tokens");

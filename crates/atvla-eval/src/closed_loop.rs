@@ -16,7 +16,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use crate::{DemoError, Result};
+use crate::error::{Error, Result};
 
 /// What one controller call decided.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -70,6 +70,27 @@ pub enum CropSource {
     /// The same window moved onto the grey plate farthest from the red one (is it the crop's
     /// content that helps?).
     Distractor,
+}
+
+impl CropSource {
+    /// The names `FromStr` reads, as the CLI spells them.
+    pub const NAMES: [&'static str; 3] = ["policy", "oracle", "distractor"];
+}
+
+impl std::str::FromStr for CropSource {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "policy" => Ok(CropSource::Policy),
+            "oracle" => Ok(CropSource::Oracle),
+            "distractor" => Ok(CropSource::Distractor),
+            _ => Err(format!(
+                "unknown crop `{s}`: one of {}",
+                CropSource::NAMES.join(", ")
+            )),
+        }
+    }
 }
 
 /// The policy as `atvla serve` runs it: the embodiment's state transform, `AtvlaPolicy::infer`,
@@ -141,14 +162,14 @@ impl Controller for PolicyController {
         let state = self
             .embodiment
             .state(raw)
-            .map_err(|e| DemoError::Embodiment(e.to_string()))?;
+            .map_err(|e| Error::Embodiment(e.to_string()))?;
         let (w, h) = (obs.image.width, obs.image.height);
         let external_box = match self.crop {
             CropSource::Policy => None,
             CropSource::Oracle => Some(obs.task_box.pad_clip(w, h)),
             CropSource::Distractor => {
                 let i = farthest_distractor(env.scene())
-                    .ok_or_else(|| DemoError::Config("the scene has no distractor".into()))?;
+                    .ok_or_else(|| Error::Config("the scene has no distractor".into()))?;
                 Some(env.scene().window_on(i).pad_clip(w, h))
             }
         };
@@ -161,9 +182,9 @@ impl Controller for PolicyController {
         let acts = self
             .embodiment
             .actions(&out.actions, out.horizon, out.action_dim, &state.raw)
-            .map_err(|e| DemoError::Embodiment(e.to_string()))?;
+            .map_err(|e| Error::Embodiment(e.to_string()))?;
         if acts.dim != ACTION_DIM {
-            return Err(DemoError::Config(format!(
+            return Err(Error::Config(format!(
                 "the embodiment gives {}-dim actions, the tabletop takes {ACTION_DIM}",
                 acts.dim
             )));
@@ -256,7 +277,7 @@ pub struct Episode {
 /// Runs episode `seed` to its end (a touch or the step limit).
 pub fn run_episode(ctrl: &mut dyn Controller, seed: u64, cfg: &LoopConfig) -> Result<Episode> {
     if cfg.replan == 0 {
-        return Err(DemoError::Config("replan must be at least 1 action".into()));
+        return Err(Error::Config("replan must be at least 1 action".into()));
     }
     ctrl.reset(seed);
     let mut env = Env::new(seed);
@@ -266,9 +287,7 @@ pub fn run_episode(ctrl: &mut dyn Controller, seed: u64, cfg: &LoopConfig) -> Re
     loop {
         let plan = ctrl.plan(&env, &obs)?;
         if plan.actions.is_empty() {
-            return Err(DemoError::Config(
-                "the controller returned no action".into(),
-            ));
+            return Err(Error::Config("the controller returned no action".into()));
         }
         if cfg.keep_frames {
             frames.push(obs.image.clone());

@@ -6,7 +6,7 @@
 use atvla::data::image::{to_png, RgbImage};
 
 use crate::closed_loop::{Call, Episode};
-use crate::{DemoError, Result};
+use crate::error::{Error, Result};
 
 const MAGENTA: [u8; 3] = [230, 30, 200];
 const ORANGE: [u8; 3] = [240, 140, 20];
@@ -78,7 +78,7 @@ fn bar_colour(c: &Call) -> [u8; 3] {
 /// shrunk by `shrink_by`.
 pub fn render(ep: &Episode, per_row: usize, shrink_by: usize) -> Result<RgbImage> {
     if ep.frames.is_empty() || ep.frames.len() != ep.calls.len() {
-        return Err(DemoError::Config(format!(
+        return Err(Error::Config(format!(
             "episode {}: {} frames for {} calls (run with keep_frames)",
             ep.seed,
             ep.frames.len(),
@@ -86,9 +86,7 @@ pub fn render(ep: &Episode, per_row: usize, shrink_by: usize) -> Result<RgbImage
         )));
     }
     if per_row == 0 || shrink_by == 0 {
-        return Err(DemoError::Config(
-            "per_row and shrink_by must be ≥ 1".into(),
-        ));
+        return Err(Error::Config("per_row and shrink_by must be ≥ 1".into()));
     }
     let tiles: Vec<RgbImage> = ep
         .frames

@@ -14,9 +14,9 @@ use atvla_dataset::keymap::KeyMap;
 use atvla_dataset::{LeRobotDataset, SampleSpec};
 use atvla_embodiment::Embodiment;
 
+use crate::error::{Error, Result};
 pub use atvla_train::data::run_split;
 use atvla_train::data::{Layout, Targets};
-use atvla_train::error::{Result, TrainError};
 
 /// The run directory's `train_config.json` for a checkpoint exported by `atvla train`
 /// (`RUN/checkpoints/NNNNNN/pretrained_model`), if `checkpoint` is one.
@@ -40,13 +40,14 @@ pub fn episode_rows(ds: &LeRobotDataset, episodes: &[i64]) -> Result<Vec<usize>>
 /// frames of each episode whatever else is selected.
 pub fn strided(ds: &LeRobotDataset, rows: &[usize], stride: usize) -> Result<Vec<usize>> {
     if stride == 0 {
-        return Err(TrainError::Config("--stride must be at least 1".into()));
+        return Err(Error::Config("--stride must be at least 1".into()));
     }
     let mut out = Vec::new();
     for &r in rows {
-        let f = *ds.frame_index.get(r).ok_or_else(|| {
-            TrainError::Mismatch(format!("row {r} is outside the {} rows", ds.len()))
-        })?;
+        let f = *ds
+            .frame_index
+            .get(r)
+            .ok_or_else(|| Error::Mismatch(format!("row {r} is outside the {} rows", ds.len())))?;
         if f % stride as i64 == 0 {
             out.push(r);
         }
@@ -87,7 +88,7 @@ impl HeldOut {
         rows: Vec<usize>,
     ) -> Result<Self> {
         if rows.is_empty() {
-            return Err(TrainError::Config("no held-out frames to evaluate".into()));
+            return Err(Error::Config("no held-out frames to evaluate".into()));
         }
         let layout = Layout::new(&ds, map, &embodiment, model)?;
         let spec = layout.sample_spec(ds.fps());
@@ -122,9 +123,10 @@ impl HeldOut {
 
     /// The `k`-th selected row as an observation and its targets.
     pub fn get(&self, k: usize) -> Result<HeldOutSample> {
-        let row = *self.rows.get(k).ok_or_else(|| {
-            TrainError::Config(format!("held-out sample {k} of {}", self.rows.len()))
-        })?;
+        let row = *self
+            .rows
+            .get(k)
+            .ok_or_else(|| Error::Config(format!("held-out sample {k} of {}", self.rows.len())))?;
         let s = self.ds.get(row, &self.spec)?;
         let images = self.layout.frames(&s)?;
         let targets = self.layout.targets(&s, &self.embodiment)?;

@@ -21,11 +21,14 @@
 //!   the paired difference) and the AUROC of `U_t`.
 
 pub mod closed_loop;
+pub mod error;
 pub mod filmstrip;
 pub mod heldout;
 pub mod offline;
 pub mod probe;
+pub mod report;
 pub mod scatter;
+pub mod sim;
 pub mod stats;
 
 pub use closed_loop::{
@@ -33,26 +36,4 @@ pub use closed_loop::{
     ExpertController, LoopConfig, Plan, PolicyController, Summary,
 };
 
-/// What stops a closed-loop evaluation (the offline modules report `atvla_train::TrainError`,
-/// as the data pipeline they read through does).
-#[derive(Debug, thiserror::Error)]
-pub enum DemoError {
-    #[error(transparent)]
-    Model(#[from] atvla::Error),
-    #[error(transparent)]
-    Sim(#[from] atvla_sim::SimError),
-    #[error("embodiment: {0}")]
-    Embodiment(String),
-    #[error("image: {0}")]
-    Image(#[from] atvla::data::image::ImageOpsError),
-    #[error("{0}")]
-    Config(String),
-}
-
-impl From<atvla_types::ShapeError> for DemoError {
-    fn from(e: atvla_types::ShapeError) -> Self {
-        DemoError::Image(e.into())
-    }
-}
-
-pub type Result<T> = std::result::Result<T, DemoError>;
+pub use error::{Context, Error, Result};

@@ -21,8 +21,8 @@ use atvla::policy::calibrate::{calibrate, Calibration, CalibrationSample};
 use atvla_embodiment::{AtvlaParams, Embodiment, EmbodimentSpec, PRESETS};
 use serde::{Deserialize, Serialize};
 
+use crate::error::{Error, Result};
 use atvla_train::data::Targets;
-use atvla_train::error::{Result, TrainError};
 
 /// Which part of a chunk an error covers.
 #[derive(Debug, Clone, PartialEq)]
@@ -43,7 +43,7 @@ pub fn mean_abs_error(
     is_pad: &[bool],
     window: &ErrorWindow,
 ) -> Result<f64> {
-    let bad = |m: String| Err(TrainError::Mismatch(format!("action error: {m}")));
+    let bad = |m: String| Err(Error::Mismatch(format!("action error: {m}")));
     if pred_width == 0 || target_width == 0 || window.dims.is_empty() {
         return bad("empty action rows or no dims".into());
     }
@@ -177,7 +177,7 @@ pub fn score_forced(
 ) -> Result<CalibrationRecord> {
     let d = &out.diagnostics;
     let u = d.uncertainty.ok_or_else(|| {
-        TrainError::Config("calibration needs U_t: sample K ≥ 2 chunks (--samples)".into())
+        Error::Config("calibration needs U_t: sample K ≥ 2 chunks (--samples)".into())
     })?;
     let w = &scoring.near_term;
     let (base, crop) = match (&d.base_actions, d.refined) {
@@ -407,9 +407,7 @@ pub struct ModeSummary {
 /// Means over the scored samples of one variant; `tau` given for a gated variant.
 pub fn summarize(mode: &str, tau: Option<f64>, records: &[ModeRecord]) -> Result<ModeSummary> {
     if records.is_empty() {
-        return Err(TrainError::Config(format!(
-            "mode {mode}: no samples scored"
-        )));
+        return Err(Error::Config(format!("mode {mode}: no samples scored")));
     }
     let n = records.len() as f64;
     let mean = |f: &dyn Fn(&ModeRecord) -> f64| records.iter().map(f).sum::<f64>() / n;
@@ -456,7 +454,7 @@ pub fn calibrated_spec(spec: &EmbodimentSpec, params: AtvlaParams) -> Result<Emb
     let mut s = spec.clone();
     s.atvla = params;
     if let Some(p) = s.norm_stats_path.take() {
-        let abs = std::fs::canonicalize(&p).map_err(|e| TrainError::io(&p, e))?;
+        let abs = std::fs::canonicalize(&p).map_err(|e| Error::io(&p, e))?;
         s.norm_stats = None;
         s.norm_stats_path = Some(abs);
     }
@@ -476,16 +474,15 @@ pub fn write_spec(spec: &EmbodimentSpec, path: &Path) -> Result<Embodiment> {
                 .is_some_and(|p| Some(&p) == parsed.as_ref())
         });
         if is_preset {
-            return Err(TrainError::Config(format!(
+            return Err(Error::Config(format!(
                 "{} is a built-in embodiment preset: write the calibrated spec elsewhere \
                  (--spec-out)",
                 path.display()
             )));
         }
     }
-    let json =
-        serde_json::to_string_pretty(spec).map_err(|e| TrainError::file(path, e.to_string()))?;
-    std::fs::write(path, json + "\n").map_err(|e| TrainError::io(path, e))?;
+    let json = serde_json::to_string_pretty(spec).map_err(|e| Error::file(path, e.to_string()))?;
+    std::fs::write(path, json + "\n").map_err(|e| Error::io(path, e))?;
     Ok(Embodiment::from_json_file(path)?)
 }
 

@@ -6,8 +6,8 @@ use std::path::Path;
 
 use image::{Rgb, RgbImage};
 
+use crate::error::{Error, Result};
 use crate::offline::{CalibrationRecord, CalibrationReport};
-use atvla_train::error::{Result, TrainError};
 use atvla_train::plot::{label, line, put, text, Axis, AXIS, BG, GRID};
 
 const W: u32 = 800;
@@ -130,8 +130,8 @@ pub fn render(
     text(&mut img, 8, TOP - 16, "delta e");
     let tmp = path.with_extension("png.tmp");
     img.save_with_format(&tmp, image::ImageFormat::Png)
-        .map_err(|e| TrainError::file(&tmp, e.to_string()))?;
-    std::fs::rename(&tmp, path).map_err(|e| TrainError::io(path, e))
+        .map_err(|e| Error::file(&tmp, e.to_string()))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
 #[cfg(test)]

@@ -23,6 +23,14 @@ pub use scene::Scene;
 
 use std::path::PathBuf;
 
+/// The prompt tokenizer of the demo's policies (`tokenizer.json`, written into every model
+/// `atvla demo train` starts from): a 512-piece BPE with the structure of PaliGemma's tokenizer
+/// (no pre-tokenizer, byte fallback, `<bos>` template), trained by
+/// `scripts/golden/gen_tokenizer_fixture.py`; it holds [`scene::INSTRUCTION`] in fewer tokens
+/// than the demo model's prompt length. The committed demo models were trained with these
+/// bytes, so a rerun of `demo train` reproduces them.
+pub const TOKENIZER_JSON: &[u8] = include_bytes!("../assets/tokenizer.json");
+
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     #[error("the episode is over after {steps} steps: reset before stepping again")]

@@ -40,6 +40,13 @@ pub enum Error {
     Tokenizer(String),
     #[error("image: {0}")]
     Image(#[from] crate::data::image::ImageOpsError),
+    /// An embodiment spec that does not load or does not fit (`policy::open`).
+    #[error(transparent)]
+    Embodiment(#[from] atvla_embodiment::EmbodimentError),
+    /// A policy directory whose description does not hold together, or whose training stats
+    /// differ from those a command would use (`policy::open`).
+    #[error(transparent)]
+    PolicyDir(#[from] atvla_embodiment::policy_dir::PolicyDirError),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

@@ -48,6 +48,17 @@ impl PromptTokenizer {
     pub fn from_file(path: &Path, max_len: usize, style: PromptStyle) -> Result<Self> {
         let tok = Tokenizer::from_file(path)
             .map_err(|e| Error::Tokenizer(format!("{}: {e}", path.display())))?;
+        Self::new(tok, max_len, style)
+    }
+
+    /// The tokenizer of a `tokenizer.json` held in memory (an embedded one).
+    pub fn from_bytes(json: &[u8], max_len: usize, style: PromptStyle) -> Result<Self> {
+        let tok = Tokenizer::from_bytes(json)
+            .map_err(|e| Error::Tokenizer(format!("tokenizer.json: {e}")))?;
+        Self::new(tok, max_len, style)
+    }
+
+    fn new(tok: Tokenizer, max_len: usize, style: PromptStyle) -> Result<Self> {
         if max_len == 0 {
             return Err(Error::config("max_token_len must be positive"));
         }

@@ -17,6 +17,8 @@
 //! * [`invalid`]: the reasons a rollout is invalid (Appendix "Invalid Rollout Handling");
 //! * [`cost`]: the Q4 cost model `C_AtVLA / C_π0`;
 //! * [`calibrate`]: trigger-threshold calibration (eq. `eq:threshold-selection`).
+//!
+//! [`open`] turns a policy directory (weights, embodiment, stats, tokenizer) into the policy.
 
 pub mod atvla;
 pub mod calibrate;
@@ -26,6 +28,7 @@ pub mod gate;
 pub mod invalid;
 mod locate;
 pub mod observation;
+pub mod open;
 mod refine;
 pub mod rollout;
 pub mod uncertainty;
