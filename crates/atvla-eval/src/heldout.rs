@@ -26,7 +26,7 @@ pub fn run_config_of(checkpoint: &Path) -> Option<PathBuf> {
     p.is_file().then_some(p)
 }
 
-/// Dataset rows of whole episodes `episodes` (in that order), as [`Split`] lists its rows.
+/// Dataset rows of whole episodes `episodes` (in that order), as [`atvla_dataset::loader::Split`] lists its rows.
 pub fn episode_rows(ds: &LeRobotDataset, episodes: &[i64]) -> Result<Vec<usize>> {
     let mut out = Vec::new();
     for &e in episodes {

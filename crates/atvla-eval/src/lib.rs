@@ -14,11 +14,17 @@
 //!
 //! - [`closed_loop`]: controllers (the policy, or the scripted expert as a reference), episodes
 //!   and their summary (success with a Wilson interval, trigger rate, policy time per step);
+//! - [`sim`]: one policy directory opened as `atvla serve` opens it and evaluated on held-out
+//!   seeds into a directory (`atvla eval sim`);
+//! - [`report`]: `atvla demo`'s report: every row on the same seeds, the paired tests, the
+//!   pictures, the probes and `report.md` with its verdict;
 //! - [`filmstrip`]: one PNG per episode, the frames the policy saw with the crop box drawn
 //!   whenever refinement fired;
 //! - [`probe`]: ridge probes (held-out R²) of what the vision tokens hold;
 //! - [`stats`]: the paired comparisons of the report (exact McNemar test, bootstrap interval of
 //!   the paired difference) and the AUROC of `U_t`.
+//!
+//! Every function reports the one [`Error`].
 
 pub mod closed_loop;
 pub mod error;

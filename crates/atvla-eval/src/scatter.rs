@@ -1,6 +1,6 @@
 //! `u_vs_delta_e.png`: the calibration samples as `U_t` against `Δe_t` (eq. threshold-selection
 //! picks `τ*` on this plane), with vertical lines at `τ*` and at the 70th-percentile initial
-//! threshold, in the style of `loss.png` ([`crate::plot`]).
+//! threshold, in the style of `loss.png` ([`atvla_train::plot`]).
 
 use std::path::Path;
 

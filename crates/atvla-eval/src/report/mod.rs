@@ -63,7 +63,7 @@ const FILMSTRIPS: usize = 3;
 pub struct ReportConfig {
     /// The models' directory (manifest.json + one policy directory per variant).
     pub models: PathBuf,
-    /// Report directory: report.md, PNGs, eval/<row>/.
+    /// Report directory: report.md, PNGs, `eval/<row>/`.
     pub out: PathBuf,
     /// Episodes per row (default: the manifest's).
     pub episodes: Option<u64>,
@@ -89,7 +89,7 @@ impl ReportConfig {
     }
 }
 
-/// What [`write`] wrote: the report and the tables it holds, for the terminal.
+/// What [`write()`] wrote: the report and the tables it holds, for the terminal.
 #[derive(Debug, Clone)]
 pub struct Written {
     pub report: PathBuf,
