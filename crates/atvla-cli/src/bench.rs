@@ -111,25 +111,8 @@ impl Variant {
 
 pub fn run(a: BenchArgs) -> Result<()> {
     let dev = a.device.open()?;
-    let t0 = Instant::now();
     let dtype = a.dtype.dtype();
-    let mut model = match &a.checkpoint {
-        Some(dir) => Pi0Model::from_dir(dir, dtype, &dev)?,
-        None => {
-            let cfg = Pi0Config::preset(&a.preset)?;
-            Pi0Model::random(&cfg, 0, dtype, &dev)?.0
-        }
-    };
-    println!(
-        "model ready in {:.1} s ({} registers, crop MLP: {}, weights {dtype:?}, activations {:?})",
-        t0.elapsed().as_secs_f64(),
-        model.cfg.vision.num_registers,
-        model.crop_pos.is_some(),
-        model.activation_dtype()
-    );
-    if dev.is_cpu() {
-        println!("gemm path: {}", atvla::nn::gemm::path().description);
-    }
+    let mut model = open_model(&a, dtype, &dev)?;
     let tok_len = model.cfg.max_token_len;
     let obs = Observation {
         images: (0..a.cameras).map(|i| Some(frame(224, 224, i))).collect(),
@@ -150,7 +133,64 @@ pub fn run(a: BenchArgs) -> Result<()> {
         "prompt: {prompt_tokens} valid tokens of {tok_len}; H = {}, {} Euler steps",
         model.cfg.action_horizon, model.cfg.num_steps
     );
-    let variants: [(&'static str, PolicyConfig); 3] = [
+    let (model_h, model_steps) = (model.cfg.action_horizon, model.cfg.num_steps);
+    let mut results = Vec::new();
+    for (name, cfg) in variants(a.samples) {
+        let policy = AtvlaPolicy::new(model, Some(tokenizer(&a, tok_len)?), cfg)?;
+        let v = measure(&policy, &obs, name, a.runs)?;
+        model = policy.into_model();
+        results.push(v);
+    }
+    let (measured, model_ratio) = projection(&results, a.samples, a.trigger_rate)?;
+    if let Some(p) = &a.report {
+        let j = serde_json::json!({
+            "preset": a.preset, "cameras": a.cameras, "samples": a.samples, "runs": a.runs,
+            "device": a.device.to_string(), "prompt_tokens": prompt_tokens,
+            "max_token_len": tok_len, "action_horizon": model_h, "num_steps": model_steps,
+            "trigger_rate": a.trigger_rate, "dtype": format!("{dtype:?}"),
+            "gemm_path": dev.is_cpu().then(|| atvla::nn::gemm::path().description.clone()),
+            "variants": results.iter().map(|v| serde_json::json!({
+                "name": v.name, "fired": v.fired, "refined": v.refined, "times": v.times,
+            })).collect::<Vec<_>>(),
+            "projected_ratio_measured": measured,
+            "projected_ratio_paper_model": model_ratio,
+        });
+        std::fs::write(p, serde_json::to_string_pretty(&j)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// The checkpoint, or a random model of the preset, with a line saying what runs.
+fn open_model(
+    a: &BenchArgs,
+    dtype: candle_core::DType,
+    dev: &candle_core::Device,
+) -> Result<Pi0Model> {
+    let t0 = Instant::now();
+    let model = match &a.checkpoint {
+        Some(dir) => Pi0Model::from_dir(dir, dtype, dev)?,
+        None => {
+            let cfg = Pi0Config::preset(&a.preset)?;
+            Pi0Model::random(&cfg, 0, dtype, dev)?.0
+        }
+    };
+    println!(
+        "model ready in {:.1} s ({} registers, crop MLP: {}, weights {dtype:?}, activations {:?})",
+        t0.elapsed().as_secs_f64(),
+        model.cfg.vision.num_registers,
+        model.crop_pos.is_some(),
+        model.activation_dtype()
+    );
+    if dev.is_cpu() {
+        println!("gemm path: {}", atvla::nn::gemm::path().description);
+    }
+    Ok(model)
+}
+
+/// The three policies measured: base π0, AtVLA whose gate never fires, AtVLA refining always.
+fn variants(samples: usize) -> [(&'static str, PolicyConfig); 3] {
+    [
         (
             "base π0 (1 chunk, no gate)",
             PolicyConfig {
@@ -161,7 +201,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         (
             "AtVLA, gate never fires",
             PolicyConfig {
-                samples: a.samples,
+                samples,
                 // τ = +∞: the deployed gate's work (K samples, U_t, attention captured for a
                 // rollout) on a step where U_t ≤ τ, so it never fires.
                 gate: Gate::Above(f64::INFINITY),
@@ -171,54 +211,59 @@ pub fn run(a: BenchArgs) -> Result<()> {
         (
             "AtVLA, refine every step",
             PolicyConfig {
-                samples: a.samples,
+                samples,
                 gate: Gate::Always,
                 ..PolicyConfig::default()
             },
         ),
-    ];
-    let (model_h, model_steps) = (model.cfg.action_horizon, model.cfg.num_steps);
-    let mut results = Vec::new();
-    for (name, cfg) in variants {
-        let tok = tokenizer(&a, tok_len)?;
-        let policy = AtvlaPolicy::new(model, Some(tok), cfg)?;
-        // One warm-up call, then the measured runs.
-        policy.infer(&obs)?;
-        let mut v = Variant {
-            name,
-            times: Vec::new(),
-            fired: 0,
-            refined: 0,
-        };
-        for _ in 0..a.runs.max(1) {
-            let out = policy.infer(&obs)?;
-            v.fired += out.diagnostics.fired as usize;
-            v.refined += out.diagnostics.refined as usize;
-            v.times.push(out.diagnostics.times);
-        }
-        println!(
-            "{:<28} total {:7.3} s  (vision {:.3}, prefill {:.3}, sampling {:.3}, rollout {:.3}, search {:.4}, crop encode {:.3}, crop prefill {:.3}, refine {:.3}); fired {}/{}",
-            v.name,
-            v.med(|t| t.total),
-            v.med(|t| t.vision),
-            v.med(|t| t.prefill),
-            v.med(|t| t.sampling),
-            v.med(|t| t.rollout),
-            v.med(|t| t.search),
-            v.med(|t| t.crop_encode),
-            v.med(|t| t.crop_prefill),
-            v.med(|t| t.refine),
-            v.fired,
-            v.times.len()
-        );
-        model = policy.into_model();
-        results.push(v);
+    ]
+}
+
+/// One warm-up call, then `runs` measured calls of `policy` on `obs`, with their medians printed.
+fn measure(
+    policy: &AtvlaPolicy,
+    obs: &Observation,
+    name: &'static str,
+    runs: usize,
+) -> Result<Variant> {
+    policy.infer(obs)?;
+    let mut v = Variant {
+        name,
+        times: Vec::new(),
+        fired: 0,
+        refined: 0,
+    };
+    for _ in 0..runs.max(1) {
+        let out = policy.infer(obs)?;
+        v.fired += out.diagnostics.fired as usize;
+        v.refined += out.diagnostics.refined as usize;
+        v.times.push(out.diagnostics.times);
     }
+    println!(
+        "{:<28} total {:7.3} s  (vision {:.3}, prefill {:.3}, sampling {:.3}, rollout {:.3}, search {:.4}, crop encode {:.3}, crop prefill {:.3}, refine {:.3}); fired {}/{}",
+        v.name,
+        v.med(|t| t.total),
+        v.med(|t| t.vision),
+        v.med(|t| t.prefill),
+        v.med(|t| t.sampling),
+        v.med(|t| t.rollout),
+        v.med(|t| t.search),
+        v.med(|t| t.crop_encode),
+        v.med(|t| t.crop_prefill),
+        v.med(|t| t.refine),
+        v.fired,
+        v.times.len()
+    );
+    Ok(v)
+}
+
+/// AtVLA's cost against base π0 at trigger rate `r`, from the measured steps and from the
+/// paper's model with the measured phase costs; printed, and returned in that order.
+fn projection(results: &[Variant], samples: usize, r: f64) -> Result<(f64, f64)> {
     let (base, quiet, fire) = (&results[0], &results[1], &results[2]);
     let t_base = base.med(|t| t.total);
     let t_quiet = quiet.med(|t| t.total);
     let t_fire = fire.med(|t| t.total);
-    let r = a.trigger_rate;
     let measured = (t_quiet + r * (t_fire - t_quiet)) / t_base;
     // The paper's model with measured phases: C_base = vision + prefill, C_A = one sampling pass,
     // C_crop = crop encode + crop prefill (the refine pass is the extra C_A).
@@ -230,26 +275,10 @@ pub fn run(a: BenchArgs) -> Result<()> {
         action: c_a,
         crop: c_crop,
     };
-    let model_ratio = cost_ratio(&costs, a.samples, r).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let model_ratio = cost_ratio(&costs, samples, r).map_err(|e| anyhow::anyhow!("{e}"))?;
     println!(
-        "projected cost at r = {r:.2}: {measured:.3}x base π0 from measured steps (quiet {t_quiet:.3} s, firing {t_fire:.3} s, base {t_base:.3} s); paper model C_AtVLA/C_π0 with these phase costs = {model_ratio:.3}x (K = {}, batched K costs {:.2}x one sample here)",
-        a.samples,
+        "projected cost at r = {r:.2}: {measured:.3}x base π0 from measured steps (quiet {t_quiet:.3} s, firing {t_fire:.3} s, base {t_base:.3} s); paper model C_AtVLA/C_π0 with these phase costs = {model_ratio:.3}x (K = {samples}, batched K costs {:.2}x one sample here)",
         quiet.med(|t| t.sampling) / c_a
     );
-    if let Some(p) = &a.report {
-        let j = serde_json::json!({
-            "preset": a.preset, "cameras": a.cameras, "samples": a.samples, "runs": a.runs,
-            "device": a.device.to_string(), "prompt_tokens": prompt_tokens,
-            "max_token_len": tok_len, "action_horizon": model_h, "num_steps": model_steps,
-            "trigger_rate": r, "dtype": format!("{dtype:?}"),
-            "gemm_path": dev.is_cpu().then(|| atvla::nn::gemm::path().description.clone()),
-            "variants": results.iter().map(|v| serde_json::json!({
-                "name": v.name, "fired": v.fired, "refined": v.refined, "times": v.times,
-            })).collect::<Vec<_>>(),
-            "projected_ratio_measured": measured,
-            "projected_ratio_paper_model": model_ratio,
-        });
-        std::fs::write(p, serde_json::to_string_pretty(&j)?)?;
-    }
-    Ok(())
+    Ok((measured, model_ratio))
 }

@@ -1,7 +1,7 @@
 //! `atvla dataset info|sample|show|boxes|stats`: LeRobot datasets on disk, read with
 //! `atvla-dataset` exactly as lerobot 0.6.1 reads them.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use atvla_dataset::boxes::Boxes;
@@ -23,50 +23,58 @@ pub enum DatasetCmd {
     Stats(StatsArgs),
     /// Write sample I as LeRobot's `__getitem__` builds it with an H-step action chunk, as
     /// safetensors (tensor names: `atvla_dataset::export`; the task is in the metadata).
-    Sample {
-        dir: PathBuf,
-        #[arg(long)]
-        index: usize,
-        /// Action chunk length H (PI0: 50).
-        #[arg(long, default_value_t = 50)]
-        horizon: usize,
-        #[arg(long, default_value = "action")]
-        action_key: String,
-        #[arg(long)]
-        out: PathBuf,
-    },
+    Sample(SampleArgs),
     /// Draw frame T of episode E with its task-relevant box and the action chunk's first steps.
-    Show {
-        dir: PathBuf,
-        #[arg(long)]
-        episode: i64,
-        #[arg(long)]
-        frame: i64,
-        #[arg(long)]
-        out: PathBuf,
-        /// Camera key (default: the first camera).
-        #[arg(long)]
-        camera: Option<String>,
-        /// Box sidecar (JSON Lines; format: `atvla_dataset::boxes`).
-        #[arg(long)]
-        boxes: Option<PathBuf>,
-        #[arg(long, default_value_t = 50)]
-        horizon: usize,
-        /// Action steps drawn under the frame.
-        #[arg(long, default_value_t = 5)]
-        steps: usize,
-        #[arg(long, default_value = "action")]
-        action_key: String,
-        /// Upscaling of the frame in the picture.
-        #[arg(long, default_value_t = 4)]
-        scale: usize,
-    },
+    Show(ShowArgs),
     /// Check a box sidecar against the dataset and count its boxes per camera.
     Boxes {
         dir: PathBuf,
         #[arg(long)]
         boxes: PathBuf,
     },
+}
+
+/// `atvla dataset sample`.
+#[derive(clap::Args)]
+pub struct SampleArgs {
+    pub dir: PathBuf,
+    #[arg(long)]
+    pub index: usize,
+    /// Action chunk length H (PI0: 50).
+    #[arg(long, default_value_t = 50)]
+    pub horizon: usize,
+    #[arg(long, default_value = "action")]
+    pub action_key: String,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// `atvla dataset show`.
+#[derive(clap::Args)]
+pub struct ShowArgs {
+    pub dir: PathBuf,
+    #[arg(long)]
+    pub episode: i64,
+    #[arg(long)]
+    pub frame: i64,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Camera key (default: the first camera).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Box sidecar (JSON Lines; format: `atvla_dataset::boxes`).
+    #[arg(long)]
+    pub boxes: Option<PathBuf>,
+    #[arg(long, default_value_t = 50)]
+    pub horizon: usize,
+    /// Action steps drawn under the frame.
+    #[arg(long, default_value_t = 5)]
+    pub steps: usize,
+    #[arg(long, default_value = "action")]
+    pub action_key: String,
+    /// Upscaling of the frame in the picture.
+    #[arg(long, default_value_t = 4)]
+    pub scale: usize,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -99,7 +107,7 @@ pub struct StatsArgs {
     pub embodiment: Option<String>,
 }
 
-fn open(dir: &PathBuf) -> Result<LeRobotDataset> {
+fn open(dir: &Path) -> Result<LeRobotDataset> {
     LeRobotDataset::open(dir).with_context(|| format!("opening dataset {}", dir.display()))
 }
 
@@ -116,137 +124,135 @@ fn progress(total: usize, what: &str) -> ProgressBar {
 
 pub fn run(a: DatasetArgs) -> Result<()> {
     match a.cmd {
-        DatasetCmd::Stats(s) => return run_stats(s),
+        DatasetCmd::Stats(s) => run_stats(s),
         DatasetCmd::Info { dir } => {
             print!("{}", atvla_dataset::summary::summary(&open(&dir)?));
+            Ok(())
         }
-        DatasetCmd::Sample {
-            dir,
-            index,
-            horizon,
-            action_key,
-            out,
-        } => {
-            let ds = open(&dir)?;
-            let s = ds.get(
-                index,
-                &SampleSpec::action_chunk(&action_key, horizon, ds.fps()),
-            )?;
-            let bytes =
-                atvla_dataset::export::sample_to_safetensors(&s, &dir.display().to_string())?;
-            std::fs::write(&out, bytes).with_context(|| format!("writing {}", out.display()))?;
-            println!(
-                "sample {index} (episode {}, frame {}, task {:?}) -> {}",
-                s.episode_index,
-                s.frame_index,
-                s.task,
-                out.display()
-            );
-        }
-        DatasetCmd::Show {
-            dir,
-            episode,
-            frame,
-            out,
-            camera,
-            boxes,
-            horizon,
-            steps,
-            action_key,
-            scale,
-        } => {
-            let ds = open(&dir)?;
-            let ep = ds.episode(episode)?;
-            if frame < 0 || frame >= ep.length as i64 {
-                bail!(
-                    "episode {episode} has frames 0..{}; frame {frame} does not exist",
-                    ep.length
-                );
-            }
-            let camera = match camera {
-                Some(c) => c,
-                None => ds
-                    .info
-                    .camera_keys()
-                    .into_iter()
-                    .next()
-                    .context("the dataset has no camera")?,
-            };
-            let boxes = boxes.map(|p| Boxes::read(&p, &ds)).transpose()?;
-            let s = ds.get(
-                (ep.from + frame) as usize,
-                &SampleSpec::action_chunk(&action_key, horizon, ds.fps()),
-            )?;
-            let img = s
-                .images
-                .get(&camera)
-                .and_then(|v| v.first())
-                .with_context(|| format!("`{camera}` is not a camera of the dataset"))?;
-            let bbox = boxes.as_ref().and_then(|b| b.get(episode, frame, &camera));
-            let chunk = s.values.get(&action_key).with_context(|| {
-                format!("`{action_key}` is not a numeric feature of the dataset")
-            })?;
-            let dim = chunk.shape.last().copied().unwrap_or(0);
-            let n = steps.min(chunk.shape.first().copied().unwrap_or(0));
-            let pad = s
-                .pads
-                .get(&format!("{action_key}_is_pad"))
-                .context("no padding mask for the action chunk")?;
-            let pic = atvla_dataset::render::render_sample(
-                img,
-                bbox,
-                &chunk.data[..n * dim],
-                dim,
-                &pad[..n],
-                scale,
-            );
-            image::RgbImage::from_raw(pic.width as u32, pic.height as u32, pic.data)
-                .context("rendered picture size")?
-                .save(&out)
-                .with_context(|| format!("writing {}", out.display()))?;
-            println!(
-                "episode {episode} frame {frame} (row {}) camera {camera}: task {:?}",
-                s.index, s.task
-            );
-            match bbox {
-                Some(b) => println!(
-                    "box [x0, y0, x1, y1] = {b:?} (pixels of the {}x{} image)",
-                    img.width, img.height
-                ),
-                None => println!("no box"),
-            }
-            for (t, (step, padded)) in chunk
-                .data
-                .chunks_exact(dim.max(1))
-                .zip(pad)
-                .take(n)
-                .enumerate()
-            {
-                let row: Vec<String> = step.iter().map(|v| format!("{v:+.4}")).collect();
-                println!(
-                    "  action[{t}] {}{}",
-                    row.join(" "),
-                    if *padded { "  (pad)" } else { "" }
-                );
-            }
-            println!("-> {}", out.display());
-        }
-        DatasetCmd::Boxes { dir, boxes } => {
-            let ds = open(&dir)?;
-            let b = Boxes::read(&boxes, &ds)?;
-            let mut per: std::collections::BTreeMap<&str, usize> = Default::default();
-            for k in b.boxes.keys() {
-                *per.entry(k.camera.as_str()).or_default() += 1;
-            }
-            println!(
-                "{}: {} boxes, all inside their frames",
-                boxes.display(),
-                b.boxes.len()
-            );
-            for (c, n) in per {
-                println!("  {c}: {n}");
-            }
-        }
+        DatasetCmd::Sample(s) => sample(&s),
+        DatasetCmd::Show(s) => show(&s),
+        DatasetCmd::Boxes { dir, boxes } => check_boxes(&dir, &boxes),
+    }
+}
+
+/// `atvla dataset sample`: sample I as safetensors.
+fn sample(a: &SampleArgs) -> Result<()> {
+    let ds = open(&a.dir)?;
+    let s = ds.get(
+        a.index,
+        &SampleSpec::action_chunk(&a.action_key, a.horizon, ds.fps()),
+    )?;
+    let bytes = atvla_dataset::export::sample_to_safetensors(&s, &a.dir.display().to_string())?;
+    std::fs::write(&a.out, bytes).with_context(|| format!("writing {}", a.out.display()))?;
+    println!(
+        "sample {} (episode {}, frame {}, task {:?}) -> {}",
+        a.index,
+        s.episode_index,
+        s.frame_index,
+        s.task,
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// `atvla dataset show`: the frame with its box and the chunk's first steps, as a PNG, and the
+/// same as text.
+fn show(a: &ShowArgs) -> Result<()> {
+    let ds = open(&a.dir)?;
+    let (episode, frame) = (a.episode, a.frame);
+    let ep = ds.episode(episode)?;
+    if frame < 0 || frame >= ep.length as i64 {
+        bail!(
+            "episode {episode} has frames 0..{}; frame {frame} does not exist",
+            ep.length
+        );
+    }
+    let camera = match &a.camera {
+        Some(c) => c.clone(),
+        None => ds
+            .info
+            .camera_keys()
+            .into_iter()
+            .next()
+            .context("the dataset has no camera")?,
+    };
+    let boxes = a.boxes.as_ref().map(|p| Boxes::read(p, &ds)).transpose()?;
+    let action_key = &a.action_key;
+    let s = ds.get(
+        (ep.from + frame) as usize,
+        &SampleSpec::action_chunk(action_key, a.horizon, ds.fps()),
+    )?;
+    let img = s
+        .images
+        .get(&camera)
+        .and_then(|v| v.first())
+        .with_context(|| format!("`{camera}` is not a camera of the dataset"))?;
+    let bbox = boxes.as_ref().and_then(|b| b.get(episode, frame, &camera));
+    let chunk = s
+        .values
+        .get(action_key)
+        .with_context(|| format!("`{action_key}` is not a numeric feature of the dataset"))?;
+    let dim = chunk.shape.last().copied().unwrap_or(0);
+    let n = a.steps.min(chunk.shape.first().copied().unwrap_or(0));
+    let pad = s
+        .pads
+        .get(&format!("{action_key}_is_pad"))
+        .context("no padding mask for the action chunk")?;
+    let pic = atvla_dataset::render::render_sample(
+        img,
+        bbox,
+        &chunk.data[..n * dim],
+        dim,
+        &pad[..n],
+        a.scale,
+    );
+    image::RgbImage::from_raw(pic.width as u32, pic.height as u32, pic.data)
+        .context("rendered picture size")?
+        .save(&a.out)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    println!(
+        "episode {episode} frame {frame} (row {}) camera {camera}: task {:?}",
+        s.index, s.task
+    );
+    match bbox {
+        Some(b) => println!(
+            "box [x0, y0, x1, y1] = {b:?} (pixels of the {}x{} image)",
+            img.width, img.height
+        ),
+        None => println!("no box"),
+    }
+    print_chunk(&chunk.data, dim, pad, n);
+    println!("-> {}", a.out.display());
+    Ok(())
+}
+
+/// The first `n` steps of an action chunk, padded steps marked.
+fn print_chunk(data: &[f32], dim: usize, pad: &[bool], n: usize) {
+    for (t, (step, padded)) in data.chunks_exact(dim.max(1)).zip(pad).take(n).enumerate() {
+        let row: Vec<String> = step.iter().map(|v| format!("{v:+.4}")).collect();
+        println!(
+            "  action[{t}] {}{}",
+            row.join(" "),
+            if *padded { "  (pad)" } else { "" }
+        );
+    }
+}
+
+/// `atvla dataset boxes`: a sidecar read against the dataset, its boxes counted per camera.
+fn check_boxes(dir: &Path, boxes: &Path) -> Result<()> {
+    let ds = open(dir)?;
+    let b = Boxes::read(boxes, &ds)?;
+    let mut per: std::collections::BTreeMap<&str, usize> = Default::default();
+    for k in b.boxes.keys() {
+        *per.entry(k.camera.as_str()).or_default() += 1;
+    }
+    println!(
+        "{}: {} boxes, all inside their frames",
+        boxes.display(),
+        b.boxes.len()
+    );
+    for (c, n) in per {
+        println!("  {c}: {n}");
     }
     Ok(())
 }

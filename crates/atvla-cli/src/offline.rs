@@ -28,7 +28,7 @@ use atvla_eval::heldout::{
 };
 use atvla_eval::offline::{
     calibrate_records, calibrated_spec, score, score_forced, summarize, table, write_spec,
-    SampleId, Scoring,
+    CalibrationRecord, SampleId, Scoring,
 };
 use atvla_train::config::DataConfig;
 use atvla_train::data::key_map;
@@ -39,7 +39,7 @@ use serde_json::{json, Value};
 use crate::knobs::KnobArgs;
 use crate::policy_load::{self, PolicyArgs};
 use crate::StyleArg;
-use atvla::policy::open::Knobs;
+use atvla::policy::open::{Knobs, OpenedPolicy};
 
 /// What `calibrate` and `eval offline` share: the policy, the dataset and the held-out frames.
 #[derive(clap::Args, Debug)]
@@ -270,9 +270,13 @@ fn chosen_rows(
     Ok((s.calibration, how))
 }
 
-fn setup(a: &OfflineArgs, knob_args: KnobArgs) -> Result<Setup> {
-    let checkpoint = &a.policy.checkpoint;
-    let run_path = a.train_config.clone().or_else(|| run_config_of(checkpoint));
+/// The training run's config of `a`'s checkpoint (`--train-config`, else found beside it), and
+/// its path.
+fn run_config(a: &OfflineArgs) -> Result<(Option<TrainConfig>, Option<PathBuf>)> {
+    let run_path = a
+        .train_config
+        .clone()
+        .or_else(|| run_config_of(&a.policy.checkpoint));
     let run = match &run_path {
         Some(p) => Some(
             TrainConfig::load(&p.display().to_string())
@@ -280,22 +284,34 @@ fn setup(a: &OfflineArgs, knob_args: KnobArgs) -> Result<Setup> {
         ),
         None => None,
     };
-    let fallback = run
-        .as_ref()
-        .map_or_else(|| "libero".to_string(), |r| r.data.embodiment.clone());
+    Ok((run, run_path))
+}
+
+/// Opens the policy of `a` under `knob_args`; a directory that does not describe itself takes
+/// the run's embodiment and prompt style, as it was trained.
+fn open_policy(
+    a: &OfflineArgs,
+    knob_args: KnobArgs,
+    run: Option<&TrainConfig>,
+) -> Result<OpenedPolicy> {
+    let fallback = run.map_or_else(|| "libero".to_string(), |r| r.data.embodiment.clone());
     let mut policy_args = a.policy.clone();
     policy_args.knobs = knob_args;
-    if policy_args.prompt_style.is_none() && PolicyDir::open(checkpoint)?.is_none() {
-        // A directory without policy.json: the run's prompt style, as it was trained.
-        policy_args.prompt_style = run
-            .as_ref()
-            .and_then(|r| match r.data.prompt_style.as_str() {
-                "lerobot" => Some(StyleArg::Lerobot),
-                _ => None,
-            });
+    if policy_args.prompt_style.is_none() && PolicyDir::open(&a.policy.checkpoint)?.is_none() {
+        policy_args.prompt_style = run.and_then(|r| match r.data.prompt_style.as_str() {
+            "lerobot" => Some(StyleArg::Lerobot),
+            _ => None,
+        });
     }
     let opened = policy_load::open(&policy_args, &fallback)?;
     opened.log();
+    Ok(opened)
+}
+
+fn setup(a: &OfflineArgs, knob_args: KnobArgs) -> Result<Setup> {
+    let checkpoint = &a.policy.checkpoint;
+    let (run, run_path) = run_config(a)?;
+    let opened = open_policy(a, knob_args, run.as_ref())?;
     let embodiment = opened.embodiment;
     let emb_name = embodiment.name().to_string();
     let spec = embodiment.spec().clone();
@@ -445,17 +461,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         },
     )?;
     let samples_path = a.out.join("samples.jsonl");
-    let mut lines = std::io::BufWriter::new(
-        std::fs::File::create(&samples_path)
-            .with_context(|| format!("creating {}", samples_path.display()))?,
-    );
-    let pb = bar(st.held.len(), "calibrate", c.no_progress);
-    let records = each_step(&st.held, &policy, &pb, |s, o| {
-        let r = score_forced(id(s), o, &s.targets, &st.scoring)?;
-        writeln!(lines, "{}", serde_json::to_string(&r)?)?;
-        Ok(r)
-    })?;
-    lines.flush()?;
+    let records = forced_records(&st.held, &st.scoring, &policy, &samples_path, c.no_progress)?;
     let report = calibrate_records(&records, a.budget)?;
     let png = a.out.join("u_vs_delta_e.png");
     atvla_eval::scatter::render(&records, &report, &png)?;
@@ -499,6 +505,29 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         spec_out.display()
     );
     Ok(())
+}
+
+/// Every frame of `held` scored by `policy` refining always (the records of eq.
+/// threshold-selection), each written to `samples_path` as it is scored.
+fn forced_records(
+    held: &HeldOut,
+    scoring: &Scoring,
+    policy: &AtvlaPolicy,
+    samples_path: &Path,
+    no_progress: bool,
+) -> Result<Vec<CalibrationRecord>> {
+    let mut lines = std::io::BufWriter::new(
+        std::fs::File::create(samples_path)
+            .with_context(|| format!("creating {}", samples_path.display()))?,
+    );
+    let pb = bar(held.len(), "calibrate", no_progress);
+    let records = each_step(held, policy, &pb, |s, o| {
+        let r = score_forced(id(s), o, &s.targets, scoring)?;
+        writeln!(lines, "{}", serde_json::to_string(&r)?)?;
+        Ok(r)
+    })?;
+    lines.flush()?;
+    Ok(records)
 }
 
 /// Records the calibrated τ (with the h, D_tr, K it was calibrated under) in the policy

@@ -347,6 +347,25 @@ fn record_curriculum(out: &Path, cur: &Curriculum) -> Result<()> {
 }
 
 /// One trainer run to its configured step; returns its last checkpoint directory.
+/// A bar over the run's `steps`, at `at` (a resumed run), hidden with `--no-progress`.
+fn step_bar(steps: u64, at: u64, prefix: &str, hidden: bool) -> ProgressBar {
+    let bar = if hidden {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(steps)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix}{bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix(prefix.to_string());
+    bar.set_position(at);
+    bar.reset_eta();
+    bar
+}
+
 fn train_one(
     cfg: TrainConfig,
     paths: TrainerPaths,
@@ -378,21 +397,7 @@ fn train_one(
         trainer.epoch_len(),
         trainer.norm_stats_from
     );
-    let total_steps = trainer.cfg.steps;
-    let bar = if no_progress {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(total_steps)
-    };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix}{bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.set_prefix(prefix.clone());
-    bar.set_position(trainer.step());
-    bar.reset_eta();
+    let bar = step_bar(trainer.cfg.steps, trainer.step(), &prefix, no_progress);
     trainer.run(&mut |p| {
         bar.set_position(p.record.step);
         bar.set_message(format!(
