@@ -1,7 +1,8 @@
 //! The π0 model with AtVLA's register tokens, by component (as openpi's `Pi0`): the prefix
 //! encoder (vision tower + registers, projector, text embedding), the joint backbone (Gemma +
 //! action expert in one attention, one runner over optional streams), the action head, the
-//! crop embedding, the Euler sampler, and `Pi0Model` composing them.
+//! crop embedding, the Euler sampler, `Pi0Model` composing them, and loading it from a policy
+//! directory.
 
 pub mod action_head;
 pub mod backbone;
@@ -10,6 +11,7 @@ pub mod cache;
 pub mod checkpoint;
 pub mod crop_embedding;
 pub mod gemma;
+pub mod load;
 pub mod masks;
 pub mod params;
 pub mod pi0;
