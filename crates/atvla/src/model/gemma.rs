@@ -207,6 +207,81 @@ pub struct LayerContext<'a> {
     pub kernels: Kernels,
 }
 
+/// One stream's queries, keys and values, heads first: `[Bq, heads, S_i, head_dim]` each,
+/// before RoPE. The stream applies its own input RMSNorm and Q/K/V (one stacked product when
+/// it carries no adapter).
+struct StreamQkv {
+    /// The stream's tokens in this call, `S_i`.
+    len: usize,
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+}
+
+/// The attention half's input of one stream: its RMSNorm, then Q/K/V into the shared
+/// `(nh, nkv, hd)` head space.
+fn stream_qkv(
+    s: &StreamIn<'_>,
+    kn: Kernels,
+    nh: usize,
+    nkv: usize,
+    hd: usize,
+) -> Result<StreamQkv> {
+    let (b, t, _) = s.x.dims3()?;
+    let h = kn.gemma_rms_norm(s.x, &s.layer.input_norm, s.cfg.rms_norm_eps)?;
+    let h = h.to_dtype(input_dtype(&s.layer.q.weight))?;
+    let heads_first = |y: Tensor, heads: usize| -> Result<Tensor> {
+        Ok(y.contiguous()?
+            .reshape((b, t, heads, hd))?
+            .transpose(1, 2)?
+            .contiguous()?)
+    };
+    let (q, k, v) = match s.layer.fused_qkv() {
+        Some(l) => {
+            let y = l.forward(&h)?;
+            let (qd, kvd) = (nh * hd, nkv * hd);
+            (
+                y.narrow(2, 0, qd)?,
+                y.narrow(2, qd, kvd)?,
+                y.narrow(2, qd + kvd, kvd)?,
+            )
+        }
+        None => (
+            s.layer.q.forward(&h)?,
+            s.layer.k.forward(&h)?,
+            s.layer.v.forward(&h)?,
+        ),
+    };
+    Ok(StreamQkv {
+        len: t,
+        q: heads_first(q, nh)?,
+        k: heads_first(k, nkv)?,
+        v: heads_first(v, nkv)?,
+    })
+}
+
+/// The streams' parts joined along the sequence (a single stream as is, no copy).
+fn cat_sequence(xs: &[Tensor]) -> Result<Tensor> {
+    Ok(if xs.len() == 1 {
+        xs[0].clone()
+    } else {
+        Tensor::cat(xs, 2)?
+    })
+}
+
+/// The rest of one stream's layer after the shared attention: its part `attn` of the output
+/// `[Bq, S_i, heads·head_dim]` through its own o_proj and residual, then RMSNorm, MLP and
+/// residual.
+fn stream_out(s: &StreamIn<'_>, attn: &Tensor, kn: Kernels) -> Result<Tensor> {
+    let part = attn.to_dtype(input_dtype(&s.layer.o.weight))?;
+    let attn = s.layer.o.forward(&part)?.to_dtype(s.x.dtype())?;
+    let x = (s.x + attn)?;
+    let h = kn.gemma_rms_norm(&x, &s.layer.post_attn_norm, s.cfg.rms_norm_eps)?;
+    let h = h.to_dtype(input_dtype(&s.layer.up.weight))?;
+    let ff = s.layer.mlp(&h)?;
+    Ok((x + ff.to_dtype(s.x.dtype())?)?)
+}
+
 /// One joint-attention layer over the concatenation of `streams` (in order), optionally
 /// attending to a cached block shared by `ctx.groups` query batches.
 pub fn joint_layer(
@@ -222,46 +297,15 @@ pub fn joint_layer(
     let mut vs = Vec::with_capacity(streams.len());
     let mut lens = Vec::with_capacity(streams.len());
     for s in streams {
-        let (b, t, _) = s.x.dims3()?;
-        let h = kn.gemma_rms_norm(s.x, &s.layer.input_norm, s.cfg.rms_norm_eps)?;
-        let h = h.to_dtype(input_dtype(&s.layer.q.weight))?;
-        let heads_first = |y: Tensor, heads: usize| -> Result<Tensor> {
-            Ok(y.contiguous()?
-                .reshape((b, t, heads, hd))?
-                .transpose(1, 2)?
-                .contiguous()?)
-        };
-        let (q, k, v) = match s.layer.fused_qkv() {
-            Some(l) => {
-                let y = l.forward(&h)?;
-                let (qd, kvd) = (nh * hd, nkv * hd);
-                (
-                    y.narrow(2, 0, qd)?,
-                    y.narrow(2, qd, kvd)?,
-                    y.narrow(2, qd + kvd, kvd)?,
-                )
-            }
-            None => (
-                s.layer.q.forward(&h)?,
-                s.layer.k.forward(&h)?,
-                s.layer.v.forward(&h)?,
-            ),
-        };
-        qs.push(heads_first(q, nh)?);
-        ks.push(heads_first(k, nkv)?);
-        vs.push(heads_first(v, nkv)?);
-        lens.push(t);
+        let StreamQkv { len, q, k, v } = stream_qkv(s, kn, nh, nkv, hd)?;
+        qs.push(q);
+        ks.push(k);
+        vs.push(v);
+        lens.push(len);
     }
-    let cat = |xs: &[Tensor]| -> Result<Tensor> {
-        Ok(if xs.len() == 1 {
-            xs[0].clone()
-        } else {
-            Tensor::cat(xs, 2)?
-        })
-    };
-    let q = apply_rope(&cat(&qs)?, ctx.cos, ctx.sin)?;
-    let k = apply_rope(&cat(&ks)?, ctx.cos, ctx.sin)?;
-    let v = cat(&vs)?;
+    let q = apply_rope(&cat_sequence(&qs)?, ctx.cos, ctx.sin)?;
+    let k = apply_rope(&cat_sequence(&ks)?, ctx.cos, ctx.sin)?;
+    let v = cat_sequence(&vs)?;
     let new = KvBlock { k, v };
     let scale = (hd as f64).powf(-0.5);
     let opts = AttentionOptions {
@@ -276,13 +320,7 @@ pub fn joint_layer(
     for (s, &t) in streams.iter().zip(&lens) {
         let part = a.out.narrow(1, start, t)?;
         start += t;
-        let part = part.to_dtype(input_dtype(&s.layer.o.weight))?;
-        let attn = s.layer.o.forward(&part)?.to_dtype(s.x.dtype())?;
-        let x = (s.x + attn)?;
-        let h = kn.gemma_rms_norm(&x, &s.layer.post_attn_norm, s.cfg.rms_norm_eps)?;
-        let h = h.to_dtype(input_dtype(&s.layer.up.weight))?;
-        let ff = s.layer.mlp(&h)?;
-        xs.push((x + ff.to_dtype(s.x.dtype())?)?);
+        xs.push(stream_out(s, &part, kn)?);
     }
     Ok(JointOut {
         xs,

@@ -85,31 +85,7 @@ pub fn attention(
         return fused_cpu(q, new, past, mask, opts);
     }
     let (bq, h, sq, d) = q.dims4()?;
-    let hkv = new.k.dim(1)?;
-    let g = h / hkv;
-    let sn = new.k.dim(2)?;
-    let qg = q.reshape((bq, hkv, g * sq, d))?;
-    let logits_new = bmm(&qg, &new.k, Nk)?.reshape((bq, h, sq, sn))?;
-    let logits = match past {
-        None => logits_new,
-        Some(p) => {
-            let bc = bq / groups;
-            let sp = p.k.dim(2)?;
-            // [Bc, groups, Hkv, g·Sq, d] → [Bc, Hkv, groups·g·Sq, d]: all samples of one cache
-            // batch become rows of one product against the shared keys.
-            let qp = q
-                .reshape((bc, groups, hkv, g * sq, d))?
-                .transpose(1, 2)?
-                .contiguous()?
-                .reshape((bc, hkv, groups * g * sq, d))?;
-            let lp = bmm(&qp, &p.k, Nk)?
-                .reshape((bc, hkv, groups, g * sq, sp))?
-                .transpose(1, 2)?
-                .contiguous()?
-                .reshape((bq, h, sq, sp))?;
-            Tensor::cat(&[&lp, &logits_new], 3)?
-        }
-    };
+    let logits = primitive_logits(q, new, past, groups)?;
     // Logits, mask and softmax in f32 whatever the weights' dtype (as the references do).
     let mut logits = (logits.to_dtype(compute_dtype(q.dtype()))? * scale)?;
     if let Some(m) = mask {
@@ -117,29 +93,7 @@ pub fn attention(
     }
     let probs_f32 = kernels.softmax_last(&logits)?;
     let probs = probs_f32.to_dtype(new.v.dtype())?;
-    let out = match past {
-        None => bmm(&probs.reshape((bq, hkv, g * sq, sn))?, &new.v, Kn)?,
-        Some(p) => {
-            let bc = bq / groups;
-            let sp = p.k.dim(2)?;
-            let pp = probs
-                .narrow(3, 0, sp)?
-                .reshape((bc, groups, hkv, g * sq, sp))?
-                .transpose(1, 2)?
-                .contiguous()?
-                .reshape((bc, hkv, groups * g * sq, sp))?;
-            let op = bmm(&pp, &p.v, Kn)?
-                .reshape((bc, hkv, groups, g * sq, d))?
-                .transpose(1, 2)?
-                .contiguous()?
-                .reshape((bq, hkv, g * sq, d))?;
-            let pn = probs
-                .narrow(3, sp, sn)?
-                .contiguous()?
-                .reshape((bq, hkv, g * sq, sn))?;
-            (op + bmm(&pn, &new.v, Kn)?)?
-        }
-    };
+    let out = primitive_values(&probs, new, past, groups, (bq, h, sq, d))?;
     let out = out
         .reshape((bq, h, sq, d))?
         .transpose(1, 2)?
@@ -149,6 +103,76 @@ pub fn attention(
         out,
         probs: if want_probs { Some(probs_f32) } else { None },
     })
+}
+
+/// The unscaled logits `q·kᵀ` of [`attention`]'s primitive path, `[Bq, H, Sq, Sp + Sq]`: the
+/// cached keys' columns first, then the query tokens' own.
+fn primitive_logits(
+    q: &Tensor,
+    new: &KvBlock,
+    past: Option<&KvBlock>,
+    groups: usize,
+) -> Result<Tensor> {
+    let (bq, h, sq, d) = q.dims4()?;
+    let hkv = new.k.dim(1)?;
+    let g = h / hkv;
+    let sn = new.k.dim(2)?;
+    let qg = q.reshape((bq, hkv, g * sq, d))?;
+    let logits_new = bmm(&qg, &new.k, Nk)?.reshape((bq, h, sq, sn))?;
+    let Some(p) = past else {
+        return Ok(logits_new);
+    };
+    let bc = bq / groups;
+    let sp = p.k.dim(2)?;
+    // [Bc, groups, Hkv, g·Sq, d] → [Bc, Hkv, groups·g·Sq, d]: all samples of one cache
+    // batch become rows of one product against the shared keys.
+    let qp = q
+        .reshape((bc, groups, hkv, g * sq, d))?
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((bc, hkv, groups * g * sq, d))?;
+    let lp = bmm(&qp, &p.k, Nk)?
+        .reshape((bc, hkv, groups, g * sq, sp))?
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((bq, h, sq, sp))?;
+    Tensor::cat(&[&lp, &logits_new], 3)
+}
+
+/// `probs·v` of [`attention`]'s primitive path, `[Bq, Hkv, g·Sq, d]` (heads grouped by kv
+/// head): the cached values' part, shared by the `groups` query batches of a cache batch, plus
+/// the query tokens' own. `(bq, h, sq, d)` are the queries' dimensions.
+fn primitive_values(
+    probs: &Tensor,
+    new: &KvBlock,
+    past: Option<&KvBlock>,
+    groups: usize,
+    (bq, h, sq, d): (usize, usize, usize, usize),
+) -> Result<Tensor> {
+    let hkv = new.k.dim(1)?;
+    let g = h / hkv;
+    let sn = new.k.dim(2)?;
+    let Some(p) = past else {
+        return bmm(&probs.reshape((bq, hkv, g * sq, sn))?, &new.v, Kn);
+    };
+    let bc = bq / groups;
+    let sp = p.k.dim(2)?;
+    let pp = probs
+        .narrow(3, 0, sp)?
+        .reshape((bc, groups, hkv, g * sq, sp))?
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((bc, hkv, groups * g * sq, sp))?;
+    let op = bmm(&pp, &p.v, Kn)?
+        .reshape((bc, hkv, groups, g * sq, d))?
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((bq, hkv, g * sq, d))?;
+    let pn = probs
+        .narrow(3, sp, sn)?
+        .contiguous()?
+        .reshape((bq, hkv, g * sq, sn))?;
+    op + bmm(&pn, &new.v, Kn)?
 }
 
 /// `ATVLA_ATTENTION=primitive` keeps inference on the primitive path (A/B comparisons).
@@ -202,6 +226,224 @@ fn f32_values<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
     }
 }
 
+/// The sizes of one [`fused_cpu`] call, as [`fused_applies`] checked them, and where its
+/// blocks lie in the row-major buffers.
+#[derive(Debug, Clone, Copy)]
+struct FusedDims {
+    bq: usize,
+    h: usize,
+    sq: usize,
+    d: usize,
+    /// Kv heads, and the query heads sharing each.
+    hkv: usize,
+    g: usize,
+    /// Query batches per cache batch, and cache batches (`bq` without a cache).
+    groups: usize,
+    bc: usize,
+    /// Cached keys, the query tokens' own keys, and both (`sp + sn`, a logits row).
+    sp: usize,
+    sn: usize,
+    st: usize,
+}
+
+impl FusedDims {
+    fn of(q: &Tensor, new: &KvBlock, past: Option<&KvBlock>, groups: usize) -> Result<Self> {
+        let (bq, h, sq, d) = q.dims4()?;
+        let (hkv, sn) = (new.k.dim(1)?, new.k.dim(2)?);
+        let groups = groups.max(1);
+        let (sp, bc) = match past {
+            Some(p) => (p.k.dim(2)?, p.k.dim(0)?),
+            None => (0, bq),
+        };
+        Ok(Self {
+            bq,
+            h,
+            sq,
+            d,
+            hkv,
+            g: h / hkv,
+            groups,
+            bc,
+            sp,
+            sn,
+            st: sp + sn,
+        })
+    }
+
+    /// Rows of one query block: the `g` heads of one kv head over every query.
+    #[inline]
+    fn rows(&self) -> usize {
+        self.g * self.sq
+    }
+
+    /// The first row of query block (query batch `qb`, kv head `j`) in a `[Bq, H, Sq, ·]`
+    /// buffer.
+    #[inline]
+    fn block_row(&self, qb: usize, j: usize) -> usize {
+        (qb * self.h + j * self.g) * self.sq
+    }
+
+    /// The products against the cache, each (first query batch, kv head or cache batch,
+    /// rows). With one kv head (π0), the query blocks of all samples of a cache batch are
+    /// adjacent rows (`[groups, H, Sq]`): one product against the shared keys serves them all.
+    fn past_blocks(&self) -> Vec<(usize, usize, usize)> {
+        let (groups, rows, hkv) = (self.groups, self.rows(), self.hkv);
+        if hkv == 1 {
+            (0..self.bc)
+                .map(|b| (b * groups, b, groups * rows))
+                .collect()
+        } else {
+            (0..self.bq)
+                .flat_map(|qb| (0..hkv).map(move |j| (qb, j, rows)))
+                .collect()
+        }
+    }
+
+    /// A cache product's offsets: of its query rows (and output rows), of its cache
+    /// keys/values, of its logits rows.
+    #[inline]
+    fn past_at(&self, &(qb, x, _): &(usize, usize, usize)) -> (usize, usize, usize) {
+        let (j, b) = if self.hkv == 1 {
+            (0, x)
+        } else {
+            (x, qb / self.groups)
+        };
+        let row0 = self.block_row(qb, j);
+        (
+            row0 * self.d,
+            (b * self.hkv + j) * self.sp * self.d,
+            row0 * self.st,
+        )
+    }
+}
+
+/// A row-major operand with leading dimension `ld`.
+#[inline]
+fn plain(data: &[f32], ld: usize) -> Strided<'_> {
+    Strided {
+        data,
+        ld,
+        trans: false,
+    }
+}
+
+/// A row-major operand with leading dimension `ld`, read transposed.
+#[inline]
+fn transposed(data: &[f32], ld: usize) -> Strided<'_> {
+    Strided {
+        data,
+        ld,
+        trans: true,
+    }
+}
+
+/// An MKL failure as candle's error.
+fn mkl_err(e: super::mkl::MklError) -> candle_core::Error {
+    candle_core::Error::Msg(e.to_string())
+}
+
+/// `q·kᵀ` straight into `logits` `[Bq, H, Sq, St]`: the cache's columns (`pk`, one product
+/// per entry of `blocks`), then each query block's own keys (`nk`) beside them.
+fn fused_logits(
+    dm: &FusedDims,
+    blocks: &[(usize, usize, usize)],
+    qv: &[f32],
+    pk: Option<&[f32]>,
+    nk: &[f32],
+    logits: &mut [f32],
+) -> Result<()> {
+    let (d, sp, sn, st) = (dm.d, dm.sp, dm.sn, dm.st);
+    if let Some(pk) = pk {
+        for blk in blocks {
+            let (q0, c0, l0) = dm.past_at(blk);
+            let (q_blk, k_blk) = (plain(&qv[q0..], d), transposed(&pk[c0..], d));
+            sgemm_into((blk.2, sp, d), q_blk, k_blk, 0.0, &mut logits[l0..], st)
+                .map_err(mkl_err)?;
+        }
+    }
+    for qb in 0..dm.bq {
+        for j in 0..dm.hkv {
+            let row0 = dm.block_row(qb, j);
+            let q_blk = plain(&qv[row0 * d..], d);
+            let l0 = row0 * st;
+            let k_blk = transposed(&nk[(qb * dm.hkv + j) * sn * d..], d);
+            sgemm_into(
+                (dm.rows(), sn, d),
+                q_blk,
+                k_blk,
+                0.0,
+                &mut logits[l0 + sp..],
+                st,
+            )
+            .map_err(mkl_err)?;
+        }
+    }
+    Ok(())
+}
+
+/// One logits row scaled, its mask row added, then replaced by its softmax (max-subtracted),
+/// in place.
+#[inline]
+fn softmax_row(row: &mut [f32], mask: Option<&[f32]>, scale: f32) {
+    let mut max = f32::NEG_INFINITY;
+    for (i, x) in row.iter_mut().enumerate() {
+        *x = *x * scale + mask.map_or(0.0, |m| m[i]);
+        max = max.max(*x);
+    }
+    let mut sum = 0f32;
+    for x in row.iter_mut() {
+        *x = (*x - max).exp();
+        sum += *x;
+    }
+    let inv = 1.0 / sum;
+    for x in row.iter_mut() {
+        *x *= inv;
+    }
+}
+
+/// `P_past·V_past + P_new·V_new` per query block into `o` `[Bq, H, Sq, d]`, the
+/// probabilities read from `probs` where the two key blocks' logits were (strided, no
+/// concatenation).
+fn fused_values(
+    dm: &FusedDims,
+    blocks: &[(usize, usize, usize)],
+    probs: &[f32],
+    pv: Option<&[f32]>,
+    nv: &[f32],
+    o: &mut [f32],
+) -> Result<()> {
+    let (d, sp, sn, st) = (dm.d, dm.sp, dm.sn, dm.st);
+    if let Some(pv) = pv {
+        for blk in blocks {
+            let (o0, c0, l0) = dm.past_at(blk);
+            let (p_blk, v_blk) = (plain(&probs[l0..], st), plain(&pv[c0..], d));
+            sgemm_into((blk.2, d, sp), p_blk, v_blk, 0.0, &mut o[o0..], d).map_err(mkl_err)?;
+        }
+    }
+    // The new keys' part adds to the cache's, or is the whole output without a cache.
+    let beta = if pv.is_some() { 1.0 } else { 0.0 };
+    for qb in 0..dm.bq {
+        for j in 0..dm.hkv {
+            let row0 = dm.block_row(qb, j);
+            let (l0, o0) = (row0 * st, row0 * d);
+            let v_blk = plain(&nv[(qb * dm.hkv + j) * sn * d..], d);
+            let p_blk = plain(&probs[l0 + sp..], st);
+            sgemm_into((dm.rows(), d, sn), p_blk, v_blk, beta, &mut o[o0..], d).map_err(mkl_err)?;
+        }
+    }
+    Ok(())
+}
+
+/// One output row `[H·d]` (query batch `qb`, query `s`) gathered from `o` `[Bq, H, Sq, d]`.
+#[inline]
+fn heads_last_row(dm: &FusedDims, row: &mut [f32], o: &[f32], qb: usize, s: usize) {
+    let (h, sq, d) = (dm.h, dm.sq, dm.d);
+    for (hh, dst) in row.chunks_mut(d).enumerate() {
+        let src = ((qb * h + hh) * sq + s) * d;
+        dst.copy_from_slice(&o[src..src + d]);
+    }
+}
+
 /// [`attention`] for inference on the CPU in f32, with no intermediate tensors. Each query
 /// block (one query batch, the `g` heads of one kv head) multiplies the shared cache's keys
 /// and its own keys straight into one logits buffer `[Bq, H, Sq, Sp + Sq]`; scale, mask and
@@ -219,15 +461,8 @@ fn fused_cpu(
     opts: &AttentionOptions,
 ) -> Result<AttentionOutput> {
     // Shapes as `fused_applies` checked them.
-    let (bq, h, sq, d) = q.dims4()?;
-    let (hkv, sn) = (new.k.dim(1)?, new.k.dim(2)?);
-    let groups = opts.groups.max(1);
-    let (sp, bc) = match past {
-        Some(p) => (p.k.dim(2)?, p.k.dim(0)?),
-        None => (0, bq),
-    };
-    let st = sp + sn;
-    let g = h / hkv;
+    let dm = FusedDims::of(q, new, past, opts.groups)?;
+    let (bq, h, sq, d, st) = (dm.bq, dm.h, dm.sq, dm.d, dm.st);
     // `contiguous` is a cheap clone for the (usual) contiguous operand.
     let (q, nk, nv) = (q.contiguous()?, new.k.contiguous()?, new.v.contiguous()?);
     let (pk, pv) = match past {
@@ -250,103 +485,24 @@ fn fused_cpu(
     let mask_g = mask.as_ref().map(|t| t.storage_and_layout());
     let maskv = mask_g.as_ref().map(|(s, l)| f32_values(s, l)).transpose()?;
 
-    let rows = g * sq;
     let mut logits = vec![0f32; bq * h * sq * st];
     let mut o = vec![0f32; bq * h * sq * d];
-    let err = |e: super::mkl::MklError| candle_core::Error::Msg(e.to_string());
-    fn plain(data: &[f32], ld: usize) -> Strided<'_> {
-        Strided {
-            data,
-            ld,
-            trans: false,
-        }
-    }
-    fn transposed(data: &[f32], ld: usize) -> Strided<'_> {
-        Strided {
-            data,
-            ld,
-            trans: true,
-        }
-    }
-    // With one kv head (π0), the query blocks of all samples of a cache batch are adjacent
-    // rows (`[groups, H, Sq]`): one product against the shared keys serves them all.
-    let past_blocks: Vec<(usize, usize, usize)> = if hkv == 1 {
-        (0..bc).map(|b| (b * groups, b, groups * rows)).collect()
-    } else {
-        (0..bq)
-            .flat_map(|qb| (0..hkv).map(move |j| (qb, j, rows)))
-            .collect()
-    };
-    // (first query batch, kv head or cache batch, rows) → offsets of its query rows, its cache
-    // keys/values, its logits rows.
-    let past_at = |&(qb, x, _): &(usize, usize, usize)| {
-        let (j, b) = if hkv == 1 { (0, x) } else { (x, qb / groups) };
-        let row0 = (qb * h + j * g) * sq;
-        (row0 * d, (b * hkv + j) * sp * d, row0 * st)
-    };
+    let past_blocks = dm.past_blocks();
     // Logits: the cache's columns, then each query block's own keys.
-    if let Some(pk) = pkv {
-        for blk in &past_blocks {
-            let (q0, c0, l0) = past_at(blk);
-            let (q_blk, k_blk) = (plain(&qv[q0..], d), transposed(&pk[c0..], d));
-            sgemm_into((blk.2, sp, d), q_blk, k_blk, 0.0, &mut logits[l0..], st).map_err(err)?;
-        }
-    }
-    for qb in 0..bq {
-        for j in 0..hkv {
-            let q_blk = plain(&qv[(qb * h + j * g) * sq * d..], d);
-            let l0 = (qb * h + j * g) * sq * st;
-            let k_blk = transposed(&nkv[(qb * hkv + j) * sn * d..], d);
-            sgemm_into((rows, sn, d), q_blk, k_blk, 0.0, &mut logits[l0 + sp..], st)
-                .map_err(err)?;
-        }
-    }
+    fused_logits(&dm, &past_blocks, qv, pkv, nkv, &mut logits)?;
     // Scale, mask and softmax in one pass per row; row r is (query batch, head, query).
     let scale = opts.scale as f32;
     logits.par_chunks_mut(st).enumerate().for_each(|(r, row)| {
         let (qb, s) = (r / (h * sq), r % sq);
         let m = maskv.map(|m| &m[(qb * sq + s) * st..(qb * sq + s + 1) * st]);
-        let mut max = f32::NEG_INFINITY;
-        for (i, x) in row.iter_mut().enumerate() {
-            *x = *x * scale + m.map_or(0.0, |m| m[i]);
-            max = max.max(*x);
-        }
-        let mut sum = 0f32;
-        for x in row.iter_mut() {
-            *x = (*x - max).exp();
-            sum += *x;
-        }
-        let inv = 1.0 / sum;
-        for x in row.iter_mut() {
-            *x *= inv;
-        }
+        softmax_row(row, m, scale);
     });
     // Outputs: P_past·V_past + P_new·V_new per query block, `[Bq, H, Sq, d]`.
-    if let Some(pv) = pvv {
-        for blk in &past_blocks {
-            let (o0, c0, l0) = past_at(blk);
-            let (p_blk, v_blk) = (plain(&logits[l0..], st), plain(&pv[c0..], d));
-            sgemm_into((blk.2, d, sp), p_blk, v_blk, 0.0, &mut o[o0..], d).map_err(err)?;
-        }
-    }
-    let beta = if pvv.is_some() { 1.0 } else { 0.0 };
-    for qb in 0..bq {
-        for j in 0..hkv {
-            let l0 = (qb * h + j * g) * sq * st;
-            let o0 = (qb * h + j * g) * sq * d;
-            let v_blk = plain(&nvv[(qb * hkv + j) * sn * d..], d);
-            let p_blk = plain(&logits[l0 + sp..], st);
-            sgemm_into((rows, d, sn), p_blk, v_blk, beta, &mut o[o0..], d).map_err(err)?;
-        }
-    }
+    fused_values(&dm, &past_blocks, &logits, pvv, nvv, &mut o)?;
     // Heads last: `[Bq, H, Sq, d]` → `[Bq, Sq, H·d]`.
     let mut out = vec![0f32; bq * sq * h * d];
     out.par_chunks_mut(h * d).enumerate().for_each(|(r, row)| {
-        let (qb, s) = (r / sq, r % sq);
-        for (hh, dst) in row.chunks_mut(d).enumerate() {
-            let src = ((qb * h + hh) * sq + s) * d;
-            dst.copy_from_slice(&o[src..src + d]);
-        }
+        heads_last_row(&dm, row, &o, r / sq, r % sq);
     });
     let dev = q.device();
     let out = Tensor::from_vec(out, (bq, sq, h * d), dev)?;

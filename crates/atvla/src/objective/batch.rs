@@ -70,7 +70,15 @@ impl Batch {
         if b == 0 {
             return Err(Error::input("batch: no rows"));
         }
-        let (h, a, s) = (cfg.action_horizon, cfg.max_action_dim, cfg.max_state_dim);
+        let cams = self.validate_observation(cfg)?;
+        self.validate_actions(cfg)?;
+        self.validate_extras(cfg, cams)
+    }
+
+    /// The observation's shapes (images, their masks, the prompt's masks); returns the number
+    /// of cameras.
+    fn validate_observation(&self, cfg: &Pi0Config) -> Result<usize> {
+        let b = self.len();
         let img = self.images.dims();
         let px = cfg.vision.image_size;
         if img.len() != 5 || img[0] != b || img[2] != 3 || img[3] != px || img[4] != px {
@@ -95,6 +103,13 @@ impl Batch {
                 "batch: lang_masks must match lang_tokens row by row",
             ));
         }
+        Ok(cams)
+    }
+
+    /// The flow-matching inputs' shapes: state, actions and their padding, fixed noise.
+    fn validate_actions(&self, cfg: &Pi0Config) -> Result<()> {
+        let b = self.len();
+        let (h, a, s) = (cfg.action_horizon, cfg.max_action_dim, cfg.max_state_dim);
         if self.state.dims() != [b, s] {
             return Err(Error::input(format!(
                 "batch: state is {:?}, the model takes [{b}, {s}] (pad the robot state to {s})",
@@ -126,6 +141,14 @@ impl Batch {
                 )));
             }
         }
+        Ok(())
+    }
+
+    /// What a batch may carry besides: the crop segment (cut from one of the `cams` cameras),
+    /// the grounding targets, fixed times.
+    fn validate_extras(&self, cfg: &Pi0Config, cams: usize) -> Result<()> {
+        let b = self.len();
+        let px = cfg.vision.image_size;
         if let Some(c) = &self.crop {
             let cd = c.images.dims();
             if cd != [b, 3, px, px] || c.boxes.len() != b || c.present.len() != b {

@@ -303,6 +303,15 @@ pub fn select_crop(
     cfg: &WindowConfig,
 ) -> Result<CropSelection, CropError> {
     cfg.validate()?;
+    check_views(saliency, geoms, cfg.input_size)?;
+    let masses = view_masses(saliency, cfg)?;
+    let (view, c) = best_window(saliency, &masses, cfg)?;
+    finish_box(view, c, &geoms[view], cfg)
+}
+
+/// The caller's errors: no views, as many maps as geometries, each map square and each
+/// geometry's output the `n × n` input.
+fn check_views(saliency: &[SaliencyMap], geoms: &[ResizePad], n: usize) -> Result<(), CropError> {
     if saliency.is_empty() {
         return Err(CropError::NoViews);
     }
@@ -312,7 +321,6 @@ pub fn select_crop(
             geoms: geoms.len(),
         });
     }
-    let n = cfg.input_size;
     for (view, (s, g)) in saliency.iter().zip(geoms).enumerate() {
         if s.grid == 0 || s.values.len() != s.grid * s.grid {
             return Err(CropError::BadMap {
@@ -330,6 +338,12 @@ pub fn select_crop(
             });
         }
     }
+    Ok(())
+}
+
+/// Step 1: each view's total mass `Σ S`, once every value is known finite; an invalid rollout
+/// when no view reaches `ε`.
+fn view_masses(saliency: &[SaliencyMap], cfg: &WindowConfig) -> Result<Vec<f64>, CropError> {
     // Non-finite anywhere invalidates the rollout: a NaN means the attention product broke.
     for (view, s) in saliency.iter().enumerate() {
         if let Some(index) = s.values.iter().position(|v| !v.is_finite()) {
@@ -348,13 +362,23 @@ pub fn select_crop(
         }
         .into());
     }
+    Ok(masses)
+}
 
+/// Steps 2–4: the best finite-scored window over the views with enough mass (`masses[v]`),
+/// the first maximum in `(view, side, y, x)` order.
+fn best_window(
+    saliency: &[SaliencyMap],
+    masses: &[f64],
+    cfg: &WindowConfig,
+) -> Result<(usize, Candidate), CropError> {
+    let n = cfg.input_size;
     let mut best: Option<(usize, Candidate)> = None;
     for (view, s) in saliency.iter().enumerate() {
         if masses[view] < cfg.mass_eps {
             continue;
         }
-        // The map was validated above, so upsampling cannot fail; skip the view defensively.
+        // `check_views` validated the map, so upsampling cannot fail; skip the view defensively.
         let Some(up) = upsample_bilinear(&s.values, s.grid, s.grid, n, n) else {
             continue;
         };
@@ -368,9 +392,18 @@ pub fn select_crop(
             }
         }
     }
-    let (view, c) = best.ok_or(InvalidRollout::NoFiniteCandidate)?;
-    let geom = &geoms[view];
+    best.ok_or(CropError::Invalid(InvalidRollout::NoFiniteCandidate))
+}
 
+/// Steps 5–8 for window `c` of `view` (geometry `geom`): pad and clip it, apply the
+/// degenerate-box and minimum-side rules, map it to the original observation.
+fn finish_box(
+    view: usize,
+    c: Candidate,
+    geom: &ResizePad,
+    cfg: &WindowConfig,
+) -> Result<CropSelection, CropError> {
+    let n = cfg.input_size;
     let window = PixelBox::new(
         c.x as f64,
         c.y as f64,

@@ -121,13 +121,44 @@ fn write_safetensors(entries: &[(String, &ToWrite<'_>)], base: &str, path: &Path
     written
 }
 
+/// The error of a failed write to `path`.
+fn write_error(path: &str, e: std::io::Error) -> Error {
+    Error::Checkpoint {
+        path: path.to_string(),
+        msg: format!("cannot write: {e}"),
+    }
+}
+
+/// [`write_safetensors`] into `path` itself: the header, then each tensor's bytes in order.
 fn write_safetensors_to(entries: &[(String, &ToWrite<'_>)], base: &str, path: &Path) -> Result<()> {
     use std::io::Write;
     let pstr = path.display().to_string();
-    let io = |e: std::io::Error| Error::Checkpoint {
-        path: pstr.clone(),
-        msg: format!("cannot write: {e}"),
-    };
+    let io = |e: std::io::Error| write_error(&pstr, e);
+    let head = header(entries, base, &pstr)?;
+    let file = std::fs::File::create(path).map_err(io)?;
+    let mut w = std::io::BufWriter::with_capacity(1 << 22, file);
+    w.write_all(&(head.len() as u64).to_le_bytes())
+        .map_err(io)?;
+    w.write_all(&head).map_err(io)?;
+    let mut buf = Vec::with_capacity(1 << 19);
+    for (name, t) in entries {
+        match &t.make {
+            Make::Zeros => {
+                let len = t.shape.iter().product::<usize>() * t.dtype.size_in_bytes();
+                write_zeros(&mut w, &mut buf, len, &pstr)?;
+            }
+            Make::Tensor(make) => write_tensor(&mut w, &mut buf, name, t, make.as_ref(), &pstr)?,
+        }
+    }
+    w.flush().map_err(io)?;
+    Ok(())
+}
+
+/// The header of a file holding `entries` in order: `__metadata__` recording the base dtype
+/// `base`, then each tensor's dtype, shape and byte range, as JSON padded with spaces to a
+/// multiple of 8 bytes (so the data that follows starts aligned). A name planned twice is
+/// refused.
+fn header(entries: &[(String, &ToWrite<'_>)], base: &str, pstr: &str) -> Result<Vec<u8>> {
     let mut header = serde_json::Map::new();
     header.insert(
         "__metadata__".into(),
@@ -147,71 +178,85 @@ fn write_safetensors_to(entries: &[(String, &ToWrite<'_>)], base: &str, path: &P
         });
         if header.insert(name.clone(), entry).is_some() {
             return Err(Error::Checkpoint {
-                path: pstr.clone(),
+                path: pstr.to_string(),
                 msg: format!("`{name}` planned twice"),
             });
         }
         offset += len;
     }
     let mut head = serde_json::to_vec(&header).map_err(|e| Error::Checkpoint {
-        path: pstr.clone(),
+        path: pstr.to_string(),
         msg: format!("cannot write the header: {e}"),
     })?;
     head.resize(head.len().div_ceil(8) * 8, b' ');
-    let file = std::fs::File::create(path).map_err(io)?;
-    let mut w = std::io::BufWriter::with_capacity(1 << 22, file);
-    w.write_all(&(head.len() as u64).to_le_bytes())
-        .map_err(io)?;
-    w.write_all(&head).map_err(io)?;
-    let mut buf = Vec::with_capacity(1 << 19);
-    for (name, t) in entries {
-        let Make::Tensor(make) = &t.make else {
-            let mut left = t.shape.iter().product::<usize>() * t.dtype.size_in_bytes();
-            buf.clear();
-            buf.resize(left.min(1 << 19), 0);
-            while left > 0 {
-                let n = left.min(buf.len());
-                w.write_all(&buf[..n]).map_err(io)?;
-                left -= n;
+    Ok(head)
+}
+
+/// `len` zero bytes (a [`Make::Zeros`] tensor), written from `buf` at most 512 KiB at a time.
+fn write_zeros(
+    w: &mut std::io::BufWriter<std::fs::File>,
+    buf: &mut Vec<u8>,
+    len: usize,
+    pstr: &str,
+) -> Result<()> {
+    use std::io::Write;
+    let mut left = len;
+    buf.clear();
+    buf.resize(left.min(1 << 19), 0);
+    while left > 0 {
+        let n = left.min(buf.len());
+        w.write_all(&buf[..n]).map_err(|e| write_error(pstr, e))?;
+        left -= n;
+    }
+    Ok(())
+}
+
+/// Tensor `name` as `make` makes it, in the dtype `t` plans and checked against its planned
+/// shape, written little-endian straight from its storage in 64 Ki-value chunks through
+/// `buf`: no second copy of it.
+fn write_tensor(
+    w: &mut std::io::BufWriter<std::fs::File>,
+    buf: &mut Vec<u8>,
+    name: &str,
+    t: &ToWrite<'_>,
+    make: &dyn Fn() -> Result<Tensor>,
+    pstr: &str,
+) -> Result<()> {
+    use std::io::Write;
+    let io = |e: std::io::Error| write_error(pstr, e);
+    let x = make()?
+        .to_dtype(t.dtype)?
+        .to_device(&Device::Cpu)?
+        .contiguous()?;
+    if x.dims() != t.shape.as_slice() {
+        return Err(Error::Checkpoint {
+            path: pstr.to_string(),
+            msg: format!("`{name}` is {:?}, planned as {:?}", x.dims(), t.shape),
+        });
+    }
+    let (storage, layout) = x.storage_and_layout();
+    let (start, n) = (layout.start_offset(), x.elem_count());
+    macro_rules! put {
+        ($v:expr) => {
+            for chunk in $v[start..start + n].chunks(1 << 16) {
+                buf.clear();
+                buf.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
+                w.write_all(buf).map_err(io)?;
             }
-            continue;
         };
-        let x = make()?
-            .to_dtype(t.dtype)?
-            .to_device(&Device::Cpu)?
-            .contiguous()?;
-        if x.dims() != t.shape.as_slice() {
+    }
+    match &*storage {
+        candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) => put!(v),
+        candle_core::Storage::Cpu(candle_core::CpuStorage::F64(v)) => put!(v),
+        candle_core::Storage::Cpu(candle_core::CpuStorage::BF16(v)) => put!(v),
+        candle_core::Storage::Cpu(candle_core::CpuStorage::F16(v)) => put!(v),
+        _ => {
             return Err(Error::Checkpoint {
-                path: pstr.clone(),
-                msg: format!("`{name}` is {:?}, planned as {:?}", x.dims(), t.shape),
-            });
-        }
-        // Straight from the tensor's storage in 64 Ki-value chunks: no second copy of it.
-        let (storage, layout) = x.storage_and_layout();
-        let (start, n) = (layout.start_offset(), x.elem_count());
-        macro_rules! put {
-            ($v:expr) => {
-                for chunk in $v[start..start + n].chunks(1 << 16) {
-                    buf.clear();
-                    buf.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
-                    w.write_all(&buf).map_err(io)?;
-                }
-            };
-        }
-        match &*storage {
-            candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) => put!(v),
-            candle_core::Storage::Cpu(candle_core::CpuStorage::F64(v)) => put!(v),
-            candle_core::Storage::Cpu(candle_core::CpuStorage::BF16(v)) => put!(v),
-            candle_core::Storage::Cpu(candle_core::CpuStorage::F16(v)) => put!(v),
-            _ => {
-                return Err(Error::Checkpoint {
-                    path: pstr.clone(),
-                    msg: format!("`{name}`: not a float tensor in host memory"),
-                })
-            }
+                path: pstr.to_string(),
+                msg: format!("`{name}`: not a float tensor in host memory"),
+            })
         }
     }
-    w.flush().map_err(io)?;
     Ok(())
 }
 
