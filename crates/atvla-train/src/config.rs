@@ -13,6 +13,11 @@ use crate::curriculum::CropInput;
 use crate::error::{Result, TrainError};
 use crate::presets;
 
+/// The error of a value out of range, as [`TrainConfig::validate`] names it.
+fn config_error(m: String) -> Result<()> {
+    Err(TrainError::Config(m))
+}
+
 /// Everything a run depends on besides the dataset and the base checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -304,31 +309,45 @@ impl TrainConfig {
     /// Every value in range, naming the first one that is not (the checks a curriculum phase
     /// shares with a single run).
     pub(crate) fn validate_values(&self) -> Result<()> {
-        let bad = |m: String| Err(TrainError::Config(m));
+        self.validate_loop()?;
+        self.validate_optimizer()?;
+        self.validate_schedule()?;
+        self.validate_trainable()?;
+        self.validate_data()?;
+        self.validate_atvla()
+    }
+
+    /// The loop's sizes: steps, batch, accumulation, how often to save and log.
+    fn validate_loop(&self) -> Result<()> {
         if self.steps == 0 {
-            return bad("steps must be at least 1".into());
+            return config_error("steps must be at least 1".into());
         }
         if self.batch_size == 0 {
-            return bad("batch_size must be at least 1".into());
+            return config_error("batch_size must be at least 1".into());
         }
         if self.accumulation == 0 {
-            return bad("accumulation must be at least 1".into());
+            return config_error("accumulation must be at least 1".into());
         }
         if self.save_every == 0 || self.log_every == 0 {
-            return bad("save_every and log_every must be at least 1".into());
+            return config_error("save_every and log_every must be at least 1".into());
         }
+        Ok(())
+    }
+
+    /// AdamW's hyper-parameters, the clip norm and the per-group learning-rate scales.
+    fn validate_optimizer(&self) -> Result<()> {
         let [b1, b2] = self.optimizer.betas;
         if !(0.0..1.0).contains(&b1) || !(0.0..1.0).contains(&b2) {
-            return bad(format!(
+            return config_error(format!(
                 "optimizer.betas must lie in [0, 1), got [{b1}, {b2}]"
             ));
         }
         if self.optimizer.eps <= 0.0 || self.optimizer.weight_decay < 0.0 {
-            return bad("optimizer.eps must be > 0 and weight_decay ≥ 0".into());
+            return config_error("optimizer.eps must be > 0 and weight_decay ≥ 0".into());
         }
         if let Some(c) = self.optimizer.max_grad_norm {
             if c <= 0.0 || !c.is_finite() {
-                return bad(format!("optimizer.max_grad_norm must be > 0, got {c}"));
+                return config_error(format!("optimizer.max_grad_norm must be > 0, got {c}"));
             }
         }
         let groups = [
@@ -343,18 +362,23 @@ impl TrainConfig {
         .map(Group::name);
         for (g, s) in &self.optimizer.lr_scale {
             if g != "lora" && !groups.contains(&g.as_str()) {
-                return bad(format!(
+                return config_error(format!(
                     "optimizer.lr_scale: unknown group `{g}` (groups: {}, lora)",
                     groups.join(", ")
                 ));
             }
             if *s < 0.0 || !s.is_finite() {
-                return bad(format!("optimizer.lr_scale.{g} must be ≥ 0, got {s}"));
+                return config_error(format!("optimizer.lr_scale.{g} must be ≥ 0, got {s}"));
             }
         }
+        Ok(())
+    }
+
+    /// The learning-rate schedule's rates and length.
+    fn validate_schedule(&self) -> Result<()> {
         match self.schedule {
             ScheduleConfig::Constant { lr } if lr < 0.0 || !lr.is_finite() => {
-                return bad(format!("schedule.lr must be ≥ 0, got {lr}"));
+                return config_error(format!("schedule.lr must be ≥ 0, got {lr}"));
             }
             ScheduleConfig::WarmupCosine {
                 peak_lr,
@@ -362,19 +386,28 @@ impl TrainConfig {
                 decay_steps,
                 ..
             } if peak_lr <= 0.0 || decay_lr < 0.0 || decay_steps == 0 => {
-                return bad("schedule: peak_lr must be > 0, decay_lr ≥ 0, decay_steps ≥ 1".into());
+                return config_error(
+                    "schedule: peak_lr must be > 0, decay_lr ≥ 0, decay_steps ≥ 1".into(),
+                );
             }
             _ => {}
         }
+        Ok(())
+    }
+
+    /// What trains: the LoRA adapters' settings, and that something trains at all.
+    fn validate_trainable(&self) -> Result<()> {
         if let Some(l) = &self.trainable.lora {
             if l.rank == 0 || l.alpha <= 0.0 {
-                return bad("trainable.lora: rank must be ≥ 1 and alpha > 0".into());
+                return config_error("trainable.lora: rank must be ≥ 1 and alpha > 0".into());
             }
             if !(l.siglip || l.gemma || l.expert) {
-                return bad("trainable.lora: no tower selected (siglip, gemma, expert)".into());
+                return config_error(
+                    "trainable.lora: no tower selected (siglip, gemma, expert)".into(),
+                );
             }
             if self.trainable.full {
-                return bad(
+                return config_error(
                     "trainable: `full` trains every weight already; drop `lora` (adapters on \
                      trained weights only duplicate them)"
                         .into(),
@@ -383,43 +416,53 @@ impl TrainConfig {
         }
         let t = &self.trainable;
         if t.is_empty() {
-            return bad("trainable: nothing to train".into());
+            return config_error("trainable: nothing to train".into());
         }
         if t.freeze_vision && !t.full {
-            return bad(
+            return config_error(
                 "trainable.freeze_vision narrows `full` (every other parameter): set `full` too"
                     .into(),
             );
         }
+        Ok(())
+    }
+
+    /// The data pipeline's prompt style, workers and calibration split.
+    fn validate_data(&self) -> Result<()> {
         if !["openpi", "lerobot"].contains(&self.data.prompt_style.as_str()) {
-            return bad(format!(
+            return config_error(format!(
                 "data.prompt_style must be `openpi` or `lerobot`, got `{}`",
                 self.data.prompt_style
             ));
         }
         if self.data.workers == 0 || self.data.queue == 0 {
-            return bad("data.workers and data.queue must be at least 1".into());
+            return config_error("data.workers and data.queue must be at least 1".into());
         }
         if !(0.0..1.0).contains(&self.data.calibration_fraction) {
-            return bad(format!(
+            return config_error(format!(
                 "data.calibration_fraction must lie in [0, 1), got {}",
                 self.data.calibration_fraction
             ));
         }
+        Ok(())
+    }
+
+    /// AtVLA's objective weights (eq. training-objective) and the crop curriculum.
+    fn validate_atvla(&self) -> Result<()> {
         if let Some(a) = &self.atvla {
             for (name, v) in [
                 ("atvla.lambda_ag", a.lambda_ag),
                 ("atvla.lambda_cp", a.lambda_cp),
             ] {
                 if !(v.is_finite() && v >= 0.0) {
-                    return bad(format!("{name} must be a finite number ≥ 0, got {v}"));
+                    return config_error(format!("{name} must be a finite number ≥ 0, got {v}"));
                 }
             }
             if let CropInput::Curriculum(c) = &a.crops {
                 c.validate()
                     .map_err(|m| TrainError::Config(format!("atvla.crops: {m}")))?;
             }
-            if a.lambda_cp > 0.0 && !t.box_head && self.add.box_head.is_none() {
+            if a.lambda_cp > 0.0 && !self.trainable.box_head && self.add.box_head.is_none() {
                 tracing::warn!(
                     "atvla.lambda_cp > 0 with a frozen box head: L_cp trains only the towers"
                 );

@@ -129,90 +129,75 @@ impl CropAssembler {
     ) -> Result<(Option<CropBatch>, Vec<Option<RegionTarget>>, CropCounts)> {
         let px = self.image_size;
         let mut counts = CropCounts::default();
-        let mut images = Vec::with_capacity(regions.len() * 3 * px * px);
-        let mut boxes = Vec::with_capacity(regions.len());
-        let mut present = Vec::with_capacity(regions.len());
+        let mut rows = CropRows::with_capacity(regions.len(), px);
         let mut targets = Vec::with_capacity(regions.len());
         for (i, r) in regions.iter().enumerate() {
-            let frame = r
-                .frames
-                .get(self.slot)
-                .and_then(Option::as_ref)
-                .ok_or_else(|| {
-                    TrainError::Mismatch(format!(
-                        "the crop camera (slot {}) has no frame in this sample",
-                        self.slot
-                    ))
-                })?;
+            let frame = self.crop_frame(r)?;
             targets.push(match r.gt {
                 Some(b) => Some(self.target(frame, &r.geom, b)?),
                 None => None,
             });
-            // (view, box in its original pixels, normalised box) of a valid rollout.
-            let mut chosen: Option<(usize, PixelBox, [f32; 4])> = None;
-            let drawn = self.draw(first + i as u64, progress, &mut || {
-                let obs = Observation {
-                    images: r.frames.clone(),
-                    state: r.state.clone(),
-                    prompt: r.prompt.clone(),
-                    crop: None,
-                };
-                // Any view the window search picks, as at deployment (one crop per step).
-                Ok(match locate(&obs)? {
-                    Ok(sel) => {
-                        chosen = Some((sel.camera, sel.box_original, sel.box_normalized));
-                        true
-                    }
-                    Err(_) => false,
-                })
-            })?;
+            let (drawn, chosen) = self.draw_row(r, first + i as u64, progress, locate)?;
             let Some(source) = drawn else {
                 continue;
             };
             counts.add(source, r.gt.is_some());
-            let crop = match source {
-                CropSource::GroundTruth => r.gt.map(|b| {
-                    let padded = b.pad_clip(frame.width, frame.height);
-                    (frame, padded, padded.normalized(frame.width, frame.height))
-                }),
-                CropSource::Rollout => match chosen {
-                    Some((view, b, norm)) => {
-                        let f = r.frames.get(view).and_then(Option::as_ref).ok_or_else(|| {
-                            TrainError::Mismatch(format!(
-                                "the rollout cropped view {view}, which has no frame"
-                            ))
-                        })?;
-                        Some((f, b, norm))
-                    }
-                    None => None,
-                },
-                _ => None,
-            };
-            match crop {
-                Some((frame, b, norm)) => {
-                    let img = crop_and_resize(frame, b, px)
-                        .map_err(|e| TrainError::Mismatch(format!("crop {b}: {e}")))?;
-                    images.extend_from_slice(&img.data);
-                    boxes.push(norm);
-                    present.push(true);
-                }
-                None => {
-                    images.extend(std::iter::repeat_n(0f32, 3 * px * px));
-                    boxes.push([0.0; 4]);
-                    present.push(false);
-                }
-            }
+            rows.push(row_crop(source, r, frame, chosen)?, px)?;
         }
         let crop = match self.crops {
             CropInput::None => None,
             _ => Some(CropBatch {
-                images: Tensor::from_vec(images, (regions.len(), 3, px, px), device)?,
-                boxes,
-                present,
+                images: Tensor::from_vec(rows.images, (regions.len(), 3, px, px), device)?,
+                boxes: rows.boxes,
+                present: rows.present,
                 camera: self.slot,
             }),
         };
         Ok((crop, targets, counts))
+    }
+
+    /// The crop camera's original frame of row `r`.
+    fn crop_frame<'r>(&self, r: &'r RowRegion) -> Result<&'r RgbImage> {
+        r.frames
+            .get(self.slot)
+            .and_then(Option::as_ref)
+            .ok_or_else(|| {
+                TrainError::Mismatch(format!(
+                    "the crop camera (slot {}) has no frame in this sample",
+                    self.slot
+                ))
+            })
+    }
+
+    /// Row `r`'s draw at data position `position` ([`Self::draw`]), and where a valid rollout
+    /// cropped when the draw ran `locate`.
+    fn draw_row(
+        &self,
+        r: &RowRegion,
+        position: u64,
+        progress: f64,
+        locate: &mut dyn FnMut(
+            &Observation,
+        ) -> Result<std::result::Result<Selection, InvalidRollout>>,
+    ) -> Result<(Option<CropSource>, Option<RolloutCrop>)> {
+        let mut chosen: Option<RolloutCrop> = None;
+        let drawn = self.draw(position, progress, &mut || {
+            let obs = Observation {
+                images: r.frames.clone(),
+                state: r.state.clone(),
+                prompt: r.prompt.clone(),
+                crop: None,
+            };
+            // Any view the window search picks, as at deployment (one crop per step).
+            Ok(match locate(&obs)? {
+                Ok(sel) => {
+                    chosen = Some((sel.camera, sel.box_original, sel.box_normalized));
+                    true
+                }
+                Err(_) => false,
+            })
+        })?;
+        Ok((drawn, chosen))
     }
 
     /// `b_gt`'s region target: `Ω` in the model-input frame, the box normalised by the frame.
@@ -223,6 +208,77 @@ impl CropAssembler {
             inside,
             box_normalized: b.normalized(frame.width, frame.height),
         })
+    }
+}
+
+/// A valid rollout's crop: the view, the box in its original pixels, the normalised box.
+type RolloutCrop = (usize, PixelBox, [f32; 4]);
+
+/// The image a row's crop is cut from, the box cut (original pixels) and the normalised box
+/// the crop-position MLP reads; `None` takes the base-only path. A ground-truth crop is the
+/// annotation padded and clipped as the window search pads its boxes; a rollout crop is the
+/// deployed locate stage's, from whichever view it picked.
+fn row_crop<'r>(
+    source: CropSource,
+    r: &'r RowRegion,
+    frame: &'r RgbImage,
+    chosen: Option<RolloutCrop>,
+) -> Result<Option<(&'r RgbImage, PixelBox, [f32; 4])>> {
+    Ok(match source {
+        CropSource::GroundTruth => r.gt.map(|b| {
+            let padded = b.pad_clip(frame.width, frame.height);
+            (frame, padded, padded.normalized(frame.width, frame.height))
+        }),
+        CropSource::Rollout => match chosen {
+            Some((view, b, norm)) => {
+                let f = r.frames.get(view).and_then(Option::as_ref).ok_or_else(|| {
+                    TrainError::Mismatch(format!(
+                        "the rollout cropped view {view}, which has no frame"
+                    ))
+                })?;
+                Some((f, b, norm))
+            }
+            None => None,
+        },
+        _ => None,
+    })
+}
+
+/// The crop segment's rows as they are assembled: `[3, S, S]` images back to back, the
+/// normalised boxes, the presence flags.
+struct CropRows {
+    images: Vec<f32>,
+    boxes: Vec<[f32; 4]>,
+    present: Vec<bool>,
+}
+
+impl CropRows {
+    fn with_capacity(rows: usize, px: usize) -> Self {
+        Self {
+            images: Vec::with_capacity(rows * 3 * px * px),
+            boxes: Vec::with_capacity(rows),
+            present: Vec::with_capacity(rows),
+        }
+    }
+
+    /// Appends one row: `crop`'s box cut from its image and resized to `px × px`, or zeros
+    /// marked absent.
+    fn push(&mut self, crop: Option<(&RgbImage, PixelBox, [f32; 4])>, px: usize) -> Result<()> {
+        match crop {
+            Some((frame, b, norm)) => {
+                let img = crop_and_resize(frame, b, px)
+                    .map_err(|e| TrainError::Mismatch(format!("crop {b}: {e}")))?;
+                self.images.extend_from_slice(&img.data);
+                self.boxes.push(norm);
+                self.present.push(true);
+            }
+            None => {
+                self.images.extend(std::iter::repeat_n(0f32, 3 * px * px));
+                self.boxes.push([0.0; 4]);
+                self.present.push(false);
+            }
+        }
+        Ok(())
     }
 }
 

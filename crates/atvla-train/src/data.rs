@@ -14,20 +14,22 @@ use std::sync::Arc;
 use atvla::data::image::{resize_with_pad, RgbImage};
 use atvla::data::tokenizer::PromptTokenizer;
 use atvla::objective::{Batch, BatchSource};
-use atvla::Pi0Config;
 use atvla_dataset::boxes::Boxes;
 use atvla_dataset::chunk::DEFAULT_TOLERANCE_S;
 use atvla_dataset::chunk::{chunk_delta_timestamps, delta_indices, query_indices};
 use atvla_dataset::keymap::KeyMap;
 use atvla_dataset::loader::{episode_split, Loader, LoaderConfig, LoaderState, Split};
 use atvla_dataset::stats::OpenpiRunningStats;
-use atvla_dataset::{LeRobotDataset, Sample, SampleSpec};
-use atvla_embodiment::{Embodiment, KeyPath, NormStats, Stats};
+use atvla_dataset::{LeRobotDataset, Sample};
+use atvla_embodiment::{Embodiment, NormStats, Stats};
 use candle_core::{Device, Tensor};
 
 use crate::config::{DataConfig, KeyMapConfig, TrainConfig};
 use crate::crops::RowRegion;
 use crate::error::{Result, TrainError};
+
+mod layout;
+pub use layout::Layout;
 
 /// The episode-disjoint train / calibration split of a run: `data.calibration_fraction` of the
 /// episodes, chosen by a shuffle seeded with the run's `seed`.
@@ -55,165 +57,6 @@ pub fn key_map(cfg: &DataConfig, ds: &LeRobotDataset) -> Result<KeyMap> {
     };
     m.check(&ds.info)?;
     Ok(m)
-}
-
-fn joined(k: &KeyPath) -> String {
-    k.0.join("/")
-}
-
-/// The dataset key the key map renames to `request` (`None` if no key maps there).
-fn dataset_key<'m>(map: &'m KeyMap, request: &str) -> Option<&'m str> {
-    map.keys
-        .iter()
-        .find(|(_, v)| v.as_str() == request)
-        .map(|(k, _)| k.as_str())
-}
-
-/// Where each model input comes from in the dataset, checked once against the dataset, the
-/// embodiment and the model, with an error naming the first thing that does not fit.
-#[derive(Debug, Clone)]
-pub struct Layout {
-    /// Per model camera slot: the dataset camera feeding it (`None`: always masked).
-    pub slots: Vec<Option<String>>,
-    /// Dataset vector keys concatenated into the state, in the embodiment's order.
-    pub state_keys: Vec<String>,
-    /// The dataset key chunked as the action.
-    pub action_key: String,
-    pub state_dim: usize,
-    pub action_dim: usize,
-    pub horizon: usize,
-}
-
-impl Layout {
-    pub fn new(
-        ds: &LeRobotDataset,
-        map: &KeyMap,
-        emb: &Embodiment,
-        model: &Pi0Config,
-    ) -> Result<Self> {
-        let spec = emb.spec();
-        let mis = |m: String| Err(TrainError::Mismatch(m));
-        let mut slots = vec![None; spec.num_slots];
-        for cam in &spec.cameras {
-            let req = joined(&cam.key);
-            match dataset_key(map, &req) {
-                Some(k) => {
-                    let f = ds.info.feature(k)?;
-                    if !matches!(
-                        f.kind,
-                        atvla_dataset::info::FeatureKind::Image
-                            | atvla_dataset::info::FeatureKind::Video
-                    ) {
-                        return mis(format!(
-                            "camera `{req}` of embodiment `{}` maps to dataset key `{k}`, which \
-                             is not an image or video feature",
-                            emb.name()
-                        ));
-                    }
-                    slots[cam.slot] = Some(k.to_owned());
-                }
-                None if cam.required => {
-                    return mis(format!(
-                        "embodiment `{}` requires camera `{req}`, and key map `{}` maps no \
-                         dataset key to it (dataset cameras: {:?})",
-                        emb.name(),
-                        map.name,
-                        camera_keys(ds)
-                    ))
-                }
-                None => {}
-            }
-        }
-        let mut state_keys = Vec::new();
-        let mut state_dim = 0;
-        for k in &spec.state.keys {
-            let req = joined(k);
-            let Some(dk) = dataset_key(map, &req) else {
-                return mis(format!(
-                    "embodiment `{}` reads the state from `{req}`, and key map `{}` maps no \
-                     dataset key to it",
-                    emb.name(),
-                    map.name
-                ));
-            };
-            let (d, _) = ds.vectors.get(dk).ok_or_else(|| {
-                TrainError::Mismatch(format!("dataset key `{dk}` (state) is not a vector"))
-            })?;
-            state_dim += d;
-            state_keys.push(dk.to_owned());
-        }
-        if state_dim != spec.state.dim {
-            return mis(format!(
-                "the dataset's state ({}) has {state_dim} dims, embodiment `{}` expects {}",
-                state_keys.join(" + "),
-                emb.name(),
-                spec.state.dim
-            ));
-        }
-        if state_dim > model.max_state_dim {
-            return mis(format!(
-                "the state has {state_dim} dims, the model takes at most {}",
-                model.max_state_dim
-            ));
-        }
-        let action_key = map.action.clone();
-        let (ad, _) = ds.vectors.get(&action_key).ok_or_else(|| {
-            TrainError::Mismatch(format!(
-                "dataset key `{action_key}` (action) is not a vector"
-            ))
-        })?;
-        if *ad != spec.action_dim {
-            return mis(format!(
-                "the dataset's actions (`{action_key}`) have {ad} dims, embodiment `{}` has {}",
-                emb.name(),
-                spec.action_dim
-            ));
-        }
-        if *ad > model.max_action_dim {
-            return mis(format!(
-                "the actions have {ad} dims, the model takes at most {}",
-                model.max_action_dim
-            ));
-        }
-        Ok(Self {
-            slots,
-            state_keys,
-            action_key,
-            state_dim,
-            action_dim: *ad,
-            horizon: model.action_horizon,
-        })
-    }
-
-    /// LeRobot's `delta_timestamps` for the action chunk.
-    pub fn sample_spec(&self, fps: f64) -> SampleSpec {
-        SampleSpec::action_chunk(&self.action_key, self.horizon, fps)
-    }
-
-    /// The concatenated state of dataset row `i` as f64.
-    fn state_row(&self, ds: &LeRobotDataset, i: usize) -> Vec<f64> {
-        let mut out = Vec::with_capacity(self.state_dim);
-        for k in &self.state_keys {
-            if let Some((d, v)) = ds.vectors.get(k) {
-                out.extend(v[i * d..(i + 1) * d].iter().map(|&x| x as f64));
-            }
-        }
-        out
-    }
-}
-
-fn camera_keys(ds: &LeRobotDataset) -> Vec<String> {
-    ds.info
-        .features
-        .iter()
-        .filter(|(_, f)| {
-            matches!(
-                f.kind,
-                atvla_dataset::info::FeatureKind::Image | atvla_dataset::info::FeatureKind::Video
-            )
-        })
-        .map(|(k, _)| k.clone())
-        .collect()
 }
 
 /// openpi's `compute_norm_stats` over `rows` of `ds` through the embodiment's transforms: the

@@ -1,7 +1,7 @@
 //! One optimiser step: micro-batches with gradient accumulation, the reduction across
 //! processes, a guard against non-finite losses and gradients, then AdamW.
 
-use candle_core::DType;
+use candle_core::{DType, Device};
 use rand::Rng;
 
 use crate::optim::{AdamW, GradReducer, Grads};
@@ -9,7 +9,7 @@ use crate::params::TrainableParams;
 use crate::schedule::Schedule;
 use atvla::error::{Error, Result};
 use atvla::nn::remat::Recomputation;
-use atvla::objective::batch::BatchSource;
+use atvla::objective::batch::{Batch, BatchSource};
 use atvla::objective::loss::{training_loss, Objectives};
 use atvla::Pi0Config;
 
@@ -80,51 +80,21 @@ pub fn train_step(
         .map(|t| t.device().clone())
         .ok_or_else(|| Error::input("no parameters"))?;
     let mut acc: Option<Grads> = None;
-    let mut loss_sum = 0f64;
-    let (mut ag_sum, mut ag_n) = (0f64, 0usize);
-    let (mut cp_sum, mut cp_n) = (0f64, 0usize);
+    let mut sums = LossSums::default();
     let mut positions = Vec::with_capacity(opts.accumulation);
+    let ctx = MicroContext {
+        params,
+        cfg,
+        opt,
+        opts,
+        device: &device,
+        step,
+    };
     for _ in 0..opts.accumulation {
         let pos = source.position();
         positions.push(pos);
         let batch = source.next_batch()?;
-        let mut model = params.model(cfg, opts.dtype, &device)?;
-        let remat = opts.recompute.then(|| Recomputation {
-            vars: opt
-                .groups
-                .iter()
-                .flat_map(|g| g.params.iter().map(|(_, v)| v.clone()))
-                .collect(),
-            ..Default::default()
-        });
-        model.recompute = remat.clone();
-        let terms = training_loss(&model, &batch, &opts.objectives, rng)?;
-        let loss = terms.total;
-        let l = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-        if let Some(ag) = &terms.ag {
-            ag_sum += ag.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-            ag_n += 1;
-        }
-        if let Some(cp) = &terms.cp {
-            cp_sum += cp.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-            cp_n += 1;
-        }
-        if !l.is_finite() {
-            return Err(Error::input(format!(
-                "non-finite loss {l} at step {step}, batch at data position {pos}; \
-                 parameters left unchanged"
-            )));
-        }
-        loss_sum += l;
-        let mut store = loss.backward()?;
-        if let Some(r) = &remat {
-            r.sink.drain_into(&mut store)?;
-        }
-        let g = Grads::from_store(&opt.groups, &store);
-        match acc.as_mut() {
-            Some(a) => a.accumulate(&g)?,
-            None => acc = Some(g),
-        }
+        sums.add(micro_batch(&ctx, &batch, pos, rng, &mut acc)?);
     }
     let mut grads = acc.ok_or_else(|| Error::internal("no micro-batch ran"))?;
     grads.scale(1.0 / opts.accumulation as f64)?;
@@ -140,11 +110,111 @@ pub fn train_step(
     let stats = opt.step(&mut grads, lr)?;
     Ok(StepReport {
         step,
-        loss: loss_sum / opts.accumulation as f64,
-        ag_loss: (ag_n > 0).then(|| ag_sum / ag_n as f64),
-        cp_loss: (cp_n > 0).then(|| cp_sum / cp_n as f64),
+        loss: sums.total / opts.accumulation as f64,
+        ag_loss: LossSums::mean(sums.ag),
+        cp_loss: LossSums::mean(sums.cp),
         grad_norm: stats.grad_norm,
         lr,
         positions,
     })
+}
+
+/// What every micro-batch of one step reads.
+struct MicroContext<'a> {
+    params: &'a TrainableParams,
+    cfg: &'a Pi0Config,
+    opt: &'a AdamW,
+    opts: &'a StepOptions,
+    device: &'a Device,
+    /// The update's number (for the error of a non-finite loss).
+    step: u64,
+}
+
+/// One micro-batch's losses as f64: the total of eq. training-objective, `L_ag` and `L_cp`
+/// when the batch had them.
+struct MicroLosses {
+    total: f64,
+    ag: Option<f64>,
+    cp: Option<f64>,
+}
+
+/// The micro-batches' loss sums, in micro-batch order, with how many had `L_ag` and `L_cp`.
+#[derive(Default)]
+struct LossSums {
+    total: f64,
+    ag: (f64, usize),
+    cp: (f64, usize),
+}
+
+impl LossSums {
+    fn add(&mut self, l: MicroLosses) {
+        self.total += l.total;
+        for (sum, term) in [(&mut self.ag, l.ag), (&mut self.cp, l.cp)] {
+            if let Some(v) = term {
+                sum.0 += v;
+                sum.1 += 1;
+            }
+        }
+    }
+
+    /// The mean of a term over the micro-batches that had it.
+    fn mean((sum, n): (f64, usize)) -> Option<f64> {
+        (n > 0).then(|| sum / n as f64)
+    }
+}
+
+/// The recomputation of a training forward ([`atvla::nn::remat`]): every trainable `Var` of
+/// `opt`'s groups and a fresh gradient sink.
+fn recomputation(opt: &AdamW) -> Recomputation {
+    Recomputation {
+        vars: opt
+            .groups
+            .iter()
+            .flat_map(|g| g.params.iter().map(|(_, v)| v.clone()))
+            .collect(),
+        ..Default::default()
+    }
+}
+
+/// One micro-batch (`batch`, read at data position `pos`): the model over the current
+/// parameters, the loss and its backward, the gradients added to `acc`. A non-finite loss
+/// stops before the backward.
+fn micro_batch(
+    ctx: &MicroContext<'_>,
+    batch: &Batch,
+    pos: u64,
+    rng: &mut impl Rng,
+    acc: &mut Option<Grads>,
+) -> Result<MicroLosses> {
+    let (opt, opts, step) = (ctx.opt, ctx.opts, ctx.step);
+    let mut model = ctx.params.model(ctx.cfg, opts.dtype, ctx.device)?;
+    let remat = opts.recompute.then(|| recomputation(opt));
+    model.recompute = remat.clone();
+    let terms = training_loss(&model, batch, &opts.objectives, rng)?;
+    let loss = terms.total;
+    let l = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+    let ag = match &terms.ag {
+        Some(ag) => Some(ag.to_dtype(DType::F64)?.to_scalar::<f64>()?),
+        None => None,
+    };
+    let cp = match &terms.cp {
+        Some(cp) => Some(cp.to_dtype(DType::F64)?.to_scalar::<f64>()?),
+        None => None,
+    };
+    if !l.is_finite() {
+        return Err(Error::input(format!(
+            "non-finite loss {l} at step {step}, batch at data position {pos}; \
+             parameters left unchanged"
+        )));
+    }
+    let mut store = loss.backward()?;
+    if let Some(r) = &remat {
+        r.sink.drain_into(&mut store)?;
+    }
+    let g = Grads::from_store(&opt.groups, &store);
+    match acc.as_mut() {
+        Some(a) => a.accumulate(&g)?,
+        None => *acc = Some(g),
+    }
+    Ok(MicroLosses { total: l, ag, cp })
 }

@@ -8,28 +8,25 @@ use std::time::Instant;
 
 use crate::{train_step, AdamW, Schedule, SingleProcess, StepOptions, StepReport, TrainableParams};
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
-use atvla::model::pi0::open_checkpoint;
-use atvla::model::LoadOptions;
 use atvla::objective::{flow_matching_loss, training_loss, Batch, BatchSource};
 use atvla::policy::atvla::{AtvlaPolicy, PolicyConfig};
 use atvla::Pi0Config;
 use atvla_dataset::LeRobotDataset;
-use atvla_embodiment::Embodiment;
 use candle_core::{DType, Device};
 use rand::SeedableRng;
 
 use crate::config::TrainConfig;
 use crate::crops::{CropAssembler, CropCounts, ReadyBatches, RowRegion};
 use crate::curriculum::CropInput;
-use crate::data::{key_map, run_split, tokenizer_path, DatasetSource, Layout, Row};
+use crate::data::{DatasetSource, Row};
 use crate::error::{Result, TrainError};
 use crate::metrics::{MetricsLog, Record};
 use crate::state::{self, DatasetFingerprint, Export, RunState};
 
 mod open;
 use open::{
-    continue_or_start, previous_run, resolve_norm_stats, row_builder, trainable_params,
-    with_added_modules,
+    continue_or_start, dataset_fingerprint, open_base, open_data, previous_run, trainable_params,
+    write_config,
 };
 
 /// The files a run reads and writes.
@@ -117,38 +114,18 @@ impl Trainer {
         let last = previous_run(out, &cfg_path, resume)?;
 
         let ds = Arc::new(LeRobotDataset::open(&paths.dataset)?);
-        let (base_cfg, weights) =
-            open_checkpoint(&paths.checkpoint, LoadOptions::default(), &device)?;
-        let model_cfg = with_added_modules(&base_cfg, &cfg.add);
-        // The base's dtype, not the first key's: an earlier phase's export keeps what it
-        // trained in f32 beside a bf16 base.
-        let dtype = cfg
-            .base_dtype
-            .resolve(weights.base_dtype().unwrap_or(DType::F32));
-        let map = key_map(&cfg.data, &ds)?;
-        let emb = Embodiment::load(&cfg.data.embodiment)?;
-        let layout = Layout::new(&ds, &map, &emb, &model_cfg)?;
-        let split = run_split(&ds, &cfg)?;
-        let (stats, norm_stats_from) = resolve_norm_stats(&paths, &emb, &ds, &layout, &split)?;
-        let emb = emb.with_norm_stats(stats.clone())?;
-        let export_spec = emb.spec().clone();
-        let tok_path = tokenizer_path(&paths.checkpoint, paths.tokenizer.as_deref())?;
-        let (rows, step_objectives, crops) =
-            row_builder(&cfg, &paths, &ds, layout, emb, &model_cfg, &tok_path)?;
+        let (base_cfg, model_cfg, weights, dtype) = open_base(&cfg, &paths, &device)?;
+        let data = open_data(&cfg, &paths, &ds, &model_cfg)?;
 
         let layout_kind = weights.layout();
         let stored = Arc::new(weights);
         let params = trainable_params(&cfg, &stored, &base_cfg, &model_cfg, dtype, &device)?;
         let mut opt = AdamW::new(cfg.adamw(), params.groups.clone())?;
-        let fingerprint = DatasetFingerprint {
-            total_episodes: ds.episodes.len(),
-            total_frames: ds.len(),
-            train_samples: split.train.len(),
-        };
+        let fingerprint = dataset_fingerprint(&ds, &data.split);
         let mut source = DatasetSource::new(
             ds,
-            rows,
-            split.train,
+            data.rows,
+            data.split.train,
             &cfg.data,
             cfg.seed,
             cfg.batch_size,
@@ -161,10 +138,10 @@ impl Trainer {
             stored,
             base_dtype: dtype,
             round: cfg.round_export,
-            norm_stats: stats,
-            embodiment: export_spec,
+            norm_stats: data.stats,
+            embodiment: data.export_spec,
             prompt_style: cfg.data.prompt_style.clone(),
-            tokenizer: Some(tok_path),
+            tokenizer: Some(data.tok_path),
             lerobot_config: lerobot_config.is_file().then_some(lerobot_config),
         };
 
@@ -178,21 +155,19 @@ impl Trainer {
             resume,
             &device,
         )?;
-        let cfg_json =
-            serde_json::to_vec_pretty(&cfg).map_err(|e| TrainError::Config(e.to_string()))?;
-        state::write_synced(&cfg_path, &cfg_json)?;
+        write_config(&cfg, &cfg_path)?;
         let step_opts = StepOptions {
             accumulation: cfg.accumulation,
             dtype,
             recompute: cfg.recompute,
-            objectives: step_objectives,
+            objectives: data.objectives,
         };
         Ok(Self {
             schedule: cfg.schedule(),
             cfg,
             paths,
             model_cfg,
-            norm_stats_from,
+            norm_stats_from: data.norm_stats_from,
             params,
             opt,
             source,
@@ -201,7 +176,7 @@ impl Trainer {
             fingerprint,
             metrics,
             last_loss,
-            crops,
+            crops: data.crops,
         })
     }
 
@@ -366,63 +341,10 @@ impl Trainer {
             let step = self.opt.step + 1;
             let mut rng = rand::rngs::StdRng::seed_from_u64(step_seed(self.cfg.seed, step));
             let t0 = Instant::now();
-            let (report, crop_counts) = match self.crops.take() {
-                None => {
-                    let r = train_step(
-                        &self.params,
-                        &self.model_cfg,
-                        &mut self.opt,
-                        &self.schedule,
-                        &mut self.source,
-                        &SingleProcess,
-                        &self.step_opts,
-                        &mut rng,
-                    )?;
-                    (r, None)
-                }
-                Some(mut branch) => {
-                    // Crops are chosen before the step, on the weights the step starts from.
-                    let progress = (step - 1) as f64 / total as f64;
-                    let prepared = self.crop_batches(&mut branch, progress);
-                    self.crops = Some(branch);
-                    let (mut ready, counts) = prepared?;
-                    let has_crops = self
-                        .crops
-                        .as_ref()
-                        .is_some_and(|b| b.assembler.crops != CropInput::None);
-                    let r = train_step(
-                        &self.params,
-                        &self.model_cfg,
-                        &mut self.opt,
-                        &self.schedule,
-                        &mut ready,
-                        &SingleProcess,
-                        &self.step_opts,
-                        &mut rng,
-                    )?;
-                    (r, has_crops.then_some(counts))
-                }
-            };
+            let (report, crop_counts) = self.update(step, total, &mut rng)?;
             let dt = t0.elapsed().as_secs_f64();
             self.last_loss = report.loss;
-            let samples = self.source.position();
-            let per_step = (self.cfg.batch_size * self.cfg.accumulation) as f64;
-            let resident = crate::metrics::resident();
-            let record = Record {
-                step,
-                loss: report.loss,
-                grad_norm: report.grad_norm,
-                lr: report.lr,
-                epoch: samples as f64 / epoch_len,
-                samples,
-                step_s: dt,
-                samples_per_s: per_step / dt.max(1e-9),
-                ag_loss: report.ag_loss,
-                cp_loss: report.cp_loss,
-                crops: crop_counts,
-                rss_bytes: resident.map(|r| r.rss_bytes),
-                peak_rss_bytes: resident.map(|r| r.peak_rss_bytes),
-            };
+            let record = self.record(step, &report, crop_counts, dt, epoch_len);
             if step.is_multiple_of(self.cfg.log_every) || step == total {
                 self.metrics.append(&record)?;
             }
@@ -441,6 +363,83 @@ impl Trainer {
             });
         }
         Ok(())
+    }
+
+    /// Update `step` of `total`: one [`train_step`] over the data source or, with the crop
+    /// branch, over micro-batches prepared with their crops, and how many rows took each crop
+    /// source (when the stage has crops).
+    fn update(
+        &mut self,
+        step: u64,
+        total: u64,
+        rng: &mut rand::rngs::StdRng,
+    ) -> Result<(StepReport, Option<CropCounts>)> {
+        Ok(match self.crops.take() {
+            None => {
+                let r = train_step(
+                    &self.params,
+                    &self.model_cfg,
+                    &mut self.opt,
+                    &self.schedule,
+                    &mut self.source,
+                    &SingleProcess,
+                    &self.step_opts,
+                    rng,
+                )?;
+                (r, None)
+            }
+            Some(mut branch) => {
+                // Crops are chosen before the step, on the weights the step starts from.
+                let progress = (step - 1) as f64 / total as f64;
+                let prepared = self.crop_batches(&mut branch, progress);
+                self.crops = Some(branch);
+                let (mut ready, counts) = prepared?;
+                let has_crops = self
+                    .crops
+                    .as_ref()
+                    .is_some_and(|b| b.assembler.crops != CropInput::None);
+                let r = train_step(
+                    &self.params,
+                    &self.model_cfg,
+                    &mut self.opt,
+                    &self.schedule,
+                    &mut ready,
+                    &SingleProcess,
+                    &self.step_opts,
+                    rng,
+                )?;
+                (r, has_crops.then_some(counts))
+            }
+        })
+    }
+
+    /// The metrics record of update `step` (`dt` seconds; `epoch_len` samples an epoch).
+    fn record(
+        &self,
+        step: u64,
+        report: &StepReport,
+        crops: Option<CropCounts>,
+        dt: f64,
+        epoch_len: f64,
+    ) -> Record {
+        let samples = self.source.position();
+        let per_step = (self.cfg.batch_size * self.cfg.accumulation) as f64;
+        let resident = crate::metrics::resident();
+        Record {
+            step,
+            loss: report.loss,
+            grad_norm: report.grad_norm,
+            lr: report.lr,
+            epoch: samples as f64 / epoch_len,
+            samples,
+            step_s: dt,
+            samples_per_s: per_step / dt.max(1e-9),
+            ag_loss: report.ag_loss,
+            cp_loss: report.cp_loss,
+            crops,
+            rss_bytes: resident.map(|r| r.rss_bytes),
+            peak_rss_bytes: resident.map(|r| r.peak_rss_bytes),
+        }
     }
 }
 

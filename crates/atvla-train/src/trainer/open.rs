@@ -1,6 +1,7 @@
 //! Opening a run, step by step (what `Trainer::new` composes): the previous run in `out`, the
-//! model with the AtVLA modules added, the normalisation statistics, the rows and the crop
-//! branch, the trainable parameters, and resuming from the last checkpoint.
+//! base checkpoint and the model with the AtVLA modules added, the dataset side (the
+//! normalisation statistics, the rows and the crop branch), the trainable parameters, resuming
+//! from the last checkpoint, and the run's configuration written beside it.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -9,6 +10,8 @@ use crate::select::group_of;
 use crate::{AdamW, TrainableParams};
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::checkpoint::{add_modules, load_params_with, Weights};
+use atvla::model::pi0::open_checkpoint;
+use atvla::model::LoadOptions;
 use atvla::objective::{BatchSource, Objectives};
 use atvla::policy::atvla::{Mode, PolicyConfig};
 use atvla::policy::gate::Gate;
@@ -16,13 +19,15 @@ use atvla::Pi0Config;
 use atvla_dataset::boxes::Boxes;
 use atvla_dataset::loader::Split;
 use atvla_dataset::LeRobotDataset;
-use atvla_embodiment::{Embodiment, NormStats};
+use atvla_embodiment::{Embodiment, EmbodimentSpec, NormStats};
 use candle_core::{DType, Device};
 
 use crate::config::{AddModules, AtvlaConfig, TrainConfig};
 use crate::crops::CropAssembler;
 use crate::curriculum::CropInput;
-use crate::data::{norm_stats, DatasetSource, Layout, RegionSource, RowBuilder};
+use crate::data::{
+    key_map, norm_stats, run_split, tokenizer_path, DatasetSource, Layout, RegionSource, RowBuilder,
+};
 use crate::error::{Result, TrainError};
 use crate::metrics::MetricsLog;
 use crate::state::{self, DatasetFingerprint, RunState};
@@ -34,6 +39,81 @@ const ADD_STREAM: u64 = 0x0ADD_0ADD_0ADD_0ADD;
 
 fn read_norm_stats(path: &Path) -> Result<NormStats> {
     NormStats::from_json_file(path).map_err(|e| TrainError::file(path, e.to_string()))
+}
+
+/// The base checkpoint of a run: its configuration, the model the run trains (with the AtVLA
+/// modules `add` asks for), its weights, and the dtype the frozen base runs in.
+pub(super) fn open_base(
+    cfg: &TrainConfig,
+    paths: &TrainerPaths,
+    device: &Device,
+) -> Result<(Pi0Config, Pi0Config, Weights, DType)> {
+    let (base_cfg, weights) = open_checkpoint(&paths.checkpoint, LoadOptions::default(), device)?;
+    let model_cfg = with_added_modules(&base_cfg, &cfg.add);
+    // The base's dtype, not the first key's: an earlier phase's export keeps what it
+    // trained in f32 beside a bf16 base.
+    let dtype = cfg
+        .base_dtype
+        .resolve(weights.base_dtype().unwrap_or(DType::F32));
+    Ok((base_cfg, model_cfg, weights, dtype))
+}
+
+/// What a run reads from its dataset besides the samples: the split, the normalisation
+/// statistics (and where they came from), the embodiment the export records, the tokenizer,
+/// how samples become rows, the step's objectives and the crop branch.
+pub(super) struct RunData {
+    pub split: Split,
+    pub stats: NormStats,
+    pub norm_stats_from: String,
+    pub export_spec: EmbodimentSpec,
+    pub tok_path: PathBuf,
+    pub rows: RowBuilder,
+    pub objectives: Objectives,
+    pub crops: Option<CropBranch>,
+}
+
+/// The dataset side of a run over `ds` for the model `model_cfg`: the key map and the
+/// embodiment checked against both, the episode split, the statistics, the rows.
+pub(super) fn open_data(
+    cfg: &TrainConfig,
+    paths: &TrainerPaths,
+    ds: &LeRobotDataset,
+    model_cfg: &Pi0Config,
+) -> Result<RunData> {
+    let map = key_map(&cfg.data, ds)?;
+    let emb = Embodiment::load(&cfg.data.embodiment)?;
+    let layout = Layout::new(ds, &map, &emb, model_cfg)?;
+    let split = run_split(ds, cfg)?;
+    let (stats, norm_stats_from) = resolve_norm_stats(paths, &emb, ds, &layout, &split)?;
+    let emb = emb.with_norm_stats(stats.clone())?;
+    let export_spec = emb.spec().clone();
+    let tok_path = tokenizer_path(&paths.checkpoint, paths.tokenizer.as_deref())?;
+    let (rows, objectives, crops) = row_builder(cfg, paths, ds, layout, emb, model_cfg, &tok_path)?;
+    Ok(RunData {
+        split,
+        stats,
+        norm_stats_from,
+        export_spec,
+        tok_path,
+        rows,
+        objectives,
+        crops,
+    })
+}
+
+/// What a resumed run checks it still trains on: the dataset's size and the training split's.
+pub(super) fn dataset_fingerprint(ds: &LeRobotDataset, split: &Split) -> DatasetFingerprint {
+    DatasetFingerprint {
+        total_episodes: ds.episodes.len(),
+        total_frames: ds.len(),
+        train_samples: split.train.len(),
+    }
+}
+
+/// Writes the run's configuration as `train_config.json` (synced), what a resume compares.
+pub(super) fn write_config(cfg: &TrainConfig, cfg_path: &Path) -> Result<()> {
+    let cfg_json = serde_json::to_vec_pretty(cfg).map_err(|e| TrainError::Config(e.to_string()))?;
+    state::write_synced(cfg_path, &cfg_json)
 }
 
 /// The run `out` already holds: refused when starting fresh, required (its last checkpoint,
@@ -63,7 +143,7 @@ pub(super) fn previous_run(
 }
 
 /// The model the run trains: the base's configuration with the AtVLA modules `add` asks for.
-pub(super) fn with_added_modules(base: &Pi0Config, add: &AddModules) -> Pi0Config {
+fn with_added_modules(base: &Pi0Config, add: &AddModules) -> Pi0Config {
     let mut m = base.clone();
     if add.registers > 0 {
         m.vision.num_registers = add.registers;
@@ -79,7 +159,7 @@ pub(super) fn with_added_modules(base: &Pi0Config, add: &AddModules) -> Pi0Confi
 
 /// The normalisation statistics and where they came from: `--norm-stats`, else the
 /// embodiment's, else the checkpoint's, else computed over the training episodes.
-pub(super) fn resolve_norm_stats(
+fn resolve_norm_stats(
     paths: &TrainerPaths,
     emb: &Embodiment,
     ds: &LeRobotDataset,
@@ -105,7 +185,7 @@ pub(super) fn resolve_norm_stats(
 
 /// How dataset samples become training rows (the embodiment with the run's statistics, the
 /// tokenizer, the box sidecar's regions), the step's objective weights and the crop branch.
-pub(super) fn row_builder(
+fn row_builder(
     cfg: &TrainConfig,
     paths: &TrainerPaths,
     ds: &LeRobotDataset,
