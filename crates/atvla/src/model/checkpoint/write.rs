@@ -58,7 +58,7 @@ pub fn save(
 }
 
 /// [`save`] for tensors made as they are written, each in its own dtype; `base` is recorded
-/// as the frozen base's dtype ([`Weights::base_dtype`]).
+/// as the frozen base's dtype ([`Weights::base_dtype`](super::Weights::base_dtype)).
 pub fn save_plan(
     plan: Vec<ToWrite<'_>>,
     layout: CheckpointLayout,
