@@ -14,7 +14,7 @@
 //! slower than its f32 ones. Other devices keep the weights' dtype throughout.
 //!
 //! The op has a backward pass: `dX = dY·W` through the same library (the f32 `dY` rounded to
-//! bf16 for a bf16 `W`), `dW = dYᵀ·X` with candle's matmul; each only for an operand that leads
+//! bf16 for a bf16 `W`), `dW = dYᵀ·X` by [`at_b`] (f32: MKL reading `dY` transposed); each only for an operand that leads
 //! back to a `Var`. A frozen operand (a plain `Tensor`: `Tensor::track_op` is false) gets no
 //! gradient and costs no backward GEMM, unlike candle's own `Matmul` backward (`backprop.rs`),
 //! which computes and stores both operands' gradients.
@@ -360,7 +360,7 @@ impl CustomOp2 for XWt {
         let dw = needs_grad(w)
             .then(|| {
                 let g = grad.to_dtype(x.dtype())?;
-                g.t()?.matmul(x)?.to_dtype(w.dtype())
+                at_b(&g, x)?.to_dtype(w.dtype())
             })
             .transpose()?;
         Ok((dx, dw))
@@ -405,7 +405,7 @@ impl CustomOp2 for XW {
         let dw = needs_grad(w)
             .then(|| {
                 let up = grad.to_dtype(g.dtype())?;
-                g.t()?.matmul(&up)?.to_dtype(w.dtype())
+                at_b(g, &up)?.to_dtype(w.dtype())
             })
             .transpose()?;
         Ok((dg, dw))
@@ -523,25 +523,101 @@ impl CustomOp2 for BatchedMatmul {
         _y: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let tr = |t: &Tensor| t.transpose(2, 3)?.contiguous();
         let (da, db) = match self.0 {
             // C = A·Bᵀ: dA = G·B, dB = Gᵀ·A.
             BLayout::Nk => (
                 needs_grad(a).then(|| bmm(g, b, BLayout::Kn)).transpose()?,
-                needs_grad(b)
-                    .then(|| bmm(&tr(g)?, a, BLayout::Kn))
-                    .transpose()?,
+                needs_grad(b).then(|| at_b(g, a)).transpose()?,
             ),
             // C = A·B: dA = G·Bᵀ, dB = Aᵀ·G.
             BLayout::Kn => (
                 needs_grad(a).then(|| bmm(g, b, BLayout::Nk)).transpose()?,
-                needs_grad(b)
-                    .then(|| bmm(&tr(a)?, g, BLayout::Kn))
-                    .transpose()?,
+                needs_grad(b).then(|| at_b(a, g)).transpose()?,
             ),
         };
         Ok((da, db))
     }
+}
+
+/// `C = Aᵀ·B` for f32 CPU operands over the same leading axes: `a: [.., m, n]`, `b: [.., m, k]`
+/// → `[.., n, k]`, reading `A` transposed in place ([`sgemm_into`]; MKL when linked). The
+/// weight gradient `dW = dYᵀ·X` of a product and attention's key and value gradients, which
+/// otherwise cost a strided copy of the transpose and candle's own gemm. Backward only: it
+/// records no graph.
+struct TransposedLhs;
+
+impl CustomOp2 for TransposedLhs {
+    fn name(&self) -> &'static str {
+        "gemm-at-b"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sa: &CpuStorage,
+        al: &Layout,
+        sb: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (ad, bd) = (al.shape().dims(), bl.shape().dims());
+        let r = ad.len();
+        if r < 2 || bd.len() != r || ad[..r - 1] != bd[..r - 1] {
+            return Err(candle_core::Error::Msg(format!(
+                "gemm Aᵀ·B: {:?} × {:?}",
+                al.shape(),
+                bl.shape()
+            )));
+        }
+        let (CpuStorage::F32(a), CpuStorage::F32(b)) = (sa, sb) else {
+            return Err(candle_core::Error::Msg("gemm Aᵀ·B: f32 expected".into()));
+        };
+        let (a, b) = (
+            contiguous_slice(a, al, "lhs")?,
+            contiguous_slice(b, bl, "rhs")?,
+        );
+        let (m, n, k) = (ad[r - 2], ad[r - 1], bd[r - 1]);
+        let mut dims = ad[..r - 2].to_vec();
+        dims.extend([n, k]);
+        let mut c = vec![0f32; dims.iter().product()];
+        if n * k > 0 {
+            c.par_chunks_mut(n * k)
+                .zip(a.par_chunks((m * n).max(1)))
+                .zip(b.par_chunks((m * k).max(1)))
+                .try_for_each(|((c, a), b)| {
+                    let at = mkl::Strided {
+                        data: a,
+                        ld: n,
+                        trans: true,
+                    };
+                    let b = mkl::Strided {
+                        data: b,
+                        ld: k,
+                        trans: false,
+                    };
+                    sgemm_into((n, k, m), at, b, 0.0, c, k)
+                })
+                .map_err(mkl_err)?;
+        }
+        Ok((CpuStorage::F32(c), Shape::from(dims)))
+    }
+}
+
+/// `Aᵀ·B` over the last two axes (see [`TransposedLhs`]); other dtypes and devices through
+/// candle's matmul.
+pub fn at_b(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let ok = super::paths::fast_cpu(a.device())
+        && b.device().is_cpu()
+        && a.dtype() == DType::F32
+        && b.dtype() == DType::F32
+        && a.rank() >= 2
+        && a.rank() == b.rank()
+        && a.dims()
+            .iter()
+            .chain(b.dims())
+            .all(|&d| d <= i32::MAX as usize);
+    if !ok {
+        return a.t()?.matmul(b);
+    }
+    contiguous(a)?.apply_op2_no_bwd(&contiguous(b)?, &TransposedLhs)
 }
 
 /// `C[m, n] = op(A)·op(B) + beta·C` in f32 on strided operands (`C` row-major with leading
@@ -866,6 +942,45 @@ mod tests {
                 assert!(max_abs(x, y)? < 1e-4, "{layout:?}");
             }
         }
+        Ok(())
+    }
+
+    /// `Aᵀ·B` against an f64 reference, 2-D and batched 4-D (an empty inner axis included),
+    /// and as the weight gradient of `x_wt`.
+    #[test]
+    fn at_b_matches_f64_reference() -> Result<()> {
+        let d = Device::Cpu;
+        for dims in [vec![9usize], vec![2, 3, 9], vec![2, 0]] {
+            let r = dims.len();
+            let (lead, m) = (&dims[..r - 1], dims[r - 1]);
+            let shape = |last: usize| [lead, &[m, last][..]].concat();
+            // A `Var` operand: the product must still record no graph.
+            let a = Var::from_tensor(&Tensor::randn(0f32, 1.0, shape(70), &d)?)?;
+            let a = a.as_tensor();
+            let b = Tensor::randn(0f32, 1.0, shape(5), &d)?;
+            let got = at_b(a, &b)?;
+            let want = a
+                .to_dtype(DType::F64)?
+                .t()?
+                .matmul(&b.to_dtype(DType::F64)?)?;
+            assert_eq!(got.dims(), [lead, &[70, 5][..]].concat().as_slice());
+            assert!(
+                got.to_dtype(DType::F64)?
+                    .sub(&want)?
+                    .abs()?
+                    .flatten_all()?
+                    .max(0)?
+                    .to_scalar::<f64>()?
+                    < 1e-5
+            );
+            assert!(!got.track_op());
+        }
+        let x = det((6, 11), 7)?;
+        let w = Var::from_tensor(&det((4, 11), 8)?)?;
+        let up = det((6, 4), 9)?;
+        let grads = (x_wt(&x, w.as_tensor())? * &up)?.sum_all()?.backward()?;
+        let want = up.t()?.matmul(&x)?;
+        assert!(max_abs(grads.get(w.as_tensor()).expect("w is a Var"), &want)? < 1e-5);
         Ok(())
     }
 
