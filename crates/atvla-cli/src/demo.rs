@@ -144,6 +144,13 @@ impl EvalArgs {
     }
 }
 
+impl DemoArgs {
+    /// Whether the command trains (`demo train`).
+    pub fn trains(&self) -> bool {
+        matches!(self.cmd, Some(DemoCmd::Train(_)))
+    }
+}
+
 pub fn run(a: DemoArgs) -> Result<()> {
     match a.cmd {
         None => crate::demo_report::run(a.report),

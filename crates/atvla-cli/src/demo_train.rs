@@ -95,6 +95,9 @@ impl Setting {
 /// Episodes held out of every training run, for the calibration of τ.
 const CALIBRATION_FRACTION: f64 = 0.15;
 const PRETRAIN_BATCH: usize = 8;
+/// Row shards of the from-scratch run's batches computed at once: this π0's products are too
+/// small to split across two cores, its rows are not (`docs/bench-train.md`, demo size).
+const PRETRAIN_SHARDS: usize = 2;
 /// `λ_cp` of the from-scratch run (see [`Setting::pretrain_lambda_cp`]).
 const PRETRAIN_LAMBDA_CP: f64 = 1.0;
 /// `λ_ag` of the from-scratch run (see [`Setting::pretrain_lambda_ag`]); stage 2's value.
@@ -162,6 +165,7 @@ pub fn pretrain_config(setting: &Setting, seed: u64) -> TrainConfig {
         steps,
         batch_size: PRETRAIN_BATCH,
         accumulation: 1,
+        shards: PRETRAIN_SHARDS,
         seed,
         base_dtype: BaseDtype::F32,
         round_export: false,

@@ -209,6 +209,16 @@ fn main() -> Result<()> {
         // candle's CPU backend and gemm size their pools from this variable.
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
+    let trains = match &cli.cmd {
+        Cmd::Train(_) => true,
+        Cmd::Demo(d) => d.trains(),
+        _ => false,
+    };
+    // Training's element-wise ops stay on rayon's threads (see `atvla::threads`); before any
+    // candle op and before any other thread starts.
+    if trains && atvla::threads::elementwise_on_calling_thread() {
+        tracing::debug!("candle's element-wise ops on the calling thread (CANDLE_NUM_THREADS=1)");
+    }
     dispatch(cli.cmd)
 }
 

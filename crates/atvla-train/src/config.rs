@@ -29,6 +29,12 @@ pub struct TrainConfig {
     /// Micro-batches averaged into one update.
     #[serde(default = "one")]
     pub accumulation: usize,
+    /// Row shards of each micro-batch computed at once on the compute threads
+    /// ([`crate::step::StepOptions::shards`]): for small models, whose products are too small
+    /// to split across threads (the embedded demo's π0 uses 2). The update equals the
+    /// unsharded one up to float rounding; activation memory grows with the shards.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub shards: usize,
     /// Seeds the data order, the LoRA initialisation and each step's noise and time.
     #[serde(default)]
     pub seed: u64,
@@ -115,6 +121,9 @@ pub struct AtvlaConfig {
 
 fn one() -> usize {
     1
+}
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 fn one_u64() -> u64 {
     1
@@ -317,7 +326,7 @@ impl TrainConfig {
         self.validate_atvla()
     }
 
-    /// The loop's sizes: steps, batch, accumulation, how often to save and log.
+    /// The loop's sizes: steps, batch, accumulation, shards, how often to save and log.
     fn validate_loop(&self) -> Result<()> {
         if self.steps == 0 {
             return config_error("steps must be at least 1".into());
@@ -327,6 +336,12 @@ impl TrainConfig {
         }
         if self.accumulation == 0 {
             return config_error("accumulation must be at least 1".into());
+        }
+        if self.shards == 0 || self.shards > self.batch_size {
+            return config_error(format!(
+                "shards must be 1..={} (the batch size), not {}",
+                self.batch_size, self.shards
+            ));
         }
         if self.save_every == 0 || self.log_every == 0 {
             return config_error("save_every and log_every must be at least 1".into());
@@ -625,6 +640,21 @@ mod tests {
             serde_json::to_value(&c).unwrap()["trainable"]["box_head"],
             true
         );
+    }
+
+    #[test]
+    fn shards_are_checked_and_one_is_not_written() {
+        let mut c = TrainConfig::preset("paper-lora").unwrap();
+        // One shard is not written: a run saved before the field existed keeps its identity.
+        assert!(serde_json::to_value(&c).unwrap().get("shards").is_none());
+        for bad in [0, c.batch_size + 1] {
+            c.shards = bad;
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("shards must be 1..="), "{e}");
+        }
+        c.shards = c.batch_size;
+        c.validate().unwrap();
+        assert_eq!(serde_json::to_value(&c).unwrap()["shards"], c.batch_size);
     }
 
     #[test]

@@ -1,8 +1,8 @@
 //! One optimiser step: micro-batches with gradient accumulation, the reduction across
 //! processes, a guard against non-finite losses and gradients, then AdamW.
 
-use candle_core::{DType, Device};
-use rand::Rng;
+use candle_core::{DType, Device, Tensor};
+use rand::{Rng, SeedableRng};
 
 use crate::optim::{AdamW, GradReducer, Grads};
 use crate::params::TrainableParams;
@@ -10,7 +10,7 @@ use crate::schedule::Schedule;
 use atvla::error::{Error, Result};
 use atvla::nn::remat::Recomputation;
 use atvla::objective::batch::{Batch, BatchSource};
-use atvla::objective::loss::{training_loss, Objectives};
+use atvla::objective::loss::{sample_noise, sample_time, training_loss, LossTerms, Objectives};
 use atvla::Pi0Config;
 
 /// How a step runs.
@@ -24,6 +24,12 @@ pub struct StepOptions {
     pub recompute: bool,
     /// The objectives besides `L_π0` (eq. training-objective).
     pub objectives: Objectives,
+    /// Row shards of each micro-batch computed concurrently, each on its own slice of the
+    /// compute threads (1: the whole micro-batch at once). Small models' products are too
+    /// small to split across threads; their rows are not. The update is the unsharded one up
+    /// to float rounding (each shard's loss is weighted by its share of each term's rows); the
+    /// activations of `shards` shards are alive at once.
+    pub shards: usize,
 }
 
 impl Default for StepOptions {
@@ -33,6 +39,7 @@ impl Default for StepOptions {
             dtype: DType::F32,
             recompute: false,
             objectives: Objectives::pi0(),
+            shards: 1,
         }
     }
 }
@@ -131,11 +138,26 @@ struct MicroContext<'a> {
 }
 
 /// One micro-batch's losses as f64: the total of eq. training-objective, `L_ag` and `L_cp`
-/// when the batch had them.
+/// when the batch had them (of a shard: its weighted shares).
 struct MicroLosses {
     total: f64,
     ag: Option<f64>,
     cp: Option<f64>,
+}
+
+impl MicroLosses {
+    /// The sum of two shards' shares.
+    fn plus(&self, o: &MicroLosses) -> MicroLosses {
+        let add = |a: Option<f64>, b: Option<f64>| match (a, b) {
+            (Some(a), Some(b)) => Some(a + b),
+            (a, b) => a.or(b),
+        };
+        MicroLosses {
+            total: self.total + o.total,
+            ag: add(self.ag, o.ag),
+            cp: add(self.cp, o.cp),
+        }
+    }
 }
 
 /// The micro-batches' loss sums, in micro-batch order, with how many had `L_ag` and `L_cp`.
@@ -177,8 +199,8 @@ fn recomputation(opt: &AdamW) -> Recomputation {
 }
 
 /// One micro-batch (`batch`, read at data position `pos`): the model over the current
-/// parameters, the loss and its backward, the gradients added to `acc`. A non-finite loss
-/// stops before the backward.
+/// parameters, the loss and its backward (over `opts.shards` row shards at once), the
+/// gradients added to `acc`. A non-finite loss stops before the backward.
 fn micro_batch(
     ctx: &MicroContext<'_>,
     batch: &Batch,
@@ -186,35 +208,232 @@ fn micro_batch(
     rng: &mut impl Rng,
     acc: &mut Option<Grads>,
 ) -> Result<MicroLosses> {
+    let shards = ctx.opts.shards.clamp(1, batch.len().max(1));
+    let (g, losses) = if shards == 1 {
+        forward_backward(ctx, batch, None, pos, rng)?
+    } else {
+        sharded(ctx, batch, shards, pos, rng)?
+    };
+    match acc.as_mut() {
+        Some(a) => a.accumulate(&g)?,
+        None => *acc = Some(g),
+    }
+    Ok(losses)
+}
+
+/// A shard's share of each term of the whole micro-batch's loss: `L_π0` is a mean over rows,
+/// `L_ag` and `L_cp` means over the rows with a target, so the micro-batch's loss is the sum
+/// over shards of `pi0·L_π0 + target·(λ_ag·L_ag + λ_cp·L_cp)` of each shard.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct ShardWeights {
+    /// The shard's rows over the micro-batch's.
+    pi0: f64,
+    /// The shard's rows with a target over the micro-batch's (0 when it has none).
+    target: f64,
+}
+
+/// Contiguous `(start, len)` row ranges of `rows` rows in `shards` parts, sizes differing by
+/// at most one, the longer first.
+fn shard_ranges(rows: usize, shards: usize) -> Vec<(usize, usize)> {
+    let (q, r) = (rows / shards, rows % shards);
+    let mut start = 0;
+    (0..shards)
+        .map(|i| {
+            let len = q + usize::from(i < r);
+            let range = (start, len);
+            start += len;
+            range
+        })
+        .filter(|&(_, len)| len > 0)
+        .collect()
+}
+
+/// [`micro_batch`] over row shards in parallel. The noise and time are drawn for the whole
+/// micro-batch first, in the order the unsharded loss draws them, so both see the same draws;
+/// the shards' gradients and losses are summed in row order.
+fn sharded(
+    ctx: &MicroContext<'_>,
+    batch: &Batch,
+    shards: usize,
+    pos: u64,
+    rng: &mut impl Rng,
+) -> Result<(Grads, MicroLosses)> {
+    batch.validate(ctx.cfg)?;
+    let mut whole = batch.clone();
+    if whole.noise.is_none() {
+        let a = &whole.actions;
+        whole.noise = Some(sample_noise(rng, a.dims(), a.device())?);
+    }
+    if whole.time.is_none() {
+        whole.time = Some(sample_time(rng, whole.len()));
+    }
+    let targets = whole.grounding.iter().filter(|t| t.is_some()).count();
+    let parts = shard_ranges(whole.len(), shards)
+        .into_iter()
+        .map(|(start, len)| {
+            let part = whole.rows(start, len)?;
+            let own = part.grounding.iter().filter(|t| t.is_some()).count();
+            let w = ShardWeights {
+                pi0: len as f64 / whole.len() as f64,
+                target: if targets == 0 {
+                    0.0
+                } else {
+                    own as f64 / targets as f64
+                },
+            };
+            Ok((part, w))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let pools = shard_pools(parts.len())?;
+    let run = |(part, w): &(Batch, ShardWeights), pool: &rayon::ThreadPool| {
+        pool.install(|| {
+            // Noise and time are in the part: the loss draws nothing from this generator.
+            let mut unused = rand::rngs::StdRng::seed_from_u64(0);
+            forward_backward(ctx, part, Some(*w), pos, &mut unused)
+        })
+    };
+    let done: Vec<Result<(Grads, MicroLosses)>> = std::thread::scope(|s| {
+        let others: Vec<_> = parts[1..]
+            .iter()
+            .zip(&pools[1..])
+            .map(|(p, pool)| s.spawn(move || run(p, pool)))
+            .collect();
+        let mut done = vec![run(&parts[0], &pools[0])];
+        for h in others {
+            done.push(
+                h.join()
+                    .unwrap_or_else(|_| Err(Error::internal("a shard's thread panicked"))),
+            );
+        }
+        done
+    });
+    let mut total: Option<(Grads, MicroLosses)> = None;
+    for r in done {
+        let (g, l) = r?;
+        total = Some(match total {
+            None => (g, l),
+            Some((mut acc, sum)) => {
+                acc.accumulate(&g)?;
+                (acc, sum.plus(&l))
+            }
+        });
+    }
+    total.ok_or_else(|| Error::internal("a micro-batch without rows"))
+}
+
+/// One thread pool per shard, splitting the current pool's threads between them (at least one
+/// each), kept for the process: shards on one shared pool steal each other's fine-grained
+/// tasks and ran slower than one shard at a time.
+fn shard_pools(shards: usize) -> Result<std::sync::Arc<Vec<rayon::ThreadPool>>> {
+    use std::sync::{Arc, Mutex, OnceLock};
+    type Pools = Option<(usize, Arc<Vec<rayon::ThreadPool>>)>;
+    static POOLS: OnceLock<Mutex<Pools>> = OnceLock::new();
+    let threads = (rayon::current_num_threads() / shards).max(1);
+    let mut held = POOLS
+        .get_or_init(|| Mutex::new(None))
+        .lock()
+        .map_err(|_| Error::internal("shard pools poisoned"))?;
+    if let Some((n, p)) = held.as_ref().filter(|(n, _)| *n == shards) {
+        debug_assert_eq!(*n, p.len());
+        return Ok(p.clone());
+    }
+    let pools = (0..shards)
+        .map(|i| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(move |t| format!("shard-{i}-{t}"))
+                .build()
+                .map_err(|e| Error::internal(format!("shard thread pool: {e}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let pools = Arc::new(pools);
+    *held = Some((shards, pools.clone()));
+    Ok(pools)
+}
+
+/// The loss of `batch` (weighted by `w` when it is a shard), its backward and the gradients
+/// of the optimiser's groups. A non-finite loss stops before the backward.
+fn forward_backward(
+    ctx: &MicroContext<'_>,
+    batch: &Batch,
+    w: Option<ShardWeights>,
+    pos: u64,
+    rng: &mut impl Rng,
+) -> Result<(Grads, MicroLosses)> {
     let (opt, opts, step) = (ctx.opt, ctx.opts, ctx.step);
     let mut model = ctx.params.model(ctx.cfg, opts.dtype, ctx.device)?;
     let remat = opts.recompute.then(|| recomputation(opt));
     model.recompute = remat.clone();
     let terms = training_loss(&model, batch, &opts.objectives, rng)?;
-    let loss = terms.total;
-    let l = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-    let ag = match &terms.ag {
-        Some(ag) => Some(ag.to_dtype(DType::F64)?.to_scalar::<f64>()?),
-        None => None,
-    };
-    let cp = match &terms.cp {
-        Some(cp) => Some(cp.to_dtype(DType::F64)?.to_scalar::<f64>()?),
-        None => None,
-    };
-    if !l.is_finite() {
+    let (loss, losses) = weighted(&terms, w, &opts.objectives)?;
+    if !losses.total.is_finite() {
         return Err(Error::input(format!(
-            "non-finite loss {l} at step {step}, batch at data position {pos}; \
-             parameters left unchanged"
+            "non-finite loss {} at step {step}, batch at data position {pos}; \
+             parameters left unchanged",
+            losses.total
         )));
     }
     let mut store = loss.backward()?;
     if let Some(r) = &remat {
         r.sink.drain_into(&mut store)?;
     }
-    let g = Grads::from_store(&opt.groups, &store);
-    match acc.as_mut() {
-        Some(a) => a.accumulate(&g)?,
-        None => *acc = Some(g),
+    Ok((Grads::from_store(&opt.groups, &store), losses))
+}
+
+/// What the backward runs on and the losses to report: the loss terms as they are, or a
+/// shard's weighted share of them (`w`).
+fn weighted(
+    terms: &LossTerms,
+    w: Option<ShardWeights>,
+    obj: &Objectives,
+) -> Result<(Tensor, MicroLosses)> {
+    let value = |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?) };
+    let ag = terms.ag.as_ref().map(value).transpose()?;
+    let cp = terms.cp.as_ref().map(value).transpose()?;
+    let Some(w) = w else {
+        let total = value(&terms.total)?;
+        return Ok((terms.total.clone(), MicroLosses { total, ag, cp }));
+    };
+    let dtype = terms.pi0.dtype();
+    let mut loss = (&terms.pi0 * w.pi0)?;
+    for (term, lambda) in [(&terms.ag, obj.lambda_ag), (&terms.cp, obj.lambda_cp)] {
+        if let Some(t) = term {
+            loss = (loss + (t.to_dtype(dtype)? * (lambda * w.target))?)?;
+        }
     }
-    Ok(MicroLosses { total: l, ag, cp })
+    let total = value(&loss)?;
+    let share = |v: Option<f64>| v.map(|v| v * w.target);
+    Ok((
+        loss,
+        MicroLosses {
+            total,
+            ag: share(ag),
+            cp: share(cp),
+        },
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::shard_ranges;
+
+    #[test]
+    fn shard_ranges_cover_the_rows_in_order() {
+        assert_eq!(shard_ranges(8, 2), vec![(0, 4), (4, 4)]);
+        assert_eq!(shard_ranges(5, 3), vec![(0, 2), (2, 2), (4, 1)]);
+        assert_eq!(shard_ranges(2, 3), vec![(0, 1), (1, 1)]);
+        for rows in 1..12 {
+            for shards in 1..6 {
+                let r = shard_ranges(rows, shards);
+                let (mut next, lens): (usize, Vec<usize>) = (0, r.iter().map(|x| x.1).collect());
+                for &(start, len) in &r {
+                    assert_eq!(start, next);
+                    assert!(len > 0);
+                    next += len;
+                }
+                assert_eq!(next, rows);
+                assert!(lens.iter().max().unwrap() - lens.iter().min().unwrap() <= 1);
+            }
+        }
+    }
 }

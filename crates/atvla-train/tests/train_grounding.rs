@@ -397,3 +397,138 @@ fn grounding_under_recomputation_gives_the_plain_graphs_gradients() {
     }
     assert!(reached > 20, "{reached} gradients compared");
 }
+
+/// One batch from a fixed list, as a data source.
+struct Fixed(Batch, u64);
+
+impl atvla::objective::BatchSource for Fixed {
+    fn next_batch(&mut self) -> atvla::Result<Batch> {
+        self.1 += 1;
+        Ok(self.0.clone())
+    }
+    fn position(&self) -> u64 {
+        self.1
+    }
+    fn seek(&mut self, position: u64) -> atvla::Result<()> {
+        self.1 = position;
+        Ok(())
+    }
+}
+
+/// A step over row shards (computed at once) is the unsharded step: the same losses, gradient
+/// norm and update, on a batch where the shards hold different numbers of targets and crops —
+/// one shard with neither, so that its `L_ag` and `L_cp` are absent and its crop segment is
+/// skipped — and with the noise and time drawn by the step (not given by the batch).
+#[test]
+fn row_shards_give_the_unsharded_step() {
+    use atvla_train::{train_step, AdamW, AdamWConfig, Schedule, SingleProcess, StepOptions};
+    let mut cfg = tiny();
+    cfg.box_head_hidden = Some(16);
+    let mut b = batch(&cfg, 5);
+    b.noise = None;
+    b.time = None;
+    for i in [2, 4] {
+        b.grounding[i] = None;
+    }
+    if let Some(c) = b.crop.as_mut() {
+        c.present = vec![true, false, true, true, false];
+    }
+    let obj = Objectives {
+        lambda_ag: 0.7,
+        lambda_cp: 0.3,
+        near_term: 3,
+    };
+    let run = |shards: usize| {
+        let params = atvla::model::checkpoint::random_params(&cfg, 30, &Device::Cpu).unwrap();
+        let spec = TrainableSpec {
+            registers: true,
+            projector: true,
+            crop_pos_mlp: true,
+            box_head: true,
+            action_head: true,
+            lora: Some(LoraSpec {
+                rank: 2,
+                alpha: 2.0,
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let tp = TrainableParams::new(params, &cfg, &spec, 0.0, 1).unwrap();
+        for (i, l) in tp.adapters.values().enumerate() {
+            let dims = l.b.as_tensor().dims().to_vec();
+            l.b.set(&det(&dims, 700 + i as u64, 0.05)).unwrap();
+        }
+        // AdamW's first update is lr·g/(|g| + eps): with eps ≫ |g| it is g·lr/eps, so the
+        // update shows the gradient itself, not only its sign.
+        let adam = AdamWConfig {
+            eps: 1e6,
+            max_grad_norm: None,
+            ..AdamWConfig::lerobot_pi0()
+        };
+        let mut opt = AdamW::new(adam, tp.groups.clone()).unwrap();
+        let before: Vec<Vec<f32>> = opt
+            .groups
+            .iter()
+            .flat_map(|g| g.params.iter())
+            .map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
+            .collect();
+        let opts = StepOptions {
+            objectives: obj,
+            shards,
+            ..Default::default()
+        };
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(9);
+        let r = train_step(
+            &tp,
+            &cfg,
+            &mut opt,
+            &Schedule::Constant { lr: 1e6 },
+            &mut Fixed(b.clone(), 0),
+            &SingleProcess,
+            &opts,
+            &mut rng,
+        )
+        .unwrap();
+        let delta: Vec<Vec<f64>> = opt
+            .groups
+            .iter()
+            .flat_map(|g| g.params.iter())
+            .zip(&before)
+            .map(|((_, v), b0)| {
+                let now: Vec<f32> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+                now.iter()
+                    .zip(b0)
+                    .map(|(a, b)| *a as f64 - *b as f64)
+                    .collect()
+            })
+            .collect();
+        (r, delta)
+    };
+    let (whole, d_whole) = run(1);
+    assert!(whole.ag_loss.is_some() && whole.cp_loss.is_some());
+    let scale = d_whole.iter().flatten().fold(0f64, |m, x| m.max(x.abs()));
+    assert!(scale > 1e-3, "the update carries the gradient ({scale})");
+    for shards in [2, 3, 5] {
+        let (r, d) = run(shards);
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-5 * a.abs().max(1e-3);
+        assert!(close(whole.loss, r.loss), "{shards}: {whole:?} vs {r:?}");
+        assert!(
+            close(whole.ag_loss.unwrap(), r.ag_loss.unwrap()),
+            "{shards}"
+        );
+        assert!(
+            close(whole.cp_loss.unwrap(), r.cp_loss.unwrap()),
+            "{shards}"
+        );
+        assert!(close(whole.grad_norm, r.grad_norm), "{shards}");
+        let worst = d_whole
+            .iter()
+            .flatten()
+            .zip(d.iter().flatten())
+            .fold(0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(
+            worst <= 1e-4 * scale,
+            "{shards} shards: update differs by {worst} (scale {scale})"
+        );
+    }
+}

@@ -9,6 +9,7 @@ pub mod model;
 pub mod nn;
 pub mod objective;
 pub mod policy;
+pub mod threads;
 
 pub use config::{GemmaConfig, Pi0Config, VisionConfig};
 pub use error::{Error, Result};

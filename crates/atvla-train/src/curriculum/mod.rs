@@ -53,6 +53,9 @@ pub struct Curriculum {
     pub base_dtype: BaseDtype,
     #[serde(default = "yes")]
     pub recompute: bool,
+    /// Row shards of each phase's micro-batches computed at once ([`TrainConfig::shards`]).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub shards: usize,
     /// Checkpoint interval of each phase's run (each also saves after its last step).
     pub save_every: u64,
     #[serde(default = "one_u64")]
@@ -117,6 +120,9 @@ pub struct Objectives {
 
 fn one() -> usize {
     1
+}
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 fn one_u64() -> u64 {
     1
@@ -377,6 +383,7 @@ impl Curriculum {
             base_dtype: self.base_dtype,
             round_export: false,
             recompute: self.recompute,
+            shards: self.shards,
             save_every: self.save_every,
             log_every: self.log_every,
             trainable: p.trainable.clone(),

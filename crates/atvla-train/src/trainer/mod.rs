@@ -161,6 +161,7 @@ impl Trainer {
             dtype,
             recompute: cfg.recompute,
             objectives: data.objectives,
+            shards: cfg.shards,
         };
         Ok(Self {
             schedule: cfg.schedule(),

@@ -183,6 +183,54 @@ impl Batch {
         Ok(())
     }
 
+    /// Rows `start..start + len` as a batch of their own (every per-row field cut alike; the
+    /// crop segment and the region targets kept when the batch has them).
+    pub fn rows(&self, start: usize, len: usize) -> Result<Batch> {
+        let b = self.len();
+        if start + len > b || len == 0 {
+            return Err(Error::input(format!(
+                "rows {start}..{} of a batch of {b}",
+                start + len
+            )));
+        }
+        let range = start..start + len;
+        let cut = |t: &Tensor| t.narrow(0, start, len);
+        fn part<T: Clone>(v: &[T], r: std::ops::Range<usize>, what: &str) -> Result<Vec<T>> {
+            v.get(r.clone()).map(<[T]>::to_vec).ok_or_else(|| {
+                Error::input(format!("batch: {what} has {} rows, not {}", v.len(), r.end))
+            })
+        }
+        Ok(Batch {
+            images: cut(&self.images)?,
+            image_masks: part(&self.image_masks, range.clone(), "image_masks")?,
+            lang_tokens: part(&self.lang_tokens, range.clone(), "lang_tokens")?,
+            lang_masks: part(&self.lang_masks, range.clone(), "lang_masks")?,
+            state: cut(&self.state)?,
+            actions: cut(&self.actions)?,
+            action_is_pad: part(&self.action_is_pad, range.clone(), "action_is_pad")?,
+            action_dim: self.action_dim,
+            noise: self.noise.as_ref().map(cut).transpose()?,
+            time: match &self.time {
+                Some(t) => Some(part(t, range.clone(), "time")?),
+                None => None,
+            },
+            crop: match &self.crop {
+                Some(c) => Some(CropBatch {
+                    images: cut(&c.images)?,
+                    boxes: part(&c.boxes, range.clone(), "crop boxes")?,
+                    present: part(&c.present, range.clone(), "crop present")?,
+                    camera: c.camera,
+                }),
+                None => None,
+            },
+            grounding: if self.grounding.is_empty() {
+                Vec::new()
+            } else {
+                part(&self.grounding, range, "grounding")?
+            },
+        })
+    }
+
     /// The prefix inputs of the model (one `[B, 3, S, S]` tensor per camera).
     pub fn prefix_inputs(&self) -> Result<PrefixInputs> {
         let cams = self.images.dim(1)?;
