@@ -63,6 +63,18 @@ cargo build --workspace --locked -q --example bench_train
 scripts/gpu/check.sh --device cpu --bin "$TARGET/debug/atvla" \
     --train-bin "$TARGET/debug/examples/bench_train" --out "$TARGET/test-sh/gpu-check"
 
+echo "== bench_train --stage2: the AtVLA stage-2 step (2 views, rollout crops, L_ag, L_cp) in 2 row shards"
+"$TARGET/debug/examples/bench_train" --preset tiny-atvla --stage2 --cameras 2 --batch 2 --shards 2 \
+    --steps 2 --dtype f32 > "$TARGET/test-sh/stage2.json"
+python3 - "$TARGET/test-sh/stage2.json" <<'PY'
+import json, math, sys
+d = json.load(open(sys.argv[1]))
+s = d["stage2"]
+assert s["crops"] == "Rollout" and len(s["locate_s"]) == 2 and min(s["locate_s"]) > 0, s
+assert all(math.isfinite(x) for x in d["losses"]) and min(s["train_s"]) > 0, d
+print(f"stage 2: locate {s['locate_s']} s, step {s['train_s']} s, losses {d['losses']}")
+PY
+
 echo "== real openpi-client against atvla serve (tiny random AtVLA, gate firing every step)"
 tests/python/run.sh
 

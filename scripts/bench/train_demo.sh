@@ -11,14 +11,21 @@
 #
 #   scripts/bench/train_demo.sh                      # this checkout's release build
 #   BIN=/path/to/old/atvla BENCH=/path/to/old/bench_train scripts/bench/train_demo.sh
+#   BIN=/path/to/old/atvla BENCH=- SHARDS=1 scripts/bench/train_demo.sh   # the user's run only
 #   THREADS=1 DEMOS=64 STEPS=150 OUT=bench-out/train_demo scripts/bench/train_demo.sh
 #   PROFILE=1 scripts/bench/train_demo.sh            # also: where the training thread's time goes
+#   SHARDS=1 scripts/bench/train_demo.sh             # one shard (builds before row shards: SHARDS=1)
 #
 # BIN / BENCH name other builds (e.g. an older commit's `target/release/atvla` and
 # `examples/bench_train`), so two versions can run side by side on one machine.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 THREADS=${THREADS:-2}
+# Row shards of each batch computed at once (`shards` of the config, as `atvla demo train` sets
+# it); 1 leaves the option out, so builds from before it existed run the same command.
+SHARDS=${SHARDS:-2}
+SHARD_ARGS=()
+[ "$SHARDS" != 1 ] && SHARD_ARGS=(--shards "$SHARDS")
 DEMOS=${DEMOS:-64}
 STEPS=${STEPS:-150}
 OUT=${OUT:-bench-out/train_demo}
@@ -32,9 +39,14 @@ BENCH=${BENCH:-$TARGET/release/examples/bench_train}
 mkdir -p "$OUT"
 uptime | tee "$OUT/uptime"
 
+if [ "$BENCH" = - ]; then
+  # Builds whose bench_train predates `--preset demo --full` (before 2026-12-22) time the
+  # user's run below only.
+  echo "== bench_train skipped (BENCH=-)"
+else
 echo "== bench_train --preset demo --full (synthetic batch of 8)"
 RAYON_NUM_THREADS=$THREADS "$BENCH" --preset demo --full --dtype f32 --recompute off \
-  --batch 8 --steps 40 > "$OUT/bench_train.json" 2> "$OUT/bench_train.stderr"
+  --batch 8 --steps 40 "${SHARD_ARGS[@]}" > "$OUT/bench_train.json" 2> "$OUT/bench_train.stderr"
 python3 - "$OUT/bench_train.json" <<'PY'
 import json, statistics, sys
 d = json.load(open(sys.argv[1]))
@@ -44,6 +56,7 @@ for k in ("step_gflop", "achieved_gflop_s", "sgemm_gflop_s_model_shape", "sgemm_
     if k in d:
         print(f"{k} {d[k]:.2f}")
 PY
+fi
 
 DATA=$OUT/data
 if [ ! -f "$DATA/seeds.json" ]; then
@@ -53,10 +66,10 @@ fi
 rm -rf "$OUT/base"
 "$BIN" dev init-random --preset demo --out "$OUT/base" --seed 0 --init train > "$OUT/init.log" 2>&1
 # The demo's prompts are in the repository's small tokenizer, as `atvla demo train` uses it.
-cp crates/atvla/tests/fixtures/tokenizer/tokenizer.json "$OUT/base/tokenizer.json"
-python3 - "$OUT/train.json" "$STEPS" <<'PY'
+cp crates/atvla-sim/assets/tokenizer.json "$OUT/base/tokenizer.json"
+python3 - "$OUT/train.json" "$STEPS" "$SHARDS" <<'PY'
 import json, sys
-steps = int(sys.argv[2])
+steps, shards = int(sys.argv[2]), int(sys.argv[3])
 cfg = {
     "steps": steps, "batch_size": 8, "accumulation": 1, "seed": 0, "base_dtype": "f32",
     "recompute": False, "save_every": 1000000, "log_every": 5,
@@ -73,6 +86,8 @@ cfg = {
     "atvla": {"boxes": "boxes.jsonl", "camera": None, "crops": {"kind": "none"},
               "lambda_ag": 1.0, "lambda_cp": 1.0},
 }
+if shards != 1:
+    cfg["shards"] = shards
 json.dump(cfg, open(sys.argv[1], "w"), indent=1)
 PY
 echo "== atvla train, the demo's from-scratch config, $DEMOS demonstrations, $STEPS steps"

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Real-size π0 training step on this CPU (≈3.3 B parameters, random weights), side by side, one
-# process at a time: ours (crates/atvla-train/examples/bench_train.rs: frozen base, LoRA rank 32 in
+# process at a time: ours (crates/atvla-train/examples/bench_train/: frozen base, LoRA rank 32 in
 # SigLIP, Gemma and the expert, the action head in full, per-layer recomputation) and LeRobot
 # 0.6.1's PyTorch step (scripts/bench/lerobot_train_step.py: the same trainable set through PEFT,
 # gradient checkpointing). Same batch size, cameras, thread count and frozen dtype. Peak memory
@@ -10,6 +10,12 @@
 #   scripts/bench/train_realsize.sh                       # batch 4, 1 camera, bf16 base, 5 steps
 #   BATCH=4 STEPS=2 DTYPE=bf16 LOCK=target/bench.lock scripts/bench/train_realsize.sh
 #   SIDES="atvla" scripts/bench/train_realsize.sh         # one side only
+#   SIDES="atvla-stage2" STEPS=3 scripts/bench/train_realsize.sh
+#
+# Sides: `atvla` and `lerobot` (π0 LoRA, the same trainable set), `atvla-stage2` (AtVLA's stage-2
+# step: preset `atvla`, 2 views and a crop segment, L_ag and L_cp on, the paper's stage-2
+# trainable set; CROPS=rollout (default: every row's crop from the deployed locate stage on the
+# current weights, timed apart) or ground-truth; LeRobot has no such step).
 #
 # LOCK: a file to `flock` around each run (a shared machine where one big process runs at a
 # time). LR_MODE: lora (needs `peft`, lerobot[peft]), expert-only or full.
@@ -25,6 +31,7 @@ RANK=${RANK:-32}
 RECOMPUTE=${RECOMPUTE:-on}
 LR_MODE=${LR_MODE:-lora}
 SIDES=${SIDES:-"atvla lerobot"}
+CROPS=${CROPS:-rollout}
 PY=${PY:-.venv-golden/bin/python}
 OUT=${OUT:-bench-out/train_realsize}
 LOCK=${LOCK:-}
@@ -42,6 +49,14 @@ for side in $SIDES; do
       locked /usr/bin/time -v env RAYON_NUM_THREADS="$THREADS" "$BIN" --preset pi0 --dtype "$DTYPE" \
           --lora-rank "$RANK" --recompute "$RECOMPUTE" --batch "$BATCH" --cameras "$CAMERAS" \
           --steps "$STEPS" > "$OUT/atvla.json" 2> "$OUT/atvla.log" || echo "atvla failed: see $OUT/atvla.log"
+      ;;
+    atvla-stage2)
+      cargo build --release -q -p atvla-train --example bench_train
+      BIN=${CARGO_TARGET_DIR:-target}/release/examples/bench_train
+      echo "== atvla stage 2: batch $BATCH, 2 cameras + crops ($CROPS), $DTYPE base, LoRA r=$RANK, recompute $RECOMPUTE"
+      locked /usr/bin/time -v env RAYON_NUM_THREADS="$THREADS" "$BIN" --preset atvla --stage2 --crops "$CROPS" \
+          --dtype "$DTYPE" --lora-rank "$RANK" --recompute "$RECOMPUTE" --batch "$BATCH" --cameras 2 \
+          --steps "$STEPS" > "$OUT/atvla-stage2.json" 2> "$OUT/atvla-stage2.log" || echo "atvla-stage2 failed: see $OUT/atvla-stage2.log"
       ;;
     lerobot)
       if [ ! -x "$PY" ]; then
@@ -61,6 +76,6 @@ for side in $SIDES; do
   tail -n 4 "$OUT/$side.log" | grep -v "^\s" || true
 done
 for side in $SIDES; do
-  [ -s "$OUT/$side.json" ] && grep -E '"(s_per_step|samples_per_s|peak_rss_bytes|params_trainable|params_total)"' "$OUT/$side.json" \
+  [ -s "$OUT/$side.json" ] && grep -E '"(s_per_step|train_s_per_step|samples_per_s|peak_rss_bytes|params_trainable|params_total)"' "$OUT/$side.json" \
       | sed "s/^/$side /"
 done

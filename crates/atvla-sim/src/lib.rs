@@ -28,7 +28,7 @@ use std::path::PathBuf;
 /// (no pre-tokenizer, byte fallback, `<bos>` template), trained by
 /// `scripts/golden/gen_tokenizer_fixture.py`; it holds [`scene::INSTRUCTION`] in fewer tokens
 /// than the demo model's prompt length. The committed demo models were trained with these
-/// bytes, so a rerun of `demo train` reproduces them.
+/// bytes, so a rerun of `demo train` tokenizes their prompts as they were.
 pub const TOKENIZER_JSON: &[u8] = include_bytes!("../assets/tokenizer.json");
 
 #[derive(Debug, thiserror::Error)]

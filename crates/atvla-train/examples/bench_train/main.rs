@@ -19,9 +19,12 @@
 //! Gemma matrices; the vision path, norms, small projections and every trainable tensor stay
 //! f32), `--lora-rank R` [32] (0: no adapters), `--recompute on|off` [on], `--batch B` [4],
 //! `--cameras C` [1], `--steps N` [5: flat memory is seen after step 2], `--seed S` [0],
+//! `--shards N` [1] (row shards of the batch computed at once, `StepOptions::shards`),
 //! `--device cpu|cuda|cuda:N` [cpu] (CUDA needs `--features cuda`). The action head trains in
 //! full as well.
 //! Progress and memory per phase go to stderr.
+
+mod stage2;
 
 use std::cell::RefCell;
 use std::collections::BTreeMap;
@@ -59,6 +62,10 @@ struct Args {
     full: bool,
     /// `cpu`, `cuda` or `cuda:N`.
     device: String,
+    /// Row shards of the batch computed at once (`StepOptions::shards`).
+    shards: usize,
+    /// The AtVLA stage-2 step ([`stage2`]) with crops from this source.
+    stage2: Option<stage2::Crops>,
 }
 
 fn parse_args() -> anyhow::Result<Args> {
@@ -74,7 +81,10 @@ fn parse_args() -> anyhow::Result<Args> {
         seed: 0,
         full: false,
         device: "cpu".into(),
+        shards: 1,
+        stage2: None,
     };
+    let mut crops = stage2::Crops::Rollout;
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let mut value = || it.next().with_context(|| format!("{flag} needs a value"));
@@ -101,12 +111,30 @@ fn parse_args() -> anyhow::Result<Args> {
             "--steps" => a.steps = value()?.parse().context("--steps")?,
             "--seed" => a.seed = value()?.parse().context("--seed")?,
             "--device" => a.device = value()?,
+            "--shards" => a.shards = value()?.parse().context("--shards")?,
+            "--stage2" => a.stage2 = Some(crops),
+            "--crops" => crops = value()?.parse()?,
             "--full" => a.full = true,
-            other => bail!("unknown option `{other}` (see the doc comment of bench_train.rs)"),
+            other => bail!(
+                "unknown option `{other}` (see the doc comment of examples/bench_train/main.rs)"
+            ),
         }
     }
     if a.batch == 0 || a.cameras == 0 || a.steps == 0 {
         bail!("--batch, --cameras and --steps must be at least 1");
+    }
+    if a.stage2.is_some() {
+        a.stage2 = Some(crops);
+        if a.cameras < 2 {
+            bail!("--stage2 runs two views: add --cameras 2");
+        }
+    }
+    if a.shards == 0 || a.shards > a.batch {
+        bail!(
+            "--shards must be 1..={} (the batch), got {}",
+            a.batch,
+            a.shards
+        );
     }
     Ok(a)
 }
@@ -294,6 +322,8 @@ fn synthetic_batch(cfg: &Pi0Config, b: usize, cams: usize, dev: &Device) -> anyh
 
 fn main() -> anyhow::Result<()> {
     atvla::alloc::keep_freed_pages();
+    // As the `atvla` binary trains (see `atvla::threads`).
+    atvla::threads::elementwise_on_calling_thread();
     let args = parse_args()?;
     let dev = match args.device.as_str() {
         "cpu" => Device::Cpu,
@@ -319,6 +349,10 @@ fn main() -> anyhow::Result<()> {
         Some(dir) => load_config(dir)?,
         None => Pi0Config::preset(&args.preset)?,
     };
+    let cfg = match args.stage2 {
+        Some(_) => stage2::config(cfg)?,
+        None => cfg,
+    };
     let mat = Materialize {
         weights: weights.as_ref(),
         seed: RefCell::new(args.seed),
@@ -329,16 +363,28 @@ fn main() -> anyhow::Result<()> {
     let total: usize = base.values().map(|t| t.elem_count()).sum();
     phase("base loaded");
 
-    let spec = TrainableSpec {
-        action_head: true,
-        full: args.full,
-        freeze_vision: args.full,
-        lora: (!args.full && args.lora_rank > 0).then(|| LoraSpec {
-            rank: args.lora_rank,
-            alpha: args.lora_rank as f64,
-            ..Default::default()
-        }),
+    let lora = (!args.full && args.lora_rank > 0).then(|| LoraSpec {
+        rank: args.lora_rank,
+        alpha: args.lora_rank as f64,
         ..Default::default()
+    });
+    let spec = match args.stage2 {
+        // The `atvla-paper` curriculum's stage 2.
+        Some(_) => TrainableSpec {
+            registers: true,
+            projector: true,
+            crop_pos_mlp: true,
+            box_head: true,
+            lora,
+            ..Default::default()
+        },
+        None => TrainableSpec {
+            action_head: true,
+            full: args.full,
+            freeze_vision: args.full,
+            lora,
+            ..Default::default()
+        },
     };
     let params = TrainableParams::new(base, &cfg, &spec, 0.01, args.seed)?;
     let trainable: usize = params
@@ -350,16 +396,30 @@ fn main() -> anyhow::Result<()> {
     let load_s = t_load.elapsed().as_secs_f64();
     phase("trainable set built");
 
-    let mut source = Synthetic {
-        batch: synthetic_batch(&cfg, args.batch, args.cameras, &dev)?,
-        pos: 0,
+    let batch = synthetic_batch(&cfg, args.batch, args.cameras, &dev)?;
+    let mut stage2_source = match args.stage2 {
+        Some(crops) => Some(stage2::Stage2Source::new(
+            batch.clone(),
+            crops,
+            &params,
+            &cfg,
+            args.dtype,
+            &dev,
+        )?),
+        None => None,
     };
+    let mut synthetic = Synthetic { batch, pos: 0 };
     let opts = StepOptions {
         accumulation: 1,
         dtype: args.dtype,
         recompute: args.recompute,
-        ..Default::default()
+        shards: args.shards,
+        objectives: match args.stage2 {
+            Some(_) => stage2::objectives(),
+            None => Default::default(),
+        },
     };
+    let mut locate_s = Vec::with_capacity(args.steps);
     let sched = Schedule::Constant { lr: 2.5e-5 };
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(args.seed);
     let mut step_s = Vec::with_capacity(args.steps);
@@ -367,17 +427,24 @@ fn main() -> anyhow::Result<()> {
     let mut rss = Vec::with_capacity(args.steps);
     for i in 0..args.steps {
         let t = Instant::now();
+        let source: &mut dyn BatchSource = match stage2_source.as_mut() {
+            Some(s) => s,
+            None => &mut synthetic,
+        };
         let r = train_step(
             &params,
             &cfg,
             &mut opt,
             &sched,
-            &mut source,
+            source,
             &SingleProcess,
             &opts,
             &mut rng,
         )?;
         step_s.push(t.elapsed().as_secs_f64());
+        if let Some(s) = &stage2_source {
+            locate_s.push(s.locate_s.get());
+        }
         losses.push(r.loss);
         rss.push(proc_status_bytes("VmRSS"));
         phase(&format!(
@@ -403,12 +470,26 @@ fn main() -> anyhow::Result<()> {
     // A matrix trained in full costs its forward product, dX and dW (3×); a frozen one that
     // the gradient passes through, forward and dX (2×: LoRA's bases, adapters not counted); a
     // frozen tower no gradient reaches (the vision tower under `--full`), the forward alone.
-    let (vision_f, rest_f) = forward_flops(&cfg, args.cameras);
+    // Stage 2's crop segment is one more view's tokens through the vision tower and Gemma; the
+    // locate stage (inference, before the step) is timed apart and not counted.
+    let views = args.cameras + usize::from(args.stage2.is_some());
+    let (vision_f, rest_f) = forward_flops(&cfg, views);
     let (vision_factor, rest_factor) = if args.full { (1.0, 3.0) } else { (2.0, 2.0) };
     let step_gflop = args.batch as f64 * (vision_factor * vision_f + rest_factor * rest_f) / 1e9;
     // The machine's sgemm on this model's widest product (the prefix rows of a batch through
     // Gemma's gate/up projection) and on a large square, in the same run.
-    let rows = args.batch * (args.cameras * cfg.vision.tokens_per_view() + cfg.max_token_len);
+    let rows = args.batch * (views * cfg.vision.tokens_per_view() + cfg.max_token_len);
+    let train_s: Vec<f64> = step_s
+        .iter()
+        .zip(locate_s.iter().chain(std::iter::repeat(&0.0)))
+        .map(|(s, l)| s - l)
+        .collect();
+    let steady_train = if train_s.len() > 1 {
+        &train_s[1..]
+    } else {
+        &train_s[..]
+    };
+    let mean_train_s = steady_train.iter().sum::<f64>() / steady_train.len() as f64;
     let sgemm_model = sgemm_gflops(rows, cfg.llm.width, 2 * cfg.llm.mlp_dim, &dev)?;
     let sgemm_square = sgemm_gflops(1024, 1024, 1024, &dev)?;
     let report = serde_json::json!({
@@ -418,8 +499,22 @@ fn main() -> anyhow::Result<()> {
         "dtype": format!("{:?}", args.dtype).to_lowercase(),
         "lora_rank": if args.full { 0 } else { args.lora_rank },
         "lora_towers": if args.full { vec![] } else { vec!["siglip", "gemma", "expert"] },
-        "full_train": if args.full { vec!["all but the vision tower"] } else { vec!["action_head"] },
+        "full_train": match (args.full, args.stage2.is_some()) {
+            (true, _) => vec!["all but the vision tower"],
+            (false, true) => vec!["registers", "projector", "crop_pos_mlp", "box_head"],
+            (false, false) => vec!["action_head"],
+        },
+        "stage2": args.stage2.map(|c| serde_json::json!({
+            "crops": format!("{c:?}"),
+            "lambda_ag": stage2::objectives().lambda_ag,
+            "lambda_cp": stage2::objectives().lambda_cp,
+            "near_term": stage2::NEAR_TERM,
+            "locate_s": locate_s,
+            "train_s": train_s,
+            "train_s_per_step": mean_train_s,
+        })),
         "recompute": args.recompute,
+        "shards": args.shards,
         "batch": args.batch,
         "cameras": args.cameras,
         "steps": args.steps,
@@ -433,7 +528,7 @@ fn main() -> anyhow::Result<()> {
         "rss_after_step_bytes": rss,
         "rss_growth_after_step2_bytes": growth,
         "step_gflop": step_gflop,
-        "achieved_gflop_s": step_gflop / mean_s,
+        "achieved_gflop_s": step_gflop / mean_train_s,
         "sgemm_gflop_s_model_shape": sgemm_model,
         "sgemm_model_shape_mkn": [rows, cfg.llm.width, 2 * cfg.llm.mlp_dim],
         "sgemm_gflop_s_1024": sgemm_square,
