@@ -98,7 +98,10 @@ impl ImageF32 {
 /// torch's CPU kernel for float tensors computes them: its `scale * (dst + 0.5) - 0.5` is compiled
 /// with FMA contraction, so we use `mul_add` (at source indices near 128 one f32 ulp is 7.6e-6, and
 /// the unfused form is visibly off against LeRobot fixtures).
-fn linear_taps(in_len: usize, out_len: usize) -> Vec<(usize, usize, f32, f32)> {
+/// One output pixel's two source indices and their weights along an axis.
+type Tap = (usize, usize, f32, f32);
+
+fn linear_taps(in_len: usize, out_len: usize) -> Vec<Tap> {
     let scale = in_len as f32 / out_len as f32;
     (0..out_len)
         .map(|d| {
@@ -136,19 +139,7 @@ pub fn resize_with_pad(
     } else {
         let ty = linear_taps(img.height, g.new_h);
         let tx = linear_taps(img.width, g.new_w);
-        for ch in 0..CHANNELS {
-            let px = |r: usize, c: usize| unit(img.data[(r * img.width + c) * CHANNELS + ch]);
-            for (r, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
-                for (c, &(x0, x1, wx0, wx1)) in tx.iter().enumerate() {
-                    // torch evaluates `t0 * w0 + t1 * w1` per axis (width inner, height
-                    // outer), contracted to fma(t0, w0, t1 * w1); mirroring that is bit-exact.
-                    let top = px(y0, x0).mul_add(wx0, px(y0, x1) * wx1);
-                    let bot = px(y1, x0).mul_add(wx0, px(y1, x1) * wx1);
-                    let v = top.mul_add(wy0, bot * wy1).clamp(0.0, 1.0);
-                    data[(ch * out_h + r + g.pad_top) * out_w + c + g.pad_left] = v * 2.0 - 1.0;
-                }
-            }
-        }
+        bilinear(img, &g, (&ty, &tx), &mut data);
     }
     Ok((
         ImageF32 {
@@ -158,6 +149,44 @@ pub fn resize_with_pad(
         },
         g,
     ))
+}
+
+/// The bilinear part of [`resize_with_pad`] into `data` (`[3, out_h, out_w]`), with the FMA
+/// instructions where the CPU has them: `f32::mul_add` is an exact fused multiply-add either
+/// way, but without the target feature it compiles to a call to `fmaf` per use (≈ 8 % of a
+/// demo-size training run's samples, in the loader's workers).
+fn bilinear(img: &RgbImage, g: &ResizePad, taps: (&[Tap], &[Tap]), data: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has FMA (checked just above), the one feature the function enables.
+        return unsafe { bilinear_fma(img, g, taps, data) };
+    }
+    bilinear_body(img, g, taps, data)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "fma")]
+unsafe fn bilinear_fma(img: &RgbImage, g: &ResizePad, taps: (&[Tap], &[Tap]), data: &mut [f32]) {
+    bilinear_body(img, g, taps, data)
+}
+
+#[inline(always)]
+fn bilinear_body(img: &RgbImage, g: &ResizePad, (ty, tx): (&[Tap], &[Tap]), data: &mut [f32]) {
+    let (out_h, out_w) = (g.out_h, g.out_w);
+    let unit = |v: u8| f32::from(v) / 255.0;
+    for ch in 0..CHANNELS {
+        let px = |r: usize, c: usize| unit(img.data[(r * img.width + c) * CHANNELS + ch]);
+        for (r, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
+            for (c, &(x0, x1, wx0, wx1)) in tx.iter().enumerate() {
+                // torch evaluates `t0 * w0 + t1 * w1` per axis (width inner, height
+                // outer), contracted to fma(t0, w0, t1 * w1); mirroring that is bit-exact.
+                let top = px(y0, x0).mul_add(wx0, px(y0, x1) * wx1);
+                let bot = px(y1, x0).mul_add(wx0, px(y1, x1) * wx1);
+                let v = top.mul_add(wy0, bot * wy1).clamp(0.0, 1.0);
+                data[(ch * out_h + r + g.pad_top) * out_w + c + g.pad_left] = v * 2.0 - 1.0;
+            }
+        }
+    }
 }
 
 /// Crops the float box `b = [x1, y1, x2, y2]` (original-image pixel-edge coordinates) from `img`
@@ -340,6 +369,28 @@ mod tests {
 
     fn random_image(rng: &mut impl Rng, h: usize, w: usize) -> RgbImage {
         RgbImage::new(h, w, (0..h * w * 3).map(|_| rng.random()).collect()).unwrap()
+    }
+
+    /// The FMA build of the bilinear kernel and the portable one (`fmaf` calls) give the same
+    /// bits: both fuse each `mul_add` exactly.
+    #[test]
+    fn bilinear_kernel_is_the_same_with_and_without_fma() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let img = random_image(&mut rng, 256, 181);
+        let g = ResizePad::new(256, 181, 224, 224).unwrap();
+        let taps = (
+            linear_taps(img.height, g.new_h),
+            linear_taps(img.width, g.new_w),
+        );
+        let mut fast = vec![-1.0f32; 3 * 224 * 224];
+        let mut plain = fast.clone();
+        bilinear(&img, &g, (&taps.0, &taps.1), &mut fast);
+        bilinear_body(&img, &g, (&taps.0, &taps.1), &mut plain);
+        assert!(fast
+            .iter()
+            .zip(&plain)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
+        assert_eq!(fast, resize_with_pad(&img, 224, 224).unwrap().0.data);
     }
 
     #[test]
