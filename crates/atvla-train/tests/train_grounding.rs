@@ -152,6 +152,14 @@ fn batch(cfg: &Pi0Config, b: usize) -> Batch {
     }
 }
 
+/// Non-zero LoRA `B` factors (PEFT starts them at 0), so that every factor gets a gradient.
+fn nonzero_lora_b(tp: &TrainableParams, seed: u64) {
+    for (i, l) in tp.adapters.values().enumerate() {
+        let dims = l.b.as_tensor().dims().to_vec();
+        l.b.set(&det(&dims, seed + i as u64, 0.05)).unwrap();
+    }
+}
+
 fn scalar(t: &Tensor) -> f64 {
     t.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
 }
@@ -335,11 +343,7 @@ fn grounding_under_recomputation_gives_the_plain_graphs_gradients() {
         ..Default::default()
     };
     let tp = TrainableParams::new(params, &cfg, &spec, 0.0, 1).unwrap();
-    // Non-zero B so that every factor gets a gradient.
-    for (i, l) in tp.adapters.values().enumerate() {
-        let dims = l.b.as_tensor().dims().to_vec();
-        l.b.set(&det(&dims, 500 + i as u64, 0.05)).unwrap();
-    }
+    nonzero_lora_b(&tp, 500);
     let vars: Vec<_> = tp
         .groups
         .iter()
@@ -454,10 +458,7 @@ fn row_shards_give_the_unsharded_step() {
             ..Default::default()
         };
         let tp = TrainableParams::new(params, &cfg, &spec, 0.0, 1).unwrap();
-        for (i, l) in tp.adapters.values().enumerate() {
-            let dims = l.b.as_tensor().dims().to_vec();
-            l.b.set(&det(&dims, 700 + i as u64, 0.05)).unwrap();
-        }
+        nonzero_lora_b(&tp, 700);
         // AdamW's first update is lr·g/(|g| + eps): with eps ≫ |g| it is g·lr/eps, so the
         // update shows the gradient itself, not only its sign.
         let adam = AdamWConfig {

@@ -211,6 +211,21 @@ fn contiguous_slice<'a, T>(v: &'a [T], l: &Layout, what: &str) -> Result<&'a [T]
     Ok(&v[s..e])
 }
 
+/// The values of two contiguous f32 CPU operands (`what` names the op in the error).
+fn f32_operands<'a>(
+    (sa, al): (&'a CpuStorage, &Layout),
+    (sb, bl): (&'a CpuStorage, &Layout),
+    what: &str,
+) -> Result<(&'a [f32], &'a [f32])> {
+    let (CpuStorage::F32(a), CpuStorage::F32(b)) = (sa, sb) else {
+        return Err(candle_core::Error::Msg(format!("{what}: f32 expected")));
+    };
+    Ok((
+        contiguous_slice(a, al, "lhs")?,
+        contiguous_slice(b, bl, "rhs")?,
+    ))
+}
+
 /// candle's own kernel for `C = A·op(B)` on one dtype (the fallback).
 fn candle_matmul(
     a: &CpuStorage,
@@ -497,13 +512,7 @@ impl CustomOp2 for BatchedMatmul {
                 bl.shape()
             )));
         }
-        let (CpuStorage::F32(a), CpuStorage::F32(b)) = (sa, sb) else {
-            return Err(candle_core::Error::Msg("gemm batched: f32 expected".into()));
-        };
-        let (a, b) = (
-            contiguous_slice(a, al, "lhs")?,
-            contiguous_slice(b, bl, "rhs")?,
-        );
+        let (a, b) = f32_operands((sa, al), (sb, bl), "gemm batched")?;
         let mut y = vec![0f32; b0 * b1 * m * n];
         if m * n > 0 {
             // Batches in parallel; each product also splits its columns (rayon nests).
@@ -567,13 +576,7 @@ impl CustomOp2 for TransposedLhs {
                 bl.shape()
             )));
         }
-        let (CpuStorage::F32(a), CpuStorage::F32(b)) = (sa, sb) else {
-            return Err(candle_core::Error::Msg("gemm Aᵀ·B: f32 expected".into()));
-        };
-        let (a, b) = (
-            contiguous_slice(a, al, "lhs")?,
-            contiguous_slice(b, bl, "rhs")?,
-        );
+        let (a, b) = f32_operands((sa, al), (sb, bl), "gemm Aᵀ·B")?;
         let (m, n, k) = (ad[r - 2], ad[r - 1], bd[r - 1]);
         let mut dims = ad[..r - 2].to_vec();
         dims.extend([n, k]);
