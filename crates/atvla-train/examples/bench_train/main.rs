@@ -349,8 +349,9 @@ fn main() -> anyhow::Result<()> {
         Some(dir) => load_config(dir)?,
         None => Pi0Config::preset(&args.preset)?,
     };
-    let cfg = match args.stage2 {
-        Some(_) => stage2::config(cfg)?,
+    let stage = args.stage2.map(|_| stage2::paper_stage2()).transpose()?;
+    let cfg = match &stage {
+        Some(st) => stage2::config(cfg, st)?,
         None => cfg,
     };
     let mat = Materialize {
@@ -368,15 +369,11 @@ fn main() -> anyhow::Result<()> {
         alpha: args.lora_rank as f64,
         ..Default::default()
     });
-    let spec = match args.stage2 {
-        // The `atvla-paper` curriculum's stage 2.
-        Some(_) => TrainableSpec {
-            registers: true,
-            projector: true,
-            crop_pos_mlp: true,
-            box_head: true,
+    let spec = match &stage {
+        // The `atvla-paper` curriculum's stage-2 set, at `--lora-rank`.
+        Some(st) => TrainableSpec {
             lora,
-            ..Default::default()
+            ..st.trainable_spec()
         },
         None => TrainableSpec {
             action_head: true,
@@ -414,8 +411,8 @@ fn main() -> anyhow::Result<()> {
         dtype: args.dtype,
         recompute: args.recompute,
         shards: args.shards,
-        objectives: match args.stage2 {
-            Some(_) => stage2::objectives(),
+        objectives: match &stage {
+            Some(st) => stage2::objectives(st)?,
             None => Default::default(),
         },
     };
@@ -506,9 +503,9 @@ fn main() -> anyhow::Result<()> {
         },
         "stage2": args.stage2.map(|c| serde_json::json!({
             "crops": format!("{c:?}"),
-            "lambda_ag": stage2::objectives().lambda_ag,
-            "lambda_cp": stage2::objectives().lambda_cp,
-            "near_term": stage2::NEAR_TERM,
+            "lambda_ag": opts.objectives.lambda_ag,
+            "lambda_cp": opts.objectives.lambda_cp,
+            "near_term": opts.objectives.near_term,
             "locate_s": locate_s,
             "train_s": train_s,
             "train_s_per_step": mean_train_s,

@@ -47,22 +47,43 @@ impl std::str::FromStr for Crops {
     }
 }
 
-/// The paper's stage-2 objectives (`atvla-paper` curriculum preset).
-pub fn objectives() -> Objectives {
-    Objectives {
-        lambda_ag: 1.0,
-        lambda_cp: 0.1,
-        near_term: NEAR_TERM,
-    }
+/// The `atvla-paper` curriculum's stage-2 phase as a training config: its objectives, its
+/// trainable set and the modules it adds, read from the preset rather than restated here.
+pub fn paper_stage2() -> anyhow::Result<atvla_train::TrainConfig> {
+    let c = atvla_train::Curriculum::preset("atvla-paper")?;
+    let p = c
+        .stages
+        .last()
+        .and_then(|s| s.phases.last())
+        .ok_or_else(|| anyhow::anyhow!("the atvla-paper curriculum has no phase"))?;
+    Ok(c.phase_config(p))
 }
 
-/// The model of the stage-2 step: the preset with the box head `L_cp` trains.
-pub fn config(mut cfg: Pi0Config) -> anyhow::Result<Pi0Config> {
+/// Stage 2's objectives: the preset's `λ_ag` and `λ_cp` over the first [`NEAR_TERM`] actions.
+pub fn objectives(stage: &atvla_train::TrainConfig) -> anyhow::Result<Objectives> {
+    let a = stage
+        .atvla
+        .as_ref()
+        .ok_or_else(|| anyhow::anyhow!("the stage-2 phase has no AtVLA objectives"))?;
+    Ok(Objectives {
+        lambda_ag: a.lambda_ag,
+        lambda_cp: a.lambda_cp,
+        near_term: NEAR_TERM,
+    })
+}
+
+/// The model of the stage-2 step: the preset with the box head `L_cp` trains (the width the
+/// curriculum adds).
+pub fn config(mut cfg: Pi0Config, stage: &atvla_train::TrainConfig) -> anyhow::Result<Pi0Config> {
     anyhow::ensure!(
         cfg.vision.num_registers > 0 && cfg.crop_pos_hidden.is_some(),
         "--stage2 needs a model with register tokens and the crop-position MLP (--preset atvla)"
     );
-    cfg.box_head_hidden.get_or_insert(256);
+    let width = stage
+        .add
+        .box_head
+        .ok_or_else(|| anyhow::anyhow!("the stage-2 phase adds no box head"))?;
+    cfg.box_head_hidden.get_or_insert(width);
     Ok(cfg)
 }
 
