@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use atvla_eval::report::ProbeFrame;
 use atvla_eval::sim::SimEval;
 use atvla_eval::CropSource;
-use atvla_sim::{record_demos, RecordConfig};
+use atvla_sim::{record_demos, ExpertConfig, RecordConfig, Start};
 use atvla_types::Mode;
 
 use crate::policy_load::PolicyArgs;
@@ -71,6 +71,15 @@ pub(crate) struct RecordArgs {
     pub episodes: u64,
     #[arg(long, default_value_t = 0)]
     pub seed_start: u64,
+    /// Where each episode's effector starts: anywhere (the demo's task) or over-target (just
+    /// above the red plate: the final move and the press alone, a diagnostic of whether a
+    /// policy reads the button).
+    #[arg(long, default_value = "anywhere", value_parser = parse_start)]
+    pub start: Start,
+    /// Standard deviation of the noise on each of the expert's normalised Δx, Δy, Δz commands
+    /// (0: a deterministic expert, whose only variation between demonstrations is the scene).
+    #[arg(long, default_value_t = ExpertConfig::default().noise_std)]
+    pub expert_noise: f64,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -98,6 +107,9 @@ pub(crate) struct EvalArgs {
     /// distractor (that window moved onto a grey distractor plate).
     #[arg(long, default_value = "policy", value_parser = parse_crop)]
     pub crop: CropSource,
+    /// Where each episode's effector starts (as `atvla demo record --start`).
+    #[arg(long, default_value = "anywhere", value_parser = parse_start)]
+    pub start: Start,
     /// Fire with this probability on every call, whatever U_t (the random gate at a given
     /// trigger rate; draws seeded per episode). Mode atvla only.
     #[arg(long, conflicts_with_all = ["tau", "force_refine", "no_refine"])]
@@ -121,6 +133,10 @@ fn parse_crop(s: &str) -> Result<CropSource, String> {
     s.parse()
 }
 
+fn parse_start(s: &str) -> Result<Start, String> {
+    s.parse()
+}
+
 impl EvalArgs {
     /// The library's evaluation these flags describe.
     fn sim_eval(&self) -> Result<SimEval> {
@@ -133,6 +149,7 @@ impl EvalArgs {
             mode: self.mode,
             crop: self.crop,
             random_gate: self.random_gate,
+            start: self.start,
             filmstrips: if self.no_filmstrips {
                 Some(0)
             } else {
@@ -199,7 +216,21 @@ pub(crate) fn record(a: &RecordArgs) -> Result<()> {
         bail!("--episodes must be at least 1");
     }
     let seeds: Vec<u64> = (a.seed_start..a.seed_start + a.episodes).collect();
-    let s = record_demos(&a.out, &seeds, &RecordConfig::default())
+    if !(a.expert_noise.is_finite() && a.expert_noise >= 0.0) {
+        bail!(
+            "--expert-noise must be a non-negative number, got {}",
+            a.expert_noise
+        );
+    }
+    let cfg = RecordConfig {
+        start: a.start,
+        expert: ExpertConfig {
+            noise_std: a.expert_noise,
+            ..ExpertConfig::default()
+        },
+        ..RecordConfig::default()
+    };
+    let s = record_demos(&a.out, &seeds, &cfg)
         .with_context(|| format!("recording into {}", a.out.display()))?;
     println!(
         "{} episodes ({} frames) in {}; boxes {}; the expert failed {} seed(s): {:?}",

@@ -61,6 +61,8 @@ pub(crate) fn record(data: &Path, episodes: u64, seed_start: u64) -> Step {
             out: data.to_path_buf(),
             episodes,
             seed_start,
+            start: atvla_sim::Start::Anywhere,
+            expert_noise: atvla_sim::ExpertConfig::default().noise_std,
         }),
     }
 }

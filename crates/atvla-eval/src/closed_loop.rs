@@ -8,9 +8,10 @@ use atvla::policy::atvla::AtvlaPolicy;
 use atvla::policy::gate::Gate;
 use atvla_embodiment::Embodiment;
 use atvla_sim::env::{
-    detail_distance_px, over_plate, plate_distance_px, Env, SimFrame, ACTION_DIM,
+    detail_distance_px, over_plate, plate_distance_px, Env, SimFrame, Start, ACTION_DIM,
 };
 use atvla_sim::expert::{Expert, ExpertConfig};
+use atvla_sim::scene::{Scene, MAIN_SIZE};
 use atvla_types::{ExternalCrop, Observation};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -253,6 +254,8 @@ pub struct LoopConfig {
     pub replan: usize,
     /// Keep the frame each call saw (for [`crate::filmstrip`]).
     pub keep_frames: bool,
+    /// Where each episode's effector starts.
+    pub start: Start,
 }
 
 /// One episode.
@@ -268,6 +271,13 @@ pub struct Episode {
     /// The episode ended with the effector over the red plate (coarse localisation succeeded).
     #[serde(default)]
     pub reached: bool,
+    /// Where the effector ended, from the red plate's centre (px at 448, x and y).
+    #[serde(default)]
+    pub final_offset_px: [f64; 2],
+    /// Where the button is, from the red plate's centre (px at 448): what a policy that reads
+    /// the button moves by after reaching the centre ([`Summary::aim_slope`]).
+    #[serde(default)]
+    pub button_offset_px: [f64; 2],
     pub calls: Vec<Call>,
     /// The main-camera frame each call saw (when kept).
     #[serde(skip)]
@@ -280,7 +290,7 @@ pub fn run_episode(ctrl: &mut dyn Controller, seed: u64, cfg: &LoopConfig) -> Re
         return Err(Error::Config("replan must be at least 1 action".into()));
     }
     ctrl.reset(seed);
-    let mut env = Env::new(seed);
+    let mut env = Env::with_start(seed, cfg.start);
     let mut obs = env.observe();
     let mut calls = Vec::new();
     let mut frames = Vec::new();
@@ -304,12 +314,41 @@ pub fn run_episode(ctrl: &mut dyn Controller, seed: u64, cfg: &LoopConfig) -> Re
                     instruction: env.instruction().to_string(),
                     final_distance_px: detail_distance_px(env.scene(), env.effector()),
                     reached: over_plate(env.scene(), env.effector()),
+                    final_offset_px: from_plate_centre(env.scene(), env.effector().pos),
+                    button_offset_px: from_plate_centre(env.scene(), env.scene().detail_point()),
                     calls,
                     frames,
                 });
             }
         }
     }
+}
+
+/// `p − the red plate's centre`, in camera pixels (x, y).
+fn from_plate_centre(scene: &Scene, p: impl AsRef<[f64]>) -> [f64; 2] {
+    let (p, c) = (p.as_ref(), scene.target().centre);
+    let px = MAIN_SIZE as f64;
+    [(p[0] - c[0]) * px, (p[1] - c[1]) * px]
+}
+
+/// How far a policy's final position follows the button: the least-squares slope `β` of the
+/// final offsets `f` on the button offsets `b` (both from the red plate's centre, x and y
+/// pooled, through the origin: `f ≈ β·b`), and its standard error, over `episodes` that ended
+/// over the plate. 1: it goes to the button; 0: to the plate's centre whatever the button, as a
+/// policy blind to the button does. `None` with no such episode or no button offset.
+pub fn aim_slope(episodes: &[Episode]) -> Option<(f64, f64)> {
+    let pairs: Vec<(f64, f64)> = episodes
+        .iter()
+        .filter(|e| e.reached)
+        .flat_map(|e| (0..2).map(move |i| (e.button_offset_px[i], e.final_offset_px[i])))
+        .collect();
+    let sbb: f64 = pairs.iter().map(|(b, _)| b * b).sum();
+    if pairs.len() < 2 || sbb <= 0.0 {
+        return None;
+    }
+    let beta = pairs.iter().map(|(b, f)| b * f).sum::<f64>() / sbb;
+    let rss: f64 = pairs.iter().map(|(b, f)| (f - beta * b).powi(2)).sum();
+    Some((beta, (rss / (pairs.len() - 1) as f64 / sbb).sqrt()))
 }
 
 /// The Wilson score interval of `k` successes in `n` trials at normal quantile `z` (1.96 for
@@ -356,9 +395,23 @@ pub struct Summary {
     /// such calls).
     #[serde(default)]
     pub crop_hit_rate: Option<f64>,
+    /// [`aim_slope`]: how far the final position follows the button (1) rather than the
+    /// plate's centre (0), over the episodes that reached the plate, with its standard error.
+    #[serde(default)]
+    pub aim_slope: Option<f64>,
+    #[serde(default)]
+    pub aim_slope_se: Option<f64>,
 }
 
 impl Summary {
+    /// The aim slope for a table: `β ± se`, `-` when undefined.
+    pub fn aim_text(&self) -> String {
+        match (self.aim_slope, self.aim_slope_se) {
+            (Some(b), Some(se)) => format!("{b:.2} ± {se:.2}"),
+            _ => "-".into(),
+        }
+    }
+
     pub fn of(episodes: &[Episode]) -> Self {
         let n = episodes.len();
         let successes = episodes.iter().filter(|e| e.success).count();
@@ -376,6 +429,7 @@ impl Summary {
             (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64)
         };
         let total: f64 = calls.iter().map(|c| c.secs).sum();
+        let aim = aim_slope(episodes);
         Self {
             episodes: n,
             successes,
@@ -412,6 +466,8 @@ impl Summary {
                 (!hits.is_empty())
                     .then(|| hits.iter().filter(|&&h| h).count() as f64 / hits.len() as f64)
             },
+            aim_slope: aim.map(|a| a.0),
+            aim_slope_se: aim.map(|a| a.1),
         }
     }
 }
@@ -467,24 +523,64 @@ mod tests {
         assert_eq!(wilson_interval(0, 0, 1.96), (0.0, 1.0));
     }
 
+    /// The slope reads the button's share in the final offsets, ignores the episodes that
+    /// missed the plate, and is undefined without a button offset.
+    #[test]
+    fn aim_slope_is_the_share_of_the_button_offset_followed() {
+        let ep = |b: [f64; 2], f: [f64; 2], reached: bool| Episode {
+            seed: 0,
+            success: false,
+            steps: 1,
+            instruction: String::new(),
+            final_distance_px: 0.0,
+            reached,
+            final_offset_px: f,
+            button_offset_px: b,
+            calls: Vec::new(),
+            frames: Vec::new(),
+        };
+        let half = [
+            ep([4.0, -2.0], [2.0, -1.0], true),
+            ep([-6.0, 8.0], [-3.0, 4.0], true),
+            ep([10.0, 10.0], [-90.0, 40.0], false),
+        ];
+        let (beta, se) = aim_slope(&half).unwrap();
+        assert!((beta - 0.5).abs() < 1e-12 && se < 1e-12, "{beta} {se}");
+        // Blind: it ends at the plate's centre whatever the button.
+        let blind = [
+            ep([3.0, 0.0], [0.0, 0.0], true),
+            ep([0.0, 5.0], [0.0, 0.0], true),
+        ];
+        assert_eq!(aim_slope(&blind).unwrap().0, 0.0);
+        assert_eq!(aim_slope(&[ep([0.0, 0.0], [1.0, 1.0], true)]), None);
+        assert_eq!(Summary::of(&half).aim_slope, Some(beta));
+    }
+
     /// The loop with the scripted expert reproduces the expert's own success rate: stepping,
     /// termination and success come through unchanged.
     #[test]
     fn the_expert_through_the_loop_succeeds_as_it_does_alone() -> Result<()> {
-        let cfg = LoopConfig {
-            replan: 1,
-            keep_frames: false,
-        };
-        let seeds: Vec<u64> = (1000..1020).collect();
-        let mut expert = ExpertController::new(ExpertConfig::default());
-        let (eps, s) = evaluate(&seeds, &cfg, &mut expert, &mut |_| {})?;
-        for e in &eps {
-            let (ok, steps) = atvla_sim::expert::rollout(e.seed, &ExpertConfig::default())?;
-            assert_eq!((e.success, e.steps), (ok, steps), "seed {}", e.seed);
-            assert_eq!(e.calls.len(), e.steps, "one call per step at replan 1");
+        for start in [Start::Anywhere, Start::OverTarget] {
+            let cfg = LoopConfig {
+                replan: 1,
+                keep_frames: false,
+                start,
+            };
+            let seeds: Vec<u64> = (1000..1020).collect();
+            let mut expert = ExpertController::new(ExpertConfig::default());
+            let (eps, s) = evaluate(&seeds, &cfg, &mut expert, &mut |_| {})?;
+            for e in &eps {
+                let (ok, steps) =
+                    atvla_sim::expert::rollout_from(e.seed, start, &ExpertConfig::default())?;
+                assert_eq!((e.success, e.steps), (ok, steps), "{start} seed {}", e.seed);
+                assert_eq!(e.calls.len(), e.steps, "one call per step at replan 1");
+            }
+            assert!(s.success_rate >= 0.9, "{start}: {s:?}");
+            // The expert presses within 1.5 px of the button: it follows the button fully.
+            let aim = s.aim_slope.expect("episodes over the plate");
+            assert!((aim - 1.0).abs() < 0.1, "{start}: aim slope {aim}");
+            assert_eq!(s.calls, s.steps);
         }
-        assert!(s.success_rate >= 0.9, "{s:?}");
-        assert_eq!(s.calls, s.steps);
         Ok(())
     }
 }

@@ -147,6 +147,8 @@ mod tests {
             instruction: String::new(),
             final_distance_px: 10.0,
             reached: false,
+            final_offset_px: [0.0; 2],
+            button_offset_px: [0.0; 2],
             calls: vec![
                 Call::default(),
                 Call {

@@ -7,6 +7,7 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use atvla::policy::open::Overrides;
+use atvla_sim::Start;
 use atvla_types::Mode;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -37,6 +38,8 @@ pub struct SimEval {
     pub crop: CropSource,
     /// Fire with this probability whatever U_t (the random gate; mode atvla only).
     pub random_gate: Option<f64>,
+    /// Where each episode's effector starts (the demo's task: anywhere).
+    pub start: Start,
     /// Filmstrips of the first this many episodes (`Some(0)`: none; `None`: all).
     pub filmstrips: Option<usize>,
     pub progress: bool,
@@ -57,6 +60,7 @@ impl SimEval {
             mode,
             crop: CropSource::Policy,
             random_gate: None,
+            start: Start::Anywhere,
             filmstrips: None,
             progress: true,
             log_provenance: true,
@@ -108,6 +112,7 @@ pub fn evaluate_dir(e: &SimEval) -> Result<(Vec<Episode>, Summary)> {
     let loop_cfg = LoopConfig {
         replan: knobs.executed,
         keep_frames: strips_left > 0,
+        start: e.start,
     };
     crate::error::create_dir(&e.out)?;
     let strips = e.out.join("filmstrips");
@@ -167,15 +172,17 @@ pub(crate) fn progress_bar(len: u64, shown: bool) -> ProgressBar {
 pub fn summary_table(s: &Summary, mode: Mode) -> String {
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.3}", x));
     format!(
-        "| mode | episodes | success | 95 % CI | reach | trigger rate | refined | crop hit | invalid rollouts | s/step | s/base call | s/refined call |\n\
-         |---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|\n\
-         | {:?} | {} | {:.3} | [{:.3}, {:.3}] | {:.3} | {:.3} | {:.3} | {} | {} | {:.3} | {} | {} |\n",
+        "| mode | episodes | success | 95 % CI | reach | median miss (px) | aim slope (± se) | trigger rate | refined | crop hit | invalid rollouts | s/step | s/base call | s/refined call |\n\
+         |---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n\
+         | {:?} | {} | {:.3} | [{:.3}, {:.3}] | {:.3} | {:.1} | {} | {:.3} | {:.3} | {} | {} | {:.3} | {} | {} |\n",
         mode,
         s.episodes,
         s.success_rate,
         s.success_ci95.0,
         s.success_ci95.1,
         s.reach_rate,
+        s.median_final_distance_px,
+        s.aim_text(),
         s.trigger_rate,
         s.refine_rate,
         opt(s.crop_hit_rate),

@@ -66,6 +66,7 @@ fn the_policy_drives_the_tabletop_through_the_serving_path() {
     let cfg = LoopConfig {
         replan: h,
         keep_frames: true,
+        start: atvla_sim::Start::Anywhere,
     };
     let (eps, s) = evaluate(&[11, 12], &cfg, &mut ctrl, &mut |_| {}).unwrap();
     for e in &eps {
@@ -102,6 +103,7 @@ fn the_oracle_box_is_the_crop_of_every_call() {
     let cfg = LoopConfig {
         replan: ctrl.embodiment.atvla().executed_horizon,
         keep_frames: false,
+        start: atvla_sim::Start::Anywhere,
     };
     let seed = 21;
     let (eps, s) = evaluate(&[seed], &cfg, &mut ctrl, &mut |_| {}).unwrap();
@@ -133,6 +135,7 @@ fn the_controls_move_the_crop_and_randomise_the_gate() {
     let cfg = LoopConfig {
         replan: ctrl.embodiment.atvla().executed_horizon,
         keep_frames: false,
+        start: atvla_sim::Start::Anywhere,
     };
     let seeds: Vec<u64> = (31..39).collect();
     let (eps, s) = evaluate(&seeds, &cfg, &mut ctrl, &mut |_| {}).unwrap();

@@ -25,6 +25,55 @@ pub const Z_MAX: f64 = 1.0;
 pub const MAX_STEPS: usize = 60;
 /// Start heights are drawn from this range; start x, y from `[0.1, 0.9]`.
 pub const START_Z: std::ops::Range<f64> = 0.5..0.8;
+/// [`Start::OverTarget`]: start heights (one or two descents above the expert's hover height).
+pub const OVER_TARGET_Z: std::ops::Range<f64> = 0.09..0.21;
+/// [`Start::OverTarget`]: the start is uniform in a disc of this radius (px at 448) around the
+/// red plate's centre (inside the plate, so coarse localisation is already done).
+pub const OVER_TARGET_RADIUS_PX: f64 = 20.0;
+
+/// Where an episode's effector starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Start {
+    /// Anywhere over the table, high up: the task as the demo defines it (find the plate, then
+    /// press its button).
+    #[default]
+    Anywhere,
+    /// Just above the red plate, near its centre: the precision part alone (every chunk of a
+    /// demonstration holds the button-dependent final move). A diagnostic of whether a policy
+    /// reads the button, not the demo's task.
+    OverTarget,
+}
+
+impl Start {
+    pub const NAMES: [&'static str; 2] = ["anywhere", "over-target"];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Anywhere => "anywhere",
+            Self::OverTarget => "over-target",
+        }
+    }
+}
+
+impl std::fmt::Display for Start {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Start {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "anywhere" => Ok(Self::Anywhere),
+            "over-target" => Ok(Self::OverTarget),
+            other => Err(format!(
+                "unknown start {other:?} (expected one of {})",
+                Self::NAMES.join(", ")
+            )),
+        }
+    }
+}
 /// Dimensions of `observation.state` (`x, y, z, gripper`) and of the action.
 pub const STATE_DIM: usize = 4;
 pub const ACTION_DIM: usize = 4;
@@ -60,6 +109,7 @@ pub struct Progress {
 }
 
 pub struct Env {
+    start: Start,
     scene: Scene,
     effector: Effector,
     steps: usize,
@@ -68,20 +118,37 @@ pub struct Env {
 }
 
 impl Env {
-    /// A fresh episode of `seed` (the layout and the effector's start).
+    /// A fresh episode of `seed` (the layout and the effector's start), starting anywhere.
     pub fn new(seed: u64) -> Self {
+        Self::with_start(seed, Start::Anywhere)
+    }
+
+    /// A fresh episode of `seed` whose effector starts as `start` says (the same layout).
+    pub fn with_start(seed: u64, start: Start) -> Self {
         let scene = Scene::generate(seed);
         // A separate stream so the start does not shift when the layout sampler changes.
         let mut rng = StdRng::seed_from_u64(seed ^ 0x0e1f_ec70_5747_a127);
-        let effector = Effector {
-            pos: [
+        let pos = match start {
+            Start::Anywhere => [
                 rng.random_range(0.1..0.9),
                 rng.random_range(0.1..0.9),
                 rng.random_range(START_Z),
             ],
-            closed: false,
+            Start::OverTarget => {
+                let c = scene.target().centre;
+                // Uniform in the disc: radius by the square root of a uniform draw.
+                let r = OVER_TARGET_RADIUS_PX / MAIN_SIZE as f64 * rng.random::<f64>().sqrt();
+                let phi = std::f64::consts::TAU * rng.random::<f64>();
+                [
+                    c[0] + r * phi.cos(),
+                    c[1] + r * phi.sin(),
+                    rng.random_range(OVER_TARGET_Z),
+                ]
+            }
         };
+        let effector = Effector { pos, closed: false };
         Self {
+            start,
             scene,
             effector,
             steps: 0,
@@ -92,7 +159,7 @@ impl Env {
 
     /// Starts episode `seed` and returns its first observation.
     pub fn reset(&mut self, seed: u64) -> SimFrame {
-        *self = Self::new(seed);
+        *self = Self::with_start(seed, self.start);
         self.observe()
     }
 
@@ -301,5 +368,30 @@ mod tests {
         let c = run(12);
         assert_ne!(a[0].image, c[0].image);
         assert_eq!(a[0].image.data.len(), 448 * 448 * 3);
+    }
+
+    /// The over-target start is on the red plate near its centre, just above hover height, in
+    /// the same layout as the default start; a reset keeps the start it was made with.
+    #[test]
+    fn the_over_target_start_is_just_above_the_plate_in_the_same_layout() {
+        for seed in 0..200 {
+            let env = Env::with_start(seed, Start::OverTarget);
+            assert_eq!(env.scene(), Env::new(seed).scene());
+            let c = env.scene().target().centre;
+            let p = env.effector().pos;
+            let d = (p[0] - c[0]).hypot(p[1] - c[1]) * MAIN_SIZE as f64;
+            assert!(d <= OVER_TARGET_RADIUS_PX, "seed {seed}: {d} px");
+            assert!(OVER_TARGET_Z.contains(&p[2]), "seed {seed}: z {}", p[2]);
+            assert!(over_plate(env.scene(), env.effector()));
+        }
+        let mut env = Env::with_start(3, Start::OverTarget);
+        env.reset(4);
+        assert_eq!(
+            env.effector(),
+            Env::with_start(4, Start::OverTarget).effector()
+        );
+        assert_eq!("over-target".parse::<Start>(), Ok(Start::OverTarget));
+        assert_eq!(Start::Anywhere.to_string(), "anywhere");
+        assert!("nearby".parse::<Start>().is_err());
     }
 }

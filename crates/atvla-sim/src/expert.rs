@@ -14,7 +14,7 @@
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use crate::env::{Env, ACTION_DIM, MAX_STEPS, XY_STEP, Z_CONTACT, Z_STEP};
+use crate::env::{Env, Start, ACTION_DIM, MAX_STEPS, XY_STEP, Z_CONTACT, Z_STEP};
 use crate::render::Effector;
 use crate::scene::{Scene, MAIN_SIZE};
 use crate::SimError;
@@ -145,7 +145,16 @@ impl Expert {
 /// Runs the expert on episode `seed` without rendering; returns whether it succeeded and the
 /// number of steps.
 pub fn rollout(seed: u64, cfg: &ExpertConfig) -> Result<(bool, usize), SimError> {
-    let mut env = Env::new(seed);
+    rollout_from(seed, Start::Anywhere, cfg)
+}
+
+/// [`rollout`] with the effector starting as `start` says.
+pub fn rollout_from(
+    seed: u64,
+    start: Start,
+    cfg: &ExpertConfig,
+) -> Result<(bool, usize), SimError> {
+    let mut env = Env::with_start(seed, start);
     let mut expert = Expert::new(seed, cfg.clone());
     for _ in 0..MAX_STEPS {
         let a = expert.act(env.scene(), env.effector());
@@ -181,6 +190,31 @@ mod tests {
             steps.iter().max().unwrap()
         );
         assert!(rate >= 0.95, "expert success {rate}");
+    }
+
+    /// The over-target start leaves only the pause, the final move and the press, and the
+    /// expert still does them.
+    #[test]
+    fn the_expert_succeeds_from_over_the_target() {
+        let cfg = ExpertConfig::default();
+        let n = 400;
+        let mut ok = 0;
+        let mut steps = Vec::new();
+        for seed in 0..n {
+            let (s, t) = rollout_from(seed, Start::OverTarget, &cfg).unwrap();
+            ok += s as usize;
+            steps.push(t);
+        }
+        steps.sort_unstable();
+        let median = steps[steps.len() / 2];
+        eprintln!(
+            "expert from over the target: {ok}/{n}, steps {}..={} (median {median})",
+            steps[0],
+            steps[steps.len() - 1]
+        );
+        assert!(ok as f64 / n as f64 >= 0.95, "{ok}/{n}");
+        // Short enough that a 10-action chunk from most first frames holds the final move.
+        assert!(median <= 6, "median {median} steps");
     }
 
     #[test]

@@ -16,7 +16,7 @@ pub mod record;
 pub mod render;
 pub mod scene;
 
-pub use env::{Env, Progress, SimFrame, StepResult};
+pub use env::{Env, Progress, SimFrame, Start, StepResult};
 pub use expert::{Expert, ExpertConfig};
 pub use record::{record_demos, RecordConfig, RecordSummary};
 pub use scene::Scene;

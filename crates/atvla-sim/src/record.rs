@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use atvla_dataset::writer::{DatasetWriter, FeatureSpec, Frame, WriterConfig};
 use serde_json::json;
 
-use crate::env::{Env, SimFrame, ACTION_DIM, MAX_STEPS, STATE_DIM};
+use crate::env::{Env, SimFrame, Start, ACTION_DIM, MAX_STEPS, STATE_DIM};
 use crate::expert::{Expert, ExpertConfig};
 use crate::scene::MAIN_SIZE;
 use crate::SimError;
@@ -34,6 +34,8 @@ pub struct RecordConfig {
     pub fps: u32,
     /// Also record the expert's failed episodes (default: only successes are demonstrations).
     pub keep_failures: bool,
+    /// Where each episode's effector starts (default: anywhere, the demo's task).
+    pub start: Start,
 }
 
 impl Default for RecordConfig {
@@ -42,6 +44,7 @@ impl Default for RecordConfig {
             expert: ExpertConfig::default(),
             fps: 10,
             keep_failures: false,
+            start: Start::Anywhere,
         }
     }
 }
@@ -101,7 +104,16 @@ pub struct ExpertEpisode {
 
 /// Runs and renders the expert on episode `seed`.
 pub fn expert_episode(seed: u64, cfg: &ExpertConfig) -> Result<ExpertEpisode, SimError> {
-    let mut env = Env::new(seed);
+    expert_episode_from(seed, Start::Anywhere, cfg)
+}
+
+/// [`expert_episode`] with the effector starting as `start` says.
+pub fn expert_episode_from(
+    seed: u64,
+    start: Start,
+    cfg: &ExpertConfig,
+) -> Result<ExpertEpisode, SimError> {
+    let mut env = Env::with_start(seed, start);
     let mut expert = Expert::new(seed, cfg.clone());
     let mut obs = env.observe();
     let mut steps = Vec::new();
@@ -147,7 +159,7 @@ pub fn record_demos(
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let episodes = seeds
         .chunks(4 * threads)
-        .map(|part| render_batch(part, &cfg.expert, threads));
+        .map(|part| render_batch(part, cfg.start, &cfg.expert, threads));
     for batch in episodes {
         for episode in batch? {
             let ExpertEpisode {
@@ -200,6 +212,7 @@ pub fn record_demos(
 /// The expert episodes of `seeds`, rendered on up to `threads` threads, in the order given.
 fn render_batch(
     seeds: &[u64],
+    start: Start,
     cfg: &ExpertConfig,
     threads: usize,
 ) -> Result<Vec<ExpertEpisode>, SimError> {
@@ -210,7 +223,7 @@ fn render_batch(
             .map(|part| {
                 s.spawn(move || {
                     part.iter()
-                        .map(|&seed| expert_episode(seed, cfg))
+                        .map(|&seed| expert_episode_from(seed, start, cfg))
                         .collect::<Result<Vec<_>, _>>()
                 })
             })

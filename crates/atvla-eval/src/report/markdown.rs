@@ -66,7 +66,10 @@ fn header(r: &Report) -> String {
         s,
         "\nSuccess: a press within 8 px (at 448) of the 4-px button (2 px at the policy's 224 \
          input). Reach: the episode ends with the effector over the red plate (coarse \
-         localisation). Trigger rate: calls whose gate fired. Crop hit: refined calls whose crop \
+         localisation). Aim slope: the least-squares slope of where an episode ended on where \
+         the button is, both from the red plate's centre, over the episodes that reached the \
+         plate (1: it follows the button; 0: it aims at the centre whatever the button, as a \
+         policy blind to the button does). Trigger rate: calls whose gate fired. Crop hit: refined calls whose crop \
          contains the button. Cost: policy wall time per environment step against π0's, on this \
          machine (±0.15 run to run). τ* = {}.\n",
         r.tau.map_or("-".into(), label)

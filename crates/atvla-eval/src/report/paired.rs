@@ -89,8 +89,8 @@ pub(crate) fn table(rows: &[Row]) -> String {
         .map(|r| r.summary.secs_per_step)
         .unwrap_or(0.0);
     let mut t = String::from(
-        "| row | success | 95 % CI | reach (ends over the plate) | median miss (px at 448) | trigger rate | invalid rollouts | crop hit | cost vs π0 |\n\
-         |---|---:|---|---:|---:|---:|---:|---:|---:|\n",
+        "| row | success | 95 % CI | reach (ends over the plate) | median miss (px at 448) | aim slope (± se) | trigger rate | invalid rollouts | crop hit | cost vs π0 |\n\
+         |---|---:|---|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let s = &r.summary;
@@ -101,7 +101,7 @@ pub(crate) fn table(rows: &[Row]) -> String {
         };
         let _ = writeln!(
             t,
-            "| {} | {} / {} | [{:.2}, {:.2}] | {:.2} | {:.1} | {:.2} | {} | {} | {} |",
+            "| {} | {} / {} | [{:.2}, {:.2}] | {:.2} | {:.1} | {} | {:.2} | {} | {} | {} |",
             r.label,
             s.successes,
             s.episodes,
@@ -109,6 +109,7 @@ pub(crate) fn table(rows: &[Row]) -> String {
             s.success_ci95.1,
             s.reach_rate,
             s.median_final_distance_px,
+            s.aim_text(),
             s.trigger_rate,
             s.invalid_rollouts,
             s.crop_hit_rate.map_or("-".into(), |h| format!("{h:.2}")),

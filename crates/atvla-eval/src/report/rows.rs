@@ -189,6 +189,7 @@ pub(crate) fn expert_row(seeds: &[u64]) -> Result<Row> {
     let cfg = LoopConfig {
         replan: 1,
         keep_frames: false,
+        start: atvla_sim::Start::Anywhere,
     };
     let (episodes, summary) = evaluate(seeds, &cfg, &mut expert, &mut |_| {})?;
     Ok(Row {
