@@ -8,10 +8,10 @@ use atvla::policy::atvla::AtvlaPolicy;
 use atvla::policy::gate::Gate;
 use atvla_embodiment::Embodiment;
 use atvla_sim::env::{
-    detail_distance_px, over_plate, plate_distance_px, Env, SimFrame, Start, ACTION_DIM,
+    detail_distance_px, over_plate, plate_distance_px, plate_offset_px, Env, SimFrame, Start,
+    ACTION_DIM,
 };
 use atvla_sim::expert::{Expert, ExpertConfig};
-use atvla_sim::scene::{Scene, MAIN_SIZE};
 use atvla_types::{ExternalCrop, Observation};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -314,21 +314,17 @@ pub fn run_episode(ctrl: &mut dyn Controller, seed: u64, cfg: &LoopConfig) -> Re
                     instruction: env.instruction().to_string(),
                     final_distance_px: detail_distance_px(env.scene(), env.effector()),
                     reached: over_plate(env.scene(), env.effector()),
-                    final_offset_px: from_plate_centre(env.scene(), env.effector().pos),
-                    button_offset_px: from_plate_centre(env.scene(), env.scene().detail_point()),
+                    final_offset_px: {
+                        let [x, y, _] = env.effector().pos;
+                        plate_offset_px(env.scene(), [x, y])
+                    },
+                    button_offset_px: plate_offset_px(env.scene(), env.scene().detail_point()),
                     calls,
                     frames,
                 });
             }
         }
     }
-}
-
-/// `p − the red plate's centre`, in camera pixels (x, y).
-fn from_plate_centre(scene: &Scene, p: impl AsRef<[f64]>) -> [f64; 2] {
-    let (p, c) = (p.as_ref(), scene.target().centre);
-    let px = MAIN_SIZE as f64;
-    [(p[0] - c[0]) * px, (p[1] - c[1]) * px]
 }
 
 /// How far a policy's final position follows the button: the least-squares slope `β` of the

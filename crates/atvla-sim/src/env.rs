@@ -255,6 +255,13 @@ pub fn plate_distance_px(scene: &Scene, e: &Effector) -> f64 {
     (e.pos[0] - c[0]).hypot(e.pos[1] - c[1]) * MAIN_SIZE as f64
 }
 
+/// `p − the red plate's centre` for a table point `p` (x, y), in camera pixels.
+pub fn plate_offset_px(scene: &Scene, p: [f64; 2]) -> [f64; 2] {
+    let c = scene.target().centre;
+    let px = MAIN_SIZE as f64;
+    [(p[0] - c[0]) * px, (p[1] - c[1]) * px]
+}
+
 /// Whether the effector is over the red plate ("reach": coarse localisation succeeded).
 pub fn over_plate(scene: &Scene, e: &Effector) -> bool {
     plate_distance_px(scene, e) <= PLATE_RADIUS_PX
@@ -377,11 +384,10 @@ mod tests {
         for seed in 0..200 {
             let env = Env::with_start(seed, Start::OverTarget);
             assert_eq!(env.scene(), Env::new(seed).scene());
-            let c = env.scene().target().centre;
-            let p = env.effector().pos;
-            let d = (p[0] - c[0]).hypot(p[1] - c[1]) * MAIN_SIZE as f64;
+            let d = plate_distance_px(env.scene(), env.effector());
             assert!(d <= OVER_TARGET_RADIUS_PX, "seed {seed}: {d} px");
-            assert!(OVER_TARGET_Z.contains(&p[2]), "seed {seed}: z {}", p[2]);
+            let z = env.effector().pos[2];
+            assert!(OVER_TARGET_Z.contains(&z), "seed {seed}: z {z}");
             assert!(over_plate(env.scene(), env.effector()));
         }
         let mut env = Env::with_start(3, Start::OverTarget);
