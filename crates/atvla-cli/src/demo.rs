@@ -8,6 +8,7 @@ use anyhow::{bail, Context, Result};
 use atvla_eval::report::ProbeFrame;
 use atvla_eval::sim::SimEval;
 use atvla_eval::CropSource;
+use atvla_sim::record::BoxOn;
 use atvla_sim::{record_demos, ExpertConfig, RecordConfig, Start};
 use atvla_types::Mode;
 
@@ -80,6 +81,16 @@ pub(crate) struct RecordArgs {
     /// (0: a deterministic expert, whose only variation between demonstrations is the scene).
     #[arg(long, default_value_t = ExpertConfig::default().noise_std)]
     pub expert_noise: f64,
+    /// Append the button's offset from the red plate's centre to `observation.state` (6 dims:
+    /// the privileged-state control, which hands a policy the answer as a number; train it with
+    /// an embodiment of 6 state dims and evaluate it with `atvla eval sim --privileged-state`).
+    #[arg(long)]
+    pub privileged_state: bool,
+    /// Where the box sidecar's `box` is centred: plate (b^gt, the task's) or button (the control
+    /// that hands the crop branch the answer by the crop's position; evaluate with `atvla eval
+    /// sim --crop button`).
+    #[arg(long, default_value = "plate", value_parser = parse_box_on)]
+    pub box_on: BoxOn,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -104,12 +115,19 @@ pub(crate) struct EvalArgs {
     /// (the gate still decides when, in mode atvla):
     /// policy (the policy's own: rollout → window search in mode atvla, the oracle box in mode
     /// external-crop), oracle (the frame's ground-truth box b^gt, padded as in training) or
-    /// distractor (that window moved onto a grey distractor plate).
+    /// distractor (that window moved onto a grey distractor plate) or button (that window
+    /// centred on the red plate's button: its position is the answer, for a policy trained on
+    /// `atvla demo record --box-on button`).
     #[arg(long, default_value = "policy", value_parser = parse_crop)]
     pub crop: CropSource,
     /// Where each episode's effector starts (as `atvla demo record --start`).
     #[arg(long, default_value = "anywhere", value_parser = parse_start)]
     pub start: Start,
+    /// Hand the policy the button's offset in its state, as `atvla demo record
+    /// --privileged-state` recorded it (a policy trained on such demonstrations needs it; its
+    /// embodiment has 6 state dims).
+    #[arg(long)]
+    pub privileged_state: bool,
     /// Fire with this probability on every call, whatever U_t (the random gate at a given
     /// trigger rate; draws seeded per episode). Mode atvla only.
     #[arg(long, conflicts_with_all = ["tau", "force_refine", "no_refine"])]
@@ -137,6 +155,10 @@ fn parse_start(s: &str) -> Result<Start, String> {
     s.parse()
 }
 
+fn parse_box_on(s: &str) -> Result<BoxOn, String> {
+    s.parse()
+}
+
 impl EvalArgs {
     /// The library's evaluation these flags describe.
     fn sim_eval(&self) -> Result<SimEval> {
@@ -150,6 +172,7 @@ impl EvalArgs {
             crop: self.crop,
             random_gate: self.random_gate,
             start: self.start,
+            privileged_state: self.privileged_state,
             filmstrips: if self.no_filmstrips {
                 Some(0)
             } else {
@@ -224,6 +247,8 @@ pub(crate) fn record(a: &RecordArgs) -> Result<()> {
     }
     let cfg = RecordConfig {
         start: a.start,
+        privileged_state: a.privileged_state,
+        box_on: a.box_on,
         expert: ExpertConfig {
             noise_std: a.expert_noise,
             ..ExpertConfig::default()

@@ -63,6 +63,8 @@ pub(crate) fn record(data: &Path, episodes: u64, seed_start: u64) -> Step {
             seed_start,
             start: atvla_sim::Start::Anywhere,
             expert_noise: atvla_sim::ExpertConfig::default().noise_std,
+            privileged_state: false,
+            box_on: atvla_sim::record::BoxOn::Plate,
         }),
     }
 }

@@ -71,11 +71,14 @@ pub enum CropSource {
     /// The same window moved onto the grey plate farthest from the red one (is it the crop's
     /// content that helps?).
     Distractor,
+    /// The same window centred on the red plate's button (`Scene::button_box`): a crop whose
+    /// position is the answer, for a policy trained on `atvla demo record --box-on button`.
+    Button,
 }
 
 impl CropSource {
     /// The names `FromStr` reads, as the CLI spells them.
-    pub const NAMES: [&'static str; 3] = ["policy", "oracle", "distractor"];
+    pub const NAMES: [&'static str; 4] = ["policy", "oracle", "distractor", "button"];
 }
 
 impl std::str::FromStr for CropSource {
@@ -86,6 +89,7 @@ impl std::str::FromStr for CropSource {
             "policy" => Ok(CropSource::Policy),
             "oracle" => Ok(CropSource::Oracle),
             "distractor" => Ok(CropSource::Distractor),
+            "button" => Ok(CropSource::Button),
             _ => Err(format!(
                 "unknown crop `{s}`: one of {}",
                 CropSource::NAMES.join(", ")
@@ -104,6 +108,10 @@ pub struct PolicyController {
     /// trigger rate: is `U_t` better than chance at choosing when?). Draws come from the
     /// episode's seed, so rows are paired and reproducible.
     pub random_gate: Option<f64>,
+    /// Append the scene's button offset to the state (`atvla_sim::env::button_offset`): the
+    /// privileged-state control, for a policy trained on `atvla demo record
+    /// --privileged-state` demonstrations.
+    pub privileged_state: bool,
     rng: StdRng,
 }
 
@@ -119,6 +127,7 @@ impl PolicyController {
             embodiment,
             crop,
             random_gate,
+            privileged_state: false,
             rng: StdRng::seed_from_u64(0),
         }
     }
@@ -145,6 +154,17 @@ pub fn box_contains(b: [f32; 4], p: [f64; 2]) -> bool {
     (x1..=x2).contains(&p[0]) && (y1..=y2).contains(&p[1])
 }
 
+/// The raw state a policy is handed: the effector's `[x, y, z, gripper]`, then, for the
+/// privileged-state control, the scene's button offset (as `atvla demo record
+/// --privileged-state` writes it).
+pub fn policy_state(env: &Env, obs: &SimFrame, privileged: bool) -> Vec<f64> {
+    let extra = privileged.then(|| atvla_sim::env::button_offset(env.scene()));
+    atvla_sim::record::state_row(&obs.state, extra)
+        .into_iter()
+        .map(f64::from)
+        .collect()
+}
+
 impl Controller for PolicyController {
     /// The sampler noise (and the random gate) of episode `seed` start from the seed, so
     /// episodes are independent of the order they run in.
@@ -159,7 +179,7 @@ impl Controller for PolicyController {
             let fire = self.rng.random::<f64>() < p;
             self.policy.cfg.gate = if fire { Gate::Always } else { Gate::Never };
         }
-        let raw: Vec<f64> = obs.state.iter().map(|&v| v as f64).collect();
+        let raw = policy_state(env, obs, self.privileged_state);
         let state = self
             .embodiment
             .state(raw)
@@ -173,6 +193,7 @@ impl Controller for PolicyController {
                     .ok_or_else(|| Error::Config("the scene has no distractor".into()))?;
                 Some(env.scene().window_on(i).pad_clip(w, h))
             }
+            CropSource::Button => Some(env.scene().button_box().pad_clip(w, h)),
         };
         let out = self.policy.infer(&Observation {
             images: vec![Some(obs.image.clone())],
@@ -503,6 +524,25 @@ pub fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_privileged_state_is_the_effector_then_the_button_offset() {
+        let env = Env::with_start(7, atvla_sim::Start::OverTarget);
+        let obs = env.observe();
+        let plain = policy_state(&env, &obs, false);
+        assert_eq!(plain, obs.state.map(f64::from).to_vec());
+        let p = policy_state(&env, &obs, true);
+        assert_eq!(p[..4], plain[..]);
+        // The offset in camera pixels is the one the aim slope regresses on.
+        let b = env.scene().detail_point();
+        let want = atvla_sim::env::plate_offset_px(env.scene(), b);
+        let px = atvla_sim::scene::MAIN_SIZE as f64;
+        assert_eq!(p.len(), 6);
+        for i in 0..2 {
+            assert!((p[4 + i] * px - want[i]).abs() < 1e-3, "{p:?} {want:?}");
+        }
+        assert!(p[4].abs() + p[5].abs() > 0.0);
+    }
 
     #[test]
     fn wilson_interval_known_values() {

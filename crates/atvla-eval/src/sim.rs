@@ -40,6 +40,8 @@ pub struct SimEval {
     pub random_gate: Option<f64>,
     /// Where each episode's effector starts (the demo's task: anywhere).
     pub start: Start,
+    /// Hand the policy the button's offset in its state (the privileged-state control).
+    pub privileged_state: bool,
     /// Filmstrips of the first this many episodes (`Some(0)`: none; `None`: all).
     pub filmstrips: Option<usize>,
     pub progress: bool,
@@ -61,6 +63,7 @@ impl SimEval {
             crop: CropSource::Policy,
             random_gate: None,
             start: Start::Anywhere,
+            privileged_state: false,
             filmstrips: None,
             progress: true,
             log_provenance: true,
@@ -107,6 +110,7 @@ pub fn evaluate_dir(e: &SimEval) -> Result<(Vec<Episode>, Summary)> {
     }
     let (policy, embodiment, knobs) = opened.into_policy(e.mode, 0)?;
     let mut ctrl = PolicyController::new(policy, embodiment, e.crop_source(), e.random_gate);
+    ctrl.privileged_state = e.privileged_state;
     let seeds: Vec<u64> = (e.seed_start..e.seed_start + e.episodes).collect();
     let mut strips_left = e.filmstrips.unwrap_or(usize::MAX);
     let loop_cfg = LoopConfig {

@@ -162,6 +162,21 @@ fn the_controls_move_the_crop_and_randomise_the_gate() {
     ctrl.crop = CropSource::Oracle;
     let (_, s) = evaluate(&seeds, &cfg, &mut ctrl, &mut |_| {}).unwrap();
     assert_eq!(s.crop_hit_rate, Some(1.0));
+    // The button crop is the same window centred on the button.
+    ctrl.crop = CropSource::Button;
+    let (eps, s) = evaluate(&seeds, &cfg, &mut ctrl, &mut |_| {}).unwrap();
+    assert_eq!(s.crop_hit_rate, Some(1.0));
+    for e in &eps {
+        let d = atvla_sim::scene::Scene::generate(e.seed).detail_point();
+        for call in &e.calls {
+            let b = call.crop_box.expect("every call cropped");
+            let c = [0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3])].map(f64::from);
+            assert!(
+                (c[0] - d[0]).abs() < 1e-5 && (c[1] - d[1]).abs() < 1e-5,
+                "{b:?} {d:?}"
+            );
+        }
+    }
 
     ctrl.crop = CropSource::Policy;
     ctrl.random_gate = Some(0.5);
@@ -179,4 +194,41 @@ fn the_controls_move_the_crop_and_randomise_the_gate() {
     ctrl.random_gate = Some(0.0);
     let (_, s) = evaluate(&seeds[..3], &cfg, &mut ctrl, &mut |_| {}).unwrap();
     assert_eq!(s.trigger_rate, 0.0);
+}
+
+/// The privileged-state control: its 6-dim state needs an embodiment of 6 state dims (the
+/// task's 4-dim one is refused with the length named), and with one an episode runs.
+#[test]
+fn the_privileged_state_needs_an_embodiment_that_reads_it() {
+    let cfg = LoopConfig {
+        replan: 5,
+        keep_frames: false,
+        start: atvla_sim::Start::OverTarget,
+    };
+    let mut ctrl = controller();
+    ctrl.privileged_state = true;
+    let e = evaluate(&[100_000], &cfg, &mut ctrl, &mut |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("expected 4 state values, got 6"), "{e}");
+
+    let mut spec = ctrl.embodiment.spec().clone();
+    spec.state.dim = 6;
+    spec.norm_stats = None;
+    let unit = |n: usize| Stats {
+        mean: vec![0.0; n],
+        std: vec![1.0; n],
+        q01: None,
+        q99: None,
+    };
+    ctrl.embodiment = Embodiment::from_spec(spec)
+        .unwrap()
+        .with_norm_stats(NormStats {
+            state: Some(unit(6)),
+            actions: Some(unit(4)),
+        })
+        .unwrap();
+    let (eps, _) = evaluate(&[100_000], &cfg, &mut ctrl, &mut |_| {}).unwrap();
+    assert_eq!(eps.len(), 1);
+    assert!(!eps[0].calls.is_empty());
 }

@@ -262,6 +262,19 @@ pub fn plate_offset_px(scene: &Scene, p: [f64; 2]) -> [f64; 2] {
     [(p[0] - c[0]) * px, (p[1] - c[1]) * px]
 }
 
+/// Names of the privileged state dimensions ([`button_offset`]) a diagnostic appends to
+/// `observation.state`.
+pub const PRIVILEGED_STATE_NAMES: [&str; 2] = ["button_dx", "button_dy"];
+
+/// The red plate's button minus its centre (x, y, world units): the answer to the task's
+/// precision part. Appended to the state by the privileged-state control (`atvla demo record
+/// --privileged-state`, `atvla eval sim --privileged-state`), which asks whether a policy
+/// follows the button when it is handed over as a number rather than read from pixels.
+pub fn button_offset(scene: &Scene) -> [f32; 2] {
+    let (b, c) = (scene.detail_point(), scene.target().centre);
+    [(b[0] - c[0]) as f32, (b[1] - c[1]) as f32]
+}
+
 /// Whether the effector is over the red plate ("reach": coarse localisation succeeded).
 pub fn over_plate(scene: &Scene, e: &Effector) -> bool {
     plate_distance_px(scene, e) <= PLATE_RADIUS_PX

@@ -15,9 +15,11 @@ use std::path::{Path, PathBuf};
 use atvla_dataset::writer::{DatasetWriter, FeatureSpec, Frame, WriterConfig};
 use serde_json::json;
 
-use crate::env::{Env, SimFrame, Start, ACTION_DIM, MAX_STEPS, STATE_DIM};
+use crate::env::{
+    button_offset, Env, SimFrame, Start, ACTION_DIM, MAX_STEPS, PRIVILEGED_STATE_NAMES, STATE_DIM,
+};
 use crate::expert::{Expert, ExpertConfig};
-use crate::scene::MAIN_SIZE;
+use crate::scene::{Scene, MAIN_SIZE};
 use crate::SimError;
 
 pub const MAIN_CAMERA: &str = "observation.images.image";
@@ -36,6 +38,41 @@ pub struct RecordConfig {
     pub keep_failures: bool,
     /// Where each episode's effector starts (default: anywhere, the demo's task).
     pub start: Start,
+    /// Append the scene's [`button_offset`] to `observation.state` (6 dims, the
+    /// privileged-state control; default off: the task's 4).
+    pub privileged_state: bool,
+    /// Where the sidecar's `box` is centred (default: the red plate, b^gt).
+    pub box_on: BoxOn,
+}
+
+/// The centre of the sidecar's `box`: the red plate (b^gt, the task's) or its button (the
+/// control that hands the crop branch the answer by the crop's position; `tight_box` stays the
+/// plate's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BoxOn {
+    #[default]
+    Plate,
+    Button,
+}
+
+impl BoxOn {
+    /// The names `FromStr` reads, as the CLI spells them.
+    pub const NAMES: [&'static str; 2] = ["plate", "button"];
+}
+
+impl std::str::FromStr for BoxOn {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "plate" => Ok(BoxOn::Plate),
+            "button" => Ok(BoxOn::Button),
+            _ => Err(format!(
+                "unknown box centre `{s}`: one of {}",
+                BoxOn::NAMES.join(", ")
+            )),
+        }
+    }
 }
 
 impl Default for RecordConfig {
@@ -45,6 +82,8 @@ impl Default for RecordConfig {
             fps: 10,
             keep_failures: false,
             start: Start::Anywhere,
+            privileged_state: false,
+            box_on: BoxOn::Plate,
         }
     }
 }
@@ -60,9 +99,15 @@ pub struct RecordSummary {
     pub frames: usize,
 }
 
-/// The writer's features: the camera at native size, state and action.
-pub fn writer_config(fps: u32) -> WriterConfig {
+/// The writer's features: the camera at native size, state (with the privileged dims when
+/// asked) and action.
+pub fn writer_config(fps: u32, privileged_state: bool) -> WriterConfig {
     let names = |n: &[&str]| Some(n.iter().map(|s| (*s).to_owned()).collect());
+    let mut state_names = vec!["x", "y", "z", "gripper"];
+    debug_assert_eq!(state_names.len(), STATE_DIM);
+    if privileged_state {
+        state_names.extend(PRIVILEGED_STATE_NAMES);
+    }
     let features = BTreeMap::from([
         (
             MAIN_CAMERA.to_owned(),
@@ -74,8 +119,8 @@ pub fn writer_config(fps: u32) -> WriterConfig {
         (
             STATE_KEY.to_owned(),
             FeatureSpec::Vector {
-                dim: STATE_DIM,
-                names: names(&["x", "y", "z", "gripper"]),
+                dim: state_names.len(),
+                names: names(&state_names),
             },
         ),
         (
@@ -145,7 +190,7 @@ pub fn record_demos(
     if seeds.is_empty() {
         return Err(SimError::NoSeeds);
     }
-    let mut writer = DatasetWriter::create(out_dir, writer_config(cfg.fps))?;
+    let mut writer = DatasetWriter::create(out_dir, writer_config(cfg.fps, cfg.privileged_state))?;
     let mut boxes = String::new();
     let mut summary = RecordSummary {
         root: out_dir.to_owned(),
@@ -175,12 +220,19 @@ pub fn record_demos(
                 }
             }
             let ep = summary.episode_seeds.len();
+            // The layout is the seed's whatever the start, so the offset is the episode's.
+            let scene = Scene::generate(seed);
+            let extra = cfg.privileged_state.then(|| button_offset(&scene));
             for (t, (obs, action)) in steps.into_iter().enumerate() {
                 let line = json!({
                     "episode_index": ep,
                     "frame_index": t,
                     "camera": MAIN_CAMERA,
-                    "box": obs.task_box.to_f32(),
+                    "box": match cfg.box_on {
+                        BoxOn::Plate => obs.task_box,
+                        BoxOn::Button => scene.button_box(),
+                    }
+                    .to_f32(),
                     "tight_box": obs.tight_box.to_f32(),
                 });
                 boxes.push_str(&line.to_string());
@@ -188,7 +240,7 @@ pub fn record_demos(
                 writer.add_frame(Frame {
                     images: BTreeMap::from([(MAIN_CAMERA.to_owned(), obs.image)]),
                     vectors: BTreeMap::from([
-                        (STATE_KEY.to_owned(), obs.state.to_vec()),
+                        (STATE_KEY.to_owned(), state_row(&obs.state, extra)),
                         (ACTION_KEY.to_owned(), action.to_vec()),
                     ]),
                     task: task.clone(),
@@ -207,6 +259,13 @@ pub fn record_demos(
     let seeds_json = json!(summary.episode_seeds).to_string();
     write_file(&out_dir.join(SEEDS_FILE), seeds_json.as_bytes())?;
     Ok(summary)
+}
+
+/// One frame's `observation.state`: the effector's, then the privileged dims if any.
+pub fn state_row(state: &[f32; STATE_DIM], privileged: Option<[f32; 2]>) -> Vec<f32> {
+    let mut v = state.to_vec();
+    v.extend(privileged.into_iter().flatten());
+    v
 }
 
 /// The expert episodes of `seeds`, rendered on up to `threads` threads, in the order given.

@@ -140,6 +140,12 @@ impl Scene {
         square_box(self.target().centre, TASK_BOX_SIDE_PX)
     }
 
+    /// The same window centred on the red plate's button instead of its centre: a box whose
+    /// position is the answer (the crop-branch control `atvla demo record --box-on button`).
+    pub fn button_box(&self) -> PixelBox {
+        square_box(self.detail_point(), TASK_BOX_SIDE_PX)
+    }
+
     /// The same window centred on distractor plate `i` (the misplaced-crop control).
     pub fn window_on(&self, i: usize) -> PixelBox {
         square_box(self.plates[i].centre, TASK_BOX_SIDE_PX)

@@ -5,12 +5,13 @@ use atvla_dataset::boxes::Boxes;
 use atvla_dataset::keymap::KeyMap;
 use atvla_dataset::{LeRobotDataset, SampleSpec};
 use atvla_embodiment::{Embodiment, KeyPath};
-use atvla_sim::env::{ACTION_DIM, STATE_DIM};
+use atvla_sim::env::{button_offset, ACTION_DIM, PRIVILEGED_STATE_NAMES, STATE_DIM};
 use atvla_sim::expert::rollout;
 use atvla_sim::record::{
-    record_demos, RecordConfig, ACTION_KEY, BOXES_FILE, MAIN_CAMERA, SEEDS_FILE, STATE_KEY,
+    record_demos, BoxOn, RecordConfig, ACTION_KEY, BOXES_FILE, MAIN_CAMERA, SEEDS_FILE, STATE_KEY,
 };
-use atvla_sim::{Env, ExpertConfig, SimError};
+use atvla_sim::scene::{BUTTON_SPREAD_PX, MAIN_SIZE};
+use atvla_sim::{Env, ExpertConfig, Scene, SimError, Start};
 
 #[test]
 fn demonstrations_round_trip_through_lerobot() {
@@ -82,6 +83,87 @@ fn demonstrations_round_trip_through_lerobot() {
             obs = r.obs;
         }
     }
+}
+
+/// The privileged-state control's recording: the same episodes, with the scene's button offset
+/// appended to every frame's state (constant over the episode, named in `info.json`).
+#[test]
+fn privileged_state_appends_the_button_offset() {
+    let seeds = [3, 4];
+    let dir = tempfile::tempdir().unwrap();
+    let record = |name: &str, privileged_state: bool| {
+        let cfg = RecordConfig {
+            start: Start::OverTarget,
+            privileged_state,
+            ..RecordConfig::default()
+        };
+        let root = dir.path().join(name);
+        record_demos(&root, &seeds, &cfg).unwrap();
+        LeRobotDataset::open(&root).unwrap()
+    };
+    let (plain, privileged) = (record("plain", false), record("privileged", true));
+    assert_eq!(plain.len(), privileged.len());
+    let f = &privileged.info.features[STATE_KEY];
+    assert_eq!(f.shape, vec![STATE_DIM + 2]);
+    assert_eq!(
+        f.names,
+        serde_json::json!(["x", "y", "z", "gripper"]
+            .into_iter()
+            .chain(PRIVILEGED_STATE_NAMES)
+            .collect::<Vec<_>>())
+    );
+    let spec = SampleSpec::default();
+    for i in 0..plain.len() {
+        let (a, b) = (
+            plain.get(i, &spec).unwrap(),
+            privileged.get(i, &spec).unwrap(),
+        );
+        let seed = seeds[a.episode_index as usize];
+        let want = button_offset(&Scene::generate(seed));
+        let (sa, sb) = (&a.values[STATE_KEY].data, &b.values[STATE_KEY].data);
+        assert_eq!(sb.len(), STATE_DIM + 2);
+        assert_eq!(
+            sb[..STATE_DIM],
+            sa[..],
+            "row {i}: the effector's state is unchanged"
+        );
+        assert_eq!(sb[STATE_DIM..], want, "row {i}");
+        assert_eq!(a.values[ACTION_KEY].data, b.values[ACTION_KEY].data);
+        assert_eq!(a.images[MAIN_CAMERA][0], b.images[MAIN_CAMERA][0]);
+    }
+    // The button-centred sidecar: the same window on the button, the tight box the plate's.
+    let cfg = RecordConfig {
+        start: Start::OverTarget,
+        box_on: BoxOn::Button,
+        ..RecordConfig::default()
+    };
+    let root = dir.path().join("button-box");
+    record_demos(&root, &seeds, &cfg).unwrap();
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let boxes = Boxes::read(&root.join(BOXES_FILE), &ds).unwrap();
+    let plain_boxes = Boxes::read(&dir.path().join("plain").join(BOXES_FILE), &plain).unwrap();
+    for (ep, &seed) in seeds.iter().enumerate() {
+        let scene = Scene::generate(seed);
+        let b = boxes.get(ep as i64, 0, MAIN_CAMERA).unwrap();
+        assert_eq!(b, scene.button_box());
+        assert_eq!(
+            plain_boxes.get(ep as i64, 0, MAIN_CAMERA),
+            Some(scene.task_box())
+        );
+        let c = [0.5 * (b.x1 + b.x2), 0.5 * (b.y1 + b.y2)];
+        let d = scene.detail_point().map(|v| v * MAIN_SIZE as f64);
+        assert!(
+            (c[0] - d[0]).abs() < 1e-3 && (c[1] - d[1]).abs() < 1e-3,
+            "{b} {d:?}"
+        );
+    }
+    assert_eq!("button".parse::<BoxOn>(), Ok(BoxOn::Button));
+    assert!("centre".parse::<BoxOn>().is_err());
+
+    // The offset is the button's: within its spread of the red plate's centre, not zero.
+    let o = button_offset(&Scene::generate(seeds[0]));
+    let r = f64::from(o[0]).hypot(f64::from(o[1])) * MAIN_SIZE as f64;
+    assert!(r > 0.0 && r <= BUTTON_SPREAD_PX + 1e-9, "{r}");
 }
 
 #[test]
