@@ -7,7 +7,7 @@
 # loss; then the controls: every parameter trained at the base's rate (full-*.json), and the
 # answer handed over as state numbers (privileged.json, tabletop-privileged.json,
 # privileged_stats.py) or by the crop's position (--box-on button, --crop button). Not a test:
-# about 2 h 45 min on 2 cores (the sum of the pieces as they ran: 3–5 min per recording, 4–6 min
+# about 3 h on 2 cores (the sum of the pieces as they ran: 3–5 min per recording, 4–6 min
 # per 3 000-update run, 10–13 min per 5 000-update full run, 13–20 min per 10 000-update run,
 # 8 min of evaluation). Finished pieces are skipped, so a rerun continues.
 #
@@ -68,6 +68,7 @@ record n0-bb 0 --box-on button
 }
 train n0L-priv n0-priv privileged --norm-stats "$OUT/norm-priv.json"
 train n0L-priv-own n0-priv privileged --norm-stats "$OUT/stats-priv.json" # the data's own stats
+train n0L-priv-seed1 n0-priv privileged --norm-stats "$OUT/norm-priv.json" --seed 1 --save-every 100000
 train n0L-bb n0-bb external-crop
 
 {
@@ -93,6 +94,8 @@ train n0L-bb n0-bb external-crop
   evaluate n0L-priv-mean16 "$(ckpt n0L-priv last)" atvla --privileged-state --samples 16
   evaluate n0L-priv-h1 "$(ckpt n0L-priv last)" pi0 --privileged-state --executed 1
   evaluate n0L-priv-own "$(ckpt n0L-priv-own last)" pi0 --privileged-state
+  evaluate n0L-priv-seed1 "$(ckpt n0L-priv-seed1 last)" pi0 --privileged-state
+  evaluate n0L-priv-seed1-mean4 "$(ckpt n0L-priv-seed1 last)" atvla --privileged-state
   evaluate n0L-button-crop "$(ckpt n0L-bb last)" external-crop --crop button
   # The demonstrations' own scenes and starts.
   SEED_START=0 evaluate train-seeds-pi0 "$(ckpt n0L-pi0 last)" pi0
