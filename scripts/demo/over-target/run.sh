@@ -7,7 +7,7 @@
 # loss; then the controls: every parameter trained at the base's rate (full-*.json), and the
 # answer handed over as state numbers (privileged.json, tabletop-privileged.json,
 # privileged_stats.py) or by the crop's position (--box-on button, --crop button). Not a test:
-# about 3 h on 2 cores (the sum of the pieces as they ran: 3–5 min per recording, 4–6 min
+# about 3 h 20 min on 2 cores (the sum of the pieces as they ran: 3–5 min per recording, 4–6 min
 # per 3 000-update run, 10–13 min per 5 000-update full run, 13–20 min per 10 000-update run,
 # 8 min of evaluation). Finished pieces are skipped, so a rerun continues.
 #
@@ -70,6 +70,7 @@ train n0L-priv n0-priv privileged --norm-stats "$OUT/norm-priv.json"
 train n0L-priv-own n0-priv privileged --norm-stats "$OUT/stats-priv.json" # the data's own stats
 train n0L-priv-seed1 n0-priv privileged --norm-stats "$OUT/norm-priv.json" --seed 1 --save-every 100000
 train n0L-bb n0-bb external-crop
+train n0L-bb-seed1 n0-bb external-crop --seed 1 --save-every 100000
 
 {
   evaluate committed-pi0 "$MODELS/pi0" pi0
@@ -97,6 +98,7 @@ train n0L-bb n0-bb external-crop
   evaluate n0L-priv-seed1 "$(ckpt n0L-priv-seed1 last)" pi0 --privileged-state
   evaluate n0L-priv-seed1-mean4 "$(ckpt n0L-priv-seed1 last)" atvla --privileged-state
   evaluate n0L-button-crop "$(ckpt n0L-bb last)" external-crop --crop button
+  evaluate n0L-button-crop-seed1 "$(ckpt n0L-bb-seed1 last)" external-crop --crop button
   # The demonstrations' own scenes and starts.
   SEED_START=0 evaluate train-seeds-pi0 "$(ckpt n0L-pi0 last)" pi0
   SEED_START=0 evaluate train-seeds-crop "$(ckpt n0L-crop last)" external-crop
