@@ -12,6 +12,16 @@ use atvla_embodiment::{Embodiment, NormStats, Stats};
 use atvla_eval::{evaluate, CropSource, Episode, LoopConfig, PolicyController};
 use candle_core::{DType, Device};
 
+/// Zero-mean, unit-std statistics of `n` dims (the raw values are the model's).
+fn unit(n: usize) -> Stats {
+    Stats {
+        mean: vec![0.0; n],
+        std: vec![1.0; n],
+        q01: None,
+        q99: None,
+    }
+}
+
 fn controller() -> PolicyController {
     let cfg = Pi0Config::preset("tiny-atvla").unwrap();
     let (model, _) = Pi0Model::random(&cfg, 3, DType::F32, &Device::Cpu).unwrap();
@@ -22,12 +32,6 @@ fn controller() -> PolicyController {
         PromptStyle::OpenPi,
     )
     .unwrap();
-    let unit = |n: usize| Stats {
-        mean: vec![0.0; n],
-        std: vec![1.0; n],
-        q01: None,
-        q99: None,
-    };
     let embodiment = Embodiment::preset("tabletop")
         .unwrap()
         .with_norm_stats(NormStats {
@@ -215,12 +219,6 @@ fn the_privileged_state_needs_an_embodiment_that_reads_it() {
     let mut spec = ctrl.embodiment.spec().clone();
     spec.state.dim = 6;
     spec.norm_stats = None;
-    let unit = |n: usize| Stats {
-        mean: vec![0.0; n],
-        std: vec![1.0; n],
-        q01: None,
-        q99: None,
-    };
     ctrl.embodiment = Embodiment::from_spec(spec)
         .unwrap()
         .with_norm_stats(NormStats {

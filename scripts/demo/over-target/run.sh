@@ -114,4 +114,7 @@ train n0L-bb-seed1 n0-bb external-crop --seed 1 --save-every 100000
     python3 "$HERE/paired_loss.py" "$OUT/run-${a%%:*}/stage2/phase-a/metrics.jsonl" \
       "$OUT/run-${a##*:}/stage2/phase-a/metrics.jsonl"
   done
+  echo "placement of the press (episodes that reached the plate): miss from the button"
+  python3 "$HERE/placement.py" "$OUT"/eval/{n0L-pi0-009700,n0L-pi0-mean4,n0L-priv-009700} \
+    "$OUT"/eval/{n0L-priv-mean4,n0L-priv-mean16,n0L-priv-seed1,n0L-priv-seed1-mean4}
 } | tee "$OUT/table.txt"
