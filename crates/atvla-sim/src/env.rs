@@ -29,7 +29,7 @@ pub const START_Z: std::ops::Range<f64> = 0.5..0.8;
 pub const OVER_TARGET_Z: std::ops::Range<f64> = 0.09..0.21;
 /// [`Start::OverTarget`]: the start is uniform in a disc of this radius (px at 448) around the
 /// red plate's centre (inside the plate, so coarse localisation is already done).
-pub const OVER_TARGET_RADIUS_PX: f64 = 20.0;
+pub const OVER_TARGET_RADIUS_PX: f64 = 40.0;
 
 /// Where an episode's effector starts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -312,14 +312,19 @@ mod tests {
         for seed in 0..20 {
             let d = Env::new(seed).scene().detail_point();
             let mut hit = Env::new(seed);
-            let p = touch_at(&mut hit, [d[0] + 5.5 * PX, d[1] - 5.5 * PX]);
-            assert!(p.done && p.success, "seed {seed}: 7.8 px off is a hit");
+            // Half a pixel inside and outside the success radius, diagonally.
+            let (inside, outside) = (
+                (SUCCESS_RADIUS_PX - 0.5) / 2f64.sqrt() * PX,
+                (SUCCESS_RADIUS_PX + 0.5) / 2f64.sqrt() * PX,
+            );
+            let p = touch_at(&mut hit, [d[0] + inside, d[1] - inside]);
+            assert!(p.done && p.success, "seed {seed}: 15.5 px off is a hit");
             assert!(over_plate(hit.scene(), hit.effector()));
             let mut miss = Env::new(seed);
-            let p = touch_at(&mut miss, [d[0] + 6.0 * PX, d[1] + 6.0 * PX]);
-            assert!(p.done && !p.success, "seed {seed}: 8.5 px off is a miss");
+            let p = touch_at(&mut miss, [d[0] + outside, d[1] + outside]);
+            assert!(p.done && !p.success, "seed {seed}: 16.5 px off is a miss");
         }
-        // The plate's centre is on the plate, and misses the button whenever it is > 8 px off.
+        // The plate's centre is on the plate, and misses the button whenever it is > 16 px off.
         let mut missed = 0;
         for seed in 0..200 {
             let mut centre = Env::new(seed);

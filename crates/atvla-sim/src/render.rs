@@ -100,7 +100,7 @@ pub fn render_main(scene: &Scene, e: &Effector) -> RgbImage {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scene::BUTTON_RGB;
+    use crate::scene::{BUTTON_RGB, BUTTON_SIZE_PX};
 
     /// Centroid (continuous pixel coordinates) of the pixels of colour `rgb` within `r` px of `near`.
     fn centroid(img: &RgbImage, rgb: [u8; 3], near: [f64; 2], r: f64) -> ([f64; 2], usize) {
@@ -124,15 +124,15 @@ mod tests {
         for seed in 0..6 {
             let scene = Scene::generate(seed);
             let d = scene.detail_point();
-            // The effector far away: the button is whole, 4 × 4 at its projection.
+            // The effector far away: the button is whole, 6 × 6 at its projection.
             let e = Effector {
                 pos: [0.02, 0.02, 0.5],
                 closed: false,
             };
             let img = render_main(&scene, &e);
             let p = View::main().project(d);
-            let (c, n) = centroid(&img, BUTTON_RGB, p, 5.0);
-            assert_eq!(n, 16, "seed {seed}");
+            let (c, n) = centroid(&img, BUTTON_RGB, p, BUTTON_SIZE_PX);
+            assert_eq!(n, (BUTTON_SIZE_PX * BUTTON_SIZE_PX) as usize, "seed {seed}");
             assert!((c[0] - p[0]).abs() < 1e-9 && (c[1] - p[1]).abs() < 1e-9);
         }
     }

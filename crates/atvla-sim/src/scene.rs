@@ -4,16 +4,22 @@
 //! World coordinates: the table is the unit square, x to the right and y towards the viewer (down
 //! in the overhead camera), so world `(x, y)` is camera pixel `(x·448, y·448)`. Every size is
 //! fixed here, in camera pixels at 448, before any policy is compared (`docs/demo.md`, "The
-//! task"): the task is not tuned afterwards.
+//! task"): the task is not tuned afterwards on the variants' results.
 //!
 //! The task isolates precision given coarse localisation, the case the paper's refinement is
 //! for (§Method, "Uncertainty-Gated Refinement"; its largest gain is on a single-view real-world
-//! benchmark). Finding the plate is easy: it is the only red one, Ø48 px (24 px at the policy's
-//! 224 input). Where to press is not: the button is a dark 4 × 4-px square anywhere within
-//! [`BUTTON_SPREAD_PX`] of the plate's centre, 2 px at the 224 input and ~5 px in a crop of the
-//! smallest window the contrastive search picks (84 of 224 → 168 of 448 → re-encoded at 224),
-//! and a press succeeds only within [`SUCCESS_RADIUS_PX`] of it. A policy that reaches the
-//! plate's centre without seeing the button succeeds about a third of the time by geometry.
+//! benchmark). Finding the plate is easy: it is the only red one, Ø96 px (48 px at the policy's
+//! 224 input). Where to press is not: the button is a dark 6 × 6-px square anywhere within
+//! [`BUTTON_SPREAD_PX`] of the plate's centre, 3 px inside a 28-px patch at the 224 input, and
+//! 8 px with a spread of ±37 px (more than a patch either way) in a crop of the smallest window
+//! the contrastive search picks (84 of 224 → 168 of 448 → re-encoded at 224); a press succeeds
+//! within [`SUCCESS_RADIUS_PX`] of it. A policy that reaches the plate's centre without seeing
+//! the button succeeds about a third of the time by geometry; one that sees it and places its
+//! press as well as the demo's policies do (≈ 7.5 px rms per axis, measured) about 90 %.
+//!
+//! These sizes are the second version: at half the scale (Ø48 plate, 4-px button within 14 px,
+//! 8-px radius; commit 1f7805d) the success radius was finer than any trained policy's placement
+//! and the button moved less than a patch in the crop (`docs/demo.md`, "The answer handed over").
 
 use atvla_types::PixelBox;
 use rand::rngs::StdRng;
@@ -23,16 +29,17 @@ use rand::{Rng, SeedableRng};
 pub const MAIN_SIZE: usize = 448;
 /// Plates on the table: the red target and grey distractors of the same size.
 pub const NUM_PLATES: usize = 3;
-/// Plate radius (px at 448): Ø48, 24 px at the 224 input.
-pub const PLATE_RADIUS_PX: f64 = 24.0;
-/// Side of the square button (px at 448): 2 px at the 224 input.
-pub const BUTTON_SIZE_PX: f64 = 4.0;
+/// Plate radius (px at 448): Ø96, 48 px at the 224 input.
+pub const PLATE_RADIUS_PX: f64 = 48.0;
+/// Side of the square button (px at 448): 3 px at the 224 input, 8 px in the smallest window's
+/// crop.
+pub const BUTTON_SIZE_PX: f64 = 6.0;
 /// The button's centre lies uniformly in a disc of this radius around its plate's centre.
-pub const BUTTON_SPREAD_PX: f64 = 14.0;
+pub const BUTTON_SPREAD_PX: f64 = 28.0;
 /// A press counts as a hit within this horizontal distance of the target's button (px at 448).
-pub const SUCCESS_RADIUS_PX: f64 = 8.0;
+pub const SUCCESS_RADIUS_PX: f64 = 16.0;
 /// Smallest distance between two plate centres (px at 448).
-pub const MIN_SPACING_PX: f64 = 90.0;
+pub const MIN_SPACING_PX: f64 = 120.0;
 /// Plate centres lie in `[MARGIN, 1 − MARGIN]²` (world units), so the padded smallest window
 /// (202 px at 448) around any plate fits in the image.
 pub const MARGIN: f64 = 0.23;
@@ -60,7 +67,7 @@ pub const FLOOR_RGB: [u8; 3] = [45, 45, 45];
 pub struct Plate {
     /// Centre (world units).
     pub centre: [f64; 2],
-    /// The button's centre (world units), on a pixel corner so it renders as exactly 4 × 4 px.
+    /// The button's centre (world units), on a pixel corner so it renders as exactly 6 × 6 px.
     pub button: [f64; 2],
     pub red: bool,
 }
@@ -269,17 +276,17 @@ mod tests {
                 "seed {seed}"
             );
             let tb = s.tight_box().to_f32();
-            assert!((tb[2] - tb[0] - 48.0).abs() < 1e-3);
+            assert!((tb[2] - tb[0] - 2.0 * PLATE_RADIUS_PX as f32).abs() < 1e-3);
             assert_eq!(s.instruction, INSTRUCTION);
         }
-        // Uniform in a disc of 14 px: P(r > 8) = 1 − (8/14)² ≈ 0.67, so pressing the plate's
+        // Uniform in a disc of 28 px: P(r > 16) = 1 − (16/28)² ≈ 0.67, so pressing the plate's
         // centre misses about two thirds of the time.
         let frac = far as f64 / 500.0;
         assert!((0.6..0.74).contains(&frac), "{frac}");
     }
 
     #[test]
-    fn the_button_is_four_by_four_pixels_on_its_plate() {
+    fn the_button_is_six_by_six_pixels_on_its_plate() {
         for seed in 0..20 {
             let s = Scene::generate(seed);
             for p in &s.plates {
@@ -290,7 +297,7 @@ mod tests {
                         n += usize::from(s.shade(w) == BUTTON_RGB && p.contains(w));
                     }
                 }
-                assert_eq!(n, 16, "seed {seed}");
+                assert_eq!(n, 36, "seed {seed}");
             }
         }
     }

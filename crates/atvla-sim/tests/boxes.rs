@@ -63,12 +63,12 @@ fn the_boxes_are_the_rendered_plate() {
                 );
             }
             assert!(
-                plate_px > 1500,
+                plate_px > 6000,
                 "seed {seed} frame {t}: {plate_px} plate pixels"
             );
-            // The button is 4×4 unless the crosshair covers part of it.
+            // The button is 6×6 unless the crosshair covers part of it.
             assert!(
-                (10..=16).contains(&button_px),
+                (24..=36).contains(&button_px),
                 "seed {seed} frame {t}: {button_px} button pixels"
             );
             // b^gt: the smallest window's square on the same centre.
