@@ -149,6 +149,13 @@ fn record_then_evaluate_in_closed_loop() {
     let hit = atvla_eval::closed_loop::box_contains(padded, scene.detail_point());
     assert_eq!(s["refine_rate"], 1.0);
     assert_eq!(s["crop_hit_rate"], if hit { 1.0 } else { 0.0 });
+    // The summary says what produced it.
+    assert_eq!(s["setting"]["crop"], "distractor");
+    assert_eq!(s["setting"]["seed_start"], 7);
+    assert_eq!(s["setting"]["episodes"], 1);
+    assert_eq!(s["setting"]["start"], "anywhere");
+    assert_eq!(s["setting"]["privileged_state"], false);
+    assert_eq!(s["setting"]["gate"], "always");
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(s["episodes"], 1);

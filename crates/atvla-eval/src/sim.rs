@@ -152,8 +152,22 @@ pub fn evaluate_dir(e: &SimEval) -> Result<(Vec<Episode>, Summary)> {
         return Err(x).with_context(|| format!("writing into {}", e.out.display()));
     }
     let path = e.out.join("summary.json");
-    let json =
-        serde_json::to_vec_pretty(&summary).map_err(|x| Error::file(&path, x.to_string()))?;
+    let mut doc = serde_json::to_value(&summary).map_err(|x| Error::file(&path, x.to_string()))?;
+    // What produced the numbers, so a summary read later needs no command line beside it.
+    doc["setting"] = serde_json::json!({
+        "checkpoint": e.checkpoint.display().to_string(),
+        "mode": e.mode.name(),
+        "crop": e.crop_source(),
+        "random_gate": e.random_gate,
+        "start": e.start.name(),
+        "privileged_state": e.privileged_state,
+        "seed_start": e.seed_start,
+        "episodes": e.episodes,
+        "gate": knobs.gate,
+        "samples": knobs.samples,
+        "executed": knobs.executed,
+    });
+    let json = serde_json::to_vec_pretty(&doc).map_err(|x| Error::file(&path, x.to_string()))?;
     crate::error::write(&path, json)?;
     Ok((episodes, summary))
 }

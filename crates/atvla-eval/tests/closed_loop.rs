@@ -166,21 +166,28 @@ fn the_controls_move_the_crop_and_randomise_the_gate() {
     ctrl.crop = CropSource::Oracle;
     let (_, s) = evaluate(&seeds, &cfg, &mut ctrl, &mut |_| {}).unwrap();
     assert_eq!(s.crop_hit_rate, Some(1.0));
-    // The button crop is the same window centred on the button.
+    // The button crop is the same window centred on the button (clipped where the padded
+    // window leaves the image: a button up to 28 px outward of a plate at the margin).
     ctrl.crop = CropSource::Button;
     let (eps, s) = evaluate(&seeds, &cfg, &mut ctrl, &mut |_| {}).unwrap();
     assert_eq!(s.crop_hit_rate, Some(1.0));
+    let mut centred = 0;
     for e in &eps {
         let d = atvla_sim::scene::Scene::generate(e.seed).detail_point();
         for call in &e.calls {
             let b = call.crop_box.expect("every call cropped");
+            if b.iter().any(|&v| v <= 0.0 || v >= 1.0) {
+                continue;
+            }
             let c = [0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3])].map(f64::from);
             assert!(
                 (c[0] - d[0]).abs() < 1e-5 && (c[1] - d[1]).abs() < 1e-5,
                 "{b:?} {d:?}"
             );
+            centred += 1;
         }
     }
+    assert!(centred > 0, "no button crop inside the image");
 
     ctrl.crop = CropSource::Policy;
     ctrl.random_gate = Some(0.5);

@@ -1,6 +1,6 @@
 //! An embedded demonstration task for AtVLA, in Rust: "press the button on the red plate", a
 //! seeded tabletop seen by one camera from above at 448×448, where finding the plate is easy and
-//! the button that decides success is 2 px at the policy's 224 input; a scripted expert with
+//! the button that decides success is 3 px at the policy's 224 input; a scripted expert with
 //! realistic noise that stops over the plate before its final move; and a recorder writing its
 //! demonstrations as a LeRobot v3.0 dataset with the task-relevant box b^gt of every frame.
 //!

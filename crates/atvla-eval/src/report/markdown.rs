@@ -64,7 +64,7 @@ fn header(r: &Report) -> String {
     s += &table(r.rows);
     let _ = writeln!(
         s,
-        "\nSuccess: a press within 8 px (at 448) of the 4-px button (2 px at the policy's 224 \
+        "\nSuccess: a press within {} px (at 448) of the {}-px button ({} px at the policy's 224 \
          input). Reach: the episode ends with the effector over the red plate (coarse \
          localisation). Aim slope: the least-squares slope of where an episode ended on where \
          the button is, both from the red plate's centre, over the episodes that reached the \
@@ -72,6 +72,9 @@ fn header(r: &Report) -> String {
          policy blind to the button does). Trigger rate: calls whose gate fired. Crop hit: refined calls whose crop \
          contains the button. Cost: policy wall time per environment step against π0's, on this \
          machine (±0.15 run to run). τ* = {}.\n",
+        atvla_sim::scene::SUCCESS_RADIUS_PX,
+        atvla_sim::scene::BUTTON_SIZE_PX,
+        atvla_sim::scene::BUTTON_SIZE_PX / 2.0,
         r.tau.map_or("-".into(), label)
     );
     let _ = writeln!(s, "![success](success.png)\n");

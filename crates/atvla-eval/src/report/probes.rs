@@ -52,12 +52,18 @@ pub(crate) struct Probed {
     pub(crate) crop_box: PixelBox,
 }
 
-/// Token indices of the `2 × 2` patches around the centre of a `g × g` grid (after `nr`
-/// registers): where the button lies in a crop centred on the plate (b^gt's crop holds the
-/// button within ±16 px of its centre, a patch is 28 px).
-pub(crate) fn central_patches(g: usize, nr: usize) -> [usize; 4] {
-    let (a, b) = (g / 2 - 1, g / 2);
-    [(a, a), (a, b), (b, a), (b, b)].map(|(r, c)| nr + r * g + c)
+/// Side, in patches, of the central block of b^gt's crop the probes read: where the button lies
+/// in a crop centred on the plate (within ±37 px of the 224 crop's centre, a patch is 28 px, so
+/// a `4 × 4` block, ±56 px, holds every button position).
+pub(crate) const CROP_BLOCK: usize = 4;
+
+/// Token indices of the `k × k` patches around the centre of a `g × g` grid (after `nr`
+/// registers), row-major.
+pub(crate) fn central_patches(g: usize, nr: usize, k: usize) -> Vec<u32> {
+    let lo = (g - k) / 2;
+    (lo..lo + k)
+        .flat_map(|r| (lo..lo + k).map(move |c| (nr + r * g + c) as u32))
+        .collect()
 }
 
 /// Token indices of the `2 × 2` patches of the `s`-px base view whose corner is nearest the plate's
@@ -78,21 +84,23 @@ pub(crate) fn plate_patches(
     [(cy - 1, cx - 1), (cy - 1, cx), (cy, cx - 1), (cy, cx)].map(|(r, c)| nr + r * g + c)
 }
 
-/// The crop's central `2·patch` square of pixels, luminance pooled `2 × 2`: a reference that
-/// holds the button's offset linearly (its dark pixels' first moment), whatever a tower keeps.
-pub(crate) fn central_pixels(img: &ImageF32, patch: usize) -> Vec<f64> {
-    let (w, half) = (img.w, patch);
-    let (lo, hi) = (w / 2 - half, w / 2 + half);
+/// The crop's central `side`-px square of pixels, luminance pooled `pool × pool`: a reference
+/// that holds the button's offset linearly (its dark pixels' first moment), whatever a tower
+/// keeps.
+pub(crate) fn central_pixels(img: &ImageF32, side: usize, pool: usize) -> Vec<f64> {
+    let w = img.w;
+    let (lo, hi) = (w / 2 - side / 2, w / 2 + side / 2);
     let lum = |r: usize, c: usize| -> f64 {
         (0..3)
             .map(|ch| f64::from(img.data[(ch * img.h + r) * w + c]))
             .sum::<f64>()
             / 3.0
     };
-    let mut v = Vec::with_capacity((hi - lo) * (hi - lo) / 4);
-    for r in (lo..hi).step_by(2) {
-        for c in (lo..hi).step_by(2) {
-            v.push((lum(r, c) + lum(r + 1, c) + lum(r, c + 1) + lum(r + 1, c + 1)) / 4.0);
+    let mut v = Vec::with_capacity((hi - lo) * (hi - lo) / (pool * pool));
+    for r in (lo..hi).step_by(pool) {
+        for c in (lo..hi).step_by(pool) {
+            let cell = (0..pool).flat_map(|i| (0..pool).map(move |j| (r + i, c + j)));
+            v.push(cell.map(|(i, j)| lum(i, j)).sum::<f64>() / (pool * pool) as f64);
         }
     }
     v
@@ -103,7 +111,7 @@ pub(crate) fn central_pixels(img: &ImageF32, patch: usize) -> Vec<f64> {
 /// plate's centre (px) on one frame of each of `seeds` (`which`) (70 % to fit, 30 % to score). Base view
 /// (224): register outputs, pooled patch tokens, the first patch token, for π0 and each model with
 /// registers. b^gt's crop (re-encoded at 224, as the oracle row and training crop): the central
-/// 2 × 2 patches' embeddings before the encoder and their tokens after it, for π0 and each model
+/// [`CROP_BLOCK`]² patches' embeddings before the encoder and their tokens after it, for π0 and each model
 /// trained with crops, and the crop's central pixels as the reference.
 pub fn probe_rows(
     m: &Manifest,
@@ -148,9 +156,9 @@ const FEATURES: [&str; 7] = [
     "base view: register outputs",
     "base view: pooled patch tokens",
     "base view: first patch token",
-    "b^gt crop: central 2×2 patch embeddings (before the encoder)",
-    "b^gt crop: central 2×2 patch tokens",
-    "b^gt crop: central 56×56 px (luminance, pooled 2×2; no model)",
+    "b^gt crop: central 4×4 patch embeddings (before the encoder)",
+    "b^gt crop: central 4×4 patch tokens",
+    "b^gt crop: central 112×112 px (luminance, pooled 4×4; no model)",
     "base view: the 2×2 patch tokens nearest the plate's centre",
 ];
 /// The model-free feature set (the crop's pixels), read once.
@@ -204,8 +212,9 @@ fn features(
     let nr = model.cfg.vision.num_registers;
     let base_view = v != Mode::ExternalCrop;
     let crop_view = v != Mode::Registers;
-    let centre = central_patches(model.cfg.vision.grid(), nr);
-    let idx = Tensor::new(&centre.map(|i| i as u32), &model.device)?;
+    let patch = model.cfg.vision.patch_size;
+    let centre = central_patches(model.cfg.vision.grid(), nr, CROP_BLOCK);
+    let idx = Tensor::new(centre.as_slice(), &model.device)?;
     // Base view: registers, pooled patches, first patch; crop: embeddings, tokens; pixels.
     let mut feats: [Vec<Vec<f64>>; 7] = Default::default();
     for f in frames {
@@ -226,11 +235,12 @@ fn features(
         if crop_view {
             let c = crop_and_resize(&f.frame, f.crop_box, s)?;
             if pixels {
-                feats[PIXELS].push(central_pixels(&c, model.cfg.vision.patch_size));
+                feats[PIXELS].push(central_pixels(&c, CROP_BLOCK * patch, 4));
             }
             let x = Tensor::from_vec(c.data, (1, 3, s, s), &model.device)?;
             let emb = vision.patch_embeddings(&x)?.squeeze(0)?;
-            let first = Tensor::new(&centre.map(|i| (i - nr) as u32), &model.device)?;
+            let first: Vec<u32> = centre.iter().map(|&i| i - nr as u32).collect();
+            let first = Tensor::new(first.as_slice(), &model.device)?;
             feats[3].push(row(emb.index_select(&first, 0)?)?);
             let tok = vision.forward(&x, model.kernels)?.tokens.squeeze(0)?;
             feats[4].push(row(tok.index_select(&idx, 0)?)?);
@@ -274,4 +284,36 @@ pub(crate) fn probe_line(p: &Probe) -> String {
         p.r2_plate.map_or("–".to_string(), |r| format!("{r:.3}")),
         p.r2_button_offset
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The probes' block covers every button position of b^gt's crop, and reads the patches the
+    /// grid has there.
+    #[test]
+    fn the_central_block_holds_the_buttons_spread() {
+        use atvla_sim::scene::{BUTTON_SIZE_PX, BUTTON_SPREAD_PX, TASK_BOX_SIDE_PX};
+        // The 224 crop of the padded window: 1.2 · 168 px of 448 → 224 px.
+        let zoom = 224.0 / (1.2 * TASK_BOX_SIDE_PX);
+        let reach = (BUTTON_SPREAD_PX + 0.5 * BUTTON_SIZE_PX) * zoom;
+        assert!(reach <= 0.5 * (CROP_BLOCK * 28) as f64, "{reach}");
+        // 8 × 8 grid after 4 registers: rows and columns 2..6.
+        let idx = central_patches(8, 4, CROP_BLOCK);
+        let want: Vec<u32> = (2..6u32)
+            .flat_map(|r| (2..6u32).map(move |c| 4 + r * 8 + c))
+            .collect();
+        assert_eq!(idx, want);
+        // The pixels: the central 112 px pooled 4 × 4, the mean of each cell.
+        let (h, w) = (224, 224);
+        let data: Vec<f32> = (0..3 * h * w).map(|i| ((i % w) / 4) as f32).collect();
+        let img = ImageF32 { h, w, data };
+        let v = central_pixels(&img, 112, 4);
+        assert_eq!(v.len(), 28 * 28);
+        // Columns 56..168 in cells of 4: the cell's column index / 4, 14 + j.
+        for (j, &x) in v[..28].iter().enumerate() {
+            assert!((x - (14 + j) as f64).abs() < 1e-12, "{j}: {x}");
+        }
+    }
 }
