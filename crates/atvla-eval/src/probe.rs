@@ -154,17 +154,22 @@ pub fn probe_r2(x: &[Vec<f64>], y: &[[f64; 2]], train: usize) -> f64 {
 mod tests {
     use super::*;
 
-    /// A noiseless linear target is recovered (R² ≈ 1), and a target independent of the features
-    /// scores about 0 or below.
-    #[test]
-    fn the_probe_finds_a_linear_target_and_not_noise() {
-        let mut rng = 12345u64;
-        let mut next = || {
+    /// Uniform draws in [−0.5, 0.5) from a 64-bit LCG (no dependency, the same on every machine).
+    fn uniform(seed: u64) -> impl FnMut() -> f64 {
+        let mut rng = seed;
+        move || {
             rng = rng
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             (rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
+        }
+    }
+
+    /// A noiseless linear target is recovered (R² ≈ 1), and a target independent of the features
+    /// scores about 0 or below.
+    #[test]
+    fn the_probe_finds_a_linear_target_and_not_noise() {
+        let mut next = uniform(12345);
         let x: Vec<Vec<f64>> = (0..200).map(|_| (0..8).map(|_| next()).collect()).collect();
         let y: Vec<[f64; 2]> = x
             .iter()
@@ -179,13 +184,7 @@ mod tests {
     /// features and with more, at every λ of the grid.
     #[test]
     fn the_dual_ridge_is_the_primal_ridge() {
-        let mut rng = 777u64;
-        let mut next = || {
-            rng = rng
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
+        let mut next = uniform(777);
         for (rows, dims) in [(30, 50), (60, 12)] {
             let x: Vec<Vec<f64>> = (0..rows)
                 .map(|_| (0..dims).map(|_| next()).collect())
