@@ -300,6 +300,11 @@ mod tests {
         let reach = (BUTTON_SPREAD_PX + 0.5 * BUTTON_SIZE_PX) * zoom;
         assert!(reach <= 0.5 * (CROP_BLOCK * 28) as f64, "{reach}");
         // 8 × 8 grid after 4 registers: rows and columns 2..6.
+        // The report's labels name the block the features read.
+        let k = format!("{CROP_BLOCK}×{CROP_BLOCK} patch");
+        assert!(FEATURES[3].contains(&k) && FEATURES[4].contains(&k));
+        let side = format!("{0}×{0} px", CROP_BLOCK * 28);
+        assert!(FEATURES[PIXELS].contains(&side), "{}", FEATURES[PIXELS]);
         let idx = central_patches(8, 4, CROP_BLOCK);
         let want: Vec<u32> = (2..6u32)
             .flat_map(|r| (2..6u32).map(move |c| 4 + r * 8 + c))
