@@ -92,31 +92,15 @@ pub(super) fn bin_of_f64(edges: &[f64], x: f64) -> Option<usize> {
 /// frames for images).
 pub fn episode_feature_stats(rows: &[f64], d: usize, count: u64, p: Precision) -> FeatureStats {
     let n = rows.len() / d;
-    // Each column gathered once (the same values in the same order as a strided walk, so every
-    // sum below is unchanged; a strided iterator over image pixels was most of `demo record`).
-    let cols: Vec<Vec<f64>> = (0..d)
-        .map(|j| rows.iter().skip(j).step_by(d).copied().collect())
-        .collect();
-    let col = |j: usize| cols[j].iter().copied();
-    let min: Vec<f64> = (0..d)
-        .map(|j| col(j).fold(f64::INFINITY, f64::min))
-        .collect();
-    let max: Vec<f64> = (0..d)
-        .map(|j| col(j).fold(f64::NEG_INFINITY, f64::max))
-        .collect();
-    // Axis-0 means, accumulated row after row in the working dtype.
-    let mean_of = |sq: bool| -> Vec<f64> {
-        (0..d)
-            .map(|j| {
-                p.r(col(j).fold(0.0, |a, x| p.r(a + if sq { p.r(x * x) } else { x })) / n as f64)
-            })
-            .collect()
-    };
-    let mean = mean_of(false);
     if n < 2 {
         // `_compute_basic_stats`: numpy std, quantiles equal to the mean.
-        let std = (0..d)
-            .map(|j| p.r((col(j).map(|x| (x - mean[j]).powi(2)).sum::<f64>() / n as f64).sqrt()))
+        let cols: Vec<Vec<f64>> = (0..d).map(|j| column(rows, d, j)).collect();
+        let (min, max) = cols.iter().map(|c| min_max(c)).unzip();
+        let mean: Vec<f64> = cols.iter().map(|c| mean_of(c, false, p)).collect();
+        let std = cols
+            .iter()
+            .zip(&mean)
+            .map(|(c, m)| p.r((c.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n as f64).sqrt()))
             .collect();
         return FeatureStats {
             min,
@@ -129,23 +113,29 @@ pub fn episode_feature_stats(rows: &[f64], d: usize, count: u64, p: Precision) -
             quantile_precision: vec![p; 5],
         };
     }
-    let msq = mean_of(true);
-    let std = (0..d)
-        .map(|j| p.r(p.r(msq[j] - p.r(mean[j] * mean[j])).max(0.0).sqrt()))
-        .collect();
+    // Columns are independent: each is computed whole on its own thread when the feature is
+    // large (an image's channels: most of `demo record` ran here on one core), in the same order
+    // of operations as one thread, so every value is the same.
+    let big = d > 1 && rows.len() >= 1 << 16;
+    let cols: Vec<ColumnStats> = if big {
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..d)
+                .map(|j| s.spawn(move || column_stats(&column(rows, d, j), p)))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .collect()
+        })
+    } else {
+        (0..d)
+            .map(|j| column_stats(&column(rows, d, j), p))
+            .collect()
+    };
     let mut quantiles = vec![Vec::with_capacity(d); LEROBOT_QUANTILES.len()];
     let mut quantile_precision = vec![p; LEROBOT_QUANTILES.len()];
-    for j in 0..d {
-        let edges = linspace_p(p, p.r(min[j] - 1e-10), p.r(max[j] + 1e-10), BINS + 1);
-        let mut h = vec![0.0; BINS];
-        for x in col(j) {
-            if let Some(b) = bin_of_f64(&edges, x) {
-                h[b] += 1.0;
-            }
-        }
-        let cs = cumsum(&h);
-        for (qi, (_, q)) in LEROBOT_QUANTILES.iter().enumerate() {
-            let (v, interpolated) = interpolated_quantile(&cs, &edges, q * n as f64, p);
+    for c in &cols {
+        for (qi, &(v, interpolated)) in c.quantiles.iter().enumerate() {
             if interpolated {
                 quantile_precision[qi] = Precision::F64;
             }
@@ -153,14 +143,71 @@ pub fn episode_feature_stats(rows: &[f64], d: usize, count: u64, p: Precision) -
         }
     }
     FeatureStats {
-        min,
-        max,
-        mean,
-        std,
+        min: cols.iter().map(|c| c.min).collect(),
+        max: cols.iter().map(|c| c.max).collect(),
+        mean: cols.iter().map(|c| c.mean).collect(),
+        std: cols.iter().map(|c| c.std).collect(),
         count,
         quantiles,
         precision: p,
         quantile_precision,
+    }
+}
+
+/// Column `j` of row-major `[n, d]` rows, gathered once (the same values in the same order as a
+/// strided walk, so every sum below is unchanged).
+fn column(rows: &[f64], d: usize, j: usize) -> Vec<f64> {
+    rows.iter().skip(j).step_by(d).copied().collect()
+}
+
+fn min_max(c: &[f64]) -> (f64, f64) {
+    (
+        c.iter().copied().fold(f64::INFINITY, f64::min),
+        c.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+    )
+}
+
+/// Axis-0 mean (of squares when `sq`), accumulated row after row in the working dtype.
+fn mean_of(c: &[f64], sq: bool, p: Precision) -> f64 {
+    p.r(c
+        .iter()
+        .fold(0.0, |a, &x| p.r(a + if sq { p.r(x * x) } else { x }))
+        / c.len() as f64)
+}
+
+/// One column's statistics for `n ≥ 2` rows; quantiles with whether each was interpolated.
+struct ColumnStats {
+    min: f64,
+    max: f64,
+    mean: f64,
+    std: f64,
+    quantiles: Vec<(f64, bool)>,
+}
+
+fn column_stats(c: &[f64], p: Precision) -> ColumnStats {
+    let n = c.len();
+    let (min, max) = min_max(c);
+    let mean = mean_of(c, false, p);
+    let msq = mean_of(c, true, p);
+    let std = p.r(p.r(msq - p.r(mean * mean)).max(0.0).sqrt());
+    let edges = linspace_p(p, p.r(min - 1e-10), p.r(max + 1e-10), BINS + 1);
+    let mut h = vec![0.0; BINS];
+    for &x in c {
+        if let Some(b) = bin_of_f64(&edges, x) {
+            h[b] += 1.0;
+        }
+    }
+    let cs = cumsum(&h);
+    let quantiles = LEROBOT_QUANTILES
+        .iter()
+        .map(|(_, q)| interpolated_quantile(&cs, &edges, q * n as f64, p))
+        .collect();
+    ColumnStats {
+        min,
+        max,
+        mean,
+        std,
+        quantiles,
     }
 }
 

@@ -119,6 +119,37 @@ mod tests {
         assert!(OpenpiRunningStats::default().finish().is_err());
     }
 
+    /// A large feature's columns are computed on threads: each equals the same column alone
+    /// (`d = 1`, one thread), bit for bit, quantile precisions included.
+    #[test]
+    fn threaded_columns_equal_each_column_alone() {
+        let (n, d) = (30_000, 3);
+        let mut x = 0x9E37_79B9_7F4A_7C15u64;
+        let rows: Vec<f64> = (0..n * d)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                f64::from((x % 256) as u32) / 255.0
+            })
+            .collect();
+        assert!(rows.len() >= 1 << 16, "the threaded path runs");
+        for p in [Precision::F32, Precision::F64] {
+            let all = episode_feature_stats(&rows, d, n as u64, p);
+            for j in 0..d {
+                let col: Vec<f64> = rows.iter().skip(j).step_by(d).copied().collect();
+                let one = episode_feature_stats(&col, 1, n as u64, p);
+                assert_eq!(all.min[j], one.min[0]);
+                assert_eq!(all.max[j], one.max[0]);
+                assert_eq!(all.mean[j].to_bits(), one.mean[0].to_bits());
+                assert_eq!(all.std[j].to_bits(), one.std[0].to_bits());
+                for q in 0..all.quantiles.len() {
+                    assert_eq!(all.quantiles[q][j].to_bits(), one.quantiles[q][0].to_bits());
+                }
+            }
+        }
+    }
+
     #[test]
     fn aggregate_weights_by_count() {
         let a = episode_feature_stats(&[0.0, 2.0], 1, 2, Precision::F64);
