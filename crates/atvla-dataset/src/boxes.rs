@@ -9,6 +9,9 @@
 //!
 //! A line may also carry `"tight_box": [x0, y0, x1, y1]`, a second box for reporting (the embedded
 //! demo writes the target's tight box there, and a window around it as `box`); it is not read.
+//! And `"detail_box": [x0, y0, x1, y1]`: the decisive detail inside the region (the embedded
+//! demo's button), checked as `box` is and read by the crop-grounding term of training
+//! (`λ_ag_crop`, docs/training-atvla.md), which points the crop's attention at it.
 //!
 //! `box` is in pixels of the original (native-resolution) camera image: x to the right, y down,
 //! (0, 0) the top-left corner of the top-left pixel, so a box covering the whole W×H image is
@@ -42,6 +45,8 @@ pub struct BoxKey {
 pub struct Boxes {
     pub path: PathBuf,
     pub boxes: BTreeMap<BoxKey, PixelBox>,
+    /// The lines' `detail_box`es, where given.
+    pub details: BTreeMap<BoxKey, PixelBox>,
 }
 
 #[derive(Deserialize)]
@@ -57,6 +62,9 @@ struct Line {
     #[serde(default)]
     #[allow(dead_code)]
     tight_box: Option<StoredBox>,
+    /// The decisive detail inside the region, for the crop-grounding term.
+    #[serde(default)]
+    detail_box: Option<StoredBox>,
 }
 
 impl Boxes {
@@ -67,6 +75,7 @@ impl Boxes {
 
     pub fn parse(text: &str, path: &Path, ds: &LeRobotDataset) -> Result<Self> {
         let mut boxes = BTreeMap::new();
+        let mut details = BTreeMap::new();
         for (no, raw) in text.lines().enumerate() {
             if raw.trim().is_empty() {
                 continue;
@@ -103,20 +112,36 @@ impl Boxes {
                         ds.info.camera_keys().join(", ")
                     ))
                 })?;
-            let [x0, y0, x1, y1] = l.bbox;
             let (w, h) = (hwc.width as f32, hwc.height as f32);
-            let finite = l.bbox.iter().all(|v| v.is_finite());
-            if !(finite && 0.0 <= x0 && x0 < x1 && x1 <= w && 0.0 <= y0 && y0 < y1 && y1 <= h) {
-                return Err(bad(format!(
-                    "{at}: box {:?} is not inside the {}x{} image with x0 < x1, y0 < y1",
-                    l.bbox, hwc.width, hwc.height
-                )));
+            let inside = |b: &StoredBox| {
+                let [x0, y0, x1, y1] = *b;
+                b.iter().all(|v| v.is_finite())
+                    && 0.0 <= x0
+                    && x0 < x1
+                    && x1 <= w
+                    && 0.0 <= y0
+                    && y0 < y1
+                    && y1 <= h
+            };
+            for (name, b) in [
+                ("box", Some(&l.bbox)),
+                ("detail_box", l.detail_box.as_ref()),
+            ] {
+                if let Some(b) = b.filter(|b| !inside(b)) {
+                    return Err(bad(format!(
+                        "{at}: {name} {b:?} is not inside the {}x{} image with x0 < x1, y0 < y1",
+                        hwc.width, hwc.height
+                    )));
+                }
             }
             let key = BoxKey {
                 episode_index: l.episode_index,
                 frame_index: l.frame_index,
                 camera: l.camera,
             };
+            if let Some(d) = l.detail_box {
+                details.insert(key.clone(), PixelBox::from_f32(d));
+            }
             if boxes.insert(key, PixelBox::from_f32(l.bbox)).is_some() {
                 return Err(bad(format!(
                     "{at}: a second box for the same frame and camera"
@@ -126,11 +151,28 @@ impl Boxes {
         Ok(Self {
             path: path.to_owned(),
             boxes,
+            details,
         })
     }
 
     pub fn get(&self, episode_index: i64, frame_index: i64, camera: &str) -> Option<PixelBox> {
         self.boxes
+            .get(&BoxKey {
+                episode_index,
+                frame_index,
+                camera: camera.to_owned(),
+            })
+            .copied()
+    }
+
+    /// The frame's `detail_box`, when its line has one.
+    pub fn get_detail(
+        &self,
+        episode_index: i64,
+        frame_index: i64,
+        camera: &str,
+    ) -> Option<PixelBox> {
+        self.details
             .get(&BoxKey {
                 episode_index,
                 frame_index,
@@ -161,6 +203,23 @@ mod tests {
             Some(PixelBox::new(0.0, 0.0, 40.0, 32.0))
         );
         assert_eq!(b.get(0, 0, "observation.images.image"), None);
+        assert_eq!(b.get_detail(1, 6, "observation.images.image"), None);
+    }
+
+    #[test]
+    fn a_detail_box_is_read_and_checked() {
+        let cam = "observation.images.image";
+        let line = |d: &str| {
+            format!("{{\"episode_index\": 1, \"frame_index\": 2, \"camera\": \"{cam}\", \"box\": [0, 0, 40, 32], \"tight_box\": [1, 1, 9, 9], \"detail_box\": {d}}}")
+        };
+        let b = Boxes::parse(&line("[3, 4, 6, 7.5]"), Path::new("b.jsonl"), &ds()).unwrap();
+        assert_eq!(
+            b.get_detail(1, 2, cam),
+            Some(PixelBox::new(3.0, 4.0, 6.0, 7.5))
+        );
+        assert_eq!(b.get(1, 2, cam), Some(PixelBox::new(0.0, 0.0, 40.0, 32.0)));
+        let e = err(&line("[3, 4, 41, 7]"));
+        assert!(e.contains("detail_box") && e.contains("40x32"), "{e}");
     }
 
     fn err(line: &str) -> String {

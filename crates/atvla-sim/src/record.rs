@@ -6,7 +6,8 @@
 //! Feature keys are LeRobot's names (`observation.images.image`, `observation.state`, `action`),
 //! so `atvla_dataset::keymap::KeyMap::detect` picks the `lerobot-single-camera` key map and the
 //! `tabletop` embodiment preset reads the mapped keys. Each sidecar line carries b^gt (`box`, the
-//! smallest window's square around the red plate) and the plate's tight box (`tight_box`).
+//! smallest window's square around the red plate), the plate's tight box (`tight_box`) and the
+//! button's (`detail_box`, the decisive detail).
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -234,6 +235,7 @@ pub fn record_demos(
                     }
                     .to_f32(),
                     "tight_box": obs.tight_box.to_f32(),
+                    "detail_box": scene.detail_box().to_f32(),
                 });
                 boxes.push_str(&line.to_string());
                 boxes.push('\n');

@@ -153,6 +153,12 @@ impl Scene {
         square_box(self.detail_point(), TASK_BOX_SIDE_PX)
     }
 
+    /// The red plate's button's own square (`BUTTON_SIZE_PX`), camera pixels: the decisive
+    /// detail, written to the box sidecar as `detail_box`.
+    pub fn detail_box(&self) -> PixelBox {
+        square_box(self.detail_point(), BUTTON_SIZE_PX)
+    }
+
     /// The same window centred on distractor plate `i` (the misplaced-crop control).
     pub fn window_on(&self, i: usize) -> PixelBox {
         square_box(self.plates[i].centre, TASK_BOX_SIDE_PX)

@@ -75,6 +75,10 @@ fn demonstrations_round_trip_through_lerobot() {
                 boxes.get(ep as i64, t as i64, MAIN_CAMERA),
                 Some(obs.task_box)
             );
+            // The decisive detail: the red plate's button, inside b^gt.
+            let d = boxes.get_detail(ep as i64, t as i64, MAIN_CAMERA).unwrap();
+            assert_eq!(d, env.scene().detail_box());
+            assert_eq!(d.intersect(&obs.task_box), d);
             let a = &s.values[ACTION_KEY].data;
             let r = env.step([a[0], a[1], a[2], a[3]]).unwrap();
             // The last recorded action is the expert's successful touch.

@@ -117,6 +117,15 @@ pub struct AtvlaConfig {
     /// `λ_cp` of the box loss (0.1 in eq. training-objective; 0 = off).
     #[serde(default)]
     pub lambda_cp: f64,
+    /// `λ_ag^c` of the crop-grounding term (`atvla::objective::Objectives::lambda_ag_crop`:
+    /// eq. ag-loss over the crop's patches toward the sidecar's `detail_box`; not in the paper;
+    /// 0 = off).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub lambda_ag_crop: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 fn one() -> usize {
@@ -468,6 +477,7 @@ impl TrainConfig {
             for (name, v) in [
                 ("atvla.lambda_ag", a.lambda_ag),
                 ("atvla.lambda_cp", a.lambda_cp),
+                ("atvla.lambda_ag_crop", a.lambda_ag_crop),
             ] {
                 if !(v.is_finite() && v >= 0.0) {
                     return config_error(format!("{name} must be a finite number ≥ 0, got {v}"));

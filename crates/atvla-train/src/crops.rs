@@ -36,6 +36,8 @@ pub struct RowRegion {
     pub geom: ResizePad,
     /// `b_gt` in the crop camera's original pixels, when the frame is annotated.
     pub gt: Option<PixelBox>,
+    /// The decisive detail inside the region (the sidecar's `detail_box`), same pixels.
+    pub detail: Option<PixelBox>,
     /// Normalised, unpadded state and the task (the deployed path's observation).
     pub state: Vec<f32>,
     pub prompt: String,
@@ -129,7 +131,7 @@ impl CropAssembler {
     ) -> Result<(Option<CropBatch>, Vec<Option<RegionTarget>>, CropCounts)> {
         let px = self.image_size;
         let mut counts = CropCounts::default();
-        let mut rows = CropRows::with_capacity(regions.len(), px);
+        let mut rows = CropRows::with_capacity(regions.len(), px, self.grid, self.patch);
         let mut targets = Vec::with_capacity(regions.len());
         for (i, r) in regions.iter().enumerate() {
             let frame = self.crop_frame(r)?;
@@ -142,7 +144,7 @@ impl CropAssembler {
                 continue;
             };
             counts.add(source, r.gt.is_some());
-            rows.push(row_crop(source, r, frame, chosen)?, px)?;
+            rows.push(row_crop(source, r, frame, chosen)?, r.detail)?;
         }
         let crop = match self.crops {
             CropInput::None => None,
@@ -151,6 +153,7 @@ impl CropAssembler {
                 boxes: rows.boxes,
                 present: rows.present,
                 camera: self.slot,
+                detail: rows.detail,
             }),
         };
         Ok((crop, targets, counts))
@@ -245,25 +248,38 @@ fn row_crop<'r>(
 }
 
 /// The crop segment's rows as they are assembled: `[3, S, S]` images back to back, the
-/// normalised boxes, the presence flags.
+/// normalised boxes, the presence flags, the detail's `Ω` over the crop's patches.
 struct CropRows {
     images: Vec<f32>,
     boxes: Vec<[f32; 4]>,
     present: Vec<bool>,
+    detail: Vec<Option<Vec<bool>>>,
+    px: usize,
+    grid: usize,
+    patch: usize,
 }
 
 impl CropRows {
-    fn with_capacity(rows: usize, px: usize) -> Self {
+    fn with_capacity(rows: usize, px: usize, grid: usize, patch: usize) -> Self {
         Self {
             images: Vec::with_capacity(rows * 3 * px * px),
             boxes: Vec::with_capacity(rows),
             present: Vec::with_capacity(rows),
+            detail: Vec::with_capacity(rows),
+            px,
+            grid,
+            patch,
         }
     }
 
-    /// Appends one row: `crop`'s box cut from its image and resized to `px × px`, or zeros
-    /// marked absent.
-    fn push(&mut self, crop: Option<(&RgbImage, PixelBox, [f32; 4])>, px: usize) -> Result<()> {
+    /// Appends one row: `crop`'s box cut from its image and resized to `px × px` (with where
+    /// `detail` falls in it), or zeros marked absent.
+    fn push(
+        &mut self,
+        crop: Option<(&RgbImage, PixelBox, [f32; 4])>,
+        detail: Option<PixelBox>,
+    ) -> Result<()> {
+        let px = self.px;
         match crop {
             Some((frame, b, norm)) => {
                 let img = crop_and_resize(frame, b, px)
@@ -271,15 +287,45 @@ impl CropRows {
                 self.images.extend_from_slice(&img.data);
                 self.boxes.push(norm);
                 self.present.push(true);
+                self.detail.push(match detail {
+                    Some(d) => detail_patches(d, b, self.grid, self.patch)?,
+                    None => None,
+                });
             }
             None => {
                 self.images.extend(std::iter::repeat_n(0f32, 3 * px * px));
                 self.boxes.push([0.0; 4]);
                 self.present.push(false);
+                self.detail.push(None);
             }
         }
         Ok(())
     }
+}
+
+/// `Ω` of the detail `d` over the patches of the crop cut at `crop` (both in the original
+/// frame's pixels) and resized to `grid · patch` square, as [`crop_and_resize`] maps it
+/// (`x' = (x − x1)·S/(x2 − x1)`); `None` when the detail's centre lies outside the crop.
+pub fn detail_patches(
+    d: PixelBox,
+    crop: PixelBox,
+    grid: usize,
+    patch: usize,
+) -> Result<Option<Vec<bool>>> {
+    let side = (grid * patch) as f64;
+    let (sx, sy) = (side / crop.width(), side / (crop.y2 - crop.y1));
+    let inner = PixelBox::new(
+        (d.x1 - crop.x1) * sx,
+        (d.y1 - crop.y1) * sy,
+        (d.x2 - crop.x1) * sx,
+        (d.y2 - crop.y1) * sy,
+    );
+    let (cx, cy) = ((inner.x1 + inner.x2) / 2.0, (inner.y1 + inner.y2) / 2.0);
+    if !(0.0..side).contains(&cx) || !(0.0..side).contains(&cy) {
+        return Ok(None);
+    }
+    let clipped = inner.intersect(&PixelBox::new(0.0, 0.0, side, side));
+    Ok(Some(patch_mask(&clipped, grid, patch)?))
 }
 
 /// An update's micro-batches, prepared before the step (their crops need the model), handed
@@ -362,6 +408,59 @@ mod tests {
             .filter(|&p| a.draw(p, 1.0, &mut broken).is_err())
             .count();
         assert!(errs > 0);
+        Ok(())
+    }
+
+    /// The detail's patch in the crop is where its pixels land after `crop_and_resize`: a dark
+    /// square painted into a frame is found by brute force in the resized crop's patches.
+    #[test]
+    fn the_detail_lands_in_the_patch_the_resized_crop_shows_it() -> Result<()> {
+        let (grid, patch, side) = (8, 28, 448);
+        let window = PixelBox::new(100.0, 90.0, 268.0, 258.0);
+        let crop = window.pad_clip(side, side);
+        for (x, y) in [
+            (150.0, 200.0),
+            (180.0, 171.0),
+            (110.0, 100.0),
+            (250.0, 240.0),
+        ] {
+            let d = PixelBox::new(x - 3.0, y - 3.0, x + 3.0, y + 3.0);
+            let mut frame = RgbImage {
+                height: side,
+                width: side,
+                data: vec![200; side * side * 3],
+            };
+            for r in (y as usize - 3)..(y as usize + 3) {
+                for c in (x as usize - 3)..(x as usize + 3) {
+                    frame.data[(r * side + c) * 3..(r * side + c) * 3 + 3].fill(0);
+                }
+            }
+            let img = crop_and_resize(&frame, crop, grid * patch)
+                .map_err(|e| TrainError::Mismatch(e.to_string()))?;
+            let s = grid * patch;
+            // The patch holding the most darkness (channel 0, 1 − value).
+            let dark = |p: usize| -> f64 {
+                let (pr, pc) = (p / grid, p % grid);
+                (0..patch * patch)
+                    .map(|i| {
+                        let (r, c) = (pr * patch + i / patch, pc * patch + i % patch);
+                        1.0 - img.data[r * s + c] as f64
+                    })
+                    .sum()
+            };
+            let darkest = (0..grid * grid)
+                .max_by(|&a, &b| dark(a).total_cmp(&dark(b)))
+                .unwrap_or(0);
+            let omega = detail_patches(d, crop, grid, patch)?.expect("the detail is in the crop");
+            assert!(
+                omega[darkest],
+                "({x}, {y}): darkest patch {darkest}, Ω {omega:?}"
+            );
+            assert_eq!(omega.iter().filter(|&&m| m).count(), 1, "({x}, {y})");
+        }
+        // A detail whose centre is outside the crop has no Ω there.
+        let far = PixelBox::new(300.0, 300.0, 306.0, 306.0);
+        assert_eq!(detail_patches(far, crop, grid, patch)?, None);
         Ok(())
     }
 

@@ -294,6 +294,9 @@ impl RowBuilder {
                     frames: originals,
                     geom,
                     gt,
+                    detail: src
+                        .boxes
+                        .get_detail(s.episode_index, s.frame_index, &src.camera),
                     state: state.model.clone(),
                     prompt: s.task.clone(),
                 })

@@ -31,6 +31,9 @@ pub struct Record {
     /// `L_cp` (the box loss), when the run trains it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cp_loss: Option<f64>,
+    /// The crop-grounding term (eq. ag-loss over the crop's patches), when the run trains it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ag_crop_loss: Option<f64>,
     /// Where this update's crops came from (eq. crop-curriculum), when the run has crops.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub crops: Option<crate::crops::CropCounts>,
@@ -171,6 +174,7 @@ mod tests {
             samples_per_s: 20.0,
             ag_loss: None,
             cp_loss: None,
+            ag_crop_loss: None,
             crops: None,
             rss_bytes: Some(1 << 20),
             peak_rss_bytes: Some(2 << 20),

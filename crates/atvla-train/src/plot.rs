@@ -239,6 +239,7 @@ mod tests {
                 samples_per_s: 10.0,
                 ag_loss: None,
                 cp_loss: None,
+                ag_crop_loss: None,
                 crops: None,
                 rss_bytes: None,
                 peak_rss_bytes: None,

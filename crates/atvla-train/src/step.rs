@@ -55,6 +55,8 @@ pub struct StepReport {
     pub ag_loss: Option<f64>,
     /// Mean `L_cp` over the micro-batches that had one.
     pub cp_loss: Option<f64>,
+    /// Mean crop-grounding `L_ag^c` over the micro-batches that had one.
+    pub ag_crop_loss: Option<f64>,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
     pub lr: f64,
@@ -120,6 +122,7 @@ pub fn train_step(
         loss: sums.total / opts.accumulation as f64,
         ag_loss: LossSums::mean(sums.ag),
         cp_loss: LossSums::mean(sums.cp),
+        ag_crop_loss: LossSums::mean(sums.ag_crop),
         grad_norm: stats.grad_norm,
         lr,
         positions,
@@ -143,6 +146,7 @@ struct MicroLosses {
     total: f64,
     ag: Option<f64>,
     cp: Option<f64>,
+    ag_crop: Option<f64>,
 }
 
 impl MicroLosses {
@@ -156,6 +160,7 @@ impl MicroLosses {
             total: self.total + o.total,
             ag: add(self.ag, o.ag),
             cp: add(self.cp, o.cp),
+            ag_crop: add(self.ag_crop, o.ag_crop),
         }
     }
 }
@@ -166,12 +171,17 @@ struct LossSums {
     total: f64,
     ag: (f64, usize),
     cp: (f64, usize),
+    ag_crop: (f64, usize),
 }
 
 impl LossSums {
     fn add(&mut self, l: MicroLosses) {
         self.total += l.total;
-        for (sum, term) in [(&mut self.ag, l.ag), (&mut self.cp, l.cp)] {
+        for (sum, term) in [
+            (&mut self.ag, l.ag),
+            (&mut self.cp, l.cp),
+            (&mut self.ag_crop, l.ag_crop),
+        ] {
             if let Some(v) = term {
                 sum.0 += v;
                 sum.1 += 1;
@@ -222,14 +232,17 @@ fn micro_batch(
 }
 
 /// A shard's share of each term of the whole micro-batch's loss: `L_π0` is a mean over rows,
-/// `L_ag` and `L_cp` means over the rows with a target, so the micro-batch's loss is the sum
-/// over shards of `pi0·L_π0 + target·(λ_ag·L_ag + λ_cp·L_cp)` of each shard.
+/// `L_ag` and `L_cp` means over the rows with a target and `L_ag^c` over the rows whose crop
+/// holds a detail, so the micro-batch's loss is the sum over shards of
+/// `pi0·L_π0 + target·(λ_ag·L_ag + λ_cp·L_cp) + detail·λ_ag^c·L_ag^c` of each shard.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct ShardWeights {
     /// The shard's rows over the micro-batch's.
     pi0: f64,
     /// The shard's rows with a target over the micro-batch's (0 when it has none).
     target: f64,
+    /// The shard's rows with a crop detail over the micro-batch's (0 when it has none).
+    detail: f64,
 }
 
 /// Contiguous `(start, len)` row ranges of `rows` rows in `shards` parts, sizes differing by
@@ -268,6 +281,19 @@ fn sharded(
         whole.time = Some(sample_time(rng, whole.len()));
     }
     let targets = whole.grounding.iter().filter(|t| t.is_some()).count();
+    let details = |b: &Batch| {
+        b.crop
+            .as_ref()
+            .map_or(0, |c| c.detail.iter().filter(|d| d.is_some()).count())
+    };
+    let share = |own: usize, all: usize| {
+        if all == 0 {
+            0.0
+        } else {
+            own as f64 / all as f64
+        }
+    };
+    let all_details = details(&whole);
     let parts = shard_ranges(whole.len(), shards)
         .into_iter()
         .map(|(start, len)| {
@@ -275,11 +301,8 @@ fn sharded(
             let own = part.grounding.iter().filter(|t| t.is_some()).count();
             let w = ShardWeights {
                 pi0: len as f64 / whole.len() as f64,
-                target: if targets == 0 {
-                    0.0
-                } else {
-                    own as f64 / targets as f64
-                },
+                target: share(own, targets),
+                detail: share(details(&part), all_details),
             };
             Ok((part, w))
         })
@@ -390,25 +413,39 @@ fn weighted(
     let value = |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?) };
     let ag = terms.ag.as_ref().map(value).transpose()?;
     let cp = terms.cp.as_ref().map(value).transpose()?;
+    let ag_crop = terms.ag_crop.as_ref().map(value).transpose()?;
     let Some(w) = w else {
         let total = value(&terms.total)?;
-        return Ok((terms.total.clone(), MicroLosses { total, ag, cp }));
+        return Ok((
+            terms.total.clone(),
+            MicroLosses {
+                total,
+                ag,
+                cp,
+                ag_crop,
+            },
+        ));
     };
     let dtype = terms.pi0.dtype();
     let mut loss = (&terms.pi0 * w.pi0)?;
-    for (term, lambda) in [(&terms.ag, obj.lambda_ag), (&terms.cp, obj.lambda_cp)] {
+    for (term, lambda, share) in [
+        (&terms.ag, obj.lambda_ag, w.target),
+        (&terms.cp, obj.lambda_cp, w.target),
+        (&terms.ag_crop, obj.lambda_ag_crop, w.detail),
+    ] {
         if let Some(t) = term {
-            loss = (loss + (t.to_dtype(dtype)? * (lambda * w.target))?)?;
+            loss = (loss + (t.to_dtype(dtype)? * (lambda * share))?)?;
         }
     }
     let total = value(&loss)?;
-    let share = |v: Option<f64>| v.map(|v| v * w.target);
+    let share = |v: Option<f64>, w: f64| v.map(|v| v * w);
     Ok((
         loss,
         MicroLosses {
             total,
-            ag: share(ag),
-            cp: share(cp),
+            ag: share(ag, w.target),
+            cp: share(cp, w.target),
+            ag_crop: share(ag_crop, w.detail),
         },
     ))
 }

@@ -75,6 +75,7 @@ fn atvla(boxes: &Path, crops: CropInput, lambda_ag: f64, lambda_cp: f64) -> Opti
         crops,
         lambda_ag,
         lambda_cp,
+        lambda_ag_crop: 0.0,
     })
 }
 

@@ -138,6 +138,13 @@ fn batch(cfg: &Pi0Config, b: usize) -> Batch {
                 .collect(),
             present: vec![true; b],
             camera: 0,
+            // A detail in one patch of the crop on every row but each third.
+            detail: (0..b)
+                .map(|i| {
+                    let g = cfg.vision.grid();
+                    (i % 3 != 1).then(|| (0..g * g).map(|p| p == (i * 5 + 3) % (g * g)).collect())
+                })
+                .collect(),
         }),
         grounding: (0..b)
             .map(|i| {
@@ -197,6 +204,7 @@ fn crops_and_grounding_reach_the_parameters_they_train() {
     let obj = Objectives {
         lambda_ag: 1.0,
         lambda_cp: 0.0,
+        lambda_ag_crop: 0.0,
         near_term: 3,
     };
     let terms = training_loss(&m, &b, &obj, &mut rng).unwrap();
@@ -253,6 +261,70 @@ fn a_batch_with_every_crop_dropped_is_the_base_only_loss() {
     assert_eq!(dropped, base);
 }
 
+/// The crop-grounding term: eq. ag-loss over the crop segment toward each row's detail, added
+/// with its weight, reaching the crop path's parameters; rows without a detail (or whose crop
+/// was dropped) carry none, and without any the term is absent.
+#[test]
+fn crop_grounding_trains_the_crop_path_toward_the_detail() {
+    let cfg = tiny();
+    let params = atvla::model::checkpoint::random_params(&cfg, 12, &Device::Cpu).unwrap();
+    let spec = TrainableSpec {
+        projector: true,
+        crop_pos_mlp: true,
+        lora: Some(LoraSpec {
+            rank: 2,
+            alpha: 2.0,
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let tp = TrainableParams::new(params, &cfg, &spec, 0.0, 1).unwrap();
+    nonzero_lora_b(&tp, 900);
+    let m = tp.model(&cfg, DType::F32, &Device::Cpu).unwrap();
+    let obj = Objectives {
+        lambda_ag: 0.0,
+        lambda_cp: 0.0,
+        lambda_ag_crop: 0.25,
+        near_term: 3,
+    };
+    let b = batch(&cfg, 3);
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
+    let terms = training_loss(&m, &b, &obj, &mut rng).unwrap();
+    let ag_c = terms.ag_crop.clone().expect("rows 0 and 2 have a detail");
+    assert!(terms.ag.is_none());
+    let (total, pi0, v) = (scalar(&terms.total), scalar(&terms.pi0), scalar(&ag_c));
+    assert!((total - (pi0 + 0.25 * v)).abs() < 1e-6 * total.abs().max(1.0));
+    assert!(v > 0.0 && v.is_finite());
+    let store = ag_c.backward().unwrap();
+    for name in ["projector", "crop_pos_mlp", "lora"] {
+        let g: f64 = tp
+            .groups
+            .iter()
+            .filter(|g| g.name == name)
+            .flat_map(|g| g.params.iter())
+            .filter_map(|(_, v)| store.get(v.as_tensor()))
+            .map(|g| scalar(&g.sqr().unwrap().sum_all().unwrap()))
+            .sum();
+        assert!(g > 0.0, "the crop term gives {name} no gradient");
+    }
+    // Only row 1 (no detail) kept: no term. Row 0 alone, its crop dropped: no term either.
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
+    let one = b.rows(1, 1).unwrap();
+    assert!(training_loss(&m, &one, &obj, &mut rng)
+        .unwrap()
+        .ag_crop
+        .is_none());
+    let mut first = b.rows(0, 1).unwrap();
+    if let Some(c) = first.crop.as_mut() {
+        c.present = vec![false];
+        c.detail = vec![None];
+    }
+    assert!(training_loss(&m, &first, &obj, &mut rng)
+        .unwrap()
+        .ag_crop
+        .is_none());
+}
+
 #[test]
 fn box_head_reads_the_base_prefix_and_l_cp_trains_it() {
     let mut cfg = tiny();
@@ -275,6 +347,7 @@ fn box_head_reads_the_base_prefix_and_l_cp_trains_it() {
     let obj = Objectives {
         lambda_ag: 0.0,
         lambda_cp: 0.1,
+        lambda_ag_crop: 0.0,
         near_term: 3,
     };
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
@@ -354,6 +427,7 @@ fn grounding_under_recomputation_gives_the_plain_graphs_gradients() {
     let obj = Objectives {
         lambda_ag: 1.0,
         lambda_cp: 0.0,
+        lambda_ag_crop: 0.0,
         near_term: 3,
     };
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
@@ -436,10 +510,20 @@ fn row_shards_give_the_unsharded_step() {
     }
     if let Some(c) = b.crop.as_mut() {
         c.present = vec![true, false, true, true, false];
+        // Details on rows 0 and 3 only: shards with one, and with none.
+        for (i, d) in c.detail.iter_mut().enumerate() {
+            if i != 0 && i != 3 {
+                *d = None;
+            } else if d.is_none() {
+                let g = cfg.vision.grid();
+                *d = Some((0..g * g).map(|p| p == 1).collect());
+            }
+        }
     }
     let obj = Objectives {
         lambda_ag: 0.7,
         lambda_cp: 0.3,
+        lambda_ag_crop: 0.5,
         near_term: 3,
     };
     let run = |shards: usize| {
@@ -506,7 +590,7 @@ fn row_shards_give_the_unsharded_step() {
         (r, delta)
     };
     let (whole, d_whole) = run(1);
-    assert!(whole.ag_loss.is_some() && whole.cp_loss.is_some());
+    assert!(whole.ag_loss.is_some() && whole.cp_loss.is_some() && whole.ag_crop_loss.is_some());
     let scale = d_whole.iter().flatten().fold(0f64, |m, x| m.max(x.abs()));
     assert!(scale > 1e-3, "the update carries the gradient ({scale})");
     for shards in [2, 3, 5] {
@@ -519,6 +603,10 @@ fn row_shards_give_the_unsharded_step() {
         );
         assert!(
             close(whole.cp_loss.unwrap(), r.cp_loss.unwrap()),
+            "{shards}"
+        );
+        assert!(
+            close(whole.ag_crop_loss.unwrap(), r.ag_crop_loss.unwrap()),
             "{shards}"
         );
         assert!(close(whole.grad_norm, r.grad_norm), "{shards}");

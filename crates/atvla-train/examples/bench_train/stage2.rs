@@ -68,6 +68,7 @@ pub fn objectives(stage: &atvla_train::TrainConfig) -> anyhow::Result<Objectives
     Ok(Objectives {
         lambda_ag: a.lambda_ag,
         lambda_cp: a.lambda_cp,
+        lambda_ag_crop: a.lambda_ag_crop,
         near_term: NEAR_TERM,
     })
 }
@@ -132,6 +133,7 @@ impl<'p> Stage2Source<'p> {
                 frames,
                 geom,
                 gt: Some(PixelBox::new(x, x, x + 48.0, x + 48.0)),
+                detail: None,
                 state: vec![0.1; 8],
                 prompt: "put the bowl on the plate".into(),
             });

@@ -104,7 +104,10 @@ pub struct Phase {
 impl Phase {
     /// Whether the phase reads the box sidecar: crops, `L_ag` or `L_cp`.
     pub fn needs_regions(&self) -> bool {
-        self.crop.uses_crops() || self.objectives.lambda_ag > 0.0 || self.objectives.lambda_cp > 0.0
+        self.crop.uses_crops()
+            || self.objectives.lambda_ag > 0.0
+            || self.objectives.lambda_cp > 0.0
+            || self.objectives.lambda_ag_crop > 0.0
     }
 }
 
@@ -116,6 +119,14 @@ pub struct Objectives {
     pub lambda_cp: f64,
     /// `λ_ag`: attention grounding, eq. ag-loss (1.0, active from stage 2's first step).
     pub lambda_ag: f64,
+    /// `λ_ag^c`: eq. ag-loss over the crop's patches toward the sidecar's `detail_box`
+    /// (`atvla::objective::Objectives::lambda_ag_crop`; not in the paper; absent = 0).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub lambda_ag_crop: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 fn one() -> usize {
@@ -259,7 +270,8 @@ impl Curriculum {
     ///   π0;
     /// - external crop ([`Mode::ExternalCrop`]): no registers; every phase with crops sees the
     ///   ground-truth crop (the box comes from outside the policy, as at inference), no `L_ag`
-    ///   (there is no attention to ground) and no box head (`λ_cp = 0`);
+    ///   (there is no attention to ground) and no box head (`λ_cp = 0`); a crop-grounding term
+    ///   (`λ_ag^c`) stays in the phases with crops;
     /// - AtVLA ([`Mode::Atvla`]): the curriculum as it is.
     ///
     /// A phase left with nothing to train is dropped (π0's stage 0 registers-only phase), and a
@@ -290,6 +302,7 @@ impl Curriculum {
                         phase.objectives = Objectives {
                             lambda_cp: 0.0,
                             lambda_ag: 0.0,
+                            lambda_ag_crop: 0.0,
                         };
                     }
                     Mode::ExternalCrop => {
@@ -297,9 +310,16 @@ impl Curriculum {
                         if phase.crop.uses_crops() {
                             phase.crop = CropInput::GroundTruth;
                         }
+                        // The crop's own grounding stays where there are crops: the same images.
+                        let crop_ag = if phase.crop.uses_crops() {
+                            phase.objectives.lambda_ag_crop
+                        } else {
+                            0.0
+                        };
                         phase.objectives = Objectives {
                             lambda_cp: 0.0,
                             lambda_ag: 0.0,
+                            lambda_ag_crop: crop_ag,
                         };
                     }
                 }
@@ -358,7 +378,11 @@ impl Curriculum {
                 .map_err(|m| TrainError::Config(format!("crop.{m}")))?;
         }
         let o = &p.objectives;
-        for (name, v) in [("lambda_cp", o.lambda_cp), ("lambda_ag", o.lambda_ag)] {
+        for (name, v) in [
+            ("lambda_cp", o.lambda_cp),
+            ("lambda_ag", o.lambda_ag),
+            ("lambda_ag_crop", o.lambda_ag_crop),
+        ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(format!("objectives.{name} must be ≥ 0, got {v}"));
             }
@@ -397,6 +421,7 @@ impl Curriculum {
                 crops: p.crop,
                 lambda_ag: p.objectives.lambda_ag,
                 lambda_cp: p.objectives.lambda_cp,
+                lambda_ag_crop: p.objectives.lambda_ag_crop,
             }),
         }
     }
@@ -597,7 +622,8 @@ mod tests {
             plan[3].objectives,
             Objectives {
                 lambda_cp: 0.1,
-                lambda_ag: 1.0
+                lambda_ag: 1.0,
+                lambda_ag_crop: 0.0,
             }
         );
         let m: Vec<(u64, f64, f64)> = plan[3]

@@ -97,6 +97,9 @@ fn describe_objectives(o: &Objectives) -> String {
     if o.lambda_ag > 0.0 {
         s += &format!(" + {}·L_ag", o.lambda_ag);
     }
+    if o.lambda_ag_crop > 0.0 {
+        s += &format!(" + {}·L_ag(crop)", o.lambda_ag_crop);
+    }
     s
 }
 
@@ -114,6 +117,7 @@ pub fn plan_of_run(cfg: &TrainConfig) -> Vec<PlanRow> {
         objectives: Objectives {
             lambda_cp: 0.0,
             lambda_ag: 0.0,
+            lambda_ag_crop: 0.0,
         },
         crop: CropInput::None,
         milestones: Vec::new(),

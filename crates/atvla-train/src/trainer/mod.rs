@@ -437,6 +437,7 @@ impl Trainer {
             samples_per_s: per_step / dt.max(1e-9),
             ag_loss: report.ag_loss,
             cp_loss: report.cp_loss,
+            ag_crop_loss: report.ag_crop_loss,
             crops,
             rss_bytes: resident.map(|r| r.rss_bytes),
             peak_rss_bytes: resident.map(|r| r.peak_rss_bytes),

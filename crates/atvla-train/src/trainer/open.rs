@@ -235,6 +235,7 @@ fn crop_branch(
     let objectives = Objectives {
         lambda_ag: a.lambda_ag,
         lambda_cp: a.lambda_cp,
+        lambda_ag_crop: a.lambda_ag_crop,
         near_term: p.executed_horizon,
     };
     let branch = CropBranch {
@@ -421,7 +422,16 @@ fn check_atvla(a: &AtvlaConfig, m: &Pi0Config, near_term: usize) -> Result<()> {
                 .into(),
         ));
     }
-    if a.lambda_ag > 0.0 && (near_term == 0 || near_term > m.action_horizon) {
+    if a.lambda_ag_crop > 0.0 && a.crops == CropInput::None {
+        return Err(TrainError::Config(
+            "atvla.lambda_ag_crop > 0 grounds the crop's attention: it needs crops \
+             (atvla.crops ground_truth or a curriculum)"
+                .into(),
+        ));
+    }
+    if (a.lambda_ag > 0.0 || a.lambda_ag_crop > 0.0)
+        && (near_term == 0 || near_term > m.action_horizon)
+    {
         return Err(TrainError::Config(format!(
             "L_ag reads the first h = {near_term} action tokens: the embodiment's \
              executed_horizon must be 1..={}",

@@ -21,6 +21,10 @@ pub struct CropBatch {
     /// The annotated camera (the crop segment's bookkeeping in [`crate::model::PrefixLayout`]);
     /// a rollout crop may come from another view, as at deployment.
     pub camera: usize,
+    /// Per row, `Ω` of the decisive detail over the crop's `grid²` patches (row-major), for the
+    /// crop-grounding term ([`crate::objective::Objectives::lambda_ag_crop`]); `None` where the
+    /// row has no crop, no detail, or a crop that misses it. Empty: no row has one.
+    pub detail: Vec<Option<Vec<bool>>>,
 }
 
 /// One training batch, already normalised and padded to the model's sizes.
@@ -159,6 +163,14 @@ impl Batch {
                     c.present.len()
                 )));
             }
+            let patches = cfg.vision.grid() * cfg.vision.grid();
+            if !c.detail.is_empty()
+                && (c.detail.len() != b || c.detail.iter().flatten().any(|m| m.len() != patches))
+            {
+                return Err(Error::input(format!(
+                    "batch: crop detail targets must be {b} rows of {patches} patch flags"
+                )));
+            }
             if c.camera >= cams {
                 return Err(Error::input(format!(
                     "batch: crops are cut from camera {}, the batch has {cams}",
@@ -220,6 +232,11 @@ impl Batch {
                     boxes: part(&c.boxes, range.clone(), "crop boxes")?,
                     present: part(&c.present, range.clone(), "crop present")?,
                     camera: c.camera,
+                    detail: if c.detail.is_empty() {
+                        Vec::new()
+                    } else {
+                        part(&c.detail, range.clone(), "crop detail")?
+                    },
                 }),
                 None => None,
             },

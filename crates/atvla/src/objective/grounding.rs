@@ -142,43 +142,83 @@ pub fn grounding_loss(
     patch_columns: impl Fn(usize) -> Option<Range<usize>>,
     eps: f64,
 ) -> Result<Option<Tensor>> {
+    let masks = targets
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            t.as_ref()
+                .map(|t| {
+                    let cols = patch_columns(t.camera).ok_or_else(|| {
+                        Error::input(format!(
+                            "grounding target of row {i}: camera {} is not in the prefix",
+                            t.camera
+                        ))
+                    })?;
+                    Ok((cols, t.inside.as_slice()))
+                })
+                .transpose()
+        })
+        .collect::<Result<Vec<_>>>()?;
+    grounding_loss_over(probs, action_rows, &masks, eps)
+}
+
+/// The crop-grounding term `L_ag^c`: eq. ag-loss over the crop segment's patch columns
+/// `crop_columns` instead of the base view's, with `Ω` the crop patches of the decisive detail
+/// (`omega[b]`, `None` for a row without one). Not in the paper, whose `L_ag` grounds the base
+/// view only; see [`crate::objective::Objectives::lambda_ag_crop`].
+pub fn crop_grounding_loss(
+    probs: &[Tensor],
+    action_rows: Range<usize>,
+    omega: &[Option<Vec<bool>>],
+    crop_columns: Range<usize>,
+    eps: f64,
+) -> Result<Option<Tensor>> {
+    let masks: Vec<_> = omega
+        .iter()
+        .map(|m| m.as_ref().map(|m| (crop_columns.clone(), m.as_slice())))
+        .collect();
+    grounding_loss_over(probs, action_rows, &masks, eps)
+}
+
+/// Eq. ag-loss averaged over the rows with a mask: `masks[b]` is that row's token columns (the
+/// denominator's) and, per column, whether it is in `Ω`.
+fn grounding_loss_over(
+    probs: &[Tensor],
+    action_rows: Range<usize>,
+    masks: &[Option<(Range<usize>, &[bool])>],
+    eps: f64,
+) -> Result<Option<Tensor>> {
     let first = probs
         .first()
         .ok_or_else(|| Error::input("grounding loss: no attention layers"))?;
     let (b, n, _) = first.dims3()?;
-    if targets.len() != b {
+    if masks.len() != b {
         return Err(Error::input(format!(
             "grounding loss: {} targets for {b} rows",
-            targets.len()
+            masks.len()
         )));
     }
     let rows: Vec<u32> = (0..b as u32)
-        .filter(|&i| targets[i as usize].is_some())
+        .filter(|&i| masks[i as usize].is_some())
         .collect();
     if rows.is_empty() {
         return Ok(None);
     }
     let (mut omega, mut base) = (vec![0f32; rows.len() * n], vec![0f32; rows.len() * n]);
     for (k, &i) in rows.iter().enumerate() {
-        let Some(t) = &targets[i as usize] else {
+        let Some((cols, inside)) = &masks[i as usize] else {
             continue;
         };
-        let cols = patch_columns(t.camera).ok_or_else(|| {
-            Error::input(format!(
-                "grounding target of row {i}: camera {} is not in the prefix",
-                t.camera
-            ))
-        })?;
-        if cols.len() != t.inside.len() || cols.end > n {
+        if cols.len() != inside.len() || cols.end > n {
             return Err(Error::input(format!(
                 "grounding target of row {i}: {} patch flags for {} patches",
-                t.inside.len(),
+                inside.len(),
                 cols.len()
             )));
         }
-        for (j, c) in cols.enumerate() {
+        for (j, c) in cols.clone().enumerate() {
             base[k * n + c] = 1.0;
-            omega[k * n + c] = f32::from(u8::from(t.inside[j]));
+            omega[k * n + c] = f32::from(u8::from(inside[j]));
         }
     }
     let device: &Device = first.device();
@@ -418,6 +458,56 @@ mod tests {
             .to_scalar::<f64>()?;
         assert!((both - alone).abs() < 1e-14);
         assert!(grounding_loss(&p, 4..6, &[None, None], |_| Some(0..4), AG_EPS)?.is_none());
+        Ok(())
+    }
+
+    /// The crop term is eq. ag-loss over the crop's columns: the same value as the base term
+    /// pointed at those columns, over the rows that have a detail only.
+    #[test]
+    fn the_crop_term_is_eq_ag_loss_over_the_crop_columns() -> Result<()> {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        let (b, n) = (3, 10);
+        let valid = vec![true; n];
+        let probs: Vec<Tensor> = (0..2)
+            .map(|_| {
+                Tensor::from_vec(
+                    random_probs(&mut rng, b, n, &valid),
+                    (b, n, n),
+                    &Device::Cpu,
+                )
+            })
+            .collect::<candle_core::Result<_>>()?;
+        let crop = 4..8;
+        let omega = vec![
+            Some(vec![false, true, true, false]),
+            None,
+            Some(vec![true, false, false, false]),
+        ];
+        let got = crop_grounding_loss(&probs, 8..10, &omega, crop.clone(), AG_EPS)?
+            .ok_or_else(|| Error::internal("no loss"))?
+            .to_scalar::<f64>()?;
+        // The rows with a detail, as base targets whose "view" is the crop segment.
+        let keep: Vec<Tensor> = probs
+            .iter()
+            .map(|p| p.index_select(&Tensor::new(&[0u32, 2], &Device::Cpu)?, 0))
+            .collect::<candle_core::Result<_>>()?;
+        let targets: Vec<Option<RegionTarget>> = [0, 2]
+            .iter()
+            .map(|&i| {
+                omega[i].clone().map(|inside| RegionTarget {
+                    camera: 0,
+                    inside,
+                    box_normalized: [0.0, 0.0, 1.0, 1.0],
+                })
+            })
+            .collect();
+        let want = grounding_loss(&keep, 8..10, &targets, |_| Some(crop.clone()), AG_EPS)?
+            .ok_or_else(|| Error::internal("no loss"))?
+            .to_scalar::<f64>()?;
+        assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+        assert!(got > 0.0);
+        let none = crop_grounding_loss(&probs, 8..10, &[None, None, None], crop, AG_EPS)?;
+        assert!(none.is_none());
         Ok(())
     }
 }

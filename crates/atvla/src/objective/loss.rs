@@ -10,7 +10,7 @@ use crate::model::box_head::box_loss;
 use crate::model::pi0::Pi0Model;
 use crate::nn::Kernels;
 use crate::objective::batch::Batch;
-use crate::objective::grounding::{grounding_loss, RegionTarget, AG_EPS};
+use crate::objective::grounding::{crop_grounding_loss, grounding_loss, RegionTarget, AG_EPS};
 use crate::policy::rollout::action_rows;
 
 /// Beta(α, 1)'s first parameter in π0's time sampling.
@@ -53,6 +53,13 @@ pub struct Objectives {
     pub lambda_ag: f64,
     /// `λ_cp` of `L_cp` (`model::box_head`); 0 leaves it out.
     pub lambda_cp: f64,
+    /// `λ_ag^c` of the crop-grounding term `L_ag^c`: eq. ag-loss over the crop segment's
+    /// patches, `Ω` the crop patches of the row's decisive detail
+    /// ([`crate::objective::CropBatch::detail`]); 0 leaves it out. Not in the paper (its
+    /// `L_ag` grounds the base view only, and its pretrained towers already attend to a detail
+    /// they can see): a from-scratch policy's attention does not find a small detail in the crop
+    /// by itself (docs/demo.md).
+    pub lambda_ag_crop: f64,
     /// `h`: the near-term action tokens whose attention `L_ag` grounds.
     pub near_term: usize,
 }
@@ -63,6 +70,7 @@ impl Objectives {
         Self {
             lambda_ag: 0.0,
             lambda_cp: 0.0,
+            lambda_ag_crop: 0.0,
             near_term: 1,
         }
     }
@@ -77,11 +85,13 @@ impl Default for Objectives {
 /// The terms of one batch's loss (scalars).
 #[derive(Debug, Clone)]
 pub struct LossTerms {
-    /// `L_π0 + λ_ag·L_ag`: what the backward runs on.
+    /// `L_π0 + λ_ag·L_ag + λ_cp·L_cp + λ_ag^c·L_ag^c`: what the backward runs on.
     pub total: Tensor,
     pub pi0: Tensor,
     /// `L_ag`, when asked for and the batch has a target.
     pub ag: Option<Tensor>,
+    /// `L_ag^c`, when asked for and a row's crop holds its detail.
+    pub ag_crop: Option<Tensor>,
     /// `L_cp`, when asked for and the batch has a target.
     pub cp: Option<Tensor>,
 }
@@ -113,7 +123,15 @@ pub fn training_loss(
     let has_target = batch.grounding.iter().any(Option::is_some);
     let want_ag = obj.lambda_ag > 0.0 && has_target;
     let want_cp = obj.lambda_cp > 0.0 && has_target;
-    if want_ag && (obj.near_term == 0 || obj.near_term > model.cfg.action_horizon) {
+    let crop_segment = prefix.layout.crops.first().map(|&(_, s, l)| s..s + l);
+    let want_ag_crop = obj.lambda_ag_crop > 0.0
+        && crop_segment.is_some()
+        && batch
+            .crop
+            .as_ref()
+            .is_some_and(|c| c.detail.iter().any(Option::is_some));
+    if (want_ag || want_ag_crop) && (obj.near_term == 0 || obj.near_term > model.cfg.action_horizon)
+    {
         return Err(Error::config(format!(
             "L_ag over the first {} action tokens: must be 1..={} (the horizon)",
             obj.near_term, model.cfg.action_horizon
@@ -125,18 +143,18 @@ pub fn training_loss(
         &batch.actions,
         &noise,
         &time,
-        want_ag,
+        want_ag || want_ag_crop,
     )?;
     let pi0 = truncated_mean(&pass.elementwise, batch.action_dim)?;
     let mut total = pi0.clone();
+    // The suffix is [state; actions]: π0's one state token, then the action tokens.
+    let rows = action_rows(prefix.embs.dim(1)?, 1, obj.near_term);
+    let probs = pass.probs.unwrap_or_default();
     let ag = if want_ag {
-        // The suffix is [state; actions]: π0's one state token, then the action tokens.
-        let rows = action_rows(prefix.embs.dim(1)?, 1, obj.near_term);
         let layout = &prefix.layout;
-        let probs = pass.probs.unwrap_or_default();
         grounding_loss(
             &probs,
-            rows,
+            rows.clone(),
             &batch.grounding,
             |c| layout.patch_range(c),
             AG_EPS,
@@ -144,6 +162,13 @@ pub fn training_loss(
     } else {
         None
     };
+    let ag_crop = match (want_ag_crop, &batch.crop, crop_segment) {
+        (true, Some(c), Some(cols)) => crop_grounding_loss(&probs, rows, &c.detail, cols, AG_EPS)?,
+        _ => None,
+    };
+    if let Some(a) = &ag_crop {
+        total = (total + (a.to_dtype(pi0.dtype())? * obj.lambda_ag_crop)?)?;
+    }
     if let Some(a) = &ag {
         total = (total + (a.to_dtype(pi0.dtype())? * obj.lambda_ag)?)?;
     }
@@ -161,7 +186,13 @@ pub fn training_loss(
     if let Some(c) = &cp {
         total = (total + (c.to_dtype(pi0.dtype())? * obj.lambda_cp)?)?;
     }
-    Ok(LossTerms { total, pi0, ag, cp })
+    Ok(LossTerms {
+        total,
+        pi0,
+        ag,
+        ag_crop,
+        cp,
+    })
 }
 
 /// `L_cp` over the rows with a target: the mean of [`box_loss`] of `pred` (`[B, 4]`).
