@@ -60,6 +60,12 @@ pub struct Setting {
     pub curriculum_lr_scale: f64,
     /// Held-out closed-loop episodes per row of the report (the same seeds for every row).
     pub eval_episodes: u64,
+    /// `λ_ag^c` in every curriculum phase with crops: eq. ag-loss over the crop's patches toward
+    /// the button (the sidecar's `detail_box`), so the crop-conditioned variants' attention finds
+    /// it, as the base's `L_ag` on b^gt finds the plate. Not in the paper; 0 (the default) =
+    /// its recipe, and the setting's JSON then omits it (the committed run's setting).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub crop_lambda_ag: f64,
 }
 
 impl Setting {
@@ -74,6 +80,7 @@ impl Setting {
             steps_per_1k: DEMO_STEPS_PER_1K,
             curriculum_lr_scale: 3.0,
             eval_episodes: 200,
+            crop_lambda_ag: CROP_LAMBDA_AG,
         }
     }
 
@@ -88,6 +95,7 @@ impl Setting {
             steps_per_1k: DEMO_QUICK_STEPS_PER_1K,
             curriculum_lr_scale: 3.0,
             eval_episodes: 100,
+            crop_lambda_ag: CROP_LAMBDA_AG,
         }
     }
 }
@@ -102,6 +110,13 @@ const PRETRAIN_SHARDS: usize = 2;
 const PRETRAIN_LAMBDA_CP: f64 = 1.0;
 /// `λ_ag` of the from-scratch run (see [`Setting::pretrain_lambda_ag`]); stage 2's value.
 const PRETRAIN_LAMBDA_AG: f64 = 1.0;
+/// `λ_ag^c` of the curriculum's crop phases (see [`Setting::crop_lambda_ag`]): off, the paper's
+/// recipe; `--crop-lambda-ag 1` turns it on (docs/demo.md measures it).
+const CROP_LAMBDA_AG: f64 = 0.0;
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
 /// The box head's width: the curriculum's (the `atvla-demo` preset), so the AtVLA variant
 /// continues the head the base was trained with.
 const BOX_HEAD_WIDTH: usize = 64;
@@ -140,6 +155,10 @@ pub struct DemoTrainArgs {
     /// Override the evaluation episodes per variant.
     #[arg(long)]
     eval_episodes: Option<u64>,
+    /// Override the weight of the crop-grounding term in the curriculum's crop phases (eq.
+    /// ag-loss over the crop's patches toward the button; not in the paper; 0 = off).
+    #[arg(long)]
+    crop_lambda_ag: Option<f64>,
     /// Frames the report's linear probes read (default: the report's).
     #[arg(long)]
     probe_frames: Option<u64>,
@@ -201,6 +220,7 @@ pub fn pretrain_config(setting: &Setting, seed: u64) -> TrainConfig {
             crops: CropInput::None,
             lambda_ag: setting.pretrain_lambda_ag,
             lambda_cp: setting.pretrain_lambda_cp,
+            lambda_ag_crop: 0.0,
         }),
     }
 }
@@ -227,6 +247,9 @@ pub fn variant_curriculum(setting: &Setting, seed: u64, v: Mode) -> Result<Curri
         for phase in &mut stage.phases {
             if let ScheduleConfig::Constant { lr } = &mut phase.schedule {
                 *lr *= setting.curriculum_lr_scale;
+            }
+            if phase.crop.uses_crops() {
+                phase.objectives.lambda_ag_crop = setting.crop_lambda_ag;
             }
         }
     }
@@ -393,6 +416,7 @@ fn setting_of(a: &DemoTrainArgs) -> Result<Setting> {
         a.curriculum_lr_scale
             .map(|v| setting.curriculum_lr_scale = v),
         a.eval_episodes.map(|v| setting.eval_episodes = v),
+        a.crop_lambda_ag.map(|v| setting.crop_lambda_ag = v),
     ];
     if custom.iter().any(Option::is_some) {
         setting.name = "custom".into();
@@ -409,6 +433,7 @@ fn setting_of(a: &DemoTrainArgs) -> Result<Setting> {
     for (flag, v) in [
         ("--pretrain-lambda-cp", setting.pretrain_lambda_cp),
         ("--pretrain-lambda-ag", setting.pretrain_lambda_ag),
+        ("--crop-lambda-ag", setting.crop_lambda_ag),
     ] {
         if !(v.is_finite() && v >= 0.0) {
             bail!("{flag} must be a number ≥ 0, got {v}");
@@ -579,6 +604,10 @@ fn reproduce(a: &DemoTrainArgs) -> String {
         a.curriculum_lr_scale.map(|x| x.to_string()),
     ));
     v.extend(opt("eval-episodes", a.eval_episodes.map(|x| x.to_string())));
+    v.extend(opt(
+        "crop-lambda-ag",
+        a.crop_lambda_ag.map(|x| x.to_string()),
+    ));
     v.join(" ")
 }
 
@@ -614,6 +643,33 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// `--crop-lambda-ag` reaches exactly the phases with crops of the crop-conditioned
+    /// variants; off (the default), the setting's JSON is the committed run's.
+    #[test]
+    fn crop_grounding_reaches_the_crop_phases_only() {
+        let mut setting = Setting::full();
+        let json = serde_json::to_string(&setting).unwrap();
+        assert!(!json.contains("crop_lambda_ag"), "{json}");
+        setting.crop_lambda_ag = 1.0;
+        assert!(serde_json::to_string(&setting)
+            .unwrap()
+            .contains("\"crop_lambda_ag\":1.0"));
+        let mut with_crops = 0;
+        for v in Mode::ALL {
+            let c = variant_curriculum(&setting, 0, v).unwrap();
+            c.validate().unwrap();
+            for p in c.stages.iter().flat_map(|s| &s.phases) {
+                let want = if p.crop.uses_crops() { 1.0 } else { 0.0 };
+                assert_eq!(p.objectives.lambda_ag_crop, want, "{v:?} {}", p.name);
+                with_crops += usize::from(p.crop.uses_crops());
+                if matches!(v, Mode::Pi0 | Mode::Registers) {
+                    assert!(!p.crop.uses_crops());
+                }
+            }
+        }
+        assert!(with_crops >= 2, "the crop variants have crop phases");
     }
 
     #[test]

@@ -225,6 +225,8 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
         "2",
         "--probe-frames",
         "20",
+        "--crop-lambda-ag",
+        "1",
         "--no-progress",
     ];
     let mut args = vec!["demo", "train", "--out", r.as_str()];
@@ -247,6 +249,7 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
     let report = run.join("report");
     let md = std::fs::read_to_string(report.join("report.md")).unwrap();
     assert!(md.contains("--demos 6 --pretrain-steps 2"), "{md}");
+    assert!(md.contains("--crop-lambda-ag 1"), "{md}");
     assert!(md.contains("exact McNemar p"), "{md}");
     assert!(md.contains("of 70 % of 20 held-out seeds"), "{md}");
     assert!(md.contains("| R² button offset |"), "{md}");
@@ -288,6 +291,21 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
         );
     }
     assert!(run.join("models/training/pretrain/metrics.jsonl").is_file());
+    // The crop-grounding term trains in the crop variants' crop phases (the sidecar's
+    // detail_box reaches the loss), and nowhere else.
+    let logged = |v: &str, phase: &str| {
+        std::fs::read_to_string(
+            run.join("variants")
+                .join(v)
+                .join(phase)
+                .join("metrics.jsonl"),
+        )
+        .unwrap()
+        .contains("\"ag_crop_loss\"")
+    };
+    assert!(logged("external-crop", "stage2/phase-a"));
+    assert!(logged("atvla", "stage1/phase-a"));
+    assert!(!logged("pi0", "stage2/phase-a"));
     assert!(run.join("models/training/pretrain/loss.png").is_file());
     let cal: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(run.join("models/calibration/calibration.json")).unwrap(),
