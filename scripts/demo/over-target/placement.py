@@ -8,7 +8,7 @@ import math
 import statistics
 import sys
 
-SUCCESS_RADIUS_PX = 8.0  # atvla_sim::scene::SUCCESS_RADIUS_PX
+SUCCESS_RADIUS_PX = 16.0  # atvla_sim::scene::SUCCESS_RADIUS_PX (8.0 before commit 602969a)
 
 
 def main(dirs):

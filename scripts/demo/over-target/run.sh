@@ -14,12 +14,7 @@
 #   scripts/demo/over-target/run.sh                 # OUT=runs/over-target, MODELS=demo/models
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
-HERE=scripts/demo/over-target
-OUT=${OUT:-runs/over-target}
-MODELS=${MODELS:-demo/models}
-cargo build --release -q -p atvla-cli
-B=${CARGO_TARGET_DIR:-target}/release/atvla
-mkdir -p "$OUT"
+. scripts/demo/over-target/env.sh
 
 record() { # name noise [record flags...]
   local name=$1 noise=$2
