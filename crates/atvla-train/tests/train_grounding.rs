@@ -171,6 +171,26 @@ fn scalar(t: &Tensor) -> f64 {
     t.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
 }
 
+/// `‖∂ℓ/∂θ‖²` over the vars of the parameter groups named `name` (0 when none reached them).
+fn grad_sq_norm(tp: &TrainableParams, store: &candle_core::backprop::GradStore, name: &str) -> f64 {
+    tp.groups
+        .iter()
+        .filter(|g| g.name == name)
+        .flat_map(|g| g.params.iter())
+        .filter_map(|(_, v)| store.get(v.as_tensor()))
+        .map(|g| scalar(&g.sqr().unwrap().sum_all().unwrap()))
+        .sum()
+}
+
+/// Rank-2 LoRA in every tower.
+fn lora2() -> Option<LoraSpec> {
+    Some(LoraSpec {
+        rank: 2,
+        alpha: 2.0,
+        ..Default::default()
+    })
+}
+
 #[test]
 fn crops_and_grounding_reach_the_parameters_they_train() {
     let cfg = tiny();
@@ -179,11 +199,7 @@ fn crops_and_grounding_reach_the_parameters_they_train() {
         registers: true,
         projector: true,
         crop_pos_mlp: true,
-        lora: Some(LoraSpec {
-            rank: 2,
-            alpha: 2.0,
-            ..Default::default()
-        }),
+        lora: lora2(),
         ..Default::default()
     };
     let tp = TrainableParams::new(params, &cfg, &spec, 0.0, 1).unwrap();
@@ -271,11 +287,7 @@ fn crop_grounding_trains_the_crop_path_toward_the_detail() {
     let spec = TrainableSpec {
         projector: true,
         crop_pos_mlp: true,
-        lora: Some(LoraSpec {
-            rank: 2,
-            alpha: 2.0,
-            ..Default::default()
-        }),
+        lora: lora2(),
         ..Default::default()
     };
     let tp = TrainableParams::new(params, &cfg, &spec, 0.0, 1).unwrap();
@@ -297,14 +309,7 @@ fn crop_grounding_trains_the_crop_path_toward_the_detail() {
     assert!(v > 0.0 && v.is_finite());
     let store = ag_c.backward().unwrap();
     for name in ["projector", "crop_pos_mlp", "lora"] {
-        let g: f64 = tp
-            .groups
-            .iter()
-            .filter(|g| g.name == name)
-            .flat_map(|g| g.params.iter())
-            .filter_map(|(_, v)| store.get(v.as_tensor()))
-            .map(|g| scalar(&g.sqr().unwrap().sum_all().unwrap()))
-            .sum();
+        let g = grad_sq_norm(&tp, &store, name);
         assert!(g > 0.0, "the crop term gives {name} no gradient");
     }
     // Only row 1 (no detail) kept: no term. Row 0 alone, its crop dropped: no term either.
@@ -357,14 +362,7 @@ fn box_head_reads_the_base_prefix_and_l_cp_trains_it() {
     assert!((total - (pi0 + 0.1 * cp_v)).abs() < 1e-6 * total.abs().max(1.0));
     let store = cp.backward().unwrap();
     for name in ["box_head", "lora"] {
-        let g: f64 = tp
-            .groups
-            .iter()
-            .filter(|g| g.name == name)
-            .flat_map(|g| g.params.iter())
-            .filter_map(|(_, v)| store.get(v.as_tensor()))
-            .map(|g| scalar(&g.sqr().unwrap().sum_all().unwrap()))
-            .sum();
+        let g = grad_sq_norm(&tp, &store, name);
         assert!(g > 0.0, "L_cp gives {name} no gradient");
     }
 
@@ -408,11 +406,7 @@ fn grounding_under_recomputation_gives_the_plain_graphs_gradients() {
     let spec = TrainableSpec {
         registers: true,
         projector: true,
-        lora: Some(LoraSpec {
-            rank: 2,
-            alpha: 2.0,
-            ..Default::default()
-        }),
+        lora: lora2(),
         ..Default::default()
     };
     let tp = TrainableParams::new(params, &cfg, &spec, 0.0, 1).unwrap();
@@ -534,11 +528,7 @@ fn row_shards_give_the_unsharded_step() {
             crop_pos_mlp: true,
             box_head: true,
             action_head: true,
-            lora: Some(LoraSpec {
-                rank: 2,
-                alpha: 2.0,
-                ..Default::default()
-            }),
+            lora: lora2(),
             ..Default::default()
         };
         let tp = TrainableParams::new(params, &cfg, &spec, 0.0, 1).unwrap();
