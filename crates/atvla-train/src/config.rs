@@ -487,6 +487,13 @@ impl TrainConfig {
                 c.validate()
                     .map_err(|m| TrainError::Config(format!("atvla.crops: {m}")))?;
             }
+            if a.lambda_ag_crop > 0.0 && a.crops == CropInput::None {
+                return config_error(
+                    "atvla.lambda_ag_crop > 0 grounds the crop's attention: it needs crops \
+                     (atvla.crops ground_truth or a curriculum; a curriculum phase: crop)"
+                        .into(),
+                );
+            }
             if a.lambda_cp > 0.0 && !self.trainable.box_head && self.add.box_head.is_none() {
                 tracing::warn!(
                     "atvla.lambda_cp > 0 with a frozen box head: L_cp trains only the towers"
@@ -593,6 +600,41 @@ mod tests {
         );
         let e = TrainConfig::load("paper-lor").unwrap_err().to_string();
         assert!(e.contains("did you mean `paper-lora`?"), "{e}");
+    }
+
+    /// The crop-grounding weight: absent = 0 (and not written), refused when negative or without
+    /// crops to ground, and the documented example section parses.
+    #[test]
+    fn the_crop_grounding_weight_needs_crops() {
+        let doc = r#"{"boxes": "boxes.jsonl", "camera": "observation.images.image",
+            "crops": {"kind": "curriculum", "ramp_start": 0.4, "ramp_end": 0.9, "alpha_max": 1.0, "p_drop_max": 0.3},
+            "lambda_ag": 1.0, "lambda_cp": 0.0, "lambda_ag_crop": 0.0}"#;
+        let a: AtvlaConfig = serde_json::from_str(doc).unwrap();
+        assert!(!serde_json::to_string(&a)
+            .unwrap()
+            .contains("lambda_ag_crop"));
+        let mut c = TrainConfig::preset("paper-lora").unwrap();
+        c.atvla = Some(AtvlaConfig {
+            lambda_ag_crop: 1.0,
+            ..a.clone()
+        });
+        c.validate().unwrap();
+        c.atvla = Some(AtvlaConfig {
+            crops: CropInput::None,
+            lambda_ag_crop: 1.0,
+            ..a.clone()
+        });
+        let e = c.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("lambda_ag_crop") && e.contains("needs crops"),
+            "{e}"
+        );
+        c.atvla = Some(AtvlaConfig {
+            lambda_ag_crop: -1.0,
+            ..a
+        });
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("atvla.lambda_ag_crop"), "{e}");
     }
 
     #[test]

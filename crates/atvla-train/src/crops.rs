@@ -144,7 +144,13 @@ impl CropAssembler {
                 continue;
             };
             counts.add(source, r.gt.is_some());
-            rows.push(row_crop(source, r, frame, chosen)?, r.detail)?;
+            // The detail is in the annotated camera's pixels: a rollout crop of another view
+            // has no target.
+            let detail = match (source, chosen) {
+                (CropSource::Rollout, Some((view, _, _))) if view != self.slot => None,
+                _ => r.detail,
+            };
+            rows.push(row_crop(source, r, frame, chosen)?, detail)?;
         }
         let crop = match self.crops {
             CropInput::None => None,
@@ -461,6 +467,55 @@ mod tests {
         // A detail whose centre is outside the crop has no Ω there.
         let far = PixelBox::new(300.0, 300.0, 306.0, 306.0);
         assert_eq!(detail_patches(far, crop, grid, patch)?, None);
+        Ok(())
+    }
+
+    /// A detail target comes with a crop of the annotated camera only: the ground truth's, or a
+    /// rollout's of that view; a rollout crop of another view has none.
+    #[test]
+    fn a_rollout_crop_of_another_view_has_no_detail_target() -> Result<()> {
+        let a = CropAssembler {
+            grid: 8,
+            patch: 28,
+            ..asm(CropInput::Curriculum(CropCurriculum {
+                ramp_start: 0.0,
+                ramp_end: 1e-9,
+                alpha_max: 1.0,
+                p_drop_max: 0.0,
+            }))
+        };
+        let frame = RgbImage {
+            height: 448,
+            width: 448,
+            data: vec![120; 448 * 448 * 3],
+        };
+        let window = PixelBox::new(100.0, 100.0, 268.0, 268.0);
+        let region = RowRegion {
+            frames: vec![Some(frame.clone()), Some(frame)],
+            geom: ResizePad::new(448, 448, 224, 224)
+                .map_err(|e| TrainError::Mismatch(e.to_string()))?,
+            gt: Some(window),
+            detail: Some(PixelBox::new(180.0, 180.0, 186.0, 186.0)),
+            state: vec![0.0; 4],
+            prompt: "press".into(),
+        };
+        let detail_for_view = |view: usize| -> Result<Option<Vec<bool>>> {
+            let mut locate =
+                |_: &Observation| -> Result<std::result::Result<Selection, InvalidRollout>> {
+                    Ok(Ok(Selection {
+                        camera: view,
+                        box_original: window.pad_clip(448, 448),
+                        box_input: window,
+                        box_normalized: window.normalized(448, 448),
+                        score: None,
+                    }))
+                };
+            let (crop, _, counts) = a.assemble(&[&region], 0, 1.0, &mut locate, &Device::Cpu)?;
+            assert_eq!(counts.rollout, 1);
+            Ok(crop.map(|c| c.detail[0].clone()).unwrap_or(None))
+        };
+        assert!(detail_for_view(0)?.is_some(), "the annotated view's crop");
+        assert_eq!(detail_for_view(1)?, None, "another view's crop");
         Ok(())
     }
 

@@ -268,6 +268,7 @@ fn a_batch_with_every_crop_dropped_is_the_base_only_loss() {
     assert!((kept - base).abs() > 1e-6, "the crop changes the loss");
     if let Some(c) = with.crop.as_mut() {
         c.present = vec![false, false];
+        c.detail = vec![None, None];
     }
     let dropped = scalar(
         &training_loss(&m, &with, &Objectives::pi0(), &mut rng)

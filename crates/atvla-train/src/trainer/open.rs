@@ -422,13 +422,6 @@ fn check_atvla(a: &AtvlaConfig, m: &Pi0Config, near_term: usize) -> Result<()> {
                 .into(),
         ));
     }
-    if a.lambda_ag_crop > 0.0 && a.crops == CropInput::None {
-        return Err(TrainError::Config(
-            "atvla.lambda_ag_crop > 0 grounds the crop's attention: it needs crops \
-             (atvla.crops ground_truth or a curriculum)"
-                .into(),
-        ));
-    }
     if (a.lambda_ag > 0.0 || a.lambda_ag_crop > 0.0)
         && (near_term == 0 || near_term > m.action_horizon)
     {

@@ -171,6 +171,11 @@ impl Batch {
                     "batch: crop detail targets must be {b} rows of {patches} patch flags"
                 )));
             }
+            if let Some(i) = (0..c.detail.len()).find(|&i| c.detail[i].is_some() && !c.present[i]) {
+                return Err(Error::input(format!(
+                    "batch: row {i} has a crop detail target but no crop"
+                )));
+            }
             if c.camera >= cams {
                 return Err(Error::input(format!(
                     "batch: crops are cut from camera {}, the batch has {cams}",
