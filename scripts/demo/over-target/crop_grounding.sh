@@ -4,9 +4,10 @@
 # the oracle-crop curriculum with and without λ_ag^c = 1 (eq. ag-loss over the crop's patches
 # toward the button, the sidecar's detail_box; external-crop-ground.json, 300 + 11 700 updates;
 # the control is external-crop.json cut to the same first 6 000), every checkpoint evaluated
-# from the over-target start on seeds 100 000–100 199 beside the committed models. Not a test:
-# about 45 min on 2 cores (3 min recording, 9 min + 10 min for the first 6 000 updates of each
-# run with both on the machine, 20 more for the grounded run's rest, 5 min of evaluation).
+# from the over-target start on seeds 100 000–100 199 beside the committed models; then both at
+# 6 000 updates with a second training seed. Not a test: about 65 min on 2 cores (3 min
+# recording, 9 min + 10 min for the first 6 000 updates of each run with both on the machine,
+# 20 more for the grounded run's rest, 17 min for the seed-1 pair, 6 min of evaluation).
 # Finished pieces are skipped, so a rerun continues.
 #
 #   scripts/demo/over-target/crop_grounding.sh     # OUT=runs/over-target, MODELS=demo/models
@@ -16,7 +17,7 @@ cd "$(dirname "$0")/../../.."
 [ -f "$OUT/data-n0/seeds.json" ] ||
   "$B" demo record --out "$OUT/data-n0" --episodes 2000 --start over-target --expert-noise 0
 grep -q detail_box "$OUT/data-n0/boxes.jsonl" || {
-  echo "$OUT/data-n0 was recorded before boxes carried detail_box: record it again" >&2
+  echo "$OUT/data-n0 was recorded before boxes carried detail_box: delete it and rerun" >&2
   exit 1
 }
 train() { # name curriculum [train flags...]
@@ -36,6 +37,8 @@ ckpt() { echo "$OUT/run-$1/stage2/phase-a/checkpoints/$2/pretrained_model"; }
 
 train crop-ground external-crop-ground --save-every 1000
 train crop-plain external-crop --phase-steps stage2=5700 --save-every 1000
+train crop-ground-seed1 external-crop-ground --phase-steps stage2=5700 --seed 1 --save-every 100000
+train crop-plain-seed1 external-crop --phase-steps stage2=5700 --seed 1 --save-every 100000
 {
   evaluate committed-pi0 "$MODELS/pi0" pi0
   evaluate committed-pi0-mean4 "$MODELS/pi0" atvla
@@ -46,6 +49,9 @@ train crop-plain external-crop --phase-steps stage2=5700 --save-every 1000
   for c in 001000 002000 003000 004000 005000 006000 008000 010000 011700; do
     evaluate "ground-$c" "$(ckpt crop-ground "$c")" external-crop
   done
+  # A second training seed of both, at 6 000 updates.
+  evaluate ground-seed1 "$(ckpt crop-ground-seed1 005700)" external-crop
+  evaluate plain-seed1 "$(ckpt crop-plain-seed1 005700)" external-crop
   echo "paired training loss L_π0 (λ_ag^c·L_ag^c taken off), grounded (A) against plain (B):"
   python3 "$HERE/paired_loss.py" "$OUT/run-crop-ground/stage2/phase-a/metrics.jsonl" \
     "$OUT/run-crop-plain/stage2/phase-a/metrics.jsonl" 1
