@@ -124,7 +124,7 @@ pub struct AtvlaConfig {
     pub lambda_ag_crop: f64,
 }
 
-fn is_zero(v: &f64) -> bool {
+pub(crate) fn is_zero(v: &f64) -> bool {
     *v == 0.0
 }
 

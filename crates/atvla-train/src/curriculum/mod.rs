@@ -22,8 +22,8 @@ use atvla_types::Mode;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{
-    AddModules, AtvlaConfig, BaseDtype, DataConfig, OptimizerConfig, ScheduleConfig, TrainConfig,
-    TrainableConfig,
+    is_zero, AddModules, AtvlaConfig, BaseDtype, DataConfig, OptimizerConfig, ScheduleConfig,
+    TrainConfig, TrainableConfig,
 };
 use crate::error::{Result, TrainError};
 use crate::presets;
@@ -123,10 +123,6 @@ pub struct Objectives {
     /// (`atvla::objective::Objectives::lambda_ag_crop`; not in the paper; absent = 0).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub lambda_ag_crop: f64,
-}
-
-fn is_zero(v: &f64) -> bool {
-    *v == 0.0
 }
 
 fn one() -> usize {
@@ -310,16 +306,11 @@ impl Curriculum {
                         if phase.crop.uses_crops() {
                             phase.crop = CropInput::GroundTruth;
                         }
-                        // The crop's own grounding stays where there are crops: the same images.
-                        let crop_ag = if phase.crop.uses_crops() {
-                            phase.objectives.lambda_ag_crop
-                        } else {
-                            0.0
-                        };
+                        // The crop's own grounding stays (its crops are the same images).
                         phase.objectives = Objectives {
                             lambda_cp: 0.0,
                             lambda_ag: 0.0,
-                            lambda_ag_crop: crop_ag,
+                            ..phase.objectives
                         };
                     }
                 }
