@@ -14,6 +14,7 @@ use crate::model::cache::PrefixCache;
 use crate::model::gemma::{joint_layer, GemmaStream, LayerContext, StreamIn};
 use crate::model::masks::{additive, block_after_cache, make_att_2d, positions};
 use crate::model::params::Params;
+use crate::nn::onepass::head_mean;
 use crate::nn::remat::{Block, Recomputation};
 use crate::nn::rope::rope_tables;
 use crate::nn::{Kernels, KvBlock};
@@ -203,7 +204,7 @@ impl JointBackbone {
                     .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
                 let mut parts = vec![out.xs[0].flatten_all()?, out.xs[1].flatten_all()?];
                 if let Some(p) = &out.probs {
-                    parts.push(p.mean(1)?.to_dtype(parts[0].dtype())?.flatten_all()?);
+                    parts.push(head_mean(p)?.to_dtype(parts[0].dtype())?.flatten_all()?);
                 }
                 Tensor::cat(&parts, 0)
             });
@@ -273,7 +274,7 @@ impl JointBackbone {
             kv.push(out.kv);
             if let (Some(p), Some(pr)) = (probs.as_mut(), out.probs) {
                 // The rollout averages over heads (eq. rollout-layer-app): keep only the mean.
-                p.push(pr.mean(1)?);
+                p.push(head_mean(&pr)?);
             }
             if let Some(h) = hidden.as_mut() {
                 h.push(out.xs.clone());

@@ -224,7 +224,9 @@ impl VisionTower {
         let (_, probs) = last.forward_probs(&x, &self.cfg, kernels, true)?;
         let probs = probs.ok_or_else(|| crate::error::Error::internal("no attention probs"))?;
         let t = probs.dim(3)?;
-        Ok(probs.mean(1)?.narrow(1, 0, nr)?.narrow(2, nr, t - nr)?)
+        Ok(crate::nn::onepass::head_mean(&probs)?
+            .narrow(1, 0, nr)?
+            .narrow(2, nr, t - nr)?)
     }
 
     /// [`Self::forward`], each encoder block recomputed in the backward when `remat` is given

@@ -10,6 +10,7 @@ use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::onepass::contiguous;
+use super::wide::wide;
 
 const SQRT_2_OVER_PI: f64 = 0.797_884_560_802_865_4;
 const KAPPA: f64 = 0.044_715;
@@ -23,7 +24,11 @@ pub(crate) fn exp_f32(x: f32) -> f32 {
     // Round to nearest with the 1.5·2²³ trick: plain SSE arithmetic, no `floorf` call, so the
     // loop vectorises on the baseline x86-64 target.
     const MAGIC: f32 = 12_582_912.0;
-    let n = (x * std::f32::consts::LOG2_E + MAGIC) - MAGIC;
+    let t = x * std::f32::consts::LOG2_E + MAGIC;
+    let n = t - MAGIC;
+    // The same integer read from `t`'s low mantissa bits: `n as i32` is a saturating cast,
+    // which compiles to a scalar convert and two conditional moves per lane.
+    let k = (t.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
     let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
     let mut p = 1.987_569_1e-4f32;
     p = p * r + 1.398_199_9e-3;
@@ -32,7 +37,7 @@ pub(crate) fn exp_f32(x: f32) -> f32 {
     p = p * r + 1.666_666_5e-1;
     p = p * r + 0.5;
     let e = p * r * r + r + 1.0;
-    let y = e * f32::from_bits(((n as i32 + 127) as u32) << 23);
+    let y = e * f32::from_bits(((k + 127) as u32) << 23);
     // Below e^-87 the result would be subnormal, and subnormal arithmetic is ~100x slower on
     // x86: flush to 0 (a select, still vectorised). Masked attention logits land here.
     if tiny {
@@ -104,9 +109,11 @@ impl candle_core::CustomOp2 for GeluTanhBwd {
                 dst.par_chunks_mut(8192)
                     .zip(x.par_chunks(8192).zip(g.par_chunks(8192)))
                     .for_each(|(d, (x, g))| {
-                        for ((o, &x), &g) in d.iter_mut().zip(x).zip(g) {
-                            *o = g * gelu_grad_f32(x);
-                        }
+                        wide(|| {
+                            for ((o, &x), &g) in d.iter_mut().zip(x).zip(g) {
+                                *o = g * gelu_grad_f32(x);
+                            }
+                        })
                     });
                 dst
             },
@@ -154,10 +161,12 @@ impl candle_core::CustomOp2 for GeluGatedBwd {
                     .for_each(|(d, (y, g))| {
                         let (dg, du) = d.split_at_mut(f);
                         let (yg, yu) = y.split_at(f);
-                        for i in 0..f {
-                            dg[i] = g[i] * yu[i] * gelu_grad_f32(yg[i]);
-                            du[i] = g[i] * gelu_f32(yg[i]);
-                        }
+                        wide(|| {
+                            for i in 0..f {
+                                dg[i] = g[i] * yu[i] * gelu_grad_f32(yg[i]);
+                                du[i] = g[i] * gelu_f32(yg[i]);
+                            }
+                        })
                     });
                 CpuStorage::F32(dst)
             }
@@ -189,9 +198,11 @@ impl CustomOp1 for GeluTanh {
                 dst.par_chunks_mut(8192)
                     .zip(src.par_chunks(8192))
                     .for_each(|(d, s)| {
-                        for (o, &x) in d.iter_mut().zip(s) {
-                            *o = gelu_f32(x);
-                        }
+                        wide(|| {
+                            for (o, &x) in d.iter_mut().zip(s) {
+                                *o = gelu_f32(x);
+                            }
+                        })
                     });
                 CpuStorage::F32(dst)
             }
@@ -289,9 +300,11 @@ impl CustomOp1 for GeluGated {
                         .zip(src.par_chunks(two_f))
                         .for_each(|(d, row)| {
                             let (g, u) = row.split_at(f);
-                            for ((o, &gv), &uv) in d.iter_mut().zip(g).zip(u) {
-                                *o = gelu_f32(gv) * uv;
-                            }
+                            wide(|| {
+                                for ((o, &gv), &uv) in d.iter_mut().zip(g).zip(u) {
+                                    *o = gelu_f32(gv) * uv;
+                                }
+                            })
                         });
                 }
                 CpuStorage::F32(dst)
@@ -358,6 +371,29 @@ mod tests {
         assert_eq!(exp_f32(-88.0), 0.0);
         assert_eq!(exp_f32(-2.4e38), 0.0);
         assert!(exp_f32(-86.9).is_normal());
+    }
+
+    /// Reading `n` from the mantissa bits gives the saturating cast's result, bit for bit,
+    /// over the whole clamped range (every 2⁻¹⁰ from −90 to 90, and the clamp edges).
+    #[test]
+    fn exp_reads_the_same_exponent_as_the_cast() {
+        let cast_form = |x: f32| {
+            let x = x.clamp(-87.0, 88.0);
+            const MAGIC: f32 = 12_582_912.0;
+            let n = (x * std::f32::consts::LOG2_E + MAGIC) - MAGIC;
+            f32::from_bits(((n as i32 + 127) as u32) << 23)
+        };
+        let bits_form = |x: f32| {
+            let x = x.clamp(-87.0, 88.0);
+            const MAGIC: f32 = 12_582_912.0;
+            let t = x * std::f32::consts::LOG2_E + MAGIC;
+            let k = (t.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
+            f32::from_bits(((k + 127) as u32) << 23)
+        };
+        let edges = [-87.0f32, 88.0, -86.999_99, 87.999_99];
+        for x in (-92_160..=92_160).map(|i| i as f32 / 1024.0).chain(edges) {
+            assert_eq!(cast_form(x).to_bits(), bits_form(x).to_bits(), "x {x}");
+        }
     }
 
     #[test]

@@ -17,6 +17,7 @@ pub mod onepass;
 pub mod paths;
 pub mod remat;
 pub mod rope;
+pub(crate) mod wide;
 
 pub use attention::{attention, AttentionOptions, AttentionOutput, KvBlock};
 pub use kernels::Kernels;

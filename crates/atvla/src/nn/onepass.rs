@@ -13,6 +13,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, S
 use rayon::prelude::*;
 
 use super::act::exp_f32;
+use super::wide;
 
 /// Rows handed to one thread at a time (enough work to amortise the split).
 const ROW_CHUNK_ELEMS: usize = 8192;
@@ -97,6 +98,10 @@ trait Float:
     fn exp(self) -> Self;
     fn sqrt(self) -> Self;
     fn from_f64(v: f64) -> Self;
+    /// The row reductions: f32 over eight interleaved lanes ([`super::wide`]), f64 in order.
+    fn row_max(x: &[Self]) -> Self;
+    fn row_sum(x: &[Self]) -> Self;
+    fn row_dot(a: &[Self], b: &[Self]) -> Self;
 }
 
 impl Float for f32 {
@@ -111,6 +116,18 @@ impl Float for f32 {
     fn from_f64(v: f64) -> Self {
         v as f32
     }
+    #[inline(always)]
+    fn row_max(x: &[Self]) -> Self {
+        wide::max_f32(x)
+    }
+    #[inline(always)]
+    fn row_sum(x: &[Self]) -> Self {
+        wide::sum_f32(x)
+    }
+    #[inline(always)]
+    fn row_dot(a: &[Self], b: &[Self]) -> Self {
+        wide::dot_f32(a, b)
+    }
 }
 
 impl Float for f64 {
@@ -124,6 +141,17 @@ impl Float for f64 {
     }
     fn from_f64(v: f64) -> Self {
         v
+    }
+    fn row_max(x: &[Self]) -> Self {
+        x.iter()
+            .copied()
+            .fold(x[0], |a, b| if b > a { b } else { a })
+    }
+    fn row_sum(x: &[Self]) -> Self {
+        x.iter().copied().sum()
+    }
+    fn row_dot(a: &[Self], b: &[Self]) -> Self {
+        a.iter().zip(b).map(|(&u, &v)| u * v).sum()
     }
 }
 
@@ -143,22 +171,37 @@ fn softmax_rows<T: Float>(x: &[T], n: usize) -> Vec<T> {
     let rows = rows_per_chunk(n);
     y.par_chunks_mut(rows * n)
         .zip(x.par_chunks(rows * n))
-        .for_each(|(yc, xc)| {
-            for (yr, xr) in yc.chunks_exact_mut(n).zip(xc.chunks_exact(n)) {
-                let m = xr
-                    .iter()
-                    .copied()
-                    .fold(xr[0], |a, b| if b > a { b } else { a });
-                for (o, &v) in yr.iter_mut().zip(xr) {
-                    *o = (v - m).exp();
-                }
-                let s: T = yr.iter().copied().sum();
-                for o in yr.iter_mut() {
-                    *o = *o / s;
-                }
-            }
-        });
+        .for_each(|(yc, xc)| softmax_chunk_wide(yc, xc, n));
     y
+}
+
+/// [`softmax_chunk`] compiled with AVX2 where the CPU has it ([`super::wide`]; a closure
+/// handed to `wide` was not inlined into it here, so the body is instantiated there by name).
+fn softmax_chunk_wide<T: Float>(yc: &mut [T], xc: &[T], n: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2<T: Float>(yc: &mut [T], xc: &[T], n: usize) {
+            softmax_chunk(yc, xc, n)
+        }
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { avx2(yc, xc, n) };
+    }
+    softmax_chunk(yc, xc, n)
+}
+
+#[inline(always)]
+fn softmax_chunk<T: Float>(yc: &mut [T], xc: &[T], n: usize) {
+    for (yr, xr) in yc.chunks_exact_mut(n).zip(xc.chunks_exact(n)) {
+        let m = T::row_max(xr);
+        for (o, &v) in yr.iter_mut().zip(xr) {
+            *o = (v - m).exp();
+        }
+        let s = T::row_sum(yr);
+        for o in yr.iter_mut() {
+            *o = *o / s;
+        }
+    }
 }
 
 impl CustomOp1 for Softmax {
@@ -195,19 +238,36 @@ fn softmax_bwd_rows<T: Float>(y: &[T], g: &[T], n: usize) -> Vec<T> {
     let rows = rows_per_chunk(n);
     dx.par_chunks_mut(rows * n)
         .zip(y.par_chunks(rows * n).zip(g.par_chunks(rows * n)))
-        .for_each(|(dc, (yc, gc))| {
-            for ((dr, yr), gr) in dc
-                .chunks_exact_mut(n)
-                .zip(yc.chunks_exact(n))
-                .zip(gc.chunks_exact(n))
-            {
-                let dot: T = yr.iter().zip(gr).map(|(&a, &b)| a * b).sum();
-                for ((o, &yv), &gv) in dr.iter_mut().zip(yr).zip(gr) {
-                    *o = yv * (gv - dot);
-                }
-            }
-        });
+        .for_each(|(dc, (yc, gc))| softmax_bwd_chunk_wide(dc, yc, gc, n));
     dx
+}
+
+/// [`softmax_bwd_chunk`] compiled with AVX2 where the CPU has it, as [`softmax_chunk_wide`].
+fn softmax_bwd_chunk_wide<T: Float>(dc: &mut [T], yc: &[T], gc: &[T], n: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2<T: Float>(dc: &mut [T], yc: &[T], gc: &[T], n: usize) {
+            softmax_bwd_chunk(dc, yc, gc, n)
+        }
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { avx2(dc, yc, gc, n) };
+    }
+    softmax_bwd_chunk(dc, yc, gc, n)
+}
+
+#[inline(always)]
+fn softmax_bwd_chunk<T: Float>(dc: &mut [T], yc: &[T], gc: &[T], n: usize) {
+    for ((dr, yr), gr) in dc
+        .chunks_exact_mut(n)
+        .zip(yc.chunks_exact(n))
+        .zip(gc.chunks_exact(n))
+    {
+        let dot = T::row_dot(yr, gr);
+        for ((o, &yv), &gv) in dr.iter_mut().zip(yr).zip(gr) {
+            *o = yv * (gv - dot);
+        }
+    }
 }
 
 impl CustomOp2 for SoftmaxBwd {
@@ -244,6 +304,83 @@ impl CustomOp2 for SoftmaxBwd {
 /// Softmax over the last axis of a contiguous f32 / f64 CPU tensor, with its backward pass.
 pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Softmax)
+}
+
+// ---------------------------------------------------------------------------------------------
+// The mean over attention heads.
+
+/// `[B, H, N, M]` → `[B, N, M]`, the mean over axis 1 as candle's `mean(1)` computes it (the
+/// heads summed in order, then scaled by `1/H`), in one pass: candle's strided reduction over a
+/// middle axis was 6.6 % of a demo-size training step with `L_ag` on (`perf`, 2 shards).
+struct HeadMean;
+
+fn head_mean_of<T: Float>(x: &[T], h: usize, inner: usize, scale: T) -> Vec<T> {
+    let b = x.len() / (h * inner).max(1);
+    let mut y = vec![T::ZERO; b * inner];
+    for (yb, xb) in y.chunks_exact_mut(inner).zip(x.chunks_exact(h * inner)) {
+        for xh in xb.chunks_exact(inner) {
+            for (o, &v) in yb.iter_mut().zip(xh) {
+                *o = *o + v;
+            }
+        }
+        for o in yb.iter_mut() {
+            *o = *o * scale;
+        }
+    }
+    y
+}
+
+impl CustomOp1 for HeadMean {
+    fn name(&self) -> &'static str {
+        "head-mean-onepass"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = l.shape().dims();
+        let &[b, h, n, m] = d else {
+            return Err(err(self.name(), "a [B, H, N, M] input expected"));
+        };
+        let scale = 1f64 / h as f64;
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(head_mean_of(
+                contiguous(v, l, self.name())?,
+                h,
+                n * m,
+                scale as f32,
+            )),
+            CpuStorage::F64(v) => CpuStorage::F64(head_mean_of(
+                contiguous(v, l, self.name())?,
+                h,
+                n * m,
+                scale,
+            )),
+            _ => return Err(err(self.name(), "f32 or f64 input expected")),
+        };
+        Ok((out, Shape::from((b, n, m))))
+    }
+
+    /// `dx = broadcast(g / H)`, as candle's `mean` differentiates (`affine` by `1/H`, then the
+    /// sum's broadcast).
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let h = arg.dim(1)?;
+        Ok(Some(
+            grad.affine(1f64 / h as f64, 0.0)?
+                .unsqueeze(1)?
+                .broadcast_as(arg.shape())?,
+        ))
+    }
+}
+
+/// The mean over axis 1 (the heads) of a `[B, H, N, M]` tensor, with its backward pass: one
+/// pass for f32 / f64 on this CPU, candle's `mean(1)` elsewhere. The same values as `mean(1)`.
+pub fn head_mean(x: &Tensor) -> Result<Tensor> {
+    if x.rank() == 4
+        && super::paths::fast_cpu(x.device())
+        && matches!(x.dtype(), candle_core::DType::F32 | candle_core::DType::F64)
+    {
+        return x.contiguous()?.apply_op1(HeadMean);
+    }
+    x.mean(1)
 }
 
 /// Sums the row chunks' parameter gradients into `dst`.
@@ -691,6 +828,21 @@ mod tests {
                 &|t| softmax_last(&t[0]),
                 &|t| primitive::softmax_last(&t[0]),
                 tol,
+            )?;
+        }
+        Ok(())
+    }
+
+    /// The head mean is candle's `mean(1)` bit for bit, forward and backward.
+    #[test]
+    fn head_mean_equals_candle_mean() -> Result<()> {
+        let x = (det_tensor(&[2, 5, 7, 9], 11)? * 3.0)?;
+        for dt in [DType::F64, DType::F32] {
+            compare(
+                &[x.to_dtype(dt)?],
+                &|t| head_mean(&t[0]),
+                &|t| t[0].mean(1),
+                0.0,
             )?;
         }
         Ok(())
