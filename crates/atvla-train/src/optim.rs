@@ -6,6 +6,7 @@
 
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
+use rayon::prelude::*;
 
 use atvla::error::{Error, Result};
 
@@ -75,19 +76,28 @@ impl Grads {
             if a.len() != b.len() {
                 return Err(Error::internal("gradient accumulation: group size differs"));
             }
-            for (x, y) in a.iter_mut().zip(b) {
-                *x = match (x.take(), y) {
-                    (Some(x), Some(y)) => Some((x + y)?),
-                    (None, Some(y)) => Some(y.clone()),
-                    (x, None) => x,
-                };
-            }
+            // One tensor per task: the sums do not depend on the thread count.
+            a.par_iter_mut()
+                .zip(b.par_iter())
+                .try_for_each(|(x, y)| -> Result<()> {
+                    *x = match (x.take(), y) {
+                        (Some(x), Some(y)) => Some((x + y)?),
+                        (None, Some(y)) => Some(y.clone()),
+                        (x, None) => x,
+                    };
+                    Ok(())
+                })?;
         }
         Ok(())
     }
 
     /// Multiplies every gradient by `c` (`1/n` after accumulating `n` micro-batches).
     pub fn scale(&mut self, c: f64) -> Result<()> {
+        // `x·1 + 0` only turns −0 into +0, which no update can tell apart (AdamW reads `g` as
+        // `g·(1 − β₁) + 0` and `g²`): a mean over one micro-batch costs nothing.
+        if c == 1.0 {
+            return Ok(());
+        }
         for g in self.0.iter_mut().flatten().flatten() {
             *g = (&*g * c)?;
         }
@@ -96,15 +106,14 @@ impl Grads {
 
     /// `‖g‖₂` over every gradient, summed in f64.
     pub fn global_norm(&self) -> Result<f64> {
-        let mut sq = 0f64;
-        for g in self.0.iter().flatten().flatten() {
-            sq += g
-                .to_dtype(candle_core::DType::F64)?
-                .sqr()?
-                .sum_all()?
-                .to_scalar::<f64>()?;
-        }
-        Ok(sq.sqrt())
+        let tensors: Vec<&Tensor> = self.0.iter().flatten().flatten().collect();
+        // Each tensor's sum of squares on its own thread; added in order, so the result does
+        // not depend on the thread count.
+        let sums = tensors
+            .par_iter()
+            .map(|g| squared_sum(g))
+            .collect::<Result<Vec<f64>>>()?;
+        Ok(sums.iter().fold(0f64, |a, &b| a + b).sqrt())
     }
 
     /// Scales the gradients so that their global norm is at most `max` (PyTorch
@@ -118,6 +127,36 @@ impl Grads {
         }
         Ok(norm)
     }
+}
+
+/// `Σ x²` in f64, in element order: what `x.to_dtype(F64).sqr().sum_all()` computes (candle's
+/// contiguous sum runs in order from 0), without its two full-size temporaries for f32 CPU
+/// tensors.
+fn squared_sum(g: &Tensor) -> Result<f64> {
+    let fused = with_f32(g, |x| {
+        x.iter().fold(0f64, |s, &v| {
+            let d = f64::from(v);
+            s + d * d
+        })
+    });
+    match fused {
+        Some(s) => Ok(s),
+        None => Ok(g
+            .to_dtype(candle_core::DType::F64)?
+            .sqr()?
+            .sum_all()?
+            .to_scalar::<f64>()?),
+    }
+}
+
+/// `f` of `t`'s values when `t` is a contiguous f32 CPU tensor, borrowed in place.
+fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) = &*storage else {
+        return None;
+    };
+    let (a, b) = layout.contiguous_offsets()?;
+    Some(f(&v[a..b]))
 }
 
 /// How the gradients of one step become the same mean gradient on every process. The trainer
@@ -220,27 +259,180 @@ impl AdamW {
                 return Err(Error::internal("AdamW: gradients do not match a group"));
             }
             let eta = lr * group.lr_scale;
+            let u = Update {
+                b1,
+                b2,
+                eps: self.cfg.eps,
+                eta,
+                weight_decay: group.weight_decay,
+                bc1,
+                bc2_sqrt,
+            };
+            let k = u.coefficients();
             for (((_, var), g), mom) in group.params.iter().zip(gs).zip(ms.iter_mut()) {
                 let Some(g) = g else { continue };
                 let g = g.detach().to_dtype(var.dtype())?;
                 let theta = var.as_tensor().detach();
-                let prev = match mom.take() {
-                    Some(p) => p,
-                    None => Moments {
-                        m: theta.zeros_like()?,
-                        v: theta.zeros_like()?,
-                    },
+                let (th, m) = match fused_update(&theta, mom.as_ref(), &g, &k)? {
+                    Some((th, m, v)) => (th, Moments { m, v }),
+                    None => u.op_by_op(&theta, mom.take(), &g)?,
                 };
-                let m = ((&prev.m * b1)? + (&g * (1.0 - b1))?)?;
-                let v = ((&prev.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
-                let decayed = (&theta * (1.0 - eta * group.weight_decay))?;
-                let denom = ((v.sqrt()? / bc2_sqrt)? + self.cfg.eps)?;
-                let upd = ((&m / denom)? * (eta / bc1))?;
-                var.set(&(decayed - upd)?)?;
-                *mom = Some(Moments { m, v });
+                var.set(&th)?;
+                *mom = Some(m);
             }
         }
         Ok(StepStats { grad_norm, lr })
+    }
+}
+
+/// One AdamW update's scalars: β₁, β₂, ε, the group's η and λ, and the bias corrections
+/// `1 − β₁ᵗ` and `√(1 − β₂ᵗ)`.
+struct Update {
+    b1: f64,
+    b2: f64,
+    eps: f64,
+    eta: f64,
+    weight_decay: f64,
+    bc1: f64,
+    bc2_sqrt: f64,
+}
+
+impl Update {
+    /// The scalars as candle's scalar ops round them for an f32 tensor.
+    fn coefficients(&self) -> Coefficients {
+        Coefficients {
+            b1: self.b1 as f32,
+            one_minus_b1: (1.0 - self.b1) as f32,
+            b2: self.b2 as f32,
+            one_minus_b2: (1.0 - self.b2) as f32,
+            decay: (1.0 - self.eta * self.weight_decay) as f32,
+            inv_bc2_sqrt: (1.0 / self.bc2_sqrt) as f32,
+            eps: self.eps as f32,
+            step: (self.eta / self.bc1) as f32,
+        }
+    }
+
+    /// PyTorch's AdamW update from candle ops (any dtype and device): `(θ', (m', v'))`.
+    fn op_by_op(
+        &self,
+        theta: &Tensor,
+        prev: Option<Moments>,
+        g: &Tensor,
+    ) -> Result<(Tensor, Moments)> {
+        let prev = match prev {
+            Some(p) => p,
+            None => Moments {
+                m: theta.zeros_like()?,
+                v: theta.zeros_like()?,
+            },
+        };
+        let (b1, b2) = (self.b1, self.b2);
+        let m = ((&prev.m * b1)? + (g * (1.0 - b1))?)?;
+        let v = ((&prev.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+        let decayed = (theta * (1.0 - self.eta * self.weight_decay))?;
+        let denom = ((v.sqrt()? / self.bc2_sqrt)? + self.eps)?;
+        let upd = ((&m / denom)? * (self.eta / self.bc1))?;
+        Ok(((decayed - upd)?, Moments { m, v }))
+    }
+}
+
+/// The scalars of one AdamW update, as candle's scalar ops round them (f64 → the tensor's f32).
+struct Coefficients {
+    b1: f32,
+    one_minus_b1: f32,
+    b2: f32,
+    one_minus_b2: f32,
+    /// `1 − η·λ`.
+    decay: f32,
+    /// `1 / √(1 − β₂ᵗ)`.
+    inv_bc2_sqrt: f32,
+    eps: f32,
+    /// `η / (1 − β₁ᵗ)`.
+    step: f32,
+}
+
+/// Elements per parallel chunk of [`fused_update`].
+const UPDATE_CHUNK: usize = 1 << 14;
+
+/// One AdamW update of a contiguous f32 CPU parameter in one pass over `(θ, m, v, g)`, on the
+/// thread pool: `(θ', m', v')`, or `None` for other tensors (the op-by-op form then runs).
+///
+/// The arithmetic is the op-by-op form's, operation for operation — candle's `x * c` and
+/// `x / c` by a scalar are `affine` (`x·c + 0`, `x·(1/c) + 0`) and `x + c` is `x·1 + c`, each
+/// rounded to f32 — so the result has the same bits (`fused_update_equals_the_op_by_op_form`).
+/// The op-by-op form allocates eleven full-size temporaries and runs on one thread while the
+/// row shards wait: with the gradient norm, four fifths of the training thread's samples in a
+/// demo-size run (`perf`, 2 shards).
+fn fused_update(
+    theta: &Tensor,
+    prev: Option<&Moments>,
+    g: &Tensor,
+    k: &Coefficients,
+) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+    if theta.dims() != g.dims() {
+        return Ok(None);
+    }
+    let n = theta.elem_count();
+    let zeros;
+    let (pm, pv) = match prev {
+        Some(p) => (p.m.clone(), p.v.clone()),
+        None => {
+            zeros = theta.zeros_like()?;
+            (zeros.clone(), zeros)
+        }
+    };
+    let mut out = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+    let done = with_f32(theta, |th| {
+        with_f32(&pm, |pm| {
+            with_f32(&pv, |pv| {
+                with_f32(g, |g| {
+                    if [pm.len(), pv.len(), g.len()] != [n; 3] {
+                        return false;
+                    }
+                    let (to, mo, vo) = (&mut out.0, &mut out.1, &mut out.2);
+                    to.par_chunks_mut(UPDATE_CHUNK)
+                        .zip(mo.par_chunks_mut(UPDATE_CHUNK))
+                        .zip(vo.par_chunks_mut(UPDATE_CHUNK))
+                        .enumerate()
+                        .for_each(|(c, ((to, mo), vo))| {
+                            let r = c * UPDATE_CHUNK..(c * UPDATE_CHUNK + to.len());
+                            let src = (&th[r.clone()], &pm[r.clone()], &pv[r.clone()], &g[r]);
+                            update_chunk(src, (to, mo, vo), k);
+                        });
+                    true
+                })
+            })
+        })
+    });
+    if done != Some(Some(Some(Some(true)))) {
+        return Ok(None);
+    }
+    let (shape, dev) = (theta.shape(), theta.device());
+    Ok(Some((
+        Tensor::from_vec(out.0, shape, dev)?,
+        Tensor::from_vec(out.1, shape, dev)?,
+        Tensor::from_vec(out.2, shape, dev)?,
+    )))
+}
+
+/// [`fused_update`] over one chunk; `+ 0.0` where candle's `affine` adds its zero offset (it
+/// turns a −0 into +0, so it is not dropped).
+#[inline(always)]
+fn update_chunk(
+    (th, pm, pv, g): (&[f32], &[f32], &[f32], &[f32]),
+    (to, mo, vo): (&mut [f32], &mut [f32], &mut [f32]),
+    k: &Coefficients,
+) {
+    for i in 0..to.len() {
+        let gi = g[i];
+        let m = (pm[i] * k.b1 + 0.0) + (gi * k.one_minus_b1 + 0.0);
+        let v = (pv[i] * k.b2 + 0.0) + ((gi * gi) * k.one_minus_b2 + 0.0);
+        let decayed = th[i] * k.decay + 0.0;
+        let denom = (v.sqrt() * k.inv_bc2_sqrt + 0.0) * 1.0 + k.eps;
+        let upd = (m / denom) * k.step + 0.0;
+        to[i] = decayed - upd;
+        mo[i] = m;
+        vo[i] = v;
     }
 }
 
@@ -327,6 +519,64 @@ mod tests {
                 assert!((a - b).abs() <= 1e-12 * b.abs().max(1.0), "{a} vs {b}");
             }
         }
+        Ok(())
+    }
+
+    /// The one-pass update is the op-by-op form bit for bit, over chunk boundaries, with and
+    /// without moments, with signed zeros and a zero gradient; and so is the fused norm.
+    #[test]
+    fn fused_update_equals_the_op_by_op_form() -> Result<()> {
+        let d = Device::Cpu;
+        let n = 2 * UPDATE_CHUNK + 37;
+        let wave =
+            |k: f32, a: f32| -> Vec<f32> { (0..n).map(|i| a * ((i as f32) * k).sin()).collect() };
+        let mut th = wave(0.37, 1.5);
+        th[0] = -0.0;
+        th[1] = 0.0;
+        let mut g = wave(0.11, 0.02);
+        g[0] = 0.0;
+        g[2] = -0.0;
+        let theta = Tensor::from_vec(th, n, &d)?;
+        let g = Tensor::from_vec(g, n, &d)?;
+        let v0: Vec<f32> = wave(0.05, 1e-3).iter().map(|x| x * x).collect();
+        let prev = Moments {
+            m: Tensor::from_vec(wave(0.07, 0.01), n, &d)?,
+            v: Tensor::from_vec(v0, n, &d)?,
+        };
+        let u = Update {
+            b1: 0.9,
+            b2: 0.95,
+            eps: 1e-8,
+            eta: 2.5e-4,
+            weight_decay: 0.01,
+            bc1: 1.0 - 0.9f64.powi(3),
+            bc2_sqrt: (1.0 - 0.95f64.powi(3)).sqrt(),
+        };
+        let bits = |t: &Tensor| -> Result<Vec<u32>> {
+            Ok(t.to_vec1::<f32>()?.iter().map(|x| x.to_bits()).collect())
+        };
+        for p in [Some(prev), None] {
+            let (want, wm) = u.op_by_op(&theta, p.clone(), &g)?;
+            let (got, gm, gv) = fused_update(&theta, p.as_ref(), &g, &u.coefficients())?
+                .expect("an f32 CPU tensor takes the fused path");
+            assert_eq!(bits(&got)?, bits(&want)?);
+            assert_eq!(bits(&gm)?, bits(&wm.m)?);
+            assert_eq!(bits(&gv)?, bits(&wm.v)?);
+        }
+        let want = g
+            .to_dtype(DType::F64)?
+            .sqr()?
+            .sum_all()?
+            .to_scalar::<f64>()?;
+        assert_eq!(squared_sum(&g)?.to_bits(), want.to_bits());
+        // Other dtypes take the op-by-op path.
+        assert!(fused_update(
+            &theta.to_dtype(DType::F64)?,
+            None,
+            &g.to_dtype(DType::F64)?,
+            &u.coefficients()
+        )?
+        .is_none());
         Ok(())
     }
 
