@@ -10,8 +10,9 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
+use crate::cache::ByteLru;
 use crate::chunk::{delta_indices, query_indices, DEFAULT_TOLERANCE_S};
 use crate::error::{DatasetError, Result};
 use crate::info::{DatasetInfo, Feature, FeatureKind};
@@ -85,8 +86,8 @@ struct RowLoc {
 }
 
 type GroupImages = Arc<Vec<Vec<u8>>>;
-/// (data file, row group, camera key) → that group's PNG bytes.
-type GroupCache = Mutex<Vec<((u32, u32, String), GroupImages)>>;
+/// (data file, row group, camera key) → that group's encoded images.
+type GroupCache = ByteLru<(u32, u32, String), Vec<Vec<u8>>>;
 
 pub struct LeRobotDataset {
     pub root: PathBuf,
@@ -109,12 +110,17 @@ pub struct LeRobotDataset {
 }
 
 /// (video file, span start) → the decoded frames of that episode's span.
-type SpanCache = Mutex<Vec<((PathBuf, u64), Arc<video::DecodedSpan>)>>;
+type SpanCache = ByteLru<(PathBuf, u64), video::DecodedSpan>;
 
 /// Decoded video kept for reuse: a few LIBERO episodes (256×256, ~200 frames) per camera.
 const VIDEO_CACHE_BYTES: usize = 512 << 20;
 
-const CACHE_GROUPS: usize = 8;
+/// Encoded images kept for reuse, by row group. A training loader reads the rows in a shuffled
+/// order, so each sample's group is a random one: with a cache of a few groups nearly every
+/// sample re-read its group and the file's footer (a third of the loader's time on the demo's
+/// data, one row group per episode). Small image datasets now stay whole in memory after the
+/// first epoch (the embedded demo's 2 000 episodes: ≈ 145 MB of parquet, images included).
+const IMAGE_CACHE_BYTES: usize = 256 << 20;
 
 impl LeRobotDataset {
     pub fn open(root: impl AsRef<Path>) -> Result<Self> {
@@ -157,8 +163,8 @@ impl LeRobotDataset {
             episode_pos: BTreeMap::new(),
             files: Vec::new(),
             rows: Vec::new(),
-            cache: Mutex::new(Vec::new()),
-            videos: Mutex::new(Vec::new()),
+            cache: ByteLru::new(IMAGE_CACHE_BYTES),
+            videos: ByteLru::new(VIDEO_CACHE_BYTES),
             info: info.clone(),
         };
         for (fi, path) in paths.iter().enumerate() {
@@ -437,10 +443,8 @@ impl LeRobotDataset {
             msg: format!("no video span for camera `{key}`"),
         })?;
         let id = (span.path.clone(), span.from_timestamp.to_bits());
-        if let Ok(c) = self.videos.lock() {
-            if let Some((_, v)) = c.iter().find(|(k, _)| *k == id) {
-                return Ok(v.clone());
-            }
+        if let Some(v) = self.videos.get(&id) {
+            return Ok(v);
         }
         let range = (span.from_timestamp, span.to_timestamp);
         let v = Arc::new(video::decode_span(
@@ -451,13 +455,7 @@ impl LeRobotDataset {
             self.fps(),
             hw,
         )?);
-        if let Ok(mut c) = self.videos.lock() {
-            c.push((id, v.clone()));
-            let mut total: usize = c.iter().map(|(_, s)| s.bytes()).sum();
-            while total > VIDEO_CACHE_BYTES && c.len() > 1 {
-                total -= c.remove(0).1.bytes();
-            }
-        }
+        self.videos.insert(id, v.clone(), v.bytes());
         Ok(v)
     }
 
@@ -483,10 +481,8 @@ impl LeRobotDataset {
 
     fn group_images(&self, file: u32, group: u32, key: &str) -> Result<GroupImages> {
         let id = (file, group, key.to_owned());
-        if let Ok(c) = self.cache.lock() {
-            if let Some((_, v)) = c.iter().find(|(k, _)| *k == id) {
-                return Ok(v.clone());
-            }
+        if let Some(v) = self.cache.get(&id) {
+            return Ok(v);
         }
         let df = &self.files[file as usize];
         debug_assert!(df.image_columns.iter().any(|c| c == key));
@@ -501,12 +497,8 @@ impl LeRobotDataset {
                 msg: format!("row group {group} has {} images for {expect} rows", v.len()),
             });
         }
-        if let Ok(mut c) = self.cache.lock() {
-            if c.len() >= CACHE_GROUPS {
-                c.remove(0);
-            }
-            c.push((id, v.clone()));
-        }
+        let bytes = v.iter().map(Vec::len).sum();
+        self.cache.insert(id, v.clone(), bytes);
         Ok(v)
     }
 }

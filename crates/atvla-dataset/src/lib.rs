@@ -3,6 +3,7 @@
 //! normalisation statistics.
 
 pub mod boxes;
+mod cache;
 pub mod chunk;
 pub mod dataset;
 pub mod error;

@@ -199,6 +199,7 @@ impl<T: Send + 'static> Loader<T> {
                 );
                 let (consumed, map) = (consumed.clone(), map.clone());
                 std::thread::spawn(move || {
+                    yield_to_training();
                     // Each worker caches the order of the epoch it is in.
                     let mut cached: Option<(u64, Vec<usize>)> = None;
                     while !stop.load(Ordering::Relaxed) {
@@ -266,6 +267,24 @@ impl<T> Drop for Loader<T> {
         for w in self.workers.drain(..) {
             let _ = w.join();
         }
+    }
+}
+
+/// Nice value of the loader's workers ([`yield_to_training`]).
+pub const WORKER_NICE: i32 = 10;
+
+/// Lowers the calling worker's scheduling priority to nice [`WORKER_NICE`] (Linux), so that on
+/// a machine whose cores the training threads keep busy the loader runs in their gaps (the
+/// optimiser's update, the wait for the slower row shard) instead of preempting them: a
+/// preempted shard holds up the whole step. When the queue runs dry the training threads wait
+/// for it, the cores fall idle and the workers run at full speed, so the loader still keeps up;
+/// with cores to spare the priority changes nothing. Best effort: a refusal is ignored.
+fn yield_to_training() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: plain system calls on the calling thread's own id.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, WORKER_NICE);
     }
 }
 

@@ -173,9 +173,14 @@ unsafe fn bilinear_fma(img: &RgbImage, g: &ResizePad, taps: (&[Tap], &[Tap]), da
 #[inline(always)]
 fn bilinear_body(img: &RgbImage, g: &ResizePad, (ty, tx): (&[Tap], &[Tap]), data: &mut [f32]) {
     let (out_h, out_w) = (g.out_h, g.out_w);
-    let unit = |v: u8| f32::from(v) / 255.0;
+    // `v / 255` for every byte, looked up: the same values, without four divisions per output.
+    let mut unit = [0f32; 256];
+    for (v, u) in unit.iter_mut().enumerate() {
+        *u = v as f32 / 255.0;
+    }
     for ch in 0..CHANNELS {
-        let px = |r: usize, c: usize| unit(img.data[(r * img.width + c) * CHANNELS + ch]);
+        let px =
+            |r: usize, c: usize| unit[usize::from(img.data[(r * img.width + c) * CHANNELS + ch])];
         for (r, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
             for (c, &(x0, x1, wx0, wx1)) in tx.iter().enumerate() {
                 // torch evaluates `t0 * w0 + t1 * w1` per axis (width inner, height
