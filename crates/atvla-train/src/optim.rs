@@ -121,11 +121,17 @@ impl Grads {
     /// clipping.
     pub fn clip_global_norm(&mut self, max: f64) -> Result<f64> {
         let norm = self.global_norm()?;
+        self.clip_with_norm(max, norm)?;
+        Ok(norm)
+    }
+
+    /// [`Self::clip_global_norm`] given the norm [`Self::global_norm`] already returned.
+    fn clip_with_norm(&mut self, max: f64, norm: f64) -> Result<()> {
         let coef = max / (norm + 1e-6);
         if coef < 1.0 {
             self.scale(coef)?;
         }
-        Ok(norm)
+        Ok(())
     }
 }
 
@@ -133,8 +139,8 @@ impl Grads {
 /// contiguous sum runs in order from 0), without its two full-size temporaries for f32 CPU
 /// tensors.
 fn squared_sum(g: &Tensor) -> Result<f64> {
-    let fused = with_f32(g, |x| {
-        x.iter().fold(0f64, |s, &v| {
+    let fused = F32View::of(g).map(|x| {
+        x.values().iter().fold(0f64, |s, &v| {
             let d = f64::from(v);
             s + d * d
         })
@@ -149,14 +155,32 @@ fn squared_sum(g: &Tensor) -> Result<f64> {
     }
 }
 
-/// `f` of `t`'s values when `t` is a contiguous f32 CPU tensor, borrowed in place.
-fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
-    let (storage, layout) = t.storage_and_layout();
-    let candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) = &*storage else {
-        return None;
-    };
-    let (a, b) = layout.contiguous_offsets()?;
-    Some(f(&v[a..b]))
+/// A contiguous f32 CPU tensor's values, borrowed in place (`None` for other tensors).
+struct F32View<'a> {
+    storage: candle_core::StorageRef<'a>,
+    range: std::ops::Range<usize>,
+}
+
+impl<'a> F32View<'a> {
+    fn of(t: &'a Tensor) -> Option<Self> {
+        let (storage, layout) = t.storage_and_layout();
+        let (a, b) = layout.contiguous_offsets()?;
+        matches!(
+            &*storage,
+            candle_core::Storage::Cpu(candle_core::CpuStorage::F32(_))
+        )
+        .then_some(Self {
+            storage,
+            range: a..b,
+        })
+    }
+
+    fn values(&self) -> &[f32] {
+        match &*self.storage {
+            candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) => &v[self.range.clone()],
+            _ => &[],
+        }
+    }
 }
 
 /// How the gradients of one step become the same mean gradient on every process. The trainer
@@ -236,13 +260,24 @@ impl AdamW {
     /// `θ ← θ − (η/(1−β₁ᵗ))·m/(√v/√(1−β₂ᵗ) + ε)` (PyTorch `_single_tensor_adamw`), with
     /// `η = lr·lr_scale`. Parameters without a gradient are left untouched.
     pub fn step(&mut self, grads: &mut Grads, lr: f64) -> Result<StepStats> {
+        let norm = grads.global_norm()?;
+        self.step_with_norm(grads, lr, norm)
+    }
+
+    /// [`Self::step`] given `grads.global_norm()`, for a caller that has computed it already
+    /// (the trainer checks it first, to name the batches of a non-finite step).
+    pub fn step_with_norm(
+        &mut self,
+        grads: &mut Grads,
+        lr: f64,
+        grad_norm: f64,
+    ) -> Result<StepStats> {
         if grads.0.len() != self.groups.len() {
             return Err(Error::internal("AdamW: gradients do not match the groups"));
         }
-        let grad_norm = match self.cfg.max_grad_norm {
-            Some(max) => grads.clip_global_norm(max)?,
-            None => grads.global_norm()?,
-        };
+        if let Some(max) = self.cfg.max_grad_norm {
+            grads.clip_with_norm(max, grad_norm)?;
+        }
         if !grad_norm.is_finite() {
             return Err(Error::input(format!(
                 "AdamW: the gradient norm is {grad_norm} at update {}; parameters left unchanged",
@@ -381,32 +416,25 @@ fn fused_update(
             (zeros.clone(), zeros)
         }
     };
-    let mut out = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
-    let done = with_f32(theta, |th| {
-        with_f32(&pm, |pm| {
-            with_f32(&pv, |pv| {
-                with_f32(g, |g| {
-                    if [pm.len(), pv.len(), g.len()] != [n; 3] {
-                        return false;
-                    }
-                    let (to, mo, vo) = (&mut out.0, &mut out.1, &mut out.2);
-                    to.par_chunks_mut(UPDATE_CHUNK)
-                        .zip(mo.par_chunks_mut(UPDATE_CHUNK))
-                        .zip(vo.par_chunks_mut(UPDATE_CHUNK))
-                        .enumerate()
-                        .for_each(|(c, ((to, mo), vo))| {
-                            let r = c * UPDATE_CHUNK..(c * UPDATE_CHUNK + to.len());
-                            let src = (&th[r.clone()], &pm[r.clone()], &pv[r.clone()], &g[r]);
-                            update_chunk(src, (to, mo, vo), k);
-                        });
-                    true
-                })
-            })
-        })
-    });
-    if done != Some(Some(Some(Some(true)))) {
+    let views = [theta, &pm, &pv, g].map(F32View::of);
+    let [Some(th), Some(pm), Some(pv), Some(g)] = &views else {
+        return Ok(None);
+    };
+    let (th, pm, pv, g) = (th.values(), pm.values(), pv.values(), g.values());
+    if [th.len(), pm.len(), pv.len(), g.len()] != [n; 4] {
         return Ok(None);
     }
+    let mut out = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+    out.0
+        .par_chunks_mut(UPDATE_CHUNK)
+        .zip(out.1.par_chunks_mut(UPDATE_CHUNK))
+        .zip(out.2.par_chunks_mut(UPDATE_CHUNK))
+        .enumerate()
+        .for_each(|(c, ((to, mo), vo))| {
+            let r = c * UPDATE_CHUNK..(c * UPDATE_CHUNK + to.len());
+            let src = (&th[r.clone()], &pm[r.clone()], &pv[r.clone()], &g[r]);
+            update_chunk(src, (to, mo, vo), k);
+        });
     let (shape, dev) = (theta.shape(), theta.device());
     Ok(Some((
         Tensor::from_vec(out.0, shape, dev)?,

@@ -116,7 +116,7 @@ pub fn train_step(
         )));
     }
     let lr = schedule.lr(opt.step);
-    let stats = opt.step(&mut grads, lr)?;
+    let stats = opt.step_with_norm(&mut grads, lr, norm)?;
     Ok(StepReport {
         step,
         loss: sums.total / opts.accumulation as f64,

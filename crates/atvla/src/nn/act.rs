@@ -373,26 +373,34 @@ mod tests {
         assert!(exp_f32(-86.9).is_normal());
     }
 
-    /// Reading `n` from the mantissa bits gives the saturating cast's result, bit for bit,
-    /// over the whole clamped range (every 2⁻¹⁰ from −90 to 90, and the clamp edges).
+    /// `exp_f32` gives the bits of its previous form, which took the exponent's integer with a
+    /// saturating `n as i32` cast, over the whole clamped range (every 2⁻¹⁰ from −90 to 90, and
+    /// the clamp edges).
     #[test]
     fn exp_reads_the_same_exponent_as_the_cast() {
-        let cast_form = |x: f32| {
+        let cast_form = |x: f32| -> f32 {
+            let tiny = x < -87.0;
             let x = x.clamp(-87.0, 88.0);
             const MAGIC: f32 = 12_582_912.0;
             let n = (x * std::f32::consts::LOG2_E + MAGIC) - MAGIC;
-            f32::from_bits(((n as i32 + 127) as u32) << 23)
-        };
-        let bits_form = |x: f32| {
-            let x = x.clamp(-87.0, 88.0);
-            const MAGIC: f32 = 12_582_912.0;
-            let t = x * std::f32::consts::LOG2_E + MAGIC;
-            let k = (t.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
-            f32::from_bits(((k + 127) as u32) << 23)
+            let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+            let mut p = 1.987_569_1e-4f32;
+            p = p * r + 1.398_199_9e-3;
+            p = p * r + 8.333_452e-3;
+            p = p * r + 4.166_579_6e-2;
+            p = p * r + 1.666_666_5e-1;
+            p = p * r + 0.5;
+            let e = p * r * r + r + 1.0;
+            let y = e * f32::from_bits(((n as i32 + 127) as u32) << 23);
+            if tiny {
+                0.0
+            } else {
+                y
+            }
         };
         let edges = [-87.0f32, 88.0, -86.999_99, 87.999_99];
         for x in (-92_160..=92_160).map(|i| i as f32 / 1024.0).chain(edges) {
-            assert_eq!(cast_form(x).to_bits(), bits_form(x).to_bits(), "x {x}");
+            assert_eq!(exp_f32(x).to_bits(), cast_form(x).to_bits(), "x {x}");
         }
     }
 
