@@ -15,6 +15,8 @@
 #   THREADS=1 DEMOS=64 STEPS=150 OUT=bench-out/train_demo scripts/bench/train_demo.sh
 #   PROFILE=1 scripts/bench/train_demo.sh            # also: where the training thread's time goes
 #   SHARDS=1 scripts/bench/train_demo.sh             # one shard (builds before row shards: SHARDS=1)
+#   LAMBDA_AG=0 LAMBDA_CP=0 scripts/bench/train_demo.sh   # the user's run without L_ag / L_cp
+#   PROFILE=1 PROFILE_THREADS=2 scripts/bench/train_demo.sh  # profile on 2 threads, per thread
 #
 # BIN / BENCH name other builds (e.g. an older commit's `target/release/atvla` and
 # `examples/bench_train`), so two versions can run side by side on one machine.
@@ -67,9 +69,10 @@ rm -rf "$OUT/base"
 "$BIN" dev init-random --preset demo --out "$OUT/base" --seed 0 --init train > "$OUT/init.log" 2>&1
 # The demo's prompts are in the repository's small tokenizer, as `atvla demo train` uses it.
 cp crates/atvla-sim/assets/tokenizer.json "$OUT/base/tokenizer.json"
-python3 - "$OUT/train.json" "$STEPS" "$SHARDS" <<'PY'
+python3 - "$OUT/train.json" "$STEPS" "$SHARDS" "${LAMBDA_AG:-1.0}" "${LAMBDA_CP:-1.0}" <<'PY'
 import json, sys
 steps, shards = int(sys.argv[2]), int(sys.argv[3])
+lambda_ag, lambda_cp = float(sys.argv[4]), float(sys.argv[5])
 cfg = {
     "steps": steps, "batch_size": 8, "accumulation": 1, "seed": 0, "base_dtype": "f32",
     "recompute": False, "save_every": 1000000, "log_every": 5,
@@ -84,7 +87,7 @@ cfg = {
              "workers": 2, "queue": 8, "shuffle": True, "calibration_fraction": 0.15},
     "add": {"registers": 0, "box_head": 64},
     "atvla": {"boxes": "boxes.jsonl", "camera": None, "crops": {"kind": "none"},
-              "lambda_ag": 1.0, "lambda_cp": 1.0},
+              "lambda_ag": lambda_ag, "lambda_cp": lambda_cp},
 }
 if shards != 1:
     cfg["shards"] = shards
@@ -104,11 +107,13 @@ print(f"s/step (median after step 30) {statistics.median(r['step_s'] for r in la
 PY
 
 if [ "${PROFILE:-0}" = 1 ]; then
-  # The same run on one compute thread under `perf record` (Debian's linux-perf), self time of
-  # the training thread (the busiest) grouped by what the function is.
-  echo "== profile: the training thread's self time (perf record -F 999, ATVLA_THREADS=1)"
+  # The same run under `perf record` (Debian's linux-perf) on PROFILE_THREADS compute threads
+  # (1 by default): each thread's share of the samples and its top functions, then the busiest
+  # thread's self time grouped by what the function is.
+  PT=${PROFILE_THREADS:-1}
+  echo "== profile: self time per thread (perf record -F 999, ATVLA_THREADS=$PT)"
   rm -rf "$OUT/train-profile"
-  ATVLA_THREADS=1 perf record -q -F 999 -o "$OUT/perf.data" "$BIN" train --config "$OUT/train.json" \
+  ATVLA_THREADS=$PT perf record -q -F 999 -o "$OUT/perf.data" "$BIN" train --config "$OUT/train.json" \
     --dataset "$DATA" --checkpoint "$OUT/base" --out "$OUT/train-profile" --no-progress \
     > "$OUT/train-profile.log" 2>&1
   perf script -i "$OUT/perf.data" -F tid,ip,sym 2>/dev/null > "$OUT/perf.txt"
@@ -119,7 +124,12 @@ for line in open(sys.argv[1]):
     p = line.split(None, 2)
     if len(p) >= 2:
         rows.append((p[0], p[2].strip() if len(p) > 2 else "?"))
-main = collections.Counter(t for t, _ in rows).most_common(1)[0][0]
+threads = collections.Counter(t for t, _ in rows)
+for t, v in threads.most_common(5):
+    top = collections.Counter(s for u, s in rows if u == t).most_common(4)
+    print(f"thread {t}: {100 * v / len(rows):.1f} % of the samples; "
+          + ", ".join(f"{100 * k / v:.0f} % {s[:60]}" for s, k in top))
+main = threads.most_common(1)[0][0]
 groups = [
     ("MKL sgemm: linear layers and their dX, dW", ("sgemm", "mkl_blas")),
     ("candle's own gemm (batched products it runs itself)", ("gemm_f32", "gemm_common", "gemm::")),
@@ -136,7 +146,7 @@ def group(sym):
     return next((name for name, keys in groups if any(k in sym for k in keys)), "other")
 c = collections.Counter(group(s) for t, s in rows if t == main)
 n = sum(c.values())
-print(f"{n} samples of the training thread")
+print(f"{n} samples of the busiest thread")
 for name, v in c.most_common():
     print(f"{100 * v / n:5.1f} %  {name}")
 PY
