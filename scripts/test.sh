@@ -13,6 +13,9 @@ TARGET=${CARGO_TARGET_DIR:-target}
 echo "== system packages (OpenBLAS, ffmpeg) and oneMKL from PyPI"
 scripts/setup-system.sh
 
+echo "== third_party/candle-core is candle-core 0.11.1 plus its committed patch (third_party/README.md)"
+scripts/check-third-party.sh
+
 echo "== cargo test (workspace)"
 cargo test --workspace --locked
 
