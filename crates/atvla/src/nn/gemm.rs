@@ -368,7 +368,7 @@ impl CustomOp2 for XWt {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         // Each gradient only for an operand that leads back to a `Var`: a frozen operand's
-        // gradient would be computed, stored in the `GradStore` and never read.
+        // gradient would be computed and never read (candle's backward drops it unstored).
         let dx = needs_grad(x)
             .then(|| x_w(grad, w)?.to_dtype(x.dtype()))
             .transpose()?;
