@@ -88,10 +88,10 @@ fn every_use_of_a_tensor_is_summed_and_first_subtractions_negated() -> Result<()
     let want = ((xt * 2.0)? + 3.0)?.to_vec1::<f64>()?;
     let got = grads.get(xt).expect("x").to_vec1::<f64>()?;
     for (a, b) in got.iter().zip(&want) {
-        // Six contributions summed in the graph's order, not 2x + 3's.
+        // Seven contributions summed in the graph's order, not 2x + 3's.
         assert!((a - b).abs() <= 1e-14, "{a} vs {b}");
     }
-    // Alone, the first subtraction stores −g: exactly −1, sign included.
+    // Alone, the first subtraction stores −g: exactly −1.
     let loss = (&c - xt)?.sum_all()?;
     let g = loss.backward()?;
     let g = g.get(xt).expect("x").to_vec1::<f64>()?;
@@ -115,8 +115,7 @@ fn mismatched_first_contributions_are_refused_as_the_sum_refused_them() -> Resul
         ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
             Ok((s.clone(), l.shape().clone()))
         }
-        fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-            let _ = arg;
+        fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
             Ok(Some(grad.to_dtype(DType::F32)?))
         }
     }
