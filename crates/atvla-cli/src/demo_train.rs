@@ -698,4 +698,36 @@ mod tests {
         assert!(plain.atvla.is_none() && plain.add.is_empty());
         plain.validate().unwrap();
     }
+
+    /// `scripts/demo/over-target/tower.sh` trains its towers with copies of the full setting's
+    /// `configs/pretrain.json` and of `Pi0Config::demo` with only the tower changed: a copy that
+    /// drifted from what `atvla demo train` writes would no longer be "the committed π0's recipe".
+    #[test]
+    fn the_tower_scripts_configs_are_the_demos_with_only_the_tower_changed() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/demo/over-target");
+        let read = |name: &str| -> serde_json::Value {
+            let text = std::fs::read_to_string(dir.join(name)).unwrap();
+            serde_json::from_str(&text).unwrap()
+        };
+        let pre = serde_json::to_value(pretrain_config(&Setting::full(), 0)).unwrap();
+        assert_eq!(read("pretrain.json"), pre);
+        for (name, changed) in [
+            ("tower-wide.json", &["hidden_size", "intermediate_size"][..]),
+            ("tower-p14.json", &["patch_size"][..]),
+        ] {
+            let file = read(name);
+            let cfg: Pi0Config = serde_json::from_value(file.clone()).unwrap();
+            cfg.validate().unwrap();
+            let (mut want, mut got) = (serde_json::to_value(Pi0Config::demo()).unwrap(), file);
+            for key in changed {
+                assert_ne!(got["vision"][key], want["vision"][key], "{name}: {key}");
+                got["vision"][key] = serde_json::Value::Null;
+                want["vision"][key] = serde_json::Value::Null;
+            }
+            assert_eq!(
+                got, want,
+                "{name} differs from Pi0Config::demo beyond {changed:?}"
+            );
+        }
+    }
 }
