@@ -11,7 +11,7 @@ pub struct ReportArgs {
     /// The models' directory (manifest.json + one policy directory per variant).
     #[arg(long, default_value = "demo/models")]
     models: PathBuf,
-    /// Report directory: report.md, PNGs, eval/<row>/.
+    /// Report directory: report.md, PNGs, eval/ROW/.
     #[arg(long, default_value = "demo-report")]
     out: PathBuf,
     /// Episodes per row (default: the manifest's).

@@ -123,7 +123,7 @@ const BOX_HEAD_WIDTH: usize = 64;
 
 #[derive(clap::Args, Debug)]
 pub struct DemoTrainArgs {
-    /// Run directory: data/, base/, pretrain/, variants/<v>/, calibration/, models/, report/,
+    /// Run directory: data/, base/, pretrain/, variants/VARIANT/, calibration/, models/, report/,
     /// commands.sh.
     #[arg(long, default_value = "demo-run")]
     out: PathBuf,

@@ -92,7 +92,7 @@ pub struct CalibrateArgs {
     /// Output directory: calibration.json, samples.jsonl, u_vs_delta_e.png, the spec.
     #[arg(long, default_value = "calibrate-out")]
     pub out: PathBuf,
-    /// Where to write the embodiment spec with atvla.tau set (default: OUT/<embodiment>.json).
+    /// Where to write the embodiment spec with atvla.tau set (default: OUT/EMBODIMENT.json).
     #[arg(long)]
     pub spec_out: Option<PathBuf>,
     /// Write τ* into a copy of the policy directory here instead of into the directory itself

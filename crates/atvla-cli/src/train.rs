@@ -18,7 +18,7 @@ use crate::device::DeviceArg;
 /// frozen base). Writes OUT/train_config.json, OUT/metrics.jsonl, OUT/loss.png and
 /// OUT/checkpoints/NNNNNN/{pretrained_model,training_state} (LeRobot's layout; `last` points at
 /// the newest). `pretrained_model` is servable as is: `atvla serve --checkpoint …/pretrained_model`.
-/// With --curriculum, each phase is such a run in OUT/<stage>/phase-<phase>/, started from the
+/// With --curriculum, each phase is such a run in OUT/STAGE/phase-PHASE/, started from the
 /// previous phase's exported model; --print-schedule shows the whole plan.
 /// `Default` is what clap gives a line without flags (a test in `demo_steps` checks the
 /// fields the demo sets; every other field is `None`, `false` or empty, and the device CPU).

@@ -270,7 +270,7 @@ impl<T> Drop for Loader<T> {
     }
 }
 
-/// Nice value of the loader's workers ([`yield_to_training`]).
+/// Nice value of the loader's workers (`yield_to_training`).
 pub const WORKER_NICE: i32 = 10;
 
 /// Lowers the calling worker's scheduling priority to nice [`WORKER_NICE`] (Linux), so that on

@@ -6,7 +6,7 @@
 //!
 //! - [`scene`]: the fixed task definition (plates, button, instruction) and the colour of a world point.
 //! - [`render`]: the camera as a view of the scene.
-//! - [`env`]: `Env::reset(seed)` → [`env::SimFrame`], `Env::step(action)` → [`env::StepResult`].
+//! - [`env`](mod@env): `Env::reset(seed)` → [`env::SimFrame`], `Env::step(action)` → [`env::StepResult`].
 //! - [`expert`]: the scripted expert.
 //! - [`record`]: `record_demos` → a LeRobot dataset plus `boxes.jsonl` in the `atvla_dataset::boxes` format.
 

@@ -183,7 +183,7 @@ pub fn step_dir_name(step: u64) -> String {
     format!("{step:06}")
 }
 
-/// The environment variable of [`failpoint`].
+/// The environment variable of `failpoint`.
 pub const FAILPOINT_ENV: &str = "ATVLA_FAILPOINT";
 
 /// A test hook: with `ATVLA_FAILPOINT=checkpoint:POINT@STEP` the process aborts (no unwinding,

@@ -3,7 +3,7 @@
 //! * openpi (`src/openpi/shared/normalize.py::RunningStats`, driven by
 //!   `scripts/compute_norm_stats.py`): one update per training sample, so every H-step action
 //!   chunk is counted (each frame about H times, the repeated end-of-episode actions included);
-//!   population std from running E[x] and E[x²]; q01/q99 read off 5000-bin histograms without
+//!   population std from running `E[x]` and `E[x²]`; q01/q99 read off 5000-bin histograms without
 //!   interpolation.
 //! * LeRobot (`src/lerobot/datasets/compute_stats.py` @ 0.6.1): per-frame statistics of each
 //!   episode (`compute_episode_stats`, `RunningQuantileStats` with interpolated quantiles), then

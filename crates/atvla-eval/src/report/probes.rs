@@ -111,7 +111,7 @@ pub(crate) fn central_pixels(img: &ImageF32, side: usize, pool: usize) -> Vec<f6
 /// plate's centre (px) on one frame of each of `seeds` (`which`) (70 % to fit, 30 % to score). Base view
 /// (224): register outputs, pooled patch tokens, the first patch token, for π0 and each model with
 /// registers. b^gt's crop (re-encoded at 224, as the oracle row and training crop): the central
-/// [`CROP_BLOCK`]² patches' embeddings before the encoder and their tokens after it, for π0 and each model
+/// `CROP_BLOCK`² patches' embeddings before the encoder and their tokens after it, for π0 and each model
 /// trained with crops, and the crop's central pixels as the reference.
 pub fn probe_rows(
     m: &Manifest,

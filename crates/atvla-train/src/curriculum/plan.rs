@@ -32,7 +32,7 @@ pub struct PlanRow {
     pub trainable: Vec<String>,
     pub objectives: Objectives,
     pub crop: CropInput,
-    /// For a crop curriculum: α and `p_drop` at [`CropCurriculum::milestones`].
+    /// For a crop curriculum: α and `p_drop` at [`CropCurriculum::milestones`](super::crop_schedule::CropCurriculum::milestones).
     pub milestones: Vec<Milestone>,
 }
 

@@ -2,7 +2,7 @@
 //!
 //! - bf16 weights (π0's checkpoints): `x` stays f32, is rounded to bf16 as the GEMM's input, and
 //!   the product is accumulated and returned in f32 — oneMKL's `cblas_gemm_bf16bf16f32`: on
-//!   AMX-BF16 or AVX512-BF16 natively, with the weight packed once at load ([`Linear::pack`]);
+//!   AMX-BF16 or AVX512-BF16 natively, with the weight packed once at load ([`Linear::pack`](crate::nn::Linear::pack));
 //!   on other x86-64 CPUs unpacked, MKL widening the bf16 panels to f32 itself at about
 //!   sgemm's speed, with the weights still held in bf16. candle's CPU matmul has no bf16 kernel (it
 //!   widens both operands to f32 and rounds the product back to bf16), up to ≈10× slower on
@@ -453,7 +453,7 @@ fn contiguous(t: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// `x·Wᵀ` for a 2-D `x` and a `[n, k]` `w`. On the CPU through [`XWt`] (MKL, OpenBLAS or candle,
+/// `x·Wᵀ` for a 2-D `x` and a `[n, k]` `w`. On the CPU through `XWt` (MKL, OpenBLAS or candle,
 /// see the module doc; no gradient for a frozen operand); elsewhere candle's matmul. An f32 `x`
 /// over a bf16 `w` gives f32.
 pub fn x_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
@@ -604,7 +604,7 @@ impl CustomOp2 for TransposedLhs {
     }
 }
 
-/// `Aᵀ·B` over the last two axes (see [`TransposedLhs`]); other dtypes and devices through
+/// `Aᵀ·B` over the last two axes (see `TransposedLhs`); other dtypes and devices through
 /// candle's matmul.
 pub fn at_b(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let ok = super::paths::fast_cpu(a.device())

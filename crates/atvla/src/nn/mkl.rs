@@ -60,7 +60,7 @@ pub enum Split {
     /// One column block per thread: what MKL's native AMX / AVX512-BF16 kernels were measured
     /// with.
     PerThread,
-    /// As f32 products ([`sgemm_blocks`]): where MKL widens bf16 to f32 itself (no AMX or
+    /// As f32 products (`sgemm_blocks`): where MKL widens bf16 to f32 itself (no AMX or
     /// AVX512-BF16) it behaves as sgemm does, gate/up 114 → 150 GFLOP/s (`examples/gemm.rs`).
     Narrow,
 }
