@@ -30,11 +30,6 @@ train() { # name curriculum [train flags...]
       --boxes "$OUT/data-n0/boxes.jsonl" --checkpoint "$MODELS/pi0" --out "$OUT/run-$name" \
       --no-progress "$@"
 }
-evaluate() { # name checkpoint mode
-  "$B" eval sim --checkpoint "$2" --mode "$3" --start over-target --episodes 200 \
-    --seed-start 100000 --no-filmstrips --no-progress --out "$OUT/eval/$1" |
-    grep '^| [A-Z]' | sed "s/^/$1 /"
-}
 ckpt() { echo "$OUT/run-$1/stage2/phase-a/checkpoints/$2/pretrained_model"; }
 
 train crop-ground external-crop-ground --save-every 1000

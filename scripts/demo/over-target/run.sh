@@ -31,13 +31,6 @@ train() { # name data variant [train flags...]
       --boxes "$OUT/data-$data/boxes.jsonl" --checkpoint "$MODELS/pi0" --out "$OUT/run-$name" \
       --no-progress "$@"
 }
-evaluate() { # name checkpoint mode [eval flags...]; SEED_START (default 100000) picks the seeds
-  local name=$1 checkpoint=$2 mode=$3
-  shift 3
-  "$B" eval sim --checkpoint "$checkpoint" --mode "$mode" --start over-target --episodes 200 \
-    --seed-start "${SEED_START:-100000}" --no-filmstrips --no-progress --out "$OUT/eval/$name" "$@" |
-    grep '^| [A-Z]' | sed "s/^/$name /"
-}
 ckpt() { echo "$OUT/run-$1/stage2/phase-a/checkpoints/$2/pretrained_model"; }
 
 record n05 0.05

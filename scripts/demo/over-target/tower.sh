@@ -7,7 +7,8 @@
 # `configs/pretrain.json` it writes), then the oracle-crop curriculum of crop_grounding.sh's
 # control (`external-crop.json`, stage 2 cut to 5 700: 6 000 crop updates) on the σ = 0
 # over-target demonstrations, each evaluated from the over-target start on seeds
-# 100 000–100 199 beside its own π0 (one sample and the mean of 4); for the towers in GROUNDED
+# 100 000–100 199 beside its own π0 (one sample and the mean of 4) and the report's probes of
+# that π0's tokens; for the towers in GROUNDED
 # the same with λ_ag^c = 1 (crop_grounding.sh's `external-crop-ground.json`, cut alike).
 # TOWERS="demo wide p14" chooses (demo: the committed shape, from scratch: the paired control).
 # Not a test: about 3 h on 2 cores (π0 from scratch 11 min for the committed shape and the wider
@@ -24,18 +25,6 @@ GROUNDED=${GROUNDED:-p14}
   "$B" demo record --out "$OUT/data-full" --episodes 2000 --seed-start 0
 [ -f "$OUT/data-n0/seeds.json" ] ||
   "$B" demo record --out "$OUT/data-n0" --episodes 2000 --start over-target --expert-noise 0
-# The control's curriculum, stage 2 cut to 5 700 updates.
-python3 - "$HERE/external-crop.json" "$OUT/external-crop-6000.json" <<'PY'
-import json, sys
-c = json.load(open(sys.argv[1]))
-c["stages"][1]["phases"][0]["steps"] = 5700
-json.dump(c, open(sys.argv[2], "w"), indent=1)
-PY
-evaluate() { # name checkpoint mode
-  "$B" eval sim --checkpoint "$2" --mode "$3" --start over-target --episodes 200 \
-    --seed-start 100000 --no-filmstrips --no-progress --out "$OUT/eval/$1" |
-    grep '^| [A-Z]' | sed "s/^/$1 /"
-}
 for t in $TOWERS; do
   R="$OUT/tower-$t"
   if [ ! -f "$R/base/model.safetensors" ]; then
@@ -50,10 +39,23 @@ for t in $TOWERS; do
     "$B" train --config "$HERE/pretrain.json" --dataset "$OUT/data-full" --checkpoint "$R/base" \
       --out "$R/pretrain" --no-progress
   PI0="$R/pretrain/checkpoints/005000/pretrained_model"
+  # The report's probes of this π0's tokens (its tower is frozen, so they are the initialised
+  # tower's): `atvla demo probe` reads a models directory, here the committed manifest with the
+  # model and its one `pi0` entry replaced.
+  mkdir -p "$R/probe-models"
+  ln -sfn "$(realpath "$PI0")" "$R/probe-models/pi0"
+  python3 - "$MODELS/manifest.json" "$PI0/atvla.json" "$R/probe-models/manifest.json" <<'PY'
+import json, sys
+m = json.load(open(sys.argv[1]))
+m["model"] = json.load(open(sys.argv[2]))
+m["models"] = [{"variant": "pi0", "dir": "pi0", "curriculum_steps": 0, "tau": None}]
+json.dump(m, open(sys.argv[3], "w"), indent=1)
+PY
+  [ -f "$R/probe.txt" ] || "$B" demo probe --models "$R/probe-models" --frames 300 > "$R/probe.txt"
   [ -d "$R/crop/stage2/phase-a/checkpoints/last" ] ||
-    "$B" train --curriculum "$OUT/external-crop-6000.json" --stage all --dataset "$OUT/data-n0" \
+    "$B" train --curriculum "$HERE/external-crop.json" --stage all --dataset "$OUT/data-n0" \
       --boxes "$OUT/data-n0/boxes.jsonl" --checkpoint "$PI0" --out "$R/crop" --no-progress \
-      --save-every 1000
+      --phase-steps stage2=5700 --save-every 1000
   grounded=
   case " $GROUNDED " in *" $t "*) grounded=1 ;; esac
   [ -z "$grounded" ] || [ -d "$R/crop-ground/stage2/phase-a/checkpoints/last" ] ||
@@ -69,5 +71,6 @@ for t in $TOWERS; do
         "$R/crop-ground/stage2/phase-a/checkpoints/$c/pretrained_model" external-crop
     done
     python3 "$HERE/placement.py" "$OUT/eval/$t-"*
+    grep '^| pi0' "$R/probe.txt"
   } | tee "$OUT/tower-$t.txt"
 done
