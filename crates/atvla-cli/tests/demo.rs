@@ -372,6 +372,17 @@ fn the_committed_demo_models_report() {
     assert!(table.contains("| **AtVLA at τ\\*** |"), "{table}");
     assert!(table.contains("exact McNemar p"), "{table}");
     assert!(out.join("report.md").is_file());
+    // The closed-loop τ sweep: one U-gated row and its random twin per share.
+    assert!(table.contains("τ sweep (closed loop)"), "{table}");
+    assert!(out.join("tau_sweep.png").is_file());
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let points = summary["tau_sweep"].as_array().unwrap();
+    assert_eq!(points.len(), 3, "{summary}");
+    for p in points {
+        assert_eq!(p["gate"]["episodes"], 1, "{p}");
+        assert_eq!(p["random"]["episodes"], 1, "{p}");
+    }
     let e = atvla_err(&["demo", "--models", &tmp.path().display().to_string()]);
     assert!(e.contains("has no manifest.json"), "{e}");
 }

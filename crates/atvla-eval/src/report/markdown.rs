@@ -11,6 +11,7 @@ pub(crate) struct Report<'a> {
     pub(crate) m: &'a Manifest,
     pub(crate) rows: &'a [Row],
     pub(crate) tests: &'a [Test],
+    pub(crate) sweep: &'a [sweep::SweepPoint],
     pub(crate) tau: Option<f64>,
     pub(crate) us: &'a [f64],
     pub(crate) looks: &'a [Looked],
@@ -24,6 +25,7 @@ pub(crate) struct Report<'a> {
 pub(crate) fn markdown(r: &Report) -> String {
     let mut s = header(r);
     s += &verdict(r);
+    s += &sweep_section(r);
     s += &uncertainty_section(r);
     if let Some(c) = r.calibration {
         s += &calibration_section(c);
@@ -80,6 +82,63 @@ fn header(r: &Report) -> String {
     let _ = writeln!(s, "![success](success.png)\n");
     let _ = writeln!(s, "## Paired tests\n");
     s += &tests_table(r.tests);
+    s
+}
+
+/// The closed-loop τ sweep: U gate against a random gate at the same trigger rates.
+fn sweep_section(r: &Report) -> String {
+    let mut s = String::new();
+    if r.sweep.is_empty() {
+        return s;
+    }
+    let _ = writeln!(
+        s,
+        "\n## τ sweep (closed loop)\n\nAtVLA with τ set so that {} of the gate-never row's \
+         calls lie above it (τ\\* is chosen for the expected benefit instead and may fire on \
+         none), each beside a random gate at the trigger rate that row reached, on the same \
+         seeds: is U better than chance at choosing *when* to refine, at the trigger rates the \
+         design names? Fired over the plate: the share of a row's fired calls made with the \
+         effector over the red plate, where the crop can decide the press. Both curves run \
+         from the gate-never row (rate 0) to the forced row (rate 1).\n",
+        sweep::SWEEP_FIRE_SHARES
+            .iter()
+            .map(|f| format!("{:.0} %", f * 100.0))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    s += &sweep::sweep_table(r.sweep);
+    let better = r
+        .sweep
+        .iter()
+        .filter_map(|p| p.paired.as_ref().map(|t| (p, t)))
+        .filter(|(_, t)| t.p_value <= 0.05)
+        .map(|(p, t)| {
+            format!(
+                "{:.2} ({})",
+                p.gate.trigger_rate,
+                if t.difference > 0.0 {
+                    "U better"
+                } else {
+                    "U worse"
+                }
+            )
+        })
+        .collect::<Vec<_>>();
+    let _ = writeln!(
+        s,
+        "\n{}\n\n![tau sweep](tau_sweep.png)\n",
+        if better.is_empty() {
+            "At no τ of the sweep does the U gate differ from the random gate at its rate \
+             (exact McNemar p > 0.05 at each)."
+                .to_string()
+        } else {
+            format!(
+                "The U gate differs from the random gate (exact McNemar p ≤ 0.05) at trigger \
+                 rate {}.",
+                better.join(", ")
+            )
+        }
+    );
     s
 }
 

@@ -9,6 +9,7 @@
 //! - [`rows`]: the rows (model, gate, crop) and their evaluation;
 //! - [`paired`]: the paired tests between rows and the tables;
 //! - [`look`], [`charts`]: the pictures;
+//! - [`sweep`]: the closed-loop τ sweep beside a random gate;
 //! - [`probes`]: what the vision tokens hold (linear probes);
 //! - [`markdown`]: `report.md` and its verdict.
 
@@ -43,6 +44,7 @@ pub mod markdown;
 pub mod paired;
 pub mod probes;
 pub mod rows;
+pub mod sweep;
 
 use look::{decisive_frame, Looked};
 use manifest::read_json;
@@ -109,9 +111,13 @@ pub fn write(c: &ReportConfig) -> Result<Written> {
     let seeds: Vec<u64> = (seed_start..seed_start + episodes).collect();
     let tau = m.entry(Mode::Atvla).and_then(|e| e.tau);
     let mut rows = rows::evaluate_rows(c, &m, &seeds, tau)?;
+    let sweep = sweep::sweep(c, &m, &rows, &seeds)?;
     rows.push(rows::expert_row(&seeds)?);
     let tests = paired::paired_tests(&rows);
     let us = pictures(c, &m, &rows, tau, &seeds)?;
+    if !sweep.is_empty() {
+        sweep::sweep_chart(&sweep, &rows, &c.out.join("tau_sweep.png"))?;
+    }
     let looks = match m.entry(Mode::Atvla) {
         Some(e) => seeds
             .iter()
@@ -132,6 +138,7 @@ pub fn write(c: &ReportConfig) -> Result<Written> {
         m: &m,
         rows: &rows,
         tests: &tests,
+        sweep: &sweep,
         tau,
         us: &us,
         looks: &looks,
@@ -145,12 +152,22 @@ pub fn write(c: &ReportConfig) -> Result<Written> {
     crate::error::write(&report, &md)?;
     let js: BTreeMap<&str, &Summary> = rows.iter().map(|r| (r.key.as_str(), &r.summary)).collect();
     let summary = c.out.join("summary.json");
-    let json = serde_json::to_vec_pretty(&serde_json::json!({"rows": js, "paired": tests}))
-        .map_err(|e| Error::file(&summary, e.to_string()))?;
+    let json = serde_json::to_vec_pretty(
+        &serde_json::json!({"rows": js, "paired": tests, "tau_sweep": sweep}),
+    )
+    .map_err(|e| Error::file(&summary, e.to_string()))?;
     crate::error::write(&summary, json)?;
     Ok(Written {
         report,
-        tables: paired::table(&rows) + &paired::tests_table(&tests),
+        tables: paired::table(&rows)
+            + &paired::tests_table(&tests)
+            + &if sweep.is_empty() {
+                String::new()
+            } else {
+                "\nτ sweep (closed loop): the U gate against a random gate at its trigger rate\n"
+                    .to_string()
+                    + &sweep::sweep_table(&sweep)
+            },
     })
 }
 

@@ -137,50 +137,81 @@ pub(crate) fn evaluate_rows(
         let Some(e) = m.entry(spec.variant) else {
             continue;
         };
-        let mut eval = SimEval::new(
-            c.models.join(&e.dir),
-            c.out.join("eval").join(spec.key),
-            spec.mode,
-        );
-        eval.episodes = seeds.len() as u64;
-        eval.seed_start = seeds[0];
-        eval.crop = spec.crop;
-        eval.filmstrips = Some(FILMSTRIPS);
-        eval.progress = c.progress;
-        eval.log_provenance = false;
+        let mut overrides = Overrides::default();
+        let mut random_gate = None;
         match spec.gate {
             RowGate::Mode => {}
             // A policy directory may carry its calibrated τ: this row must not use it.
-            RowGate::Never => eval.overrides.gate = Some(Gate::Never),
-            RowGate::Always => eval.overrides.gate = Some(Gate::Always),
+            RowGate::Never => overrides.gate = Some(Gate::Never),
+            RowGate::Always => overrides.gate = Some(Gate::Always),
             RowGate::Tau => match tau {
-                Some(t) => eval.overrides.gate = Some(Gate::Above(t)),
+                Some(t) => overrides.gate = Some(Gate::Above(t)),
                 None => continue,
             },
             RowGate::RandomAtTauRate => {
                 let Some(r) = rows.iter().find(|r| r.key == "atvla") else {
                     continue;
                 };
-                eval.random_gate = Some(r.summary.trigger_rate);
+                random_gate = Some(r.summary.trigger_rate);
             }
         }
-        tracing::info!("== {}: {}", spec.key, spec.label);
+        let run = RowRun {
+            key: spec.key.into(),
+            label: spec.label.into(),
+            mode: spec.mode,
+            crop: spec.crop,
+            overrides,
+            random_gate,
+            filmstrips: FILMSTRIPS,
+        };
+        rows.push(run.evaluate(c, e, seeds)?);
+    }
+    Ok(rows)
+}
+
+/// How one row runs: its model's policy directory in `mode`, with these settings replaced.
+pub(crate) struct RowRun {
+    pub(crate) key: String,
+    pub(crate) label: String,
+    pub(crate) mode: Mode,
+    pub(crate) crop: CropSource,
+    pub(crate) overrides: Overrides,
+    pub(crate) random_gate: Option<f64>,
+    pub(crate) filmstrips: usize,
+}
+
+impl RowRun {
+    /// Runs the row on `seeds` with the model of `e`, into `OUT/eval/<key>/`.
+    pub(crate) fn evaluate(self, c: &ReportConfig, e: &ModelEntry, seeds: &[u64]) -> Result<Row> {
+        let mut eval = SimEval::new(
+            c.models.join(&e.dir),
+            c.out.join("eval").join(&self.key),
+            self.mode,
+        );
+        eval.episodes = seeds.len() as u64;
+        eval.seed_start = seeds[0];
+        eval.crop = self.crop;
+        eval.overrides = self.overrides;
+        eval.random_gate = self.random_gate;
+        eval.filmstrips = Some(self.filmstrips);
+        eval.progress = c.progress;
+        eval.log_provenance = false;
+        tracing::info!("== {}: {}", self.key, self.label);
         let (episodes, summary) = crate::sim::evaluate_dir(&eval).with_context(|| {
             format!(
                 "evaluating row {} ({})",
-                spec.key,
+                self.key,
                 eval.checkpoint.display()
             )
         })?;
-        rows.push(Row {
-            key: spec.key.into(),
-            label: spec.label.into(),
+        Ok(Row {
+            key: self.key,
+            label: self.label,
             steps: Some(e.curriculum_steps),
             summary,
             episodes,
-        });
+        })
     }
-    Ok(rows)
 }
 
 /// The scripted expert on `seeds`: the loop's reference (privileged, reads the scene).
