@@ -69,8 +69,11 @@ full() { # name policy [eval flags...]
 # A second training seed (other batches, noise and times).
 train "$R1" --seed 1
 {
-  for c in 040000 045000 049700; do
+  for c in 020000 030000 035000 040000 045000 049700; do
     evaluate "plain50k-seed1-$c" "$(ckpt "$R1" "$c")" external-crop
   done
+  "$B" eval sim --checkpoint "$(ckpt "$R1" 049700)" --mode external-crop --episodes 200 \
+    --no-filmstrips --no-progress --out "$OUT/eval/plain50k-seed1-049700-anywhere" |
+    grep '^| [A-Z]' | sed "s/^/plain50k-seed1-049700-anywhere /"
   python3 "$HERE/placement.py" "$OUT/eval/plain50k-seed1-"*
 } | tee "$OUT/paper-length-seed1.txt"
