@@ -26,6 +26,14 @@ train() { # run-dir [train flags...]
       --phase-steps stage2=49700 --save-every 5000 "$@"
 }
 ckpt() { echo "$1/stage2/phase-a/checkpoints/$2/pretrained_model"; }
+# `evaluate` from the full task's start (anywhere on the table) on the report's seeds.
+full() { # name checkpoint mode [eval flags...]
+  local name=$1 checkpoint=$2 mode=$3
+  shift 3
+  "$B" eval sim --checkpoint "$checkpoint" --mode "$mode" --episodes 200 --no-filmstrips \
+    --no-progress --out "$OUT/eval/$name" "$@" | grep '^| [A-Z]' | sed "s/^/$name /"
+}
+paired() { python3 "$HERE/paired.py" "$OUT/eval/$1" "$OUT/eval/$2"; }
 R="$OUT/run-crop-plain-50k"
 R1="$OUT/run-crop-plain-50k-seed1"
 train "$R"
@@ -38,20 +46,19 @@ train "$R"
   # The last checkpoint on seeds nobody chose, and from the full task's start.
   SEED_START=200000 evaluate plain50k-049700-s200000 "$(ckpt "$R" 049700)" external-crop
   SEED_START=200000 evaluate committed-pi0-mean4-s200000 "$MODELS/pi0" atvla
-  "$B" eval sim --checkpoint "$(ckpt "$R" 049700)" --mode external-crop --episodes 200 \
-    --no-filmstrips --no-progress --out "$OUT/eval/plain50k-049700-anywhere" |
-    grep '^| [A-Z]' | sed "s/^/plain50k-049700-anywhere /"
+  full full-committed-pi0-mean4 "$MODELS/pi0" atvla
+  full full-committed-oracle "$MODELS/external-crop" external-crop
+  full plain50k-049700-anywhere "$(ckpt "$R" 049700)" external-crop
   python3 "$HERE/placement.py" "$OUT/eval/plain50k-"*
+  paired plain50k-049700 committed-pi0-mean4
+  paired plain50k-049700-s200000 committed-pi0-mean4-s200000
+  paired plain50k-049700-anywhere full-committed-pi0-mean4
+  paired plain50k-049700-anywhere full-committed-oracle
+  python3 "$HERE/loss_blocks.py" "$R/stage2/phase-a/metrics.jsonl" 30000 50000 2000
 } | tee "$OUT/paper-length.txt"
 # The same model run as AtVLA on the full task (K = 4, its own rollout's crop): forced, gate
 # closed, τ* calibrated on the full task's held-out episodes (the demo's split, every second
 # frame), then τ* and a random gate at τ*'s closed-loop trigger rate.
-full() { # name policy [eval flags...]
-  local name=$1 policy=$2
-  shift 2
-  "$B" eval sim --checkpoint "$policy" --mode atvla --episodes 200 --no-filmstrips \
-    --no-progress --out "$OUT/eval/$name" "$@" | grep '^| [A-Z]' | sed "s/^/$name /"
-}
 [ -f "$OUT/data-full/seeds.json" ] ||
   "$B" demo record --out "$OUT/data-full" --episodes 2000 --seed-start 0
 [ -f "$OUT/atvla50k-policy/embodiment.json" ] ||
@@ -59,12 +66,14 @@ full() { # name policy [eval flags...]
     --calibration-fraction 0.15 --split-seed 0 --stride 2 --out "$OUT/atvla50k-calibration" \
     --out-policy "$OUT/atvla50k-policy" --no-progress
 {
-  full atvla50k-forced "$(ckpt "$R" 049700)" --force-refine
-  full atvla50k-never "$(ckpt "$R" 049700)"
-  full atvla50k-tau "$OUT/atvla50k-policy"
+  full atvla50k-forced "$(ckpt "$R" 049700)" atvla --force-refine
+  full atvla50k-never "$(ckpt "$R" 049700)" atvla
+  full atvla50k-tau "$OUT/atvla50k-policy" atvla
   rate=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["trigger_rate"])' \
     "$OUT/eval/atvla50k-tau/summary.json")
-  full atvla50k-random "$OUT/atvla50k-policy" --random-gate "$rate"
+  full atvla50k-random "$OUT/atvla50k-policy" atvla --random-gate "$rate"
+  paired atvla50k-tau atvla50k-random
+  paired atvla50k-tau atvla50k-never
 } | tee "$OUT/paper-length-atvla.txt"
 # A second training seed (other batches, noise and times).
 train "$R1" --seed 1
@@ -72,8 +81,9 @@ train "$R1" --seed 1
   for c in 020000 030000 035000 040000 045000 049700; do
     evaluate "plain50k-seed1-$c" "$(ckpt "$R1" "$c")" external-crop
   done
-  "$B" eval sim --checkpoint "$(ckpt "$R1" 049700)" --mode external-crop --episodes 200 \
-    --no-filmstrips --no-progress --out "$OUT/eval/plain50k-seed1-049700-anywhere" |
-    grep '^| [A-Z]' | sed "s/^/plain50k-seed1-049700-anywhere /"
+  full plain50k-seed1-049700-anywhere "$(ckpt "$R1" 049700)" external-crop
   python3 "$HERE/placement.py" "$OUT/eval/plain50k-seed1-"*
+  paired plain50k-seed1-049700 committed-pi0-mean4
+  paired plain50k-seed1-049700-anywhere full-committed-pi0-mean4
+  python3 "$HERE/loss_blocks.py" "$R1/stage2/phase-a/metrics.jsonl" 30000 50000 2000
 } | tee "$OUT/paper-length-seed1.txt"

@@ -181,15 +181,7 @@ fn pictures(
 ) -> Result<Vec<f64>> {
     charts::success_chart(rows, &c.out.join("success.png"))?;
     let at_tau = rows.iter().find(|r| r.key == "atvla");
-    let us: Vec<f64> = at_tau
-        .map(|r| {
-            r.episodes
-                .iter()
-                .flat_map(|e| &e.calls)
-                .filter_map(|c| c.uncertainty)
-                .collect()
-        })
-        .unwrap_or_default();
+    let us: Vec<f64> = at_tau.map(sweep::call_us).unwrap_or_default();
     if let (Some(t), Some(r)) = (tau, at_tau) {
         charts::histogram(&us, t, &c.out.join("uncertainty.png"))?;
         charts::u_vs_distance(&r.episodes, t, &c.out.join("u_vs_distance.png"))?;
