@@ -47,7 +47,7 @@ enum DemoCmd {
     /// re-encoded at 224 (with the crop's pixels as the reference). Prints the table.
     Probe {
         /// The models' directory (manifest.json + one policy directory per variant).
-        #[arg(long, default_value = "demo/models")]
+        #[arg(long, default_value = crate::demo_report::DEFAULT_MODELS)]
         models: PathBuf,
         /// Frames, one per seed from the first (which one: `--frame`); 70 % fit, 30 % scored.
         /// The report's `--probe-frames`; `--episodes` is the old spelling.

@@ -6,10 +6,16 @@ use std::path::PathBuf;
 use anyhow::Result;
 use atvla_eval::report::{ReportConfig, PROBE_FRAMES};
 
+/// The models `atvla demo` reports by default: the paper-length crop models
+/// (scripts/demo/over-target/refine_50k.sh; `demo/models` holds `atvla demo train`'s).
+pub(crate) const DEFAULT_MODELS: &str = "demo/models-50k";
+
 #[derive(clap::Args, Debug)]
 pub struct ReportArgs {
-    /// The models' directory (manifest.json + one policy directory per variant).
-    #[arg(long, default_value = "demo/models")]
+    /// The models' directory (manifest.json + one policy directory per variant): demo/models-50k
+    /// (the crop variants at the paper's 50 000 crop updates, scripts/demo/over-target/
+    /// refine_50k.sh) or demo/models (`atvla demo train --seed 0`).
+    #[arg(long, default_value = DEFAULT_MODELS)]
     models: PathBuf,
     /// Report directory: report.md, PNGs, eval/ROW/.
     #[arg(long, default_value = "demo-report")]

@@ -573,6 +573,7 @@ fn publish_models(
         model: Pi0Config::demo(),
         command: reproduce(a),
         models: entries,
+        note: None,
     };
     write_json(&models.join("manifest.json"), &manifest)
 }

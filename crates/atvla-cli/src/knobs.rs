@@ -31,6 +31,10 @@ pub struct KnobArgs {
     /// K: chunks sampled for the gate (default: the embodiment's, usually 4).
     #[arg(long)]
     pub samples: Option<usize>,
+    /// K_r: chunks drawn on the crop-extended prefix when refinement fires, their mean executed
+    /// (default: the embodiment's, else 1, the paper's single refined generation; at most K).
+    #[arg(long)]
+    pub refine_samples: Option<usize>,
 }
 
 impl KnobArgs {
@@ -59,6 +63,7 @@ impl KnobArgs {
         o.translational_dims.clone_from(&self.translational_dims);
         o.executed = self.executed;
         o.samples = self.samples;
+        o.refine_samples = self.refine_samples;
         Ok(())
     }
 }
@@ -77,6 +82,7 @@ mod tests {
             translational_dims: Some(vec![1]),
             executed: Some(3),
             samples: Some(2),
+            refine_samples: Some(2),
             force_refine: false,
             no_refine: false,
         };
@@ -84,6 +90,7 @@ mod tests {
         assert_eq!(o.gate, Some(Gate::Above(0.0)));
         assert_eq!(o.translational_dims, Some(vec![1]));
         assert_eq!((o.executed, o.samples), (Some(3), Some(2)));
+        assert_eq!(o.refine_samples, Some(2));
         let gate = |k: KnobArgs| k.gate().unwrap();
         let forced = KnobArgs {
             force_refine: true,

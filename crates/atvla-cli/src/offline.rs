@@ -470,6 +470,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         translational_dims: st.knobs.translational_dims.clone(),
         executed_horizon: st.knobs.executed,
         samples: st.knobs.samples,
+        refine_samples: st.knobs.refine_samples,
     };
     let spec = calibrated_spec(&st.spec, params.clone())?;
     write_spec(&spec, &spec_out)?;

@@ -352,7 +352,8 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
     assert!(e.contains("another setting or seed"), "{e}");
 }
 
-/// The README's first command on the committed models (one episode per variant here).
+/// The report of the models `atvla demo train --seed 0` wrote (`demo/models`; one episode per
+/// variant here).
 #[test]
 fn the_committed_demo_models_report() {
     let tmp = tempfile::tempdir().unwrap();
@@ -385,4 +386,37 @@ fn the_committed_demo_models_report() {
     }
     let e = atvla_err(&["demo", "--models", &tmp.path().display().to_string()]);
     assert!(e.contains("has no manifest.json"), "{e}");
+}
+
+/// `atvla demo --models demo/models-50k` (the paper-length crop models of
+/// scripts/demo/over-target/refine_50k.sh, one episode per row here): every row runs on a models
+/// directory whose AtVLA model has no registers (the register maps draw the one model that has
+/// them), the manifest's note heads the report, and AtVLA carries its τ*.
+#[test]
+fn the_paper_length_demo_models_report() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("report");
+    let models = common::root().join("demo/models-50k");
+    let table = atvla(&[
+        "demo",
+        "--models",
+        &models.display().to_string(),
+        "--out",
+        &out.display().to_string(),
+        "--episodes",
+        "1",
+        "--probe-frames",
+        "20",
+        "--no-progress",
+    ]);
+    assert!(table.contains("| **AtVLA at τ\\*** |"), "{table}");
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("**These models:**"), "{md}");
+    assert!(md.contains("(top to bottom: registers)"), "{md}");
+    assert!(out.join("registers.png").is_file());
+    let e: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(models.join("atvla/embodiment.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(e["atvla"]["tau"].as_f64().is_some(), "{e}");
 }

@@ -655,6 +655,14 @@ mod tests {
                 r#", "atvla": {"translational_dims": [0], "executed_horizon": 1, "samples": 0}"#,
                 "(K)",
             ),
+            (
+                r#", "atvla": {"translational_dims": [0], "executed_horizon": 1, "refine_samples": 5}"#,
+                "(K_r) must lie in 1..=K = 4, got 5",
+            ),
+            (
+                r#", "atvla": {"translational_dims": [0], "executed_horizon": 1, "refine_samples": 0}"#,
+                "(K_r)",
+            ),
             (r#", "image": {"max_image_pixels": 0}"#, "max_image_pixels"),
             (
                 r#", "delta_action_mask": [true, true, true]"#,
@@ -677,7 +685,8 @@ mod tests {
                 tau: Some(0.02),
                 translational_dims: vec![0, 2],
                 executed_horizon: 3,
-                samples: 4
+                samples: 4,
+                refine_samples: 1,
             }
         );
         assert!(ok

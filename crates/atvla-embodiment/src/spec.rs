@@ -91,6 +91,13 @@ pub struct AtvlaParams {
     /// `K`: action chunks sampled for the gate.
     #[serde(default = "four")]
     pub samples: usize,
+    /// `K_r`: chunks drawn on the crop-extended prefix when refinement fires, their mean
+    /// executed (the first `K_r` of the K noise rows). The paper draws one ("one additional
+    /// action generation rather than repeating all K samples", Appendix "Threshold
+    /// Calibration"), the default; `K_r = K` compares a mean with a mean, so the gate weighs
+    /// the crop and not the averaging. Left out of the JSON at 1.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub refine_samples: usize,
 }
 
 impl Default for AtvlaParams {
@@ -100,6 +107,7 @@ impl Default for AtvlaParams {
             translational_dims: vec![0, 1, 2],
             executed_horizon: 5,
             samples: 4,
+            refine_samples: 1,
         }
     }
 }
@@ -167,6 +175,12 @@ fn three() -> usize {
 }
 fn four() -> usize {
     4
+}
+fn one() -> usize {
+    1
+}
+fn is_one(v: &usize) -> bool {
+    *v == 1
 }
 fn prompt_key() -> KeyPath {
     KeyPath::key("prompt")
@@ -248,6 +262,12 @@ pub(crate) fn check(spec: &EmbodimentSpec) -> Result<(), String> {
     }
     if a.samples == 0 {
         return Err("atvla.samples (K) must be at least 1".into());
+    }
+    if a.refine_samples == 0 || a.refine_samples > a.samples {
+        return Err(format!(
+            "atvla.refine_samples (K_r) must lie in 1..=K = {}, got {}",
+            a.samples, a.refine_samples
+        ));
     }
     Ok(())
 }

@@ -291,7 +291,6 @@ fn gate_above_tau_returns_the_chunk_of_the_crop_extended_cache() {
     let (h, a) = (m.cfg.action_horizon, m.cfg.max_action_dim);
     let noise = gaussian_noise(&[4, h, a], 21, &Device::Cpu).unwrap();
     let img = o.images[cam].as_ref().unwrap();
-    let crop = crop_and_resize(img, b, s).unwrap();
     // The two frames of the box agree through the resize-with-pad geometry.
     let round_trip = b
         .to_input(&resize_with_pad(img, s, s).unwrap().1)
@@ -301,29 +300,7 @@ fn gate_above_tau_returns_the_chunk_of_the_crop_extended_cache() {
         .iter()
         .zip(box_input)
         .all(|(x, y)| (x - y).abs() < 1e-9));
-    let crop = Tensor::from_vec(crop.data, (1, 3, s, s), &Device::Cpu).unwrap();
-    let embs = m.embed_crop(&crop, sel.box_normalized).unwrap();
-    let (inp, state) = base_inputs(&pol, &o);
-    let cache = m
-        .prefill(&m.embed_prefix(&inp).unwrap(), Default::default())
-        .unwrap();
-    let ext = m
-        .extend_cache(&cache, &embs, &[vec![true; embs.dim(1).unwrap()]], cam)
-        .unwrap();
-    let want = m
-        .sample(
-            &ext,
-            &state,
-            &noise.narrow(0, 0, 1).unwrap(),
-            1,
-            &SampleOptions::default(),
-        )
-        .unwrap()
-        .actions
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
+    let want = refined_one_by_one(&pol, &o, &sel, &noise, 1).remove(0);
     assert!(max_abs(&out.actions, &want) < 1e-6);
     // And it differs from the base mean chunk.
     let base = sample_k(&pol, &o, &noise, 4);
@@ -332,6 +309,98 @@ fn gate_above_tau_returns_the_chunk_of_the_crop_extended_cache() {
         .collect();
     assert!(max_abs(&out.actions, &mean) > 1e-4);
     assert!(d.times.rollout > 0.0 && d.times.crop_encode > 0.0 && d.times.refine > 0.0);
+}
+
+/// The refined chunks recomputed by hand, one per noise row `0..r` and each drawn alone: crop →
+/// encode → extend the base cache → one chunk with that row's noise.
+fn refined_one_by_one(
+    pol: &AtvlaPolicy,
+    o: &Observation,
+    sel: &atvla::policy::Selection,
+    noise: &Tensor,
+    r: usize,
+) -> Vec<Vec<f32>> {
+    let m = &pol.model;
+    let s = m.cfg.vision.image_size;
+    let img = o.images[sel.camera].as_ref().unwrap();
+    let crop = crop_and_resize(img, sel.box_original, s).unwrap();
+    let crop = Tensor::from_vec(crop.data, (1, 3, s, s), &Device::Cpu).unwrap();
+    let embs = m.embed_crop(&crop, sel.box_normalized).unwrap();
+    let (inp, state) = base_inputs(pol, o);
+    let cache = m
+        .prefill(&m.embed_prefix(&inp).unwrap(), Default::default())
+        .unwrap();
+    let ext = m
+        .extend_cache(
+            &cache,
+            &embs,
+            &[vec![true; embs.dim(1).unwrap()]],
+            sel.camera,
+        )
+        .unwrap();
+    (0..r)
+        .map(|k| {
+            m.sample(
+                &ext,
+                &state,
+                &noise.narrow(0, k, 1).unwrap(),
+                1,
+                &SampleOptions::default(),
+            )
+            .unwrap()
+            .actions
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+        })
+        .collect()
+}
+
+/// `K_r` > 1: the executed chunk is the mean of `K_r` chunks on the crop-extended cache, drawn
+/// with the first `K_r` of the K noise rows (checked against each drawn alone).
+#[test]
+fn refinement_with_several_samples_executes_their_mean() {
+    let pol = policy(PolicyConfig {
+        gate: Gate::Always,
+        samples: 4,
+        refine_samples: 3,
+        seed: 21,
+        ..Default::default()
+    });
+    let o = obs();
+    let out = pol.infer(&o).unwrap();
+    let d = &out.diagnostics;
+    assert!(d.fired && d.refined, "{:?}", d.invalid_reason);
+    let m = &pol.model;
+    let (h, a) = (m.cfg.action_horizon, m.cfg.max_action_dim);
+    let noise = gaussian_noise(&[4, h, a], 21, &Device::Cpu).unwrap();
+    let chunks = refined_one_by_one(&pol, &o, &d.crop.unwrap(), &noise, 3);
+    let mean: Vec<f32> = (0..h * a)
+        .map(|i| chunks.iter().map(|c| c[i]).sum::<f32>() / 3.0)
+        .collect();
+    assert!(max_abs(&out.actions, &mean) < 1e-5);
+    // Not the single-sample chunk the paper's default executes.
+    assert!(max_abs(&out.actions, &chunks[0]) > 1e-4);
+    for (mode, samples, r) in [
+        (Mode::Atvla, 4, 5),
+        (Mode::Atvla, 4, 0),
+        (Mode::ExternalCrop, 1, 0),
+    ] {
+        let e = AtvlaPolicy::new(
+            model(),
+            None,
+            PolicyConfig {
+                mode,
+                samples,
+                refine_samples: r,
+                ..Default::default()
+            },
+        )
+        .err()
+        .unwrap();
+        assert!(e.to_string().contains("K_r"), "{e}");
+    }
 }
 
 #[test]

@@ -198,15 +198,26 @@ pub(crate) fn grid_of(rows: &[Vec<RgbImage>]) -> Result<RgbImage> {
     Ok(out)
 }
 
-/// registers.png: for each model with registers (a row), where each register looks in the last
-/// SigLIP block (its attention over the patches, scaled to its own range), on the same frame as
-/// the other pictures, at half resolution.
-pub(crate) fn register_maps(models: &[PathBuf], seed: u64, path: &Path) -> Result<()> {
+/// registers.png: for each of `models` whose tower has registers (a row), where each register
+/// looks in the last SigLIP block (its attention over the patches, scaled to its own range), on
+/// the same frame as the other pictures, at half resolution. Returns the variants drawn, in
+/// order; with none, no picture is written.
+pub(crate) fn register_maps(
+    models: &[(Mode, PathBuf)],
+    seed: u64,
+    path: &Path,
+) -> Result<Vec<Mode>> {
     let (obs, _) = first_frame(seed)?;
     let img = obs.image;
     let mut rows = Vec::new();
-    for dir in models {
+    let mut drawn = Vec::new();
+    for (v, dir) in models {
         let (model, _) = load(dir)?;
+        // A model assembled from other runs may lack the registers its variant names.
+        if model.cfg.vision.num_registers == 0 {
+            continue;
+        }
+        drawn.push(*v);
         let s = model.cfg.vision.image_size;
         let (f, geom) = resize_with_pad(&img, s, s)?;
         let x = Tensor::from_vec(f.data, (1, 3, s, s), &model.device)?;
@@ -230,6 +241,8 @@ pub(crate) fn register_maps(models: &[PathBuf], seed: u64, path: &Path) -> Resul
         }
         rows.push(row);
     }
-    to_png(&grid_of(&rows)?, path)?;
-    Ok(())
+    if !rows.is_empty() {
+        to_png(&grid_of(&rows)?, path)?;
+    }
+    Ok(drawn)
 }

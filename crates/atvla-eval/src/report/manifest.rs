@@ -5,7 +5,7 @@ use super::*;
 /// `OUT/models/manifest.json`: what `atvla demo train` produced and how.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
-    /// `quick` or `full`.
+    /// `quick`, `full` or `custom` (`atvla demo train`), or what assembled the models.
     pub setting: String,
     pub seed: u64,
     pub demos: u64,
@@ -16,6 +16,10 @@ pub struct Manifest {
     /// The command that reproduces the models.
     pub command: String,
     pub models: Vec<ModelEntry>,
+    /// How the models differ from `atvla demo train`'s, when something else assembled them
+    /// (the report prints it under the header).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -14,6 +14,8 @@ pub(crate) struct Report<'a> {
     pub(crate) sweep: &'a [sweep::SweepPoint],
     pub(crate) tau: Option<f64>,
     pub(crate) us: &'a [f64],
+    /// The variants registers.png holds, top to bottom.
+    pub(crate) register_rows: &'a [Mode],
     pub(crate) looks: &'a [Looked],
     pub(crate) probes: &'a [Probe],
     pub(crate) probe_frames: u64,
@@ -32,7 +34,7 @@ pub(crate) fn markdown(r: &Report) -> String {
     }
     s += &looks_section(r.looks);
     s += &probes_section(r);
-    s += &maps_and_episodes();
+    s += &maps_and_episodes(r.register_rows);
     s
 }
 
@@ -63,6 +65,9 @@ fn header(r: &Report) -> String {
         r.seed_start,
         r.seed_start + n,
     );
+    if let Some(note) = &m.note {
+        let _ = writeln!(s, "**These models:** {note}\n");
+    }
     s += &table(r.rows);
     let _ = writeln!(
         s,
@@ -229,19 +234,32 @@ fn probes_section(r: &Report) -> String {
     s
 }
 
-/// The patch-norm and register maps, and where the episodes are.
-fn maps_and_episodes() -> String {
+/// The patch-norm and register maps (`register_rows`: the models registers.png holds), and
+/// where the episodes are.
+fn maps_and_episodes(register_rows: &[Mode]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
         "## Patch norms without and with registers\n\nThe norm of every patch token before \
          SigLIP's final LayerNorm on the same frame, each map scaled to its own range: π0 \
          (left), π0 + registers (right). High-norm outliers are the artefacts registers are \
-         meant to absorb.\n\n![artifacts](artifacts.png)\n\nWhere each of the 4 registers \
-         looks in the last SigLIP block (its attention over the patches, each map scaled to its \
-         own range), π0 + registers (top) and AtVLA (bottom), after training:\n\n\
-         ![registers](registers.png)\n"
+         meant to absorb.\n\n![artifacts](artifacts.png)\n"
     );
+    if register_rows.is_empty() {
+        let _ = writeln!(
+            s,
+            "No model of this report has registers: no register maps.\n"
+        );
+    } else {
+        let names: Vec<&str> = register_rows.iter().map(|v| v.name()).collect();
+        let _ = writeln!(
+            s,
+            "Where each of the registers looks in the last SigLIP block (its attention over the \
+             patches, each map scaled to its own range), one row per model with registers \
+             (top to bottom: {}), after training:\n\n![registers](registers.png)\n",
+            names.join(", ")
+        );
+    }
     let _ = writeln!(
         s,
         "## Episodes\n\n`eval/<row>/`: summary.json, episodes.jsonl (every call's U_t, gate, \

@@ -114,7 +114,7 @@ pub fn write(c: &ReportConfig) -> Result<Written> {
     let sweep = sweep::sweep(c, &m, &rows, &seeds)?;
     rows.push(rows::expert_row(&seeds)?);
     let tests = paired::paired_tests(&rows);
-    let us = pictures(c, &m, &rows, tau, &seeds)?;
+    let pics = pictures(c, &m, &rows, tau, &seeds)?;
     if !sweep.is_empty() {
         sweep::sweep_chart(&sweep, &rows, &c.out.join("tau_sweep.png"))?;
     }
@@ -140,7 +140,8 @@ pub fn write(c: &ReportConfig) -> Result<Written> {
         tests: &tests,
         sweep: &sweep,
         tau,
-        us: &us,
+        us: &pics.us,
+        register_rows: &pics.register_rows,
         looks: &looks,
         probes: &probes,
         probe_frames: c.probe_frames,
@@ -171,14 +172,14 @@ pub fn write(c: &ReportConfig) -> Result<Written> {
     })
 }
 
-/// The charts and maps of the report; returns the U_t of every call of the τ* row.
+/// The charts and maps of the report.
 fn pictures(
     c: &ReportConfig,
     m: &Manifest,
     rows: &[rows::Row],
     tau: Option<f64>,
     seeds: &[u64],
-) -> Result<Vec<f64>> {
+) -> Result<Pictures> {
     charts::success_chart(rows, &c.out.join("success.png"))?;
     let at_tau = rows.iter().find(|r| r.key == "atvla");
     let us: Vec<f64> = at_tau.map(sweep::call_us).unwrap_or_default();
@@ -194,15 +195,20 @@ fn pictures(
             &c.out.join("artifacts.png"),
         )?;
     }
-    let with_registers: Vec<PathBuf> = [Mode::Registers, Mode::Atvla]
+    let with_registers: Vec<(Mode, PathBuf)> = [Mode::Registers, Mode::Atvla]
         .iter()
-        .filter_map(|&v| m.entry(v))
-        .map(|e| c.models.join(&e.dir))
+        .filter_map(|&v| m.entry(v).map(|e| (v, c.models.join(&e.dir))))
         .collect();
-    if !with_registers.is_empty() {
+    let register_rows =
         look::register_maps(&with_registers, seeds[0], &c.out.join("registers.png"))?;
-    }
-    Ok(us)
+    Ok(Pictures { us, register_rows })
+}
+
+/// What [`pictures`] hands the markdown: the U_t of every call of the τ* row, and the variants
+/// whose register maps registers.png holds (top to bottom).
+struct Pictures {
+    us: Vec<f64>,
+    register_rows: Vec<Mode>,
 }
 
 /// The model of a policy directory and its tokenizer, on the CPU in f32 (the pictures and

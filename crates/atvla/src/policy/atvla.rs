@@ -46,6 +46,10 @@ pub struct PolicyConfig {
     pub mode: Mode,
     /// `K`, chunks sampled for the gate (default 4).
     pub samples: usize,
+    /// `K_r`, chunks drawn on the crop-extended prefix when refinement fires, with the first
+    /// `K_r` of the K noise rows, their mean executed (default 1, the paper's single refined
+    /// generation; at most K).
+    pub refine_samples: usize,
     /// `h`, actions executed before the next query (per embodiment; LIBERO replans every 5).
     pub horizon_executed: usize,
     /// When to refine: never, `U_t > τ` (τ calibrated per embodiment), or always.
@@ -70,6 +74,7 @@ impl Default for PolicyConfig {
         Self {
             mode: Mode::Atvla,
             samples: 4,
+            refine_samples: 1,
             horizon_executed: 5,
             gate: Gate::Never,
             translational_dims: DEFAULT_TRANSLATIONAL_DIMS.to_vec(),
@@ -118,6 +123,16 @@ impl AtvlaPolicy {
         }
         if cfg.mode == Mode::Atvla && cfg.samples < 2 && cfg.gate.needs_uncertainty() {
             return Err(Error::config("the uncertainty gate needs K ≥ 2 samples"));
+        }
+        // Mode atvla refines with K_r of its K noise rows; external-crop draws K_r rows.
+        if cfg.refine_samples == 0
+            || (cfg.mode == Mode::Atvla && cfg.refine_samples > cfg.samples.max(1))
+        {
+            return Err(Error::config(format!(
+                "K_r = {} refined chunks must lie in 1..=K = {}",
+                cfg.refine_samples,
+                cfg.samples.max(1)
+            )));
         }
         if cfg.horizon_executed == 0 || cfg.horizon_executed > model.cfg.action_horizon {
             return Err(Error::config(format!(
@@ -242,7 +257,8 @@ impl AtvlaPolicy {
         let m = &self.model;
         let k = match self.cfg.mode {
             Mode::Atvla => self.cfg.samples.max(1),
-            _ => 1,
+            Mode::ExternalCrop => self.cfg.refine_samples,
+            Mode::Pi0 | Mode::Registers => 1,
         };
         let call = self.calls.fetch_add(1, Ordering::Relaxed);
         let seed = self.cfg.seed.wrapping_add(call);

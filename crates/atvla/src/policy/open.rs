@@ -35,6 +35,8 @@ pub struct Overrides {
     pub executed: Option<usize>,
     /// `K`, the chunks sampled for the gate.
     pub samples: Option<usize>,
+    /// `K_r`, the chunks drawn on the crop-extended prefix when the gate fires.
+    pub refine_samples: Option<usize>,
     /// An openpi `norm_stats.json` (default: the embodiment's own, else the first of its
     /// `norm_stats_in_checkpoint` found in the directory).
     pub norm_stats: Option<PathBuf>,
@@ -54,6 +56,7 @@ impl Default for Overrides {
             translational_dims: None,
             executed: None,
             samples: None,
+            refine_samples: None,
             norm_stats: None,
             allow_stats_mismatch: false,
             dtype: DType::F32,
@@ -62,13 +65,14 @@ impl Default for Overrides {
     }
 }
 
-/// τ (as the gate), `D_tr`, `h` and `K` after the overrides.
+/// τ (as the gate), `D_tr`, `h`, `K` and `K_r` after the overrides.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Knobs {
     pub gate: Gate,
     pub translational_dims: Vec<usize>,
     pub executed: usize,
     pub samples: usize,
+    pub refine_samples: usize,
 }
 
 impl Knobs {
@@ -87,11 +91,18 @@ impl Knobs {
                 .unwrap_or_else(|| p.translational_dims.clone()),
             executed: o.executed.unwrap_or(p.executed_horizon),
             samples: o.samples.unwrap_or(p.samples),
+            refine_samples: o.refine_samples.unwrap_or(p.refine_samples),
         };
         if k.samples == 0 || k.executed == 0 || k.translational_dims.is_empty() {
             return Err(Error::input(format!(
                 "K (--samples), h (--executed) and D_tr (--translational-dims) must be non-empty / positive, got K = {}, h = {}, D_tr = {:?}",
                 k.samples, k.executed, k.translational_dims
+            )));
+        }
+        if k.refine_samples == 0 || k.refine_samples > k.samples {
+            return Err(Error::input(format!(
+                "K_r (--refine-samples) must lie in 1..=K = {}, got {}",
+                k.samples, k.refine_samples
             )));
         }
         Ok(k)
@@ -102,6 +113,7 @@ impl Knobs {
         PolicyConfig {
             mode,
             samples: self.samples,
+            refine_samples: self.refine_samples,
             horizon_executed: self.executed,
             gate: self.gate,
             translational_dims: self.translational_dims.clone(),
@@ -133,6 +145,7 @@ impl Knobs {
                 src(o.translational_dims.is_some()),
             ),
             Provenance::new("K", self.samples, src(o.samples.is_some())),
+            Provenance::new("K_r", self.refine_samples, src(o.refine_samples.is_some())),
         ]
     }
 }
@@ -347,6 +360,7 @@ mod tests {
             translational_dims: Some(vec![1]),
             executed: Some(3),
             samples: Some(2),
+            refine_samples: Some(2),
             ..Overrides::default()
         };
         assert_eq!(
@@ -355,9 +369,11 @@ mod tests {
                 gate: Gate::Above(0.0),
                 translational_dims: vec![1],
                 executed: 3,
-                samples: 2
+                samples: 2,
+                refine_samples: 2,
             }
         );
+        assert_eq!(none.refine_samples, 1, "the paper's single refined chunk");
         // Never wins over a calibrated τ, and says it is an override.
         let calibrated = AtvlaParams {
             tau: Some(0.5),
@@ -381,6 +397,15 @@ mod tests {
             },
             Overrides {
                 gate: Some(Gate::Above(f64::NAN)),
+                ..Overrides::default()
+            },
+            // K_r above K (the embodiment's 4), and zero.
+            Overrides {
+                refine_samples: Some(5),
+                ..Overrides::default()
+            },
+            Overrides {
+                refine_samples: Some(0),
                 ..Overrides::default()
             },
         ] {

@@ -1,7 +1,8 @@
 //! Stage "refine" (eq. `eq:aug-prefix`): crop the selected region from the ORIGINAL observation
 //! image (not the 224 model input, so detail that resize-with-pad averages away survives), resize
 //! it to 224, encode it with the box embedding `e_b`, prefill only the crop segment onto the cached
-//! base prefix, and draw one chunk with the first sample's noise.
+//! base prefix, and draw one chunk with the first sample's noise (the paper's), or `K_r` chunks
+//! with the first `K_r` noise rows and execute their mean (`PolicyConfig::refine_samples`).
 
 use candle_core::Tensor;
 
@@ -12,10 +13,11 @@ use crate::policy::atvla::AtvlaPolicy;
 use crate::policy::diagnostics::{Phase, PhaseTimer};
 use crate::policy::locate::Selection;
 use crate::policy::observation::{camera, Observation, Prepared};
+use crate::policy::uncertainty::{mean_chunk, ChunkShape};
 
 /// The refined prediction.
 pub(crate) struct Refined {
-    /// `[H, A]`, the chunk of the crop-extended cache.
+    /// `[H, A]`, the chunk of the crop-extended cache (the mean of `K_r`).
     pub actions: Vec<f32>,
     /// The crop as it entered the vision tower, when `PolicyConfig::return_crop` asks for it.
     pub crop: Option<ImageF32>,
@@ -45,9 +47,21 @@ impl AtvlaPolicy {
             m.extend_cache(cache, &embs, &[vec![true; n]], sel.camera)
         })?;
         let actions = timer.time(Phase::Refine, || -> Result<_> {
-            let first = noise.narrow(0, 0, 1)?;
-            let out = m.sample(&ext, &prep.state, &first, 1, &SampleOptions::default())?;
-            Ok(out.actions.flatten_all()?.to_vec1::<f32>()?)
+            let r = self.cfg.refine_samples;
+            let rows = noise.narrow(0, 0, r)?;
+            let out = m.sample(&ext, &prep.state, &rows, r, &SampleOptions::default())?;
+            let chunks = out.actions.flatten_all()?.to_vec1::<f32>()?;
+            if r == 1 {
+                return Ok(chunks);
+            }
+            let (_, horizon, action_dim) = noise.dims3()?;
+            let shape = ChunkShape {
+                samples: r,
+                horizon,
+                action_dim,
+            };
+            mean_chunk(&chunks, shape)
+                .map_err(|e| crate::error::Error::internal(format!("mean chunk: {e}")))
         })?;
         Ok(Refined { actions, crop })
     }
