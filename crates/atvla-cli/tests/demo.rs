@@ -358,18 +358,7 @@ fn demo_train_runs_every_step_resumes_and_its_report_reproduces() {
 fn the_committed_demo_models_report() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("report");
-    let table = atvla(&[
-        "demo",
-        "--models",
-        &common::root().join("demo/models").display().to_string(),
-        "--out",
-        &out.display().to_string(),
-        "--episodes",
-        "1",
-        "--probe-frames",
-        "20",
-        "--no-progress",
-    ]);
+    let table = one_episode_report(&common::root().join("demo/models"), &out);
     assert!(table.contains("| **AtVLA at τ\\*** |"), "{table}");
     assert!(table.contains("exact McNemar p"), "{table}");
     assert!(out.join("report.md").is_file());
@@ -397,18 +386,7 @@ fn the_paper_length_demo_models_report() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("report");
     let models = common::root().join("demo/models-50k");
-    let table = atvla(&[
-        "demo",
-        "--models",
-        &models.display().to_string(),
-        "--out",
-        &out.display().to_string(),
-        "--episodes",
-        "1",
-        "--probe-frames",
-        "20",
-        "--no-progress",
-    ]);
+    let table = one_episode_report(&models, &out);
     assert!(table.contains("| **AtVLA at τ\\*** |"), "{table}");
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("**These models:**"), "{md}");
@@ -419,4 +397,21 @@ fn the_paper_length_demo_models_report() {
     )
     .unwrap();
     assert!(e["atvla"]["tau"].as_f64().is_some(), "{e}");
+}
+
+/// `atvla demo --models MODELS --out OUT` at one episode per row and the probes' minimum of 20
+/// frames; returns the printed tables.
+fn one_episode_report(models: &std::path::Path, out: &std::path::Path) -> String {
+    atvla(&[
+        "demo",
+        "--models",
+        &models.display().to_string(),
+        "--out",
+        &out.display().to_string(),
+        "--episodes",
+        "1",
+        "--probe-frames",
+        "20",
+        "--no-progress",
+    ])
 }

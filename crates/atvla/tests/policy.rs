@@ -8,7 +8,7 @@ use std::path::Path;
 use atvla::data::image::{crop_and_resize, resize_with_pad, ImageF32};
 use atvla::data::tokenizer::{PromptStyle, PromptTokenizer};
 use atvla::model::Pi0Model;
-use atvla::model::{gaussian_noise, PrefillOptions, PrefixInputs, SampleOptions};
+use atvla::model::{gaussian_noise, PrefillOptions, PrefixCache, PrefixInputs, SampleOptions};
 use atvla::policy::atvla::{AtvlaPolicy, Mode, Observation, PolicyConfig};
 use atvla::policy::gate::Gate;
 use atvla::policy::rollout::{layer_matrix, rollout_rows, TokenLayout};
@@ -256,7 +256,18 @@ fn sample_k(pol: &AtvlaPolicy, o: &Observation, noise: &Tensor, k: usize) -> Vec
     let (inp, state) = base_inputs(pol, o);
     let prefix = m.embed_prefix(&inp).unwrap();
     let cache = m.prefill(&prefix, Default::default()).unwrap();
-    m.sample(&cache, &state, noise, k, &SampleOptions::default())
+    sampled(m, &cache, &state, noise, k)
+}
+
+/// `k` chunks sampled over `cache` with `noise`, flattened.
+fn sampled(
+    m: &Pi0Model,
+    cache: &PrefixCache,
+    state: &Tensor,
+    noise: &Tensor,
+    k: usize,
+) -> Vec<f32> {
+    m.sample(cache, state, noise, k, &SampleOptions::default())
         .unwrap()
         .actions
         .flatten_all()
@@ -339,21 +350,7 @@ fn refined_one_by_one(
         )
         .unwrap();
     (0..r)
-        .map(|k| {
-            m.sample(
-                &ext,
-                &state,
-                &noise.narrow(0, k, 1).unwrap(),
-                1,
-                &SampleOptions::default(),
-            )
-            .unwrap()
-            .actions
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap()
-        })
+        .map(|k| sampled(m, &ext, &state, &noise.narrow(0, k, 1).unwrap(), 1))
         .collect()
 }
 

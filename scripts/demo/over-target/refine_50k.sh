@@ -9,7 +9,7 @@
 # for each the whole report of `atvla demo` on a models directory holding the committed π0 and
 # + registers models, the 50 000-update model as the external-crop row and the continued one as
 # AtVLA (models_dir.py; demo/models-50k is the second seed's K_r = 4 directory). Not a test:
-# per model about 11 min of training, then per K_r 4 min of calibration and 10 min of report on
+# per model about 12 min of training, then per K_r 4 min of calibration and 10 min of report on
 # the 2 cores. Needs paper_length.sh's runs. Finished pieces are skipped.
 #
 #   scripts/demo/over-target/refine_50k.sh     # OUT=runs/over-target, MODELS=demo/models
