@@ -10,6 +10,7 @@ from pathlib import Path
 models, out, ext_run, atv_run, cal, atv = map(Path, sys.argv[1:])
 ext = ext_run / "stage2/phase-a/checkpoints/049700/pretrained_model"
 kr = json.loads((atv / "embodiment.json").read_text())["atvla"].get("refine_samples", 1)
+run_seed = json.loads((ext_run / "stage2/phase-a/train_config.json").read_text())["seed"]
 for v, run in [("external-crop", ext_run), ("atvla", atv_run)]:
     for st in ["stage1", "stage2"]:
         d = run / st / "phase-a"
@@ -37,7 +38,8 @@ man["note"] = (
     "pi0 and + registers are the committed `atvla demo train --seed 0` models. The external-crop "
     "model is that pi0 post-trained on ground-truth crops for the paper's 50 000 crop updates "
     "(stage 1 300, stage 2 49 700; the over-target demonstrations, scripts/demo/over-target/"
-    f"paper_length.sh, {ext_run.name}); the AtVLA model is that model given AtVLA's stage-2 "
+    f"paper_length.sh, {ext_run.name}, training seed {run_seed}; the seed above is atvla demo "
+    "train's); the AtVLA model is that model given AtVLA's stage-2 "
     "curriculum on the full task's demonstrations for 5 000 more updates (rollout crops and crop "
     "dropout ramped in, L_ag on b^gt; atvla-stage2.json). It has no registers: it is AtVLA's "
     "refinement path at the paper's crop length, not the curriculum's AtVLA variant. "
