@@ -13,8 +13,8 @@ pub(crate) const DEFAULT_MODELS: &str = "demo/models-50k";
 #[derive(clap::Args, Debug)]
 pub struct ReportArgs {
     /// The models' directory (manifest.json + one policy directory per variant): demo/models-50k
-    /// (the crop variants at the paper's 50 000 crop updates, scripts/demo/over-target/
-    /// refine_50k.sh) or demo/models (`atvla demo train --seed 0`).
+    /// (the crop variants at the paper's 50 000 crop updates, from refine_50k.sh in
+    /// scripts/demo/over-target) or demo/models (`atvla demo train --seed 0`).
     #[arg(long, default_value = DEFAULT_MODELS)]
     models: PathBuf,
     /// Report directory: report.md, PNGs, eval/ROW/.
