@@ -302,8 +302,7 @@ impl AtvlaPolicy {
         let (h, dims) = (self.cfg.horizon_executed, &self.cfg.translational_dims);
         let u = uncertainty(&chunks, shape, h, dims)
             .map_err(|e| Error::internal(format!("uncertainty: {e}")))?;
-        let mean =
-            mean_chunk(&chunks, shape).map_err(|e| Error::internal(format!("mean chunk: {e}")))?;
+        let mean = mean_of(&chunks, shape)?;
         Ok(BaseSample {
             mean,
             first,
@@ -393,4 +392,10 @@ impl AtvlaPolicy {
             diagnostics,
         }
     }
+}
+
+/// The mean chunk of `chunks` (eq. uncertainty-app's `Ā`): the base path's K samples and the
+/// refined path's `K_r`.
+pub(crate) fn mean_of(chunks: &[f32], shape: ChunkShape) -> Result<Vec<f32>> {
+    mean_chunk(chunks, shape).map_err(|e| Error::internal(format!("mean chunk: {e}")))
 }

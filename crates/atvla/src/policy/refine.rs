@@ -9,11 +9,11 @@ use candle_core::Tensor;
 use crate::data::image::{crop_and_resize, ImageF32};
 use crate::error::Result;
 use crate::model::{PrefixCache, SampleOptions};
-use crate::policy::atvla::AtvlaPolicy;
+use crate::policy::atvla::{mean_of, AtvlaPolicy};
 use crate::policy::diagnostics::{Phase, PhaseTimer};
 use crate::policy::locate::Selection;
 use crate::policy::observation::{camera, Observation, Prepared};
-use crate::policy::uncertainty::{mean_chunk, ChunkShape};
+use crate::policy::uncertainty::ChunkShape;
 
 /// The refined prediction.
 pub(crate) struct Refined {
@@ -60,8 +60,7 @@ impl AtvlaPolicy {
                 horizon,
                 action_dim,
             };
-            mean_chunk(&chunks, shape)
-                .map_err(|e| crate::error::Error::internal(format!("mean chunk: {e}")))
+            mean_of(&chunks, shape)
         })?;
         Ok(Refined { actions, crop })
     }
